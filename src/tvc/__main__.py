@@ -1,0 +1,5 @@
+import sys
+
+from tvc.cli import main
+
+sys.exit(main())

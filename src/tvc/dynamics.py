@@ -1,0 +1,345 @@
+"""Dynamics of the 3-RPS thruster (paper section 4), pure, in SI units.
+
+Generalized coordinates q = (α [rad], β [rad], h [m]); the parasitic γ, Px, Py follow from q
+(kinematics). The model, by the principle of virtual work:
+
+    J_Lᵀ·F + Q_ext(q, q̇) = M(q)·q̈ + c(q, q̇)
+
+F: the three actuator forces along the legs (N, positive = the leg pushes the platform away from the
+base); J_L = dL/dq; Q_ext: generalized forces of gravity, buoyancy, thrust and the duct; M, c: mass
+matrix and velocity terms of the platform (mass at its centre of gravity, inertia I_p), the legs
+(rotation about their revolute axes with inertia I_i, mass at cg_fraction of their length) and the
+actuators' translating parts (m_t at the spherical joint).
+
+A load on a leg that acts at the fraction λ of its length is carried λ by the spherical joint and
+(1 - λ) by the revolute joint, as for a leg of uniformly spread mass (λ = ½ reproduces the hand check
+of mechanism.md). The duct's lift, drag and pitch moment come from coefficient tables over angle of
+attack and flow speed (config ``[duct]``), applied at its centre of pressure on the thrust axis.
+
+Inverse dynamics gives F for a trajectory; ``accelerations`` gives q̈ for F (forward dynamics, used by
+the simulator); ``statics`` is the quasi-static case, cross-checked in the tests against a Newton-Euler
+equilibrium of the platform (``equilibrium``), which also yields the revolute constraint forces.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvc.config import Config, DuctConfig
+from tvc.kinematics import Kinematics
+
+_MM = 1e-3
+
+
+@dataclass(frozen=True)
+class DuctLoads:
+    aoa_deg: float
+    lift_n: float
+    drag_n: float
+    moment_nm: float
+    force_n: np.ndarray  # base frame, applied at the centre of pressure
+    moment_vec_nm: np.ndarray  # base frame, the pitch couple
+
+
+@dataclass(frozen=True)
+class Loads:
+    """Which external loads to include; the analyses switch them one by one like the paper's figures."""
+
+    thrust: bool = True
+    weight: bool = True
+    buoyancy: bool = True
+    duct: bool = True
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    forces_n: np.ndarray  # axial actuator forces
+    constraint_n: np.ndarray  # force perpendicular to each leg's plane, carried by its revolute joint
+
+
+class _Table2D:
+    """Bilinear interpolation over (speed, aoa); clamped at the edges."""
+
+    def __init__(self, speed: tuple[float, ...], aoa_deg: tuple[float, ...], values: tuple[tuple[float, ...], ...]) -> None:
+        self.speed = np.asarray(speed, dtype=float)
+        self.aoa = np.asarray(aoa_deg, dtype=float)
+        self.values = np.asarray(values, dtype=float)
+
+    def __call__(self, speed_ms: float, aoa_deg: float) -> float:
+        rows = [float(np.interp(aoa_deg, self.aoa, row)) for row in self.values]
+        if len(rows) == 1:
+            return rows[0]
+        return float(np.interp(speed_ms, self.speed, rows))
+
+
+class DuctModel:
+    def __init__(self, duct: DuctConfig, water_density_kg_m3: float) -> None:
+        self.cfg = duct
+        self.rho = water_density_kg_m3
+        self.cl = _Table2D(duct.speed_ms, duct.aoa_deg, duct.lift_coefficient)
+        self.cd = _Table2D(duct.speed_ms, duct.aoa_deg, duct.drag_coefficient)
+        self.cm = _Table2D(duct.speed_ms, duct.aoa_deg, duct.moment_coefficient)
+
+    def loads(self, normal: np.ndarray, flow_direction: np.ndarray, speed_ms: float) -> DuctLoads:
+        """Lift, drag and pitch moment for the thrust axis ``normal`` in a flow along ``flow_direction``.
+
+        Angle of attack: between the duct axis and the flow. Drag acts along the flow; lift is
+        perpendicular to it, opposite to the side the duct's aft end is turned to (as a rudder's);
+        a positive moment coefficient turns the duct towards a larger angle of attack.
+        """
+        f = flow_direction
+        cosang = float(np.clip(normal @ f, -1.0, 1.0))
+        aoa_deg = math.degrees(math.acos(cosang))
+        lateral = normal - cosang * f
+        norm = float(np.linalg.norm(lateral))
+        e = lateral / norm if norm > 1e-12 else np.zeros(3)
+        qa = 0.5 * self.rho * speed_ms * speed_ms * self.cfg.reference_area_m2
+        lift = qa * self.cl(speed_ms, aoa_deg)
+        drag = qa * self.cd(speed_ms, aoa_deg)
+        moment = qa * self.cfg.reference_length_m * self.cm(speed_ms, aoa_deg)
+        force = drag * f - lift * e
+        axis = np.cross(f, e)
+        return DuctLoads(aoa_deg, lift, drag, moment, force, moment * axis)
+
+
+def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
+    """(buoyancy [N], fraction of the leg length where it acts) for one actuator of length ``leg_m``.
+
+    ``displacement``: the cylinder (d_r, l_r) from the revolute joint plus the exposed rod (d_t) up to
+    the spherical joint, in water of the configured density. ``fixed``: the paper's rounded figure,
+    acting at the leg's midpoint.
+    """
+    a = cfg.actuator
+    if a.buoyancy_mode == "fixed":
+        return a.buoyancy_fixed_n, 0.5
+    lr = a.cylinder_length_mm * _MM
+    rod = max(leg_m - lr, 0.0)
+    v_cyl = math.pi / 4.0 * (a.cylinder_diameter_mm * _MM) ** 2 * min(lr, leg_m)
+    v_rod = math.pi / 4.0 * (a.rod_diameter_mm * _MM) ** 2 * rod
+    volume = v_cyl + v_rod
+    if volume <= 0.0:
+        return 0.0, 0.5
+    centroid = (v_cyl * min(lr, leg_m) / 2.0 + v_rod * (lr + rod / 2.0)) / volume
+    return cfg.environment.water_density_kg_m3 * cfg.environment.gravity_ms2 * volume, centroid / leg_m
+
+
+class _State:
+    """Everything position-like at one q: points in m, rotations, leg data."""
+
+    __slots__ = ("R", "P", "normal", "C", "B", "s", "L", "theta")
+
+    def __init__(self, kin: Kinematics, q: np.ndarray) -> None:
+        pose = kin.inverse(float(q[0]), float(q[1]), float(q[2]) / _MM)
+        self.R = np.array(pose.R)
+        self.P = np.array(pose.p_mm) * _MM
+        self.normal = self.R[:, 2]
+        self.C = np.array(pose.joints_mm) * _MM
+        self.B = np.array(kin.b_mm) * _MM
+        d = self.C - self.B
+        self.L = np.linalg.norm(d, axis=1)
+        self.s = d / self.L[:, None]
+        u = np.array(kin.u)
+        self.theta = np.arctan2(d[:, 2], -(d * u).sum(axis=1))
+
+
+class Dynamics:
+    def __init__(self, cfg: Config, kin: Kinematics | None = None) -> None:
+        self.cfg = cfg
+        self.kin = kin or Kinematics(cfg.geometry)
+        env = cfg.environment
+        self.g_dir = np.array(env.gravity_direction)
+        self.flow_dir = np.array(env.flow_direction)
+        self.g = env.gravity_ms2
+        self.duct = DuctModel(cfg.duct, env.water_density_kg_m3)
+        p, a = cfg.platform, cfg.actuator
+        self.m_platform = p.weight_n / self.g if self.g > 0 else 0.0
+        self.m_leg = a.weight_n / self.g if self.g > 0 else 0.0
+        self.I_platform = np.diag(p.inertia_kgm2)
+        self.t_axis = np.array(self.kin.t)
+        self._eps = 1e-6
+
+    def home_q(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.kin.h_mm * _MM])
+
+    # --------------------------------------------------------------- kinematic derivatives
+    def state(self, q: np.ndarray) -> _State:
+        return _State(self.kin, np.asarray(q, dtype=float))
+
+    def _points(self, st: _State) -> dict[str, np.ndarray]:
+        p, a = self.cfg.platform, self.cfg.actuator
+        legs_cg = st.B + a.cg_fraction * (st.C - st.B)
+        return {
+            "P": st.P,
+            "platform_cg": st.P + p.cg_mm * _MM * st.normal,
+            "platform_cb": st.P + p.cb_mm * _MM * st.normal,
+            "duct_cp": st.P + self.cfg.duct.center_of_pressure_mm * _MM * st.normal,
+            "C": st.C,
+            "legs_cg": legs_cg,
+        }
+
+    def _jacobians(self, q: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3)."""
+        eps = self._eps
+        st0 = self.state(q)
+        pts_p, pts_m, rot_p, rot_m, th_p, th_m = [], [], [], [], [], []
+        for k in range(3):
+            dq = np.zeros(3)
+            dq[k] = eps
+            sp, sm = self.state(q + dq), self.state(q - dq)
+            pts_p.append(self._points(sp))
+            pts_m.append(self._points(sm))
+            rot_p.append(sp.R)
+            rot_m.append(sm.R)
+            th_p.append(sp.theta)
+            th_m.append(sm.theta)
+        J = {}
+        for name in pts_p[0]:
+            J[name] = np.stack([(pts_p[k][name] - pts_m[k][name]) / (2 * eps) for k in range(3)], axis=-1)
+        Jw = np.zeros((3, 3))
+        for k in range(3):
+            dR = (rot_p[k] - rot_m[k]) / (2 * eps)
+            W = dR @ st0.R.T
+            Jw[:, k] = (W[2, 1], W[0, 2], W[1, 0])
+        Jth = np.stack([(th_p[k] - th_m[k]) / (2 * eps) for k in range(3)], axis=-1)
+        return J, Jw, Jth
+
+    def leg_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """dL/dq in SI: m/rad, m/rad, m/m."""
+        J = np.array(self.kin.jacobian(float(q[0]), float(q[1]), float(q[2]) / _MM))
+        J[:, :2] *= _MM
+        return J
+
+    # --------------------------------------------------------------- loads
+    def duct_loads(self, st: _State, speed_ms: float | None = None) -> DuctLoads:
+        v = self.cfg.environment.flow_speed_ms if speed_ms is None else speed_ms
+        return self.duct.loads(st.normal, self.flow_dir, v)
+
+    def generalized_loads(self, q: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> np.ndarray:
+        """Q_ext: the generalized forces of the external loads at q."""
+        st = self.state(q)
+        J, Jw, _ = self._jacobians(q)
+        forces = self.external_forces(st, loads, flow_speed_ms)
+        Q = np.zeros(3)
+        for point, f in forces["platform_points"]:
+            Q += f @ J[point]
+        for i in range(3):
+            Q += forces["leg_share"][i] @ J["C"][i]
+        Q += forces["couple"] @ Jw
+        return Q
+
+    def external_forces(self, st: _State, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> dict:
+        """The loads as forces at points: on the platform, and each leg's share at its spherical joint."""
+        p, a = self.cfg.platform, self.cfg.actuator
+        gvec = self.g_dir
+        plat: list[tuple[str, np.ndarray]] = []
+        couple = np.zeros(3)
+        leg_share = np.zeros((3, 3))
+        if loads.weight:
+            plat.append(("platform_cg", p.weight_n * gvec))
+            leg_share += a.cg_fraction * a.weight_n * gvec
+        if loads.buoyancy:
+            plat.append(("platform_cb", -p.buoyancy_n * gvec))
+            for i in range(3):
+                fb, frac = actuator_buoyancy(self.cfg, float(st.L[i]))
+                leg_share[i] += -frac * fb * gvec
+        if loads.thrust:
+            plat.append(("P", p.thrust_sign * p.thrust_n * st.normal))
+        if loads.duct:
+            d = self.duct_loads(st, flow_speed_ms)
+            plat.append(("duct_cp", d.force_n))
+            couple = couple + d.moment_vec_nm
+        return {"platform_points": plat, "leg_share": leg_share, "couple": couple}
+
+    # --------------------------------------------------------------- mass matrix and velocity terms
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        J, Jw, Jth = self._jacobians(q)
+        st = self.state(q)
+        return self._mass(st, J, Jw, Jth)
+
+    def _mass(self, st: _State, J: dict, Jw: np.ndarray, Jth: np.ndarray) -> np.ndarray:
+        a = self.cfg.actuator
+        M = self.m_platform * J["platform_cg"].T @ J["platform_cg"]
+        Iw = st.R @ self.I_platform @ st.R.T
+        M += Jw.T @ Iw @ Jw
+        for i in range(3):
+            M += self.m_leg * J["legs_cg"][i].T @ J["legs_cg"][i]
+            M += a.moving_mass_kg * J["C"][i].T @ J["C"][i]
+            M += a.inertia_kgm2[0] * np.outer(Jth[i], Jth[i])
+        return M
+
+    def velocity_terms(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """c(q, q̇): Coriolis and centripetal generalized forces."""
+        speed = float(np.linalg.norm(qd))
+        if speed == 0.0:
+            return np.zeros(3)
+        a = self.cfg.actuator
+        h = 1e-4
+        u = qd / speed
+        J, Jw, Jth = self._jacobians(q)
+        st0 = self.state(q)
+        sp, sm = self.state(q + h * u), self.state(q - h * u)
+        p0, pp, pm = self._points(st0), self._points(sp), self._points(sm)
+        acc = {k: (pp[k] - 2 * p0[k] + pm[k]) / (h * h) * speed * speed for k in p0}
+        Jw_p, Jw_m = self._jacobians(q + h * u)[1], self._jacobians(q - h * u)[1]
+        w = Jw @ qd
+        wdot = (Jw_p - Jw_m) / (2 * h) @ qd * speed
+        th_acc = (sp.theta - 2 * st0.theta + sm.theta) / (h * h) * speed * speed
+        Iw = st0.R @ self.I_platform @ st0.R.T
+        c = self.m_platform * acc["platform_cg"] @ J["platform_cg"]
+        c += (Iw @ wdot + np.cross(w, Iw @ w)) @ Jw
+        for i in range(3):
+            c += self.m_leg * acc["legs_cg"][i] @ J["legs_cg"][i]
+            c += a.moving_mass_kg * acc["C"][i] @ J["C"][i]
+            c += a.inertia_kgm2[0] * th_acc[i] * Jth[i]
+        return c
+
+    # --------------------------------------------------------------- the equations of motion
+    def actuator_forces(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, loads: Loads = Loads(),
+                        flow_speed_ms: float | None = None) -> np.ndarray:
+        """Inverse dynamics: the actuator forces that produce q̈ at (q, q̇)."""
+        q, qd, qdd = (np.asarray(x, dtype=float) for x in (q, qd, qdd))
+        rhs = self.mass_matrix(q) @ qdd + self.velocity_terms(q, qd) - self.generalized_loads(q, loads, flow_speed_ms)
+        return np.linalg.solve(self.leg_jacobian(q).T, rhs)
+
+    def accelerations(self, q: np.ndarray, qd: np.ndarray, forces_n: np.ndarray, loads: Loads = Loads(),
+                      flow_speed_ms: float | None = None) -> np.ndarray:
+        """Forward dynamics: q̈ for actuator forces F at (q, q̇)."""
+        q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        rhs = self.leg_jacobian(q).T @ np.asarray(forces_n, dtype=float) + self.generalized_loads(q, loads, flow_speed_ms) \
+            - self.velocity_terms(q, qd)
+        return np.linalg.solve(self.mass_matrix(q), rhs)
+
+    def statics(self, q: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> np.ndarray:
+        """Quasi-static actuator forces holding the platform at q (virtual work)."""
+        q = np.asarray(q, dtype=float)
+        return -np.linalg.solve(self.leg_jacobian(q).T, self.generalized_loads(q, loads, flow_speed_ms))
+
+    def equilibrium(self, q: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> Equilibrium:
+        """Newton-Euler statics of the platform: axial forces a_i·s_i and revolute constraints b_i·t_i.
+
+        Each massless-equivalent leg can push on the platform only along itself and along its revolute
+        axis (its moment about that axis must vanish), so six unknowns meet the platform's six equations.
+        """
+        st = self.state(np.asarray(q, dtype=float))
+        ext = self.external_forces(st, loads, flow_speed_ms)
+        points = self._points(st)
+        F = np.zeros(3)
+        M = np.array(ext["couple"], dtype=float)
+        for name, f in ext["platform_points"]:
+            F += f
+            M += np.cross(points[name] - st.P, f)
+        for i in range(3):
+            F += ext["leg_share"][i]
+            M += np.cross(st.C[i] - st.P, ext["leg_share"][i])
+        A = np.zeros((6, 6))
+        for i in range(3):
+            r = st.C[i] - st.P
+            A[:3, i] = st.s[i]
+            A[3:, i] = np.cross(r, st.s[i])
+            A[:3, 3 + i] = self.t_axis[i]
+            A[3:, 3 + i] = np.cross(r, self.t_axis[i])
+        x = np.linalg.solve(A, -np.concatenate([F, M]))
+        return Equilibrium(x[:3], x[3:])

@@ -1,0 +1,56 @@
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tvc.kinematics import limit_violations
+
+angle = st.floats(min_value=-math.radians(40), max_value=math.radians(40), allow_nan=False)
+
+
+@settings(max_examples=400, deadline=None)
+@given(angle, angle)
+def test_clamp_never_leaves_the_reachable_set_and_keeps_direction(ws, kin, cfg, a, b):
+    c = ws.clamp(a, b)
+    assert not limit_violations(kin, cfg.limits, kin.inverse(c.alpha_rad, c.beta_rad))
+    rho = math.hypot(a, b)
+    if rho > 1e-9:
+        # same direction: the cross product vanishes and the scale is in [0, 1]
+        assert a * c.beta_rad - b * c.alpha_rad == pytest.approx(0.0, abs=1e-12)
+        assert 0.0 <= c.scale <= 1.0
+        assert c.alpha_rad * a + c.beta_rad * b >= 0.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(angle, angle)
+def test_clamp_keeps_reachable_tilts_and_moves_only_the_others(ws, a, b):
+    c = ws.clamp(a, b)
+    if ws.feasible(a, b):
+        assert (c.alpha_rad, c.beta_rad, c.clamped) == (a, b, False)
+    else:
+        assert c.clamped
+        # the clamped tilt sits on the boundary: a little further along the ray is outside
+        rho = math.hypot(c.alpha_rad, c.beta_rad)
+        step = 1e-4 / max(rho, 1e-9)
+        assert not ws.feasible(c.alpha_rad * (1 + step) + 1e-6 * a / math.hypot(a, b),
+                               c.beta_rad * (1 + step) + 1e-6 * b / math.hypot(a, b))
+
+
+def test_reachable_set_is_not_a_circle_and_names_what_binds(ws, cfg):
+    rho = [r for _, r in ws.boundary()]
+    assert math.degrees(min(rho)) < cfg.limits.tilt_max_deg - 1.0
+    assert math.degrees(max(rho)) >= cfg.limits.tilt_max_deg
+    kinds = {v.split()[2] if v.startswith("leg") else v.split()[0] for p, _ in ws.boundary()[::10] for v in ws.binding_limits(p)}
+    assert "length" in kinds and "tilt" in kinds
+
+
+def test_interpolated_boundary_is_close_to_exact(ws):
+    for k in range(0, 3600, 37):
+        phi = math.radians(k / 10)
+        assert ws.max_tilt(phi) == pytest.approx(ws.max_tilt_exact(phi), abs=math.radians(0.05))
+
+
+def test_origin_is_inside(ws):
+    c = ws.clamp(0.0, 0.0)
+    assert (c.alpha_rad, c.beta_rad, c.clamped) == (0.0, 0.0, False)
