@@ -210,6 +210,17 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.protocol_doc import render
+
+    text = render()
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        print(text, end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tvc", description="Thrust-vector control driver for a 3-RPS vectored thruster.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -248,6 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("analysis"))
     p.set_defaults(func=cmd_analyze)
 
+    p = add("protocol-doc", "print the actuator CAN protocol document generated from config/actuators.dbc")
+    p.add_argument("--out", type=Path, default=None, help="write it to this file instead of stdout")
+    p.set_defaults(func=cmd_protocol_doc)
+
+    sub.add_parser("sim", help="the simulated actuators on a CAN bus (tvc sim --help)", add_help=False)
+
     p = add("check-config", "validate a configuration file and print the effective configuration")
     p.add_argument("file", type=Path, nargs="?", default=None)
     p.set_defaults(func=cmd_check_config)
@@ -255,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["sim"]:
+        from firmware_sim.cli import main as sim_main
+
+        return sim_main(argv[1:], prog="tvc sim")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -205,6 +205,27 @@ class CanConfig:
 
 
 @dataclass(frozen=True)
+class SimConfig:
+    """firmware_sim: the simulated actuators' firmware, sensors and plant."""
+
+    physics_rate_hz: float
+    model_refresh_hz: float
+    force_limit_n: float
+    max_velocity_mm_s: float
+    watchdog_timeout_ms: int
+    watchdog_action: str
+    feedback_rate_hz: float
+    heartbeat_rate_hz: float
+    sensor_resolution_mm: float
+    sensor_noise_mm: float
+    sensor_bias_mm: tuple[float, float, float]
+    sensor_rate_hz: float
+    sensor_latency_ms: float
+    boot_time_s: float
+    seed: int
+
+
+@dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float
 
@@ -234,6 +255,7 @@ class Config:
     actuator: ActuatorConfig
     duct: DuctConfig
     can: CanConfig
+    sim: SimConfig
     control: ControlConfig
     mavlink: MavlinkConfig
     telemetry: TelemetryConfig
@@ -371,6 +393,30 @@ def _can(t: _Table) -> CanConfig:
     return c
 
 
+def _sim(t: _Table) -> SimConfig:
+    c = SimConfig(
+        physics_rate_hz=t.number("physics_rate_hz", 500.0, 20000.0, unit="Hz"),
+        model_refresh_hz=t.number("model_refresh_hz", 1.0, 20000.0, unit="Hz"),
+        force_limit_n=t.number("force_limit_n", 1.0, 1e5, unit="N"),
+        max_velocity_mm_s=t.number("max_velocity_mm_s", 1.0, 10000.0, unit="mm/s"),
+        watchdog_timeout_ms=t.integer("watchdog_timeout_ms", 10, 60000),
+        watchdog_action=t.string("watchdog_action", choices=("hold", "brake")),
+        feedback_rate_hz=t.number("feedback_rate_hz", 1.0, 2000.0, unit="Hz"),
+        heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.5, 100.0, unit="Hz"),
+        sensor_resolution_mm=t.number("sensor_resolution_mm", 0.0, 1.0, unit="mm"),
+        sensor_noise_mm=t.number("sensor_noise_mm", 0.0, 10.0, unit="mm"),
+        sensor_bias_mm=t.vector("sensor_bias_mm", 3, -10.0, 10.0, unit="mm"),
+        sensor_rate_hz=t.number("sensor_rate_hz", 1.0, 20000.0, unit="Hz"),
+        sensor_latency_ms=t.number("sensor_latency_ms", 0.0, 100.0, unit="ms"),
+        boot_time_s=t.number("boot_time_s", 0.0, 60.0, unit="s"),
+        seed=t.integer("seed", 0, 2**31 - 1),
+    )
+    t.finish()
+    if c.model_refresh_hz > c.physics_rate_hz:
+        raise ConfigError(t.key("model_refresh_hz"), f"{c.model_refresh_hz} must not exceed physics_rate_hz {c.physics_rate_hz}")
+    return c
+
+
 def _control(t: _Table) -> ControlConfig:
     c = ControlConfig(rate_hz=t.number("rate_hz", 10.0, 2000.0, unit="Hz"))
     t.finish()
@@ -420,6 +466,7 @@ def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
         actuator=_actuator(top.table("actuator")),
         duct=_duct(top.table("duct")),
         can=_can(top.table("can")),
+        sim=_sim(top.table("sim")),
         control=_control(top.table("control")),
         mavlink=_mavlink(top.table("mavlink")),
         telemetry=_telemetry(top.table("telemetry")),

@@ -127,12 +127,12 @@ def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
 
 
 class _State:
-    """Everything position-like at one q: points in m, rotations, leg data."""
+    """Positions (m) and their analytic derivatives in q at one configuration."""
 
-    __slots__ = ("R", "P", "normal", "C", "B", "s", "L", "theta")
+    __slots__ = ("R", "P", "normal", "C", "B", "s", "L", "theta", "dR", "dP", "dC", "dn", "Jw", "Jth")
 
     def __init__(self, kin: Kinematics, q: np.ndarray) -> None:
-        pose = kin.inverse(float(q[0]), float(q[1]), float(q[2]) / _MM)
+        pose, dRs, dps = kin.derivatives(float(q[0]), float(q[1]), float(q[2]) / _MM)
         self.R = np.array(pose.R)
         self.P = np.array(pose.p_mm) * _MM
         self.normal = self.R[:, 2]
@@ -142,7 +142,19 @@ class _State:
         self.L = np.linalg.norm(d, axis=1)
         self.s = d / self.L[:, None]
         u = np.array(kin.u)
-        self.theta = np.arctan2(d[:, 2], -(d * u).sum(axis=1))
+        x, y = -(d * u).sum(axis=1), d[:, 2]
+        self.theta = np.arctan2(y, x)
+        self.dR = np.array(dRs)  # (k, 3, 3); dR/dh = 0
+        self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
+        self.dP[:, :2] *= _MM
+        c = np.array(kin.c_mm) * _MM
+        self.dC = self.dP[None, :, :] + np.einsum("kmn,in->imk", self.dR, c)  # (leg, xyz, k)
+        self.dn = self.dR[:, :, 2].T  # (xyz, k)
+        W = np.einsum("kmn,pn->kmp", self.dR, self.R)  # dR_k Rᵀ, skew
+        self.Jw = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]])  # (xyz, k)
+        dx = -np.einsum("imk,im->ik", self.dC, u)
+        dy = self.dC[:, 2, :]
+        self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
 
 
 class Dynamics:
@@ -159,7 +171,6 @@ class Dynamics:
         self.m_leg = a.weight_n / self.g if self.g > 0 else 0.0
         self.I_platform = np.diag(p.inertia_kgm2)
         self.t_axis = np.array(self.kin.t)
-        self._eps = 1e-6
 
     def home_q(self) -> np.ndarray:
         return np.array([0.0, 0.0, self.kin.h_mm * _MM])
@@ -169,6 +180,7 @@ class Dynamics:
         return _State(self.kin, np.asarray(q, dtype=float))
 
     def _points(self, st: _State) -> dict[str, np.ndarray]:
+        """Where the loads act, matching the keys of ``_jacobians``."""
         p, a = self.cfg.platform, self.cfg.actuator
         legs_cg = st.B + a.cg_fraction * (st.C - st.B)
         return {
@@ -180,31 +192,18 @@ class Dynamics:
             "legs_cg": legs_cg,
         }
 
-    def _jacobians(self, q: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def _jacobians(self, st: _State) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3)."""
-        eps = self._eps
-        st0 = self.state(q)
-        pts_p, pts_m, rot_p, rot_m, th_p, th_m = [], [], [], [], [], []
-        for k in range(3):
-            dq = np.zeros(3)
-            dq[k] = eps
-            sp, sm = self.state(q + dq), self.state(q - dq)
-            pts_p.append(self._points(sp))
-            pts_m.append(self._points(sm))
-            rot_p.append(sp.R)
-            rot_m.append(sm.R)
-            th_p.append(sp.theta)
-            th_m.append(sm.theta)
-        J = {}
-        for name in pts_p[0]:
-            J[name] = np.stack([(pts_p[k][name] - pts_m[k][name]) / (2 * eps) for k in range(3)], axis=-1)
-        Jw = np.zeros((3, 3))
-        for k in range(3):
-            dR = (rot_p[k] - rot_m[k]) / (2 * eps)
-            W = dR @ st0.R.T
-            Jw[:, k] = (W[2, 1], W[0, 2], W[1, 0])
-        Jth = np.stack([(th_p[k] - th_m[k]) / (2 * eps) for k in range(3)], axis=-1)
-        return J, Jw, Jth
+        p, a = self.cfg.platform, self.cfg.actuator
+        J = {
+            "P": st.dP,
+            "platform_cg": st.dP + p.cg_mm * _MM * st.dn,
+            "platform_cb": st.dP + p.cb_mm * _MM * st.dn,
+            "duct_cp": st.dP + self.cfg.duct.center_of_pressure_mm * _MM * st.dn,
+            "C": st.dC,
+            "legs_cg": a.cg_fraction * st.dC,
+        }
+        return J, st.Jw, st.Jth
 
     def leg_jacobian(self, q: np.ndarray) -> np.ndarray:
         """dL/dq in SI: m/rad, m/rad, m/m."""
@@ -220,7 +219,7 @@ class Dynamics:
     def generalized_loads(self, q: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> np.ndarray:
         """Q_ext: the generalized forces of the external loads at q."""
         st = self.state(q)
-        J, Jw, _ = self._jacobians(q)
+        J, Jw, _ = self._jacobians(st)
         forces = self.external_forces(st, loads, flow_speed_ms)
         Q = np.zeros(3)
         for point, f in forces["platform_points"]:
@@ -255,9 +254,8 @@ class Dynamics:
 
     # --------------------------------------------------------------- mass matrix and velocity terms
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        J, Jw, Jth = self._jacobians(q)
         st = self.state(q)
-        return self._mass(st, J, Jw, Jth)
+        return self._mass(st, *self._jacobians(st))
 
     def _mass(self, st: _State, J: dict, Jw: np.ndarray, Jth: np.ndarray) -> np.ndarray:
         a = self.cfg.actuator
@@ -276,17 +274,17 @@ class Dynamics:
         if speed == 0.0:
             return np.zeros(3)
         a = self.cfg.actuator
-        h = 1e-4
+        h = 1e-5
         u = qd / speed
-        J, Jw, Jth = self._jacobians(q)
         st0 = self.state(q)
-        sp, sm = self.state(q + h * u), self.state(q - h * u)
-        p0, pp, pm = self._points(st0), self._points(sp), self._points(sm)
-        acc = {k: (pp[k] - 2 * p0[k] + pm[k]) / (h * h) * speed * speed for k in p0}
-        Jw_p, Jw_m = self._jacobians(q + h * u)[1], self._jacobians(q - h * u)[1]
+        J, Jw, Jth = self._jacobians(st0)
+        Jp, Jw_p, Jth_p = self._jacobians(self.state(q + h * u))
+        Jm, Jw_m, Jth_m = self._jacobians(self.state(q - h * u))
+        k = speed / (2 * h)
+        acc = {name: (Jp[name] - Jm[name]) @ qd * k for name in ("platform_cg", "C", "legs_cg")}
         w = Jw @ qd
-        wdot = (Jw_p - Jw_m) / (2 * h) @ qd * speed
-        th_acc = (sp.theta - 2 * st0.theta + sm.theta) / (h * h) * speed * speed
+        wdot = (Jw_p - Jw_m) @ qd * k
+        th_acc = (Jth_p - Jth_m) @ qd * k
         Iw = st0.R @ self.I_platform @ st0.R.T
         c = self.m_platform * acc["platform_cg"] @ J["platform_cg"]
         c += (Iw @ wdot + np.cross(w, Iw @ w)) @ Jw

@@ -246,8 +246,8 @@ class Kinematics:
         return FKSolution(pose, theta, res, it, "home")
 
     # ----------------------------------------------------------------- Jacobian
-    def jacobian(self, alpha_rad: float, beta_rad: float, h_mm: float | None = None) -> tuple[Vec3, Vec3, Vec3]:
-        """dL_i/d(α, β, h): rows are legs; columns mm/rad, mm/rad, mm/mm. Parasitic motion included."""
+    def derivatives(self, alpha_rad: float, beta_rad: float, h_mm: float | None = None) -> tuple[Pose, tuple[Mat3, Mat3, Mat3], tuple[Vec3, Vec3, Vec3]]:
+        """The pose with dR/dq and dp/dq for q = (α, β, h), parasitic motion included (mm, rad)."""
         pose = self.inverse(alpha_rad, beta_rad, h_mm)
         a, b, g = alpha_rad, beta_rad, pose.gamma_rad
         ca, sa, cb, sb, cg, sg = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
@@ -264,22 +264,24 @@ class Kinematics:
         dRg = ((-sg * cb, -sg * sb * sa - cg * ca, -sg * sb * ca + cg * sa),
                (cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa),
                (0.0, 0.0, 0.0))
-        dR_alpha = [[dRa[r][c] + dRg[r][c] * g_a for c in range(3)] for r in range(3)]
-        dR_beta = [[dRb[r][c] + dRg[r][c] * g_b for c in range(3)] for r in range(3)]
+        dR_alpha = tuple(tuple(dRa[r][c] + dRg[r][c] * g_a for c in range(3)) for r in range(3))
+        dR_beta = tuple(tuple(dRb[r][c] + dRg[r][c] * g_b for c in range(3)) for r in range(3))
+        zero: Mat3 = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         r2 = self.r2_mm
-        cols = []
-        for dR in (dR_alpha, dR_beta):
-            dp = (r2 * dR[0][1], 0.5 * r2 * (dR[0][0] - dR[1][1]), 0.0)
-            cols.append((dR, dp))
+        dps = tuple((r2 * dR[0][1], 0.5 * r2 * (dR[0][0] - dR[1][1]), 0.0) for dR in (dR_alpha, dR_beta))
+        return pose, (dR_alpha, dR_beta, zero), (dps[0], dps[1], (0.0, 0.0, 1.0))  # type: ignore[return-value]
+
+    def jacobian(self, alpha_rad: float, beta_rad: float, h_mm: float | None = None) -> tuple[Vec3, Vec3, Vec3]:
+        """dL_i/d(α, β, h): rows are legs; columns mm/rad, mm/rad, mm/mm. Parasitic motion included."""
+        pose, dRs, dps = self.derivatives(alpha_rad, beta_rad, h_mm)
         rows = []
         for i in range(3):
             C, B, L, c = pose.joints_mm[i], self.b_mm[i], pose.legs_mm[i], self.c_mm[i]
             s = ((C[0] - B[0]) / L, (C[1] - B[1]) / L, (C[2] - B[2]) / L)
             row = []
-            for dR, dp in cols:
+            for dR, dp in zip(dRs, dps):
                 dC = [dp[m] + dR[m][0] * c[0] + dR[m][1] * c[1] for m in range(3)]
                 row.append(s[0] * dC[0] + s[1] * dC[1] + s[2] * dC[2])
-            row.append(s[2])
             rows.append((row[0], row[1], row[2]))
         return (rows[0], rows[1], rows[2])
 

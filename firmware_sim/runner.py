@@ -1,0 +1,72 @@
+"""Adapter: a Simulator on a python-can bus, paced to the monotonic clock."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import can
+
+from firmware_sim.sim import Frame, Simulator
+from tvc.log import EventLog
+
+
+class SimRunner:
+    """Feeds received frames to the simulator, advances it in real time and sends what it answers."""
+
+    def __init__(self, sim: Simulator, bus: can.BusABC, log: EventLog | None = None) -> None:
+        self.sim = sim
+        self.bus = bus
+        self.log = log or EventLog("firmware_sim")
+        self.send_errors = 0
+        self.frames_in = 0
+        self.frames_out = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._states = [fw.state for fw in sim.nodes]
+
+    def run(self, duration_s: float | None = None) -> None:
+        sim = self.sim
+        t0 = time.monotonic_ns()
+        sim_t0 = sim.now_ns
+        end = None if duration_s is None else t0 + int(duration_s * 1e9)
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            if end is not None and now >= end:
+                break
+            for frame in sim.advance(sim_t0 + (now - t0)):
+                self._send(frame)
+            self._report_states()
+            wait_s = max(0.0, (sim.now_ns + sim.step_ns - sim_t0 - (time.monotonic_ns() - t0)) / 1e9)
+            msg = self.bus.recv(timeout=wait_s)
+            while msg is not None:
+                self.frames_in += 1
+                sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,
+                                  time.monotonic_ns()))
+                msg = self.bus.recv(timeout=0.0)
+
+    def _send(self, frame: Frame) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False))
+            self.frames_out += 1
+        except can.CanError as exc:
+            self.send_errors += 1
+            if self.send_errors in (1, 10, 100, 1000) or self.send_errors % 10000 == 0:
+                self.log.event("send_failed", level="warning", count=self.send_errors, error=str(exc))
+
+    def _report_states(self) -> None:
+        for i, fw in enumerate(self.sim.nodes):
+            if fw.state != self._states[i]:
+                self.log.event("actuator_state", node=fw.node, state=fw.state.name, previous=self._states[i].name,
+                               error_flags=int(fw.errors))
+                self._states[i] = fw.state
+
+    def start(self) -> SimRunner:
+        self._thread = threading.Thread(target=self.run, name="firmware_sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
