@@ -225,9 +225,48 @@ class SimConfig:
     seed: int
 
 
+FAULT_KINDS = ("silent", "actuator_fault", "out_of_stroke", "sensor_jump", "sensor_stuck", "fk_failure", "bus_error")
+
+
+@dataclass(frozen=True)
+class FaultActions:
+    """What the supervisor does for each fault: "hold" the measured lengths or "disable" (brakes)."""
+
+    silent: str
+    actuator_fault: str
+    out_of_stroke: str
+    sensor_jump: str
+    sensor_stuck: str
+    fk_failure: str
+    bus_error: str
+    setpoint_timeout: str  # "neutral" (α = β = 0, smoothly) or "hold"
+
+    def for_kind(self, kind: str) -> str:
+        return str(getattr(self, kind))
+
+
 @dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float
+    setpoint_timeout_s: float
+    tilt_rate_max_deg_s: float
+    tilt_accel_max_deg_s2: float
+    leg_speed_max_mm_s: float
+    kp: float
+    ki: float
+    kd: float
+    derivative_filter_hz: float
+    correction_max_deg: float
+    feedback_timeout_s: float
+    heartbeat_timeout_s: float
+    enable_timeout_s: float
+    max_leg_jump_mm: float
+    stuck_time_s: float
+    stuck_error_mm: float
+    fault_retry_s: float
+    fault_retries: int
+    stop_timeout_s: float
+    fault_actions: FaultActions
 
 
 @dataclass(frozen=True)
@@ -417,8 +456,39 @@ def _sim(t: _Table) -> SimConfig:
     return c
 
 
+def _fault_actions(t: _Table) -> FaultActions:
+    hold_or_disable = ("hold", "disable")
+    fa = FaultActions(
+        **{kind: t.string(kind, choices=hold_or_disable) for kind in FAULT_KINDS},
+        setpoint_timeout=t.string("setpoint_timeout", choices=("neutral", "hold")),
+    )
+    t.finish()
+    return fa
+
+
 def _control(t: _Table) -> ControlConfig:
-    c = ControlConfig(rate_hz=t.number("rate_hz", 10.0, 2000.0, unit="Hz"))
+    c = ControlConfig(
+        rate_hz=t.number("rate_hz", 10.0, 2000.0, unit="Hz"),
+        setpoint_timeout_s=t.number("setpoint_timeout_s", 0.05, 60.0, unit="s"),
+        tilt_rate_max_deg_s=t.number("tilt_rate_max_deg_s", 1.0, 1000.0, unit="deg/s"),
+        tilt_accel_max_deg_s2=t.number("tilt_accel_max_deg_s2", 1.0, 100000.0, unit="deg/s²"),
+        leg_speed_max_mm_s=t.number("leg_speed_max_mm_s", 1.0, 10000.0, unit="mm/s"),
+        kp=t.number("kp", 0.0, 100.0),
+        ki=t.number("ki", 0.0, 1000.0, unit="1/s"),
+        kd=t.number("kd", 0.0, 10.0, unit="s"),
+        derivative_filter_hz=t.number("derivative_filter_hz", 0.1, 1000.0, unit="Hz"),
+        correction_max_deg=t.number("correction_max_deg", 0.0, 20.0, unit="deg"),
+        feedback_timeout_s=t.number("feedback_timeout_s", 0.001, 10.0, unit="s"),
+        heartbeat_timeout_s=t.number("heartbeat_timeout_s", 0.01, 60.0, unit="s"),
+        enable_timeout_s=t.number("enable_timeout_s", 0.01, 60.0, unit="s"),
+        max_leg_jump_mm=t.number("max_leg_jump_mm", 0.01, 100.0, unit="mm"),
+        stuck_time_s=t.number("stuck_time_s", 0.01, 60.0, unit="s"),
+        stuck_error_mm=t.number("stuck_error_mm", 0.01, 100.0, unit="mm"),
+        fault_retry_s=t.number("fault_retry_s", 0.1, 600.0, unit="s"),
+        fault_retries=t.integer("fault_retries", 0, 1000),
+        stop_timeout_s=t.number("stop_timeout_s", 0.1, 60.0, unit="s"),
+        fault_actions=_fault_actions(t.table("fault_actions")),
+    )
     t.finish()
     return c
 

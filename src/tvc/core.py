@@ -1,0 +1,343 @@
+"""One control tick, pure: read → estimate → supervise → limit → control → write.
+
+``ControlCore.tick`` takes the newest actuator feedback, the newest setpoint and the time (monotonic ns
+and the measured period) and returns what to put on the bus plus a status record for telemetry. It never
+reads a clock or touches a socket, so the tests run it in virtual time.
+
+Service states and transitions:
+
+| state | does | next |
+|---|---|---|
+| WAITING | listens; sends nothing | all three actuators heard and not faulted → ENABLING |
+| ENABLING | ENABLE to every IDLE actuator, retried | all ENABLED or HOLDING → ACTIVE (restart from the measured pose) |
+| ACTIVE | tracks the setpoint; neutral when it is older than the timeout | a fault → HOLD or DISABLED |
+| HOLD | targets = the measured lengths when the fault began | faults cleared → ENABLING |
+| DISABLED | DISABLE (brakes); CLEAR_FAULT retried for firmware faults | faults cleared → ENABLING |
+| ESTOP | ESTOP to all, repeated; latched | clear request → CLEAR_FAULT → WAITING |
+| STOPPING | neutral, then DISABLE | all IDLE or stop timeout → STOPPED |
+| STOPPED | nothing | (the process exits 0) |
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from tvc.codec import GROUP_NODE, Action, FirmwareState
+from tvc.config import Config
+from tvc.controller import TiltController
+from tvc.errors import ForwardKinematicsError
+from tvc.kinematics import FKSolution, Kinematics
+from tvc.limiter import TiltLimiter
+from tvc.setpoint import Setpoint, SetpointMode
+from tvc.supervisor import Fault, Health, LegFeedback, LegHeartbeat
+from tvc.workspace import Workspace
+
+_NS = 1_000_000_000
+_REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
+_NEUTRAL_DONE_RAD = math.radians(0.2)
+
+
+class ServiceState(enum.Enum):
+    WAITING = "waiting"
+    ENABLING = "enabling"
+    ACTIVE = "active"
+    HOLD = "hold"
+    DISABLED = "disabled"
+    ESTOP = "estop"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class Requests:
+    estop: bool = False
+    clear: bool = False
+    stop: bool = False
+
+
+@dataclass(frozen=True)
+class TickInput:
+    now_ns: int
+    period_ns: int
+    feedback: tuple[LegFeedback | None, LegFeedback | None, LegFeedback | None]
+    heartbeat: tuple[LegHeartbeat | None, LegHeartbeat | None, LegHeartbeat | None]
+    setpoint: Setpoint | None
+    requests: Requests = Requests()
+    bus_ok: bool = True
+
+
+@dataclass(frozen=True)
+class Estimate:
+    alpha_rad: float
+    beta_rad: float
+    gamma_rad: float
+    p_mm: tuple[float, float, float]
+    residual_mm: float
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    group_target_mm: tuple[float, float, float] | None
+    controls: tuple[tuple[int, Action], ...]  # (node or GROUP_NODE, action)
+    status: dict[str, Any]
+    events: tuple[dict[str, Any], ...]
+
+
+@dataclass
+class _Timers:
+    enable_sent_ns: int = -(10**18)
+    disable_sent_ns: int = -(10**18)
+    estop_sent_ns: int = -(10**18)
+    clear_sent_ns: int = -(10**18)
+    clears: int = 0
+    stop_since_ns: int | None = None
+
+
+@dataclass
+class Counters:
+    ticks: int = 0
+    fk_failures: int = 0
+    clamped_ticks: int = 0
+    leg_step_limited: int = 0
+    setpoint_timeouts: int = 0
+
+
+class ControlCore:
+    def __init__(self, cfg: Config, node_ids: tuple[int, int, int] | None = None) -> None:
+        self.cfg = cfg
+        c = cfg.control
+        self.nodes = node_ids or cfg.can.node_ids
+        self.kin = Kinematics(cfg.geometry)
+        self.ws = Workspace(self.kin, cfg.limits)
+        self.limiter = TiltLimiter(self.ws, math.radians(c.tilt_rate_max_deg_s), math.radians(c.tilt_accel_max_deg_s2))
+        self.controller = TiltController(self.kin, self.ws, c)
+        self.health = Health(c, cfg.limits)
+        self.state = ServiceState.WAITING
+        self.faults: list[Fault] = []
+        self.hold_mm: tuple[float, float, float] | None = None
+        self.targets_mm: tuple[float, float, float] | None = None
+        self.fk: FKSolution | None = None
+        self.timers = _Timers()
+        self.counters = Counters()
+        self.setpoint_fresh = False
+        self.estop_latched = False
+        self._rate_target: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------------ estimate
+    def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
+        if any(f is None for f in feedback):
+            return None, None
+        legs = tuple(f.length_mm for f in feedback)  # type: ignore[union-attr]
+        try:
+            self.fk = self.kin.forward(legs, self.fk.leg_angles_rad if self.fk else None)  # type: ignore[arg-type]
+        except ForwardKinematicsError as exc:
+            self.counters.fk_failures += 1
+            self.fk = None
+            return None, str(exc)
+        p = self.fk.pose
+        return Estimate(p.alpha_rad, p.beta_rad, p.gamma_rad, p.p_mm, self.fk.residual_mm), None
+
+    # ------------------------------------------------------------------ tick
+    def tick(self, inp: TickInput) -> TickOutput:
+        self.counters.ticks += 1
+        now = inp.now_ns
+        dt = max(inp.period_ns, 1) / _NS
+        events: list[dict[str, Any]] = []
+        controls: list[tuple[int, Action]] = []
+        measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
+        est, fk_error = self._estimate(inp.feedback)
+        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self.targets_mm)
+        if fk_error is not None:
+            faults.append(Fault("fk_failure", None, fk_error))
+        if not inp.bus_ok:
+            faults.append(Fault("bus_error", None, "sending to the bus fails"))
+        if any(hb is not None and hb.state == FirmwareState.ESTOP for hb in inp.heartbeat) and self.state != ServiceState.STOPPING:
+            self.estop_latched = True
+        events += self._fault_events(faults)
+        self.faults = faults
+
+        if inp.requests.estop:
+            self.estop_latched = True
+        previous = self.state
+        if inp.requests.stop and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
+            self.state = ServiceState.STOPPING
+            self.timers.stop_since_ns = now
+        elif self.estop_latched and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
+            if inp.requests.clear:
+                self.estop_latched = False
+                controls.append((GROUP_NODE, Action.CLEAR_FAULT))
+                self.state = ServiceState.WAITING
+            else:
+                self.state = ServiceState.ESTOP
+
+        group: tuple[float, float, float] | None = None
+        if self.state == ServiceState.ESTOP:
+            if now - self.timers.estop_sent_ns >= _REPEAT_NS:
+                controls.append((GROUP_NODE, Action.ESTOP))
+                self.timers.estop_sent_ns = now
+        elif self.state == ServiceState.STOPPING:
+            group = self._stopping(now, dt, est, inp, controls)
+        elif self.state != ServiceState.STOPPED:
+            group = self._run(now, dt, est, measured, faults, inp, controls)  # type: ignore[arg-type]
+
+        if group is not None:
+            self.targets_mm = group
+        if self.state != previous:
+            events.append({"event": "state", "state": self.state.value, "previous": previous.value,
+                           "faults": [f.kind for f in faults]})
+        status = self._status(inp, est, measured, group)
+        return TickOutput(group, tuple(controls), status, tuple(events))
+
+    def _fault_events(self, faults: list[Fault]) -> list[dict[str, Any]]:
+        old = {(f.kind, f.leg) for f in self.faults}
+        new = {(f.kind, f.leg) for f in faults}
+        out = [{"event": "fault", "kind": f.kind, "leg": f.leg, "detail": f.detail} for f in faults if (f.kind, f.leg) not in old]
+        out += [{"event": "fault_cleared", "kind": k, "leg": leg} for k, leg in sorted(old - new, key=str)]
+        return out
+
+    def _action_for(self, faults: list[Fault]) -> str | None:
+        actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults}
+        if "disable" in actions:
+            return "disable"
+        return "hold" if actions else None
+
+    def _run(self, now: int, dt: float, est: Estimate | None, measured: tuple[float, float, float],
+             faults: list[Fault], inp: TickInput, controls: list) -> tuple[float, float, float] | None:
+        action = self._action_for(faults)
+        if self.state == ServiceState.WAITING and any(f.kind == "silent" for f in faults):
+            return None  # still waiting for the actuators to be heard: not a fault yet
+        if action is not None:
+            return self._faulted(now, action, measured, faults, inp, controls)
+        if self.state in (ServiceState.WAITING, ServiceState.HOLD, ServiceState.DISABLED):
+            self.state = ServiceState.ENABLING
+            self.timers.clears = 0
+        if self.state == ServiceState.ENABLING:
+            states = [f.state for f in inp.feedback]  # type: ignore[union-attr]
+            idle = [i for i, s in enumerate(states) if s == FirmwareState.IDLE]
+            if idle:
+                if now - self.timers.enable_sent_ns >= self.cfg.control.enable_timeout_s * _NS:
+                    controls.extend((self.nodes[i], Action.ENABLE) for i in idle)
+                    self.timers.enable_sent_ns = now
+                return None
+            if all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states) and est is not None:
+                self.limiter.reset(est.alpha_rad, est.beta_rad)
+                self.controller.reset(measured)
+                self._rate_target = None
+                self.state = ServiceState.ACTIVE
+            else:
+                return None
+        return self._track(now, dt, est, inp)
+
+    def _faulted(self, now: int, action: str, measured: tuple[float, float, float], faults: list[Fault],
+                 inp: TickInput, controls: list) -> tuple[float, float, float] | None:
+        if action == "disable":
+            if self.state != ServiceState.DISABLED or now - self.timers.disable_sent_ns >= _REPEAT_NS * 5:
+                controls.append((GROUP_NODE, Action.DISABLE))
+                self.timers.disable_sent_ns = now
+            self.state = ServiceState.DISABLED
+            self.hold_mm = None
+            if any(f.kind == "actuator_fault" for f in faults) and self.timers.clears < self.cfg.control.fault_retries \
+                    and now - self.timers.clear_sent_ns >= self.cfg.control.fault_retry_s * _NS:
+                for f in faults:
+                    if f.kind == "actuator_fault" and f.leg is not None:
+                        controls.append((self.nodes[f.leg], Action.CLEAR_FAULT))
+                self.timers.clear_sent_ns = now
+                self.timers.clears += 1
+            return None
+        if self.state != ServiceState.HOLD or self.hold_mm is None:
+            last = self.targets_mm or measured
+            self.hold_mm = tuple(m if not math.isnan(m) else t for m, t in zip(measured, last))  # type: ignore[assignment]
+        self.state = ServiceState.HOLD
+        if any(math.isnan(x) for x in self.hold_mm):  # type: ignore[union-attr]
+            return None
+        self.controller.hold(self.hold_mm)  # type: ignore[arg-type]
+        return self.hold_mm
+
+    def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
+        """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""
+        fresh = sp is not None and now - sp.stamp_ns <= self.cfg.control.setpoint_timeout_s * _NS
+        if self.setpoint_fresh and not fresh:
+            self.counters.setpoint_timeouts += 1
+        self.setpoint_fresh = fresh
+        if not fresh or sp is None:
+            self._rate_target = None
+            return None
+        if sp.mode == SetpointMode.NEUTRAL:
+            self._rate_target = None
+            return 0.0, 0.0
+        if sp.mode == SetpointMode.RATE:
+            a0, b0 = self._rate_target or (self.limiter.alpha, self.limiter.beta)
+            c = self.ws.clamp(a0 + sp.alpha_rate_rads * dt, b0 + sp.beta_rate_rads * dt)
+            self._rate_target = (c.alpha_rad, c.beta_rad)
+            return self._rate_target
+        self._rate_target = None
+        return sp.alpha_rad, sp.beta_rad
+
+    def _track(self, now: int, dt: float, est: Estimate | None, inp: TickInput) -> tuple[float, float, float] | None:
+        if est is None:
+            return None
+        wanted = self._wanted(now, dt, inp.setpoint)
+        if wanted is None:
+            if self.cfg.control.fault_actions.setpoint_timeout == "hold":
+                wanted = (self.limiter.alpha, self.limiter.beta)
+            else:
+                wanted = (0.0, 0.0)
+        lim = self.limiter.update(wanted[0], wanted[1], dt)
+        out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        self._last_limited = lim
+        self._last_control = out
+        if lim.at_limit:
+            self.counters.clamped_ticks += 1
+        if out.leg_step_limited:
+            self.counters.leg_step_limited += 1
+        return out.legs_mm
+
+    def _stopping(self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list) -> tuple[float, float, float] | None:
+        elapsed = now - (self.timers.stop_since_ns or now)
+        limit_ns = self.cfg.control.stop_timeout_s * _NS
+        states = [f.state if f else None for f in inp.feedback]
+        neutral_ok = est is not None and all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states)
+        if neutral_ok and elapsed < 0.6 * limit_ns:
+            assert est is not None
+            lim = self.limiter.update(0.0, 0.0, dt)
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+            if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
+                return out.legs_mm
+        if all(s in (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None) for s in states) or elapsed >= limit_ns:
+            self.state = ServiceState.STOPPED
+            return None
+        if now - self.timers.disable_sent_ns >= _REPEAT_NS:
+            controls.append((GROUP_NODE, Action.DISABLE))
+            self.timers.disable_sent_ns = now
+        return None
+
+    # ------------------------------------------------------------------ status
+    def _status(self, inp: TickInput, est: Estimate | None, measured: tuple, group: tuple | None) -> dict[str, Any]:
+        sp = inp.setpoint
+        lim = getattr(self, "_last_limited", None)
+        ctl = getattr(self, "_last_control", None)
+        active = self.state == ServiceState.ACTIVE
+        return {
+            "state": self.state.value,
+            "faults": [{"kind": f.kind, "leg": f.leg, "detail": f.detail} for f in self.faults],
+            "setpoint": None if sp is None else {"mode": sp.mode.value, "origin": sp.origin, "alpha_deg": math.degrees(sp.alpha_rad),
+                                                 "beta_deg": math.degrees(sp.beta_rad), "age_s": (inp.now_ns - sp.stamp_ns) / _NS},
+            "setpoint_fresh": self.setpoint_fresh,
+            "limited": None if lim is None or not active else {"alpha_deg": math.degrees(lim.alpha_rad), "beta_deg": math.degrees(lim.beta_rad),
+                                                             "at_limit": lim.at_limit, "rate_limited": lim.rate_limited},
+            "correction_deg": None if ctl is None or not active else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
+            "estimate": None if est is None else {"alpha_deg": math.degrees(est.alpha_rad), "beta_deg": math.degrees(est.beta_rad),
+                                                  "gamma_deg": math.degrees(est.gamma_rad), "p_mm": list(est.p_mm),
+                                                  "residual_mm": est.residual_mm},
+            "legs_target_mm": None if group is None else list(group),
+            "legs_measured_mm": [None if math.isnan(m) else m for m in measured],
+            "forces_n": [f.force_n if f else None for f in inp.feedback],
+            "actuators": [None if f is None else {"state": f.state.name, "flags": int(f.flags), "counter": f.counter}
+                          for f in inp.feedback],
+            "heartbeats": [None if h is None else {"state": h.state.name, "error_flags": int(h.error_flags),
+                                                   "rejected_frames": h.rejected_frames} for h in inp.heartbeat],
+            "counters": dict(self.counters.__dict__),
+        }

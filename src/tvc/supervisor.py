@@ -1,0 +1,105 @@
+"""Actuator health, pure: which faults are active this tick, and why.
+
+Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the checks are
+the ones the service state machine (``tvc.core``) acts on:
+
+| fault | when |
+|---|---|
+| silent | no feedback for ``feedback_timeout_s`` or no heartbeat for ``heartbeat_timeout_s`` |
+| actuator_fault | the firmware reports FAULT, or a fault-class error flag (sensor, jam) |
+| out_of_stroke | a measured length outside the stroke (0.5 mm tolerance) |
+| sensor_jump | a measured length changing more than ``max_leg_jump_mm`` between two frames |
+| sensor_stuck | a reading frozen for ``stuck_time_s`` while the leg should move by more than ``stuck_error_mm`` |
+| fk_failure | forward kinematics finds no pose on the home branch (reported by the core) |
+| bus_error | sending fails continuously (reported by the bus adapter) |
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from tvc.codec import FAULT_CLASS, ErrorFlag, FeedbackFlag, FirmwareState
+from tvc.config import ControlConfig, LimitsConfig
+
+_NS = 1_000_000_000
+STROKE_TOLERANCE_MM = 0.5
+
+
+@dataclass(frozen=True)
+class LegFeedback:
+    length_mm: float
+    velocity_mms: float
+    force_n: float
+    state: FirmwareState
+    flags: FeedbackFlag
+    counter: int
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class LegHeartbeat:
+    state: FirmwareState
+    error_flags: ErrorFlag
+    rejected_frames: int
+    uptime_ms: int
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    leg: int | None  # 0-based leg, None for the whole service
+    detail: str
+
+
+@dataclass
+class _LegWatch:
+    last_stamp_ns: int = -1
+    last_length_mm: float | None = None
+    frozen_since_ns: int | None = None
+    jump_until_ns: int = 0
+
+
+@dataclass
+class Health:
+    control: ControlConfig
+    limits: LimitsConfig
+    legs: list[_LegWatch] = field(default_factory=lambda: [_LegWatch(), _LegWatch(), _LegWatch()])
+
+    def assess(self, now_ns: int, feedback: tuple[LegFeedback | None, ...], heartbeat: tuple[LegHeartbeat | None, ...],
+               targets_mm: tuple[float, float, float] | None) -> list[Fault]:
+        c = self.control
+        faults: list[Fault] = []
+        for i in range(3):
+            fb, hb, w = feedback[i], heartbeat[i], self.legs[i]
+            if fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * _NS:
+                faults.append(Fault("silent", i, "no feedback" if fb is None else
+                                    f"no feedback for {(now_ns - fb.stamp_ns) / 1e6:.0f} ms"))
+            elif hb is None or now_ns - hb.stamp_ns > c.heartbeat_timeout_s * _NS:
+                faults.append(Fault("silent", i, "no heartbeat" if hb is None else
+                                    f"no heartbeat for {(now_ns - hb.stamp_ns) / 1e6:.0f} ms"))
+            if hb is not None and (hb.state == FirmwareState.FAULT or hb.error_flags & FAULT_CLASS):
+                faults.append(Fault("actuator_fault", i, f"firmware {hb.state.name}, errors {hb.error_flags!r}"))
+            elif fb is not None and fb.state == FirmwareState.FAULT:
+                faults.append(Fault("actuator_fault", i, "firmware FAULT"))
+            if fb is None:
+                continue
+            L = fb.length_mm
+            if not self.limits.stroke_min_mm - STROKE_TOLERANCE_MM <= L <= self.limits.stroke_max_mm + STROKE_TOLERANCE_MM:
+                faults.append(Fault("out_of_stroke", i, f"length {L:.3f} mm outside [{self.limits.stroke_min_mm}, "
+                                                         f"{self.limits.stroke_max_mm}] mm"))
+            if fb.stamp_ns != w.last_stamp_ns:
+                if w.last_length_mm is not None and abs(L - w.last_length_mm) > c.max_leg_jump_mm:
+                    w.jump_until_ns = now_ns + int(c.stuck_time_s * _NS)
+                if w.last_length_mm is None or L != w.last_length_mm:
+                    w.frozen_since_ns = None
+                elif w.frozen_since_ns is None:
+                    w.frozen_since_ns = fb.stamp_ns
+                w.last_stamp_ns, w.last_length_mm = fb.stamp_ns, L
+            if now_ns < w.jump_until_ns:
+                faults.append(Fault("sensor_jump", i, f"length jumped by more than {c.max_leg_jump_mm} mm"))
+            if (w.frozen_since_ns is not None and targets_mm is not None and not math.isnan(targets_mm[i])
+                    and now_ns - w.frozen_since_ns > c.stuck_time_s * _NS and abs(targets_mm[i] - L) > c.stuck_error_mm):
+                faults.append(Fault("sensor_stuck", i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
+        return faults
