@@ -45,7 +45,8 @@ from tvc.config import Config
 FIRMWARE_VERSION = 1.0
 _NS = 1_000_000_000
 _JAM_DETECT_S = 0.2
-_SPIKE_PERIOD_S = 0.5
+_SPIKE_PERIOD_S = 0.5  # a spiking sensor: a burst every 0.5 s ...
+_SPIKE_LENGTH_S = 0.01  # ... lasting 10 ms
 _SENSOR_JUMP_MM = 5.0
 _SENSOR_RANGE_MARGIN_MM = 5.0
 
@@ -83,16 +84,25 @@ class _Sensor:
     next_ns: int = 0
     drift_mm: float = 0.0
     last_spike_ns: int = 0
+    _noise: list[float] = field(default_factory=list)
+
+    def _next_noise(self) -> float:
+        # drawn in batches: one Generator call per sample costs a lock each, which is slow in some kernels (UML)
+        if not self._noise:
+            self._noise = self.rng.normal(0.0, self.noise_mm, 4096).tolist()
+        return self._noise.pop()
 
     def sample(self, now_ns: int, true_mm: float, faults: Faults, dt_s: float) -> None:
         self.drift_mm += faults.drift_mm_s * dt_s
         if now_ns < self.next_ns:
             return
         self.next_ns = now_ns + self.period_ns
-        value = true_mm + self.bias_mm + self.drift_mm + (self.rng.normal(0.0, self.noise_mm) if self.noise_mm else 0.0)
-        if faults.spike_mm and now_ns - self.last_spike_ns >= _SPIKE_PERIOD_S * _NS:
-            self.last_spike_ns = now_ns
-            value += faults.spike_mm
+        value = true_mm + self.bias_mm + self.drift_mm + (self._next_noise() if self.noise_mm else 0.0)
+        if faults.spike_mm:
+            if now_ns - self.last_spike_ns >= _SPIKE_PERIOD_S * _NS:
+                self.last_spike_ns = now_ns
+            if now_ns - self.last_spike_ns < _SPIKE_LENGTH_S * _NS:
+                value += faults.spike_mm
         if faults.stuck_mm is not None:
             value = faults.stuck_mm
         if self.resolution_mm > 0:

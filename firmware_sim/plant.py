@@ -2,8 +2,8 @@
 
 Each step integrates M(q)·q̈ = J_Lᵀ·F + Q_ext(q) - c(q, q̇) with the actuators' forces
 F = F_explicit - D·L̇ (the damping part implicit, so the stiff actuator loop stays stable at 1 kHz),
-then applies velocity constraints in leg space: a braked or jammed leg does not move, a leg at an end
-stop does not move further out, no leg moves faster than the actuator's speed limit. The constraint
+then applies velocity constraints in leg space: a braked or jammed leg does not move, a leg at a
+mechanical end stop (``sim.end_stop_margin_mm`` beyond the stroke) does not move further out, no leg moves faster than the actuator's speed limit. The constraint
 impulses are the forces the brake, the jam or the end stop carry. M, Q_ext, c and J_L are recomputed at
 ``sim.model_refresh_hz`` and held in between (they change little in a few milliseconds); the leg
 lengths come from the exact inverse kinematics every step.
@@ -37,7 +37,8 @@ class Plant:
         self.kin = self.dyn.kin
         self.dt_s = 1.0 / cfg.sim.physics_rate_hz
         self.refresh_every = max(1, round(cfg.sim.physics_rate_hz / cfg.sim.model_refresh_hz))
-        self.stroke_m = (cfg.limits.stroke_min_mm * _MM, cfg.limits.stroke_max_mm * _MM)
+        margin = cfg.sim.end_stop_margin_mm
+        self.stroke_m = ((cfg.limits.stroke_min_mm - margin) * _MM, (cfg.limits.stroke_max_mm + margin) * _MM)
         self.vmax_ms = cfg.sim.max_velocity_mm_s * _MM
         self.q = self.dyn.home_q()
         self.qd = np.zeros(3)
@@ -50,12 +51,18 @@ class Plant:
         self._legs_m = self._lengths()
 
     def _refresh(self) -> None:
-        q, qd = self.q, self.qd
-        self.M = self.dyn.mass_matrix(q)
-        self.Q = self.dyn.generalized_loads(q)
-        self.c = self.dyn.velocity_terms(q, qd)
-        self.J = self.dyn.leg_jacobian(q)
+        self.M, self.Q, self.c, self.J = self.dyn.terms(self.q, self.qd)
         self.Jinv = np.linalg.inv(self.J)
+        self._K_cache: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _implicit(self, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K⁻¹, J·K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation), so it is cached per refresh."""
+        key = (float(D[0]), float(D[1]), float(D[2]))
+        hit = self._K_cache.get(key)
+        if hit is None:
+            Kinv = np.linalg.inv(self.M + self.dt_s * (self.J.T * D) @ self.J)
+            hit = self._K_cache[key] = (Kinv, self.J @ Kinv @ self.J.T)
+        return hit
 
     def _lengths(self) -> np.ndarray:
         return np.array(self.kin.legs(float(self.q[0]), float(self.q[1]), float(self.q[2]) / _MM)) * _MM
@@ -77,9 +84,8 @@ class Plant:
         J, M = self.J, self.M
         D = np.array([0.0 if c.locked else c.damping_ns_m for c in legs])
         Fe = np.array([0.0 if c.locked else c.force_n for c in legs])
-        K = M + dt * (J.T * D) @ J
+        Kinv, A_full = self._implicit(D)
         r = M @ self.qd + dt * (J.T @ Fe + self.Q - self.c)
-        Kinv = np.linalg.inv(K)
         qd_free = Kinv @ r
         v_free = J @ qd_free
         L = self._legs_m
@@ -96,7 +102,7 @@ class Plant:
         lam = np.zeros(3)
         if targets:
             S = sorted(targets)
-            A = (J @ Kinv @ J.T)[np.ix_(S, S)]
+            A = A_full[np.ix_(S, S)]
             want = np.array([targets[i] for i in S])
             lam[S] = np.linalg.solve(A, want - v_free[S]) / dt
             self.qd = qd_free + dt * Kinv @ (J.T @ lam)

@@ -10,6 +10,8 @@ import can
 from firmware_sim.sim import Frame, Simulator
 from tvc.log import EventLog
 
+_IDLE_WAKE_S = 0.005
+
 
 class SimRunner:
     """Feeds received frames to the simulator, advances it in real time and sends what it answers."""
@@ -37,8 +39,9 @@ class SimRunner:
             for frame in sim.advance(sim_t0 + (now - t0)):
                 self._send(frame)
             self._report_states()
-            wait_s = max(0.0, (sim.now_ns + sim.step_ns - sim_t0 - (time.monotonic_ns() - t0)) / 1e9)
-            msg = self.bus.recv(timeout=wait_s)
+            # Sleep until a frame arrives or at most _IDLE_WAKE_S: physics catches up in chunks, answers to a
+            # command go out at once, periodic frames at most _IDLE_WAKE_S late (a firmware's 5 ms task).
+            msg = self.bus.recv(timeout=_IDLE_WAKE_S)
             while msg is not None:
                 self.frames_in += 1
                 sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,

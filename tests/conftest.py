@@ -67,7 +67,7 @@ class GuestSuite(pytest.Item):
                     vcan_harness.CHANNEL_ENV: "vcan0", vcan_harness.ROUTE_ENV: self.route.description,
                     "PYTHONUNBUFFERED": "1"})
         cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--color=no", "-q", "-rfEs", *self.nodeids]
-        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "1500"))
+        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "900"))
         res = vcan_harness.run_in_guest(self.route.uml, cmd, ROOT, env, timeout)  # type: ignore[arg-type]
         inner = re.findall(r"in ([0-9.]+)s", res.output)
         inner_s = float(inner[-1]) if inner else float("nan")

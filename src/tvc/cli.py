@@ -210,6 +210,17 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.app import build, install_signal_handlers
+
+    built = build(cfg, with_sim=args.with_sim, interface=args.interface, channel=args.channel, script_name=args.script)
+    install_signal_handlers(built.service)
+    try:
+        return built.service.run(args.duration_s)
+    finally:
+        built.close()
+
+
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.protocol_doc import render
 
@@ -264,6 +275,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_protocol_doc)
 
     sub.add_parser("sim", help="the simulated actuators on a CAN bus (tvc sim --help)", add_help=False)
+
+    p = add("run", "the driver service: control loop, supervisor, setpoints, telemetry")
+    p.add_argument("--with-sim", action="store_true", help="simulated actuators in this process on a virtual bus")
+    p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
+    p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
+    p.add_argument("--script", default=None, choices=("circle", "demo"), help="play a local setpoint script")
+    p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
+    p.set_defaults(func=cmd_run)
 
     p = add("check-config", "validate a configuration file and print the effective configuration")
     p.add_argument("file", type=Path, nargs="?", default=None)

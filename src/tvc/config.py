@@ -222,6 +222,7 @@ class SimConfig:
     sensor_rate_hz: float
     sensor_latency_ms: float
     boot_time_s: float
+    end_stop_margin_mm: float
     seed: int
 
 
@@ -252,6 +253,7 @@ class ControlConfig:
     tilt_rate_max_deg_s: float
     tilt_accel_max_deg_s2: float
     leg_speed_max_mm_s: float
+    stroke_margin_mm: float
     kp: float
     ki: float
     kd: float
@@ -448,6 +450,7 @@ def _sim(t: _Table) -> SimConfig:
         sensor_rate_hz=t.number("sensor_rate_hz", 1.0, 20000.0, unit="Hz"),
         sensor_latency_ms=t.number("sensor_latency_ms", 0.0, 100.0, unit="ms"),
         boot_time_s=t.number("boot_time_s", 0.0, 60.0, unit="s"),
+        end_stop_margin_mm=t.number("end_stop_margin_mm", 0.0, 100.0, unit="mm"),
         seed=t.integer("seed", 0, 2**31 - 1),
     )
     t.finish()
@@ -473,6 +476,7 @@ def _control(t: _Table) -> ControlConfig:
         tilt_rate_max_deg_s=t.number("tilt_rate_max_deg_s", 1.0, 1000.0, unit="deg/s"),
         tilt_accel_max_deg_s2=t.number("tilt_accel_max_deg_s2", 1.0, 100000.0, unit="deg/s²"),
         leg_speed_max_mm_s=t.number("leg_speed_max_mm_s", 1.0, 10000.0, unit="mm/s"),
+        stroke_margin_mm=t.number("stroke_margin_mm", 0.0, 50.0, unit="mm"),
         kp=t.number("kp", 0.0, 100.0),
         ki=t.number("ki", 0.0, 1000.0, unit="1/s"),
         kd=t.number("kd", 0.0, 10.0, unit="s"),

@@ -11,8 +11,8 @@ Service states and transitions:
 | WAITING | listens; sends nothing | all three actuators heard and not faulted → ENABLING |
 | ENABLING | ENABLE to every IDLE actuator, retried | all ENABLED or HOLDING → ACTIVE (restart from the measured pose) |
 | ACTIVE | tracks the setpoint; neutral when it is older than the timeout | a fault → HOLD or DISABLED |
-| HOLD | targets = the measured lengths when the fault began | faults cleared → ENABLING |
-| DISABLED | DISABLE (brakes); CLEAR_FAULT retried for firmware faults | faults cleared → ENABLING |
+| HOLD | keeps sending the last targets (the measured lengths if there were none) | faults cleared → ENABLING |
+| DISABLED | DISABLE (brakes); CLEAR_FAULT for firmware faults, at most fault_retries times | faults cleared → ENABLING |
 | ESTOP | ESTOP to all, repeated; latched | clear request → CLEAR_FAULT → WAITING |
 | STOPPING | neutral, then DISABLE | all IDLE or stop timeout → STOPPED |
 | STOPPED | nothing | (the process exits 0) |
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import Any
 
 from tvc.codec import GROUP_NODE, Action, FirmwareState
@@ -38,6 +38,8 @@ from tvc.workspace import Workspace
 _NS = 1_000_000_000
 _REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
 _NEUTRAL_DONE_RAD = math.radians(0.2)
+_IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
+_RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
 
 
 class ServiceState(enum.Enum):
@@ -103,6 +105,7 @@ class Counters:
     clamped_ticks: int = 0
     leg_step_limited: int = 0
     setpoint_timeouts: int = 0
+    stroke_clamped: int = 0
 
 
 class ControlCore:
@@ -111,7 +114,9 @@ class ControlCore:
         c = cfg.control
         self.nodes = node_ids or cfg.can.node_ids
         self.kin = Kinematics(cfg.geometry)
-        self.ws = Workspace(self.kin, cfg.limits)
+        m = c.stroke_margin_mm
+        self.ws = Workspace(self.kin, replace(cfg.limits, stroke_min_mm=cfg.limits.stroke_min_mm + m,
+                                                     stroke_max_mm=cfg.limits.stroke_max_mm - m))
         self.limiter = TiltLimiter(self.ws, math.radians(c.tilt_rate_max_deg_s), math.radians(c.tilt_accel_max_deg_s2))
         self.controller = TiltController(self.kin, self.ws, c)
         self.health = Health(c, cfg.limits)
@@ -154,8 +159,10 @@ class ControlCore:
             faults.append(Fault("fk_failure", None, fk_error))
         if not inp.bus_ok:
             faults.append(Fault("bus_error", None, "sending to the bus fails"))
-        if any(hb is not None and hb.state == FirmwareState.ESTOP for hb in inp.heartbeat) and self.state != ServiceState.STOPPING:
-            self.estop_latched = True
+        if self.state != ServiceState.STOPPING and any(
+                hb is not None and hb.state == FirmwareState.ESTOP and hb.stamp_ns > self.timers.clear_sent_ns + _IN_FLIGHT_NS
+                for hb in inp.heartbeat):
+            self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
         self.faults = faults
 
@@ -169,6 +176,7 @@ class ControlCore:
             if inp.requests.clear:
                 self.estop_latched = False
                 controls.append((GROUP_NODE, Action.CLEAR_FAULT))
+                self.timers.clear_sent_ns = now
                 self.state = ServiceState.WAITING
             else:
                 self.state = ServiceState.ESTOP
@@ -184,12 +192,22 @@ class ControlCore:
             group = self._run(now, dt, est, measured, faults, inp, controls)  # type: ignore[arg-type]
 
         if group is not None:
+            group = self._inside_stroke(group)
             self.targets_mm = group
         if self.state != previous:
             events.append({"event": "state", "state": self.state.value, "previous": previous.value,
                            "faults": [f.kind for f in faults]})
         status = self._status(inp, est, measured, group)
         return TickOutput(group, tuple(controls), status, tuple(events))
+
+    def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The last line of defence: no target ever leaves the stroke (a measured overshoot must not leak in)."""
+        lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
+        inside = tuple(min(hi, max(lo, x)) for x in legs)
+        if inside != legs:
+            self.counters.stroke_clamped += 1
+            self.controller.hold(inside)  # type: ignore[arg-type]
+        return inside  # type: ignore[return-value]
 
     def _fault_events(self, faults: list[Fault]) -> list[dict[str, Any]]:
         old = {(f.kind, f.leg) for f in self.faults}
@@ -213,6 +231,7 @@ class ControlCore:
             return self._faulted(now, action, measured, faults, inp, controls)
         if self.state in (ServiceState.WAITING, ServiceState.HOLD, ServiceState.DISABLED):
             self.state = ServiceState.ENABLING
+        if now - self.timers.clear_sent_ns > _RETRY_RESET_FACTOR * self.cfg.control.fault_retry_s * _NS:
             self.timers.clears = 0
         if self.state == ServiceState.ENABLING:
             states = [f.state for f in inp.feedback]  # type: ignore[union-attr]
@@ -248,13 +267,21 @@ class ControlCore:
                 self.timers.clears += 1
             return None
         if self.state != ServiceState.HOLD or self.hold_mm is None:
-            last = self.targets_mm or measured
-            self.hold_mm = tuple(m if not math.isnan(m) else t for m, t in zip(measured, last))  # type: ignore[assignment]
+            self.hold_mm = self._hold_lengths(measured)
         self.state = ServiceState.HOLD
-        if any(math.isnan(x) for x in self.hold_mm):  # type: ignore[union-attr]
+        if self.hold_mm is None:
             return None
         self.controller.hold(self.hold_mm)  # type: ignore[arg-type]
         return self.hold_mm
+
+    def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
+        """Where to hold: the last targets (a faulty reading must not move a leg), else plausible measurements."""
+        if self.targets_mm is not None:
+            return self.targets_mm
+        lim = self.cfg.limits
+        if all(lim.stroke_min_mm <= m <= lim.stroke_max_mm for m in measured):
+            return measured
+        return None
 
     def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
         """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""

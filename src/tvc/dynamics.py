@@ -294,6 +294,18 @@ class Dynamics:
             c += a.inertia_kgm2[0] * th_acc[i] * Jth[i]
         return c
 
+    def terms(self, q: np.ndarray, qd: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(M, Q_ext, c, J_L) at (q, q̇) in one pass (what a simulator step needs)."""
+        q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+        st = self.state(q)
+        J, Jw, Jth = self._jacobians(st)
+        M = self._mass(st, J, Jw, Jth)
+        forces = self.external_forces(st, loads, flow_speed_ms)
+        Q = sum((f @ J[point] for point, f in forces["platform_points"]), np.zeros(3))
+        Q = Q + sum(forces["leg_share"][i] @ J["C"][i] for i in range(3)) + forces["couple"] @ Jw
+        return M, Q, self.velocity_terms(q, qd), self.leg_jacobian(q)
+
     # --------------------------------------------------------------- the equations of motion
     def actuator_forces(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, loads: Loads = Loads(),
                         flow_speed_ms: float | None = None) -> np.ndarray:

@@ -123,3 +123,52 @@ class ScriptedSource:
             begin = step.until_s
         return None
 
+
+
+def script(name: str) -> ScriptedSource:
+    """Named local scripts: 'circle' flies the paper's circle; 'demo' adds steps, a link loss and the return."""
+    if name == "circle":
+        return ScriptedSource([ScriptStep(1e9, "circle")])
+    if name == "demo":
+        return ScriptedSource([
+            ScriptStep(2.0, "hold"),
+            ScriptStep(2.0 + 4 * math.pi, "circle"),
+            ScriptStep(17.0, "hold", 10.0, 0.0),
+            ScriptStep(20.0, "hold", -8.0, 8.0),
+            ScriptStep(23.0, "hold", 0.0, -12.0),
+            ScriptStep(26.0, "silence"),
+            ScriptStep(29.0, "hold", 5.0, 5.0),
+            ScriptStep(31.0, "hold"),
+        ])
+    raise InputError(f"unknown script {name!r}: 'circle' or 'demo'")
+
+
+class ScriptPlayer:
+    """Plays a ScriptedSource into a mailbox from its own thread at ``rate_hz``, like an autopilot would."""
+
+    def __init__(self, source: ScriptedSource, mailbox: SetpointMailbox, rate_hz: float, clock_ns=None) -> None:
+        import time
+
+        self.source = source
+        self.mailbox = mailbox
+        self.period_s = 1.0 / rate_hz
+        self._clock = clock_ns or time.monotonic_ns
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="script", daemon=True)
+        self.started_ns = 0
+
+    def start(self) -> ScriptPlayer:
+        self.started_ns = self._clock()
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            now = self._clock()
+            sp = self.source.at((now - self.started_ns) / 1e9, now)
+            if sp is not None:
+                self.mailbox.put(sp)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)

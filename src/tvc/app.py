@@ -1,0 +1,75 @@
+"""The composition root: one function builds the service from the validated configuration."""
+
+from __future__ import annotations
+
+import signal
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from tvc.bus_state import BusState
+from tvc.can_adapter import ActuatorBus
+from tvc.codec import Codec
+from tvc.config import Config
+from tvc.errors import InputError
+from tvc.log import EventLog
+from tvc.notify import Notifier
+from tvc.service import RequestBox, Service
+from tvc.setpoint import ScriptPlayer, SetpointMailbox, script
+
+
+@dataclass
+class Built:
+    service: Service
+    cleanups: list[Callable[[], None]] = field(default_factory=list)
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def close(self) -> None:
+        for fn in reversed(self.cleanups):
+            try:
+                fn()
+            except Exception as exc:  # cleanup must go on
+                self.service.log.event("cleanup_failed", level="warning", error=repr(exc))
+
+
+def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, channel: str | None = None,
+          script_name: str | None = None, log: EventLog | None = None) -> Built:
+    log = log or EventLog("tvc")
+    codec = Codec.from_file()
+    cleanups: list[Callable[[], None]] = []
+    extras: dict[str, Any] = {}
+    if with_sim:
+        from firmware_sim.runner import SimRunner
+        from firmware_sim.sim import Simulator
+
+        interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
+        sim_bus = can.Bus(interface=interface, channel=channel)
+        runner = SimRunner(Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim")).start()
+        extras["sim"] = runner
+        cleanups += [sim_bus.shutdown, runner.stop]
+    interface = interface or cfg.can.interface
+    channel = channel or cfg.can.channel
+    if interface == "udp_multicast":
+        raise InputError("the udp_multicast interface would leave this machine; use socketcan or virtual")
+
+    def open_bus() -> can.BusABC:
+        return can.Bus(interface=interface, channel=channel)
+
+    actuators = ActuatorBus(open_bus, BusState(codec, cfg.can.node_ids), log)
+    cleanups.append(actuators.close)
+    mailbox = SetpointMailbox()
+    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
+    if script_name:
+        player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
+        extras["script"] = player
+        cleanups.append(player.stop)
+    return Built(service, cleanups, extras)
+
+
+def install_signal_handlers(service: Service) -> None:
+    signal.signal(signal.SIGTERM, lambda *_: service.requests.stop())
+    signal.signal(signal.SIGINT, lambda *_: service.requests.stop())
