@@ -273,9 +273,16 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class MavlinkConfig:
+    enabled: bool
     connection: str
     system_id: int
     component_id: int
+    status_rate_hz: float
+    heartbeat_rate_hz: float
+    mount_rpy_deg: tuple[float, float, float]
+    signing_key_file: str
+    signing_required: bool
+    state_dir: str
 
 
 @dataclass(frozen=True)
@@ -499,11 +506,24 @@ def _control(t: _Table) -> ControlConfig:
 
 def _mavlink(t: _Table) -> MavlinkConfig:
     m = MavlinkConfig(
+        enabled=t.boolean("enabled"),
         connection=t.string("connection"),
         system_id=t.integer("system_id", 1, 255),
         component_id=t.integer("component_id", 1, 255),
+        status_rate_hz=t.number("status_rate_hz", 1.0, 50.0, unit="Hz"),
+        heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.2, 10.0, unit="Hz"),
+        mount_rpy_deg=t.vector("mount_rpy_deg", 3, -180.0, 180.0, unit="deg"),
+        signing_key_file=t.string("signing_key_file"),
+        signing_required=t.boolean("signing_required"),
+        state_dir=t.string("state_dir"),
     )
     t.finish()
+    if m.signing_required and not m.signing_key_file:
+        raise ConfigError(t.key("signing_required"), "true needs signing_key_file (a file with the 32-byte key in hex)")
+    scheme = m.connection.split(":", 1)[0]
+    if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") and not m.connection.startswith("/dev/"):
+        raise ConfigError(t.key("connection"), f"{m.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                                               "tcp:HOST:PORT or a serial device /dev/...[,BAUD]")
     return m
 
 

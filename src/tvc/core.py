@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from tvc.codec import GROUP_NODE, Action, FirmwareState
-from tvc.config import Config
+from tvc.config import Config, ControlConfig
 from tvc.controller import TiltController
 from tvc.errors import ForwardKinematicsError
 from tvc.kinematics import FKSolution, Kinematics
@@ -130,6 +130,17 @@ class ControlCore:
         self.setpoint_fresh = False
         self.estop_latched = False
         self._rate_target: tuple[float, float] | None = None
+
+    def reconfigure(self, control: ControlConfig) -> None:
+        """Apply tuned control values (from the parameter protocol) between two ticks."""
+        self.cfg = replace(self.cfg, control=control)
+        self.limiter.rate_max = math.radians(control.tilt_rate_max_deg_s)
+        self.limiter.accel_max = math.radians(control.tilt_accel_max_deg_s2)
+        limit = math.radians(control.correction_max_deg)
+        for pid in (self.controller.pid_alpha, self.controller.pid_beta):
+            pid.kp, pid.ki, pid.kd, pid.limit = control.kp, control.ki, control.kd, limit
+        self.controller.leg_speed_max_mm_s = control.leg_speed_max_mm_s
+        self.health.control = control
 
     # ------------------------------------------------------------------ estimate
     def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
