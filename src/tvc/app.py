@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import time
 import uuid
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +19,7 @@ from tvc.config import Config
 from tvc.errors import InputError
 from tvc.log import EventLog
 from tvc.notify import Notifier
+from tvc.params import ParamStore
 from tvc.service import RequestBox, Service
 from tvc.setpoint import ScriptPlayer, SetpointMailbox, script
 
@@ -37,7 +39,7 @@ class Built:
 
 
 def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, channel: str | None = None,
-          script_name: str | None = None, log: EventLog | None = None) -> Built:
+          script_name: str | None = None, mavlink: str | None = None, log: EventLog | None = None) -> Built:
     log = log or EventLog("tvc")
     codec = Codec.from_file()
     cleanups: list[Callable[[], None]] = []
@@ -63,6 +65,18 @@ def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, 
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
+    params = ParamStore(cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json")
+    for problem in params.load_errors:
+        log.event("params_file_problem", level="warning", detail=problem)
+    service.params = params
+    if cfg.mavlink.enabled or mavlink:
+        from tvc.mavlink_device import GimbalDevice
+
+        device = GimbalDevice(cfg, mailbox, service.status, service.core.ws, params, service.requests.estop,
+                              service.requests.clear, log, connection=mavlink).start()
+        service.counter_sources["mavlink"] = device.snapshot_counters
+        extras["mavlink"] = device
+        cleanups.append(device.stop)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         extras["script"] = player

@@ -213,7 +213,10 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.app import build, install_signal_handlers
 
-    built = build(cfg, with_sim=args.with_sim, interface=args.interface, channel=args.channel, script_name=args.script)
+    if args.no_mavlink:
+        cfg = load_config(args.config, overrides={"mavlink": {"enabled": False}})
+    built = build(cfg, with_sim=args.with_sim, interface=args.interface, channel=args.channel, script_name=args.script,
+                  mavlink=None if args.no_mavlink else args.mavlink)
     install_signal_handlers(built.service)
     try:
         return built.service.run(args.duration_s)
@@ -281,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
     p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
     p.add_argument("--script", default=None, choices=("circle", "demo"), help="play a local setpoint script")
+    p.add_argument("--mavlink", default=None, metavar="CONNECTION",
+                   help="MAVLink endpoint, e.g. udpin:127.0.0.1:14600 (default: [mavlink].connection)")
+    p.add_argument("--no-mavlink", action="store_true", help="no MAVLink endpoint")
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.set_defaults(func=cmd_run)
 

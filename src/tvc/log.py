@@ -13,8 +13,8 @@ class EventLog:
         self.component = component
         self.stream = stream
 
-    def event(self, name: str, level: str = "info", **fields: Any) -> None:
-        record = {"t_mono_s": round(time.monotonic(), 6), "level": level, "component": self.component, "event": name}
+    def event(self, event: str, level: str = "info", **fields: Any) -> None:
+        record = {"t_mono_s": round(time.monotonic(), 6), "level": level, "component": self.component, "event": event}
         record.update(fields)
         stream = self.stream or sys.stderr
         try:

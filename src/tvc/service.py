@@ -21,6 +21,7 @@ from tvc.config import Config
 from tvc.core import ControlCore, Requests, ServiceState, TickInput, TickOutput
 from tvc.log import EventLog
 from tvc.notify import Notifier
+from tvc.params import ParamStore
 from tvc.setpoint import SetpointMailbox
 
 Sink = Callable[[dict[str, Any], tuple[dict[str, Any], ...]], None]
@@ -84,6 +85,8 @@ class Service:
         self.notifier = notifier or Notifier({})
         self.requests = requests or RequestBox()
         self.sinks: list[Sink] = []
+        self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
+        self.counter_sources: dict[str, Callable[[], dict[str, int]]] = {}  # adapters' rejected-input counters
         self.stats = LoopStats(int(round(1e9 / cfg.control.rate_hz)))
         self.last_output: TickOutput | None = None
         self.ready_sent = False
@@ -123,6 +126,8 @@ class Service:
                 stop_logged = True
                 self.notifier.notify(STOPPING="1", STATUS="stopping: neutral, then disable")
                 self.log.event("stopping")
+            if self.params is not None and (tuned := self.params.take_control()) is not None:
+                self.core.reconfigure(tuned)
             feedback, heartbeat = self.actuators.state.snapshot()
             inp = TickInput(now, now - last, feedback, heartbeat, self.mailbox.latest(), self.requests.take(),  # type: ignore[arg-type]
                             self.actuators.bus_ok)
@@ -136,7 +141,8 @@ class Service:
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
             out.status["loop"] = self.stats.as_dict()
             out.status["rejected"] = {"can": dict(self.actuators.state.rejected), "can_send_errors": self.actuators.send_errors,
-                                      "setpoints": self.mailbox.counters()}
+                                      "setpoints": self.mailbox.counters(),
+                                      **{name: fn() for name, fn in self.counter_sources.items()}}
             self.last_output = out
             self._after_tick(now, out)
             if self.core.state == ServiceState.STOPPED:
