@@ -20,6 +20,8 @@ from tvc.errors import InputError
 from tvc.log import EventLog
 from tvc.notify import Notifier
 from tvc.params import ParamStore
+from tvc.recorder import McapRecorder
+from tvc.telemetry import TOPICS, TelemetryHub
 from tvc.service import RequestBox, Service
 from tvc.setpoint import ScriptPlayer, SetpointMailbox, script
 
@@ -39,7 +41,8 @@ class Built:
 
 
 def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, channel: str | None = None,
-          script_name: str | None = None, mavlink: str | None = None, log: EventLog | None = None) -> Built:
+          script_name: str | None = None, mavlink: str | None = None, zenoh_connect: tuple[str, ...] | None = None,
+          record_dir: str | None = None, log: EventLog | None = None) -> Built:
     log = log or EventLog("tvc")
     codec = Codec.from_file()
     cleanups: list[Callable[[], None]] = []
@@ -77,11 +80,42 @@ def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, 
         service.counter_sources["mavlink"] = device.snapshot_counters
         extras["mavlink"] = device
         cleanups.append(device.stop)
+    _telemetry(cfg, service, mailbox, actuators, log, cleanups, extras, zenoh_connect, record_dir)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         extras["script"] = player
         cleanups.append(player.stop)
     return Built(service, cleanups, extras)
+
+
+def _telemetry(cfg: Config, service: Service, mailbox: SetpointMailbox, actuators: ActuatorBus, log: EventLog,
+               cleanups: list, extras: dict, zenoh_connect: tuple[str, ...] | None, record_dir: str | None) -> None:
+    tel = cfg.telemetry
+    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
+    service.add_sink(hub)
+    mailbox.listeners.append(hub.setpoint_sink)
+    extras["telemetry"] = hub
+    if tel.record:
+        topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
+        if tel.record_can:
+            actuators.raw_sink = hub.can_sink
+        recorder = McapRecorder(Path(record_dir or tel.record_dir), hub.queue("mcap"), log, topics,
+                                int(tel.rotate_size_mb * 2**20), tel.rotate_duration_s,
+                                metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)}).start()
+        service.io_sources["recorder"] = recorder.counters
+        extras["recorder"] = recorder
+        cleanups.append(recorder.stop)
+    if tel.zenoh_enabled:
+        from tvc.zenoh_pub import ZenohPublisher
+
+        def counters() -> dict:
+            return service.status().get("rejected", {})
+
+        publisher = ZenohPublisher(tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log,
+                                   connect=zenoh_connect).start()
+        service.io_sources["zenoh"] = publisher.snapshot
+        extras["zenoh"] = publisher
+        cleanups.append(publisher.stop)
 
 
 def install_signal_handlers(service: Service) -> None:

@@ -216,12 +216,36 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     if args.no_mavlink:
         cfg = load_config(args.config, overrides={"mavlink": {"enabled": False}})
     built = build(cfg, with_sim=args.with_sim, interface=args.interface, channel=args.channel, script_name=args.script,
-                  mavlink=None if args.no_mavlink else args.mavlink)
+                  mavlink=None if args.no_mavlink else args.mavlink,
+                  zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None, record_dir=args.record_dir)
     install_signal_handlers(built.service)
     try:
         return built.service.run(args.duration_s)
     finally:
         built.close()
+
+
+def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.review import ReviewError, plot, read, render_text, summarize, write_csv
+
+    try:
+        rec = read(list(args.files))
+    except ReviewError as exc:
+        print(f"tvc review: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    summary = summarize(rec)
+    if args.plot:
+        plot(rec, args.plot, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
+        summary["plot"] = str(args.plot)
+    if args.csv:
+        summary["csv"] = [str(p) for p in write_csv(rec, args.csv)]
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        print(render_text(summary))
+        if args.plot:
+            print(f"plot: {args.plot}")
+    return 0
 
 
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
@@ -287,8 +311,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", default=None, metavar="CONNECTION",
                    help="MAVLink endpoint, e.g. udpin:127.0.0.1:14600 (default: [mavlink].connection)")
     p.add_argument("--no-mavlink", action="store_true", help="no MAVLink endpoint")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--record-dir", default=None, metavar="DIR", help="MCAP recordings go here")
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.set_defaults(func=cmd_run)
+
+    p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
+    p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png")
+    p.add_argument("--csv", type=Path, default=None, metavar="DIR")
+    p.set_defaults(func=cmd_review)
 
     p = add("check-config", "validate a configuration file and print the effective configuration")
     p.add_argument("file", type=Path, nargs="?", default=None)

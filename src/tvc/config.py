@@ -288,10 +288,18 @@ class MavlinkConfig:
 @dataclass(frozen=True)
 class TelemetryConfig:
     key_prefix: str
+    state_rate_hz: float
+    zenoh_enabled: bool
     zenoh_mode: str
     zenoh_connect: tuple[str, ...]
     zenoh_listen: tuple[str, ...]
+    zenoh_config_file: str
+    record: bool
     record_dir: str
+    record_can: bool
+    rotate_size_mb: float
+    rotate_duration_s: float
+    queue_size: int
 
 
 @dataclass(frozen=True)
@@ -537,10 +545,18 @@ def _endpoints(t: _Table, name: str) -> tuple[str, ...]:
 def _telemetry(t: _Table) -> TelemetryConfig:
     tel = TelemetryConfig(
         key_prefix=t.string("key_prefix"),
+        state_rate_hz=t.number("state_rate_hz", 0.5, 1000.0, unit="Hz"),
+        zenoh_enabled=t.boolean("zenoh_enabled"),
         zenoh_mode=t.string("zenoh_mode", choices=("peer", "client")),
         zenoh_connect=_endpoints(t, "zenoh_connect"),
         zenoh_listen=_endpoints(t, "zenoh_listen"),
+        zenoh_config_file=t.string("zenoh_config_file"),
+        record=t.boolean("record"),
         record_dir=t.string("record_dir"),
+        record_can=t.boolean("record_can"),
+        rotate_size_mb=t.number("rotate_size_mb", 0.01, 100000.0, unit="MB"),
+        rotate_duration_s=t.number("rotate_duration_s", 1.0, 86400.0, unit="s"),
+        queue_size=t.integer("queue_size", 10, 1_000_000),
     )
     t.finish()
     prefix = tel.key_prefix

@@ -59,7 +59,7 @@ class JointAngles:
     spherical_deg: Vec3  # leg against the platform normal (7.125° at home)
 
 
-def _rotation(alpha: float, beta: float, gamma: float) -> Mat3:
+def rotation_matrix(alpha: float, beta: float, gamma: float) -> Mat3:
     ca, sa = math.cos(alpha), math.sin(alpha)
     cb, sb = math.cos(beta), math.sin(beta)
     cg, sg = math.cos(gamma), math.sin(gamma)
@@ -105,7 +105,7 @@ class Kinematics:
         h = self.h_mm if h_mm is None else h_mm
         _finite("alpha, beta and h", alpha_rad, beta_rad, h)
         gamma = parasitic_gamma(alpha_rad, beta_rad)
-        R = _rotation(alpha_rad, beta_rad, gamma)
+        R = rotation_matrix(alpha_rad, beta_rad, gamma)
         r2 = self.r2_mm
         p = (r2 * R[0][1], 0.5 * r2 * (R[0][0] - R[1][1]), h)
         return self._pose(alpha_rad, beta_rad, gamma, p, R)
@@ -303,7 +303,7 @@ class Kinematics:
     @staticmethod
     def normal(alpha_rad: float, beta_rad: float) -> Vec3:
         """Unit thrust axis (platform normal) in the base frame for a tilt."""
-        R = _rotation(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
+        R = rotation_matrix(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
         return (R[0][2], R[1][2], R[2][2])
 
     @staticmethod

@@ -87,6 +87,7 @@ class Service:
         self.sinks: list[Sink] = []
         self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
         self.counter_sources: dict[str, Callable[[], dict[str, int]]] = {}  # adapters' rejected-input counters
+        self.io_sources: dict[str, Callable[[], dict[str, Any]]] = {}  # telemetry consumers: written, dropped
         self.stats = LoopStats(int(round(1e9 / cfg.control.rate_hz)))
         self.last_output: TickOutput | None = None
         self.ready_sent = False
@@ -143,6 +144,8 @@ class Service:
             out.status["rejected"] = {"can": dict(self.actuators.state.rejected), "can_send_errors": self.actuators.send_errors,
                                       "setpoints": self.mailbox.counters(),
                                       **{name: fn() for name, fn in self.counter_sources.items()}}
+            if self.io_sources:
+                out.status["io"] = {name: fn() for name, fn in self.io_sources.items()}
             self.last_output = out
             self._after_tick(now, out)
             if self.core.state == ServiceState.STOPPED:

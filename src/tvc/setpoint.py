@@ -11,6 +11,7 @@ import enum
 import math
 import threading
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from tvc.errors import InputError
@@ -58,6 +59,7 @@ class SetpointMailbox:
         self.accepted = 0
         self.superseded = 0
         self.rejected: Counter[str] = Counter()
+        self.listeners: list[Callable[[Setpoint], None]] = []  # e.g. the recorder: every setpoint as received
 
     def put(self, sp: Setpoint) -> bool:
         try:
@@ -70,6 +72,8 @@ class SetpointMailbox:
                 self.superseded += 1
             self._latest = sp
             self.accepted += 1
+        for listener in self.listeners:
+            listener(sp)
         return True
 
     def reject(self, reason: str) -> None:

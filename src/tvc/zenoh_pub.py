@@ -1,0 +1,147 @@
+"""Adapter: telemetry on Eclipse Zenoh, in its own thread behind a bounded queue.
+
+Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sampled status, JSON),
+``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
+``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
+queryable ``query/state`` and ``query/config``. Multicast scouting is always off; endpoints come from the
+configuration (loopback by default). When the session cannot open (a client whose router is down) the
+thread retries every second; a router that dies and returns is reconnected by Zenoh itself. The control
+loop never waits: the queue drops its oldest item when Zenoh is slow.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from tvc.config import TelemetryConfig
+from tvc.log import EventLog
+from tvc.telemetry import BoundedQueue
+
+PUBLISHED = ("state", "events", "setpoints", "legs", "tf")
+
+
+def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None) -> zenoh.Config:
+    """A Zenoh configuration with multicast scouting off and only the configured endpoints."""
+    conf = zenoh.Config.from_file(tel.zenoh_config_file) if tel.zenoh_config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(tel.zenoh_mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false" if tel.zenoh_mode == "client" else "true")
+    endpoints = list(connect if connect is not None else tel.zenoh_connect)
+    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    if tel.zenoh_mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(list(tel.zenoh_listen)))
+    if tel.zenoh_mode == "client":
+        conf.insert_json5("connect/timeout_ms", "0")  # fail at once when no router answers: the thread retries
+    conf.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2}")
+    return conf
+
+
+class ZenohPublisher:
+    def __init__(self, tel: TelemetryConfig, queue: BoundedQueue, status: Callable[[], dict[str, Any]],
+                 config_dict: Callable[[], dict[str, Any]], counters: Callable[[], dict[str, Any]], log: EventLog,
+                 connect: tuple[str, ...] | None = None) -> None:
+        self.tel = tel
+        self.prefix = tel.key_prefix
+        self.queue = queue
+        self.status = status
+        self.config_dict = config_dict
+        self.counters = counters
+        self.log = log
+        self.connect = connect
+        self.published = 0
+        self.errors = 0
+        self.session: Any = None
+        self._decl: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="zenoh", daemon=True)
+
+    def start(self) -> ZenohPublisher:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self._close()
+
+    def _open(self) -> bool:
+        try:
+            self.session = zenoh.open(session_config(self.tel, self.connect))
+        except Exception as exc:  # zenoh raises its own ZError; the service runs on without telemetry
+            self.errors += 1
+            if self.errors in (1, 10, 100):
+                self.log.event("zenoh_open_failed", level="warning", error=str(exc))
+            return False
+        s = self.session
+        self._pubs = {k: s.declare_publisher(f"{self.prefix}/{k}") for k in (*PUBLISHED, "counters")}
+        self._decl = [
+            s.liveliness().declare_token(f"{self.prefix}/alive"),
+            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._reply(q, self.status)),
+            s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._reply(q, self.config_dict)),
+        ]
+        self.log.event("zenoh_open", mode=self.tel.zenoh_mode, prefix=self.prefix)
+        return True
+
+    def _reply(self, query: Any, fn: Callable[[], dict[str, Any]]) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps(fn(), default=str))
+        except Exception as exc:  # never let a query break the publisher
+            self.errors += 1
+            self.log.event("zenoh_reply_failed", level="warning", error=str(exc))
+
+    def _close(self) -> None:
+        for d in self._decl:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self._decl = []
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+
+    def _run(self) -> None:
+        next_counters = time.monotonic()
+        while not self._stop.is_set():
+            if self.session is None and not self._open():
+                self._stop.wait(1.0)
+                self.queue.get_all(timeout_s=0.0)  # no session: drop what came, counted as not published
+                continue
+            for item in self.queue.get_all(timeout_s=0.1):
+                pub = self._pubs.get(item.topic)
+                if pub is None:
+                    continue
+                try:
+                    pub.put(item.json())
+                    self.published += 1
+                except Exception as exc:
+                    self.errors += 1
+                    if self.errors in (1, 10, 100, 1000):
+                        self.log.event("zenoh_put_failed", level="warning", error=str(exc))
+            if time.monotonic() >= next_counters:
+                next_counters = time.monotonic() + 1.0
+                try:
+                    self._pubs["counters"].put(json.dumps(self.counters(), default=str))
+                except Exception:
+                    self.errors += 1
+
+    def snapshot(self) -> dict[str, Any]:
+        return {"published": self.published, "errors": self.errors, "dropped": self.queue.dropped,
+                "open": self.session is not None}
+
+
+def example_config_path() -> Path:
+    from tvc.config import data_path
+
+    return data_path("zenoh-tls-example.json5")

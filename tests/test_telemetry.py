@@ -1,0 +1,248 @@
+"""Telemetry for real: a Zenoh router process and sessions on loopback, MCAP files read back, kill -9, a full disk."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from tvc.app import build
+from tvc.config import load_config
+from tvc.log import EventLog
+
+ROUTER = """
+import sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
+s = zenoh.open(c)
+print("ready", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def free_tcp_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def start_router(port):
+    p = subprocess.Popen([sys.executable, "-c", ROUTER, str(port)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    return p
+
+
+def client_session(port):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    return zenoh.open(c)
+
+
+class Service:
+    def __init__(self, tmp_path, port, **telemetry):
+        self.tel = {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{port}"],
+                    "record_dir": str(tmp_path / "rec"), **telemetry}
+        self.log = open(tmp_path / "tvc.log", "a")
+
+    def __enter__(self):
+        cfg = load_config(overrides={"telemetry": self.tel, "mavlink": {"enabled": False}})
+        self.built = build(cfg, with_sim=True, script_name="circle", log=EventLog("tvc", self.log))
+        self.service = self.built.service
+        self.thread = threading.Thread(target=self.service.run, daemon=True)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.service.requests.stop()
+        self.thread.join(10)
+        self.built.close()
+        self.log.close()
+
+
+@pytest.fixture
+def router():
+    port = free_tcp_port()
+    p = start_router(port)
+    yield port, p
+    p.kill()
+    p.wait()
+    p.stdout.close()
+
+
+def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
+    port, _ = router
+    sub_session = client_session(port)
+    got = {}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append((time.monotonic(), sample.payload.to_bytes()))
+
+    sub = sub_session.declare_subscriber("auv/tvc/**", on_sample)
+    with Service(tmp_path, port) as svc:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and svc.service.core.state.value != "active":
+            time.sleep(0.1)
+        time.sleep(1.0)
+        with lock:
+            got.clear()
+        time.sleep(3.0)
+        with lock:
+            snapshot = {k: list(v) for k, v in got.items()}
+        alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
+        state_replies = list(sub_session.get("auv/tvc/query/state", timeout=2.0))
+        config_replies = list(sub_session.get("auv/tvc/query/config", timeout=2.0))
+    sub.undeclare()
+    sub_session.close()
+    rates = {k: len(v) / 3.0 for k, v in snapshot.items()}
+    assert rates["auv/tvc/state"] == pytest.approx(20.0, abs=3.0)
+    assert rates["auv/tvc/legs"] == pytest.approx(20.0, abs=3.0) and rates["auv/tvc/tf"] == pytest.approx(20.0, abs=3.0)
+    assert rates["auv/tvc/setpoints"] == pytest.approx(50.0, abs=8.0)  # the local script plays at 50 Hz
+    assert 2 <= rates["auv/tvc/counters"] * 3 <= 4
+    state = json.loads(snapshot["auv/tvc/state"][-1][1])
+    assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state
+    assert set(state) >= {"setpoint", "limited", "estimate", "legs_target_mm", "forces_n", "actuators", "faults", "loop", "rejected"}
+    tf = json.loads(snapshot["auv/tvc/tf"][-1][1])
+    assert tf["parent_frame_id"] == "tvc_base" and tf["translation"]["z"] == pytest.approx(0.33, abs=0.005)
+    assert len(alive) == 1 and str(alive[0].ok.key_expr) == "auv/tvc/alive"
+    queried = json.loads(state_replies[0].ok.payload.to_string())
+    assert queried["state"] in ("active", "stopping")
+    assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
+
+
+def test_router_killed_and_restarted_under_a_running_service(tmp_path):
+    port = free_tcp_port()
+    router = start_router(port)
+    with Service(tmp_path, port) as svc:
+        time.sleep(2.0)
+        ticks_before = svc.service.stats.ticks
+        late_before = svc.service.stats.late_ticks
+        router.kill()
+        router.wait()
+        router.stdout.close()
+        time.sleep(2.0)
+        assert svc.service.core.state.value == "active"  # the thruster does not care
+        assert svc.service.stats.ticks - ticks_before > 0.9 * 2.0 * 200
+        router = start_router(port)
+        session = client_session(port)
+        got = []
+        sub = session.declare_subscriber("auv/tvc/state", lambda s: got.append(time.monotonic()))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 15 and len(got) < 10:
+            time.sleep(0.1)
+        assert len(got) >= 10, "no state after the router came back"
+        reconnect_s = got[0] - t0
+        sub.undeclare()
+        session.close()
+        late = svc.service.stats.late_ticks - late_before
+    router.kill()
+    router.wait()
+    router.stdout.close()
+    assert late <= 5
+    print(f"[report] zenoh router restart: state flowing again {reconnect_s:.1f} s after the router returned")
+
+
+def test_mcap_file_reads_back_with_foxglove_schemas(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port, record_can=True):
+        time.sleep(3.0)
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    assert len(files) == 1
+    with files[0].open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        topics = {c.topic: c for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts
+        by_topic = {topics_name: counts.get(c.id, 0) for topics_name, c in topics.items()}
+        tf = next(json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/tf"]))
+    assert {"foxglove.FrameTransform", "tvc.State", "tvc.Legs", "tvc.Event", "tvc.Setpoint", "tvc.CanFrame"} <= schemas
+    assert all(c.message_encoding == "json" for c in topics.values())
+    assert by_topic["/tvc/state"] > 40 and by_topic["/tf"] > 40 and by_topic["/tvc/can"] > 500
+    assert set(tf) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
+    assert sum(v * v for v in tf["rotation"].values()) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_kill_9_leaves_a_readable_file_and_review_says_it_was_not_closed(tmp_path):
+    with (tmp_path / "run.log").open("w") as log:
+        p = subprocess.Popen([sys.executable, "-m", "tvc", "run", "--with-sim", "--script", "circle", "--no-mavlink",
+                              "--record-dir", str(tmp_path / "rec")], stderr=log, cwd=tmp_path)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not list((tmp_path / "rec").glob("*.mcap")):
+        time.sleep(0.1)
+    time.sleep(4.0)
+    killed_at_ns = time.time_ns()
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", *map(str, files), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["closed"] == {str(files[0]): False}
+    assert summary["topics"]["/tvc/state"]["messages"] > 50
+    from tvc.review import read
+
+    last = read(files).messages["/tvc/state"][-1][0]
+    assert (killed_at_ns - last) / 1e9 < 1.2  # everything older than about a second before the kill is there
+    text = subprocess.run([sys.executable, "-m", "tvc", "review", *map(str, files)], capture_output=True, text=True).stdout
+    assert "NOT CLOSED" in text
+
+
+def test_review_summary_plot_csv_and_refusals(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port):
+        time.sleep(4.0)
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", *map(str, files), "--plot", str(tmp_path / "p.png"),
+                        "--csv", str(tmp_path / "csv"), "--json"], capture_output=True, text=True)
+    s = json.loads(r.stdout)
+    assert s["closed"][str(files[0])] is True and s["duration_s"] > 3.0
+    assert s["tracking_error_deg"]["alpha_deg"]["rms"] < 1.0
+    assert [e["state"] for e in s["timeline"] if e["event"] == "state"][:2] == ["enabling", "active"]
+    assert (tmp_path / "p.png").stat().st_size > 30_000
+    rows = (tmp_path / "csv" / "state.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,state,") and len(rows) > 60
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_text("this is not a recording")
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", str(bogus)], capture_output=True, text=True)
+    assert r.returncode == 2 and "not an MCAP file" in r.stderr
+    truncated = tmp_path / "truncated.mcap"
+    data = files[0].read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", str(truncated), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout)["closed"][str(truncated)] is False
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root")
+def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
+    port, _ = router
+    disk = tmp_path / "small"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(disk)], check=True)
+    try:
+        with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
+            time.sleep(5.0)
+            io = svc.service.status()["io"]["recorder"]
+            assert io["failed"] and "No space left" in io["failed"]
+            assert svc.service.core.state.value == "active"
+            assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
+        log = (tmp_path / "tvc.log").read_text()
+        assert '"recording_stopped"' in log and '"level": "error"' in log
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
