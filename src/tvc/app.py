@@ -53,7 +53,7 @@ def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, 
 
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
         sim_bus = can.Bus(interface=interface, channel=channel)
-        runner = SimRunner(Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim")).start()
+        runner = SimRunner(Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim", log.stream)).start()
         extras["sim"] = runner
         cleanups += [sim_bus.shutdown, runner.stop]
     interface = interface or cfg.can.interface

@@ -28,7 +28,9 @@ class BusState:
         self.counter = 0
 
     def ingest(self, arbitration_id: int, data: bytes, stamp_ns: int, is_extended_id: bool = False,
-               is_error_frame: bool = False, is_remote_frame: bool = False) -> None:
+               is_error_frame: bool = False, is_remote_frame: bool = False, frame_time_s: float | None = None) -> None:
+        """``stamp_ns``: monotonic arrival time (staleness); ``frame_time_s``: the bus's own receive time
+        (SocketCAN's kernel timestamp), which stays right when the process reads late frames in a bunch."""
         self.received += 1
         if is_error_frame:
             self.error_frames += 1
@@ -48,7 +50,8 @@ class BusState:
         leg = self.leg_of[node]
         if isinstance(msg, Feedback):
             self.feedback[leg] = LegFeedback(msg.length_mm, msg.velocity_mms, msg.force_n, msg.state, msg.flags,
-                                             msg.counter, stamp_ns)
+                                             msg.counter, stamp_ns,
+                                             int(frame_time_s * 1e9) if frame_time_s else stamp_ns)
         elif isinstance(msg, Heartbeat):
             self.heartbeat[leg] = LegHeartbeat(msg.state, msg.error_flags, msg.rejected_frames, msg.uptime_ms, stamp_ns)
         elif isinstance(msg, ParamAnswer):

@@ -65,11 +65,13 @@ class ActuatorBus:
 
     def receive_until(self, deadline_ns: int) -> None:
         """Take every frame that arrives before the deadline (this is also how the loop waits)."""
+        now = time.monotonic_ns()
         while True:
-            remaining = deadline_ns - time.monotonic_ns()
+            remaining = deadline_ns - now
             if not self._ensure_open():
                 if remaining > 0:
                     time.sleep(min(remaining / 1e9, 0.01))
+                    now = time.monotonic_ns()
                     continue
                 return
             assert self.bus is not None
@@ -77,16 +79,18 @@ class ActuatorBus:
                 msg = self.bus.recv(timeout=max(remaining, 0) / 1e9)
             except (can.CanError, OSError) as exc:
                 self._drop_bus(exc)
+                now = time.monotonic_ns()
                 continue
+            now = time.monotonic_ns()  # one clock read per wake: in some kernels (UML) a read is a system call
             if msg is None:
-                if remaining <= 0:
+                if remaining <= 0 or now >= deadline_ns:
                     return
                 continue
-            self.state.ingest(msg.arbitration_id, bytes(msg.data), time.monotonic_ns(), msg.is_extended_id,
-                              msg.is_error_frame, msg.is_remote_frame)
+            self.state.ingest(msg.arbitration_id, bytes(msg.data), now, msg.is_extended_id,
+                              msg.is_error_frame, msg.is_remote_frame, frame_time_s=msg.timestamp)
             if self.raw_sink is not None:
                 self.raw_sink(msg, False)
-            if time.monotonic_ns() >= deadline_ns:
+            if now >= deadline_ns:
                 return
 
     def send(self, frames: list[tuple[int, bytes]]) -> None:

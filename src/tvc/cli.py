@@ -225,6 +225,12 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
         built.close()
 
 
+def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.demo import run_demo
+
+    return run_demo(args.out, args.duration_s, args.config)
+
+
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.review import ReviewError, plot, read, render_text, summarize, write_csv
 
@@ -316,6 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-dir", default=None, metavar="DIR", help="MCAP recordings go here")
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.set_defaults(func=cmd_run)
+
+    p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
+    p.add_argument("--out", type=Path, default=Path("demo-out"))
+    p.add_argument("--duration-s", type=_finite_float, default=None, help="scale the script to this long (default 35 s)")
+    p.set_defaults(func=cmd_demo)
 
     p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
     p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")

@@ -8,7 +8,7 @@ the ones the service state machine (``tvc.core``) acts on:
 | silent | no feedback for ``feedback_timeout_s`` or no heartbeat for ``heartbeat_timeout_s`` |
 | actuator_fault | the firmware reports FAULT, or a fault-class error flag (sensor, jam) |
 | out_of_stroke | a measured length outside the stroke (0.5 mm tolerance) |
-| sensor_jump | a measured length changing more than ``max_leg_jump_mm`` between two frames |
+| sensor_jump | a length changing more than ``max_leg_jump_mm`` plus twice the leg speed limit's travel between two frames |
 | sensor_stuck | a reading frozen for ``stuck_time_s`` while the leg should move by more than ``stuck_error_mm`` |
 | fk_failure | forward kinematics finds no pose on the home branch (reported by the core) |
 | bus_error | sending fails continuously (reported by the bus adapter) |
@@ -34,7 +34,8 @@ class LegFeedback:
     state: FirmwareState
     flags: FeedbackFlag
     counter: int
-    stamp_ns: int
+    stamp_ns: int  # monotonic arrival
+    frame_ns: int = 0  # the bus's receive time of the frame (kernel timestamp); for rates between frames
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class Fault:
 @dataclass
 class _LegWatch:
     last_stamp_ns: int = -1
+    last_frame_ns: int = -1
     last_length_mm: float | None = None
     frozen_since_ns: int | None = None
     jump_until_ns: int = 0
@@ -90,7 +92,13 @@ class Health:
                 faults.append(Fault("out_of_stroke", i, f"length {L:.3f} mm outside [{self.limits.stroke_min_mm}, "
                                                          f"{self.limits.stroke_max_mm}] mm"))
             if fb.stamp_ns != w.last_stamp_ns:
-                if w.last_length_mm is not None and abs(L - w.last_length_mm) > c.max_leg_jump_mm:
+                # a real leg moves at most about twice its target speed: frames that arrive late or bunched
+                # are allowed the travel of the time between them
+                frame_ns = fb.frame_ns or fb.stamp_ns
+                dt_s = max(0.0, (frame_ns - w.last_frame_ns) / _NS) if w.last_frame_ns >= 0 else 0.0
+                w.last_frame_ns = frame_ns
+                allowed = c.max_leg_jump_mm + 2.0 * c.leg_speed_max_mm_s * dt_s
+                if w.last_length_mm is not None and abs(L - w.last_length_mm) > allowed:
                     w.jump_until_ns = now_ns + int(c.stuck_time_s * _NS)
                 if w.last_length_mm is None or L != w.last_length_mm:
                     w.frozen_since_ns = None

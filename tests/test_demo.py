@@ -1,0 +1,39 @@
+"""`tvc demo`, the README's main job: in one process here, as separate processes on vcan."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run_demo(tmp_path, seconds):
+    r = subprocess.run([sys.executable, "-m", "tvc", "demo", "--out", str(tmp_path), "--duration-s", str(seconds)],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout, json.loads((tmp_path / "summary.json").read_text())
+
+
+def check(out, summary, tmp_path):
+    assert "tvc demo:" in out and "link loss" in out and "paper circle" in out  # progress is shown
+    assert all(summary["closed"].values()) and summary["topics"]["/tvc/state"]["messages"] > 100
+    assert summary["tracking_error_deg"]["alpha_deg"]["rms"] < 3.0  # steps and a sped-up circle included
+    assert "TVC no setpoint" in out and "TVC setpoints resumed" in out
+    assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
+    assert (tmp_path / "demo.png").stat().st_size > 50_000
+    states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
+    assert states[:2] == ["enabling", "active"] and states[-1] == "stopped"
+    assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
+
+
+def test_demo_in_one_process(tmp_path):
+    out, summary = run_demo(tmp_path, 16)
+    assert "virtual bus" in out
+    check(out, summary, tmp_path)
+
+
+@pytest.mark.vcan
+def test_demo_as_separate_processes_on_vcan(vcan, tmp_path):
+    out, summary = run_demo(tmp_path, 24)
+    assert "native vcan0, simulator and driver as separate processes" in out
+    check(out, summary, tmp_path)
