@@ -178,6 +178,9 @@ class ActuatorFirmware:
 
     # ------------------------------------------------------------------ inputs
     def handle(self, msg: Message, now_ns: int, holding_force_n: float) -> None:
+        if isinstance(msg, SimFault):  # the injection channel is out of band: heard even by a "silent" node
+            self.inject(msg.mode, msg.value, now_ns)
+            return
         if self.faults.silent or self.state == FirmwareState.BOOT:
             return
         if isinstance(msg, (Target, GroupTarget)):
@@ -189,8 +192,6 @@ class ActuatorFirmware:
             self._param_read(msg.param)
         elif isinstance(msg, ParamWrite):
             self._param_write(msg.param, msg.value)
-        elif isinstance(msg, SimFault):
-            self.inject(msg.mode, msg.value, now_ns)
         else:  # frames only the firmware sends (feedback, heartbeat, answers) are not commands
             self._reject(ErrorFlag.UNKNOWN_COMMAND)
 

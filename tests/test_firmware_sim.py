@@ -261,8 +261,7 @@ def test_silent_node_sends_nothing_and_trips_its_own_watchdog():
     assert len(b.decoded(Heartbeat, 2)) <= 1 and len(b.decoded(Feedback, 2)) <= 1
     assert len(b.decoded(Feedback, 1)) >= 90
     assert b.sim.nodes[1].state == FirmwareState.HOLDING
-    b.send(SimFault(2, FaultMode.NONE))  # the fault frame itself is not heard by a silent node
-    b.sim.inject(2, FaultMode.NONE)
+    b.send(SimFault(2, FaultMode.NONE))  # the injection channel is heard even by a silent node
     b.frames.clear()
     b.run(200, targets=b.kin.legs(0, 0))
     assert len(b.decoded(Feedback, 2)) >= 30

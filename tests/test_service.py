@@ -191,3 +191,14 @@ def test_systemd_unit_verifies_clean_and_scores(tmp_path, capsys):
     for key in ("Type=notify", "WatchdogSec=", "DynamicUser=yes", "StateDirectory=tvc", "NoNewPrivileges=yes",
                 "ProtectSystem=strict", "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_CAN", "CapabilityBoundingSet=\n"):
         assert key in unit
+
+
+def test_a_receiver_that_does_not_read_never_blocks_the_notifier(tmp_path):
+    sock, path = notify_socket(tmp_path)
+    n = Notifier({"NOTIFY_SOCKET": str(path)})
+    t0 = time.monotonic()
+    sent = sum(n.notify(WATCHDOG="1") for _ in range(2000))  # nobody reads: the queue fills after a few hundred
+    assert time.monotonic() - t0 < 1.0
+    assert sent < 2000 and n.errors == 2000 - sent
+    n.close()
+    sock.close()

@@ -30,11 +30,10 @@ def test_clamp_keeps_reachable_tilts_and_moves_only_the_others(ws, a, b):
         assert (c.alpha_rad, c.beta_rad, c.clamped) == (a, b, False)
     else:
         assert c.clamped
-        # the clamped tilt sits on the boundary: a little further along the ray is outside
+        # the clamped tilt sits on the boundary, to the table's resolution: 0.05° further along the ray is outside
         rho = math.hypot(c.alpha_rad, c.beta_rad)
-        step = 1e-4 / max(rho, 1e-9)
-        assert not ws.feasible(c.alpha_rad * (1 + step) + 1e-6 * a / math.hypot(a, b),
-                               c.beta_rad * (1 + step) + 1e-6 * b / math.hypot(a, b))
+        further = rho + math.radians(0.05)
+        assert not ws.feasible(further * a / math.hypot(a, b), further * b / math.hypot(a, b))
 
 
 def test_reachable_set_is_not_a_circle_and_names_what_binds(ws, cfg):

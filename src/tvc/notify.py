@@ -22,6 +22,9 @@ class Notifier:
         self._sock: socket.socket | None = None
         if self.address:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            # never block the control loop: a receiver that does not read fills its queue, and a blocking
+            # sendto on a full AF_UNIX datagram socket would wait for it
+            self._sock.setblocking(False)
 
     @property
     def enabled(self) -> bool:

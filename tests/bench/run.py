@@ -1,0 +1,257 @@
+"""Benchmarks: `python tests/bench/run.py [--quick] [--json FILE]` prints one JSON object.
+
+Kernel costs in-process; the simulator's real-time factor; the loop over vcan against `tvc sim` in its own
+process at 200 Hz, 500 Hz and 1 kHz (period error, late ticks, driver CPU, bus load), the setpoint → bus
+latency, and the loop with telemetry on and off. Where the kernel has no CAN the vcan part runs inside
+the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def stats_us(samples_ns: list[int]) -> dict:
+    s = sorted(samples_ns)
+    p99 = s[min(len(s) - 1, int(0.99 * len(s)))]
+    return {"median_us": statistics.median(s) / 1e3, "p99_us": p99 / 1e3, "max_us": s[-1] / 1e3, "n": len(s)}
+
+
+def timed(fn, n: int) -> list[int]:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter_ns()
+        fn()
+        out.append(time.perf_counter_ns() - t)
+    return out
+
+
+def kernels(quick: bool) -> dict:
+    from rig import Rig
+
+    from tvc.config import load_config
+    from tvc.core import TickInput
+    from tvc.kinematics import Kinematics
+
+    cfg = load_config()
+    kin = Kinematics(cfg.geometry)
+    n = 2000 if quick else 20000
+    legs = kin.legs(0.1, 0.2)
+    guess = kin.forward(kin.legs(0.099, 0.2)).leg_angles_rad
+    rig = Rig().active()
+    rig.run(1.0, rig.angle(8.0, 4.0))
+    fb, hb = rig.bus.snapshot()
+    core, bus = rig.core, rig.bus
+    t = [rig.now_ns]
+
+    def tick():
+        t[0] += rig.period_ns
+        fresh = tuple(f.__class__(f.length_mm, f.velocity_mms, f.force_n, f.state, f.flags, f.counter, t[0]) for f in fb)
+        beat = tuple(h.__class__(h.state, h.error_flags, h.rejected_frames, h.uptime_ms, t[0]) for h in hb)
+        out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, rig.mailbox.latest().__class__(
+            rig.mailbox.latest().mode, t[0], "bench", math.radians(8.0), math.radians(4.0))))
+        bus.frames_for(out)
+
+    for f in (lambda: kin.inverse(0.1, 0.2), tick):
+        timed(f, 200)
+    return {
+        "ik": stats_us(timed(lambda: kin.inverse(0.1, 0.2), n)),
+        "fk_warm": stats_us(timed(lambda: kin.forward(legs, guess), n)),
+        "fk_cold": stats_us(timed(lambda: kin.forward(legs), n // 4)),
+        "controller_tick_no_io": stats_us(timed(tick, n // 4)),
+        "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget encode",
+    }
+
+
+def simulator(quick: bool) -> dict:
+    from firmware_sim.offline import run_offline
+    from tvc.config import load_config
+
+    r = run_offline(load_config(), 4.0 if quick else 20.0)
+    return {"real_time_factor": r.real_time_factor, "physics_rate_hz": r.physics_rate_hz, "sim_s": r.sim_duration_s,
+            "conditions": "as fast as possible, 1 kHz physics, model terms at 50 Hz, the paper's circle"}
+
+
+FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classical CAN, 11-bit id, worst-case stuffing
+
+
+def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool) -> dict:
+    """The driver's loop in this process on socketcan, `tvc sim` in its own, a listener counting the bus."""
+    import can
+
+    from tvc.app import build
+    from tvc.config import load_config
+    from tvc.log import EventLog
+
+    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
+                           stderr=subprocess.DEVNULL)
+    time.sleep(3.0)
+    tmp = Path(f"/tmp/tvc-bench-{os.getpid()}")
+    cfg = load_config(overrides={"control": {"rate_hz": rate_hz}, "mavlink": {"enabled": False},
+                                 "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)}})
+    built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
+    periods: list[int] = []
+    built.service.add_sink(lambda status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
+    listener = can.Bus(interface="socketcan", channel=channel)
+    counts: dict[int, int] = {}
+    stop = threading.Event()
+
+    def listen():
+        while not stop.is_set():
+            m = listener.recv(timeout=0.1)
+            if m is not None:
+                counts[len(m.data)] = counts.get(len(m.data), 0) + 1
+
+    lt = threading.Thread(target=listen, daemon=True)
+    t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + 3.0}, daemon=True)
+    t.start()
+    time.sleep(3.0)
+    periods.clear()
+    lt.start()
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    late0 = built.service.stats.late_ticks
+    ticks0 = built.service.stats.ticks
+    time.sleep(seconds)
+    cpu = (time.process_time() - cpu0) / (time.monotonic() - wall0)
+    late = built.service.stats.late_ticks - late0
+    ticks = built.service.stats.ticks - ticks0
+    stop.set()
+    t.join(15)
+    lt.join(2)
+    built.close()
+    listener.shutdown()
+    sim.terminate()
+    sim.wait(10)
+    period_ns = 1e9 / rate_hz
+    err = [abs(p - period_ns) for p in periods[: ticks]]
+    bits = sum(FRAME_BITS[n] * c for n, c in counts.items()) / seconds
+    s = sorted(err)
+    return {"rate_hz": rate_hz, "telemetry": telemetry, "seconds": seconds, "ticks": ticks, "late_ticks": late,
+            "late_fraction": late / ticks if ticks else None,
+            "period_error_ms": {"p50": s[len(s) // 2] / 1e6, "p99": s[int(0.99 * (len(s) - 1))] / 1e6, "max": s[-1] / 1e6},
+            "driver_cpu_fraction_of_a_core": cpu,
+            "bus_frames_per_s": sum(counts.values()) / seconds,
+            "bus_load": {"1Mbit": bits / 1e6, "500kbit": bits / 5e5}}
+
+
+def latency(channel: str, seconds: float) -> dict:
+    """MAVLink setpoint sent → first GroupTarget on the bus that moves towards it (both stamped by time.time)."""
+    import can
+    from pymavlink.dialects.v20 import common as mav  # noqa: F401
+
+    from tvc.gimbal_map import quaternion_from_euler
+    from tvc.mavlink_device import mavlink2_connection
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
+                           stderr=subprocess.DEVNULL)
+    run = subprocess.Popen([sys.executable, "-m", "tvc", "run", "--interface", "socketcan", "--channel", channel,
+                            "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=subprocess.DEVNULL, cwd="/tmp")
+    ap = mavlink2_connection(f"udpout:127.0.0.1:{port}", 1, 1)
+    bus = can.Bus(interface="socketcan", channel=channel, can_filters=[{"can_id": 0x003, "can_mask": 0x7FF}])
+    nan = math.nan
+    samples = []
+    try:
+        deadline = time.time() + 40
+        while time.time() < deadline:  # wait until the driver answers
+            ap.mav.command_long_send(1, 154, 512, 0, 283, 0, 0, 0, 0, 0, 0)
+            if ap.recv_match(type="GIMBAL_DEVICE_INFORMATION", blocking=True, timeout=1.0):
+                break
+        end = time.time() + seconds
+        k = 0
+        while time.time() < end:
+            for _ in range(40):  # hold still: the targets settle
+                ap.mav.gimbal_device_set_attitude_send(1, 154, 0, [1.0, 0.0, 0.0, 0.0], nan, nan, nan)
+                time.sleep(0.025)
+            while bus.recv(timeout=0.0) is not None:
+                pass
+            ref = bus.recv(timeout=0.1)
+            k += 1
+            q = list(quaternion_from_euler(0.0, math.radians(5.0 if k % 2 else -5.0), 0.0))
+            sent = time.time()
+            ap.mav.gimbal_device_set_attitude_send(1, 154, 0, q, nan, nan, nan)
+            while True:
+                m = bus.recv(timeout=0.5)
+                if m is None:
+                    break
+                if ref is not None and bytes(m.data) != bytes(ref.data) and m.timestamp >= sent:
+                    samples.append(int((m.timestamp - sent) * 1e9))
+                    break
+    finally:
+        run.terminate()
+        run.wait(15)
+        sim.terminate()
+        sim.wait(10)
+        bus.shutdown()
+        ap.close()
+    return {"setpoint_to_bus": stats_us(samples) if samples else None, "rate_hz": 200.0,
+            "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends"}
+
+
+def vcan_part(channel: str, quick: bool) -> dict:
+    secs = 5.0 if quick else 60.0
+    out = {"loops": [loop_over_vcan(channel, r, secs, telemetry=False) for r in (200.0, 500.0, 1000.0)]}
+    on = loop_over_vcan(channel, 200.0, secs, telemetry=True)
+    off = out["loops"][0]
+    out["telemetry_on_vs_off"] = {"p99_period_error_ms_on": on["period_error_ms"]["p99"],
+                                  "p99_period_error_ms_off": off["period_error_ms"]["p99"],
+                                  "ratio": on["period_error_ms"]["p99"] / max(off["period_error_ms"]["p99"], 1e-9)}
+    out["latency"] = latency(channel, 4.0 if quick else 20.0)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="shorter runs (about a minute)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--vcan-only", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    import vcan_harness
+
+    if args.vcan_only:  # inside the guest
+        print(json.dumps(vcan_part(os.environ[vcan_harness.CHANNEL_ENV], args.quick)))
+        return 0
+    result = {"date": time.strftime("%Y-%m-%d"), "python": platform.python_version(), "machine": platform.machine(),
+              "cpus": os.cpu_count(), "quick": args.quick}
+    result["kernels"] = kernels(args.quick)
+    result["simulator"] = simulator(args.quick)
+    route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
+    result["route"] = route.description
+    if route.kind == "native":
+        result["vcan"] = vcan_part(route.channel, args.quick)  # type: ignore[arg-type]
+    elif route.kind == "guest":
+        venv_bin = Path(sys.executable).parent
+        env = {"PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": os.environ.get("HOME", "/root"),
+               vcan_harness.CHANNEL_ENV: "vcan0", vcan_harness.ROUTE_ENV: route.description}
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--vcan-only"] + (["--quick"] if args.quick else [])
+        res = vcan_harness.run_in_guest(route.uml, cmd, ROOT, env, 1800)  # type: ignore[arg-type]
+        line = next((ln for ln in reversed(res.output.splitlines()) if ln.startswith("{")), None)
+        result["vcan"] = json.loads(line) if line else {"error": res.output[-2000:]}
+    else:
+        result["vcan"] = {"skipped": route.description}
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.json:
+        args.json.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,399 @@
+"""Hardware-in-the-loop scenarios: separate processes on vcan, faults injected the way a person would.
+
+`tvc sim` and `tvc run` (with a real NOTIFY_SOCKET) on vcan0, a Zenoh router process, and in this process
+a pymavlink autopilot and a Zenoh subscriber; faults are injected with `cansend` (SimFault frames) and
+can-utils. For every fault the test measures, on one clock, the time from injection to the Zenoh fault
+event, to the documented state and to the MAVLink failure flag, asserts them against a bound and prints
+the fault matrix.
+"""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from pymavlink.dialects.v20 import common as mav
+
+from tvc.gimbal_map import euler_from_quaternion, quaternion_from_euler
+from tvc.mavlink_device import mavlink2_connection
+
+pytestmark = pytest.mark.vcan
+NAN = math.nan
+RESULTS: list[dict] = []
+
+ROUTER = """
+import sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("scouting/gossip/enabled", "false")
+c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
+s = zenoh.open(c)
+print("ready", flush=True)
+time.sleep(1e9)
+"""
+
+
+def port(kind):
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+class Watch:
+    """Zenoh subscriber and MAVLink autopilot, timestamps on this process's monotonic clock."""
+
+    def __init__(self, zport, mport):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
+        c.insert_json5("connect/timeout_ms", "-1")
+        self.session = zenoh.open(c)
+        self.lock = threading.Lock()
+        self.events, self.states = [], []
+        self.sub = self.session.declare_subscriber("auv/tvc/**", self._on)
+        self.ap = mavlink2_connection(f"udpout:127.0.0.1:{mport}", 1, 1)
+        self.mode = ("hold", 5.0, 5.0)
+        self.status, self.texts = [], []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._autopilot, daemon=True)
+        self.thread.start()
+
+    def _on(self, sample):
+        key = str(sample.key_expr)
+        if key.endswith("/events") or key.endswith("/state"):
+            item = (time.monotonic(), json.loads(sample.payload.to_bytes()))
+            with self.lock:
+                (self.events if key.endswith("/events") else self.states).append(item)
+
+    def _autopilot(self):
+        last_hb = last_req = 0.0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now - last_hb > 1.0:
+                last_hb = now
+                self.ap.mav.heartbeat_send(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mav.MAV_STATE_ACTIVE)
+            if now - last_req > 1.0 and not self.status:
+                last_req = now
+                self.ap.mav.command_long_send(1, 154, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
+            kind = self.mode[0]
+            n = 40 if kind == "flood" else 1
+            if kind != "silence":
+                if kind == "circle":
+                    pitch, yaw = math.pi / 9 * math.cos(now), math.pi / 9 * math.sin(now)
+                else:
+                    pitch, yaw = math.radians(self.mode[1]), math.radians(self.mode[2])
+                q = list(quaternion_from_euler(0.0, pitch, yaw))
+                for _ in range(n):
+                    self.ap.mav.gimbal_device_set_attitude_send(1, 154, 0, q, NAN, NAN, NAN)
+            end = time.monotonic() + 0.02
+            while (rem := end - time.monotonic()) > 0:
+                m = self.ap.recv_match(blocking=True, timeout=rem)
+                if m is None:
+                    continue
+                if m.get_type() == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                    _, p, y = euler_from_quaternion(tuple(m.q)) if not math.isnan(m.q[0]) else (0, NAN, NAN)
+                    with self.lock:
+                        self.status.append((time.monotonic(), m.failure_flags, math.degrees(p), math.degrees(y)))
+                elif m.get_type() == "STATUSTEXT":
+                    with self.lock:
+                        self.texts.append((time.monotonic(), m.text))
+
+    def first_event(self, after, pred, timeout):
+        end = after + timeout
+        while time.monotonic() < end + 0.5:
+            with self.lock:
+                for t, e in self.events:
+                    if t >= after and pred(e):
+                        return t - after
+            time.sleep(0.02)
+        return None
+
+    def first_flag(self, after, bit, timeout):
+        end = after + timeout
+        while time.monotonic() < end + 0.5:
+            with self.lock:
+                for t, flags, _, _ in self.status:
+                    if t >= after and flags & bit:
+                        return t - after
+            time.sleep(0.02)
+        return None
+
+    def state(self):
+        with self.lock:
+            return self.states[-1][1] if self.states else {}
+
+    def wait_state(self, name, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.state().get("state") == name:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        self.ap.close()
+        self.sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def hil(vcan, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hil")
+    zport, mport = port(socket.SOCK_STREAM), port(socket.SOCK_DGRAM)
+    router = subprocess.Popen([sys.executable, "-c", ROUTER, str(zport)], stdout=subprocess.PIPE, text=True)
+    assert router.stdout.readline().strip() == "ready"
+    disk = tmp / "small-disk"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(disk)], check=True)
+    conf = tmp / "vehicle.toml"
+    conf.write_text(f'[telemetry]\nzenoh_mode = "client"\nzenoh_connect = ["tcp/127.0.0.1:{zport}"]\nrecord_dir = "{disk}"\n'
+                    f'[mavlink]\nconnection = "udpin:127.0.0.1:{mport}"\nstate_dir = "{tmp / "state"}"\n')
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp / "notify"))
+    notify.settimeout(0.2)
+    logs = (tmp / "sim.log").open("w"), (tmp / "run.log").open("w")
+    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", vcan], stderr=logs[0])
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp / "notify"), "WATCHDOG_USEC": "2000000"}
+    cmd = [sys.executable, "-m", "tvc", "run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan]
+    run = subprocess.Popen(cmd, stderr=logs[1], env=env)
+    watch = Watch(zport, mport)
+    h = {"tmp": tmp, "vcan": vcan, "router": router, "zport": zport, "mport": mport, "sim": sim, "run": run, "cmd": cmd, "env": env,
+         "watch": watch, "notify": notify, "logs": logs, "disk": disk}
+    assert watch.wait_state("active", 60), "the service did not become active"
+    time.sleep(2.0)
+    yield h
+    watch.close()
+    for p in (h["run"], sim, h["router"]):
+        if p.poll() is None:
+            p.terminate()
+            p.wait(15)
+    h["router"].stdout.close()
+    notify.close()
+    for f in logs:
+        f.close()
+    subprocess.run(["umount", str(disk)], check=False)
+    print("\n[report] fault matrix (time from injection, s):")
+    for r in RESULTS:
+        print("[report]   " + ", ".join(f"{k} {v}" for k, v in r.items()))
+
+
+def cansend(h, frame):
+    subprocess.run(["cansend", h["vcan"], frame], check=True)
+    return time.monotonic()
+
+
+def simfault(node, mode, value=0.0):
+    import struct
+
+    return f"{node << 5 | 0x1F:03X}#{mode:02X}{struct.pack('<f', value).hex().upper()}"
+
+
+MODES = {"none": 0, "silent": 1, "stuck": 2, "drift": 3, "spike": 4, "jam": 5, "reboot": 9, "corrupt": 7}
+COMMS, ENCODER, MOTOR, PITCH_LIMIT = 128, 8, 32, 2
+
+
+def fault_case(h, name, node, mode, value, kind, state, flag, bound_s, motion=("hold", 5.0, 5.0), recover_s=20.0):
+    w = h["watch"]
+    w.mode = motion
+    time.sleep(1.0)
+    t0 = cansend(h, simfault(node, MODES[mode], value))
+    t_event = w.first_event(t0, lambda e: e.get("event") == "fault" and e.get("kind") == kind, bound_s)
+    t_state = w.first_event(t0, lambda e: e.get("event") == "state" and e.get("state") == state, bound_s)
+    t_flag = w.first_flag(t0, flag, bound_s)
+    cansend(h, simfault(node, 0))
+    w.mode = ("hold", 5.0, 5.0)
+    recovered = w.wait_state("active", recover_s)
+    RESULTS.append({"fault": name, "behaviour": state, "zenoh_event": t_event, "state": t_state, "mavlink_flag": t_flag,
+                    "bound": bound_s, "recovered": recovered})
+    assert t_event is not None and t_event <= bound_s, RESULTS[-1]
+    assert t_state is not None and t_state <= bound_s, RESULTS[-1]
+    assert t_flag is not None and t_flag <= bound_s + 0.3, RESULTS[-1]
+    assert recovered, RESULTS[-1]
+
+
+def test_tracking_through_the_whole_stack(hil):
+    w = hil["watch"]
+    w.mode = ("circle",)
+    time.sleep(8.0)
+    with w.lock:
+        states = [s for t, s in w.states[-100:] if s.get("state") == "active" and s.get("limited") and s.get("estimate")]
+    err = [math.hypot(s["estimate"]["alpha_deg"] - s["limited"]["alpha_deg"], s["estimate"]["beta_deg"] - s["limited"]["beta_deg"])
+           for s in states]
+    legs = [x for s in states for x in s["legs_measured_mm"]]
+    assert len(err) > 60
+    rms = math.sqrt(sum(e * e for e in err) / len(err))
+    RESULTS.append({"fault": "none: paper circle", "tilt_rms_deg": round(rms, 3), "tilt_max_deg": round(max(err), 3)})
+    assert rms < 1.5 and max(err) < 4.0
+    assert 299.5 <= min(legs) and max(legs) <= 340.5
+
+
+def test_silent_actuator(hil):
+    fault_case(hil, "actuator 2 silent", 2, "silent", 0.0, "silent", "hold", COMMS, 1.0)
+
+
+def test_sensor_spike(hil):
+    fault_case(hil, "sensor 3 spikes 4 mm", 3, "spike", 4.0, "sensor_jump", "hold", ENCODER, 1.5)
+
+
+def test_sensor_stuck(hil):
+    fault_case(hil, "sensor 1 stuck", 1, "stuck", 0.0, "sensor_stuck", "disabled", ENCODER, 2.5, motion=("circle",))
+
+
+def test_sensor_drift(hil):
+    fault_case(hil, "sensor 2 drifts 40 mm/s", 2, "drift", 40.0, "out_of_stroke", "disabled", ENCODER, 2.0)
+
+
+def test_actuator_jammed(hil):
+    fault_case(hil, "actuator 1 jammed", 1, "jam", 0.0, "actuator_fault", "disabled", MOTOR, 10.0, motion=("hold", 14.0, 0.0),
+               recover_s=30.0)
+
+
+def test_node_reboots(hil):
+    fault_case(hil, "actuator 3 reboots", 3, "reboot", 0.0, "silent", "hold", COMMS, 1.0)
+
+
+def test_corrupt_and_foreign_frames_and_a_cangen_flood(hil):
+    w = hil["watch"]
+    before = w.state()["rejected"]["can"]
+    t0 = cansend(hil, simfault(2, MODES["corrupt"], 0.3))
+    for frame in ("7E4#0102030405060708", "12345678#00", "024#0102", "123#DEADBEEF"):
+        cansend(hil, frame)
+    flood = subprocess.Popen(["cangen", hil["vcan"], "-g", "1", "-I", "7A0", "-L", "8", "-n", "3000"])  # ~1 frame/ms: +13 % load
+    flood.wait(30)
+    cansend(hil, simfault(2, 0))
+    time.sleep(1.0)
+    after = w.state()["rejected"]["can"]
+    assert after.get("foreign", 0) - before.get("foreign", 0) >= 3000
+    assert after.get("bad_length", 0) > before.get("bad_length", 0)
+    faults = [e for t, e in w.events if t >= t0 and e.get("event") == "fault" and e.get("kind") not in ("silent",)]
+    RESULTS.append({"fault": "corrupt frames 30 %, foreign frames, cangen flood", "behaviour": "rejected and counted",
+                    "other_faults": len(faults), "state": w.state().get("state")})
+    assert w.wait_state("active", 10)
+
+
+def test_autopilot_link_loss_flood_and_garbage(hil):
+    w = hil["watch"]
+    w.mode = ("hold", 8.0, -4.0)
+    time.sleep(2.0)
+    t0 = time.monotonic()
+    w.mode = ("silence",)
+    end = time.monotonic() + 4.0
+    t_text = None
+    while time.monotonic() < end and t_text is None:
+        with w.lock:
+            t_text = next((t - t0 for t, txt in w.texts if t >= t0 and "no setpoint" in txt), None)
+        time.sleep(0.05)
+    time.sleep(1.5)
+    s = w.state()
+    RESULTS.append({"fault": "autopilot link loss", "behaviour": "neutral", "statustext": t_text, "bound": 2.0})
+    assert t_text is not None and 0.9 <= t_text <= 2.0
+    assert math.hypot(s["estimate"]["alpha_deg"], s["estimate"]["beta_deg"]) < 1.0
+    late0 = s["loop"]["late_ticks"]
+    w.mode = ("flood", -6.0, 3.0)  # 40 setpoints per 20 ms: 2000/s
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for _ in range(30):  # garbage on the MAVLink port too
+        for _ in range(10):
+            raw.sendto(os.urandom(64), ("127.0.0.1", hil["mport"]))
+        time.sleep(0.1)
+    raw.close()
+    s = w.state()
+    assert s["rejected"]["setpoints"]["superseded"] > 3000
+    assert s["rejected"]["mavlink"]["bad_data"] >= 100
+    pitch, yaw = w.status[-1][2], w.status[-1][3]
+    assert pitch == pytest.approx(-6.0, abs=0.5) and yaw == pytest.approx(3.0, abs=0.5)
+    RESULTS.append({"fault": "setpoint flood 2000/s", "behaviour": "newest used", "late_ticks_added": s["loop"]["late_ticks"] - late0})
+    w.mode = ("hold", 5.0, 5.0)
+
+
+def test_zenoh_router_gone_and_back_and_the_disk_full(hil):
+    w = hil["watch"]
+    ticks0 = w.state()["loop"]["ticks"]
+    hil["router"].kill()
+    hil["router"].wait()
+    hil["router"].stdout.close()
+    time.sleep(3.0)
+    hil["router"] = subprocess.Popen([sys.executable, "-c", ROUTER, str(hil["zport"])], stdout=subprocess.PIPE, text=True)
+    assert hil["router"].stdout.readline().strip() == "ready"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 20 and (not w.states or w.states[-1][0] < t0):
+        time.sleep(0.1)
+    back = time.monotonic() - t0
+    s = w.state()
+    assert s["loop"]["ticks"] - ticks0 > 0.8 * 200 * 3.0 and s["state"] == "active"
+    RESULTS.append({"fault": "zenoh router killed for 3 s", "behaviour": "service runs on", "state_again_s": round(back, 2)})
+    assert back < 15
+    # the recording tmpfs is small: by now it is full
+    rec = s["io"]["recorder"]
+    RESULTS.append({"fault": "recording disk full", "behaviour": "recording stops, loop goes on", "recorder": rec.get("failed")})
+    assert rec["failed"] and "No space" in rec["failed"] and s["state"] == "active"
+
+
+def test_sigkill_then_restart_from_the_measured_position_then_sigterm(hil):
+    w = hil["watch"]
+    w.mode = ("hold", 10.0, 0.0)
+    time.sleep(2.5)
+    os.kill(hil["run"].pid, signal.SIGKILL)
+    hil["run"].wait()
+    t0 = time.monotonic()
+    with subprocess.Popen(["timeout", "1.5", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+        frames = dump.communicate(timeout=10)[0].splitlines()
+    from tvc.codec import Codec, Heartbeat
+
+    codec = Codec.from_file()
+    hb = {}
+    for line in frames:
+        _, _, f = line.split()
+        aid, data = f.split("#")
+        try:
+            m = codec.decode(int(aid, 16), bytes.fromhex(data))
+        except Exception:
+            continue
+        if isinstance(m, Heartbeat):
+            hb[m.node] = m.state.name
+    RESULTS.append({"fault": "tvc run killed (SIGKILL)", "behaviour": "firmware watchdog holds", "actuators": hb})
+    assert set(hb.values()) == {"HOLDING"}
+    files = sorted(hil["disk"].glob("*.mcap"))
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", "--json", *map(str, files)], capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout)["topics"]["/tvc/state"]["messages"] > 50
+    logs = hil["logs"][1]
+    hil["run"] = subprocess.Popen(hil["cmd"], stderr=logs, env=hil["env"])
+    assert w.wait_state("active", 60)
+    restart_s = time.monotonic() - t0
+    with w.lock:
+        first = next(s for t, s in w.states if t > t0 and s.get("state") == "active" and s.get("legs_target_mm"))
+    jump = max(abs(a - b) for a, b in zip(first["legs_target_mm"], first["legs_measured_mm"]))
+    RESULTS.append({"fault": "restart after SIGKILL", "behaviour": "starts from the measured position",
+                    "first_target_minus_measured_mm": round(jump, 3), "active_after_s": round(restart_s, 1)})
+    assert jump < 1.0
+    notes = []
+    try:
+        while True:
+            notes.append(hil["notify"].recv(1000).decode())
+    except socket.timeout:
+        pass
+    t_term = time.monotonic()
+    hil["run"].send_signal(signal.SIGTERM)
+    assert hil["run"].wait(15) == 0
+    stop_s = time.monotonic() - t_term
+    try:
+        while True:
+            notes.append(hil["notify"].recv(1000).decode())
+    except socket.timeout:
+        pass
+    RESULTS.append({"fault": "SIGTERM", "behaviour": "neutral, disabled, exit 0", "exit_s": round(stop_s, 2)})
+    assert any("READY=1" in n for n in notes) and any("STOPPING=1" in n for n in notes)
+    assert stop_s < 6.0
