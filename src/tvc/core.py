@@ -176,6 +176,7 @@ class ControlCore:
             self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
         self.faults = faults
+        self._freshness(now, inp.setpoint)
 
         if inp.requests.estop:
             self.estop_latched = True
@@ -294,13 +295,17 @@ class ControlCore:
             return measured
         return None
 
-    def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
-        """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""
+    def _freshness(self, now: int, sp: Setpoint | None) -> bool:
+        """Is the newest setpoint younger than the timeout? Tracked every tick, whatever the state."""
         fresh = sp is not None and now - sp.stamp_ns <= self.cfg.control.setpoint_timeout_s * _NS
         if self.setpoint_fresh and not fresh:
             self.counters.setpoint_timeouts += 1
         self.setpoint_fresh = fresh
-        if not fresh or sp is None:
+        return fresh
+
+    def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
+        """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""
+        if not self.setpoint_fresh or sp is None:
             self._rate_target = None
             return None
         if sp.mode == SetpointMode.NEUTRAL:
