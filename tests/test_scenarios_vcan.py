@@ -151,7 +151,7 @@ class Watch:
 
 
 @pytest.fixture(scope="module")
-def hil(vcan, tmp_path_factory):
+def hil(vcan, tmp_path_factory, request):
     tmp = tmp_path_factory.mktemp("hil")
     zport, mport = port(socket.SOCK_STREAM), port(socket.SOCK_DGRAM)
     router = subprocess.Popen([sys.executable, "-c", ROUTER, str(zport)], stdout=subprocess.PIPE, text=True)
@@ -186,9 +186,11 @@ def hil(vcan, tmp_path_factory):
     for f in logs:
         f.close()
     subprocess.run(["umount", str(disk)], check=False)
-    print("\n[report] fault matrix (time from injection, s):")
-    for r in RESULTS:
-        print("[report]   " + ", ".join(f"{k} {v}" for k, v in r.items()))
+    capture = request.config.pluginmanager.get_plugin("capturemanager")
+    with capture.global_and_fixture_disabled():
+        print("\n[report] fault matrix (time from injection, s):")
+        for r in RESULTS:
+            print("[report]   " + ", ".join(f"{k} {v}" for k, v in r.items()))
 
 
 def cansend(h, frame):
@@ -311,9 +313,10 @@ def test_autopilot_link_loss_flood_and_garbage(hil):
     s = w.state()
     assert s["rejected"]["setpoints"]["superseded"] > 1500
     assert s["rejected"]["mavlink"]["bad_data"] >= 30  # of 300 garbage datagrams: pymavlink resyncs on some
+    w.mode = ("hold", -6.0, 3.0)  # the flood ends; the newest setpoint was the one used all along
+    time.sleep(2.0)
     pitch, yaw = w.status[-1][2], w.status[-1][3]
-    # the flood costs the guest's one CPU: the thruster gets there, a little later
-    assert pitch == pytest.approx(-6.0, abs=1.5) and yaw == pytest.approx(3.0, abs=1.5)
+    assert pitch == pytest.approx(-6.0, abs=0.7) and yaw == pytest.approx(3.0, abs=0.7)
     RESULTS.append({"fault": "setpoint flood 2000/s", "behaviour": "newest used", "late_ticks_added": s["loop"]["late_ticks"] - late0})
     w.mode = ("hold", 5.0, 5.0)
 
