@@ -30,7 +30,40 @@ class LegCommand:
     locked: bool = False  # brake engaged or mechanism jammed
 
 
+Mat = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def _t(A: np.ndarray) -> Mat:
+    return tuple(tuple(float(x) for x in row) for row in A)  # type: ignore[return-value]
+
+
+def _mv(A: Mat, v: list[float]) -> list[float]:
+    return [A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
+            A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
+            A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2]]
+
+
+def _solve(A: list[list[float]], b: list[float]) -> list[float]:
+    """Gaussian elimination with partial pivoting, for the 1 to 3 constrained legs of a step."""
+    n = len(b)
+    A = [row[:] + [b[i]] for i, row in enumerate(A)]
+    for c in range(n):
+        p = max(range(c, n), key=lambda r: abs(A[r][c]))
+        A[c], A[p] = A[p], A[c]
+        for r in range(c + 1, n):
+            f = A[r][c] / A[c][c]
+            for k in range(c, n + 1):
+                A[r][k] -= f * A[c][k]
+    x = [0.0] * n
+    for r in range(n - 1, -1, -1):
+        x[r] = (A[r][n] - sum(A[r][k] * x[k] for k in range(r + 1, n))) / A[r][r]
+    return x
+
+
 class Plant:
+    """The integration runs in plain floats (3-vectors and 3x3 matrices): numpy's per-call cost is larger
+    than the arithmetic at this size. The model terms themselves come from ``tvc.dynamics`` (numpy)."""
+
     def __init__(self, cfg: Config, dyn: Dynamics | None = None) -> None:
         self.cfg = cfg
         self.dyn = dyn or Dynamics(cfg)
@@ -40,91 +73,121 @@ class Plant:
         margin = cfg.sim.end_stop_margin_mm
         self.stroke_m = ((cfg.limits.stroke_min_mm - margin) * _MM, (cfg.limits.stroke_max_mm + margin) * _MM)
         self.vmax_ms = cfg.sim.max_velocity_mm_s * _MM
-        self.q = self.dyn.home_q()
-        self.qd = np.zeros(3)
+        self._q = [float(x) for x in self.dyn.home_q()]
+        self._qd = [0.0, 0.0, 0.0]
         self.t_s = 0.0
-        self.forces_n = np.zeros(3)
+        self._forces = [0.0, 0.0, 0.0]
         self.at_end_stop = [False, False, False]
         self._locked_at_m: list[float | None] = [None, None, None]
         self._steps = 0
+        self._c = np.zeros(3)
         self._refresh()
         self._legs_m = self._lengths()
 
-    def _refresh(self) -> None:
-        self.M, self.Q, self.c, self.J = self.dyn.terms(self.q, self.qd)
-        self.Jinv = np.linalg.inv(self.J)
-        self._K_cache: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self._q)
 
-    def _implicit(self, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(K⁻¹, J·K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation), so it is cached per refresh."""
-        key = (float(D[0]), float(D[1]), float(D[2]))
-        hit = self._K_cache.get(key)
+    @property
+    def qd(self) -> np.ndarray:
+        return np.array(self._qd)
+
+    def _refresh(self) -> None:
+        # the velocity terms are small next to the loads (|c| ~ 1 % of |Q| at 1 rad/s): every 4th refresh
+        with_c = self._steps % (4 * self.refresh_every) == 0
+        M, Q, c, J = self.dyn.terms(np.array(self._q), np.array(self._qd) if with_c else np.zeros(3))
+        if with_c:
+            self._c = c
+        c = self._c
+        self.M, self.J, self.Jinv = _t(M), _t(J), _t(np.linalg.inv(J))
+        self._M_np, self._J_np = M, J
+        self.JT = _t(J.T)
+        self.Qc = [float(Q[k] - c[k]) for k in range(3)]
+        self.Q = Q
+        self._K_cache: dict[tuple[float, float, float], tuple[Mat, Mat, Mat]] = {}
+
+    def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat, Mat, Mat]:
+        """(K⁻¹, J·K⁻¹·Jᵀ, K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation): cached per refresh."""
+        hit = self._K_cache.get(D)
         if hit is None:
-            Kinv = np.linalg.inv(self.M + self.dt_s * (self.J.T * D) @ self.J)
-            hit = self._K_cache[key] = (Kinv, self.J @ Kinv @ self.J.T)
+            J = self._J_np
+            Kinv = np.linalg.inv(self._M_np + self.dt_s * (J.T * np.array(D)) @ J)
+            hit = self._K_cache[D] = (_t(Kinv), _t(J @ Kinv @ J.T), _t(Kinv @ J.T))
         return hit
 
-    def _lengths(self) -> np.ndarray:
-        return np.array(self.kin.legs(float(self.q[0]), float(self.q[1]), float(self.q[2]) / _MM)) * _MM
+    def _lengths(self) -> list[float]:
+        L = self.kin.legs(self._q[0], self._q[1], self._q[2] / _MM)
+        return [L[0] * _MM, L[1] * _MM, L[2] * _MM]
 
     @property
     def legs_mm(self) -> np.ndarray:
-        return self._legs_m / _MM
+        return np.array(self._legs_m) / _MM
 
     @property
     def leg_velocities_mms(self) -> np.ndarray:
-        return (self.J @ self.qd) / _MM
+        return np.array(_mv(self.J, self._qd)) / _MM
+
+    def leg_velocities_list_mms(self) -> list[float]:
+        return [v / _MM for v in _mv(self.J, self._qd)]
+
+    @property
+    def forces_n(self) -> np.ndarray:
+        return np.array(self._forces)
 
     def holding_forces_n(self) -> np.ndarray:
         """Quasi-static actuator forces at the current pose (what a brake holds)."""
-        return -np.linalg.solve(self.J.T, self.Q)
+        return -np.linalg.solve(self._J_np.T, self.Q)
 
     def step(self, legs: list[LegCommand]) -> None:
         dt = self.dt_s
-        J, M = self.J, self.M
-        D = np.array([0.0 if c.locked else c.damping_ns_m for c in legs])
-        Fe = np.array([0.0 if c.locked else c.force_n for c in legs])
-        Kinv, A_full = self._implicit(D)
-        r = M @ self.qd + dt * (J.T @ Fe + self.Q - self.c)
-        qd_free = Kinv @ r
-        v_free = J @ qd_free
+        D = (0.0 if legs[0].locked else legs[0].damping_ns_m, 0.0 if legs[1].locked else legs[1].damping_ns_m,
+             0.0 if legs[2].locked else legs[2].damping_ns_m)
+        Fe = [0.0 if c.locked else c.force_n for c in legs]
+        Kinv, A_full, KinvJT = self._implicit(D)
+        JtF = _mv(self.JT, Fe)
+        Mqd = _mv(self.M, self._qd)
+        r = [Mqd[k] + dt * (JtF[k] + self.Qc[k]) for k in range(3)]
+        qd = _mv(Kinv, r)
+        v_free = _mv(self.J, qd)
         L = self._legs_m
+        lo, hi = self.stroke_m
         targets: dict[int, float] = {}
         ends = [False, False, False]
         for i, c in enumerate(legs):
             if c.locked:
                 targets[i] = 0.0
-            elif L[i] <= self.stroke_m[0] and v_free[i] < 0.0 or L[i] >= self.stroke_m[1] and v_free[i] > 0.0:
+            elif L[i] <= lo and v_free[i] < 0.0 or L[i] >= hi and v_free[i] > 0.0:
                 targets[i] = 0.0
                 ends[i] = True
             elif abs(v_free[i]) > self.vmax_ms:
-                targets[i] = float(np.copysign(self.vmax_ms, v_free[i]))
-        lam = np.zeros(3)
+                targets[i] = self.vmax_ms if v_free[i] > 0 else -self.vmax_ms
+        lam = [0.0, 0.0, 0.0]
         if targets:
             S = sorted(targets)
-            A = A_full[np.ix_(S, S)]
-            want = np.array([targets[i] for i in S])
-            lam[S] = np.linalg.solve(A, want - v_free[S]) / dt
-            self.qd = qd_free + dt * Kinv @ (J.T @ lam)
-        else:
-            self.qd = qd_free
-        v = J @ self.qd
-        self.forces_n = Fe - D * v + lam
+            x = _solve([[A_full[i][j] for j in S] for i in S], [targets[i] - v_free[i] for i in S])
+            for i, xi in zip(S, x):
+                lam[i] = xi / dt
+            dq = _mv(KinvJT, lam)
+            qd = [qd[k] + dt * dq[k] for k in range(3)]
+        self._qd = qd
+        v = _mv(self.J, qd)
+        self._forces = [Fe[i] - D[i] * v[i] + lam[i] for i in range(3)]
         for i, c in enumerate(legs):
             if not c.locked:
                 self._locked_at_m[i] = None
             elif self._locked_at_m[i] is None:
-                self._locked_at_m[i] = float(L[i])
-        self.q = self.q + dt * self.qd
+                self._locked_at_m[i] = L[i]
+        self._q = [self._q[k] + dt * qd[k] for k in range(3)]
         self._legs_m = self._lengths()
         # position correction: end stops, and locked legs exactly where they locked (J is held between refreshes)
-        want = np.clip(self._legs_m, *self.stroke_m)
+        want = [min(hi, max(lo, x)) for x in self._legs_m]
         for i, at in enumerate(self._locked_at_m):
             if at is not None:
                 want[i] = at
-        fix = want - self._legs_m
-        if np.any(np.abs(fix) > 1e-12):
-            self.q = self.q + self.Jinv @ fix
+        fix = [want[i] - self._legs_m[i] for i in range(3)]
+        if max(abs(f) for f in fix) > 1e-12:
+            dq = _mv(self.Jinv, fix)
+            self._q = [self._q[k] + dq[k] for k in range(3)]
             self._legs_m = self._lengths()
             ends = [e or (f != 0.0 and self._locked_at_m[i] is None) for i, (e, f) in enumerate(zip(ends, fix))]
         self.at_end_stop = ends

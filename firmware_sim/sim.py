@@ -81,16 +81,17 @@ class Simulator:
         for frame in inbox:
             self._dispatch(frame)
         dt_s = self.step_ns / _NS
-        velocities = self.plant.leg_velocities_mms
+        velocities = self.plant.leg_velocities_list_mms()
         commands = [fw.command(self.now_ns, float(velocities[fw.leg]), dt_s) for fw in self.nodes]
         self.plant.step(commands)
         self.now_ns += self.step_ns
-        legs = self.plant.legs_mm
-        velocities = self.plant.leg_velocities_mms
+        legs = [x / 1e-3 for x in self.plant._legs_m]
+        velocities = self.plant.leg_velocities_list_mms()
+        forces = self.plant._forces
         out: list[Frame] = []
         for fw in self.nodes:
             fw.sense(self.now_ns, float(legs[fw.leg]), dt_s)
-            force = float(self.plant.forces_n[fw.leg])
+            force = float(forces[fw.leg])
             for msg in fw.outgoing(self.now_ns, float(velocities[fw.leg]), force, self.plant.at_end_stop[fw.leg]):
                 arbitration_id, data = self.codec.encode(msg)
                 p = fw.faults.corrupt_probability

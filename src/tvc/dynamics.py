@@ -304,7 +304,7 @@ class Dynamics:
         forces = self.external_forces(st, loads, flow_speed_ms)
         Q = sum((f @ J[point] for point, f in forces["platform_points"]), np.zeros(3))
         Q = Q + sum(forces["leg_share"][i] @ J["C"][i] for i in range(3)) + forces["couple"] @ Jw
-        return M, Q, self.velocity_terms(q, qd), self.leg_jacobian(q)
+        return M, Q, self.velocity_terms(q, qd), self.leg_jacobian(q)  # c = 0 at once when q̇ = 0
 
     # --------------------------------------------------------------- the equations of motion
     def actuator_forces(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, loads: Loads = Loads(),
