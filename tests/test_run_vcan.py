@@ -66,7 +66,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path):
             notes.append(sock.recv(1000).decode())
         time.sleep(10.0)
         run.send_signal(signal.SIGTERM)
-        assert run.wait(cfg.control.stop_timeout_s + 5) == 0
+        assert run.wait(cfg.control.stop_timeout_s + 15) == 0  # the guest's one CPU makes the teardown slow
         sock.settimeout(0.5)
         try:
             while True:
