@@ -113,6 +113,7 @@ class ControlCore:
         self.cfg = cfg
         c = cfg.control
         self.nodes = node_ids or cfg.can.node_ids
+        self.nominal_period_ns = int(round(1e9 / c.rate_hz))
         self.kin = Kinematics(cfg.geometry)
         m = c.stroke_margin_mm
         self.ws = Workspace(self.kin, replace(cfg.limits, stroke_min_mm=cfg.limits.stroke_min_mm + m,
@@ -160,7 +161,9 @@ class ControlCore:
     def tick(self, inp: TickInput) -> TickOutput:
         self.counters.ticks += 1
         now = inp.now_ns
-        dt = max(inp.period_ns, 1) / _NS
+        # the measured period, but a late tick integrates at most two nominal periods: a stalled process must
+        # not make the PID's integral or the limiter jump (the leg-step limit would then cut it into a step)
+        dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / _NS
         events: list[dict[str, Any]] = []
         controls: list[tuple[int, Action]] = []
         measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
