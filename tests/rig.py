@@ -67,3 +67,31 @@ class Rig:
     @property
     def state(self) -> ServiceState:
         return self.core.state
+
+
+class RunningService:
+    """`tvc run --with-sim` built in this process from config overrides, its loop in a thread (a context manager)."""
+
+    def __init__(self, tmp_path, overrides: dict, script_name: str | None = None):
+        self.overrides = overrides
+        self.script_name = script_name
+        self.log_file = open(tmp_path / "tvc.log", "a")
+
+    def __enter__(self):
+        import threading
+
+        from tvc.app import build
+        from tvc.log import EventLog
+
+        cfg = load_config(overrides=self.overrides)
+        self.built = build(cfg, with_sim=True, script_name=self.script_name, log=EventLog("tvc", self.log_file))
+        self.service = self.built.service
+        self.thread = threading.Thread(target=self.service.run, daemon=True)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.service.requests.stop()
+        self.thread.join(10)
+        self.built.close()
+        self.log_file.close()

@@ -6,17 +6,14 @@ import shutil
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from tvc.app import build
-from tvc.config import load_config
 from tvc.gimbal_map import euler_from_quaternion, quaternion_from_euler
-from tvc.log import EventLog
 from tvc.mavlink_device import mavlink2_connection
+from rig import RunningService
 
 NAN = math.nan
 
@@ -29,28 +26,13 @@ def free_udp_port():
     return port
 
 
-class Device:
-    """`tvc run --with-sim` built in this process (its loop in a thread), its MAVLink endpoint on a UDP port."""
+class Device(RunningService):
+    """The service with simulated actuators, its MAVLink endpoint on a free UDP port."""
 
     def __init__(self, tmp_path, **mavlink):
         self.port = free_udp_port()
-        self.tmp = tmp_path
-        self.mavlink = {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state"), **mavlink}
-        self.log_file = open(tmp_path / "tvc.log", "a")
-
-    def __enter__(self):
-        cfg = load_config(overrides={"mavlink": self.mavlink})
-        self.built = build(cfg, with_sim=True, log=EventLog("tvc", self.log_file))
-        self.service = self.built.service
-        self.thread = threading.Thread(target=self.service.run, daemon=True)
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.service.requests.stop()
-        self.thread.join(10)
-        self.built.close()
-        self.log_file.close()
+        super().__init__(tmp_path, {"mavlink": {"connection": f"udpin:127.0.0.1:{self.port}",
+                                                "state_dir": str(tmp_path / "state"), **mavlink}})
 
     def counters(self):
         return self.service.status().get("rejected", {})

@@ -13,10 +13,8 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from rig import RunningService
 
-from tvc.app import build
-from tvc.config import load_config
-from tvc.log import EventLog
 
 ROUTER = """
 import sys, time, zenoh
@@ -53,25 +51,13 @@ def client_session(port):
     return zenoh.open(c)
 
 
-class Service:
+class Service(RunningService):
+    """The service with simulated actuators and the circle script, telemetry to a Zenoh router on ``port``."""
+
     def __init__(self, tmp_path, port, **telemetry):
-        self.tel = {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{port}"],
-                    "record_dir": str(tmp_path / "rec"), **telemetry}
-        self.log = open(tmp_path / "tvc.log", "a")
-
-    def __enter__(self):
-        cfg = load_config(overrides={"telemetry": self.tel, "mavlink": {"enabled": False}})
-        self.built = build(cfg, with_sim=True, script_name="circle", log=EventLog("tvc", self.log))
-        self.service = self.built.service
-        self.thread = threading.Thread(target=self.service.run, daemon=True)
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.service.requests.stop()
-        self.thread.join(10)
-        self.built.close()
-        self.log.close()
+        tel = {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{port}"], "record_dir": str(tmp_path / "rec"),
+               **telemetry}
+        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}}, script_name="circle")
 
 
 @pytest.fixture
