@@ -8,6 +8,7 @@ import time
 import can
 
 from firmware_sim.sim import Frame, Simulator
+from tvc.can_io import FrameIO
 from tvc.log import EventLog
 
 _IDLE_WAKE_S = 0.005
@@ -19,6 +20,7 @@ class SimRunner:
     def __init__(self, sim: Simulator, bus: can.BusABC, log: EventLog | None = None) -> None:
         self.sim = sim
         self.bus = bus
+        self.io = FrameIO(bus)
         self.log = log or EventLog("firmware_sim")
         self.send_errors = 0
         self.frames_in = 0
@@ -32,8 +34,8 @@ class SimRunner:
         t0 = time.monotonic_ns()
         sim_t0 = sim.now_ns
         end = None if duration_s is None else t0 + int(duration_s * 1e9)
+        now = t0
         while not self._stop.is_set():
-            now = time.monotonic_ns()
             if end is not None and now >= end:
                 break
             for frame in sim.advance(sim_t0 + (now - t0)):
@@ -41,16 +43,15 @@ class SimRunner:
             self._report_states()
             # Sleep until a frame arrives or at most _IDLE_WAKE_S: physics catches up in chunks, answers to a
             # command go out at once, periodic frames at most _IDLE_WAKE_S late (a firmware's 5 ms task).
-            msg = self.bus.recv(timeout=_IDLE_WAKE_S)
-            while msg is not None:
+            woke = self.io.wait(_IDLE_WAKE_S)
+            now = time.monotonic_ns()  # one clock read per wake: on user-mode Linux it is a system call
+            while woke and (msg := self.io.recv_nowait()) is not None:
                 self.frames_in += 1
-                sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame,
-                                  time.monotonic_ns()))
-                msg = self.bus.recv(timeout=0.0)
+                sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, now))
 
     def _send(self, frame: Frame) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False))
+            self.io.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False))
             self.frames_out += 1
         except can.CanError as exc:
             self.send_errors += 1

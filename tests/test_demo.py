@@ -34,8 +34,12 @@ def test_demo_in_one_process(tmp_path):
 
 
 @pytest.mark.vcan
-def test_demo_as_separate_processes_on_vcan(vcan, tmp_path):
+def test_demo_as_separate_processes_on_vcan(vcan, tmp_path, capsys):
     out, summary = run_demo(tmp_path, 24)
+    faults = sorted({e["kind"] for e in summary["timeline"] if e["event"] == "fault"})
+    with capsys.disabled():
+        print(f"\n[report] tvc demo on vcan: alpha tracking RMS {summary['tracking_error_deg']['alpha_deg']['rms']:.2f}°, "
+              f"beta {summary['tracking_error_deg']['beta_deg']['rms']:.2f}°, faults {faults}")
     assert "native vcan0, simulator and driver as separate processes" in out
-    # four processes share the one CPU of CI's guest: the loop runs late, sometimes for long (measured 3.8-17°)
-    check(out, summary, tmp_path, 25.0, only_silent_faults=False)
+    # the guest's one CPU, shared by four processes, costs some tracking (measured 1.1°, in one process 0.9°)
+    check(out, summary, tmp_path, 4.0)

@@ -46,7 +46,7 @@ def read_candump(path, codec):
     return out
 
 
-def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path):
+def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys):
     cfg = load_config()
     codec = Codec.from_file()
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -83,15 +83,14 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path):
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
     faults = [(e["kind"], e["leg"], e["detail"]) for e in events if e["event"] == "fault"]
-    # start-up reports the actuators "not heard yet"; on the guest's one CPU feedback gaps show up as "silent" and
-    # a starved loop can let a leg overshoot: reported, and judged by the trajectory below
-    print(f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}")
+    # start-up may report the actuators "not heard yet" (silent) before they answer: reported, not judged
+    report = f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}"
     assert any("STOPPING=1" in n for n in notes)
     frames = read_candump(log, codec)
     targets = [(ts, m.lengths_mm) for ts, m in frames if isinstance(m, GroupTarget)]
     t = np.array([ts for ts, _ in targets])
     legs = np.array([L for _, L in targets])
-    assert len(targets) > 9 * cfg.control.rate_hz * 0.5  # the loop ran, at least at half rate on one guest CPU
+    assert len(targets) > 9 * cfg.control.rate_hz * 0.8  # the loop ran, at 80 % of its rate at least
     assert legs.min() >= cfg.limits.stroke_min_mm and legs.max() <= cfg.limits.stroke_max_mm
     # the tilt estimated by FK from the measured lengths traces the paper's circle (clamped) at 1 rad/s
     kin = Kinematics(cfg.geometry)
@@ -106,9 +105,10 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path):
     est = np.array(est)
     assert len(est) > 500
     rho_deg = np.degrees(np.hypot(est[:, 1], est[:, 2]))
+    with capsys.disabled():
+        print(f"\n{report}; tilt magnitude percentiles 0/1/50/99/100: {np.percentile(rho_deg, [0, 1, 50, 99, 100]).round(2)}")
     # clamped to 14.7-20.1° (stroke less its 2 mm margin, tilt cone); the actuators overshoot the corners by ~1.3°
-    # on the guest's one CPU the loop runs late at times and the overshoot grows
-    assert np.mean((rho_deg > 13.5) & (rho_deg < 22.5)) > 0.85, np.percentile(rho_deg, [0, 1, 5, 50, 95, 99, 100])
+    assert np.mean((rho_deg > 14.0) & (rho_deg < 22.0)) > 0.97, np.percentile(rho_deg, [0, 1, 5, 50, 95, 99, 100])
     phase = np.unwrap(np.arctan2(est[:, 1], est[:, 2]))
     rate = np.polyfit(est[:, 0], phase, 1)[0]
     assert rate == pytest.approx(1.0, abs=0.05)  # rad/s, as the script flies it

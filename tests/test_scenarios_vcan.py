@@ -230,8 +230,7 @@ def fault_case(h, name, node, mode, value, kind, state, flag, bound_s, motion=("
                     "bound": bound_s, "recovered": recovered})
     assert t_event is not None and t_event <= bound_s, RESULTS[-1]
     assert t_state is not None and t_state <= bound_s, RESULTS[-1]
-    # the 10 Hz attitude report comes from another thread of the same starved CPU: twice the bound
-    assert not flag or (t_flag is not None and t_flag <= 2 * bound_s), RESULTS[-1]
+    assert not flag or (t_flag is not None and t_flag <= bound_s), RESULTS[-1]
     assert recovered or not recovers, RESULTS[-1]
 
 
@@ -244,13 +243,13 @@ def test_tracking_through_the_whole_stack(hil):
     err = [math.hypot(s["estimate"]["alpha_deg"] - s["limited"]["alpha_deg"], s["estimate"]["beta_deg"] - s["limited"]["beta_deg"])
            for s in states]
     legs = [x for s in states for x in s["legs_measured_mm"]]
-    assert len(err) > 20  # active samples of the last 100 (the guest's starved loop flaps into hold at times)
+    assert len(err) > 95  # of the last 100 samples
     rms = math.sqrt(sum(e * e for e in err) / len(err))
     loop = states[-1]["loop"]
     RESULTS.append({"fault": "none: paper circle", "tilt_rms_deg": round(rms, 3), "tilt_max_deg": round(max(err), 3),
                     "late_ticks": loop["late_ticks"], "ticks": loop["ticks"]})
-    # four processes on the guest's one CPU, the loop often late: a loose bound (in one process: 0.45° RMS)
-    assert rms < 15.0 and max(err) < 30.0
+    # measured 0.5-0.6° RMS, 1.6° max in the guest (0.45° RMS in one process)
+    assert rms < 2.0 and max(err) < 5.0
     assert 299.5 <= min(legs) and max(legs) <= 340.5
 
 
@@ -260,7 +259,7 @@ def test_silent_actuator(hil):
 
 def test_sensor_spike(hil):
     # a 10 ms burst every 0.5 s shows only when a feedback frame falls into it: a few bursts may pass unseen
-    fault_case(hil, "sensor 3 spikes 4.5 mm", 3, "spike", 4.5, "sensor_jump", "hold", ENCODER, 3.0)
+    fault_case(hil, "sensor 3 spikes 4.5 mm", 3, "spike", 4.5, "sensor_jump", "hold", ENCODER, 1.5)
 
 
 def test_node_reboots(hil):

@@ -144,7 +144,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
     player = ScriptPlayer(script("circle"), mailbox, 50.0).start()
     service = Service(cfg, actuators, mailbox, log)
     states = []
-    service.add_sink(lambda status, events: states.append(status["state"]))
+    service.add_sink(lambda now, status, events: states.append(status["state"]))
     t = threading.Thread(target=service.run, kwargs={"duration_s": 6.0})
     t.start()
     try:

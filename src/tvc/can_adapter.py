@@ -1,5 +1,7 @@
 """Adapter: the actuators' CAN bus. Receives into ``BusState``, sends a tick's frames, never raises into the loop.
 
+Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN).
+
 ``send`` failures (python-can raises ``CanOperationError`` at once on ENOBUFS, #2004) are counted and the
 frame is dropped: the next tick sends fresh targets anyway. A bus that fails to receive (interface down or
 gone) is closed and reopened at most once a second. ``bus_ok`` turns false after sends have failed
@@ -13,11 +15,14 @@ from collections.abc import Callable
 
 import can
 
+from tvc.can_io import FrameIO
+
 from tvc.bus_state import BusState
 from tvc.log import EventLog
 
 _BUS_DOWN_S = 0.1
 _REOPEN_S = 1.0
+_DRAIN_MAX = 256
 
 
 class ActuatorBus:
@@ -28,23 +33,23 @@ class ActuatorBus:
         self.log = log
         self.raw_sink = raw_sink  # (message, sent) for the recorder; must not block
         self.bus: can.BusABC | None = None
+        self.io: FrameIO | None = None
         self.send_errors = 0
         self.recv_errors = 0
         self.reopens = 0
-        self._last_send_ok_ns = time.monotonic_ns()
         self._failing_since_ns: int | None = None
         self._next_open_ns = 0
-        self._ensure_open()
+        self._ensure_open(time.monotonic_ns())
 
-    def _ensure_open(self) -> bool:
+    def _ensure_open(self, now_ns: int) -> bool:
         if self.bus is not None:
             return True
-        now = time.monotonic_ns()
-        if now < self._next_open_ns:
+        if now_ns < self._next_open_ns:
             return False
-        self._next_open_ns = now + int(_REOPEN_S * 1e9)
+        self._next_open_ns = now_ns + int(_REOPEN_S * 1e9)
         try:
             self.bus = self._open()
+            self.io = FrameIO(self.bus)
             self.reopens += 1
             if self.reopens > 1:
                 self.log.event("can_reopened", reopens=self.reopens - 1)
@@ -62,51 +67,51 @@ class ActuatorBus:
         except (can.CanError, OSError):
             pass
         self.bus = None
+        self.io = None
 
-    def receive_until(self, deadline_ns: int) -> None:
-        """Take every frame that arrives before the deadline (this is also how the loop waits)."""
-        now = time.monotonic_ns()
-        while True:
-            remaining = deadline_ns - now
-            if not self._ensure_open():
-                if remaining > 0:
-                    time.sleep(min(remaining / 1e9, 0.01))
-                    now = time.monotonic_ns()
-                    continue
-                return
-            assert self.bus is not None
+    def receive_until(self, deadline_ns: int, now_ns: int) -> int:
+        """Sleep until the deadline, then take every frame that came meanwhile; return the clock at the wake.
+
+        ``now_ns`` is the caller's latest clock reading. One wake and one clock read per tick, however many
+        frames arrive: a frame is only used at the tick, and on some kernels (user-mode Linux) every wake and
+        clock read is expensive. Frames are stamped with
+        the wake time (at most one period late) and keep the bus's own receive time for rates. At most
+        ``_DRAIN_MAX`` frames are taken per tick; a flood beyond that waits in the socket for the next tick.
+        """
+        now = now_ns
+        if deadline_ns > now:
+            time.sleep((deadline_ns - now) / 1e9)
+            now = time.monotonic_ns()
+        if not self._ensure_open(now):
+            return now
+        assert self.io is not None
+        ingest, raw_sink, recv = self.state.ingest, self.raw_sink, self.io.recv_nowait
+        for _ in range(_DRAIN_MAX):
             try:
-                msg = self.bus.recv(timeout=max(remaining, 0) / 1e9)
+                msg = recv()
             except (can.CanError, OSError) as exc:
                 self._drop_bus(exc)
-                now = time.monotonic_ns()
-                continue
-            now = time.monotonic_ns()  # one clock read per wake: in some kernels (UML) a read is a system call
+                return now
             if msg is None:
-                if remaining <= 0 or now >= deadline_ns:
-                    return
-                continue
-            self.state.ingest(msg.arbitration_id, bytes(msg.data), now, msg.is_extended_id,
-                              msg.is_error_frame, msg.is_remote_frame, frame_time_s=msg.timestamp)
-            if self.raw_sink is not None:
-                self.raw_sink(msg, False)
-            if now >= deadline_ns:
-                return
+                break
+            ingest(msg.arbitration_id, bytes(msg.data), now, msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame,
+                   frame_time_s=msg.timestamp)
+            if raw_sink is not None:
+                raw_sink(msg, False)
+        return now
 
-    def send(self, frames: list[tuple[int, bytes]]) -> None:
-        now = time.monotonic_ns()
+    def send(self, frames: list[tuple[int, bytes]], now_ns: int) -> None:
         for arbitration_id, data in frames:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-            if not self._ensure_open():
-                self._failed(now, "bus not open")
+            if not self._ensure_open(now_ns):
+                self._failed(now_ns, "bus not open")
                 continue
-            assert self.bus is not None
+            assert self.io is not None
             try:
-                self.bus.send(msg, timeout=0)
+                self.io.send(msg)
             except (can.CanError, OSError) as exc:
-                self._failed(now, str(exc))
+                self._failed(now_ns, str(exc))
                 continue
-            self._last_send_ok_ns = now
             self._failing_since_ns = None
             if self.raw_sink is not None:
                 self.raw_sink(msg, True)
@@ -118,11 +123,11 @@ class ActuatorBus:
         if self.send_errors in (1, 10, 100) or self.send_errors % 1000 == 0:
             self.log.event("can_send_failed", level="warning", count=self.send_errors, error=error)
 
-    @property
-    def bus_ok(self) -> bool:
-        return self._failing_since_ns is None or time.monotonic_ns() - self._failing_since_ns < _BUS_DOWN_S * 1e9
+    def bus_ok(self, now_ns: int) -> bool:
+        return self._failing_since_ns is None or now_ns - self._failing_since_ns < _BUS_DOWN_S * 1e9
 
     def close(self) -> None:
         if self.bus is not None:
             self.bus.shutdown()
             self.bus = None
+            self.io = None

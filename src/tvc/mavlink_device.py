@@ -39,6 +39,7 @@ FLAG_YAW_IN_VEHICLE_FRAME, FLAG_YAW_IN_EARTH_FRAME = 32, 64
 FAIL_AT_PITCH_LIMIT, FAIL_AT_YAW_LIMIT, FAIL_ENCODER, FAIL_MOTOR, FAIL_SOFTWARE, FAIL_COMMS = 2, 4, 8, 32, 64, 128
 CAP_HAS_NEUTRAL, CAP_HAS_PITCH_AXIS, CAP_HAS_PITCH_FOLLOW, CAP_HAS_YAW_AXIS, CAP_HAS_YAW_FOLLOW = 2, 16, 32, 128, 256
 CAP_HAS_RETRACT = 1
+_MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
 _FAULT_FLAGS = {"silent": FAIL_COMMS, "bus_error": FAIL_COMMS, "actuator_fault": FAIL_MOTOR, "sensor_jump": FAIL_ENCODER,
                 "sensor_stuck": FAIL_ENCODER, "out_of_stroke": FAIL_ENCODER, "fk_failure": FAIL_SOFTWARE}
 _SYSTEM_STATUS = {"waiting": mavlink2.MAV_STATE_BOOT, "enabling": mavlink2.MAV_STATE_BOOT, "hold": mavlink2.MAV_STATE_CRITICAL,
@@ -158,12 +159,17 @@ class GimbalDevice:
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
+        """Drain what came, do the periodic sends that are due, then block on the link until the next one.
+
+        The thread wakes only for a message or a due send (at most ``_MAX_WAIT_S`` apart), not at a polling
+        rate: it shares the interpreter with the control loop.
+        """
         hb_period = 1.0 / self.mcfg.heartbeat_rate_hz
         next_hb = next_status = time.monotonic()
         next_persist = time.monotonic() + 10.0
         while not self._stop.is_set():
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.02)
+                msg = self.conn.recv_match(blocking=False)
             except (OSError, ValueError) as exc:  # a broken link or undecodable bytes: counted, never fatal
                 self.counters["receive_errors"] += 1
                 self.log.event("mavlink_receive_failed", level="warning", error=str(exc))
@@ -188,6 +194,8 @@ class GimbalDevice:
             if now >= next_persist:
                 next_persist = now + 10.0
                 self._persist_signing()
+            if msg is None:
+                self.conn.select(min(max(min(next_hb, next_status) - now, 0.0), _MAX_WAIT_S))
 
     def _send(self, fn: Callable[[dict[str, Any]], None], status: dict[str, Any]) -> None:
         try:

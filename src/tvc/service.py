@@ -1,8 +1,10 @@
 """The driver service: the fixed-rate loop around ``ControlCore``, with systemd notify and structured logs.
 
-Each tick: wait for the deadline while receiving frames (``ActuatorBus.receive_until``), read the
-monotonic clock, tick the pure core with the measured period, send its frames, hand the status to the
-telemetry sinks (which must not block), log events. A tick that starts more than one period after its
+Each tick: sleep until the deadline and take the frames that came meanwhile (``ActuatorBus.receive_until``,
+which returns the wake time), tick the pure core with the measured period, send its frames, hand the
+status to the telemetry sinks (which must not block), log events. Two clock reads per tick: the wake and
+the end of the work (which is also where the next wait starts); the counters of the adapters are gathered
+into the status at ``_COUNTERS_HZ``, not every tick. A tick that starts more than one period after its
 deadline is late and counted; after five periods of delay the schedule restarts from now instead of
 trying to catch up.
 """
@@ -24,7 +26,8 @@ from tvc.notify import Notifier
 from tvc.params import ParamStore
 from tvc.setpoint import SetpointMailbox
 
-Sink = Callable[[dict[str, Any], tuple[dict[str, Any], ...]], None]
+Sink = Callable[[int, dict[str, Any], tuple[dict[str, Any], ...]], None]  # (now_ns, status, events)
+_COUNTERS_HZ = 20.0
 
 
 class RequestBox:
@@ -105,15 +108,15 @@ class Service:
         period = self.stats.period_ns
         start = time.monotonic_ns()
         end = None if duration_s is None else start + int(duration_s * 1e9)
-        deadline = start
-        last = start
+        deadline = last = work_end = start
         self.notifier.notify(STATUS="waiting for actuators")
         self.log.event("started", rate_hz=self.cfg.control.rate_hz, nodes=list(self.cfg.can.node_ids))
         stop_logged = False
+        counters: dict[str, Any] = {}
+        next_counters = start
         while True:
             deadline += period
-            self.actuators.receive_until(deadline)
-            now = time.monotonic_ns()
+            now = self.actuators.receive_until(deadline, work_end)
             late = now - deadline > period
             if late:
                 self.stats.late_ticks += 1
@@ -131,26 +134,33 @@ class Service:
                 self.core.reconfigure(tuned)
             feedback, heartbeat = self.actuators.state.snapshot()
             inp = TickInput(now, now - last, feedback, heartbeat, self.mailbox.latest(), self.requests.take(),  # type: ignore[arg-type]
-                            self.actuators.bus_ok)
+                            self.actuators.bus_ok(now))
             out = self.core.tick(inp)
-            self.actuators.send(self.actuators.state.frames_for(out))
+            self.actuators.send(self.actuators.state.frames_for(out), now)
             last = now
             self.stats.ticks += 1
             self.stats.last_period_ns = inp.period_ns
-            work = time.monotonic_ns() - now
-            self.stats.tick_work_ns = work
-            self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
+            if now >= next_counters or out.events:
+                next_counters = now + int(1e9 / _COUNTERS_HZ)
+                counters = self._counters()
+            out.status.update(counters)
             out.status["loop"] = self.stats.as_dict()
-            out.status["rejected"] = {"can": dict(self.actuators.state.rejected), "can_send_errors": self.actuators.send_errors,
-                                      "setpoints": self.mailbox.counters(),
-                                      **{name: fn() for name, fn in self.counter_sources.items()}}
-            if self.io_sources:
-                out.status["io"] = {name: fn() for name, fn in self.io_sources.items()}
             self.last_output = out
             self._after_tick(now, out)
+            work_end = time.monotonic_ns()
+            self.stats.tick_work_ns = work = work_end - now
+            self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
+
+    def _counters(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"rejected": {"can": dict(self.actuators.state.rejected), "can_send_errors": self.actuators.send_errors,
+                                            "setpoints": self.mailbox.counters(),
+                                            **{name: fn() for name, fn in self.counter_sources.items()}}}
+        if self.io_sources:
+            out["io"] = {name: fn() for name, fn in self.io_sources.items()}
+        return out
 
     def _after_tick(self, now: int, out: TickOutput) -> None:
         for ev in out.events:
@@ -162,17 +172,16 @@ class Service:
             self.ready_sent = True
             self.notifier.notify(READY="1", STATUS=self.core.state.value)
         interval = self.notifier.watchdog_interval_s
-        if interval and now - self._last_watchdog_ns >= interval * 0.5e9 and self.healthy:
+        if interval and now - self._last_watchdog_ns >= interval * 0.5e9 and self.healthy(now):
             self._last_watchdog_ns = now
             self.notifier.notify(WATCHDOG="1")
         for sink in self.sinks:
             try:
-                sink(out.status, out.events)
+                sink(now, out.status, out.events)
             except Exception as exc:  # a telemetry bug must never stop the thruster's loop
                 self.log.event("sink_failed", level="error", error=repr(exc))
 
-    @property
-    def healthy(self) -> bool:
+    def healthy(self, now_ns: int) -> bool:
         recent = self.stats.recent_late
         late_ratio = sum(recent) / len(recent) if recent else 0.0
-        return self.actuators.bus_ok and late_ratio < 0.5
+        return self.actuators.bus_ok(now_ns) and late_ratio < 0.5

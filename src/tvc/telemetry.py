@@ -198,8 +198,7 @@ class TelemetryHub:
         for q in self.queues.values():
             q.put(item)
 
-    def __call__(self, status: dict[str, Any], events: tuple[dict[str, Any], ...]) -> None:
-        now = time.monotonic_ns()
+    def __call__(self, now: int, status: dict[str, Any], events: tuple[dict[str, Any], ...]) -> None:
         for ev in events:
             self.put("events", _clean({"stamp_ns": now, **ev}), now)
         if now < self._next_ns or not status:

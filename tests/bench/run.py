@@ -105,7 +105,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
                                  "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)}})
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
     periods: list[int] = []
-    built.service.add_sink(lambda status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
+    built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
     listener = can.Bus(interface="socketcan", channel=channel)
     counts: dict[int, int] = {}
     stop = threading.Event()
