@@ -55,15 +55,18 @@ def run_offline(cfg: Config, duration_s: float, command_rate_hz: float = 200.0, 
     start_ns = sim.now_ns
     errors: list[float] = []
     lo, hi = math.inf, -math.inf
-    wall0 = time.perf_counter()
-    k = 0
     total_ns = int((duration_s + settle_s) * _NS)
-    while sim.now_ns - start_ns < total_ns:
-        t_s = max(0.0, (sim.now_ns - start_ns) / _NS - settle_s)
+    targets = []  # the trajectory is computed before the clock starts: the factor is the simulator's alone
+    for k in range(total_ns // period_ns + 1):
+        t_s = max(0.0, k * period_ns / _NS - settle_s)
         blend = min(1.0, t_s / 2.0)  # ease in from home over 2 s: no step at the start
         a, b = paper_trajectory(t_s)
         c = ws.clamp(a * blend, b * blend)
-        target = kin.legs(c.alpha_rad, c.beta_rad)
+        targets.append((t_s, kin.legs(c.alpha_rad, c.beta_rad)))
+    wall0 = time.perf_counter()
+    k = 0
+    while sim.now_ns - start_ns < total_ns:
+        t_s, target = targets[k]
         send(GroupTarget(target, k))
         k += 1
         sim.advance(sim.now_ns + period_ns)

@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 
+import cantools
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -133,6 +134,26 @@ def test_extended_ids_are_rejected():
 def test_values_outside_the_signal_range_do_not_encode(msg):
     with pytest.raises(CodecError):
         codec.encode(msg)
+
+
+def test_the_codecs_range_check_accepts_and_refuses_what_cantools_strict_does():
+    from tvc.codec import _signal_range
+
+    for m in codec.db.messages:
+        mid = {sig.name: 0.5 * sum(_signal_range(sig)) for sig in m.signals}
+        for sig in m.signals:
+            lo, hi = _signal_range(sig)
+            step = abs(sig.conversion.scale)
+            m.encode({**mid, sig.name: lo + 0.5 * step}, scaling=True, strict=True)  # inside: fine
+            m.encode({**mid, sig.name: hi - 0.5 * step}, scaling=True, strict=True)
+            if sig.is_float or sig.conversion.choices:  # a float32 has no next value to refuse at 3.4e38
+                continue
+            if sig.minimum is not None:
+                with pytest.raises(cantools.database.EncodeError, match=sig.name):
+                    m.encode({**mid, sig.name: lo - step}, scaling=True, strict=True)
+            if sig.maximum is not None:
+                with pytest.raises(cantools.database.EncodeError, match=sig.name):
+                    m.encode({**mid, sig.name: hi + step}, scaling=True, strict=True)
 
 
 def test_codec_enums_match_the_dbc_value_tables():

@@ -24,7 +24,7 @@ from tvc.config import load_config
 from tvc.log import EventLog
 from tvc.notify import Notifier
 from tvc.service import Service
-from tvc.setpoint import ScriptPlayer, SetpointMailbox, script
+from tvc.setpoint import ScriptedSource, ScriptPlayer, ScriptStep, SetpointMailbox
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,7 +141,9 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
     log = EventLog("tvc", stream=open(os.devnull, "w"))
     actuators = ActuatorBus(open_bus, BusState(Codec.from_file(), cfg.can.node_ids), log)
     mailbox = SetpointMailbox()
-    player = ScriptPlayer(script("circle"), mailbox, 50.0).start()
+    # a tilt well inside the stroke: near a stroke end, the firmware's watchdog hold sags under the load by
+    # 1-2 mm while the sends fail, and out_of_stroke (disable) would rightly win over bus_error (hold)
+    player = ScriptPlayer(ScriptedSource([ScriptStep(1e9, "hold", 8.0, 4.0)]), mailbox, 50.0).start()
     service = Service(cfg, actuators, mailbox, log)
     states = []
     service.add_sink(lambda now, status, events: states.append(status["state"]))
@@ -157,7 +159,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
         assert states[-1] == "active" and actuators.send_errors > 0
         buses[-1].failing = True  # sends fail for long: bus_error → hold
         time.sleep(0.5)
-        assert states[-1] == "hold"
+        assert states[-1] == "hold", service.last_output.status.get("faults")
         buses[-1].failing = False
         time.sleep(1.0)
         assert states[-1] == "active"

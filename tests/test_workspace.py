@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tvc.kinematics import limit_violations
+from tvc.kinematics import limit_margin, limit_violations
 
 angle = st.floats(min_value=-math.radians(40), max_value=math.radians(40), allow_nan=False)
 
@@ -48,6 +48,31 @@ def test_interpolated_boundary_is_close_to_exact(ws):
     for k in range(0, 3600, 37):
         phi = math.radians(k / 10)
         assert ws.max_tilt(phi) == pytest.approx(ws.max_tilt_exact(phi), abs=math.radians(0.05))
+
+
+@settings(max_examples=400, deadline=None)
+@given(angle, angle)
+def test_limit_margin_is_nonnegative_exactly_when_nothing_is_violated(kin, cfg, a, b):
+    pose = kin.inverse(a, b)
+    assert (limit_margin(kin, cfg.limits, pose) >= 0.0) == (not limit_violations(kin, cfg.limits, pose))
+
+
+def test_clamp_finds_the_boundary_in_a_few_evaluations(ws):
+    """On the paper's 20° circle (outside the set in half the directions) a clamp needs a handful of margin
+    evaluations (bisection needed about 35)."""
+    calls = []
+    margin = ws.margin
+    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    phis = [math.radians(k + 0.3) for k in range(360)]
+    try:
+        out = [ws.clamp(math.radians(20) * math.cos(p), math.radians(20) * math.sin(p)) for p in phis]
+    finally:
+        del ws.margin
+    assert len(calls) / len(phis) < 5.0
+    assert sum(c.clamped for c in out) > 150
+    for p, c in zip(phis, out):
+        if c.clamped:  # on the boundary: never beyond it, and inside by no more than the table's error
+            assert ws.max_tilt_exact(p) - math.radians(0.05) <= math.hypot(c.alpha_rad, c.beta_rad) <= ws.max_tilt_exact(p) + 1e-10
 
 
 def test_origin_is_inside(ws):

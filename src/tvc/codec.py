@@ -223,6 +223,8 @@ class Codec:
         self.db = db
         self._node_templates = {cmd: db.get_message_by_name(f"{name}_1") for cmd, name in _PER_NODE.items()}
         self._group_templates = {cmd: db.get_message_by_name(name) for cmd, name in _GROUP.items()}
+        self._ranges = {m.name: tuple((sig.name, *_signal_range(sig)) for sig in m.signals)
+                        for m in (*self._node_templates.values(), *self._group_templates.values())}
 
     @classmethod
     def from_file(cls, path: str | Path | None = None) -> Codec:
@@ -312,10 +314,25 @@ class Codec:
         arbitration_id = frame_id(node, cmd)
         msg = self._template(node, cmd, arbitration_id)
         try:
-            data = msg.encode(values, scaling=True, strict=True)
+            for name, lo, hi in self._ranges[msg.name]:  # cantools' strict check at a third of its cost; NaN fails too
+                if not lo <= values[name] <= hi:
+                    raise ValueError(f"signal {name} value {values[name]} outside [{lo:g}, {hi:g}]")
+            data = msg.encode(values, scaling=True, strict=False)
         except (cantools.database.EncodeError, ValueError, KeyError) as exc:
             raise CodecError("bad_value", arbitration_id, f"cannot encode {type(m).__name__}: {exc}") from exc
         return arbitration_id, bytes(data)
+
+
+def _signal_range(sig: cantools.database.can.Signal) -> tuple[float, float]:
+    """The physical range a signal accepts: its DBC minimum/maximum (with cantools' rounding slack), or,
+    where the DBC gives none, what its raw bits can hold."""
+    scale, offset = sig.conversion.scale, sig.conversion.offset
+    raw = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    ends = sorted((raw[0] * scale + offset, raw[1] * scale + offset))
+    slack = abs(scale) * 1e-6
+    lo = sig.minimum - slack if sig.minimum is not None else ends[0]
+    hi = sig.maximum + slack if sig.maximum is not None else ends[1]
+    return lo, hi
 
 
 def default_dbc_path() -> Path:

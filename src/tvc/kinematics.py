@@ -336,6 +336,18 @@ def tilt_angle_rad(alpha_rad: float, beta_rad: float) -> float:
     return math.acos(max(-1.0, min(1.0, math.cos(alpha_rad) * math.cos(beta_rad))))
 
 
+def limit_margin(kin: Kinematics, limits: LimitsConfig, pose: Pose) -> float:
+    """The smallest slack of every stroke (mm), joint-angle and tilt (deg) limit: ≥ 0 exactly when
+    ``limit_violations`` is empty. Continuous in the pose, so the workspace boundary is its root."""
+    m = min(min(L - limits.stroke_min_mm, limits.stroke_max_mm - L) for L in pose.legs_mm)
+    ja = kin.joint_angles(pose)
+    for a in ja.revolute_deg:
+        m = min(m, a - limits.revolute_min_deg, limits.revolute_max_deg - a)
+    for a in ja.spherical_deg:
+        m = min(m, limits.spherical_max_deg - a)
+    return min(m, limits.tilt_max_deg - math.degrees(tilt_angle_rad(pose.alpha_rad, pose.beta_rad)))
+
+
 def limit_violations(kin: Kinematics, limits: LimitsConfig, pose: Pose) -> tuple[str, ...]:
     """Every stroke, joint-angle and tilt limit the pose breaks, as readable text; empty when inside."""
     out = []

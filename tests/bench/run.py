@@ -58,22 +58,27 @@ def kernels(quick: bool) -> dict:
     core, bus = rig.core, rig.bus
     t = [rig.now_ns]
 
-    def tick():
-        t[0] += rig.period_ns
-        fresh = tuple(f.__class__(f.length_mm, f.velocity_mms, f.force_n, f.state, f.flags, f.counter, t[0]) for f in fb)
-        beat = tuple(h.__class__(h.state, h.error_flags, h.rejected_frames, h.uptime_ms, t[0]) for h in hb)
-        out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, rig.mailbox.latest().__class__(
-            rig.mailbox.latest().mode, t[0], "bench", math.radians(8.0), math.radians(4.0))))
-        bus.frames_for(out)
+    def make_tick(alpha_deg: float, beta_deg: float):
+        def tick():
+            t[0] += rig.period_ns
+            fresh = tuple(f.__class__(f.length_mm, f.velocity_mms, f.force_n, f.state, f.flags, f.counter, t[0]) for f in fb)
+            beat = tuple(h.__class__(h.state, h.error_flags, h.rejected_frames, h.uptime_ms, t[0]) for h in hb)
+            out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, rig.mailbox.latest().__class__(
+                rig.mailbox.latest().mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg))))
+            bus.frames_for(out)
+        return tick
 
-    for f in (lambda: kin.inverse(0.1, 0.2), tick):
+    inside, outside = make_tick(8.0, 4.0), make_tick(20.0 * math.cos(1.0), 20.0 * math.sin(1.0))
+    for f in (lambda: kin.inverse(0.1, 0.2), inside, outside):
         timed(f, 200)
     return {
         "ik": stats_us(timed(lambda: kin.inverse(0.1, 0.2), n)),
         "fk_warm": stats_us(timed(lambda: kin.forward(legs, guess), n)),
         "fk_cold": stats_us(timed(lambda: kin.forward(legs), n // 4)),
-        "controller_tick_no_io": stats_us(timed(tick, n // 4)),
-        "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget encode",
+        "controller_tick_no_io": stats_us(timed(inside, n // 4)),
+        "controller_tick_no_io_clamped": stats_us(timed(outside, n // 4)),
+        "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
+                      "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad)",
     }
 
 
@@ -90,9 +95,7 @@ FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classi
 
 
 def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool) -> dict:
-    """The driver's loop in this process on socketcan, `tvc sim` in its own, a listener counting the bus."""
-    import can
-
+    """The driver's loop in this process on socketcan, `tvc sim` in its own, candump in a third counting the bus."""
     from tvc.app import build
     from tvc.config import load_config
     from tvc.log import EventLog
@@ -106,22 +109,14 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
     periods: list[int] = []
     built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
-    listener = can.Bus(interface="socketcan", channel=channel)
     counts: dict[int, int] = {}
-    stop = threading.Event()
-
-    def listen():
-        while not stop.is_set():
-            m = listener.recv(timeout=0.1)
-            if m is not None:
-                counts[len(m.data)] = counts.get(len(m.data), 0) + 1
-
-    lt = threading.Thread(target=listen, daemon=True)
     t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + 3.0}, daemon=True)
     t.start()
     time.sleep(3.0)
     periods.clear()
-    lt.start()
+    # the bus is counted by candump in its own process: a listener thread here would share the driver's GIL
+    dump_path = tmp.with_suffix(".candump")
+    dump = subprocess.Popen(["candump", "-L", channel], stdout=dump_path.open("w"))
     cpu0, wall0 = time.process_time(), time.monotonic()
     late0 = built.service.stats.late_ticks
     ticks0 = built.service.stats.ticks
@@ -129,11 +124,14 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     cpu = (time.process_time() - cpu0) / (time.monotonic() - wall0)
     late = built.service.stats.late_ticks - late0
     ticks = built.service.stats.ticks - ticks0
-    stop.set()
+    dump.terminate()
+    dump.wait(5)
     t.join(15)
-    lt.join(2)
     built.close()
-    listener.shutdown()
+    for line in dump_path.read_text().splitlines():
+        n = len(line.split("#", 1)[1]) // 2 if "#" in line else 0
+        counts[n] = counts.get(n, 0) + 1
+    dump_path.unlink()
     sim.terminate()
     sim.wait(10)
     period_ns = 1e9 / rate_hz
