@@ -43,6 +43,29 @@ def _mv(A: Mat, v: list[float]) -> list[float]:
             A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2]]
 
 
+def _mm(A: Mat, B: Mat) -> Mat:
+    return tuple(tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3))  # type: ignore[return-value]
+                 for i in range(3))
+
+
+def _tr(A: Mat) -> Mat:
+    return ((A[0][0], A[1][0], A[2][0]), (A[0][1], A[1][1], A[2][1]), (A[0][2], A[1][2], A[2][2]))
+
+
+def _inv(A: Mat) -> Mat:
+    """3×3 inverse by the adjugate (the plant's matrices are well conditioned: M and K are positive definite,
+    J_L is regular everywhere in the workspace)."""
+    (a, b, c), (d, e, f), (g, h, i) = A
+    co = (e * i - f * h, f * g - d * i, d * h - e * g)
+    det = a * co[0] + b * co[1] + c * co[2]
+    if det == 0.0:
+        raise ZeroDivisionError("singular 3x3 matrix")
+    r = 1.0 / det
+    return ((co[0] * r, (c * h - b * i) * r, (b * f - c * e) * r),
+            (co[1] * r, (a * i - c * g) * r, (c * d - a * f) * r),
+            (co[2] * r, (b * g - a * h) * r, (a * e - b * d) * r))
+
+
 def _solve(A: list[list[float]], b: list[float]) -> list[float]:
     """Gaussian elimination with partial pivoting, for the 1 to 3 constrained legs of a step."""
     n = len(b)
@@ -99,20 +122,26 @@ class Plant:
         if with_c:
             self._c = c
         c = self._c
-        self.M, self.J, self.Jinv = _t(M), _t(J), _t(np.linalg.inv(J))
-        self._M_np, self._J_np = M, J
-        self.JT = _t(J.T)
+        self.M, self.J = _t(M), _t(J)
+        self.Jinv = _inv(self.J)
+        self._J_np = J
+        self.JT = _tr(self.J)
         self.Qc = [float(Q[k] - c[k]) for k in range(3)]
         self.Q = Q
+        self._holding: np.ndarray | None = None
+        self._leg_v_mms: list[float] | None = None
         self._K_cache: dict[tuple[float, float, float], tuple[Mat, Mat, Mat]] = {}
 
     def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat, Mat, Mat]:
         """(K⁻¹, J·K⁻¹·Jᵀ, K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation): cached per refresh."""
         hit = self._K_cache.get(D)
         if hit is None:
-            J = self._J_np
-            Kinv = np.linalg.inv(self._M_np + self.dt_s * (J.T * np.array(D)) @ J)
-            hit = self._K_cache[D] = (_t(Kinv), _t(J @ Kinv @ J.T), _t(Kinv @ J.T))
+            J, JT, M, dt = self.J, self.JT, self.M, self.dt_s
+            K = tuple(tuple(M[i][j] + dt * (JT[i][0] * D[0] * J[0][j] + JT[i][1] * D[1] * J[1][j] + JT[i][2] * D[2] * J[2][j])
+                            for j in range(3)) for i in range(3))
+            Kinv = _inv(K)  # type: ignore[arg-type]
+            KinvJT = _mm(Kinv, JT)
+            hit = self._K_cache[D] = (Kinv, _mm(J, KinvJT), KinvJT)
         return hit
 
     def _lengths(self) -> list[float]:
@@ -128,15 +157,20 @@ class Plant:
         return np.array(_mv(self.J, self._qd)) / _MM
 
     def leg_velocities_list_mms(self) -> list[float]:
-        return [v / _MM for v in _mv(self.J, self._qd)]
+        """L̇ (mm/s) with the held J_L; computed once per step (the firmware models read it twice)."""
+        if self._leg_v_mms is None:
+            self._leg_v_mms = [v / _MM for v in _mv(self.J, self._qd)]
+        return self._leg_v_mms
 
     @property
     def forces_n(self) -> np.ndarray:
         return np.array(self._forces)
 
     def holding_forces_n(self) -> np.ndarray:
-        """Quasi-static actuator forces at the current pose (what a brake holds)."""
-        return -np.linalg.solve(self._J_np.T, self.Q)
+        """Quasi-static actuator forces at the current pose (what a brake holds); computed once per refresh."""
+        if self._holding is None:
+            self._holding = -np.linalg.solve(self._J_np.T, self.Q)
+        return self._holding
 
     def step(self, legs: list[LegCommand]) -> None:
         dt = self.dt_s
@@ -170,6 +204,7 @@ class Plant:
             dq = _mv(KinvJT, lam)
             qd = [qd[k] + dt * dq[k] for k in range(3)]
         self._qd = qd
+        self._leg_v_mms = None
         v = _mv(self.J, qd)
         self._forces = [Fe[i] - D[i] * v[i] + lam[i] for i in range(3)]
         for i, c in enumerate(legs):

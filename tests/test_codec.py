@@ -5,7 +5,7 @@ from pathlib import Path
 
 import cantools
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tvc.codec import (
@@ -154,6 +154,27 @@ def test_the_codecs_range_check_accepts_and_refuses_what_cantools_strict_does():
             if sig.maximum is not None:
                 with pytest.raises(cantools.database.EncodeError, match=sig.name):
                     m.encode({**mid, sig.name: hi + step}, scaling=True, strict=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_the_codecs_bit_layout_matches_cantools_both_ways(data):
+    from tvc.codec import _signal_range
+
+    m = data.draw(st.sampled_from(sorted(codec._layouts)))
+    msg, layout = codec.db.get_message_by_name(m), codec._layouts[m]
+    values = {}
+    for sig in msg.signals:
+        lo, hi = _signal_range(sig)
+        if sig.conversion.choices:
+            values[sig.name] = int(data.draw(st.sampled_from(sorted(sig.conversion.choices))))
+        elif sig.is_float:
+            values[sig.name] = data.draw(st.floats(-1e6, 1e6, width=32))
+        else:
+            values[sig.name] = data.draw(st.floats(max(lo, -1e9), min(hi, 1e9)))
+    wire = layout.pack(values)
+    assert wire == bytes(msg.encode(values, scaling=True, strict=True))
+    assert layout.unpack(wire) == msg.decode(wire, decode_choices=False, scaling=True)
 
 
 def test_codec_enums_match_the_dbc_value_tables():

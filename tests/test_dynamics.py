@@ -75,6 +75,15 @@ def test_velocity_terms_match_energy_rate(dyn):
     assert qd @ c == pytest.approx(0.5 * qd @ Mdot @ qd, rel=1e-3, abs=1e-6)
 
 
+def test_terms_in_one_pass_agree_with_the_separate_functions(dyn):
+    q, qd = q_of(12, -7), np.array([0.5, 0.3, 0.01])
+    M, Q, c, J = dyn.terms(q, qd)
+    assert M == pytest.approx(dyn.mass_matrix(q), rel=1e-12)
+    assert Q == pytest.approx(dyn.generalized_loads(q), rel=1e-12)
+    assert c == pytest.approx(dyn.velocity_terms(q, qd), rel=1e-12)
+    assert J == pytest.approx(dyn.leg_jacobian(q), rel=1e-9, abs=1e-12)
+
+
 def test_duct_loads_vanish_without_flow_and_oppose_the_tilt(dyn):
     st0 = dyn.state(q_of(10, 0))
     assert np.allclose(dyn.duct_loads(st0, 0.0).force_n, 0.0)

@@ -1,8 +1,12 @@
 """The actuator CAN protocol, pure: typed messages ↔ (arbitration id, bytes), through ``config/actuators.dbc``.
 
 The DBC is the single definition of the wire format; this module only maps its messages to typed
-Python values and back, and rejects what does not fit (unknown id, wrong length) with a CodecError
-whose ``reason`` is a short counter key. Identifiers follow ODrive's CAN Simple: an 11-bit id is
+Python values and back, and rejects what does not fit (unknown id, wrong length, a value outside its
+signal's range) with a CodecError whose ``reason`` is a short counter key. The bits are packed by
+``_Layout``, built once per message from cantools' signal definitions (start bit, length, sign, scale,
+offset, float) and checked against cantools' own encoder and decoder in the tests: every signal of the
+protocol is little-endian, so a frame is one integer, and this is several times cheaper per frame
+than cantools' general path (the simulator sends some 600 frames a second). Identifiers follow ODrive's CAN Simple: an 11-bit id is
 ``node_id << 5 | command``; node 0 addresses all three actuators at once. Every node uses the same
 layout, so the codec serves any node id from 1 to 63 from the DBC's node-1 templates.
 """
@@ -10,6 +14,7 @@ layout, so the codec serves any node id from 1 to 63 from the DBC's node-1 templ
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -223,8 +228,7 @@ class Codec:
         self.db = db
         self._node_templates = {cmd: db.get_message_by_name(f"{name}_1") for cmd, name in _PER_NODE.items()}
         self._group_templates = {cmd: db.get_message_by_name(name) for cmd, name in _GROUP.items()}
-        self._ranges = {m.name: tuple((sig.name, *_signal_range(sig)) for sig in m.signals)
-                        for m in (*self._node_templates.values(), *self._group_templates.values())}
+        self._layouts = {m.name: _Layout(m) for m in (*self._node_templates.values(), *self._group_templates.values())}
 
     @classmethod
     def from_file(cls, path: str | Path | None = None) -> Codec:
@@ -249,7 +253,7 @@ class Codec:
         msg = self._template(node, cmd, arbitration_id)
         if len(data) != msg.length:
             raise CodecError("bad_length", arbitration_id, f"{msg.name.rsplit('_', 1)[0]} needs {msg.length} bytes, got {len(data)}")
-        s = msg.decode(bytes(data), decode_choices=False, scaling=True)
+        s = self._layouts[msg.name].unpack(data)
         try:
             return self._typed(node, cmd, s)
         except ValueError as exc:
@@ -314,13 +318,46 @@ class Codec:
         arbitration_id = frame_id(node, cmd)
         msg = self._template(node, cmd, arbitration_id)
         try:
-            for name, lo, hi in self._ranges[msg.name]:  # cantools' strict check at a third of its cost; NaN fails too
-                if not lo <= values[name] <= hi:
-                    raise ValueError(f"signal {name} value {values[name]} outside [{lo:g}, {hi:g}]")
-            data = msg.encode(values, scaling=True, strict=False)
-        except (cantools.database.EncodeError, ValueError, KeyError) as exc:
+            data = self._layouts[msg.name].pack(values)
+        except (ValueError, KeyError, OverflowError, struct.error) as exc:
             raise CodecError("bad_value", arbitration_id, f"cannot encode {type(m).__name__}: {exc}") from exc
         return arbitration_id, bytes(data)
+
+
+class _Layout:
+    """One message's little-endian bit layout: values ↔ bytes as cantools would encode and decode them."""
+
+    def __init__(self, msg: cantools.database.can.Message) -> None:
+        if any(sig.byte_order != "little_endian" for sig in msg.signals):
+            raise ValueError(f"{msg.name}: only little-endian signals are supported")
+        self.length = msg.length
+        self.signals = tuple((sig.name, sig.start, sig.length, (1 << sig.length) - 1, sig.is_signed, sig.is_float,
+                              sig.conversion, *_signal_range(sig)) for sig in msg.signals)
+
+    def pack(self, values: dict[str, float]) -> bytes:
+        """Raise ValueError for a value outside its signal's range (or NaN): cantools' strict check."""
+        word = 0
+        for name, start, length, mask, _, is_float, conv, lo, hi in self.signals:
+            v = values[name]
+            if not lo <= v <= hi:
+                raise ValueError(f"signal {name} value {v} outside [{lo:g}, {hi:g}]")
+            raw = conv.numeric_scaled_to_raw(v)
+            if is_float:
+                raw = struct.unpack("<I" if length == 32 else "<Q", struct.pack("<f" if length == 32 else "<d", raw))[0]
+            word |= (int(raw) & mask) << start
+        return word.to_bytes(self.length, "little")
+
+    def unpack(self, data: bytes) -> dict[str, float]:
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, length, mask, signed, is_float, conv, _, _ in self.signals:
+            raw = (word >> start) & mask
+            if is_float:
+                raw = struct.unpack("<f" if length == 32 else "<d", struct.pack("<I" if length == 32 else "<Q", raw))[0]
+            elif signed and raw >> (length - 1):
+                raw -= 1 << length
+            out[name] = conv.raw_to_scaled(raw, decode_choices=False)
+        return out
 
 
 def _signal_range(sig: cantools.database.can.Signal) -> tuple[float, float]:

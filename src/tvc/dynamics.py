@@ -23,6 +23,7 @@ equilibrium of the platform (``equilibrium``), which also yields the revolute co
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -60,19 +61,30 @@ class Equilibrium:
     constraint_n: np.ndarray  # force perpendicular to each leg's plane, carried by its revolute joint
 
 
+def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """``np.interp`` for one point (xs increasing, clamped at the ends), without numpy's per-call cost."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    k = bisect.bisect_right(xs, x) - 1
+    f = (x - xs[k]) / (xs[k + 1] - xs[k])
+    return ys[k] + f * (ys[k + 1] - ys[k])
+
+
 class _Table2D:
     """Bilinear interpolation over (speed, aoa); clamped at the edges."""
 
     def __init__(self, speed: tuple[float, ...], aoa_deg: tuple[float, ...], values: tuple[tuple[float, ...], ...]) -> None:
-        self.speed = np.asarray(speed, dtype=float)
-        self.aoa = np.asarray(aoa_deg, dtype=float)
-        self.values = np.asarray(values, dtype=float)
+        self.speed = tuple(float(v) for v in speed)
+        self.aoa = tuple(float(v) for v in aoa_deg)
+        self.values = tuple(tuple(float(v) for v in row) for row in values)
 
     def __call__(self, speed_ms: float, aoa_deg: float) -> float:
-        rows = [float(np.interp(aoa_deg, self.aoa, row)) for row in self.values]
+        rows = tuple(_interp(aoa_deg, self.aoa, row) for row in self.values)
         if len(rows) == 1:
             return rows[0]
-        return float(np.interp(speed_ms, self.speed, rows))
+        return _interp(speed_ms, self.speed, rows)
 
 
 class DuctModel:
@@ -89,20 +101,22 @@ class DuctModel:
         Angle of attack: between the duct axis and the flow. Drag acts along the flow; lift is
         perpendicular to it, opposite to the side the duct's aft end is turned to (as a rudder's);
         a positive moment coefficient turns the duct towards a larger angle of attack.
+        (Plain floats inside: numpy costs more than the arithmetic on 3-vectors.)
         """
-        f = flow_direction
-        cosang = float(np.clip(normal @ f, -1.0, 1.0))
+        n0, n1, n2 = float(normal[0]), float(normal[1]), float(normal[2])
+        f0, f1, f2 = float(flow_direction[0]), float(flow_direction[1]), float(flow_direction[2])
+        cosang = max(-1.0, min(1.0, n0 * f0 + n1 * f1 + n2 * f2))
         aoa_deg = math.degrees(math.acos(cosang))
-        lateral = normal - cosang * f
-        norm = float(np.linalg.norm(lateral))
-        e = lateral / norm if norm > 1e-12 else np.zeros(3)
+        l0, l1, l2 = n0 - cosang * f0, n1 - cosang * f1, n2 - cosang * f2
+        norm = math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
+        e0, e1, e2 = (l0 / norm, l1 / norm, l2 / norm) if norm > 1e-12 else (0.0, 0.0, 0.0)
         qa = 0.5 * self.rho * speed_ms * speed_ms * self.cfg.reference_area_m2
         lift = qa * self.cl(speed_ms, aoa_deg)
         drag = qa * self.cd(speed_ms, aoa_deg)
         moment = qa * self.cfg.reference_length_m * self.cm(speed_ms, aoa_deg)
-        force = drag * f - lift * e
-        axis = np.cross(f, e)
-        return DuctLoads(aoa_deg, lift, drag, moment, force, moment * axis)
+        force = np.array((drag * f0 - lift * e0, drag * f1 - lift * e1, drag * f2 - lift * e2))
+        axis = (f1 * e2 - f2 * e1, f2 * e0 - f0 * e2, f0 * e1 - f1 * e0)
+        return DuctLoads(aoa_deg, lift, drag, moment, force, np.array((moment * axis[0], moment * axis[1], moment * axis[2])))
 
 
 def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
@@ -148,11 +162,11 @@ class _State:
         self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
         self.dP[:, :2] *= _MM
         c = np.array(kin.c_mm) * _MM
-        self.dC = self.dP[None, :, :] + np.einsum("kmn,in->imk", self.dR, c)  # (leg, xyz, k)
+        self.dC = self.dP[None, :, :] + (self.dR @ c.T).transpose(2, 1, 0)  # (leg, xyz, k)
         self.dn = self.dR[:, :, 2].T  # (xyz, k)
-        W = np.einsum("kmn,pn->kmp", self.dR, self.R)  # dR_k Rᵀ, skew
-        self.Jw = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]])  # (xyz, k)
-        dx = -np.einsum("imk,im->ik", self.dC, u)
+        W = self.dR @ self.R.T  # dR_k Rᵀ, skew
+        self.Jw = W[:, (2, 0, 1), (1, 2, 0)].T  # (xyz, k): the axial vector of each skew dR_k Rᵀ
+        dx = -(self.dC * u[:, :, None]).sum(axis=1)
         dy = self.dC[:, 2, :]
         self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
 
@@ -262,21 +276,19 @@ class Dynamics:
         M = self.m_platform * J["platform_cg"].T @ J["platform_cg"]
         Iw = st.R @ self.I_platform @ st.R.T
         M += Jw.T @ Iw @ Jw
-        for i in range(3):
-            M += self.m_leg * J["legs_cg"][i].T @ J["legs_cg"][i]
-            M += a.moving_mass_kg * J["C"][i].T @ J["C"][i]
-            M += a.inertia_kgm2[0] * np.outer(Jth[i], Jth[i])
+        legs_cg, C = J["legs_cg"].reshape(9, 3), J["C"].reshape(9, 3)  # the three legs stacked: Σ_i J_iᵀ J_i = JᵀJ
+        M += self.m_leg * legs_cg.T @ legs_cg + a.moving_mass_kg * C.T @ C + a.inertia_kgm2[0] * Jth.T @ Jth
         return M
 
-    def velocity_terms(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """c(q, q̇): Coriolis and centripetal generalized forces."""
+    def velocity_terms(self, q: np.ndarray, qd: np.ndarray, st0: _State | None = None) -> np.ndarray:
+        """c(q, q̇): Coriolis and centripetal generalized forces (``st0``: the state at q, when already known)."""
         speed = float(np.linalg.norm(qd))
         if speed == 0.0:
             return np.zeros(3)
         a = self.cfg.actuator
         h = 1e-5
         u = qd / speed
-        st0 = self.state(q)
+        st0 = st0 or self.state(q)
         J, Jw, Jth = self._jacobians(st0)
         Jp, Jw_p, Jth_p = self._jacobians(self.state(q + h * u))
         Jm, Jw_m, Jth_m = self._jacobians(self.state(q - h * u))
@@ -304,7 +316,8 @@ class Dynamics:
         forces = self.external_forces(st, loads, flow_speed_ms)
         Q = sum((f @ J[point] for point, f in forces["platform_points"]), np.zeros(3))
         Q = Q + sum(forces["leg_share"][i] @ J["C"][i] for i in range(3)) + forces["couple"] @ Jw
-        return M, Q, self.velocity_terms(q, qd), self.leg_jacobian(q)  # c = 0 at once when q̇ = 0
+        J_L = (st.s[:, :, None] * st.dC).sum(axis=1)  # dL_i/dq = s_i · dC_i/dq: leg_jacobian without a second pass
+        return M, Q, self.velocity_terms(q, qd, st), J_L  # c = 0 at once when q̇ = 0
 
     # --------------------------------------------------------------- the equations of motion
     def actuator_forces(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, loads: Loads = Loads(),
