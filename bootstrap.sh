@@ -1,5 +1,5 @@
-# Sourced by ./demo and ./test: a virtual environment in .venv with the project installed.
-# Re-installs only when pyproject.toml changed since the last install.
+# Sourced by ./demo, ./test and tests/bench/run.py: a virtual environment in .venv with the project
+# installed (re-installed only when pyproject.toml changed since the last install), and debian_tools.
 set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 venv="$here/.venv"
@@ -14,3 +14,20 @@ if [ ! -e "$stamp" ]; then
   touch "$stamp"
 fi
 export PATH="$venv/bin:$PATH"
+
+# The Debian tools the vcan harness (the user-mode Linux route, can-utils) and the systemd unit checks use;
+# installed when missing and this is root on Debian, else the tests that need them say so.
+debian_tools() {
+  local need=() pair
+  for pair in patchelf:patchelf insmod:kmod candump:can-utils ip:iproute2 systemd-analyze:systemd; do
+    command -v "${pair%%:*}" >/dev/null 2>&1 || need+=("${pair##*:}")
+  done
+  [ "${#need[@]}" -eq 0 ] && return 0
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "installing ${need[*]}" >&2
+    apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
+  else
+    echo "missing ${need[*]} (Debian packages); what needs them will say so" >&2
+  fi
+}

@@ -1,4 +1,7 @@
-"""Benchmarks: `python tests/bench/run.py [--quick] [--json FILE]` prints one JSON object.
+"""Benchmarks: `python3 tests/bench/run.py [--quick] [--json FILE]` prints one JSON object.
+
+Run with any Python 3 from a fresh clone: it sets itself up as ./test does (the project's virtual
+environment and the Debian tools of the vcan harness) and re-runs itself in that environment.
 
 Kernel costs in-process; the simulator's real-time factor; the loop over vcan against `tvc sim` in its own
 process at 200 Hz, 500 Hz and 1 kHz (period error, late ticks, driver CPU, bus load), the setpoint → bus
@@ -23,6 +26,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests"))
+
+
+def in_project_venv() -> bool:
+    return Path(sys.prefix).resolve() == (ROOT / ".venv").resolve()
+
+
+def reexec_in_project_venv() -> None:
+    script = 'source "$0/bootstrap.sh" && debian_tools && exec python "$0/tests/bench/run.py" "$@"'
+    os.execvp("bash", ["bash", "-c", script, str(ROOT), *sys.argv[1:]])
 
 
 def stats_us(samples_ns: list[int]) -> dict:
@@ -86,7 +98,7 @@ def simulator(quick: bool) -> dict:
     from firmware_sim.offline import run_offline
     from tvc.config import load_config
 
-    r = run_offline(load_config(), 4.0 if quick else 20.0)
+    r = run_offline(load_config(), 3.0 if quick else 20.0)
     return {"real_time_factor": r.real_time_factor, "physics_rate_hz": r.physics_rate_hz, "sim_s": r.sim_duration_s,
             "conditions": "as fast as possible, 1 kHz physics, model terms at 50 Hz, the paper's circle"}
 
@@ -94,7 +106,7 @@ def simulator(quick: bool) -> dict:
 FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classical CAN, 11-bit id, worst-case stuffing
 
 
-def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool) -> dict:
+def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool, warm_s: float) -> dict:
     """The driver's loop in this process on socketcan, `tvc sim` in its own, candump in a third counting the bus."""
     from tvc.app import build
     from tvc.config import load_config
@@ -102,7 +114,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
 
     sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
                            stderr=subprocess.DEVNULL)
-    time.sleep(3.0)
+    time.sleep(warm_s)
     tmp = Path(f"/tmp/tvc-bench-{os.getpid()}")
     cfg = load_config(overrides={"control": {"rate_hz": rate_hz}, "mavlink": {"enabled": False},
                                  "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)}})
@@ -110,9 +122,9 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     periods: list[int] = []
     built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
     counts: dict[int, int] = {}
-    t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + 3.0}, daemon=True)
+    t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + warm_s}, daemon=True)
     t.start()
-    time.sleep(3.0)
+    time.sleep(warm_s)
     periods.clear()
     # the bus is counted by candump in its own process: a listener thread here would share the driver's GIL
     dump_path = tmp.with_suffix(".candump")
@@ -204,14 +216,14 @@ def latency(channel: str, seconds: float) -> dict:
 
 
 def vcan_part(channel: str, quick: bool) -> dict:
-    secs = 5.0 if quick else 60.0
-    out = {"loops": [loop_over_vcan(channel, r, secs, telemetry=False) for r in (200.0, 500.0, 1000.0)]}
-    on = loop_over_vcan(channel, 200.0, secs, telemetry=True)
+    secs, warm = (3.0, 1.5) if quick else (60.0, 3.0)
+    out = {"loops": [loop_over_vcan(channel, r, secs, False, warm) for r in (200.0, 500.0, 1000.0)]}
+    on = loop_over_vcan(channel, 200.0, secs, True, warm)
     off = out["loops"][0]
     out["telemetry_on_vs_off"] = {"p99_period_error_ms_on": on["period_error_ms"]["p99"],
                                   "p99_period_error_ms_off": off["period_error_ms"]["p99"],
                                   "ratio": on["period_error_ms"]["p99"] / max(off["period_error_ms"]["p99"], 1e-9)}
-    out["latency"] = latency(channel, 4.0 if quick else 20.0)
+    out["latency"] = latency(channel, 3.0 if quick else 20.0)
     return out
 
 
@@ -221,6 +233,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--vcan-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if not in_project_venv():
+        reexec_in_project_venv()
     import vcan_harness
 
     if args.vcan_only:  # inside the guest
