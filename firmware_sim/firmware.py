@@ -49,6 +49,15 @@ _SPIKE_PERIOD_S = 0.5  # a spiking sensor: a burst every 0.5 s ...
 _SPIKE_LENGTH_S = 0.01  # ... lasting 10 ms
 _SENSOR_JUMP_MM = 5.0
 _SENSOR_RANGE_MARGIN_MM = 5.0
+# the per-step paths test flags as plain ints: an IntFlag operation is a Python-level call (about 0.5 µs)
+_DRIVING = frozenset((FirmwareState.ENABLED, FirmwareState.HOLDING))
+_FORCE_LIMIT, _SENSOR_FAULT, _END_STOP = int(ErrorFlag.FORCE_LIMIT), int(ErrorFlag.SENSOR_FAULT), int(ErrorFlag.END_STOP)
+_FEEDBACK_FLAGS = {v: FeedbackFlag(v) for v in range(1 << 4)}
+_ERROR, _WATCHDOG, _AT_LIMIT, _SENSOR = (int(f) for f in (FeedbackFlag.ERROR, FeedbackFlag.WATCHDOG, FeedbackFlag.AT_LIMIT,
+                                                         FeedbackFlag.SENSOR))
+_KP, _KI, _KD, _FORCE_LIMIT_N = ParamId.KP, ParamId.KI, ParamId.KD, ParamId.FORCE_LIMIT_N
+_WATCHDOG_MS, _FEEDBACK_HZ = ParamId.WATCHDOG_TIMEOUT_MS, ParamId.FEEDBACK_RATE_HZ
+_STROKE_MIN, _STROKE_MAX = ParamId.STROKE_MIN_MM, ParamId.STROKE_MAX_MM
 
 
 @dataclass(frozen=True)
@@ -118,6 +127,8 @@ class _Sensor:
 class ActuatorFirmware:
     def __init__(self, cfg: Config, leg_index: int, node_id: int, rng: np.random.Generator, now_ns: int = 0) -> None:
         self.cfg = cfg
+        self._brake_on_watchdog = cfg.sim.watchdog_action == "brake"
+        self._command = LegCommand()
         self.leg = leg_index
         self.node = node_id
         self.rng = rng
@@ -174,7 +185,7 @@ class ActuatorFirmware:
 
     @property
     def driving(self) -> bool:
-        return self.state in (FirmwareState.ENABLED, FirmwareState.HOLDING)
+        return self.state in _DRIVING
 
     # ------------------------------------------------------------------ inputs
     def handle(self, msg: Message, now_ns: int, holding_force_n: float) -> None:
@@ -306,8 +317,8 @@ class ActuatorFirmware:
     def sense(self, now_ns: int, true_mm: float, dt_s: float) -> None:
         self.sensor.sample(now_ns, true_mm, self.faults, dt_s)
         reading = self.reading_mm
-        lo = self.params[ParamId.STROKE_MIN_MM] - _SENSOR_RANGE_MARGIN_MM
-        hi = self.params[ParamId.STROKE_MAX_MM] + _SENSOR_RANGE_MARGIN_MM
+        lo = self.params[_STROKE_MIN] - _SENSOR_RANGE_MARGIN_MM
+        hi = self.params[_STROKE_MAX] + _SENSOR_RANGE_MARGIN_MM
         jumped = self.last_reading_mm is not None and abs(reading - self.last_reading_mm) > _SENSOR_JUMP_MM
         self.last_reading_mm = reading
         if self.state != FirmwareState.BOOT and (jumped or not lo <= reading <= hi):
@@ -322,18 +333,19 @@ class ActuatorFirmware:
         """The motor's action for this step; also runs the boot timer, watchdog and jam detection."""
         if self.state == FirmwareState.BOOT and now_ns - self.boot_ns >= self.cfg.sim.boot_time_s * _NS:
             self.state = FirmwareState.IDLE
-        if self.state == FirmwareState.ENABLED and now_ns - self.last_target_ns > self.params[ParamId.WATCHDOG_TIMEOUT_MS] * 1e6:
+        params = self.params
+        if self.state == FirmwareState.ENABLED and now_ns - self.last_target_ns > params[_WATCHDOG_MS] * 1e6:
             self.state = FirmwareState.HOLDING
             self.errors |= ErrorFlag.WATCHDOG
             self.target_mm = self.reading_mm
         jammed = self.faults.jammed
-        brake = not self.driving or (self.state == FirmwareState.HOLDING and self.cfg.sim.watchdog_action == "brake")
+        brake = self.state not in _DRIVING or (self.state == FirmwareState.HOLDING and self._brake_on_watchdog)
         if brake:
             self.force_cmd_n = 0.0
             self.saturated_since_ns = None
-            return LegCommand(locked=True)
-        kp, ki, kd = self.params[ParamId.KP], self.params[ParamId.KI], self.params[ParamId.KD]
-        limit = self.params[ParamId.FORCE_LIMIT_N]
+            return self._set_command(0.0, 0.0, True)
+        kp, ki, kd = params[_KP], params[_KI], params[_KD]
+        limit = params[_FORCE_LIMIT_N]
         if self.faults.stall_limit_n is not None:
             limit = min(limit, self.faults.stall_limit_n)
         error_m = (self.target_mm - self.reading_mm) * 1e-3
@@ -344,35 +356,41 @@ class ActuatorFirmware:
             explicit = kp * error_m + ki * self.integral
             self.force_cmd_n = explicit - kd * v_ms
             self.saturated_since_ns = None
-            return LegCommand(force_n=explicit, damping_ns_m=kd, locked=jammed)
+            return self._set_command(explicit, kd, jammed)
         self.force_cmd_n = math.copysign(limit, unsat)
-        self.errors |= ErrorFlag.FORCE_LIMIT
+        if not int(self.errors) & _FORCE_LIMIT:
+            self.errors |= ErrorFlag.FORCE_LIMIT
         if self.saturated_since_ns is None:
             self.saturated_since_ns = now_ns
         elif abs(velocity_mms) < 0.1 and now_ns - self.saturated_since_ns > _JAM_DETECT_S * _NS:
             self._fault(ErrorFlag.JAM)
-        return LegCommand(force_n=self.force_cmd_n, damping_ns_m=0.0, locked=jammed)
+        return self._set_command(self.force_cmd_n, 0.0, jammed)
+
+    def _set_command(self, force_n: float, damping_ns_m: float, locked: bool) -> LegCommand:
+        """This step's command, in the one LegCommand the firmware owns (the plant reads it at once)."""
+        c = self._command
+        c.force_n, c.damping_ns_m, c.locked = force_n, damping_ns_m, locked
+        return c
 
     def outgoing(self, now_ns: int, velocity_mms: float, force_n: float, at_limit: bool) -> list[Message]:
         """Frames to send now: parameter answers, feedback (after a target and at the feedback rate), heartbeat."""
-        if at_limit and self.driving:
+        if at_limit and self.state in _DRIVING and not int(self.errors) & _END_STOP:
             self.errors |= ErrorFlag.END_STOP
         out, self.pending = self.pending, []
         if self.state != FirmwareState.BOOT and (self.feedback_due or now_ns >= self.next_feedback_ns):
             self.feedback_due = False
-            self.next_feedback_ns = now_ns + int(_NS / self.params[ParamId.FEEDBACK_RATE_HZ])
-            flags = FeedbackFlag(0)
-            if self.errors:
-                flags |= FeedbackFlag.ERROR
+            self.next_feedback_ns = now_ns + int(_NS / self.params[_FEEDBACK_HZ])
+            errors = int(self.errors)
+            flags = _ERROR if errors else 0
             if self.state == FirmwareState.HOLDING:
-                flags |= FeedbackFlag.WATCHDOG
-            if at_limit or ErrorFlag.FORCE_LIMIT & self.errors and self.saturated_since_ns is not None:
-                flags |= FeedbackFlag.AT_LIMIT
-            if self.errors & ErrorFlag.SENSOR_FAULT:
-                flags |= FeedbackFlag.SENSOR
+                flags |= _WATCHDOG
+            if at_limit or errors & _FORCE_LIMIT and self.saturated_since_ns is not None:
+                flags |= _AT_LIMIT
+            if errors & _SENSOR_FAULT:
+                flags |= _SENSOR
             length = min(max(self.reading_mm, 0.0), 1048.575)
             fb = Feedback(self.node, length, max(-327.68, min(327.67, velocity_mms)), max(-3276.8, min(3276.7, force_n)),
-                          self.state, flags, self.counter)
+                          self.state, _FEEDBACK_FLAGS[flags], self.counter)
             if self.faults.feedback_delay_ms > 0:
                 self.delayed.append((now_ns + int(self.faults.feedback_delay_ms * 1e6), fb))
             else:

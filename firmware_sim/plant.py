@@ -145,7 +145,7 @@ class Plant:
         return hit
 
     def _lengths(self) -> list[float]:
-        L = self.kin.legs(self._q[0], self._q[1], self._q[2] / _MM)
+        L = self.kin.leg_lengths_mm(self._q[0], self._q[1], self._q[2] / _MM)
         return [L[0] * _MM, L[1] * _MM, L[2] * _MM]
 
     @property

@@ -81,23 +81,23 @@ class Simulator:
         for frame in inbox:
             self._dispatch(frame)
         dt_s = self.step_ns / _NS
-        velocities = self.plant.leg_velocities_list_mms()
-        commands = [fw.command(self.now_ns, float(velocities[fw.leg]), dt_s) for fw in self.nodes]
-        self.plant.step(commands)
-        self.now_ns += self.step_ns
-        legs = [x / 1e-3 for x in self.plant._legs_m]
-        velocities = self.plant.leg_velocities_list_mms()
-        forces = self.plant._forces
+        plant = self.plant
+        velocities = plant.leg_velocities_list_mms()
+        now = self.now_ns
+        plant.step([fw.command(now, velocities[fw.leg], dt_s) for fw in self.nodes])
+        self.now_ns = now = now + self.step_ns
+        legs_m, forces, ends = plant._legs_m, plant._forces, plant.at_end_stop
+        velocities = plant.leg_velocities_list_mms()
         out: list[Frame] = []
         for fw in self.nodes:
-            fw.sense(self.now_ns, float(legs[fw.leg]), dt_s)
-            force = float(forces[fw.leg])
-            for msg in fw.outgoing(self.now_ns, float(velocities[fw.leg]), force, self.plant.at_end_stop[fw.leg]):
+            leg = fw.leg
+            fw.sense(now, legs_m[leg] / 1e-3, dt_s)
+            for msg in fw.outgoing(now, velocities[leg], forces[leg], ends[leg]):
                 arbitration_id, data = self.codec.encode(msg)
                 p = fw.faults.corrupt_probability
                 if p > 0.0 and self.rng.random() < p:
                     data = self._corrupt(msg, data)
-                out.append(Frame(arbitration_id, data, timestamp_ns=self.now_ns))
+                out.append(Frame(arbitration_id, data, timestamp_ns=now))
         return out
 
     def _corrupt(self, msg: object, data: bytes) -> bytes:

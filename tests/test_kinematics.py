@@ -168,3 +168,9 @@ def test_thrust_direction_round_trip(a, b):
 def test_direction_pointing_backwards_is_rejected():
     with pytest.raises(InputError):
         Kinematics.tilt_for_direction((0.0, 1.0, -0.1))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(250.0, 400.0))
+def test_leg_lengths_alone_equal_the_inverse_kinematics(kin, a, b, h):
+    assert kin.leg_lengths_mm(a, b, h) == pytest.approx(kin.inverse(a, b, h).legs_mm, abs=1e-9)

@@ -124,6 +124,25 @@ class Kinematics:
     def legs(self, alpha_rad: float, beta_rad: float, h_mm: float | None = None) -> Vec3:
         return self.inverse(alpha_rad, beta_rad, h_mm).legs_mm
 
+    def leg_lengths_mm(self, alpha_rad: float, beta_rad: float, h_mm: float) -> Vec3:
+        """The leg lengths of ``inverse`` alone, for finite arguments, without building the pose (the
+        simulator's plant needs them every physics step)."""
+        ca, sa, cb, sb = math.cos(alpha_rad), math.sin(alpha_rad), math.cos(beta_rad), math.sin(beta_rad)
+        g = math.atan2(sa * sb, ca + cb)
+        cg, sg = math.cos(g), math.sin(g)
+        r00, r01 = cg * cb, cg * sb * sa - sg * ca
+        r10, r11 = sg * cb, sg * sb * sa + cg * ca
+        r20, r21 = -sb, cb * sa
+        r2 = self.r2_mm
+        px, py = r2 * r01, 0.5 * r2 * (r00 - r11)
+        out = []
+        for c, b in zip(self.c_mm, self.b_mm):
+            dx = px + r00 * c[0] + r01 * c[1] - b[0]
+            dy = py + r10 * c[0] + r11 * c[1] - b[1]
+            dz = h_mm + r20 * c[0] + r21 * c[1] - b[2]
+            out.append(math.sqrt(dx * dx + dy * dy + dz * dz))
+        return (out[0], out[1], out[2])
+
     # ----------------------------------------------------------------- forward
     def forward(self, legs_mm: tuple[float, float, float], guess_rad: Vec3 | None = None,
                 tol_mm: float = 1e-9, max_iter: int = 25) -> FKSolution:
