@@ -15,9 +15,8 @@ from collections.abc import Callable
 
 import can
 
-from tvc.can_io import FrameIO
-
 from tvc.bus_state import BusState
+from tvc.can_io import FrameIO
 from tvc.log import EventLog
 
 _BUS_DOWN_S = 0.1
@@ -74,9 +73,9 @@ class ActuatorBus:
 
         ``now_ns`` is the caller's latest clock reading. One wake and one clock read per tick, however many
         frames arrive: a frame is only used at the tick, and on some kernels (user-mode Linux) every wake and
-        clock read is expensive. Frames are stamped with
-        the wake time (at most one period late) and keep the bus's own receive time for rates. At most
-        ``_DRAIN_MAX`` frames are taken per tick; a flood beyond that waits in the socket for the next tick.
+        clock read is expensive. Frames are stamped with the wake time (at most one period late) and keep
+        the bus's own receive time for rates. At most ``_DRAIN_MAX`` frames are taken per tick; a flood
+        beyond that waits in the socket for the next tick.
         """
         now = now_ns
         if deadline_ns > now:

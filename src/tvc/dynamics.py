@@ -288,7 +288,7 @@ class Dynamics:
         a = self.cfg.actuator
         h = 1e-5
         u = qd / speed
-        st0 = st0 or self.state(q)
+        st0 = self.state(q) if st0 is None else st0
         J, Jw, Jth = self._jacobians(st0)
         Jp, Jw_p, Jth_p = self._jacobians(self.state(q + h * u))
         Jm, Jw_m, Jth_m = self._jacobians(self.state(q - h * u))

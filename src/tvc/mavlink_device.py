@@ -195,7 +195,8 @@ class GimbalDevice:
                 next_persist = now + 10.0
                 self._persist_signing()
             if msg is None:
-                self.conn.select(min(max(min(next_hb, next_status) - now, 0.0), _MAX_WAIT_S))
+                due = min(next_hb, next_status if status else now + _MAX_WAIT_S)  # no status yet: nothing to report
+                self.conn.select(min(max(due - now, 0.0), _MAX_WAIT_S))
 
     def _send(self, fn: Callable[[dict[str, Any]], None], status: dict[str, Any]) -> None:
         try:

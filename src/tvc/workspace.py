@@ -19,6 +19,7 @@ from tvc.kinematics import Kinematics, limit_margin, limit_violations
 
 _RHO_CAP_RAD = math.radians(60.0)
 _TOL_RAD = 1e-10
+_ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
 _BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
 
 
@@ -65,10 +66,15 @@ class Workspace:
         """The reachable end of a bracket [lo reachable, hi not] shrunk to ``tol_rad`` around the boundary.
 
         Illinois (regula falsi that halves the stale end's value); a point closer than half the tolerance
-        to an end is moved to that distance, so a root next to an end closes the bracket at once."""
-        side = 0
+        to an end is moved to that distance, so a root next to an end closes the bracket at once. After
+        ``_ILLINOIS_STEPS`` steps it bisects, so it always ends."""
+        side = steps = 0
         while hi - lo > tol_rad:
-            x = hi - f_hi * (hi - lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
+            steps += 1
+            if f_hi != f_lo and steps <= _ILLINOIS_STEPS:
+                x = hi - f_hi * (hi - lo) / (f_hi - f_lo)
+            else:
+                x = 0.5 * (lo + hi)
             x = min(max(x, lo + 0.5 * tol_rad), hi - 0.5 * tol_rad)
             f = self.margin(x * c, x * s)
             if f >= 0.0:
