@@ -140,28 +140,41 @@ def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
     return cfg.environment.water_density_kg_m3 * cfg.environment.gravity_ms2 * volume, centroid / leg_m
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    """The mechanism's constant vectors as arrays (m): base joints B, platform joints c, leg planes u."""
+
+    B: np.ndarray
+    c: np.ndarray
+    u: np.ndarray
+
+    @staticmethod
+    def of(kin: Kinematics) -> _Geometry:
+        return _Geometry(np.array(kin.b_mm) * _MM, np.array(kin.c_mm) * _MM, np.array(kin.u))
+
+
 class _State:
     """Positions (m) and their analytic derivatives in q at one configuration."""
 
     __slots__ = ("R", "P", "normal", "C", "B", "s", "L", "theta", "dR", "dP", "dC", "dn", "Jw", "Jth")
 
-    def __init__(self, kin: Kinematics, q: np.ndarray) -> None:
+    def __init__(self, kin: Kinematics, q: np.ndarray, geometry: _Geometry) -> None:
         pose, dRs, dps = kin.derivatives(float(q[0]), float(q[1]), float(q[2]) / _MM)
         self.R = np.array(pose.R)
         self.P = np.array(pose.p_mm) * _MM
         self.normal = self.R[:, 2]
         self.C = np.array(pose.joints_mm) * _MM
-        self.B = np.array(kin.b_mm) * _MM
+        self.B = geometry.B
         d = self.C - self.B
-        self.L = np.linalg.norm(d, axis=1)
+        self.L = np.sqrt((d * d).sum(axis=1))
         self.s = d / self.L[:, None]
-        u = np.array(kin.u)
+        u = geometry.u
         x, y = -(d * u).sum(axis=1), d[:, 2]
         self.theta = np.arctan2(y, x)
         self.dR = np.array(dRs)  # (k, 3, 3); dR/dh = 0
         self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
         self.dP[:, :2] *= _MM
-        c = np.array(kin.c_mm) * _MM
+        c = geometry.c
         self.dC = self.dP[None, :, :] + (self.dR @ c.T).transpose(2, 1, 0)  # (leg, xyz, k)
         self.dn = self.dR[:, :, 2].T  # (xyz, k)
         W = self.dR @ self.R.T  # dR_k Rᵀ, skew
@@ -185,13 +198,14 @@ class Dynamics:
         self.m_leg = a.weight_n / self.g if self.g > 0 else 0.0
         self.I_platform = np.diag(p.inertia_kgm2)
         self.t_axis = np.array(self.kin.t)
+        self._geometry = _Geometry.of(self.kin)
 
     def home_q(self) -> np.ndarray:
         return np.array([0.0, 0.0, self.kin.h_mm * _MM])
 
     # --------------------------------------------------------------- kinematic derivatives
     def state(self, q: np.ndarray) -> _State:
-        return _State(self.kin, np.asarray(q, dtype=float))
+        return _State(self.kin, np.asarray(q, dtype=float), self._geometry)
 
     def _points(self, st: _State) -> dict[str, np.ndarray]:
         """Where the loads act, matching the keys of ``_jacobians``."""
