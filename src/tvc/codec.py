@@ -324,12 +324,15 @@ class Codec:
         return arbitration_id, bytes(data)
 
 
+_F32 = struct.Struct("<I")  # a float32 signal's bits as an integer
+
+
 class _Layout:
     """One message's little-endian bit layout: values ↔ bytes as cantools would encode and decode them."""
 
     def __init__(self, msg: cantools.database.can.Message) -> None:
-        if any(sig.byte_order != "little_endian" for sig in msg.signals):
-            raise ValueError(f"{msg.name}: only little-endian signals are supported")
+        if any(sig.byte_order != "little_endian" or sig.is_float and sig.length != 32 for sig in msg.signals):
+            raise ValueError(f"{msg.name}: only little-endian integer and float32 signals are supported")
         self.length = msg.length
         self.signals = tuple((sig.name, sig.start, sig.length, (1 << sig.length) - 1, sig.is_signed, sig.is_float,
                               sig.conversion, *_signal_range(sig)) for sig in msg.signals)
@@ -337,13 +340,13 @@ class _Layout:
     def pack(self, values: dict[str, float]) -> bytes:
         """Raise ValueError for a value outside its signal's range (or NaN): cantools' strict check."""
         word = 0
-        for name, start, length, mask, _, is_float, conv, lo, hi in self.signals:
+        for name, start, _, mask, _, is_float, conv, lo, hi in self.signals:
             v = values[name]
             if not lo <= v <= hi:
                 raise ValueError(f"signal {name} value {v} outside [{lo:g}, {hi:g}]")
             raw = conv.numeric_scaled_to_raw(v)
             if is_float:
-                raw = struct.unpack("<I" if length == 32 else "<Q", struct.pack("<f" if length == 32 else "<d", raw))[0]
+                raw = _F32.unpack(struct.pack("<f", raw))[0]
             word |= (int(raw) & mask) << start
         return word.to_bytes(self.length, "little")
 
@@ -353,7 +356,7 @@ class _Layout:
         for name, start, length, mask, signed, is_float, conv, _, _ in self.signals:
             raw = (word >> start) & mask
             if is_float:
-                raw = struct.unpack("<f" if length == 32 else "<d", struct.pack("<I" if length == 32 else "<Q", raw))[0]
+                raw = struct.unpack("<f", _F32.pack(raw))[0]
             elif signed and raw >> (length - 1):
                 raw -= 1 << length
             out[name] = conv.raw_to_scaled(raw, decode_choices=False)

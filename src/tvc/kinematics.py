@@ -127,14 +127,10 @@ class Kinematics:
     def leg_lengths_mm(self, alpha_rad: float, beta_rad: float, h_mm: float) -> Vec3:
         """The leg lengths of ``inverse`` alone, for finite arguments, without building the pose (the
         simulator's plant needs them every physics step)."""
-        ca, sa, cb, sb = math.cos(alpha_rad), math.sin(alpha_rad), math.cos(beta_rad), math.sin(beta_rad)
-        g = math.atan2(sa * sb, ca + cb)
-        cg, sg = math.cos(g), math.sin(g)
-        r00, r01 = cg * cb, cg * sb * sa - sg * ca
-        r10, r11 = sg * cb, sg * sb * sa + cg * ca
-        r20, r21 = -sb, cb * sa
+        R = rotation_matrix(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
         r2 = self.r2_mm
-        px, py = r2 * r01, 0.5 * r2 * (r00 - r11)
+        px, py = r2 * R[0][1], 0.5 * r2 * (R[0][0] - R[1][1])
+        (r00, r01, _), (r10, r11, _), (r20, r21, _) = R
         out = []
         for c, b in zip(self.c_mm, self.b_mm):
             dx = px + r00 * c[0] + r01 * c[1] - b[0]
