@@ -10,6 +10,7 @@ the fault matrix.
 import json
 import math
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -308,11 +309,16 @@ def test_autopilot_link_loss_flood_and_garbage(hil):
     late0 = s["loop"]["late_ticks"]
     w.mode = ("flood", -6.0, 3.0)  # 40 setpoints per 20 ms: 2000/s
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    garbage = random.Random(7)  # the same 300 datagrams every run
     for _ in range(30):  # garbage on the MAVLink port too
         for _ in range(10):
-            raw.sendto(os.urandom(64), ("127.0.0.1", hil["mport"]))
+            raw.sendto(garbage.randbytes(64), ("127.0.0.1", hil["mport"]))
         time.sleep(0.1)
     raw.close()
+    # the counters reach the state at 20 Hz and the state is sampled at 20 Hz: let the last ones arrive
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end and w.state()["rejected"]["mavlink"]["bad_data"] < 30:
+        time.sleep(0.05)
     s = w.state()
     assert s["rejected"]["setpoints"]["superseded"] > 1500
     assert s["rejected"]["mavlink"]["bad_data"] >= 30  # of 300 garbage datagrams: pymavlink resyncs on some
