@@ -14,23 +14,24 @@ def run_demo(tmp_path, seconds):
     return r.stdout, json.loads((tmp_path / "summary.json").read_text())
 
 
-def check(out, summary, tmp_path, rms_bound_deg, only_silent_faults=True):
+def check(out, summary, tmp_path, rms_bound_deg):
     assert "tvc demo:" in out and "link loss" in out and "paper circle" in out  # progress is shown
     assert all(summary["closed"].values()) and summary["topics"]["/tvc/state"]["messages"] > 100
     assert summary["tracking_error_deg"]["alpha_deg"]["rms"] < rms_bound_deg  # steps and a sped-up circle included
-    assert "TVC no setpoint" in out and "TVC setpoints resumed" in out
+    assert "TVC setpoints received; TVC no setpoint for 1s: neutral; TVC setpoints resumed" in out
     assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
     assert (tmp_path / "demo.png").stat().st_size > 50_000
     states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
     assert states[:2] == ["enabling", "active"] and states[-1] == "stopped"
-    if only_silent_faults:
-        assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
+    # a starved loop (the guest's one CPU) may see an actuator silent for a moment; nothing else is a fault
+    assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
 
 
 def test_demo_in_one_process(tmp_path):
     out, summary = run_demo(tmp_path, 16)
     assert "virtual bus" in out
     check(out, summary, tmp_path, 3.0)
+    assert not [e for e in summary["timeline"] if e["event"] == "fault"]  # booting actuators are not faults
 
 
 @pytest.mark.vcan

@@ -155,6 +155,24 @@ def first(outs, pred):
     return None
 
 
+def test_an_actuator_unheard_at_start_is_booting_until_the_startup_timeout_then_silent():
+    rig = Rig()
+    rig.sim.inject(3, FaultMode.SILENT)
+    grace_s = rig.cfg.control.startup_timeout_s
+    outs = rig.run(grace_s - 0.05)
+    events = [e for o in outs for e in o.events]
+    assert not [e for e in events if e["event"] == "fault"]  # booting actuators are not faults
+    assert rig.state == ServiceState.WAITING and all(o.group_target_mm is None and not o.controls for o in outs)
+    outs = rig.run(0.1)
+    faults = [e for o in outs for e in o.events if e["event"] == "fault"]
+    assert [(e["kind"], e["leg"]) for e in faults] == [("silent", 2)] and "not heard within 2 s" in faults[0]["detail"]
+    assert rig.state == ServiceState.WAITING
+    rig.sim.inject(3, FaultMode.NONE)
+    outs = rig.run(1.0, until=lambda o: o.status["state"] == "active")
+    assert rig.state == ServiceState.ACTIVE
+    assert ("fault_cleared", "silent", 2) in [(e["event"], e.get("kind"), e.get("leg")) for o in outs for e in o.events]
+
+
 def test_silent_actuator_holds_then_recovers_from_the_measured_position():
     rig = fault_rig()
     rig.sim.inject(2, FaultMode.SILENT)
@@ -230,8 +248,9 @@ def test_fk_failure_is_a_fault_not_a_crash():
 
     rig = fault_rig(control={"fault_actions": {"out_of_stroke": "hold"}})
     t = rig.now_ns + rig.period_ns
-    fb = tuple(LegFeedback(L, 0.0, 0.0, FirmwareState.ENABLED, FeedbackFlag(0), 0, t) for L in (100.0, 500.0, 300.0))
-    hb = tuple(LegHeartbeat(FirmwareState.ENABLED, ErrorFlag(0), 0, 1, t) for _ in range(3))
+    fb = tuple(LegFeedback(n, L, 0.0, 0.0, FirmwareState.ENABLED, FeedbackFlag(0), 0, stamp_ns=t)
+               for n, L in zip(rig.cfg.can.node_ids, (100.0, 500.0, 300.0)))
+    hb = tuple(LegHeartbeat(n, FirmwareState.ENABLED, ErrorFlag(0), 0, 1, stamp_ns=t) for n in rig.cfg.can.node_ids)
     out = rig.core.tick(TickInput(t, rig.period_ns, fb, hb, None))
     kinds = {f["kind"] for f in out.status["faults"]}
     assert "fk_failure" in kinds and out.status["estimate"] is None

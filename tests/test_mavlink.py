@@ -145,6 +145,7 @@ def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
     ap = Autopilot(device.port)
     discover(ap)
     msgs = ap.collect(2.0, every=lambda: ap.set_attitude(35.0, 0.0))
+    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints received"]  # the first ever: not "resumed"
     st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
     assert st.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
     assert attitude(st)[0] == pytest.approx(math.degrees(device.service.core.ws.max_tilt_exact(math.pi / 2)), abs=1.0)
@@ -155,7 +156,7 @@ def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert abs(pitch) < 0.5 and abs(yaw) < 0.5
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-8.0, 6.0))
-    assert any("resumed" in m.text for m in of(msgs, "STATUSTEXT"))
+    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints resumed"]
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-8.0, abs=0.5) and yaw == pytest.approx(6.0, abs=0.5)
     assert time.monotonic() - t0 < 10
@@ -209,7 +210,7 @@ def test_parameters_list_set_refuse_and_persist(tmp_path):
         ap.c.mav.param_set_send(1, 154, b"TVC_KP", 500.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond [0, 20]
         answers = {m.param_id: m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE")}
         assert answers == {"TVC_RATE_MAX": 30.0, "TVC_KP": 3.0}  # the refused one answers the value in force
-        msgs = ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 0.0))
+        ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 0.0))
         ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 10.0))
         assert d.service.core.limiter.rate_max == pytest.approx(math.radians(30.0))  # applied to the loop
         ap.close()

@@ -83,7 +83,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
     faults = [(e["kind"], e["leg"], e["detail"]) for e in events if e["event"] == "fault"]
-    # start-up may report the actuators "not heard yet" (silent) before they answer: reported, not judged
+    # the guest's starved loop may see an actuator silent for a moment: reported, not judged
     report = f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}"
     assert any("STOPPING=1" in n for n in notes)
     frames = read_candump(log, codec)

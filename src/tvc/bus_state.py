@@ -49,11 +49,10 @@ class BusState:
             return
         leg = self.leg_of[node]
         if isinstance(msg, Feedback):
-            self.feedback[leg] = LegFeedback(msg.length_mm, msg.velocity_mms, msg.force_n, msg.state, msg.flags,
-                                             msg.counter, stamp_ns,
-                                             int(frame_time_s * 1e9) if frame_time_s else stamp_ns)
+            self.feedback[leg] = LegFeedback(**vars(msg), stamp_ns=stamp_ns,
+                                             frame_ns=int(frame_time_s * 1e9) if frame_time_s else stamp_ns)
         elif isinstance(msg, Heartbeat):
-            self.heartbeat[leg] = LegHeartbeat(msg.state, msg.error_flags, msg.rejected_frames, msg.uptime_ms, stamp_ns)
+            self.heartbeat[leg] = LegHeartbeat(**vars(msg), stamp_ns=stamp_ns)
         elif isinstance(msg, ParamAnswer):
             self.param_answers.append(msg)
             del self.param_answers[:-32]

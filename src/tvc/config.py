@@ -262,6 +262,7 @@ class ControlConfig:
     feedback_timeout_s: float
     heartbeat_timeout_s: float
     enable_timeout_s: float
+    startup_timeout_s: float
     max_leg_jump_mm: float
     stuck_time_s: float
     stuck_error_mm: float
@@ -500,6 +501,7 @@ def _control(t: _Table) -> ControlConfig:
         feedback_timeout_s=t.number("feedback_timeout_s", 0.001, 10.0, unit="s"),
         heartbeat_timeout_s=t.number("heartbeat_timeout_s", 0.01, 60.0, unit="s"),
         enable_timeout_s=t.number("enable_timeout_s", 0.01, 60.0, unit="s"),
+        startup_timeout_s=t.number("startup_timeout_s", 0.1, 600.0, unit="s"),
         max_leg_jump_mm=t.number("max_leg_jump_mm", 0.01, 100.0, unit="mm"),
         stuck_time_s=t.number("stuck_time_s", 0.01, 60.0, unit="s"),
         stuck_error_mm=t.number("stuck_error_mm", 0.01, 100.0, unit="mm"),

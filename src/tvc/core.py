@@ -240,8 +240,9 @@ class ControlCore:
     def _run(self, now: int, dt: float, est: Estimate | None, measured: tuple[float, float, float],
              faults: list[Fault], inp: TickInput, controls: list) -> tuple[float, float, float] | None:
         action = self._action_for(faults)
-        if self.state == ServiceState.WAITING and any(f.kind == "silent" for f in faults):
-            return None  # still waiting for the actuators to be heard: not a fault yet
+        heard = all(f is not None for f in inp.feedback) and all(h is not None for h in inp.heartbeat)
+        if self.state == ServiceState.WAITING and (not heard or any(f.kind == "silent" for f in faults)):
+            return None  # still waiting for the actuators to be heard: reported, not acted on
         if action is not None:
             return self._faulted(now, action, measured, faults, inp, controls)
         if self.state in (ServiceState.WAITING, ServiceState.HOLD, ServiceState.DISABLED):

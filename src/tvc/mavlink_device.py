@@ -111,6 +111,7 @@ class GimbalDevice:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavlink", daemon=True)
         self._was_fresh = False
+        self._ever_fresh = False
 
     # ------------------------------------------------------------------ setup
     def _setup_signing(self) -> None:
@@ -274,7 +275,11 @@ class GimbalDevice:
             return
         self._was_fresh = fresh
         origin = (status.get("setpoint") or {}).get("origin", "?")
-        text = "TVC setpoints resumed" if fresh else f"TVC no setpoint for {self.cfg.control.setpoint_timeout_s:g}s: neutral"
+        if fresh:
+            text = "TVC setpoints resumed" if self._ever_fresh else "TVC setpoints received"
+            self._ever_fresh = True
+        else:
+            text = f"TVC no setpoint for {self.cfg.control.setpoint_timeout_s:g}s: neutral"
         self.log.event("setpoint_link", fresh=fresh, origin=origin)
         self._send(lambda _: self.conn.mav.statustext_send(
             mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text.encode()), status)

@@ -5,7 +5,7 @@ the ones the service state machine (``tvc.core``) acts on:
 
 | fault | when |
 |---|---|
-| silent | no feedback for ``feedback_timeout_s`` or no heartbeat for ``heartbeat_timeout_s`` |
+| silent | no feedback for ``feedback_timeout_s`` or no heartbeat for ``heartbeat_timeout_s``; an actuator not heard yet only once ``startup_timeout_s`` has passed since the first assessment (until then it is booting) |
 | actuator_fault | the firmware reports FAULT, or a fault-class error flag (sensor, jam) |
 | out_of_stroke | a measured length outside the stroke (0.5 mm tolerance) |
 | sensor_jump | a length changing more than ``max_leg_jump_mm`` plus twice the leg speed limit's travel between two frames |
@@ -19,32 +19,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from tvc.codec import FAULT_CLASS, ErrorFlag, FeedbackFlag, FirmwareState
+from tvc.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.config import ControlConfig, LimitsConfig
 
 _NS = 1_000_000_000
 STROKE_TOLERANCE_MM = 0.5
 
 
-@dataclass(frozen=True)
-class LegFeedback:
-    length_mm: float
-    velocity_mms: float
-    force_n: float
-    state: FirmwareState
-    flags: FeedbackFlag
-    counter: int
+@dataclass(frozen=True, kw_only=True)
+class LegFeedback(Feedback):
+    """A feedback frame as heard."""
+
     stamp_ns: int  # monotonic arrival
     frame_ns: int = 0  # the bus's receive time of the frame (kernel timestamp); for rates between frames
 
 
-@dataclass(frozen=True)
-class LegHeartbeat:
-    state: FirmwareState
-    error_flags: ErrorFlag
-    rejected_frames: int
-    uptime_ms: int
-    stamp_ns: int
+@dataclass(frozen=True, kw_only=True)
+class LegHeartbeat(Heartbeat):
+    """A heartbeat frame as heard."""
+
+    stamp_ns: int  # monotonic arrival
 
 
 @dataclass(frozen=True)
@@ -68,14 +62,22 @@ class Health:
     control: ControlConfig
     limits: LimitsConfig
     legs: list[_LegWatch] = field(default_factory=lambda: [_LegWatch(), _LegWatch(), _LegWatch()])
+    started_ns: int | None = None
 
     def assess(self, now_ns: int, feedback: tuple[LegFeedback | None, ...], heartbeat: tuple[LegHeartbeat | None, ...],
                targets_mm: tuple[float, float, float] | None) -> list[Fault]:
         c = self.control
         faults: list[Fault] = []
+        if self.started_ns is None:
+            self.started_ns = now_ns
+        booting = now_ns - self.started_ns < c.startup_timeout_s * _NS
         for i in range(3):
             fb, hb, w = feedback[i], heartbeat[i], self.legs[i]
-            if fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * _NS:
+            if (fb is None or hb is None) and booting:
+                pass
+            elif fb is None and hb is None:
+                faults.append(Fault("silent", i, f"not heard within {c.startup_timeout_s:g} s of start"))
+            elif fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * _NS:
                 faults.append(Fault("silent", i, "no feedback" if fb is None else
                                     f"no feedback for {(now_ns - fb.stamp_ns) / 1e6:.0f} ms"))
             elif hb is None or now_ns - hb.stamp_ns > c.heartbeat_timeout_s * _NS:
