@@ -121,6 +121,30 @@ def test_discovery_heartbeat_and_information(device):
     ap.close()
 
 
+def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device):
+    ap = Autopilot(device.port)
+    discover(ap)
+    ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
+
+    def terminate(param1):
+        ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, param1, 0, 0, 0, 0, 0, 0)
+        msgs = ap.collect(1.2, every=lambda: ap.set_attitude(5.0, 0.0))
+        return [m.result for m in of(msgs, "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_FLIGHTTERMINATION], msgs
+
+    acks, msgs = terminate(1.0)
+    assert acks == [mav.MAV_RESULT_ACCEPTED]
+    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_EMERGENCY
+    assert of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1].failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    assert device.service.core.state.value == "estop"  # setpoints keep coming: it stays latched
+    acks, _ = terminate(NAN)
+    assert acks == [mav.MAV_RESULT_DENIED] and device.service.core.state.value == "estop"
+    acks, msgs = terminate(0.0)
+    assert acks == [mav.MAV_RESULT_ACCEPTED]
+    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_ACTIVE
+    assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(5.0, abs=0.5)
+    ap.close()
+
+
 def test_angle_rate_neutral_setpoints_and_status(device):
     ap = Autopilot(device.port)
     discover(ap)

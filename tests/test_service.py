@@ -61,6 +61,14 @@ def test_run_with_sim_speaks_the_notify_protocol_and_stops_cleanly_on_sigterm(tm
         got = read_datagrams(sock, 2.0)
         watchdogs = [t for t, m in got if "WATCHDOG=1" in m]
         assert len(watchdogs) >= 7  # every 0.2 s (half of WATCHDOG_USEC)
+        p.send_signal(signal.SIGUSR1)  # e-stop, latched
+        t0 = time.monotonic()
+        got = read_datagrams(sock, 2.0, until=lambda m: "STATUS=estop" in m)
+        assert got and "STATUS=estop" in got[-1][1] and got[-1][0] - t0 < 0.5
+        assert not any("STATUS=" in m for _, m in read_datagrams(sock, 1.0))  # latched: it stays
+        p.send_signal(signal.SIGUSR2)  # clear: the service re-enables and tracks again
+        got = read_datagrams(sock, 5.0, until=lambda m: "STATUS=active" in m)
+        assert [m for _, m in got if "STATUS=" in m] == ["STATUS=enabling", "STATUS=active"]
         sigterm_at = time.monotonic()
         p.send_signal(signal.SIGTERM)
         got = read_datagrams(sock, 4.0, until=lambda m: "STOPPING=1" in m)
@@ -79,6 +87,8 @@ def test_run_with_sim_speaks_the_notify_protocol_and_stops_cleanly_on_sigterm(tm
     idle_after_stop = [e for e in events if e["component"] == "firmware_sim" and e["event"] == "actuator_state"
                        and e["state"] == "IDLE" and e["previous"] == "ENABLED"]
     assert {e["node"] for e in idle_after_stop} == {1, 2, 3}  # the actuators were disabled
+    estopped = [e for e in events if e["component"] == "firmware_sim" and e["event"] == "actuator_state" and e["state"] == "ESTOP"]
+    assert {e["node"] for e in estopped} == {1, 2, 3}  # SIGUSR1 reached every actuator
     assert all(len(line) < 2000 for line in err.splitlines())  # one line per event, none per tick
     assert len(events) < 60
 

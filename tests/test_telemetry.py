@@ -112,6 +112,40 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
 
 
+def estop_cli(port, *args):
+    return subprocess.run([sys.executable, "-m", "tvc", "estop", "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--json", *args],
+                          capture_output=True, text=True, timeout=30)
+
+
+def wait_state(svc, state, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and svc.service.core.state.value != state:
+        time.sleep(0.02)
+    return svc.service.core.state.value
+
+
+def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port) as svc:
+        assert wait_state(svc, "active", 10.0) == "active"
+        r = estop_cli(port)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["replies"] == [{"command": "estop", "accepted": True, "state": "active"}]
+        assert wait_state(svc, "estop", 0.5) == "estop"
+        time.sleep(0.5)
+        beats = svc.service.status()["heartbeats"]
+        assert [b["state"] for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
+        assert svc.service.core.state.value == "estop"  # latched
+        r = estop_cli(port, "--clear")
+        assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["state"] == "estop"
+        assert wait_state(svc, "active", 3.0) == "active"
+    with Service(tmp_path, port, zenoh_commands=False) as svc:
+        assert wait_state(svc, "active", 10.0) == "active"
+        r = estop_cli(port, "--timeout-s", "1")
+        assert r.returncode == 1 and "no service answered auv/tvc/cmd/estop" in r.stderr
+        assert svc.service.core.state.value == "active"
+
+
 def test_router_killed_and_restarted_under_a_running_service(tmp_path):
     port = free_tcp_port()
     router = start_router(port)

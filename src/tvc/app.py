@@ -111,13 +111,17 @@ def _telemetry(cfg: Config, service: Service, mailbox: SetpointMailbox, actuator
         def counters() -> dict:
             return service.status().get("rejected", {})
 
+        commands = {"estop": service.requests.estop, "clear": service.requests.clear} if tel.zenoh_commands else None
         publisher = ZenohPublisher(tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log,
-                                   connect=zenoh_connect).start()
+                                   connect=zenoh_connect, commands=commands).start()
         service.io_sources["zenoh"] = publisher.snapshot
         extras["zenoh"] = publisher
         cleanups.append(publisher.stop)
 
 
 def install_signal_handlers(service: Service) -> None:
+    """SIGTERM and SIGINT: a clean stop; SIGUSR1: e-stop (latched); SIGUSR2: clear the e-stop."""
     signal.signal(signal.SIGTERM, lambda *_: service.requests.stop())
     signal.signal(signal.SIGINT, lambda *_: service.requests.stop())
+    signal.signal(signal.SIGUSR1, lambda *_: service.requests.estop())
+    signal.signal(signal.SIGUSR2, lambda *_: service.requests.clear())

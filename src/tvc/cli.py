@@ -254,6 +254,35 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    import zenoh
+
+    from tvc.zenoh_pub import session_config
+
+    connect = tuple(args.zenoh_connect or cfg.telemetry.zenoh_connect)
+    if not connect:
+        raise InputError("no Zenoh endpoint to reach the service: give --zenoh-connect ENDPOINT "
+                         "(a router, or the service's telemetry.zenoh_listen) or set telemetry.zenoh_connect")
+    command = "clear" if args.clear else "estop"
+    key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
+    try:
+        with zenoh.open(session_config(replace(cfg.telemetry, zenoh_mode="client"), connect)) as session:
+            replies = [r.ok for r in session.get(key, timeout=args.timeout_s) if r.ok is not None]
+    except zenoh.ZError as exc:
+        print(f"tvc estop: cannot reach {', '.join(connect)}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    if not replies:
+        print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s",
+              file=sys.stderr)
+        return EXIT_UNREACHABLE
+    answers = [json.loads(r.payload.to_string()) for r in replies]
+    _emit(args, {"key": key, "replies": answers},
+          [f"{key}: {'accepted' if a.get('accepted') else 'refused'} (service state was {a.get('state')})" for a in answers])
+    return 0
+
+
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.protocol_doc import render
 
@@ -327,6 +356,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("demo-out"))
     p.add_argument("--duration-s", type=_finite_float, default=None, help="scale the script to this long (default 35 s)")
     p.set_defaults(func=cmd_demo)
+
+    p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")
+    p.add_argument("--clear", action="store_true", help="clear a latched e-stop")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="where the service is reachable, e.g. tcp/127.0.0.1:7447 (default: telemetry.zenoh_connect)")
+    p.add_argument("--timeout-s", type=_finite_float, default=2.0)
+    p.set_defaults(func=cmd_estop)
 
     p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
     p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")

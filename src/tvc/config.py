@@ -295,6 +295,7 @@ class TelemetryConfig:
     zenoh_connect: tuple[str, ...]
     zenoh_listen: tuple[str, ...]
     zenoh_config_file: str
+    zenoh_commands: bool
     record: bool
     record_dir: str
     record_can: bool
@@ -553,6 +554,7 @@ def _telemetry(t: _Table) -> TelemetryConfig:
         zenoh_connect=_endpoints(t, "zenoh_connect"),
         zenoh_listen=_endpoints(t, "zenoh_listen"),
         zenoh_config_file=t.string("zenoh_config_file"),
+        zenoh_commands=t.boolean("zenoh_commands"),
         record=t.boolean("record"),
         record_dir=t.string("record_dir"),
         record_can=t.boolean("record_can"),

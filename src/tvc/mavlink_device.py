@@ -332,6 +332,7 @@ class GimbalDevice:
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
             else:
                 self.on_clear()
+                self.log.event("clear_requested", origin="mavlink", system=msg.get_srcSystem())
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
         else:
             self.counters["unsupported_command"] += 1

@@ -3,7 +3,8 @@
 Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sampled status, JSON),
 ``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
 ``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
-queryable ``query/state`` and ``query/config``. Multicast scouting is always off; endpoints come from the
+queryable ``query/state`` and ``query/config``; with ``telemetry.zenoh_commands``, the queryables
+``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). Multicast scouting is always off; endpoints come from the
 configuration (loopback by default). When the session cannot open (a client whose router is down) the
 thread retries every second; a router that dies and returns is reconnected by Zenoh itself. The control
 loop never waits: the queue drops its oldest item when Zenoh is slow.
@@ -46,8 +47,9 @@ def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None)
 class ZenohPublisher:
     def __init__(self, tel: TelemetryConfig, queue: BoundedQueue, status: Callable[[], dict[str, Any]],
                  config_dict: Callable[[], dict[str, Any]], counters: Callable[[], dict[str, Any]], log: EventLog,
-                 connect: tuple[str, ...] | None = None) -> None:
+                 connect: tuple[str, ...] | None = None, commands: dict[str, Callable[[], None]] | None = None) -> None:
         self.tel = tel
+        self.commands = commands or {}
         self.prefix = tel.key_prefix
         self.queue = queue
         self.status = status
@@ -87,6 +89,8 @@ class ZenohPublisher:
             s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._reply(q, self.status)),
             s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._reply(q, self.config_dict)),
         ]
+        self._decl += [s.declare_queryable(f"{self.prefix}/cmd/{name}", lambda q, name=name: self._command(q, name))
+                       for name in self.commands]
         self.log.event("zenoh_open", mode=self.tel.zenoh_mode, prefix=self.prefix)
         return True
 
@@ -96,6 +100,11 @@ class ZenohPublisher:
         except Exception as exc:  # never let a query break the publisher
             self.errors += 1
             self.log.event("zenoh_reply_failed", level="warning", error=str(exc))
+
+    def _command(self, query: Any, name: str) -> None:
+        self.commands[name]()
+        self.log.event(f"{name}_requested", origin="zenoh")
+        self._reply(query, lambda: {"command": name, "accepted": True, "state": self.status().get("state")})
 
     def _close(self) -> None:
         for d in self._decl:
