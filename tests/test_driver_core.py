@@ -114,8 +114,31 @@ def test_neutral_and_rate_setpoints():
     outs = rig.run(1.0, rate)
     assert outs[-1].status["limited"]["beta_deg"] == pytest.approx(10.0, abs=0.3)
     assert outs[-1].status["limited"]["alpha_deg"] == pytest.approx(8.0, abs=0.05)
+    assert not any(o.status["limited"]["at_limit"] for o in outs)
+    outs = rig.run(2.0, Setpoint(SetpointMode.RATE, 0, "test", 0.0, 0.0, math.radians(20.0), 0.0))  # α into the boundary
+    last = outs[-1].status["limited"]
+    a, b = math.radians(last["alpha_deg"]), math.radians(last["beta_deg"])
+    assert last["at_limit"] and last["requested_deg"][0] > last["alpha_deg"]  # the cut is reported
+    assert last["beta_deg"] == pytest.approx(10.0, abs=0.3)  # the axis not commanded stays
+    assert rig.core.ws.margin(a, b) >= 0.0 and rig.core.ws.clamp(a * 1.01, b * 1.01).clamped  # on the boundary
     outs = rig.run(1.5, Setpoint(SetpointMode.NEUTRAL, 0, "test"))
     assert math.hypot(outs[-1].status["limited"]["alpha_deg"], outs[-1].status["limited"]["beta_deg"]) < 1e-6
+
+
+def test_the_setpoint_stream_received_lost_and_resumed_are_events():
+    rig = Rig().active()
+    timeout_s = rig.cfg.control.setpoint_timeout_s
+
+    def setpoint_events(outs):
+        return [(round(k * rig.period_ns / 1e9, 3), e["kind"]) for k, o in enumerate(outs) for e in o.events
+                if e["event"] == "setpoint"]
+
+    assert setpoint_events(rig.run(1.0, rig.angle(5.0, 0.0))) == [(0.0, "received")]
+    outs = rig.run(timeout_s + 0.5)  # the autopilot goes quiet
+    assert [k for _, k in setpoint_events(outs)] == ["lost"]
+    assert setpoint_events(outs)[0][0] == pytest.approx(timeout_s, abs=2 * rig.period_ns / 1e9)
+    assert setpoint_events(rig.run(0.5, rig.angle(5.0, 0.0))) == [(0.0, "resumed")]
+    assert rig.core.counters.setpoint_timeouts == 1
 
 
 def test_out_of_workspace_setpoints_are_clamped_and_reported(kin):

@@ -159,6 +159,10 @@ def test_angle_rate_neutral_setpoints_and_status(device):
     msgs = ap.collect(1.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 8.0)))  # rate mode: yaw 8°/s
     pitch2, yaw2 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert yaw2 - yaw == pytest.approx(8.0, abs=1.5) and pitch2 == pytest.approx(pitch, abs=0.5)
+    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 20.0)))  # yaw rate into the limit
+    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+    assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT  # only the axis that was cut
+    assert attitude(st)[0] == pytest.approx(pitch, abs=0.5)
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL))
     pitch3, yaw3 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert abs(pitch3) < 0.3 and abs(yaw3) < 0.3
@@ -289,6 +293,19 @@ def test_mavproxy_lists_and_sets_parameters(tmp_path):
         assert "TVC_KP" in r.stdout and "TVC_SP_TMO" in r.stdout, r.stdout[-3000:]
         assert d.service.params.get("TVC_KI") == 12.0
         assert "TVC_KI           12.0" in r.stdout or "TVC_KI 12.0" in " ".join(r.stdout.split())
+
+
+@pytest.mark.parametrize("content, says", [(None, "cannot read"), ("not hex", "64 hex digits"), ("00" * 16, "found 16")])
+def test_a_bad_signing_key_file_is_a_configuration_error_naming_the_key(tmp_path, content, says):
+    key = tmp_path / "key.hex"
+    if content is not None:
+        key.write_text(content)
+    vehicle = tmp_path / "vehicle.toml"
+    vehicle.write_text(f'[mavlink]\nconnection = "udpin:127.0.0.1:0"\nsigning_key_file = "{key}"\nstate_dir = "{tmp_path}"\n')
+    r = subprocess.run([sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(vehicle), "--duration-s", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "tvc: configuration error: mavlink.signing_key_file:" in r.stderr and says in r.stderr
 
 
 def test_tvc_run_process_with_mavlink_override(tmp_path):

@@ -300,10 +300,13 @@ def test_autopilot_link_loss_flood_and_garbage(hil):
         with w.lock:
             t_text = next((t - t0 for t, txt in w.texts if t >= t0 and "no setpoint" in txt), None)
         time.sleep(0.05)
+    t_event = w.first_event(t0, lambda e: e.get("event") == "setpoint" and e.get("kind") == "lost", 2.0)
     time.sleep(1.5)
     s = w.state()
-    RESULTS.append({"fault": "autopilot link loss", "behaviour": "neutral", "statustext": t_text, "bound": 2.0})
+    RESULTS.append({"fault": "autopilot link loss", "behaviour": "neutral", "statustext": t_text, "zenoh_event": t_event,
+                    "bound": 2.0})
     assert t_text is not None and 0.9 <= t_text <= 2.0
+    assert t_event is not None and 0.9 <= t_event <= 2.0
     assert math.hypot(s["estimate"]["alpha_deg"], s["estimate"]["beta_deg"]) < 1.0
     late0 = s["loop"]["late_ticks"]
     w.mode = ("flood", -6.0, 3.0)  # 40 setpoints per 20 ms: 2000/s

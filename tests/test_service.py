@@ -176,6 +176,12 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
         buses[-1].recv_failing = True  # the interface goes away: reopened
         time.sleep(1.5)
         assert len(buses) == 2 and states[-1] == "active"
+        sim_bus.send(can.Message(arbitration_id=0x4, is_error_frame=True, is_extended_id=False, dlc=8))  # CAN_ERR_CRTL
+        time.sleep(0.3)
+        assert states[-1] == "active"
+        bus_counters = service.last_output.status["rejected"]["can_bus"]
+        assert bus_counters["error_frames"] == 1 and bus_counters["reopens"] == 1 and bus_counters["receive_errors"] == 1
+        assert bus_counters["send_errors"] == actuators.send_errors > 0
     finally:
         t.join(10)
         player.stop()

@@ -146,6 +146,27 @@ def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
         assert svc.service.core.state.value == "active"
 
 
+def test_no_router_at_start_counts_what_could_not_be_sent_and_connects_when_it_comes(tmp_path):
+    port = free_tcp_port()
+    with Service(tmp_path, port) as svc:
+        time.sleep(2.5)
+        io = svc.service.status()["io"]["zenoh"]
+        assert io["open"] is False and io["unsent"] > 40 and io["published"] == 0  # 20 Hz state alone: 50 in 2.5 s
+        assert svc.service.core.state.value == "active"
+        router = start_router(port)
+        try:
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and not svc.service.status()["io"]["zenoh"]["open"]:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            io = svc.service.status()["io"]["zenoh"]
+        finally:
+            router.kill()
+            router.wait()
+            router.stdout.close()
+    assert io["open"] is True and io["published"] > 0
+
+
 def test_router_killed_and_restarted_under_a_running_service(tmp_path):
     port = free_tcp_port()
     router = start_router(port)

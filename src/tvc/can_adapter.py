@@ -57,6 +57,11 @@ class ActuatorBus:
             self.log.event("can_open_failed", level="error", error=str(exc))
             return False
 
+    def counters(self) -> dict[str, int]:
+        """What went wrong on the bus itself: error frames heard, failed sends and receives, reopens."""
+        return {"error_frames": self.state.error_frames, "send_errors": self.send_errors,
+                "receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
+
     def _drop_bus(self, exc: Exception) -> None:
         self.recv_errors += 1
         self.log.event("can_receive_failed", level="error", error=str(exc), count=self.recv_errors)

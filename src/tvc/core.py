@@ -129,8 +129,10 @@ class ControlCore:
         self.timers = _Timers()
         self.counters = Counters()
         self.setpoint_fresh = False
+        self._setpoint_seen = False
         self.estop_latched = False
         self._rate_target: tuple[float, float] | None = None
+        self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
 
     def reconfigure(self, control: ControlConfig) -> None:
         """Apply tuned control values (from the parameter protocol) between two ticks."""
@@ -179,7 +181,7 @@ class ControlCore:
             self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
         self.faults = faults
-        self._freshness(now, inp.setpoint)
+        events += self._freshness(now, inp.setpoint)
 
         if inp.requests.estop:
             self.estop_latched = True
@@ -299,13 +301,22 @@ class ControlCore:
             return measured
         return None
 
-    def _freshness(self, now: int, sp: Setpoint | None) -> bool:
-        """Is the newest setpoint younger than the timeout? Tracked every tick, whatever the state."""
-        fresh = sp is not None and now - sp.stamp_ns <= self.cfg.control.setpoint_timeout_s * _NS
+    def _freshness(self, now: int, sp: Setpoint | None) -> list[dict[str, Any]]:
+        """Is the newest setpoint younger than the timeout? Tracked every tick, whatever the state; the
+        changes are events (received, lost, resumed)."""
+        timeout_s = self.cfg.control.setpoint_timeout_s
+        fresh = sp is not None and now - sp.stamp_ns <= timeout_s * _NS
+        events: list[dict[str, Any]] = []
         if self.setpoint_fresh and not fresh:
             self.counters.setpoint_timeouts += 1
+            events.append({"event": "setpoint", "kind": "lost", "origin": sp.origin if sp else None,
+                           "detail": f"no setpoint for {timeout_s:g} s: {self.cfg.control.fault_actions.setpoint_timeout}"})
+        elif fresh and not self.setpoint_fresh:
+            kind = "resumed" if self._setpoint_seen else "received"
+            events.append({"event": "setpoint", "kind": kind, "origin": sp.origin, "detail": f"from {sp.origin}"})  # type: ignore[union-attr]
+            self._setpoint_seen = True
         self.setpoint_fresh = fresh
-        return fresh
+        return events
 
     def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
         """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""
@@ -317,8 +328,11 @@ class ControlCore:
             return 0.0, 0.0
         if sp.mode == SetpointMode.RATE:
             a0, b0 = self._rate_target or (self.limiter.alpha, self.limiter.beta)
-            c = self.ws.clamp(a0 + sp.alpha_rate_rads * dt, b0 + sp.beta_rate_rads * dt)
-            self._rate_target = (c.alpha_rad, c.beta_rad)
+            asked = (a0 + sp.alpha_rate_rads * dt, b0 + sp.beta_rate_rads * dt)
+            # a step that would leave the reachable set is not taken: the target stops at the boundary (within
+            # one tick's step) and does not slide along it, so an axis that is not commanded does not move
+            self._rate_target = (a0, b0) if self.ws.clamp(*asked).clamped else asked
+            self._requested = asked  # the integrated rate before the limit: what the limit flags compare
             return self._rate_target
         self._rate_target = None
         return sp.alpha_rad, sp.beta_rad
@@ -326,13 +340,18 @@ class ControlCore:
     def _track(self, now: int, dt: float, est: Estimate | None, inp: TickInput) -> tuple[float, float, float] | None:
         if est is None:
             return None
+        self._requested = None
         wanted = self._wanted(now, dt, inp.setpoint)
         if wanted is None:
             if self.cfg.control.fault_actions.setpoint_timeout == "hold":
                 wanted = (self.limiter.alpha, self.limiter.beta)
             else:
                 wanted = (0.0, 0.0)
+        requested = self._requested or wanted
+        self._requested = requested
         lim = self.limiter.update(wanted[0], wanted[1], dt)
+        if requested != wanted and not lim.at_limit:
+            lim = replace(lim, at_limit=True)  # a rate setpoint ran into the reachable set's boundary
         out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
         self._last_limited = lim
         self._last_control = out
@@ -373,8 +392,10 @@ class ControlCore:
             "setpoint": None if sp is None else {"mode": sp.mode.value, "origin": sp.origin, "alpha_deg": math.degrees(sp.alpha_rad),
                                                  "beta_deg": math.degrees(sp.beta_rad), "age_s": (inp.now_ns - sp.stamp_ns) / _NS},
             "setpoint_fresh": self.setpoint_fresh,
-            "limited": None if lim is None or not active else {"alpha_deg": math.degrees(lim.alpha_rad), "beta_deg": math.degrees(lim.beta_rad),
-                                                             "at_limit": lim.at_limit, "rate_limited": lim.rate_limited},
+            "setpoint_timeout_s": self.cfg.control.setpoint_timeout_s,
+            "limited": None if lim is None or not active else {
+                "alpha_deg": math.degrees(lim.alpha_rad), "beta_deg": math.degrees(lim.beta_rad), "at_limit": lim.at_limit,
+                "rate_limited": lim.rate_limited, "requested_deg": [math.degrees(x) for x in self._requested or (0.0, 0.0)]},
             "correction_deg": None if ctl is None or not active else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
             "estimate": None if est is None else {"alpha_deg": math.degrees(est.alpha_rad), "beta_deg": math.degrees(est.beta_rad),
                                                   "gamma_deg": math.degrees(est.gamma_rad), "p_mm": list(est.p_mm),

@@ -27,6 +27,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tvc.config import Config
+from tvc.errors import ConfigError
 from tvc.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
 from tvc.log import EventLog
 from tvc.params import ParamStore
@@ -115,9 +116,15 @@ class GimbalDevice:
 
     # ------------------------------------------------------------------ setup
     def _setup_signing(self) -> None:
-        key = bytes.fromhex(Path(self.mcfg.signing_key_file).read_text().strip())
+        path = self.mcfg.signing_key_file
+        try:
+            key = bytes.fromhex(Path(path).read_text().strip())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError("mavlink.signing_key_file", f"cannot read {path}: {exc}") from None
+        except ValueError:
+            raise ConfigError("mavlink.signing_key_file", f"{path} must hold the 32-byte key as 64 hex digits") from None
         if len(key) != 32:
-            raise ValueError(f"{self.mcfg.signing_key_file}: a MAVLink signing key has 32 bytes, found {len(key)}")
+            raise ConfigError("mavlink.signing_key_file", f"{path}: a MAVLink signing key has 32 bytes, found {len(key)}")
         saved = 0
         if self._signing_ts_file.exists():
             try:
@@ -243,22 +250,22 @@ class GimbalDevice:
         for f in status.get("faults", []):
             failure |= _FAULT_FLAGS.get(f["kind"], FAIL_SOFTWARE)
         lim = status.get("limited")
-        sp = status.get("setpoint")
-        if lim and lim.get("at_limit") and sp:
-            failure |= self._limit_flags(sp, lim)
+        if lim and lim.get("at_limit"):
+            failure |= self._limit_flags(lim)
         if status.get("state") == "estop":
             failure |= FAIL_MOTOR
         self.conn.mav.gimbal_device_attitude_status_send(
             self.peer[0] if self.peer else 0, self.peer[1] if self.peer else 0, self._boot_ms(), flags, list(q),
             math.nan, math.nan, math.nan, failure, math.nan, math.nan, 0)
 
-    def _limit_flags(self, sp: dict[str, Any], lim: dict[str, Any]) -> int:
-        p_req, y_req = self.map.attitude_for(math.radians(sp["alpha_deg"]), math.radians(sp["beta_deg"]))
+    def _limit_flags(self, lim: dict[str, Any]) -> int:
+        """AT_PITCH_LIMIT / AT_YAW_LIMIT for the axes on which the request (angle, or integrated rate) was cut."""
+        p_req, y_req = self.map.attitude_for(*(math.radians(x) for x in lim["requested_deg"]))
         p_lim, y_lim = self.map.attitude_for(math.radians(lim["alpha_deg"]), math.radians(lim["beta_deg"]))
         out = 0
-        if abs(p_req) - abs(p_lim) > 1e-4:
+        if abs(p_req) - abs(p_lim) > 1e-7:
             out |= FAIL_AT_PITCH_LIMIT
-        if abs(y_req) - abs(y_lim) > 1e-4:
+        if abs(y_req) - abs(y_lim) > 1e-7:
             out |= FAIL_AT_YAW_LIMIT
         return out or FAIL_AT_PITCH_LIMIT | FAIL_AT_YAW_LIMIT
 
@@ -279,7 +286,8 @@ class GimbalDevice:
             text = "TVC setpoints resumed" if self._ever_fresh else "TVC setpoints received"
             self._ever_fresh = True
         else:
-            text = f"TVC no setpoint for {self.cfg.control.setpoint_timeout_s:g}s: neutral"
+            timeout_s = status.get("setpoint_timeout_s", self.cfg.control.setpoint_timeout_s)
+            text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout}"
         self.log.event("setpoint_link", fresh=fresh, origin=origin)
         self._send(lambda _: self.conn.mav.statustext_send(
             mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text.encode()), status)

@@ -128,8 +128,11 @@ def render_text(summary: dict[str, Any]) -> str:
     for e in summary["timeline"]:
         if e["event"] == "state":
             lines.append(f"  {e['t_s']:8.3f} s  state {e.get('previous')} → {e.get('state')}")
+        elif e["event"] == "setpoint":
+            lines.append(f"  {e['t_s']:8.3f} s  setpoint {e.get('kind')} {e.get('detail', '')}".rstrip())
         else:
-            lines.append(f"  {e['t_s']:8.3f} s  {e['event']} {e.get('kind')} leg {e.get('leg')} {e.get('detail', '')}".rstrip())
+            where = "" if e.get("leg") is None else f" leg {e['leg']}"
+            lines.append(f"  {e['t_s']:8.3f} s  {e['event']} {e.get('kind')}{where} {e.get('detail', '')}".rstrip())
     rejected = summary["rejected"]
     flat = {}
     for k, v in rejected.items():

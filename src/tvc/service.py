@@ -156,6 +156,7 @@ class Service:
 
     def _counters(self) -> dict[str, Any]:
         out: dict[str, Any] = {"rejected": {"can": dict(self.actuators.state.rejected), "can_send_errors": self.actuators.send_errors,
+                                            "can_bus": self.actuators.counters(),
                                             "setpoints": self.mailbox.counters(),
                                             **{name: fn() for name, fn in self.counter_sources.items()}}}
         if self.io_sources:
@@ -164,7 +165,7 @@ class Service:
 
     def _after_tick(self, now: int, out: TickOutput) -> None:
         for ev in out.events:
-            level = "warning" if ev["event"] == "fault" else "info"
+            level = "warning" if ev["event"] == "fault" or ev.get("kind") == "lost" else "info"
             self.log.event(ev["event"], level=level, **{k: v for k, v in ev.items() if k != "event"})
             if ev["event"] == "state":
                 self.notifier.notify(STATUS=f"{ev['state']}" + (f" ({', '.join(ev['faults'])})" if ev["faults"] else ""))

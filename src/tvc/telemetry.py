@@ -29,7 +29,7 @@ STATE_SCHEMA = {
             "kind": {"type": "string"}, "leg": {"type": ["integer", "null"]}, "detail": {"type": "string"}}}},
         "setpoint": {"type": ["object", "null"], "description": "newest setpoint: mode, origin, alpha_deg, beta_deg, age_s"},
         "setpoint_fresh": {"type": "boolean"},
-        "limited": {"type": ["object", "null"], "description": "limited setpoint: alpha_deg, beta_deg, at_limit, rate_limited"},
+        "limited": {"type": ["object", "null"], "description": "limited setpoint: alpha_deg, beta_deg, at_limit, rate_limited, requested_deg [2]"},
         "correction_deg": {"type": ["array", "null"], "items": {"type": "number"}},
         "estimate": {"type": ["object", "null"], "description": "FK estimate: alpha_deg, beta_deg, gamma_deg, p_mm[3], residual_mm"},
         "legs_target_mm": {"type": ["array", "null"], "items": {"type": "number"}},
@@ -48,10 +48,13 @@ STATE_SCHEMA = {
 EVENT_SCHEMA = {
     "title": "tvc.Event",
     "type": "object",
-    "description": "A state change, a fault or a fault cleared",
-    "properties": {"stamp_ns": {"type": "integer"}, "event": {"type": "string", "enum": ["state", "fault", "fault_cleared"]},
-                   "state": {"type": "string"}, "previous": {"type": "string"}, "kind": {"type": "string"},
-                   "leg": {"type": ["integer", "null"]}, "detail": {"type": "string"}, "faults": {"type": "array"}},
+    "description": "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed",
+    "properties": {"stamp_ns": {"type": "integer"},
+                   "event": {"type": "string", "enum": ["state", "fault", "fault_cleared", "setpoint"]},
+                   "state": {"type": "string"}, "previous": {"type": "string"},
+                   "kind": {"type": "string", "description": "the fault; for setpoint: received, lost, resumed"},
+                   "leg": {"type": ["integer", "null"]}, "detail": {"type": "string"}, "origin": {"type": ["string", "null"]},
+                   "faults": {"type": "array", "description": "state: the faults active at the change"}},
     "required": ["stamp_ns", "event"],
 }
 SETPOINT_SCHEMA = {

@@ -58,6 +58,7 @@ class ZenohPublisher:
         self.log = log
         self.connect = connect
         self.published = 0
+        self.unsent = 0  # dropped while there was no session
         self.errors = 0
         self.session: Any = None
         self._decl: list[Any] = []
@@ -125,7 +126,7 @@ class ZenohPublisher:
         while not self._stop.is_set():
             if self.session is None and not self._open():
                 self._stop.wait(1.0)
-                self.queue.get_all(timeout_s=0.0)  # no session: drop what came, counted as not published
+                self.unsent += len(self.queue.get_all(timeout_s=0.0))  # no session: what came is dropped, counted
                 continue
             for item in self.queue.get_all(timeout_s=0.1):
                 pub = self._pubs.get(item.topic)
@@ -146,7 +147,7 @@ class ZenohPublisher:
                     self.errors += 1
 
     def snapshot(self) -> dict[str, Any]:
-        return {"published": self.published, "errors": self.errors, "dropped": self.queue.dropped,
+        return {"published": self.published, "errors": self.errors, "dropped": self.queue.dropped, "unsent": self.unsent,
                 "open": self.session is not None}
 
 
