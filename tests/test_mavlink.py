@@ -251,6 +251,31 @@ def test_parameters_list_set_refuse_and_persist(tmp_path):
         ap.close()
 
 
+def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_never_widens_them(tmp_path):
+    with Device(tmp_path) as d:
+        ap = Autopilot(d.port)
+        _, info = discover(ap)
+        assert math.degrees(info.pitch_max) > 15.0
+        ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 25.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond the configured 20°
+        ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 10.0, mav.MAV_PARAM_TYPE_REAL32)
+        answers = [m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE") if m.param_id == "TVC_TILT_MAX"]
+        assert answers == [20.0, 10.0]  # the refused one answers the value in force
+        msgs = ap.collect(2.0, every=lambda: ap.set_attitude(15.0, 0.0))
+        st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+        assert attitude(st)[0] == pytest.approx(10.0, abs=0.5)
+        assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
+        _, info = discover(ap)
+        assert math.degrees(info.pitch_max) == pytest.approx(10.0, abs=1e-3)
+        assert math.degrees(info.yaw_min) == pytest.approx(-10.0, abs=1e-3)
+        ap.close()
+    with Device(tmp_path) as d:  # persisted: in force from the start
+        assert d.service.params.get("TVC_TILT_MAX") == 10.0
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and d.service.status().get("tilt_max_deg") != pytest.approx(10.0):
+            time.sleep(0.05)
+        assert d.service.status()["tilt_max_deg"] == pytest.approx(10.0)
+
+
 def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_timestamp(tmp_path):
     key = bytes(range(32))
     (tmp_path / "key.hex").write_text(key.hex())

@@ -209,6 +209,16 @@ def test_systemd_unit_verifies_clean_and_scores(tmp_path, capsys):
     for key in ("Type=notify", "WatchdogSec=", "DynamicUser=yes", "StateDirectory=tvc", "NoNewPrivileges=yes",
                 "ProtectSystem=strict", "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_CAN", "CapabilityBoundingSet=\n"):
         assert key in unit
+    # the vehicle drop-in (a serial MAVLink line, the vehicle's network) verifies too, and costs little
+    dropin = (ROOT / "config" / "systemd" / "tvc.service.d" / "vehicle.conf.example").read_text()
+    local.write_text(local.read_text() + "\n" + dropin)
+    r = subprocess.run(["systemd-analyze", "verify", str(local)], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout == "" and r.stderr == "", r.stdout + r.stderr
+    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(local)], capture_output=True, text=True)
+    with_dropin = float(r.stdout.split("Overall exposure level for tvc.service:")[1].split()[0])
+    with capsys.disabled():
+        print(f"[report] with the vehicle drop-in: {with_dropin}")
+    assert score < with_dropin <= 2.5
 
 
 def test_a_receiver_that_does_not_read_never_blocks_the_notifier(tmp_path):

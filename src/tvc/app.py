@@ -68,7 +68,8 @@ def build(cfg: Config, *, with_sim: bool = False, interface: str | None = None, 
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
-    params = ParamStore(cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json")
+    params = ParamStore(cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json",
+                        cfg.limits.tilt_max_deg)
     for problem in params.load_errors:
         log.event("params_file_problem", level="warning", detail=problem)
     service.params = params

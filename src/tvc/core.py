@@ -133,6 +133,11 @@ class ControlCore:
         self.estop_latched = False
         self._rate_target: tuple[float, float] | None = None
         self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
+        self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
+
+    def set_tilt_max(self, tilt_max_deg: float) -> None:
+        """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
+        self.tilt_max_rad = math.radians(min(tilt_max_deg, self.cfg.limits.tilt_max_deg))
 
     def reconfigure(self, control: ControlConfig) -> None:
         """Apply tuned control values (from the parameter protocol) between two ticks."""
@@ -331,7 +336,8 @@ class ControlCore:
             asked = (a0 + sp.alpha_rate_rads * dt, b0 + sp.beta_rate_rads * dt)
             # a step that would leave the reachable set is not taken: the target stops at the boundary (within
             # one tick's step) and does not slide along it, so an axis that is not commanded does not move
-            self._rate_target = (a0, b0) if self.ws.clamp(*asked).clamped else asked
+            outside = self.ws.clamp(*asked).clamped or math.hypot(*asked) > self.tilt_max_rad
+            self._rate_target = (a0, b0) if outside else asked
             self._requested = asked  # the integrated rate before the limit: what the limit flags compare
             return self._rate_target
         self._rate_target = None
@@ -349,9 +355,12 @@ class ControlCore:
                 wanted = (0.0, 0.0)
         requested = self._requested or wanted
         self._requested = requested
+        rho = math.hypot(*wanted)
+        if rho > self.tilt_max_rad:  # the field's tilt limit: the limiter then approaches it at its rates
+            wanted = (wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho)
         lim = self.limiter.update(wanted[0], wanted[1], dt)
         if requested != wanted and not lim.at_limit:
-            lim = replace(lim, at_limit=True)  # a rate setpoint ran into the reachable set's boundary
+            lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
         out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
         self._last_limited = lim
         self._last_control = out
@@ -393,6 +402,7 @@ class ControlCore:
                                                  "beta_deg": math.degrees(sp.beta_rad), "age_s": (inp.now_ns - sp.stamp_ns) / _NS},
             "setpoint_fresh": self.setpoint_fresh,
             "setpoint_timeout_s": self.cfg.control.setpoint_timeout_s,
+            "tilt_max_deg": math.degrees(self.tilt_max_rad),
             "limited": None if lim is None or not active else {
                 "alpha_deg": math.degrees(lim.alpha_rad), "beta_deg": math.degrees(lim.beta_rad), "at_limit": lim.at_limit,
                 "rate_limited": lim.rate_limited, "requested_deg": [math.degrees(x) for x in self._requested or (0.0, 0.0)]},

@@ -108,7 +108,6 @@ class GimbalDevice:
         self._signing_ts_file = self.state_dir / "signing_timestamp"
         if self.mcfg.signing_key_file:
             self._setup_signing()
-        self.limits = self._limits()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavlink", daemon=True)
         self._was_fresh = False
@@ -141,8 +140,9 @@ class GimbalDevice:
         self.conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=allow_unsigned,
                                 initial_timestamp=max(saved + 1, now_ts), link_id=0)
 
-    def _limits(self) -> dict[str, float]:
-        """Pitch and yaw reach along each axis (the set is not a box: these are its extremes on the axes)."""
+    def _limits(self, tilt_max_rad: float) -> dict[str, float]:
+        """Pitch and yaw reach along each axis (the set is not a box: these are its extremes on the axes),
+        within the tilt limit in force."""
         out = {}
         for axis in ("pitch", "yaw"):
             for sign in (1.0, -1.0):
@@ -151,7 +151,7 @@ class GimbalDevice:
                     mid = 0.5 * (lo + hi)
                     p, y = (sign * mid, 0.0) if axis == "pitch" else (0.0, sign * mid)
                     a, b = self.map.tilt_for(p, y)
-                    lo, hi = (mid, hi) if self.ws.feasible(a, b) else (lo, mid)
+                    lo, hi = (mid, hi) if self.ws.feasible(a, b) and math.hypot(a, b) <= tilt_max_rad else (lo, mid)
                 out[f"{axis}_{'max' if sign > 0 else 'min'}"] = sign * lo
         return out
 
@@ -270,7 +270,8 @@ class GimbalDevice:
         return out or FAIL_AT_PITCH_LIMIT | FAIL_AT_YAW_LIMIT
 
     def _information(self) -> None:
-        lim = self.limits
+        tilt_max_deg = self.status().get("tilt_max_deg", self.cfg.limits.tilt_max_deg)
+        lim = self._limits(math.radians(tilt_max_deg))
         caps = CAP_HAS_RETRACT | CAP_HAS_NEUTRAL | CAP_HAS_PITCH_AXIS | CAP_HAS_YAW_AXIS
         self.conn.mav.gimbal_device_information_send(
             self._boot_ms(), b"tvc", b"3-RPS vectored thruster", b"", 0x00010000, 0x00010000, 0, caps, 0,
@@ -293,8 +294,12 @@ class GimbalDevice:
             mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text.encode()), status)
 
     # ------------------------------------------------------------------ incoming
-    def _for_me(self, target_system: int, target_component: int) -> bool:
-        return target_system in (0, self.mcfg.system_id) and target_component in (0, self.mcfg.component_id)
+    def _for_me(self, msg: Any) -> bool:
+        """Addressed to this system and component (or broadcast)? Others are ignored and counted."""
+        mine = msg.target_system in (0, self.mcfg.system_id) and msg.target_component in (0, self.mcfg.component_id)
+        if not mine:
+            self.counters["not_for_me"] += 1
+        return mine
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
@@ -322,8 +327,7 @@ class GimbalDevice:
         self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
     def _command(self, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            self.counters["not_for_me"] += 1
+        if not self._for_me(msg):
             return
         if msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
             if int(msg.param1) == GIMBAL_DEVICE_INFORMATION:
@@ -347,8 +351,7 @@ class GimbalDevice:
             self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
 
     def _set_attitude(self, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
-            self.counters["not_for_me"] += 1
+        if not self._for_me(msg):
             return
         now = time.monotonic_ns()
         flags = int(msg.flags)
@@ -381,13 +384,13 @@ class GimbalDevice:
                                        mavlink2.MAV_PARAM_TYPE_REAL32, len(self.params.names()), index)
 
     def _param_list(self, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
+        if not self._for_me(msg):
             return
         for i, name in enumerate(self.params.names()):
             self._param_value(name, i)
 
     def _param_read(self, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
+        if not self._for_me(msg):
             return
         names = self.params.names()
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
@@ -398,7 +401,7 @@ class GimbalDevice:
             self._param_value(name, names.index(name))
 
     def _param_set(self, msg: Any) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
+        if not self._for_me(msg):
             return
         names = self.params.names()
         name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")).rstrip("\x00")

@@ -39,22 +39,31 @@ PARAMS: tuple[ParamDef, ...] = (
     ParamDef("TVC_SP_TMO", "control", "setpoint_timeout_s", 0.1, 10.0, "s", "setpoint timeout, then neutral"),
     ParamDef("TVC_FB_TMO", "control", "feedback_timeout_s", 0.01, 1.0, "s", "actuator feedback timeout"),
     ParamDef("TVC_ATT_HZ", "mavlink", "status_rate_hz", 1.0, 50.0, "Hz", "GIMBAL_DEVICE_ATTITUDE_STATUS rate"),
+    ParamDef("TVC_TILT_MAX", "limits", "tilt_max_deg", 1.0, 45.0, "deg",
+             "tilt limit; at most the configured limits.tilt_max_deg (the field narrows it, never widens it)"),
 )
 BY_NAME = {p.name: p for p in PARAMS}
 assert all(len(p.name) <= 16 for p in PARAMS)
 
 
 class ParamStore:
-    def __init__(self, control: ControlConfig, status_rate_hz: float, state_file: Path | None) -> None:
+    def __init__(self, control: ControlConfig, status_rate_hz: float, state_file: Path | None, tilt_max_deg: float = 45.0) -> None:
         self._lock = threading.Lock()
         self.state_file = state_file
+        self._hi = {"TVC_TILT_MAX": tilt_max_deg}  # the configured mechanical limit bounds the field's
+        initial = {"mavlink": status_rate_hz, "limits": tilt_max_deg}
         self.values: dict[str, float] = {}
         for p in PARAMS:
-            self.values[p.name] = float(getattr(control, p.key)) if p.section == "control" else status_rate_hz
+            self.values[p.name] = float(getattr(control, p.key)) if p.section == "control" else initial[p.section]
         self.load_errors: list[str] = []
         self._load()
         self._control = control
         self._pending: ControlConfig | None = self._apply(control)
+        self._pending_tilt: float | None = self.values["TVC_TILT_MAX"]
+
+    def range(self, name: str) -> tuple[float, float]:
+        p = BY_NAME[name]
+        return p.lo, min(p.hi, self._hi.get(name, p.hi))
 
     def _load(self) -> None:
         if self.state_file is None or not self.state_file.exists():
@@ -66,7 +75,8 @@ class ParamStore:
             return
         for name, value in saved.items() if isinstance(saved, dict) else ():
             p = BY_NAME.get(name)
-            if p is None or not isinstance(value, (int, float)) or not (math.isfinite(value) and p.lo <= value <= p.hi):
+            if p is None or not isinstance(value, (int, float)) or not (math.isfinite(value) and
+                                                                       self.range(name)[0] <= value <= self.range(name)[1]):
                 self.load_errors.append(f"{self.state_file}: ignored {name}={value!r}")
                 continue
             self.values[name] = float(value)
@@ -86,12 +96,15 @@ class ParamStore:
         p = BY_NAME.get(name)
         if p is None:
             return False, "unknown"
-        if not math.isfinite(value) or not p.lo <= value <= p.hi:
-            return False, f"out of range [{p.lo}, {p.hi}]"
+        lo, hi = self.range(name)
+        if not math.isfinite(value) or not lo <= value <= hi:
+            return False, f"out of range [{lo}, {hi}]"
         with self._lock:
             self.values[name] = float(value)
             if p.section == "control":
                 self._pending = self._apply(self._control)
+            elif p.section == "limits":
+                self._pending_tilt = float(value)
             self._save()
         return True, "ok"
 
@@ -102,6 +115,12 @@ class ParamStore:
         self.state_file.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(self.values, indent=1, sort_keys=True))
         os.replace(tmp, self.state_file)
+
+    def take_tilt_max(self) -> float | None:
+        """The tuned tilt limit (deg), once after each change (the loop applies it)."""
+        with self._lock:
+            pending, self._pending_tilt = self._pending_tilt, None
+            return pending
 
     def take_control(self) -> ControlConfig | None:
         """The control section with the tuned values, once after each change (the loop applies it)."""

@@ -132,6 +132,8 @@ class Service:
                 self.log.event("stopping")
             if self.params is not None and (tuned := self.params.take_control()) is not None:
                 self.core.reconfigure(tuned)
+            if self.params is not None and (tilt_max_deg := self.params.take_tilt_max()) is not None:
+                self.core.set_tilt_max(tilt_max_deg)
             feedback, heartbeat = self.actuators.state.snapshot()
             inp = TickInput(now, now - last, feedback, heartbeat, self.mailbox.latest(), self.requests.take(),  # type: ignore[arg-type]
                             self.actuators.bus_ok(now))
