@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -73,8 +74,8 @@ def kernels(quick: bool) -> dict:
     def make_tick(alpha_deg: float, beta_deg: float):
         def tick():
             t[0] += rig.period_ns
-            fresh = tuple(f.__class__(f.length_mm, f.velocity_mms, f.force_n, f.state, f.flags, f.counter, t[0]) for f in fb)
-            beat = tuple(h.__class__(h.state, h.error_flags, h.rejected_frames, h.uptime_ms, t[0]) for h in hb)
+            fresh = tuple(replace(f, stamp_ns=t[0], frame_ns=t[0]) for f in fb)
+            beat = tuple(replace(h, stamp_ns=t[0]) for h in hb)
             out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, rig.mailbox.latest().__class__(
                 rig.mailbox.latest().mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg))))
             bus.frames_for(out)
@@ -159,25 +160,38 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
 
 
 def latency(channel: str, seconds: float) -> dict:
-    """MAVLink setpoint sent → first GroupTarget on the bus that moves towards it (both stamped by time.time)."""
-    import can
-    from pymavlink.dialects.v20 import common as mav  # noqa: F401
+    """MAVLink setpoint sent → first GroupTarget on the bus that moves towards it (both stamped by time.time).
 
-    from tvc.gimbal_map import quaternion_from_euler
+    The limiter is opened wide for this run (1000°/s, 100000°/s²) so that the first tick that has the new
+    setpoint moves the legs by a leg-speed step (0.4 mm), far above the few µm the PID's correction of the
+    sensor noise moves them from tick to tick: the figure is the pipeline's latency, not the ramp's."""
+    import tempfile
+
+    import can
+
+    from tvc.codec import Codec, GroupTarget
+    from tvc.config import load_config
+    from tvc.gimbal_map import GimbalMap, quaternion_from_euler
+    from tvc.kinematics import Kinematics
     from tvc.mavlink_device import mavlink2_connection
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
+    wide = Path(tempfile.mkdtemp()) / "wide.toml"
+    wide.write_text("[control]\ntilt_rate_max_deg_s = 1000.0\ntilt_accel_max_deg_s2 = 100000.0\n")
+    cfg = load_config(wide)
+    codec, kin, mount = Codec.from_file(), Kinematics(cfg.geometry), GimbalMap(cfg.mavlink.mount_rpy_deg)
+    home = kin.legs(0.0, 0.0)
     sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
                            stderr=subprocess.DEVNULL)
     run = subprocess.Popen([sys.executable, "-m", "tvc", "run", "--interface", "socketcan", "--channel", channel,
-                            "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=subprocess.DEVNULL, cwd="/tmp")
+                            "--config", str(wide), "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=subprocess.DEVNULL, cwd="/tmp")
     ap = mavlink2_connection(f"udpout:127.0.0.1:{port}", 1, 1)
     bus = can.Bus(interface="socketcan", channel=channel, can_filters=[{"can_id": 0x003, "can_mask": 0x7FF}])
     nan = math.nan
-    samples = []
+    samples, missed = [], 0
     try:
         deadline = time.time() + 40
         while time.time() < deadline:  # wait until the driver answers
@@ -193,15 +207,26 @@ def latency(channel: str, seconds: float) -> dict:
             while bus.recv(timeout=0.0) is not None:
                 pass
             ref = bus.recv(timeout=0.1)
+            if ref is None:
+                missed += 1
+                continue
+            ref_mm = codec.decode(ref.arbitration_id, bytes(ref.data)).lengths_mm
             k += 1
-            q = list(quaternion_from_euler(0.0, math.radians(5.0 if k % 2 else -5.0), 0.0))
+            pitch = math.radians(5.0 if k % 2 else -5.0)
+            towards = [b - a for a, b in zip(home, kin.legs(*mount.tilt_for(pitch, 0.0)))]
+            q = list(quaternion_from_euler(0.0, pitch, 0.0))
             sent = time.time()
             ap.mav.gimbal_device_set_attitude_send(1, 154, 0, q, nan, nan, nan)
             while True:
                 m = bus.recv(timeout=0.5)
                 if m is None:
+                    missed += 1
                     break
-                if ref is not None and bytes(m.data) != bytes(ref.data) and m.timestamp >= sent:
+                msg = codec.decode(m.arbitration_id, bytes(m.data))
+                if not isinstance(msg, GroupTarget) or m.timestamp < sent:
+                    continue
+                moved = [b - a for a, b in zip(ref_mm, msg.lengths_mm)]
+                if max(abs(x) for x in moved) > 0.05 and sum(x * t for x, t in zip(moved, towards)) > 0:
                     samples.append(int((m.timestamp - sent) * 1e9))
                     break
     finally:
@@ -211,8 +236,11 @@ def latency(channel: str, seconds: float) -> dict:
         sim.wait(10)
         bus.shutdown()
         ap.close()
-    return {"setpoint_to_bus": stats_us(samples) if samples else None, "rate_hz": 200.0,
-            "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends"}
+    return {"setpoint_to_bus": stats_us(samples) if samples else None, "samples": len(samples), "missed": missed,
+            "rate_hz": cfg.control.rate_hz,
+            "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends; "
+                          "the first GroupTarget whose lengths move more than 0.05 mm towards the new setpoint; "
+                          "limiter opened wide (1000 deg/s, 100000 deg/s2)"}
 
 
 def vcan_part(channel: str, quick: bool) -> dict:
