@@ -44,8 +44,10 @@ def test_fk_json():
 
 def test_fk_without_solution_fails_clearly():
     r = tvc("fk", "--legs-mm", "100", "500", "300", check=False)
-    assert r.returncode == 1
-    assert "no assembly mode" in r.stderr
+    assert r.returncode == 1 and r.stdout == ""
+    assert "forward kinematics failed for legs 100, 500, 300 mm" in r.stderr and "no pose has them" in r.stderr
+    r = tvc("fk", "--legs-mm", "1e300", "1e300", "1e300", check=False)  # in bounded time
+    assert r.returncode == 1 and "no assembly mode on the home branch fits" in r.stderr
 
 
 @pytest.mark.parametrize("bad", ["nan", "inf", "x"])

@@ -108,12 +108,19 @@ def test_warm_start_on_another_mode_still_returns_the_home_branch(kin, guess):
     assert abs(sol.pose.alpha_rad) < 1e-9 and abs(sol.pose.beta_rad) < 1e-9
 
 
-@pytest.mark.parametrize("legs", [(100.0, 500.0, 300.0), (200.0, 200.0, 500.0), (310.0, 340.0, 10.0)])
+@pytest.mark.parametrize("legs", [(100.0, 500.0, 300.0), (200.0, 200.0, 500.0), (310.0, 340.0, 10.0),
+                                  (1e300, 1e300, 1e300), (1e6, 1e6, 1e6 + 1.0)])
 def test_lengths_no_mode_fits_raise_with_residual(kin, legs):
-    with pytest.raises(ForwardKinematicsError) as info:
+    with pytest.raises(ForwardKinematicsError) as info:  # huge lengths too: the continuation's steps are bounded
         kin.forward(legs)
-    assert info.value.residual_mm > 1e-3 or math.isinf(info.value.residual_mm)
-    assert "home branch" in str(info.value) or "upright" in str(info.value)
+    assert any(why in str(info.value) for why in ("home branch", "upright", "no pose has them"))
+
+
+def test_lengths_that_differ_by_more_than_the_joint_spacing_allows_are_refused_before_solving(kin):
+    spread_mm = math.sqrt(3.0) * (kin.r1_mm + kin.r2_mm)
+    with pytest.raises(ForwardKinematicsError, match="no pose has them"):
+        kin.forward((320.0, 320.0 + spread_mm + 0.01, 320.0))
+    kin.forward(kin.legs(0.3, -0.2))  # a real pose is well inside that spread
 
 
 @pytest.mark.parametrize("legs", [(math.nan, 320.0, 320.0), (320.0, math.inf, 320.0), (-1.0, 320.0, 320.0), (320.0, 320.0)])

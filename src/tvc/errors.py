@@ -46,6 +46,6 @@ class ForwardKinematicsError(KinematicsError):
         self.legs_mm = legs_mm
         self.residual_mm = residual_mm
         super().__init__(
-            f"forward kinematics failed for legs {', '.join(f'{x:.3f}' for x in legs_mm)} mm: "
+            f"forward kinematics failed for legs {', '.join(f'{x:.7g}' for x in legs_mm)} mm: "
             f"{reason} (residual {residual_mm:.3g} mm)"
         )
