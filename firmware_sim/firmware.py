@@ -192,7 +192,11 @@ class ActuatorFirmware:
         if isinstance(msg, SimFault):  # the injection channel is out of band: heard even by a "silent" node
             self.inject(msg.mode, msg.value, now_ns)
             return
-        if self.faults.silent or self.state == FirmwareState.BOOT:
+        if self.faults.silent:
+            return
+        if self.state == FirmwareState.BOOT:  # booting, a node hears only the e-stop (and keeps it after boot)
+            if isinstance(msg, Control) and msg.action == Action.ESTOP:
+                self._control(msg.action, msg.argument, now_ns, holding_force_n)
             return
         if isinstance(msg, (Target, GroupTarget)):
             length = msg.length_mm if isinstance(msg, Target) else msg.lengths_mm[self.leg]

@@ -90,6 +90,17 @@ def test_boot_then_idle_heartbeats_at_10hz():
         assert hbs[-1].uptime_ms == pytest.approx(1000, abs=100)
 
 
+def test_booting_a_node_hears_only_the_estop_and_keeps_it_after_boot():
+    b = Bench().run(50)
+    assert b.sim.nodes[0].state == FirmwareState.BOOT
+    b.send(Control(GROUP_NODE, Action.ENABLE))  # ignored while booting
+    b.send(Control(1, Action.ESTOP))
+    b.run(50)
+    assert b.sim.nodes[0].state == FirmwareState.ESTOP and b.sim.nodes[1].state == FirmwareState.BOOT
+    b.run(500)
+    assert [b.last_heartbeat(n).state for n in (1, 2, 3)] == [FirmwareState.ESTOP, FirmwareState.IDLE, FirmwareState.IDLE]
+
+
 def test_at_rest_under_load_the_forces_match_the_quasi_static_model():
     b = Bench().enabled().run(3000, targets=Kinematics(load_config().geometry).legs(0.0, 0.0))
     expected = Dynamics(b.cfg).statics(np.array([0.0, 0.0, 0.33]))
@@ -357,3 +368,36 @@ def test_offline_run_tracks_the_paper_trajectory_within_the_stroke():
     assert cfg.limits.stroke_min_mm - margin - 1e-6 <= r.legs_min_mm and r.legs_max_mm <= cfg.limits.stroke_max_mm + margin + 1e-6
     assert r.length_error_rms_mm < 4.0
     assert r.real_time_factor > 1.0
+
+
+def test_the_length_sensor_model_quantizes_adds_bias_and_noise_and_lags():
+    from firmware_sim.firmware import Faults, _Sensor
+
+    ms = 1_000_000
+
+    def true_mm(t_ns):
+        return 300.0 + 10.0 * t_ns / 1e9  # a leg moving at 10 mm/s
+
+    def run(noise_mm):
+        s = _Sensor(0.01, noise_mm, 0.3, 1 * ms, 5 * ms, np.random.default_rng(3))
+        out = []
+        for k in range(2000):
+            now = k * ms
+            s.sample(now, true_mm(now), Faults(), 1e-3)
+            out.append((now, s.reading()))
+        return out[100:]
+
+    exact = run(0.0)
+    assert all(abs(r / 0.01 - round(r / 0.01)) < 1e-6 for _, r in exact)  # 0.01 mm steps
+    assert all(r == pytest.approx(round((true_mm(t - 5 * ms) + 0.3) / 0.01) * 0.01, abs=1e-9) for t, r in exact)  # 5 ms late
+    noisy = np.array([r - (true_mm(t - 5 * ms) + 0.3) for t, r in run(0.05)])
+    assert abs(noisy.mean()) < 0.005 and noisy.std() == pytest.approx(np.sqrt(0.05**2 + 0.01**2 / 12), rel=0.1)
+
+
+def test_the_model_refreshed_at_50_hz_tracks_like_one_refreshed_every_step():
+    runs = {}
+    for refresh_hz in (50.0, 1000.0):
+        cfg = load_config(overrides={"sim": {"model_refresh_hz": refresh_hz}, "environment": {"flow_speed_ms": 2.5}})
+        runs[refresh_hz] = run_offline(cfg, 4.0)
+    assert runs[50.0].length_error_rms_mm == pytest.approx(runs[1000.0].length_error_rms_mm, rel=0.02)
+    assert runs[50.0].legs_max_mm == pytest.approx(runs[1000.0].legs_max_mm, abs=0.05)

@@ -453,7 +453,7 @@ def _can(t: _Table) -> CanConfig:
 
 def _sim(t: _Table) -> SimConfig:
     c = SimConfig(
-        physics_rate_hz=t.number("physics_rate_hz", 500.0, 20000.0, unit="Hz"),
+        physics_rate_hz=t.number("physics_rate_hz", 1000.0, 20000.0, unit="Hz"),
         model_refresh_hz=t.number("model_refresh_hz", 1.0, 20000.0, unit="Hz"),
         force_limit_n=t.number("force_limit_n", 1.0, 1e5, unit="N"),
         max_velocity_mm_s=t.number("max_velocity_mm_s", 1.0, 10000.0, unit="mm/s"),

@@ -9,7 +9,7 @@ _BEHAVIOUR = """\
 
 | state | motor | entered by | left by |
 |---|---|---|---|
-| BOOT | brake | power-up, REBOOT | after the boot time (0.2 s) → IDLE |
+| BOOT | brake; hears only ESTOP | power-up, REBOOT | after the boot time (0.2 s) → IDLE; ESTOP → ESTOP |
 | IDLE | brake | boot, DISABLE, CLEAR_FAULT | ENABLE → ENABLED |
 | ENABLED | PID on the target | ENABLE (target = the measured length), any accepted target | watchdog → HOLDING, DISABLE → IDLE |
 | HOLDING | holds the length at the trip (`watchdog_action = "hold"`) or brakes (`"brake"`) | no target for WATCHDOG_TIMEOUT_MS | next accepted target → ENABLED, DISABLE → IDLE |
