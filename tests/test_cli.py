@@ -103,3 +103,19 @@ def test_analyze_writes_every_figure_with_numbers(tmp_path):
         first = next(csv.DictReader(f))
     assert float(first["F1_n"]) == pytest.approx(98.41, abs=1.0)  # t = 0 is home, inertia adds little
     assert not math.isnan(float(first["F2_n"]))
+
+
+@pytest.mark.parametrize("command", [[sys.executable, "-m", "tvc", "sim"], [sys.executable, "-m", "firmware_sim"]])
+def test_the_simulator_as_fast_as_possible_from_both_entry_points(command):
+    r = subprocess.run([*command, "--offline", "--duration-s", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["sim_duration_s"] == pytest.approx(2.5, abs=0.01) and out["physics_rate_hz"] == 1000.0
+    assert out["real_time_factor"] > 1.0 and out["length_error_rms_mm"] < 5.0
+    assert 299.0 < out["legs_min_mm"] and out["legs_max_mm"] < 342.5  # within the end stops
+
+
+def test_the_simulator_refuses_the_udp_multicast_interface():
+    r = subprocess.run([sys.executable, "-m", "firmware_sim", "--interface", "udp_multicast", "--channel", "x"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "udp_multicast" in r.stderr

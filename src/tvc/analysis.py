@@ -256,8 +256,9 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
         written.append(_leg_lines(out / f"{name}.png", tf, {"F": F}, {"F": "driving force (N)"},
                                   f"Fig. {fig_no}: driving forces at α = (π/9)·sin t, β = 0, {label} (inverse dynamics)"))
     notes.append(("fig15_forces_thrust.png", "Fig. 15 (thrust only)",
-                  "Inverse dynamics with platform and leg inertia; gravity along the configured direction "
-                  f"{list(cfg.environment.gravity_direction)}; thrust pushes towards the base."))
+                  f"Inverse dynamics with platform and leg inertia, the thrust ({cfg.platform.thrust_n:g} N) alone, "
+                  "pushing the platform " + ("towards" if cfg.platform.thrust_sign < 0 else "away from") +
+                  " the base (platform.thrust_sign)."))
     notes.append(("fig16_forces_weights.png", "Fig. 16 (with the weights)", "Leg weight at cg_fraction of the leg."))
     notes.append(("fig18_forces_buoyancy.png", "Fig. 18 (with buoyancy)",
                   f"Actuator buoyancy mode '{cfg.actuator.buoyancy_mode}'; platform buoyancy at cb_mm along the normal."))
