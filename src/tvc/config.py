@@ -32,6 +32,7 @@ def default_config_path() -> Path:
 
 
 _REQUIRED = object()
+_MOUNT_AFT_MAX_DEG = 45.0  # the thruster must push the vehicle roughly forward at neutral
 
 
 class _Table:
@@ -531,6 +532,12 @@ def _mavlink(t: _Table) -> MavlinkConfig:
     t.finish()
     if m.signing_required and not m.signing_key_file:
         raise ConfigError(t.key("signing_required"), "true needs signing_key_file (a file with the 32-byte key in hex)")
+    r, p, y = (math.radians(a) for a in m.mount_rpy_deg)
+    aft = -(math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r))  # base z · body −x
+    if aft < math.cos(math.radians(_MOUNT_AFT_MAX_DEG)):
+        raise ConfigError(t.key("mount_rpy_deg"), f"{list(m.mount_rpy_deg)} points the propeller axis (base z) "
+                                                  f"{math.degrees(math.acos(max(-1.0, min(1.0, aft)))):.0f}° from aft; "
+                                                  f"it must be within {_MOUNT_AFT_MAX_DEG:g}° (e.g. [0, -90, 0])")
     scheme = m.connection.split(":", 1)[0]
     if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") and not m.connection.startswith("/dev/"):
         raise ConfigError(t.key("connection"), f"{m.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
