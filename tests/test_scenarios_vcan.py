@@ -22,7 +22,10 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
+from tvc.codec import Codec, Feedback, Heartbeat
+from tvc.config import load_config
 from tvc.gimbal_map import euler_from_quaternion, quaternion_from_euler
+from tvc.kinematics import Kinematics
 from tvc.mavlink_device import mavlink2_connection
 
 pytestmark = pytest.mark.vcan
@@ -200,6 +203,22 @@ def cansend(h, frame):
     return time.monotonic()
 
 
+def decoded(candump_lines):
+    """(kernel time s, message) of every frame of a ``candump -L`` log that the protocol decodes."""
+    codec = Codec.from_file()
+    for line in candump_lines:
+        stamp, _, f = line.split()
+        aid, data = f.split("#")
+        try:
+            yield float(stamp.strip("()")), codec.decode(int(aid, 16), bytes.fromhex(data))
+        except Exception:
+            continue
+
+
+def heartbeats(candump_lines):
+    return [(t, m) for t, m in decoded(candump_lines) if isinstance(m, Heartbeat)]
+
+
 def simfault(node, mode, value=0.0):
     import struct
 
@@ -285,6 +304,7 @@ def test_corrupt_and_foreign_frames_and_a_cangen_flood(hil):
     RESULTS.append({"fault": "corrupt frames 30 %, foreign frames, cangen flood (~13 % load)", "behaviour": "rejected and counted",
                     "foreign_counted": foreign, "bad_length": after.get("bad_length", 0) - before.get("bad_length", 0),
                     "other_faults": len(faults), "state": w.state().get("state")})
+    assert not faults, faults  # rejected and counted: nothing that was refused is a fault
     assert w.wait_state("active", 10)
 
 
@@ -359,29 +379,28 @@ def test_sigkill_then_restart_from_the_measured_position(hil):
     w = hil["watch"]
     w.mode = ("hold", 10.0, 0.0)
     time.sleep(2.5)
-    os.kill(hil["run"].pid, signal.SIGKILL)
-    hil["run"].wait()
-    t0 = time.monotonic()
-    with subprocess.Popen(["timeout", "1.5", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+    with subprocess.Popen(["timeout", "2.0", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+        time.sleep(0.3)  # candump is listening
+        killed_at = time.time()  # candump -L stamps frames with the kernel's wall clock
+        os.kill(hil["run"].pid, signal.SIGKILL)
+        hil["run"].wait()
+        t0 = time.monotonic()
         frames = dump.communicate(timeout=10)[0].splitlines()
-    from tvc.codec import Codec, Heartbeat
-
-    codec = Codec.from_file()
+    holding_s = {}
     hb = {}
-    for line in frames:
-        _, _, f = line.split()
-        aid, data = f.split("#")
-        try:
-            m = codec.decode(int(aid, 16), bytes.fromhex(data))
-        except Exception:
-            continue
-        if isinstance(m, Heartbeat):
-            hb[m.node] = m.state.name
-    RESULTS.append({"fault": "tvc run killed (SIGKILL)", "behaviour": "firmware watchdog holds", "actuators": hb})
+    for stamp, m in heartbeats(frames):
+        hb[m.node] = m.state.name
+        if m.state.name == "HOLDING" and m.node not in holding_s:
+            holding_s[m.node] = round(stamp - killed_at, 3)
+    RESULTS.append({"fault": "tvc run killed (SIGKILL)", "behaviour": "firmware watchdog holds", "actuators": hb,
+                    "holding_after_s": holding_s, "bound": 0.5})
     assert set(hb.values()) == {"HOLDING"}
+    assert sorted(holding_s) == [1, 2, 3] and max(holding_s.values()) <= 0.5  # 200 ms watchdog + a 10 Hz heartbeat
     files = sorted(hil["disk"].glob("*.mcap"))
     r = subprocess.run([sys.executable, "-m", "tvc", "review", "--json", *map(str, files)], capture_output=True, text=True)
-    assert r.returncode == 0 and json.loads(r.stdout)["topics"]["/tvc/state"]["messages"] > 50
+    review = json.loads(r.stdout)
+    # the recorder stopped at the full disk and the writer was killed: the file was never closed, and reads back
+    assert r.returncode == 0 and review["topics"]["/tvc/state"]["messages"] > 50 and not all(review["closed"].values())
     logs = hil["logs"][1]
     with w.lock:
         w.states.clear()  # only what the restarted service says counts
@@ -446,6 +465,14 @@ def test_sigterm_neutral_disable_exit_0(hil):
             notes.append(hil["notify"].recv(1000).decode())
     except socket.timeout:
         pass
-    RESULTS.append({"fault": "SIGTERM", "behaviour": "neutral, disabled, exit 0", "exit_s": round(stop_s, 2)})
+    with subprocess.Popen(["timeout", "1.0", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+        frames = dump.communicate(timeout=10)[0].splitlines()
+    states = {m.node: m.state.name for _, m in heartbeats(frames)}
+    legs = {m.node: m.length_mm for _, m in decoded(frames) if isinstance(m, Feedback)}
+    pose = Kinematics(load_config().geometry).forward(tuple(legs[n] for n in (1, 2, 3))).pose
+    tilt_deg = math.degrees(math.hypot(pose.alpha_rad, pose.beta_rad))
+    RESULTS.append({"fault": "SIGTERM", "behaviour": "neutral, disabled, exit 0", "exit_s": round(stop_s, 2),
+                    "actuators": states, "tilt_after_deg": round(tilt_deg, 2)})
     assert any("READY=1" in n for n in notes) and any("STOPPING=1" in n for n in notes)
     assert stop_s < 6.0
+    assert states == {1: "IDLE", 2: "IDLE", 3: "IDLE"} and tilt_deg < 0.5  # from 10° to neutral, then disabled
