@@ -1,5 +1,6 @@
 """Telemetry for real: a Zenoh router process and sessions on loopback, MCAP files read back, kill -9, a full disk."""
 
+import csv
 import json
 import os
 import signal
@@ -257,8 +258,12 @@ def test_review_summary_plot_csv_and_refusals(tmp_path, router):
     assert s["tracking_error_deg"]["alpha_deg"]["rms"] < 1.0
     assert [e["state"] for e in s["timeline"] if e["event"] == "state"][:2] == ["enabling", "active"]
     assert (tmp_path / "p.png").stat().st_size > 30_000
-    rows = (tmp_path / "csv" / "state.csv").read_text().splitlines()
-    assert rows[0].startswith("t_s,state,") and len(rows) > 60
+    with (tmp_path / "csv" / "state.csv").open() as f:
+        rows = [r for r in csv.DictReader(f)]
+    active = [r for r in rows if r["state"] == "active"]
+    assert len(rows) > 60 and len(active) > 50
+    assert [active[-1][f"actuator{k}_state"] for k in (1, 2, 3)] == ["ENABLED"] * 3  # the firmware states over time
+    assert [rows[0][f"actuator{k}_state"] for k in (1, 2, 3)] != ["ENABLED"] * 3  # before the enable
     bogus = tmp_path / "bogus.mcap"
     bogus.write_text("this is not a recording")
     r = subprocess.run([sys.executable, "-m", "tvc", "review", str(bogus)], capture_output=True, text=True)

@@ -16,6 +16,8 @@ from typing import Any
 
 from mcap.reader import NonSeekingReader
 
+from tvc.codec import FirmwareState
+
 MAGIC = b"\x89MCAP0\r\n"
 
 
@@ -153,7 +155,7 @@ def _series(rec: Recording) -> dict[str, list]:
     t0 = states[0][0] if states else 0
     out: dict[str, list] = {k: [] for k in ("t", "state", "sp_a", "sp_b", "lim_a", "lim_b", "est_a", "est_b")}
     for k in range(3):
-        for name in ("L", "T", "F"):
+        for name in ("L", "T", "F", "A"):
             out[f"{name}{k}"] = []
     nan = math.nan
     for t, s in states:
@@ -169,7 +171,9 @@ def _series(rec: Recording) -> dict[str, list]:
         legs = s.get("legs_measured_mm") or [None] * 3
         targets = s.get("legs_target_mm") or [None] * 3
         forces = s.get("forces_n") or [None] * 3
+        actuators = s.get("actuators") or [None] * 3
         for k in range(3):
+            out[f"A{k}"].append(actuators[k]["state"] if actuators[k] else None)
             out[f"L{k}"].append(nan if legs[k] is None else legs[k])
             out[f"T{k}"].append(nan if targets[k] is None else targets[k])
             out[f"F{k}"].append(nan if forces[k] is None else forces[k])
@@ -182,8 +186,9 @@ def write_csv(rec: Recording, directory: Path) -> list[Path]:
     path = directory / "state.csv"
     header = ["t_s", "state", "setpoint_alpha_deg", "setpoint_beta_deg", "limited_alpha_deg", "limited_beta_deg",
               "estimate_alpha_deg", "estimate_beta_deg", "L1_mm", "L2_mm", "L3_mm", "target1_mm", "target2_mm", "target3_mm",
-              "F1_n", "F2_n", "F3_n"]
-    keys = ["t", "state", "sp_a", "sp_b", "lim_a", "lim_b", "est_a", "est_b", "L0", "L1", "L2", "T0", "T1", "T2", "F0", "F1", "F2"]
+              "F1_n", "F2_n", "F3_n", "actuator1_state", "actuator2_state", "actuator3_state"]
+    keys = ["t", "state", "sp_a", "sp_b", "lim_a", "lim_b", "est_a", "est_b", "L0", "L1", "L2", "T0", "T1", "T2", "F0", "F1", "F2",
+            "A0", "A1", "A2"]
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
@@ -208,7 +213,7 @@ def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = Non
     import matplotlib.pyplot as plt
 
     s = _series(rec)
-    fig, axes = plt.subplots(5, 1, figsize=(10, 13), sharex=True)
+    fig, axes = plt.subplots(6, 1, figsize=(10, 15), sharex=True)
     for ax, axis, name in ((axes[0], "a", "α"), (axes[1], "b", "β")):
         ax.plot(s["t"], s[f"sp_{axis}"], color="0.6", lw=1, label=f"{name} setpoint")
         ax.plot(s["t"], s[f"lim_{axis}"], "--", color="tab:blue", lw=1, label=f"{name} limited")
@@ -229,14 +234,30 @@ def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = Non
     names = ["waiting", "enabling", "active", "hold", "disabled", "estop", "stopping", "stopped"]
     axes[4].step(s["t"], [names.index(x) if x in names else -1 for x in s["state"]], where="post")
     axes[4].set_yticks(range(len(names)), names, fontsize=7)
-    axes[4].set_xlabel("t (s)")
+    axes[4].set_ylabel("service")
+    firmware = [f.name for f in FirmwareState]
+    for k, color in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
+        axes[5].step(s["t"], [firmware.index(x) + 0.08 * (k - 1) if x in firmware else math.nan for x in s[f"A{k}"]],
+                     where="post", color=color, lw=1, label=f"actuator {k + 1}")
+    axes[5].set_yticks(range(len(firmware)), firmware, fontsize=7)
+    axes[5].set_ylabel("firmware")
+    axes[5].legend(fontsize=7, loc="upper right")
+    axes[5].set_xlabel("t (s)")
     for ax in axes:
         ax.grid(alpha=0.3)
+    t0 = rec.messages["/tvc/state"][0][0] if rec.messages.get("/tvc/state") else 0
+    lost_at = None
     for t, e in rec.messages.get("/tvc/events", []):
+        x = (t - t0) / 1e9
         if e.get("event") == "fault":
-            x = (t - rec.messages["/tvc/state"][0][0]) / 1e9 if rec.messages.get("/tvc/state") else 0
             for ax in axes:
                 ax.axvline(x, color="tab:red", alpha=0.3, lw=0.8)
+        elif e.get("event") == "setpoint" and e.get("kind") == "lost":
+            lost_at = x
+        elif e.get("event") == "setpoint" and lost_at is not None:
+            for ax in axes[:2]:
+                ax.axvspan(lost_at, x, color="tab:orange", alpha=0.12, lw=0)  # no setpoint: neutral
+            lost_at = None
     axes[0].set_title(", ".join(p.name for p in rec.paths), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

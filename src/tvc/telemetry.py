@@ -68,7 +68,8 @@ LEGS_SCHEMA = {
     "title": "tvc.Legs",
     "type": "object",
     "description": "Leg lengths, shaped for Foxglove's plot panel: /tvc/legs.measured_mm[0] etc.",
-    "properties": {"stamp_ns": {"type": "integer"}, "target_mm": {"type": "array", "items": {"type": "number"}},
+    "properties": {"stamp_ns": {"type": "integer"}, "target_mm": {"type": ["array", "null"], "items": {"type": "number"},
+                                 "description": "null when no target was sent that tick (waiting, disabled, e-stop)"},
                    "measured_mm": {"type": "array", "items": {"type": "number"}}, "stroke_mm": {"type": "array"}},
 }
 CAN_SCHEMA = {
@@ -212,7 +213,7 @@ class TelemetryHub:
         self.put("state", state, now)
         measured = [m for m in status.get("legs_measured_mm", []) if m is not None]
         if len(measured) == 3:
-            self.put("legs", {"stamp_ns": now, "target_mm": status.get("legs_target_mm") or measured,
+            self.put("legs", {"stamp_ns": now, "target_mm": status.get("legs_target_mm"),  # null: none sent this tick
                               "measured_mm": measured, "stroke_mm": list(self.stroke_mm)}, now)
         tf = frame_transform(status, time.time_ns())
         if tf is not None:
