@@ -41,6 +41,7 @@ FAIL_AT_PITCH_LIMIT, FAIL_AT_YAW_LIMIT, FAIL_ENCODER, FAIL_MOTOR, FAIL_SOFTWARE,
 CAP_HAS_NEUTRAL, CAP_HAS_PITCH_AXIS, CAP_HAS_PITCH_FOLLOW, CAP_HAS_YAW_AXIS, CAP_HAS_YAW_FOLLOW = 2, 16, 32, 128, 256
 CAP_HAS_RETRACT = 1
 _MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
+_AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
 _FAULT_FLAGS = {"silent": FAIL_COMMS, "bus_error": FAIL_COMMS, "actuator_fault": FAIL_MOTOR, "sensor_jump": FAIL_ENCODER,
                 "sensor_stuck": FAIL_ENCODER, "out_of_stroke": FAIL_ENCODER, "fk_failure": FAIL_SOFTWARE}
 _SYSTEM_STATUS = {"waiting": mavlink2.MAV_STATE_BOOT, "enabling": mavlink2.MAV_STATE_BOOT, "hold": mavlink2.MAV_STATE_CRITICAL,
@@ -262,12 +263,13 @@ class GimbalDevice:
         """AT_PITCH_LIMIT / AT_YAW_LIMIT for the axes on which the request (angle, or integrated rate) was cut."""
         p_req, y_req = self.map.attitude_for(*(math.radians(x) for x in lim["requested_deg"]))
         p_lim, y_lim = self.map.attitude_for(math.radians(lim["alpha_deg"]), math.radians(lim["beta_deg"]))
-        out = 0
-        if abs(p_req) - abs(p_lim) > 1e-7:
-            out |= FAIL_AT_PITCH_LIMIT
-        if abs(y_req) - abs(y_lim) > 1e-7:
-            out |= FAIL_AT_YAW_LIMIT
-        return out or FAIL_AT_PITCH_LIMIT | FAIL_AT_YAW_LIMIT
+        cut_pitch, cut_yaw = abs(p_req) - abs(p_lim), abs(y_req) - abs(y_lim)
+        largest = max(cut_pitch, cut_yaw)
+        if largest <= 1e-7:
+            return FAIL_AT_PITCH_LIMIT | FAIL_AT_YAW_LIMIT  # at the limit, no axis discernible
+        # the mapping couples the axes slightly: an axis counts when its cut is a fair share of the largest
+        out = FAIL_AT_PITCH_LIMIT if cut_pitch > _AXIS_SHARE * largest else 0
+        return out | (FAIL_AT_YAW_LIMIT if cut_yaw > _AXIS_SHARE * largest else 0)
 
     def _information(self) -> None:
         tilt_max_deg = self.status().get("tilt_max_deg", self.cfg.limits.tilt_max_deg)
