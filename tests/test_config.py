@@ -39,6 +39,18 @@ def test_config_is_frozen(cfg):
     ({"telemetry": {"key_prefix": "auv/*"}}, "telemetry.key_prefix", "wildcards"),
     ({"geometry": {"base_radius": 100.0}}, "geometry.base_radius", "unknown key"),
     ({"gometry": {}}, "gometry", "unknown key"),
+    ({"control": {"rate_hz": 5000.0}}, "control.rate_hz", "[10.0, 2000.0]"),
+    ({"control": {"fault_retries": 2.5}}, "control.fault_retries", "must be an integer"),
+    ({"control": {"startup_timeout_s": 0.0}}, "control.startup_timeout_s", "[0.1, 600.0]"),
+    ({"control": {"fault_actions": {"silent": "neutral"}}}, "control.fault_actions.silent", "'hold', 'disable'"),
+    ({"control": {"fault_actions": {"setpoint_timeout": "disable"}}}, "control.fault_actions.setpoint_timeout", "'neutral', 'hold'"),
+    ({"control": {"fault_actions": {"gremlins": "hold"}}}, "control.fault_actions.gremlins", "unknown key"),
+    ({"mavlink": {"connection": "serial:/dev/ttyS0"}}, "mavlink.connection", "expected udpin:HOST:PORT"),
+    ({"mavlink": {"signing_required": True}}, "mavlink.signing_required", "needs signing_key_file"),
+    ({"mavlink": {"mount_rpy_deg": [0.0, 0.0, 0.0]}}, "mavlink.mount_rpy_deg", "from aft"),
+    ({"telemetry": {"zenoh_mode": "router"}}, "telemetry.zenoh_mode", "'peer', 'client'"),
+    ({"telemetry": {"zenoh_commands": "yes"}}, "telemetry.zenoh_commands", "true or false"),
+    ({"sim": {"physics_rate_hz": 500.0}}, "sim.physics_rate_hz", "[1000.0, 20000.0]"),
 ])
 def test_bad_values_name_the_key_and_what_is_allowed(override, key, words):
     with pytest.raises(ConfigError) as info:

@@ -37,6 +37,17 @@ def notify_socket(tmp_path):
     return sock, path
 
 
+def drain(sock):
+    sock.setblocking(False)
+    try:
+        while True:
+            sock.recv(4096)
+    except BlockingIOError:
+        pass
+    finally:
+        sock.settimeout(0.2)
+
+
 def read_datagrams(sock, seconds, until=None):
     out, end = [], time.monotonic() + seconds
     while time.monotonic() < end:
@@ -136,7 +147,7 @@ class FlakyBus(can.BusABC):
         super().shutdown()
 
 
-def test_send_failures_and_a_failing_bus_never_stop_the_loop():
+def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
     cfg = load_config()
     channel = f"tvc-flaky-{uuid.uuid4().hex}"
     sim_bus = can.Bus(interface="virtual", channel=channel)
@@ -154,10 +165,13 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
     # a tilt well inside the stroke: near a stroke end, the firmware's watchdog hold sags under the load by
     # 1-2 mm while the sends fail, and out_of_stroke (disable) would rightly win over bus_error (hold)
     player = ScriptPlayer(ScriptedSource([ScriptStep(1e9, "hold", 8.0, 4.0)]), mailbox, 50.0).start()
-    service = Service(cfg, actuators, mailbox, log)
+    sock, path = notify_socket(tmp_path)
+    notifier = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "200000"})
+    service = Service(cfg, actuators, mailbox, log, notifier)
     states = []
     service.add_sink(lambda now, status, events: states.append(status["state"]))
-    t = threading.Thread(target=service.run, kwargs={"duration_s": 6.0})
+    duration_s = 8.0
+    t = threading.Thread(target=service.run, kwargs={"duration_s": duration_s})
     t.start()
     try:
         time.sleep(1.5)
@@ -168,9 +182,13 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
         time.sleep(0.3)
         assert states[-1] == "active" and actuators.send_errors > 0
         buses[-1].failing = True  # sends fail for long: bus_error → hold
-        time.sleep(0.5)
+        time.sleep(0.3)
+        drain(sock)
+        beats_failing = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
         assert states[-1] == "hold", service.last_output.status.get("faults")
         buses[-1].failing = False
+        beats_healthy = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
+        assert beats_failing == [] and len(beats_healthy) >= 3  # systemd would restart a service whose bus is gone
         time.sleep(1.0)
         assert states[-1] == "active"
         buses[-1].recv_failing = True  # the interface goes away: reopened
@@ -188,8 +206,10 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop():
         runner.stop()
         sim_bus.shutdown()
         log.stream.close()
+        notifier.close()
+        sock.close()
     assert not t.is_alive()
-    assert service.stats.ticks > 0.9 * 6.0 * cfg.control.rate_hz
+    assert service.stats.ticks > 0.9 * duration_s * cfg.control.rate_hz
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (Debian package systemd)")
