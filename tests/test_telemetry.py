@@ -359,3 +359,42 @@ def test_the_tls_example_configuration_works_with_mutual_tls(tmp_path):
         router.kill()
         router.wait()
         router.stdout.close()
+
+
+def test_the_queue_drops_its_oldest_and_counts_them():
+    from tvc.telemetry import BoundedQueue, Item
+
+    q = BoundedQueue(5)
+    for k in range(12):
+        q.put(Item("state", k, k, {"k": k}))
+    assert q.dropped == 7 and [i.payload["k"] for i in q.get_all(0.0)] == [7, 8, 9, 10, 11]
+    t0 = time.monotonic()
+    assert q.get_all(0.05) == [] and time.monotonic() - t0 >= 0.04  # an empty queue waits, bounded
+
+
+def read_mcap(path):
+    with path.open("rb") as f:
+        return [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+
+
+@pytest.mark.parametrize("by", ["size", "duration"])
+def test_the_recording_rotates_by_size_and_by_duration_and_every_file_is_complete(tmp_path, by):
+    from tvc.log import EventLog
+    from tvc.recorder import McapRecorder
+    from tvc.telemetry import BoundedQueue, Item
+
+    q = BoundedQueue(10_000)
+    size, duration = (20_000, 600.0) if by == "size" else (64 * 2**20, 0.4)
+    with open(os.devnull, "w") as null:
+        rec = McapRecorder(tmp_path, q, EventLog("tvc", null), ("state",), size, duration, flush_s=0.1).start()
+        for k in range(600):
+            q.put(Item("state", k, time.time_ns(), {"stamp_ns": k, "state": "active", "pad": os.urandom(40).hex()}))
+            time.sleep(0.002)
+        time.sleep(0.3)
+        rec.stop()
+    files = sorted(tmp_path.glob("tvc-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
+    assert len(files) >= 3 and rec.counters()["files"] == len(files) and rec.failed is None
+    got = [m["stamp_ns"] for f in files for _, m in read_mcap(f)]
+    assert got == list(range(600))  # nothing lost or repeated across the rotations, in order
+    if by == "size":
+        assert all(f.stat().st_size < 3 * 20_000 for f in files[:-1])  # rotated soon after the size is passed
