@@ -100,6 +100,27 @@ def test_heartbeat_round_trip(n, state, flags, rejected, uptime):
     assert codec.decode(*codec.encode(hb)) == hb
 
 
+@given(node, st.integers(0, 16_777_215).map(lambda um: um / 1000), st.integers(0, 15))
+def test_target_round_trip(n, length, counter):
+    out = codec.decode(*codec.encode(Target(n, length, counter)))
+    assert (out.node, out.counter) == (n, counter) and out.length_mm == pytest.approx(length, abs=1e-9)
+
+
+@given(st.one_of(node, st.just(0)), st.sampled_from(list(Action)), st.integers(0, 65535))
+def test_control_round_trip_per_node_and_for_the_group(n, action, argument):
+    assert codec.decode(*codec.encode(Control(n, action, argument))) == Control(n, action, argument)
+
+
+@given(node, st.sampled_from(list(ParamId)))
+def test_param_read_round_trip(n, pid):
+    assert codec.decode(*codec.encode(ParamRead(n, pid))) == ParamRead(n, pid)
+
+
+@given(node, st.sampled_from(list(FaultMode)), st.floats(width=32, allow_nan=False, allow_infinity=False))
+def test_sim_fault_round_trip(n, mode, value):
+    assert codec.decode(*codec.encode(SimFault(n, mode, value))) == SimFault(n, mode, value)
+
+
 @given(node, st.sampled_from(list(ParamId)), st.floats(width=32, allow_nan=False, allow_infinity=False))
 def test_param_round_trip(n, pid, value):
     assert codec.decode(*codec.encode(ParamWrite(n, pid, value))) == ParamWrite(n, pid, value)

@@ -4,7 +4,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tvc.kinematics import limit_margin, limit_violations
+from tvc.config import load_config
+from tvc.kinematics import Kinematics, limit_margin, limit_violations
+from tvc.workspace import Workspace
 
 angle = st.floats(min_value=-math.radians(40), max_value=math.radians(40), allow_nan=False)
 
@@ -42,6 +44,19 @@ def test_reachable_set_is_not_a_circle_and_names_what_binds(ws, cfg):
     assert math.degrees(max(rho)) >= cfg.limits.tilt_max_deg
     kinds = {v.split()[2] if v.startswith("leg") else v.split()[0] for p, _ in ws.boundary()[::10] for v in ws.binding_limits(p)}
     assert "length" in kinds and "tilt" in kinds
+
+
+@pytest.mark.parametrize("limits,binds", [({"spherical_max_deg": 20.0}, "spherical"), ({"revolute_min_deg": 82.5}, "revolute")])
+def test_a_joint_limit_can_be_what_binds_and_the_clamp_respects_it(limits, binds):
+    cfg = load_config(overrides={"limits": limits})
+    kin = Kinematics(cfg.geometry)
+    ws = Workspace(kin, cfg.limits)
+    bound_by = {v for p, _ in ws.boundary()[::30] for v in ws.binding_limits(p)}
+    assert any(binds in v for v in bound_by), bound_by
+    for k in range(0, 360, 15):
+        phi = math.radians(k)
+        c = ws.clamp(math.radians(25) * math.cos(phi), math.radians(25) * math.sin(phi))
+        assert c.clamped and not limit_violations(kin, cfg.limits, kin.inverse(c.alpha_rad, c.beta_rad))
 
 
 def test_interpolated_boundary_is_close_to_exact(ws):
