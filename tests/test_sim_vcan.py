@@ -23,6 +23,7 @@ from tvc.codec import (
     ParamAnswer,
     ParamId,
     ParamRead,
+    ParamStatus,
     ParamWrite,
     SimFault,
     Target,
@@ -50,6 +51,7 @@ class Client:
         self.bus = can.Bus(interface="socketcan", channel=channel)
         self.codec = Codec.from_file()
         self.counter = 0
+        self.stamps = {}
 
     def send(self, msg):
         aid, data = self.codec.encode(msg)
@@ -65,9 +67,11 @@ class Client:
             m = self.bus.recv(timeout=0.001)
             if m is not None:
                 try:
-                    out.append(self.codec.decode(m.arbitration_id, bytes(m.data)))
+                    decoded = self.codec.decode(m.arbitration_id, bytes(m.data))
                 except CodecError:
-                    out.append(m)
+                    decoded = m
+                self.stamps[id(decoded)] = m.timestamp  # the kernel's receive time
+                out.append(decoded)
         return out
 
 
@@ -93,17 +97,34 @@ def test_two_processes_exchange_the_whole_protocol(vcan, sim_process):
     assert len(fb) > 150 and fb[-1].state == FirmwareState.ENABLED
     assert fb[-1].length_mm == pytest.approx(target[1], abs=0.5)
 
+    last_target = max(c.stamps[id(m)] for m in msgs if isinstance(m, Feedback))
     c.send(Target(1, 400.0, 1))  # outside the stroke: rejected
-    c.send(SimFault(2, FaultMode.JAM))
-    msgs = c.collect(0.6)  # no targets: the watchdogs trip
+    c.send(ParamWrite(1, ParamId.KP, -5.0))  # refused: answered with the value in force
+    msgs = c.collect(0.6)  # no targets: the watchdogs trip, node 3's 100 ms later (SET_WATCHDOG 300)
     hb = {m.node: m for m in msgs if isinstance(m, Heartbeat)}
     assert ErrorFlag.TARGET_OUT_OF_STROKE in hb[1].error_flags and hb[1].rejected_frames >= 1
     assert all(hb[n].state == FirmwareState.HOLDING for n in (1, 2, 3))
+    trip = {n: min(c.stamps[id(m)] for m in msgs if isinstance(m, Feedback) and m.node == n and m.state == FirmwareState.HOLDING)
+            - last_target for n in (1, 3)}
+    assert 0.15 < trip[1] < 0.3 and 0.07 < trip[3] - trip[1] < 0.13, trip
+    refused = [m for m in msgs if isinstance(m, ParamAnswer) and m.param == ParamId.KP]
+    assert [(m.status, m.value) for m in refused] == [(ParamStatus.OUT_OF_RANGE, 60000.0)]
+
+    c.send(SimFault(2, FaultMode.JAM))  # jammed: asked to move, it stalls at the force limit and faults
+    moved = kin.legs(0.0, 0.3)  # leg 2 asked 18 mm shorter
+    msgs = c.collect(3.0, every=lambda: [GroupTarget(moved, next(k))])
+    last = {m.node: m for m in msgs if isinstance(m, Heartbeat)}
+    assert last[2].state == FirmwareState.FAULT and ErrorFlag.JAM in last[2].error_flags
+    assert last[1].state == last[3].state == FirmwareState.ENABLED
 
     c.send(Control(GROUP_NODE, Action.ESTOP))
     msgs = c.collect(0.3)
     last = {m.node: m.state for m in msgs if isinstance(m, Heartbeat)}
     assert last == {1: FirmwareState.ESTOP, 2: FirmwareState.ESTOP, 3: FirmwareState.ESTOP}
+    c.send(SimFault(2, FaultMode.NONE))
+    c.send(Control(GROUP_NODE, Action.CLEAR_FAULT))  # e-stop and fault cleared: idle, brakes on
+    msgs = c.collect(0.3)
+    assert {m.node: m.state for m in msgs if isinstance(m, Heartbeat)} == {n: FirmwareState.IDLE for n in (1, 2, 3)}
     c.bus.shutdown()
 
 
