@@ -28,6 +28,7 @@ from pathlib import Path
 CHANNEL_ENV = "TVC_VCAN_CHANNEL"
 ROUTE_ENV = "TVC_VCAN_ROUTE"
 TIMEOUT_ENV = "TVC_UML_TIMEOUT_S"
+UNAVAILABLE_ENV = "TVC_VCAN_UNAVAILABLE"  # set to a reason: no route is taken (to test the skip and the CI failure)
 HOST_TOOLS = {"patchelf": "patchelf", "insmod": "kmod", "candump": "can-utils", "ip": "iproute2", "dpkg": "dpkg"}
 MODULES = ("net/can/can.ko", "net/can/can-raw.ko", "net/can/can-bcm.ko", "drivers/net/can/dev/can-dev.ko",
            "drivers/net/can/vcan.ko")
@@ -179,6 +180,9 @@ def _run(cmd: list[str], cwd: Path | None = None, timeout: float = 120) -> None:
 
 
 def choose_route(log=print) -> Route:
+    forced = os.environ.get(UNAVAILABLE_ENV)
+    if forced:  # the harness's own tests: a machine where no route works
+        return Route("unavailable", forced)
     inside = os.environ.get(CHANNEL_ENV)
     if inside:
         return Route("native", os.environ.get(ROUTE_ENV, f"native {inside}"), inside)
