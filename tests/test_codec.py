@@ -209,3 +209,12 @@ def test_codec_enums_match_the_dbc_value_tables():
 def test_protocol_document_matches_the_dbc():
     doc = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
     assert doc.read_text() == render(), "run `tvc protocol-doc --out docs/protocol.md`"
+
+
+def test_the_protocol_document_states_the_firmware_defaults_of_the_configuration():
+    from tvc.config import load_config
+
+    cfg = load_config(overrides={"sim": {"boot_time_s": 0.5, "watchdog_timeout_ms": 350, "feedback_rate_hz": 250.0}})
+    text = render(cfg=cfg)
+    assert "after the boot time (0.5 s)" in text and "(default 350 ms," in text and "(default 250 Hz)" in text
+    assert "after the boot time (0.2 s)" in render() and "(default 200 ms," in render()

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from tvc.codec import Codec, ErrorFlag, FeedbackFlag, split_id
+from tvc.config import Config, load_config
 
 _BEHAVIOUR = """\
 ## State machine
 
 | state | motor | entered by | left by |
 |---|---|---|---|
-| BOOT | brake; hears only ESTOP | power-up, REBOOT | after the boot time (0.2 s) → IDLE; ESTOP → ESTOP |
+| BOOT | brake; hears only ESTOP | power-up, REBOOT | after the boot time ({boot_s:g} s) → IDLE; ESTOP → ESTOP |
 | IDLE | brake | boot, DISABLE, CLEAR_FAULT | ENABLE → ENABLED |
 | ENABLED | PID on the target | ENABLE (target = the measured length), any accepted target | watchdog → HOLDING, DISABLE → IDLE |
 | HOLDING | holds the length at the trip (`watchdog_action = "hold"`) or brakes (`"brake"`) | no target for WATCHDOG_TIMEOUT_MS | next accepted target → ENABLED, DISABLE → IDLE |
@@ -20,7 +21,7 @@ On ENABLE the integrator is preset with the load the brake was holding, so the l
 
 ## When commands stop
 
-The firmware runs a command watchdog: in ENABLED, a gap of more than WATCHDOG_TIMEOUT_MS (default 200 ms,
+The firmware runs a command watchdog: in ENABLED, a gap of more than WATCHDOG_TIMEOUT_MS (default {watchdog_ms} ms,
 settable with Control SET_WATCHDOG or the parameter) between accepted targets trips it. The actuator stops
 following, holds its length (or brakes), sets ErrorFlags.WATCHDOG and Feedback.Flags bit 1, and reports
 HOLDING in its heartbeat. The next accepted target resumes ENABLED; the driver must then send targets that
@@ -44,13 +45,15 @@ Frames of other nodes and 29-bit frames are ignored.
 ## Timing
 
 Feedback goes out after every accepted target (so at the driver's rate) and at least at FEEDBACK_RATE_HZ
-(default 100 Hz); the heartbeat at 10 Hz. A GroupTarget every control tick plus three Feedback frames is
+(default {feedback_hz:g} Hz); the heartbeat at {heartbeat_hz:g} Hz. A GroupTarget every control tick plus three Feedback frames is
 four 8-byte frames per tick: about 520 bit times, 52 % of a 1 Mbit/s bus at 1 kHz.
 """
 
 
-def render(codec: Codec | None = None) -> str:
+def render(codec: Codec | None = None, cfg: Config | None = None) -> str:
+    """The protocol document; the firmware's defaults (boot time, watchdog, rates) come from the configuration."""
     codec = codec or Codec.from_file()
+    sim = (cfg or load_config()).sim
     db = codec.db
     lines = [
         "# Actuator CAN protocol",
@@ -90,4 +93,5 @@ def render(codec: Codec | None = None) -> str:
     lines += [f"| {f.value.bit_length() - 1} | {f.name} |" for f in ErrorFlag]
     lines += ["", "## Feedback Flags", "", "| bit | flag |", "|---|---|"]
     lines += [f"| {f.value.bit_length() - 1} | {f.name} |" for f in FeedbackFlag]
-    return "\n".join(lines) + "\n\n" + _BEHAVIOUR
+    return "\n".join(lines) + "\n\n" + _BEHAVIOUR.format(boot_s=sim.boot_time_s, watchdog_ms=sim.watchdog_timeout_ms,
+                                                           feedback_hz=sim.feedback_rate_hz, heartbeat_hz=sim.heartbeat_rate_hz)
