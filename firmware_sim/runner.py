@@ -23,6 +23,7 @@ class SimRunner:
         self.io = FrameIO(bus)
         self.log = log or EventLog("firmware_sim")
         self.send_errors = 0
+        self.recv_errors = 0
         self.frames_in = 0
         self.frames_out = 0
         self._stop = threading.Event()
@@ -45,9 +46,14 @@ class SimRunner:
             # command go out at once, periodic frames at most _IDLE_WAKE_S late (a firmware's 5 ms task).
             woke = self.io.wait(_IDLE_WAKE_S)
             now = time.monotonic_ns()  # one clock read per wake: on user-mode Linux it is a system call
-            while woke and (msg := self.io.recv_nowait()) is not None:
-                self.frames_in += 1
-                sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, now))
+            try:
+                while woke and (msg := self.io.recv_nowait()) is not None:
+                    self.frames_in += 1
+                    sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, now))
+            except (can.CanError, OSError) as exc:  # the interface went down (ENETDOWN): the firmware runs on
+                self.recv_errors += 1
+                if self.recv_errors in (1, 10, 100, 1000) or self.recv_errors % 10000 == 0:
+                    self.log.event("receive_failed", level="warning", count=self.recv_errors, error=str(exc))
 
     def _send(self, frame: Frame) -> None:
         try:

@@ -375,6 +375,31 @@ def test_zenoh_router_gone_and_back_and_the_disk_full(hil):
     assert rec["failed"] and "No space" in rec["failed"] and s["state"] == "active"
 
 
+def test_the_interface_goes_down_and_comes_back(hil):
+    w = hil["watch"]
+    w.mode = ("hold", 6.0, 3.0)
+    time.sleep(1.5)
+    t0 = time.monotonic()
+    subprocess.run(["ip", "link", "set", hil["vcan"], "down"], check=True)
+    t_event = w.first_event(t0, lambda e: e.get("event") == "fault" and e.get("kind") == "bus_error", 1.0)
+    t_state = w.first_event(t0, lambda e: e.get("event") == "state" and e.get("state") == "hold", 1.0)
+    t_flag = w.first_flag(t0, COMMS, 1.0)
+    time.sleep(max(0.0, 2.0 - (time.monotonic() - t0)))
+    subprocess.run(["ip", "link", "set", hil["vcan"], "up"], check=True)
+    t_up = time.monotonic()
+    back = w.wait_state("active", 10)
+    s = w.state()
+    RESULTS.append({"fault": "vcan0 down for 2 s (ip link set down)", "behaviour": "hold", "zenoh_event": t_event,
+                    "state": t_state, "mavlink_flag": t_flag, "bound": 1.0, "active_after_up_s": round(time.monotonic() - t_up, 2)})
+    assert t_event is not None and t_event <= 1.0 and t_state is not None and t_state <= 1.0
+    assert t_flag is not None and t_flag <= 1.0
+    assert back and hil["run"].poll() is None and hil["sim"].poll() is None  # neither process died
+    assert s["rejected"]["can_bus"]["send_errors"] > 0
+    time.sleep(1.0)
+    pitch, yaw = w.status[-1][2], w.status[-1][3]
+    assert pitch == pytest.approx(6.0, abs=0.7) and yaw == pytest.approx(3.0, abs=0.7)  # tracking again
+
+
 def test_sigkill_then_restart_from_the_measured_position(hil):
     w = hil["watch"]
     w.mode = ("hold", 10.0, 0.0)

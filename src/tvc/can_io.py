@@ -55,8 +55,12 @@ class FrameIO:
             raise
 
     def send(self, msg: can.Message) -> None:
-        """Send at once or raise (``can.CanError``/``OSError``, e.g. ENOBUFS on a full queue)."""
+        """Send at once or raise ``can.CanOperationError`` (ENOBUFS on a full queue, ENETDOWN with the
+        interface down), as python-can's own send does."""
         if self._sock is None:
             self.bus.send(msg, timeout=0)
-        else:
+            return
+        try:
             self._sock.send(build_can_frame(msg))
+        except OSError as exc:
+            raise can.CanOperationError(f"send failed: {exc.strerror}", exc.errno) from exc
