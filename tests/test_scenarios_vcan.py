@@ -375,6 +375,31 @@ def test_zenoh_router_gone_and_back_and_the_disk_full(hil):
     assert rec["failed"] and "No space" in rec["failed"] and s["state"] == "active"
 
 
+def test_estop_over_zenoh_with_the_cli_then_clear(hil):
+    w = hil["watch"]
+    w.mode = ("hold", 6.0, 3.0)
+    time.sleep(1.0)
+    cli = [sys.executable, "-m", "tvc", "estop", "--zenoh-connect", f"tcp/127.0.0.1:{hil['zport']}", "--json"]
+    t0 = time.monotonic()
+    r = subprocess.run(cli, capture_output=True, text=True, timeout=60)
+    answered_s = time.monotonic() - t0
+    assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["accepted"] is True, r.stderr
+    t_state = w.first_event(t0, lambda e: e.get("event") == "state" and e.get("state") == "estop", answered_s + 1.0)
+    t_flag = w.first_flag(t0, MOTOR, answered_s + 1.0)
+    with subprocess.Popen(["timeout", "0.5", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+        frames = dump.communicate(timeout=10)[0].splitlines()
+    states = {m.node: m.state.name for _, m in heartbeats(frames)}
+    time.sleep(1.0)
+    latched = w.state().get("state")
+    r = subprocess.run(cli + ["--clear"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    back = w.wait_state("active", 10)
+    RESULTS.append({"fault": "e-stop: tvc estop over Zenoh", "behaviour": "estop, latched", "cli_answered_s": round(answered_s, 2),
+                    "state": t_state, "mavlink_flag": t_flag, "actuators": states, "cleared": back})
+    assert t_state is not None and t_state <= answered_s + 0.5  # the loop took it at once (the CLI's start dominates)
+    assert t_flag is not None and states == {1: "ESTOP", 2: "ESTOP", 3: "ESTOP"} and latched == "estop" and back
+
+
 def test_the_interface_goes_down_and_comes_back(hil):
     w = hil["watch"]
     w.mode = ("hold", 6.0, 3.0)
