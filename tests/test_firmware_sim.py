@@ -401,3 +401,49 @@ def test_the_model_refreshed_at_50_hz_tracks_like_one_refreshed_every_step():
         runs[refresh_hz] = run_offline(cfg, 4.0)
     assert runs[50.0].length_error_rms_mm == pytest.approx(runs[1000.0].length_error_rms_mm, rel=0.02)
     assert runs[50.0].legs_max_mm == pytest.approx(runs[1000.0].legs_max_mm, abs=0.05)
+
+
+def test_every_transition_of_the_protocol_state_table():
+    """The state machine of docs/protocol.md, row by row, on one node in virtual time."""
+    from tvc.protocol_doc import render
+
+    table = [ln.split("|")[1].strip() for ln in render().split("## State machine")[1].split("##")[0].splitlines()
+             if ln.startswith("| ") and not ln.startswith("| state")]
+    assert table == [s.name for s in FirmwareState]  # the document lists exactly the firmware's states
+    b = Bench()
+    fw = b.sim.nodes[0]
+    home = b.kin.legs(0, 0)
+
+    def state_after(ms, msg=None, targets=None):
+        if msg is not None:
+            b.send(msg)
+        b.run(ms, targets=targets)
+        return fw.state
+
+    assert fw.state == FirmwareState.BOOT
+    assert state_after(300) == FirmwareState.IDLE  # after the boot time
+    assert state_after(20, Control(1, Action.ENABLE)) == FirmwareState.ENABLED
+    assert state_after(300) == FirmwareState.HOLDING  # no target for the watchdog timeout
+    assert state_after(20, targets=home) == FirmwareState.ENABLED  # the next accepted target
+    assert state_after(20, Control(1, Action.DISABLE)) == FirmwareState.IDLE
+    b.send(Control(1, Action.ENABLE))
+    assert state_after(250) == FirmwareState.HOLDING
+    assert state_after(20, Control(1, Action.DISABLE)) == FirmwareState.IDLE  # DISABLE from HOLDING too
+    b.send(Control(1, Action.ENABLE))
+    b.send(SimFault(1, FaultMode.JAM))
+    assert state_after(3000, targets=b.kin.legs(0.28, 0.0)) == FirmwareState.FAULT  # leg 1 asked 16 mm shorter: JAM
+    assert ErrorFlag.JAM in fw.errors
+    b.send(SimFault(1, FaultMode.NONE))
+    assert state_after(20, Control(1, Action.CLEAR_FAULT)) == FirmwareState.IDLE
+    for reach in ((), (Control(1, Action.ENABLE),), (Control(1, Action.ENABLE), "wait")):  # ESTOP from IDLE, ENABLED, HOLDING
+        for step in reach:
+            if step == "wait":
+                b.run(300)  # the watchdog trips: HOLDING
+            else:
+                b.send(step)
+        b.run(20)
+        assert state_after(20, Control(GROUP_NODE, Action.ESTOP)) == FirmwareState.ESTOP
+        assert state_after(20, Control(1, Action.ENABLE)) == FirmwareState.ESTOP  # latched
+        assert state_after(20, Control(1, Action.CLEAR_FAULT)) == FirmwareState.IDLE
+    assert state_after(20, Control(1, Action.REBOOT)) == FirmwareState.BOOT
+    assert state_after(300) == FirmwareState.IDLE and ErrorFlag.REBOOTED in fw.errors
