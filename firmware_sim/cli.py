@@ -87,5 +87,5 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     finally:
         bus.shutdown()
         log.event("stopped", frames_in=runner.frames_in, frames_out=runner.frames_out, send_errors=runner.send_errors,
-                  recv_errors=runner.recv_errors, foreign_frames=sim.foreign_frames)
+                  recv_errors=runner.recv_errors, backlog_dropped=runner.backlog_dropped, foreign_frames=sim.foreign_frames)
     return 0

@@ -9,9 +9,14 @@ import can
 
 from firmware_sim.sim import Frame, Simulator
 from tvc.can_io import FrameIO
+from tvc.codec import Command, split_id
 from tvc.log import EventLog
 
 _IDLE_WAKE_S = 0.005
+# A starved process catches its physics up in one go. Real firmware would have sent each feedback at its
+# time; sent now, the backlog would reach the driver as a burst of readings spread over the stall but
+# stamped together, which looks like a jumping sensor. Feedback computed more than this long ago is dropped.
+_BACKLOG_NS = 10_000_000
 
 
 class SimRunner:
@@ -24,6 +29,7 @@ class SimRunner:
         self.log = log or EventLog("firmware_sim")
         self.send_errors = 0
         self.recv_errors = 0
+        self.backlog_dropped = 0
         self.frames_in = 0
         self.frames_out = 0
         self._stop = threading.Event()
@@ -39,7 +45,11 @@ class SimRunner:
         while not self._stop.is_set():
             if end is not None and now >= end:
                 break
-            for frame in sim.advance(sim_t0 + (now - t0)):
+            target_ns = sim_t0 + (now - t0)
+            for frame in sim.advance(target_ns):
+                if frame.timestamp_ns < target_ns - _BACKLOG_NS and split_id(frame.arbitration_id)[1] == Command.FEEDBACK:
+                    self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
+                    continue
                 self._send(frame)
             self._report_states()
             # Sleep until a frame arrives or at most _IDLE_WAKE_S: physics catches up in chunks, answers to a

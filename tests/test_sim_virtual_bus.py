@@ -58,3 +58,52 @@ def test_client_and_simulator_exchange_the_protocol(bus_pair):
     assert fbs[-1].state == FirmwareState.ENABLED
     assert fbs[-1].length_mm == pytest.approx(target[0], abs=1.0)
     assert fbs[0].length_mm == pytest.approx(322.49, abs=0.5)
+
+
+class StallingBus(can.BusABC):
+    """A virtual bus whose receive stalls the runner once, as a starved process is stalled."""
+
+    def __init__(self, channel, stall_s):
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.stall_s, self.stall_at = stall_s, None
+        super().__init__(channel=channel)
+
+    def send(self, msg, timeout=None):
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        if self.stall_at is not None and time.monotonic() >= self.stall_at:
+            self.stall_at = None
+            time.sleep(self.stall_s)
+        return self.inner._recv_internal(timeout)
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def test_after_a_stall_the_simulator_sends_its_newest_feedback_not_a_backlog():
+    channel = f"tvc-stall-{uuid.uuid4().hex}"
+    sim_bus, client = StallingBus(channel, 0.2), can.Bus(interface="virtual", channel=channel)
+    codec = Codec.from_file()
+    runner = SimRunner(Simulator(load_config(), start_ns=time.monotonic_ns()), sim_bus).start()
+    try:
+        time.sleep(0.5)
+        while client.recv(timeout=0.0) is not None:
+            pass
+        sim_bus.stall_at = time.monotonic()
+        arrivals = []
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end:
+            m = client.recv(timeout=0.01)
+            if m is not None and isinstance(codec.decode(m.arbitration_id, bytes(m.data)), Feedback):
+                arrivals.append((time.monotonic(), m.arbitration_id >> 5))
+    finally:
+        runner.stop()
+        sim_bus.shutdown()
+        client.shutdown()
+    gap = max(range(1, len(arrivals)), key=lambda k: arrivals[k][0] - arrivals[k - 1][0])
+    burst = [n for t, n in arrivals[gap:] if t - arrivals[gap][0] < 0.003]  # what came at once after the stall
+    assert arrivals[gap][0] - arrivals[gap - 1][0] > 0.15  # the stall
+    assert max(burst.count(n) for n in (1, 2, 3)) <= 2  # not 20 readings per node computed while catching up
+    assert runner.backlog_dropped >= 3 * 15  # ~20 per node at 100 Hz over 0.2 s, dropped
