@@ -97,13 +97,13 @@ def test_after_a_stall_the_simulator_sends_its_newest_feedback_not_a_backlog():
         while time.monotonic() < end:
             m = client.recv(timeout=0.01)
             if m is not None and isinstance(codec.decode(m.arbitration_id, bytes(m.data)), Feedback):
-                arrivals.append((time.monotonic(), m.arbitration_id >> 5))
+                arrivals.append((m.timestamp, m.arbitration_id >> 5))  # stamped by the sender: when it was sent
     finally:
         runner.stop()
         sim_bus.shutdown()
         client.shutdown()
     gap = max(range(1, len(arrivals)), key=lambda k: arrivals[k][0] - arrivals[k - 1][0])
-    burst = [n for t, n in arrivals[gap:] if t - arrivals[gap][0] < 0.003]  # what came at once after the stall
+    burst = [n for t, n in arrivals[gap:] if t - arrivals[gap][0] < 0.003]  # what went out at once after the stall
     assert arrivals[gap][0] - arrivals[gap - 1][0] > 0.15  # the stall
     assert max(burst.count(n) for n in (1, 2, 3)) <= 2  # not 20 readings per node computed while catching up
     assert runner.backlog_dropped >= 3 * 15  # ~20 per node at 100 Hz over 0.2 s, dropped
