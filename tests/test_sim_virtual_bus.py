@@ -89,12 +89,10 @@ def test_after_a_stall_the_simulator_sends_its_newest_feedback_not_a_backlog():
     runner = SimRunner(Simulator(load_config(), start_ns=time.monotonic_ns()), sim_bus).start()
     try:
         time.sleep(0.5)
-        while client.recv(timeout=0.0) is not None:
-            pass
-        sim_bus.stall_at = time.monotonic()
         arrivals = []
-        end = time.monotonic() + 0.6
-        while time.monotonic() < end:
+        start = time.monotonic()
+        sim_bus.stall_at = start + 0.1  # frames from before the stall are in the record too
+        while time.monotonic() < start + 0.7:
             m = client.recv(timeout=0.01)
             if m is not None and isinstance(codec.decode(m.arbitration_id, bytes(m.data)), Feedback):
                 arrivals.append((m.timestamp, m.arbitration_id >> 5))  # stamped by the sender: when it was sent
