@@ -199,7 +199,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         assert states[-1] == "active"
         bus_counters = service.last_output.status["rejected"]["can_bus"]
         assert bus_counters["error_frames"] == 1 and bus_counters["reopens"] == 1 and bus_counters["receive_errors"] == 1
-        assert bus_counters["send_errors"] == actuators.send_errors > 0
+        assert service.last_output.status["rejected"]["can_send_errors"] == actuators.send_errors > 0
     finally:
         t.join(10)
         player.stop()

@@ -58,9 +58,9 @@ class ActuatorBus:
             return False
 
     def counters(self) -> dict[str, int]:
-        """What went wrong on the bus itself: error frames heard, failed sends and receives, reopens."""
-        return {"error_frames": self.state.error_frames, "send_errors": self.send_errors,
-                "receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
+        """What went wrong on the bus itself besides failed sends (``can_send_errors``): error frames heard,
+        failed receives, reopens."""
+        return {"error_frames": self.state.error_frames, "receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
 
     def _drop_bus(self, exc: Exception) -> None:
         self.recv_errors += 1

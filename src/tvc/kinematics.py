@@ -23,8 +23,8 @@ LEG_AZIMUTH_DEG = (-90.0, 30.0, 150.0)
 _SQRT3 = math.sqrt(3.0)
 # A warm start is trusted only when the legs turned less than this since the previous solution;
 # a larger jump may have crossed to another assembly mode, so the solver re-follows the home branch.
-_CONTINUATION_STEPS_MAX = 1000
 _WARM_STEP_MAX_RAD = 0.15
+_CONTINUATION_STEPS_MAX = 1000  # the home-branch continuation takes 10 mm steps, at most this many
 
 
 @dataclass(frozen=True)
@@ -89,6 +89,7 @@ class Kinematics:
         self.geometry = geometry
         r1, r2, hr = geometry.base_radius_mm, geometry.platform_radius_mm, geometry.revolute_height_mm
         self.r1_mm, self.r2_mm, self.hr_mm = r1, r2, hr
+        self._leg_spread_max_mm = _SQRT3 * (r1 + r2)  # |L_i - L_j| <= |A_i - A_j| + |C_i - C_j| for any pose
         self.h_mm = geometry.home_height_mm
         self.u: tuple[Vec3, Vec3, Vec3] = tuple(  # type: ignore[assignment]
             (math.cos(math.radians(a)), math.sin(math.radians(a)), 0.0) for a in LEG_AZIMUTH_DEG
@@ -156,9 +157,9 @@ class Kinematics:
         if min(legs_mm) <= 0.0:
             raise InputError(f"leg lengths must be positive, got {legs_mm!r}")
         legs = (float(legs_mm[0]), float(legs_mm[1]), float(legs_mm[2]))
-        spread_max = math.sqrt(3.0) * (self.r1_mm + self.r2_mm)  # |L_i - L_j| <= |A_i - A_j| + |C_i - C_j|
-        if max(legs) - min(legs) > spread_max:
-            raise ForwardKinematicsError(legs, math.inf, f"the lengths differ by more than {spread_max:.1f} mm: no pose has them")
+        if max(legs) - min(legs) > self._leg_spread_max_mm:
+            raise ForwardKinematicsError(legs, math.inf, f"the lengths differ by more than {self._leg_spread_max_mm:.1f} mm: "
+                                                         "no pose has them")
         if guess_rad is not None:
             theta, res, it = self._newton(legs, guess_rad, tol_mm, max_iter)
             near = max(abs(a - b) for a, b in zip(theta, guess_rad)) <= _WARM_STEP_MAX_RAD
@@ -221,7 +222,7 @@ class Kinematics:
     def _continuation(self, legs: Vec3, tol_mm: float, max_iter: int) -> tuple[Vec3, float, int]:
         home = self.home_leg_mm
         span = max(abs(x - home) for x in legs)
-        steps = min(_CONTINUATION_STEPS_MAX, max(1, math.ceil(span / 10.0)))  # 10 mm steps, bounded in number
+        steps = min(_CONTINUATION_STEPS_MAX, max(1, math.ceil(span / 10.0)))
         theta: Vec3 = (self.home_leg_angle_rad,) * 3  # type: ignore[assignment]
         total = 0
         res = 0.0

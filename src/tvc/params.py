@@ -65,6 +65,12 @@ class ParamStore:
         p = BY_NAME[name]
         return p.lo, min(p.hi, self._hi.get(name, p.hi))
 
+    def _accepts(self, name: str, value: object) -> bool:
+        if name not in BY_NAME or isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        lo, hi = self.range(name)
+        return lo <= value <= hi
+
     def _load(self) -> None:
         if self.state_file is None or not self.state_file.exists():
             return
@@ -74,9 +80,7 @@ class ParamStore:
             self.load_errors.append(f"{self.state_file}: {exc}")
             return
         for name, value in saved.items() if isinstance(saved, dict) else ():
-            p = BY_NAME.get(name)
-            if p is None or not isinstance(value, (int, float)) or not (math.isfinite(value) and
-                                                                       self.range(name)[0] <= value <= self.range(name)[1]):
+            if not self._accepts(name, value):
                 self.load_errors.append(f"{self.state_file}: ignored {name}={value!r}")
                 continue
             self.values[name] = float(value)
@@ -96,8 +100,8 @@ class ParamStore:
         p = BY_NAME.get(name)
         if p is None:
             return False, "unknown"
-        lo, hi = self.range(name)
-        if not math.isfinite(value) or not lo <= value <= hi:
+        if not self._accepts(name, value):
+            lo, hi = self.range(name)
             return False, f"out of range [{lo}, {hi}]"
         with self._lock:
             self.values[name] = float(value)

@@ -19,6 +19,7 @@ from mcap.reader import NonSeekingReader
 from tvc.codec import FirmwareState
 
 MAGIC = b"\x89MCAP0\r\n"
+_LEG_COLORS = ("tab:blue", "tab:orange", "tab:green")
 
 
 class ReviewError(Exception):
@@ -220,7 +221,7 @@ def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = Non
         ax.plot(s["t"], s[f"est_{axis}"], color="tab:red", lw=1, label=f"{name} estimate (FK)")
         ax.set_ylabel(f"{name} (deg)")
         ax.legend(fontsize=7, loc="upper right")
-    for k, color in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
+    for k, color in enumerate(_LEG_COLORS):
         axes[2].plot(s["t"], s[f"L{k}"], color=color, lw=1, label=f"leg {k + 1} measured")
         axes[2].plot(s["t"], s[f"T{k}"], "--", color=color, lw=0.8, label=f"leg {k + 1} target")
         axes[3].plot(s["t"], s[f"F{k}"], color=color, lw=1, label=f"actuator {k + 1}")
@@ -236,7 +237,7 @@ def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = Non
     axes[4].set_yticks(range(len(names)), names, fontsize=7)
     axes[4].set_ylabel("service")
     firmware = [f.name for f in FirmwareState]
-    for k, color in zip(range(3), ("tab:blue", "tab:orange", "tab:green")):
+    for k, color in enumerate(_LEG_COLORS):
         axes[5].step(s["t"], [firmware.index(x) + 0.08 * (k - 1) if x in firmware else math.nan for x in s[f"A{k}"]],
                      where="post", color=color, lw=1, label=f"actuator {k + 1}")
     axes[5].set_yticks(range(len(firmware)), firmware, fontsize=7)

@@ -4,8 +4,8 @@ Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sample
 ``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
 ``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
 queryable ``query/state`` and ``query/config``; with ``telemetry.zenoh_commands``, the queryables
-``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). Multicast scouting is always off; endpoints come from the
-configuration (loopback by default). When the session cannot open (a client whose router is down) the
+``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). Multicast scouting
+is always off; endpoints come from the configuration (loopback by default). When the session cannot open (a client whose router is down) the
 thread retries every second; a router that dies and returns is reconnected by Zenoh itself. The control
 loop never waits: the queue drops its oldest item when Zenoh is slow.
 """
