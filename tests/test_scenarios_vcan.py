@@ -419,7 +419,7 @@ def test_the_interface_goes_down_and_comes_back(hil):
     assert t_event is not None and t_event <= 1.0 and t_state is not None and t_state <= 1.0
     assert t_flag is not None and t_flag <= 1.0
     assert back and hil["run"].poll() is None and hil["sim"].poll() is None  # neither process died
-    assert s["rejected"]["can_bus"]["send_errors"] > 0
+    assert s["rejected"]["can_send_errors"] > 0
     time.sleep(1.0)
     pitch, yaw = w.status[-1][2], w.status[-1][3]
     assert pitch == pytest.approx(6.0, abs=0.7) and yaw == pytest.approx(3.0, abs=0.7)  # tracking again
