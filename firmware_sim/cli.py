@@ -8,10 +8,10 @@ import signal
 import sys
 from pathlib import Path
 
-from tvc.codec import FaultMode
 from tvc.config import load_config
 from tvc.errors import ConfigError
-from tvc.log import EventLog
+from tvc.io.log import EventLog
+from tvc.protocol.codec import FaultMode
 
 
 def _fault(text: str) -> tuple[int, FaultMode, float]:
@@ -31,11 +31,20 @@ def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="TOML file laid over the packaged config/tvc.toml")
     p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
     p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
-    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="NODE:MODE[:VALUE]",
-                   help="inject a fault at start, e.g. 2:jam or 1:sensor_drift:0.5 (repeatable)")
+    p.add_argument(
+        "--fault",
+        type=_fault,
+        action="append",
+        default=[],
+        metavar="NODE:MODE[:VALUE]",
+        help="inject a fault at start, e.g. 2:jam or 1:sensor_drift:0.5 (repeatable)",
+    )
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until SIGTERM)")
-    p.add_argument("--offline", action="store_true",
-                   help="no bus: fly the paper's trajectory as fast as possible and print the tracking as JSON")
+    p.add_argument(
+        "--offline",
+        action="store_true",
+        help="no bus: fly the paper's trajectory as fast as possible and print the tracking as JSON",
+    )
     return p
 
 
@@ -80,12 +89,18 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     runner = SimRunner(sim, bus, log)
     signal.signal(signal.SIGTERM, lambda *_: runner._stop.set())
     signal.signal(signal.SIGINT, lambda *_: runner._stop.set())
-    log.event("started", interface=interface, channel=channel, nodes=list(sim.by_node),
-              physics_rate_hz=cfg.sim.physics_rate_hz)
+    log.event("started", interface=interface, channel=channel, nodes=list(sim.by_node), physics_rate_hz=cfg.sim.physics_rate_hz)
     try:
         runner.run(args.duration_s)
     finally:
         bus.shutdown()
-        log.event("stopped", frames_in=runner.frames_in, frames_out=runner.frames_out, send_errors=runner.send_errors,
-                  recv_errors=runner.recv_errors, backlog_dropped=runner.backlog_dropped, foreign_frames=sim.foreign_frames)
+        log.event(
+            "stopped",
+            frames_in=runner.frames_in,
+            frames_out=runner.frames_out,
+            send_errors=runner.send_errors,
+            recv_errors=runner.recv_errors,
+            backlog_dropped=runner.backlog_dropped,
+            foreign_frames=sim.foreign_frames,
+        )
     return 0

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_sim.plant import LegCommand
-from tvc.codec import (
+from tvc.config import Config
+from tvc.protocol.codec import (
     FAULT_CLASS,
     PROTOCOL_VERSION,
     Action,
@@ -40,10 +41,9 @@ from tvc.codec import (
     SimFault,
     Target,
 )
-from tvc.config import Config
+from tvc.units import NS_PER_S
 
 FIRMWARE_VERSION = 1.0
-_NS = 1_000_000_000
 _JAM_DETECT_S = 0.2
 _SPIKE_PERIOD_S = 0.5  # a spiking sensor: a burst every 0.5 s ...
 _SPIKE_LENGTH_S = 0.01  # ... lasting 10 ms
@@ -53,8 +53,9 @@ _SENSOR_RANGE_MARGIN_MM = 5.0
 _DRIVING = frozenset((FirmwareState.ENABLED, FirmwareState.HOLDING))
 _FORCE_LIMIT, _SENSOR_FAULT, _END_STOP = int(ErrorFlag.FORCE_LIMIT), int(ErrorFlag.SENSOR_FAULT), int(ErrorFlag.END_STOP)
 _FEEDBACK_FLAGS = {v: FeedbackFlag(v) for v in range(1 << 4)}
-_ERROR, _WATCHDOG, _AT_LIMIT, _SENSOR = (int(f) for f in (FeedbackFlag.ERROR, FeedbackFlag.WATCHDOG, FeedbackFlag.AT_LIMIT,
-                                                         FeedbackFlag.SENSOR))
+_ERROR, _WATCHDOG, _AT_LIMIT, _SENSOR = (
+    int(f) for f in (FeedbackFlag.ERROR, FeedbackFlag.WATCHDOG, FeedbackFlag.AT_LIMIT, FeedbackFlag.SENSOR)
+)
 _KP, _KI, _KD, _FORCE_LIMIT_N = ParamId.KP, ParamId.KI, ParamId.KD, ParamId.FORCE_LIMIT_N
 _WATCHDOG_MS, _FEEDBACK_HZ = ParamId.WATCHDOG_TIMEOUT_MS, ParamId.FEEDBACK_RATE_HZ
 _STROKE_MIN, _STROKE_MAX = ParamId.STROKE_MIN_MM, ParamId.STROKE_MAX_MM
@@ -108,9 +109,9 @@ class _Sensor:
         self.next_ns = now_ns + self.period_ns
         value = true_mm + self.bias_mm + self.drift_mm + (self._next_noise() if self.noise_mm else 0.0)
         if faults.spike_mm:
-            if now_ns - self.last_spike_ns >= _SPIKE_PERIOD_S * _NS:
+            if now_ns - self.last_spike_ns >= _SPIKE_PERIOD_S * NS_PER_S:
                 self.last_spike_ns = now_ns
-            if now_ns - self.last_spike_ns < _SPIKE_LENGTH_S * _NS:
+            if now_ns - self.last_spike_ns < _SPIKE_LENGTH_S * NS_PER_S:
                 value += faults.spike_mm
         if faults.stuck_mm is not None:
             value = faults.stuck_mm
@@ -134,16 +135,27 @@ class ActuatorFirmware:
         self.rng = rng
         self.faults = Faults()
         sim = cfg.sim
-        self.sensor = _Sensor(sim.sensor_resolution_mm, sim.sensor_noise_mm, sim.sensor_bias_mm[leg_index],
-                              int(_NS / sim.sensor_rate_hz), int(sim.sensor_latency_ms * 1e6), rng)
+        self.sensor = _Sensor(
+            sim.sensor_resolution_mm,
+            sim.sensor_noise_mm,
+            sim.sensor_bias_mm[leg_index],
+            int(NS_PER_S / sim.sensor_rate_hz),
+            int(sim.sensor_latency_ms * 1e6),
+            rng,
+        )
         self.specs = {
-            ParamId.KP: ParamSpec(0.0, 1e7), ParamId.KI: ParamSpec(0.0, 1e7), ParamId.KD: ParamSpec(0.0, 1e6),
+            ParamId.KP: ParamSpec(0.0, 1e7),
+            ParamId.KI: ParamSpec(0.0, 1e7),
+            ParamId.KD: ParamSpec(0.0, 1e6),
             ParamId.FORCE_LIMIT_N: ParamSpec(1.0, 1e5),
             ParamId.STROKE_MIN_MM: ParamSpec(cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm),
             ParamId.STROKE_MAX_MM: ParamSpec(cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm),
-            ParamId.FEEDBACK_RATE_HZ: ParamSpec(1.0, 2000.0), ParamId.WATCHDOG_TIMEOUT_MS: ParamSpec(10.0, 60000.0),
-            ParamId.HOME_LENGTH_MM: ParamSpec(0.0, 1048.0), ParamId.MAX_VELOCITY_MM_S: ParamSpec(1.0, 10000.0),
-            ParamId.PROTOCOL_VERSION: ParamSpec(0, 15, True), ParamId.FIRMWARE_VERSION: ParamSpec(0, 1e6, True),
+            ParamId.FEEDBACK_RATE_HZ: ParamSpec(1.0, 2000.0),
+            ParamId.WATCHDOG_TIMEOUT_MS: ParamSpec(10.0, 60000.0),
+            ParamId.HOME_LENGTH_MM: ParamSpec(0.0, 1048.0),
+            ParamId.MAX_VELOCITY_MM_S: ParamSpec(1.0, 10000.0),
+            ParamId.PROTOCOL_VERSION: ParamSpec(0, 15, True),
+            ParamId.FIRMWARE_VERSION: ParamSpec(0, 1e6, True),
         }
         self._power_up(now_ns)
 
@@ -151,11 +163,18 @@ class ActuatorFirmware:
     def _power_up(self, now_ns: int) -> None:
         a, sim = self.cfg.actuator, self.cfg.sim
         self.params = {
-            ParamId.KP: a.pid_p, ParamId.KI: a.pid_i, ParamId.KD: a.pid_d, ParamId.FORCE_LIMIT_N: sim.force_limit_n,
-            ParamId.STROKE_MIN_MM: self.cfg.limits.stroke_min_mm, ParamId.STROKE_MAX_MM: self.cfg.limits.stroke_max_mm,
-            ParamId.FEEDBACK_RATE_HZ: sim.feedback_rate_hz, ParamId.WATCHDOG_TIMEOUT_MS: float(sim.watchdog_timeout_ms),
-            ParamId.HOME_LENGTH_MM: 0.0, ParamId.MAX_VELOCITY_MM_S: sim.max_velocity_mm_s,
-            ParamId.PROTOCOL_VERSION: float(PROTOCOL_VERSION), ParamId.FIRMWARE_VERSION: FIRMWARE_VERSION,
+            ParamId.KP: a.pid_p,
+            ParamId.KI: a.pid_i,
+            ParamId.KD: a.pid_d,
+            ParamId.FORCE_LIMIT_N: sim.force_limit_n,
+            ParamId.STROKE_MIN_MM: self.cfg.limits.stroke_min_mm,
+            ParamId.STROKE_MAX_MM: self.cfg.limits.stroke_max_mm,
+            ParamId.FEEDBACK_RATE_HZ: sim.feedback_rate_hz,
+            ParamId.WATCHDOG_TIMEOUT_MS: float(sim.watchdog_timeout_ms),
+            ParamId.HOME_LENGTH_MM: 0.0,
+            ParamId.MAX_VELOCITY_MM_S: sim.max_velocity_mm_s,
+            ParamId.PROTOCOL_VERSION: float(PROTOCOL_VERSION),
+            ParamId.FIRMWARE_VERSION: FIRMWARE_VERSION,
         }
         self.state = FirmwareState.BOOT
         self.boot_ns = now_ns
@@ -335,7 +354,7 @@ class ActuatorFirmware:
 
     def command(self, now_ns: int, velocity_mms: float, dt_s: float) -> LegCommand:
         """The motor's action for this step; also runs the boot timer, watchdog and jam detection."""
-        if self.state == FirmwareState.BOOT and now_ns - self.boot_ns >= self.cfg.sim.boot_time_s * _NS:
+        if self.state == FirmwareState.BOOT and now_ns - self.boot_ns >= self.cfg.sim.boot_time_s * NS_PER_S:
             self.state = FirmwareState.IDLE
         params = self.params
         if self.state == FirmwareState.ENABLED and now_ns - self.last_target_ns > params[_WATCHDOG_MS] * 1e6:
@@ -366,7 +385,7 @@ class ActuatorFirmware:
             self.errors |= ErrorFlag.FORCE_LIMIT
         if self.saturated_since_ns is None:
             self.saturated_since_ns = now_ns
-        elif abs(velocity_mms) < 0.1 and now_ns - self.saturated_since_ns > _JAM_DETECT_S * _NS:
+        elif abs(velocity_mms) < 0.1 and now_ns - self.saturated_since_ns > _JAM_DETECT_S * NS_PER_S:
             self._fault(ErrorFlag.JAM)
         return self._set_command(self.force_cmd_n, 0.0, jammed)
 
@@ -383,18 +402,25 @@ class ActuatorFirmware:
         out, self.pending = self.pending, []
         if self.state != FirmwareState.BOOT and (self.feedback_due or now_ns >= self.next_feedback_ns):
             self.feedback_due = False
-            self.next_feedback_ns = now_ns + int(_NS / self.params[_FEEDBACK_HZ])
+            self.next_feedback_ns = now_ns + int(NS_PER_S / self.params[_FEEDBACK_HZ])
             errors = int(self.errors)
             flags = _ERROR if errors else 0
             if self.state == FirmwareState.HOLDING:
                 flags |= _WATCHDOG
-            if at_limit or errors & _FORCE_LIMIT and self.saturated_since_ns is not None:
+            if at_limit or (errors & _FORCE_LIMIT and self.saturated_since_ns is not None):
                 flags |= _AT_LIMIT
             if errors & _SENSOR_FAULT:
                 flags |= _SENSOR
             length = min(max(self.reading_mm, 0.0), 1048.575)
-            fb = Feedback(self.node, length, max(-327.68, min(327.67, velocity_mms)), max(-3276.8, min(3276.7, force_n)),
-                          self.state, _FEEDBACK_FLAGS[flags], self.counter)
+            fb = Feedback(
+                self.node,
+                length,
+                max(-327.68, min(327.67, velocity_mms)),
+                max(-3276.8, min(3276.7, force_n)),
+                self.state,
+                _FEEDBACK_FLAGS[flags],
+                self.counter,
+            )
             if self.faults.feedback_delay_ms > 0:
                 self.delayed.append((now_ns + int(self.faults.feedback_delay_ms * 1e6), fb))
             else:
@@ -402,7 +428,7 @@ class ActuatorFirmware:
         while self.delayed and self.delayed[0][0] <= now_ns:
             out.append(self.delayed.popleft()[1])
         if now_ns >= self.next_heartbeat_ns:
-            self.next_heartbeat_ns = now_ns + int(_NS / self.cfg.sim.heartbeat_rate_hz)
+            self.next_heartbeat_ns = now_ns + int(NS_PER_S / self.cfg.sim.heartbeat_rate_hz)
             out.append(Heartbeat(self.node, self.state, self.errors, self.rejected, (now_ns - self.boot_ns) // 1_000_000))
         if self.faults.silent:
             return []

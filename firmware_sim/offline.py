@@ -9,12 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.sim import Frame, Simulator
-from tvc.codec import GROUP_NODE, Action, Control, GroupTarget
 from tvc.config import Config
-from tvc.kinematics import Kinematics
-from tvc.workspace import Workspace
-
-_NS = 1_000_000_000
+from tvc.mechanism.kinematics import Kinematics
+from tvc.mechanism.workspace import Workspace
+from tvc.protocol.codec import GROUP_NODE, Action, Control, GroupTarget
+from tvc.units import NS_PER_S
 
 
 @dataclass(frozen=True)
@@ -43,8 +42,8 @@ def run_offline(cfg: Config, duration_s: float, command_rate_hz: float = 200.0, 
     kin = Kinematics(cfg.geometry)
     ws = Workspace(kin, cfg.limits)
     codec = sim.codec
-    period_ns = int(_NS / command_rate_hz)
-    boot_ns = int(cfg.sim.boot_time_s * _NS) + sim.step_ns
+    period_ns = int(NS_PER_S / command_rate_hz)
+    boot_ns = int(cfg.sim.boot_time_s * NS_PER_S) + sim.step_ns
 
     def send(msg: object) -> None:
         arbitration_id, data = codec.encode(msg)  # type: ignore[arg-type]
@@ -55,10 +54,10 @@ def run_offline(cfg: Config, duration_s: float, command_rate_hz: float = 200.0, 
     start_ns = sim.now_ns
     errors: list[float] = []
     lo, hi = math.inf, -math.inf
-    total_ns = int((duration_s + settle_s) * _NS)
+    total_ns = int((duration_s + settle_s) * NS_PER_S)
     targets = []  # the trajectory is computed before the clock starts: the factor is the simulator's alone
     for k in range(total_ns // period_ns + 1):
-        t_s = max(0.0, k * period_ns / _NS - settle_s)
+        t_s = max(0.0, k * period_ns / NS_PER_S - settle_s)
         blend = min(1.0, t_s / 2.0)  # ease in from home over 2 s: no step at the start
         a, b = paper_trajectory(t_s)
         c = ws.clamp(a * blend, b * blend)
@@ -75,7 +74,8 @@ def run_offline(cfg: Config, duration_s: float, command_rate_hz: float = 200.0, 
         if t_s > 0.0:
             errors.extend(np.abs(legs - np.array(target)))
     wall = time.perf_counter() - wall0
-    sim_s = (sim.now_ns - start_ns) / _NS
+    sim_s = (sim.now_ns - start_ns) / NS_PER_S
     err = np.array(errors)
-    return OfflineResult(sim_s, wall, sim_s / wall, cfg.sim.physics_rate_hz, float(np.sqrt(np.mean(err**2))),
-                         float(err.max()), lo, hi)
+    return OfflineResult(
+        sim_s, wall, sim_s / wall, cfg.sim.physics_rate_hz, float(np.sqrt(np.mean(err**2))), float(err.max()), lo, hi
+    )

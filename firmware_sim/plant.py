@@ -1,9 +1,10 @@
-"""The 3-RPS mechanism as the actuators feel it: forward dynamics of tvc.dynamics, fixed step. Pure.
+"""The 3-RPS mechanism as the actuators feel it: forward dynamics of tvc.mechanism.dynamics, fixed step. Pure.
 
 Each step integrates M(q)·q̈ = J_Lᵀ·F + Q_ext(q) - c(q, q̇) with the actuators' forces
 F = F_explicit - D·L̇ (the damping part implicit, so the stiff actuator loop stays stable at 1 kHz),
 then applies velocity constraints in leg space: a braked or jammed leg does not move, a leg at a
-mechanical end stop (``sim.end_stop_margin_mm`` beyond the stroke) does not move further out, no leg moves faster than the actuator's speed limit. The constraint
+mechanical end stop (``sim.end_stop_margin_mm`` beyond the stroke) does not move further out, no leg moves faster than the
+actuator's speed limit. The constraint
 impulses are the forces the brake, the jam or the end stop carry. M, Q_ext, c and J_L are recomputed at
 ``sim.model_refresh_hz`` and held in between (they change little in a few milliseconds); the leg
 lengths come from the exact inverse kinematics every step.
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tvc.config import Config
-from tvc.dynamics import Dynamics
+from tvc.mechanism.dynamics import Dynamics
 
 _MM = 1e-3
 
@@ -38,14 +39,18 @@ def _t(A: np.ndarray) -> Mat:
 
 
 def _mv(A: Mat, v: list[float]) -> list[float]:
-    return [A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
-            A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
-            A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2]]
+    return [
+        A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
+        A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
+        A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2],
+    ]
 
 
 def _mm(A: Mat, B: Mat) -> Mat:
-    return tuple(tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3))  # type: ignore[return-value]
-                 for i in range(3))
+    return tuple(
+        tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3))  # type: ignore[return-value]
+        for i in range(3)
+    )
 
 
 def _tr(A: Mat) -> Mat:
@@ -61,15 +66,17 @@ def _inv(A: Mat) -> Mat:
     if det == 0.0:
         raise ZeroDivisionError("singular 3x3 matrix")
     r = 1.0 / det
-    return ((co[0] * r, (c * h - b * i) * r, (b * f - c * e) * r),
-            (co[1] * r, (a * i - c * g) * r, (c * d - a * f) * r),
-            (co[2] * r, (b * g - a * h) * r, (a * e - b * d) * r))
+    return (
+        (co[0] * r, (c * h - b * i) * r, (b * f - c * e) * r),
+        (co[1] * r, (a * i - c * g) * r, (c * d - a * f) * r),
+        (co[2] * r, (b * g - a * h) * r, (a * e - b * d) * r),
+    )
 
 
 def _solve(A: list[list[float]], b: list[float]) -> list[float]:
     """Gaussian elimination with partial pivoting, for the 1 to 3 constrained legs of a step."""
     n = len(b)
-    A = [row[:] + [b[i]] for i, row in enumerate(A)]
+    A = [[*row[:], b[i]] for i, row in enumerate(A)]
     for c in range(n):
         p = max(range(c, n), key=lambda r: abs(A[r][c]))
         A[c], A[p] = A[p], A[c]
@@ -85,7 +92,7 @@ def _solve(A: list[list[float]], b: list[float]) -> list[float]:
 
 class Plant:
     """The integration runs in plain floats (3-vectors and 3x3 matrices): numpy's per-call cost is larger
-    than the arithmetic at this size. The model terms themselves come from ``tvc.dynamics`` (numpy)."""
+    than the arithmetic at this size. The model terms themselves come from ``tvc.mechanism.dynamics`` (numpy)."""
 
     def __init__(self, cfg: Config, dyn: Dynamics | None = None) -> None:
         self.cfg = cfg
@@ -137,8 +144,13 @@ class Plant:
         hit = self._K_cache.get(D)
         if hit is None:
             J, JT, M, dt = self.J, self.JT, self.M, self.dt_s
-            K = tuple(tuple(M[i][j] + dt * (JT[i][0] * D[0] * J[0][j] + JT[i][1] * D[1] * J[1][j] + JT[i][2] * D[2] * J[2][j])
-                            for j in range(3)) for i in range(3))
+            K = tuple(
+                tuple(
+                    M[i][j] + dt * (JT[i][0] * D[0] * J[0][j] + JT[i][1] * D[1] * J[1][j] + JT[i][2] * D[2] * J[2][j])
+                    for j in range(3)
+                )
+                for i in range(3)
+            )
             Kinv = _inv(K)  # type: ignore[arg-type]
             KinvJT = _mm(Kinv, JT)
             hit = self._K_cache[D] = (Kinv, _mm(J, KinvJT), KinvJT)
@@ -174,8 +186,11 @@ class Plant:
 
     def step(self, legs: list[LegCommand]) -> None:
         dt = self.dt_s
-        D = (0.0 if legs[0].locked else legs[0].damping_ns_m, 0.0 if legs[1].locked else legs[1].damping_ns_m,
-             0.0 if legs[2].locked else legs[2].damping_ns_m)
+        D = (
+            0.0 if legs[0].locked else legs[0].damping_ns_m,
+            0.0 if legs[1].locked else legs[1].damping_ns_m,
+            0.0 if legs[2].locked else legs[2].damping_ns_m,
+        )
         Fe = [0.0 if c.locked else c.force_n for c in legs]
         Kinv, A_full, KinvJT = self._implicit(D)
         JtF = _mv(self.JT, Fe)
@@ -190,7 +205,7 @@ class Plant:
         for i, c in enumerate(legs):
             if c.locked:
                 targets[i] = 0.0
-            elif L[i] <= lo and v_free[i] < 0.0 or L[i] >= hi and v_free[i] > 0.0:
+            elif (L[i] <= lo and v_free[i] < 0.0) or (L[i] >= hi and v_free[i] > 0.0):
                 targets[i] = 0.0
                 ends[i] = True
             elif abs(v_free[i]) > self.vmax_ms:

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import can
 
 from firmware_sim.sim import Frame, Simulator
-from tvc.can_io import FrameIO
-from tvc.codec import Command, split_id
-from tvc.log import EventLog
+from tvc.io.can_io import FrameIO
+from tvc.io.log import EventLog
+from tvc.io.worker import Worker
+from tvc.protocol.codec import Command, split_id
 
 _IDLE_WAKE_S = 0.005
 # A starved process catches its physics up in one go. Real firmware would have sent each feedback at its
@@ -19,10 +19,13 @@ _IDLE_WAKE_S = 0.005
 _BACKLOG_NS = 10_000_000
 
 
-class SimRunner:
+class SimRunner(Worker):
+    thread_name = "firmware_sim"
+
     """Feeds received frames to the simulator, advances it in real time and sends what it answers."""
 
     def __init__(self, sim: Simulator, bus: can.BusABC, log: EventLog | None = None) -> None:
+        super().__init__()
         self.sim = sim
         self.bus = bus
         self.io = FrameIO(bus)
@@ -32,8 +35,6 @@ class SimRunner:
         self.backlog_dropped = 0
         self.frames_in = 0
         self.frames_out = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._states = [fw.state for fw in sim.nodes]
 
     def run(self, duration_s: float | None = None) -> None:
@@ -62,8 +63,7 @@ class SimRunner:
                     sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, now))
             except (can.CanError, OSError) as exc:  # the interface went down (ENETDOWN): the firmware runs on
                 self.recv_errors += 1
-                if self.recv_errors in (1, 10, 100, 1000) or self.recv_errors % 10000 == 0:
-                    self.log.event("receive_failed", level="warning", count=self.recv_errors, error=str(exc))
+                self.log.limited("receive_failed", "receive_failed", error=str(exc))
 
     def _send(self, frame: Frame) -> None:
         try:
@@ -71,22 +71,15 @@ class SimRunner:
             self.frames_out += 1
         except can.CanError as exc:
             self.send_errors += 1
-            if self.send_errors in (1, 10, 100, 1000) or self.send_errors % 10000 == 0:
-                self.log.event("send_failed", level="warning", count=self.send_errors, error=str(exc))
+            self.log.limited("send_failed", "send_failed", error=str(exc))
 
     def _report_states(self) -> None:
         for i, fw in enumerate(self.sim.nodes):
             if fw.state != self._states[i]:
-                self.log.event("actuator_state", node=fw.node, state=fw.state.name, previous=self._states[i].name,
-                               error_flags=int(fw.errors))
+                self.log.event(
+                    "actuator_state", node=fw.node, state=fw.state.name, previous=self._states[i].name, error_flags=int(fw.errors)
+                )
                 self._states[i] = fw.state
 
-    def start(self) -> SimRunner:
-        self._thread = threading.Thread(target=self.run, name="firmware_sim", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+    def _run(self) -> None:
+        self.run()

@@ -8,10 +8,9 @@ import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
 from firmware_sim.plant import Plant
-from tvc.codec import GROUP_NODE, Codec, CodecError, FaultMode, Feedback, split_id
 from tvc.config import Config
-
-_NS = 1_000_000_000
+from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, FaultMode, Feedback, split_id
+from tvc.units import NS_PER_S
 
 
 @dataclass(frozen=True)
@@ -26,8 +25,9 @@ class Frame:
 
 
 class Simulator:
-    def __init__(self, cfg: Config, codec: Codec | None = None, node_ids: tuple[int, int, int] | None = None,
-                 start_ns: int = 0) -> None:
+    def __init__(
+        self, cfg: Config, codec: Codec | None = None, node_ids: tuple[int, int, int] | None = None, start_ns: int = 0
+    ) -> None:
         self.cfg = cfg
         self.codec = codec or Codec.from_file()
         self.plant = Plant(cfg)
@@ -35,7 +35,7 @@ class Simulator:
         ids = node_ids or cfg.can.node_ids
         self.nodes = [ActuatorFirmware(cfg, i, n, self.rng, start_ns) for i, n in enumerate(ids)]
         self.by_node = {fw.node: fw for fw in self.nodes}
-        self.step_ns = int(round(_NS / cfg.sim.physics_rate_hz))
+        self.step_ns = round(NS_PER_S / cfg.sim.physics_rate_hz)
         self.now_ns = start_ns
         self.inbox: list[Frame] = []
         self.foreign_frames = 0
@@ -80,7 +80,7 @@ class Simulator:
         inbox, self.inbox = self.inbox, []
         for frame in inbox:
             self._dispatch(frame)
-        dt_s = self.step_ns / _NS
+        dt_s = self.step_ns / NS_PER_S
         plant = self.plant
         velocities = plant.leg_velocities_list_mms()
         now = self.now_ns

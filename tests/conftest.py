@@ -1,4 +1,4 @@
-"""Shared fixtures, and the vcan route (tests/vcan_harness.py): native, or the vcan tests run in a UML guest."""
+"""Shared fixtures, and the vcan route (tests/support/vcan_harness.py): native, or the vcan tests run in a UML guest."""
 
 from __future__ import annotations
 
@@ -9,14 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from tests.support import ROOT, vcan_harness
 from tvc.config import Config, load_config
-from tvc.kinematics import Kinematics
-from tvc.workspace import Workspace
+from tvc.mechanism.kinematics import Kinematics
+from tvc.mechanism.workspace import Workspace
 
-sys.path.insert(0, str(Path(__file__).parent))
-import vcan_harness  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 _GUEST_SUMMARY: list[str] = []
 
 
@@ -63,23 +60,32 @@ class GuestSuite(pytest.Item):
     def runtest(self) -> None:
         venv_bin = Path(sys.executable).parent
         env = {k: v for k, v in os.environ.items() if k.startswith(("TVC_", "HYPOTHESIS")) or k in ("CI", "HOME", "LANG")}
-        env.update({"PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
-                    vcan_harness.CHANNEL_ENV: "vcan0", vcan_harness.ROUTE_ENV: self.route.description,
-                    "PYTHONUNBUFFERED": "1"})
+        env.update(
+            {
+                "PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+                vcan_harness.CHANNEL_ENV: "vcan0",
+                vcan_harness.ROUTE_ENV: self.route.description,
+                "PYTHONUNBUFFERED": "1",
+            }
+        )
         cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--color=no", "-q", "-rfEs", *self.nodeids]
         timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "900"))
         res = vcan_harness.run_in_guest(self.route.uml, cmd, ROOT, env, timeout)  # type: ignore[arg-type]
         inner = re.findall(r"in ([0-9.]+)s", res.output)
         inner_s = float(inner[-1]) if inner else float("nan")
         last = [ln for ln in res.output.splitlines() if re.search(r"\d+ (passed|failed|error)", ln)]
-        _GUEST_SUMMARY.append(f"vcan tests in the guest: {last[-1].strip(' =') if last else 'no summary'}; "
-                              f"guest run {res.seconds:.1f} s, of which the guest's pytest {inner_s:.1f} s")
+        _GUEST_SUMMARY.append(
+            f"vcan tests in the guest: {last[-1].strip(' =') if last else 'no summary'}; "
+            f"guest run {res.seconds:.1f} s, of which the guest's pytest {inner_s:.1f} s"
+        )
         _GUEST_SUMMARY.extend(ln.strip() for ln in res.output.splitlines() if ln.startswith("[report]"))
         log = Path("/tmp/tvc-vcan-guest.log")
         log.write_text(res.output)
         if res.timed_out:
-            raise AssertionError(f"the guest hung and was killed after {timeout:.0f} s ({vcan_harness.TIMEOUT_ENV}); "
-                                 f"its console is in {log}:\n{res.output[-4000:]}")
+            raise AssertionError(
+                f"the guest hung and was killed after {timeout:.0f} s ({vcan_harness.TIMEOUT_ENV}); "
+                f"its console is in {log}:\n{res.output[-4000:]}"
+            )
         if res.returncode != 0:
             raise AssertionError(f"vcan tests in the guest exited {res.returncode} (console in {log}):\n{res.output[-12000:]}")
 
@@ -100,8 +106,15 @@ def pytest_collection_modifyitems(session, config, items):
         return
     for item in vcan_items:
         items.remove(item)
-    items.append(GuestSuite.from_parent(session, name="vcan-guest", nodeids=[i.nodeid for i in vcan_items], route=route,
-                                        path=ROOT / "tests" / "vcan_harness.py"))
+    items.append(
+        GuestSuite.from_parent(
+            session,
+            name="vcan-guest",
+            nodeids=[i.nodeid for i in vcan_items],
+            route=route,
+            path=ROOT / "tests" / "support" / "vcan_harness.py",
+        )
+    )
 
 
 def pytest_terminal_summary(terminalreporter):

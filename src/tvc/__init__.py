@@ -13,7 +13,7 @@ from tvc.errors import (
     TvcError,
     WorkspaceError,
 )
-from tvc.kinematics import FKSolution, JointAngles, Kinematics, Pose
+from tvc.mechanism.kinematics import FKSolution, JointAngles, Kinematics, Pose
 
 __all__ = [
     "Config",

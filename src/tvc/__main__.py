@@ -1,5 +1,5 @@
 import sys
 
-from tvc.cli import main
+from tvc.tools.cli import main
 
 sys.exit(main())

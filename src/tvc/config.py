@@ -7,6 +7,7 @@ Units are in the key names (``_mm``, ``_deg``, ``_n``, ``_hz``, ``_s``).
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from collections.abc import Mapping
@@ -94,7 +95,9 @@ class _Table:
             raise ConfigError(self.key(name), f"must be a list of at least {min_len} numbers, found {value!r}")
         return tuple(_check_number(f"{self.key(name)}[{i}]", v, lo, hi, "") for i, v in enumerate(value))
 
-    def matrix(self, name: str, rows: int, cols: int, lo: float, hi: float, default: Any = _REQUIRED) -> tuple[tuple[float, ...], ...]:
+    def matrix(
+        self, name: str, rows: int, cols: int, lo: float, hi: float, default: Any = _REQUIRED
+    ) -> tuple[tuple[float, ...], ...]:
         value = self._get(name, default)
         if not isinstance(value, (list, tuple)) or len(value) != rows:
             raise ConfigError(self.key(name), f"must be a list of {rows} rows of {cols} numbers, found {value!r}")
@@ -113,7 +116,6 @@ class _Table:
         if unknown:
             known = ", ".join(sorted(self._seen))
             raise ConfigError(self.key(unknown[0]), f"unknown key (known keys here: {known})")
-
 
 
 def _check_number(key: str, value: Any, lo: float, hi: float, unit: str) -> float:
@@ -366,7 +368,9 @@ def _limits(t: _Table) -> LimitsConfig:
     if lim.stroke_min_mm >= lim.stroke_max_mm:
         raise ConfigError(t.key("stroke_min_mm"), f"{lim.stroke_min_mm} must be below stroke_max_mm {lim.stroke_max_mm}")
     if lim.revolute_min_deg >= lim.revolute_max_deg:
-        raise ConfigError(t.key("revolute_min_deg"), f"{lim.revolute_min_deg} must be below revolute_max_deg {lim.revolute_max_deg}")
+        raise ConfigError(
+            t.key("revolute_min_deg"), f"{lim.revolute_min_deg} must be below revolute_max_deg {lim.revolute_max_deg}"
+        )
     return lim
 
 
@@ -421,7 +425,7 @@ def _duct(t: _Table) -> DuctConfig:
     aoa = t.numbers("aoa_deg", 0.0, 90.0, min_len=2)
     speed = t.numbers("speed_ms", 0.0, 20.0, min_len=1)
     for key, axis in (("aoa_deg", aoa), ("speed_ms", speed)):
-        if any(b <= a for a, b in zip(axis, axis[1:])):
+        if any(b <= a for a, b in itertools.pairwise(axis)):
             raise ConfigError(t.key(key), f"{list(axis)} must increase strictly")
     rows, cols = len(speed), len(aoa)
     d = DuctConfig(
@@ -535,13 +539,18 @@ def _mavlink(t: _Table) -> MavlinkConfig:
     r, p, y = (math.radians(a) for a in m.mount_rpy_deg)
     aft = -(math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r))  # base z · body −x
     if aft < math.cos(math.radians(_MOUNT_AFT_MAX_DEG)):
-        raise ConfigError(t.key("mount_rpy_deg"), f"{list(m.mount_rpy_deg)} points the propeller axis (base z) "
-                                                  f"{math.degrees(math.acos(max(-1.0, min(1.0, aft)))):.0f}° from aft; "
-                                                  f"it must be within {_MOUNT_AFT_MAX_DEG:g}° (e.g. [0, -90, 0])")
+        raise ConfigError(
+            t.key("mount_rpy_deg"),
+            f"{list(m.mount_rpy_deg)} points the propeller axis (base z) "
+            f"{math.degrees(math.acos(max(-1.0, min(1.0, aft)))):.0f}° from aft; "
+            f"it must be within {_MOUNT_AFT_MAX_DEG:g}° (e.g. [0, -90, 0])",
+        )
     scheme = m.connection.split(":", 1)[0]
     if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") and not m.connection.startswith("/dev/"):
-        raise ConfigError(t.key("connection"), f"{m.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
-                                               "tcp:HOST:PORT or a serial device /dev/...[,BAUD]")
+        raise ConfigError(
+            t.key("connection"),
+            f"{m.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device /dev/...[,BAUD]",
+        )
     return m
 
 

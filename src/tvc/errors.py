@@ -1,11 +1,11 @@
 """The exceptions tvc raises.
 
-    TvcError
-     +-- ConfigError            a configuration file or value is invalid (names the key)
-     +-- KinematicsError        a pose the mechanism cannot take
-     |    +-- WorkspaceError    the pose exists but leaves the stroke, joint or tilt limits
-     |    +-- ForwardKinematicsError   no assembly mode on the home branch fits the leg lengths
-     +-- InputError             a request (CLI argument, setpoint) is malformed or non-finite
+TvcError
+ +-- ConfigError            a configuration file or value is invalid (names the key)
+ +-- KinematicsError        a pose the mechanism cannot take
+ |    +-- WorkspaceError    the pose exists but leaves the stroke, joint or tilt limits
+ |    +-- ForwardKinematicsError   no assembly mode on the home branch fits the leg lengths
+ +-- InputError             a request (CLI argument, setpoint) is malformed or non-finite
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Benchmarks: `python3 tests/bench/run.py [--quick] [--json FILE]` prints one JSON object.
+"""Benchmarks: `python3 -m tests.bench.run [--quick] [--json FILE]` (from the repository root) prints one JSON object.
 
 Run with any Python 3 from a fresh clone: it sets itself up as ./test does (the project's virtual
 environment and the Debian tools of the vcan harness) and re-runs itself in that environment.
@@ -25,8 +25,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "tests"))
+from tests.support import ROOT
 
 
 def in_project_venv() -> bool:
@@ -34,7 +33,7 @@ def in_project_venv() -> bool:
 
 
 def reexec_in_project_venv() -> None:
-    script = 'source "$0/bootstrap.sh" && debian_tools && exec python "$0/tests/bench/run.py" "$@"'
+    script = 'source "$0/bootstrap.sh" && debian_tools && cd "$0" && exec python -m tests.bench.run "$@"'
     os.execvp("bash", ["bash", "-c", script, str(ROOT), *sys.argv[1:]])
 
 
@@ -54,11 +53,10 @@ def timed(fn, n: int) -> list[int]:
 
 
 def kernels(quick: bool) -> dict:
-    from rig import Rig
-
+    from tests.support.rig import Rig
     from tvc.config import load_config
-    from tvc.core import TickInput
-    from tvc.kinematics import Kinematics
+    from tvc.control.tick import TickInput
+    from tvc.mechanism.kinematics import Kinematics
 
     cfg = load_config()
     kin = Kinematics(cfg.geometry)
@@ -76,9 +74,19 @@ def kernels(quick: bool) -> dict:
             t[0] += rig.period_ns
             fresh = tuple(replace(f, stamp_ns=t[0], frame_ns=t[0]) for f in fb)
             beat = tuple(replace(h, stamp_ns=t[0]) for h in hb)
-            out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, rig.mailbox.latest().__class__(
-                rig.mailbox.latest().mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg))))
+            out = core.tick(
+                TickInput(
+                    t[0],
+                    rig.period_ns,
+                    fresh,
+                    beat,
+                    rig.mailbox.latest().__class__(
+                        rig.mailbox.latest().mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg)
+                    ),
+                )
+            )
             bus.frames_for(out)
+
         return tick
 
     inside, outside = make_tick(8.0, 4.0), make_tick(20.0 * math.cos(1.0), 20.0 * math.sin(1.0))
@@ -91,7 +99,7 @@ def kernels(quick: bool) -> dict:
         "controller_tick_no_io": stats_us(timed(inside, n // 4)),
         "controller_tick_no_io_clamped": stats_us(timed(outside, n // 4)),
         "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
-                      "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad)",
+        "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad)",
     }
 
 
@@ -100,8 +108,12 @@ def simulator(quick: bool) -> dict:
     from tvc.config import load_config
 
     r = run_offline(load_config(), 3.0 if quick else 20.0)
-    return {"real_time_factor": r.real_time_factor, "physics_rate_hz": r.physics_rate_hz, "sim_s": r.sim_duration_s,
-            "conditions": "as fast as possible, 1 kHz physics, model terms at 50 Hz, the paper's circle"}
+    return {
+        "real_time_factor": r.real_time_factor,
+        "physics_rate_hz": r.physics_rate_hz,
+        "sim_s": r.sim_duration_s,
+        "conditions": "as fast as possible, 1 kHz physics, model terms at 50 Hz, the paper's circle",
+    }
 
 
 FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classical CAN, 11-bit id, worst-case stuffing
@@ -109,16 +121,22 @@ FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classi
 
 def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool, warm_s: float) -> dict:
     """The driver's loop in this process on socketcan, `tvc sim` in its own, candump in a third counting the bus."""
-    from tvc.app import build
     from tvc.config import load_config
-    from tvc.log import EventLog
+    from tvc.io.log import EventLog
+    from tvc.service.app import build
 
-    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
-                           stderr=subprocess.DEVNULL)
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel], stderr=subprocess.DEVNULL
+    )
     time.sleep(warm_s)
     tmp = Path(f"/tmp/tvc-bench-{os.getpid()}")
-    cfg = load_config(overrides={"control": {"rate_hz": rate_hz}, "mavlink": {"enabled": False},
-                                 "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)}})
+    cfg = load_config(
+        overrides={
+            "control": {"rate_hz": rate_hz},
+            "mavlink": {"enabled": False},
+            "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)},
+        }
+    )
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
     periods: list[int] = []
     built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
@@ -148,15 +166,21 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     sim.terminate()
     sim.wait(10)
     period_ns = 1e9 / rate_hz
-    err = [abs(p - period_ns) for p in periods[: ticks]]
+    err = [abs(p - period_ns) for p in periods[:ticks]]
     bits = sum(FRAME_BITS[n] * c for n, c in counts.items()) / seconds
     s = sorted(err)
-    return {"rate_hz": rate_hz, "telemetry": telemetry, "seconds": seconds, "ticks": ticks, "late_ticks": late,
-            "late_fraction": late / ticks if ticks else None,
-            "period_error_ms": {"p50": s[len(s) // 2] / 1e6, "p99": s[int(0.99 * (len(s) - 1))] / 1e6, "max": s[-1] / 1e6},
-            "driver_cpu_fraction_of_a_core": cpu,
-            "bus_frames_per_s": sum(counts.values()) / seconds,
-            "bus_load": {"1Mbit": bits / 1e6, "500kbit": bits / 5e5}}
+    return {
+        "rate_hz": rate_hz,
+        "telemetry": telemetry,
+        "seconds": seconds,
+        "ticks": ticks,
+        "late_ticks": late,
+        "late_fraction": late / ticks if ticks else None,
+        "period_error_ms": {"p50": s[len(s) // 2] / 1e6, "p99": s[int(0.99 * (len(s) - 1))] / 1e6, "max": s[-1] / 1e6},
+        "driver_cpu_fraction_of_a_core": cpu,
+        "bus_frames_per_s": sum(counts.values()) / seconds,
+        "bus_load": {"1Mbit": bits / 1e6, "500kbit": bits / 5e5},
+    }
 
 
 def latency(channel: str, seconds: float) -> dict:
@@ -169,11 +193,11 @@ def latency(channel: str, seconds: float) -> dict:
 
     import can
 
-    from tvc.codec import Codec, GroupTarget
     from tvc.config import load_config
-    from tvc.gimbal_map import GimbalMap, quaternion_from_euler
-    from tvc.kinematics import Kinematics
-    from tvc.mavlink_device import mavlink2_connection
+    from tvc.io.mavlink_device import mavlink2_connection
+    from tvc.mechanism.gimbal_map import GimbalMap, quaternion_from_euler
+    from tvc.mechanism.kinematics import Kinematics
+    from tvc.protocol.codec import Codec, GroupTarget
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -184,10 +208,27 @@ def latency(channel: str, seconds: float) -> dict:
     cfg = load_config(wide)
     codec, kin, mount = Codec.from_file(), Kinematics(cfg.geometry), GimbalMap(cfg.mavlink.mount_rpy_deg)
     home = kin.legs(0.0, 0.0)
-    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel],
-                           stderr=subprocess.DEVNULL)
-    run = subprocess.Popen([sys.executable, "-m", "tvc", "run", "--interface", "socketcan", "--channel", channel,
-                            "--config", str(wide), "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=subprocess.DEVNULL, cwd="/tmp")
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel], stderr=subprocess.DEVNULL
+    )
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tvc",
+            "run",
+            "--interface",
+            "socketcan",
+            "--channel",
+            channel,
+            "--config",
+            str(wide),
+            "--mavlink",
+            f"udpin:127.0.0.1:{port}",
+        ],
+        stderr=subprocess.DEVNULL,
+        cwd="/tmp",
+    )
     ap = mavlink2_connection(f"udpout:127.0.0.1:{port}", 1, 1)
     bus = can.Bus(interface="socketcan", channel=channel, can_filters=[{"can_id": 0x003, "can_mask": 0x7FF}])
     nan = math.nan
@@ -236,11 +277,15 @@ def latency(channel: str, seconds: float) -> dict:
         sim.wait(10)
         bus.shutdown()
         ap.close()
-    return {"setpoint_to_bus": stats_us(samples) if samples else None, "samples": len(samples), "missed": missed,
-            "rate_hz": cfg.control.rate_hz,
-            "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends; "
-                          "the first GroupTarget whose lengths move more than 0.05 mm towards the new setpoint; "
-                          "limiter opened wide (1000 deg/s, 100000 deg/s2)"}
+    return {
+        "setpoint_to_bus": stats_us(samples) if samples else None,
+        "samples": len(samples),
+        "missed": missed,
+        "rate_hz": cfg.control.rate_hz,
+        "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends; "
+        "the first GroupTarget whose lengths move more than 0.05 mm towards the new setpoint; "
+        "limiter opened wide (1000 deg/s, 100000 deg/s2)",
+    }
 
 
 def vcan_part(channel: str, quick: bool) -> dict:
@@ -248,9 +293,11 @@ def vcan_part(channel: str, quick: bool) -> dict:
     out = {"loops": [loop_over_vcan(channel, r, secs, False, warm) for r in (200.0, 500.0, 1000.0)]}
     on = loop_over_vcan(channel, 200.0, secs, True, warm)
     off = out["loops"][0]
-    out["telemetry_on_vs_off"] = {"p99_period_error_ms_on": on["period_error_ms"]["p99"],
-                                  "p99_period_error_ms_off": off["period_error_ms"]["p99"],
-                                  "ratio": on["period_error_ms"]["p99"] / max(off["period_error_ms"]["p99"], 1e-9)}
+    out["telemetry_on_vs_off"] = {
+        "p99_period_error_ms_on": on["period_error_ms"]["p99"],
+        "p99_period_error_ms_off": off["period_error_ms"]["p99"],
+        "ratio": on["period_error_ms"]["p99"] / max(off["period_error_ms"]["p99"], 1e-9),
+    }
     out["latency"] = latency(channel, 3.0 if quick else 20.0)
     return out
 
@@ -263,13 +310,18 @@ def main() -> int:
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
-    import vcan_harness
+    from tests.support import vcan_harness
 
     if args.vcan_only:  # inside the guest
         print(json.dumps(vcan_part(os.environ[vcan_harness.CHANNEL_ENV], args.quick)))
         return 0
-    result = {"date": time.strftime("%Y-%m-%d"), "python": platform.python_version(), "machine": platform.machine(),
-              "cpus": os.cpu_count(), "quick": args.quick}
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "quick": args.quick,
+    }
     result["kernels"] = kernels(args.quick)
     result["simulator"] = simulator(args.quick)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
@@ -278,9 +330,13 @@ def main() -> int:
         result["vcan"] = vcan_part(route.channel, args.quick)  # type: ignore[arg-type]
     elif route.kind == "guest":
         venv_bin = Path(sys.executable).parent
-        env = {"PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": os.environ.get("HOME", "/root"),
-               vcan_harness.CHANNEL_ENV: "vcan0", vcan_harness.ROUTE_ENV: route.description}
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--vcan-only"] + (["--quick"] if args.quick else [])
+        env = {
+            "PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+            "HOME": os.environ.get("HOME", "/root"),
+            vcan_harness.CHANNEL_ENV: "vcan0",
+            vcan_harness.ROUTE_ENV: route.description,
+        }
+        cmd = [sys.executable, "-m", "tests.bench.run", "--vcan-only"] + (["--quick"] if args.quick else [])
         res = vcan_harness.run_in_guest(route.uml, cmd, ROOT, env, 1800)  # type: ignore[arg-type]
         line = next((ln for ln in reversed(res.output.splitlines()) if ln.startswith("{")), None)
         result["vcan"] = json.loads(line) if line else {"error": res.output[-2000:]}

@@ -1,0 +1,79 @@
+"""What the driver knows of the bus, pure: the newest feedback and heartbeat per actuator, and counters.
+
+``ingest`` takes a received frame (id, data, flags, arrival time); everything that does not fit the
+protocol is rejected and counted by reason, never raised. ``frames_for`` turns a tick's output into
+frames to send. The CAN adapter and the virtual-time test rig share this.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from tvc.control.supervisor import LegFeedback, LegHeartbeat
+from tvc.control.tick import TickOutput
+from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, Control, Feedback, GroupTarget, Heartbeat, ParamAnswer, split_id
+
+
+class BusState:
+    def __init__(self, codec: Codec, node_ids: tuple[int, int, int]) -> None:
+        self.codec = codec
+        self.node_ids = node_ids
+        self.leg_of = {n: i for i, n in enumerate(node_ids)}
+        self.feedback: list[LegFeedback | None] = [None, None, None]
+        self.heartbeat: list[LegHeartbeat | None] = [None, None, None]
+        self.param_answers: list[ParamAnswer] = []
+        self.rejected: Counter[str] = Counter()
+        self.received = 0
+        self.error_frames = 0
+        self.counter = 0
+
+    def ingest(
+        self,
+        arbitration_id: int,
+        data: bytes,
+        stamp_ns: int,
+        is_extended_id: bool = False,
+        is_error_frame: bool = False,
+        is_remote_frame: bool = False,
+        frame_time_s: float | None = None,
+    ) -> None:
+        """``stamp_ns``: monotonic arrival time (staleness); ``frame_time_s``: the bus's own receive time
+        (SocketCAN's kernel timestamp), which stays right when the process reads late frames in a bunch."""
+        self.received += 1
+        if is_error_frame:
+            self.error_frames += 1
+            return
+        if is_remote_frame:
+            self.rejected["remote_frame"] += 1
+            return
+        node, _ = split_id(arbitration_id)
+        if is_extended_id or node not in self.leg_of:
+            self.rejected["foreign"] += 1 if node != GROUP_NODE or is_extended_id else 0
+            return
+        try:
+            msg = self.codec.decode(arbitration_id, data)
+        except CodecError as exc:
+            self.rejected[exc.reason] += 1
+            return
+        leg = self.leg_of[node]
+        if isinstance(msg, Feedback):
+            self.feedback[leg] = LegFeedback(
+                **vars(msg), stamp_ns=stamp_ns, frame_ns=int(frame_time_s * 1e9) if frame_time_s else stamp_ns
+            )
+        elif isinstance(msg, Heartbeat):
+            self.heartbeat[leg] = LegHeartbeat(**vars(msg), stamp_ns=stamp_ns)
+        elif isinstance(msg, ParamAnswer):
+            self.param_answers.append(msg)
+            del self.param_answers[:-32]
+        else:
+            self.rejected["unexpected_command"] += 1  # another driver on the bus, or an echo
+
+    def snapshot(self) -> tuple[tuple[LegFeedback | None, ...], tuple[LegHeartbeat | None, ...]]:
+        return tuple(self.feedback), tuple(self.heartbeat)
+
+    def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
+        frames = [self.codec.encode(Control(node, action)) for node, action in out.controls]
+        if out.group_target_mm is not None:
+            frames.append(self.codec.encode(GroupTarget(out.group_target_mm, self.counter)))
+            self.counter = (self.counter + 1) & 0xF
+        return frames

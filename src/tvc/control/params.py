@@ -1,0 +1,142 @@
+"""Field-tunable parameters, pure apart from the state file: names, ranges, validation, persistence.
+
+The MAVLink parameter protocol serves exactly this list. A value outside its range is refused (the
+current one stays); accepted values are written to a JSON state file and override the configuration at
+the next start. The control loop picks changes up between ticks through ``ParamStore.take_control``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from tvc.config import ControlConfig
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    name: str  # MAVLink param_id, at most 16 characters
+    section: str  # "control" or "mavlink"
+    key: str
+    lo: float
+    hi: float
+    unit: str
+    description: str
+
+
+PARAMS: tuple[ParamDef, ...] = (
+    ParamDef("TVC_KP", "control", "kp", 0.0, 20.0, "", "tilt PID proportional gain (rad/rad)"),
+    ParamDef("TVC_KI", "control", "ki", 0.0, 200.0, "1/s", "tilt PID integral gain"),
+    ParamDef("TVC_KD", "control", "kd", 0.0, 2.0, "s", "tilt PID derivative gain, on the measurement"),
+    ParamDef("TVC_CORR_MAX", "control", "correction_max_deg", 0.0, 10.0, "deg", "PID output limit"),
+    ParamDef("TVC_RATE_MAX", "control", "tilt_rate_max_deg_s", 1.0, 200.0, "deg/s", "limiter: tilt rate per axis"),
+    ParamDef("TVC_ACC_MAX", "control", "tilt_accel_max_deg_s2", 1.0, 5000.0, "deg/s/s", "limiter: tilt acceleration"),
+    ParamDef("TVC_LEG_SPD", "control", "leg_speed_max_mm_s", 1.0, 200.0, "mm/s", "fastest leg target motion"),
+    ParamDef("TVC_SP_TMO", "control", "setpoint_timeout_s", 0.1, 10.0, "s", "setpoint timeout, then neutral"),
+    ParamDef("TVC_FB_TMO", "control", "feedback_timeout_s", 0.01, 1.0, "s", "actuator feedback timeout"),
+    ParamDef("TVC_ATT_HZ", "mavlink", "status_rate_hz", 1.0, 50.0, "Hz", "GIMBAL_DEVICE_ATTITUDE_STATUS rate"),
+    ParamDef(
+        "TVC_TILT_MAX",
+        "limits",
+        "tilt_max_deg",
+        1.0,
+        45.0,
+        "deg",
+        "tilt limit; at most the configured limits.tilt_max_deg (the field narrows it, never widens it)",
+    ),
+)
+BY_NAME = {p.name: p for p in PARAMS}
+assert all(len(p.name) <= 16 for p in PARAMS)
+
+
+class ParamStore:
+    def __init__(
+        self, control: ControlConfig, status_rate_hz: float, state_file: Path | None, tilt_max_deg: float = 45.0
+    ) -> None:
+        self._lock = threading.Lock()
+        self.state_file = state_file
+        self._hi = {"TVC_TILT_MAX": tilt_max_deg}  # the configured mechanical limit bounds the field's
+        initial = {"mavlink": status_rate_hz, "limits": tilt_max_deg}
+        self.values: dict[str, float] = {}
+        for p in PARAMS:
+            self.values[p.name] = float(getattr(control, p.key)) if p.section == "control" else initial[p.section]
+        self.load_errors: list[str] = []
+        self._load()
+        self._control = control
+        self._pending: ControlConfig | None = self._apply(control)
+        self._pending_tilt: float | None = self.values["TVC_TILT_MAX"]
+
+    def range(self, name: str) -> tuple[float, float]:
+        p = BY_NAME[name]
+        return p.lo, min(p.hi, self._hi.get(name, p.hi))
+
+    def _accepts(self, name: str, value: object) -> bool:
+        if name not in BY_NAME or isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return False
+        lo, hi = self.range(name)
+        return lo <= value <= hi
+
+    def _load(self) -> None:
+        if self.state_file is None or not self.state_file.exists():
+            return
+        try:
+            saved = json.loads(self.state_file.read_text())
+        except (OSError, ValueError) as exc:
+            self.load_errors.append(f"{self.state_file}: {exc}")
+            return
+        for name, value in saved.items() if isinstance(saved, dict) else ():
+            if not self._accepts(name, value):
+                self.load_errors.append(f"{self.state_file}: ignored {name}={value!r}")
+                continue
+            self.values[name] = float(value)
+
+    def _apply(self, control: ControlConfig) -> ControlConfig:
+        return replace(control, **{p.key: self.values[p.name] for p in PARAMS if p.section == "control"})
+
+    def names(self) -> list[str]:
+        return [p.name for p in PARAMS]
+
+    def get(self, name: str) -> float | None:
+        with self._lock:
+            return self.values.get(name)
+
+    def set(self, name: str, value: float) -> tuple[bool, str]:
+        """(accepted, reason). A refused value leaves the current one in force."""
+        p = BY_NAME.get(name)
+        if p is None:
+            return False, "unknown"
+        if not self._accepts(name, value):
+            lo, hi = self.range(name)
+            return False, f"out of range [{lo}, {hi}]"
+        with self._lock:
+            self.values[name] = float(value)
+            if p.section == "control":
+                self._pending = self._apply(self._control)
+            elif p.section == "limits":
+                self._pending_tilt = float(value)
+            self._save()
+        return True, "ok"
+
+    def _save(self) -> None:
+        if self.state_file is None:
+            return
+        tmp = self.state_file.with_suffix(".tmp")
+        self.state_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(self.values, indent=1, sort_keys=True))
+        os.replace(tmp, self.state_file)
+
+    def take_tilt_max(self) -> float | None:
+        """The tuned tilt limit (deg), once after each change (the loop applies it)."""
+        with self._lock:
+            pending, self._pending_tilt = self._pending_tilt, None
+            return pending
+
+    def take_control(self) -> ControlConfig | None:
+        """The control section with the tuned values, once after each change (the loop applies it)."""
+        with self._lock:
+            pending, self._pending = self._pending, None
+            return pending

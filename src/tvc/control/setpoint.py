@@ -1,0 +1,155 @@
+"""Setpoints: what the thruster is asked to do, where it came from and when. The handoff is thread-safe.
+
+Every source (MAVLink, the local scripted source of the demo and tests) validates what it gets and
+puts a ``Setpoint`` into the ``SetpointMailbox``; the control tick reads only the newest one. A flood of
+setpoints therefore costs nothing in the tick: older ones are overwritten and counted.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import threading
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from tvc.errors import InputError
+
+MAX_ANGLE_RAD = math.radians(90.0)
+MAX_RATE_RADS = math.radians(360.0)
+
+
+class SetpointMode(enum.Enum):
+    ANGLE = "angle"  # go to (alpha, beta)
+    RATE = "rate"  # move at (alpha_rate, beta_rate)
+    NEUTRAL = "neutral"  # go to α = β = 0
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    mode: SetpointMode
+    stamp_ns: int  # monotonic time of arrival
+    origin: str  # "mavlink", "local", ...
+    alpha_rad: float = 0.0
+    beta_rad: float = 0.0
+    alpha_rate_rads: float = 0.0
+    beta_rate_rads: float = 0.0
+
+
+def validate(sp: Setpoint) -> Setpoint:
+    """Raise InputError for non-finite or absurd values; the workspace clamp handles merely large ones."""
+    values = (sp.alpha_rad, sp.beta_rad, sp.alpha_rate_rads, sp.beta_rate_rads)
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+        raise InputError(f"setpoint from {sp.origin} has non-finite values {values!r}")
+    if sp.mode == SetpointMode.ANGLE and max(abs(sp.alpha_rad), abs(sp.beta_rad)) > MAX_ANGLE_RAD:
+        raise InputError(
+            f"setpoint from {sp.origin}: angle beyond ±90° ({math.degrees(sp.alpha_rad):.1f}°, {math.degrees(sp.beta_rad):.1f}°)"
+        )
+    if sp.mode == SetpointMode.RATE and max(abs(sp.alpha_rate_rads), abs(sp.beta_rate_rads)) > MAX_RATE_RADS:
+        raise InputError(f"setpoint from {sp.origin}: rate beyond ±360°/s")
+    return sp
+
+
+class SetpointMailbox:
+    """The newest valid setpoint, handed from any thread to the control tick under a brief lock."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._latest: Setpoint | None = None
+        self.accepted = 0
+        self.superseded = 0
+        self.rejected: Counter[str] = Counter()
+        self.listeners: list[Callable[[Setpoint], None]] = []  # e.g. the recorder: every setpoint as received
+
+    def put(self, sp: Setpoint) -> bool:
+        try:
+            validate(sp)
+        except InputError:
+            self.reject(f"{sp.origin}_invalid")
+            return False
+        with self._lock:
+            if self._latest is not None:
+                self.superseded += 1
+            self._latest = sp
+            self.accepted += 1
+        for listener in self.listeners:
+            listener(sp)
+        return True
+
+    def reject(self, reason: str) -> None:
+        with self._lock:
+            self.rejected[reason] += 1
+
+    def latest(self) -> Setpoint | None:
+        with self._lock:
+            return self._latest
+
+    def counters(self) -> dict[str, int]:
+        with self._lock:
+            return {
+                "accepted": self.accepted,
+                "superseded": self.superseded,
+                **{f"rejected_{k}": v for k, v in self.rejected.items()},
+            }
+
+
+@dataclass(frozen=True)
+class ScriptStep:
+    until_s: float
+    kind: str  # "hold", "circle", "silence"
+    alpha_deg: float = 0.0
+    beta_deg: float = 0.0
+
+
+PAPER_AMPLITUDE_RAD = math.pi / 9
+
+
+def paper_circle(t_s: float) -> tuple[float, float]:
+    """α_s = (π/9)·sin t, β_s = (π/9)·cos t."""
+    return PAPER_AMPLITUDE_RAD * math.sin(t_s), PAPER_AMPLITUDE_RAD * math.cos(t_s)
+
+
+class ScriptedSource:
+    """A trajectory as a pure function of time since start: the demo's and the tests' autopilot stand-in."""
+
+    def __init__(self, steps: list[ScriptStep], origin: str = "local") -> None:
+        self.steps = steps
+        self.origin = origin
+        self.duration_s = steps[-1].until_s if steps else 0.0
+
+    def at(self, t_s: float, now_ns: int) -> Setpoint | None:
+        """The setpoint to send at t_s, or None during a 'silence' step (link loss)."""
+        begin = 0.0
+        for step in self.steps:
+            if t_s < step.until_s:
+                if step.kind == "silence":
+                    return None
+                if step.kind == "circle":
+                    a, b = paper_circle(t_s - begin)
+                    return Setpoint(SetpointMode.ANGLE, now_ns, self.origin, a, b)
+                return Setpoint(
+                    SetpointMode.ANGLE, now_ns, self.origin, math.radians(step.alpha_deg), math.radians(step.beta_deg)
+                )
+            begin = step.until_s
+        return None
+
+
+def script(name: str) -> ScriptedSource:
+    """Named local scripts: 'circle' flies the paper's circle; 'demo' adds steps, a link loss and the return."""
+    if name == "circle":
+        return ScriptedSource([ScriptStep(1e9, "circle")])
+    if name == "demo":
+        return ScriptedSource(
+            [
+                ScriptStep(2.0, "hold"),
+                ScriptStep(2.0 + 4 * math.pi, "circle"),
+                ScriptStep(17.0, "hold", 10.0, 0.0),
+                ScriptStep(20.0, "hold", -8.0, 8.0),
+                ScriptStep(23.0, "hold", 0.0, -12.0),
+                ScriptStep(26.0, "silence"),
+                ScriptStep(29.0, "hold", 5.0, 5.0),
+                ScriptStep(31.0, "hold"),
+            ]
+        )
+    raise InputError(f"unknown script {name!r}: 'circle' or 'demo'")

@@ -1,0 +1,126 @@
+"""Actuator health, pure: which faults are active this tick, and why.
+
+Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the checks are
+the ones the service state machine (``tvc.control.tick``) acts on:
+
+The faults, their conditions and their default actions are tabled once, in docs/faults.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from tvc.config import ControlConfig, LimitsConfig
+from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
+from tvc.units import NS_PER_S
+
+STROKE_TOLERANCE_MM = 0.5
+
+
+@dataclass(frozen=True, kw_only=True)
+class LegFeedback(Feedback):
+    """A feedback frame as heard."""
+
+    stamp_ns: int  # monotonic arrival
+    frame_ns: int = 0  # the bus's receive time of the frame (kernel timestamp); for rates between frames
+
+
+@dataclass(frozen=True, kw_only=True)
+class LegHeartbeat(Heartbeat):
+    """A heartbeat frame as heard."""
+
+    stamp_ns: int  # monotonic arrival
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str
+    leg: int | None  # 0-based leg, None for the whole service
+    detail: str
+
+
+@dataclass
+class _LegWatch:
+    last_stamp_ns: int = -1
+    last_frame_ns: int = -1
+    last_length_mm: float | None = None
+    frozen_since_ns: int | None = None
+    jump_until_ns: int = 0
+
+
+@dataclass
+class Health:
+    control: ControlConfig
+    limits: LimitsConfig
+    legs: list[_LegWatch] = field(default_factory=lambda: [_LegWatch(), _LegWatch(), _LegWatch()])
+    started_ns: int | None = None
+
+    def assess(
+        self,
+        now_ns: int,
+        feedback: tuple[LegFeedback | None, ...],
+        heartbeat: tuple[LegHeartbeat | None, ...],
+        targets_mm: tuple[float, float, float] | None,
+    ) -> list[Fault]:
+        c = self.control
+        faults: list[Fault] = []
+        if self.started_ns is None:
+            self.started_ns = now_ns
+        booting = now_ns - self.started_ns < c.startup_timeout_s * NS_PER_S
+        for i in range(3):
+            fb, hb, w = feedback[i], heartbeat[i], self.legs[i]
+            if (fb is None or hb is None) and booting:
+                pass
+            elif fb is None and hb is None:
+                faults.append(Fault("silent", i, f"not heard within {c.startup_timeout_s:g} s of start"))
+            elif fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * NS_PER_S:
+                faults.append(
+                    Fault("silent", i, "no feedback" if fb is None else f"no feedback for {(now_ns - fb.stamp_ns) / 1e6:.0f} ms")
+                )
+            elif hb is None or now_ns - hb.stamp_ns > c.heartbeat_timeout_s * NS_PER_S:
+                faults.append(
+                    Fault(
+                        "silent", i, "no heartbeat" if hb is None else f"no heartbeat for {(now_ns - hb.stamp_ns) / 1e6:.0f} ms"
+                    )
+                )
+            if hb is not None and (hb.state == FirmwareState.FAULT or hb.error_flags & FAULT_CLASS):
+                faults.append(Fault("actuator_fault", i, f"firmware {hb.state.name}, errors {hb.error_flags!r}"))
+            elif fb is not None and fb.state == FirmwareState.FAULT:
+                faults.append(Fault("actuator_fault", i, "firmware FAULT"))
+            if fb is None:
+                continue
+            L = fb.length_mm
+            if not self.limits.stroke_min_mm - STROKE_TOLERANCE_MM <= L <= self.limits.stroke_max_mm + STROKE_TOLERANCE_MM:
+                faults.append(
+                    Fault(
+                        "out_of_stroke",
+                        i,
+                        f"length {L:.3f} mm outside [{self.limits.stroke_min_mm}, {self.limits.stroke_max_mm}] mm",
+                    )
+                )
+            if fb.stamp_ns != w.last_stamp_ns:
+                # a real leg moves at most about twice its target speed: frames that arrive late or bunched
+                # are allowed the travel of the time between them
+                frame_ns = fb.frame_ns or fb.stamp_ns
+                dt_s = max(0.0, (frame_ns - w.last_frame_ns) / NS_PER_S) if w.last_frame_ns >= 0 else 0.0
+                w.last_frame_ns = frame_ns
+                allowed = c.max_leg_jump_mm + 2.0 * c.leg_speed_max_mm_s * dt_s
+                if w.last_length_mm is not None and abs(L - w.last_length_mm) > allowed:
+                    w.jump_until_ns = now_ns + int(c.stuck_time_s * NS_PER_S)
+                if w.last_length_mm is None or w.last_length_mm != L:
+                    w.frozen_since_ns = None
+                elif w.frozen_since_ns is None:
+                    w.frozen_since_ns = fb.stamp_ns
+                w.last_stamp_ns, w.last_length_mm = fb.stamp_ns, L
+            if now_ns < w.jump_until_ns:
+                faults.append(Fault("sensor_jump", i, f"length jumped by more than {c.max_leg_jump_mm} mm"))
+            if (
+                w.frozen_since_ns is not None
+                and targets_mm is not None
+                and not math.isnan(targets_mm[i])
+                and now_ns - w.frozen_since_ns > c.stuck_time_s * NS_PER_S
+                and abs(targets_mm[i] - L) > c.stuck_error_mm
+            ):
+                faults.append(Fault("sensor_stuck", i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
+        return faults

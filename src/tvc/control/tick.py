@@ -1,0 +1,459 @@
+"""One control tick, pure: read → estimate → supervise → limit → control → write.
+
+``ControlCore.tick`` takes the newest actuator feedback, the newest setpoint and the time (monotonic ns
+and the measured period) and returns what to put on the bus plus a status record for telemetry. It never
+reads a clock or touches a socket, so the tests run it in virtual time.
+
+The service states and their transitions are tabled once, in docs/driver.md.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+from tvc.config import Config, ControlConfig
+from tvc.control.controller import TiltController
+from tvc.control.limiter import TiltLimiter
+from tvc.control.setpoint import Setpoint, SetpointMode
+from tvc.control.supervisor import Fault, Health, LegFeedback, LegHeartbeat
+from tvc.errors import ForwardKinematicsError
+from tvc.mechanism.kinematics import FKSolution, Kinematics
+from tvc.mechanism.workspace import Workspace
+from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState
+from tvc.units import NS_PER_S
+
+_REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
+_NEUTRAL_DONE_RAD = math.radians(0.2)
+_IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
+_RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
+
+
+class ServiceState(enum.Enum):
+    WAITING = "waiting"
+    ENABLING = "enabling"
+    ACTIVE = "active"
+    HOLD = "hold"
+    DISABLED = "disabled"
+    ESTOP = "estop"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class Requests:
+    estop: bool = False
+    clear: bool = False
+    stop: bool = False
+
+
+@dataclass(frozen=True)
+class TickInput:
+    now_ns: int
+    period_ns: int
+    feedback: tuple[LegFeedback | None, LegFeedback | None, LegFeedback | None]
+    heartbeat: tuple[LegHeartbeat | None, LegHeartbeat | None, LegHeartbeat | None]
+    setpoint: Setpoint | None
+    requests: Requests = Requests()
+    bus_ok: bool = True
+
+
+@dataclass(frozen=True)
+class Estimate:
+    alpha_rad: float
+    beta_rad: float
+    gamma_rad: float
+    p_mm: tuple[float, float, float]
+    residual_mm: float
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    group_target_mm: tuple[float, float, float] | None
+    controls: tuple[tuple[int, Action], ...]  # (node or GROUP_NODE, action)
+    status: dict[str, Any]
+    events: tuple[dict[str, Any], ...]
+
+
+@dataclass
+class _Timers:
+    enable_sent_ns: int = -(10**18)
+    disable_sent_ns: int = -(10**18)
+    estop_sent_ns: int = -(10**18)
+    clear_sent_ns: int = -(10**18)
+    clears: int = 0
+    stop_since_ns: int | None = None
+
+
+@dataclass
+class Counters:
+    ticks: int = 0
+    fk_failures: int = 0
+    clamped_ticks: int = 0
+    leg_step_limited: int = 0
+    setpoint_timeouts: int = 0
+    stroke_clamped: int = 0
+
+
+class ControlCore:
+    def __init__(self, cfg: Config, node_ids: tuple[int, int, int] | None = None) -> None:
+        self.cfg = cfg
+        c = cfg.control
+        self.nodes = node_ids or cfg.can.node_ids
+        self.nominal_period_ns = round(1e9 / c.rate_hz)
+        self.kin = Kinematics(cfg.geometry)
+        m = c.stroke_margin_mm
+        self.ws = Workspace(
+            self.kin, replace(cfg.limits, stroke_min_mm=cfg.limits.stroke_min_mm + m, stroke_max_mm=cfg.limits.stroke_max_mm - m)
+        )
+        self.limiter = TiltLimiter(self.ws, math.radians(c.tilt_rate_max_deg_s), math.radians(c.tilt_accel_max_deg_s2))
+        self.controller = TiltController(self.kin, self.ws, c)
+        self.health = Health(c, cfg.limits)
+        self.state = ServiceState.WAITING
+        self.faults: list[Fault] = []
+        self.hold_mm: tuple[float, float, float] | None = None
+        self.targets_mm: tuple[float, float, float] | None = None
+        self.fk: FKSolution | None = None
+        self.timers = _Timers()
+        self.counters = Counters()
+        self.setpoint_fresh = False
+        self._setpoint_seen = False
+        self.estop_latched = False
+        self._rate_target: tuple[float, float] | None = None
+        self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
+        self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
+
+    def set_tilt_max(self, tilt_max_deg: float) -> None:
+        """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
+        self.tilt_max_rad = math.radians(min(tilt_max_deg, self.cfg.limits.tilt_max_deg))
+
+    def reconfigure(self, control: ControlConfig) -> None:
+        """Apply tuned control values (from the parameter protocol) between two ticks."""
+        self.cfg = replace(self.cfg, control=control)
+        self.limiter.rate_max = math.radians(control.tilt_rate_max_deg_s)
+        self.limiter.accel_max = math.radians(control.tilt_accel_max_deg_s2)
+        limit = math.radians(control.correction_max_deg)
+        for pid in (self.controller.pid_alpha, self.controller.pid_beta):
+            pid.kp, pid.ki, pid.kd, pid.limit = control.kp, control.ki, control.kd, limit
+        self.controller.leg_speed_max_mm_s = control.leg_speed_max_mm_s
+        self.health.control = control
+
+    # ------------------------------------------------------------------ estimate
+    def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
+        if any(f is None for f in feedback):
+            return None, None
+        legs = tuple(f.length_mm for f in feedback)  # type: ignore[union-attr]
+        try:
+            self.fk = self.kin.forward(legs, self.fk.leg_angles_rad if self.fk else None)  # type: ignore[arg-type]
+        except ForwardKinematicsError as exc:
+            self.counters.fk_failures += 1
+            self.fk = None
+            return None, str(exc)
+        p = self.fk.pose
+        return Estimate(p.alpha_rad, p.beta_rad, p.gamma_rad, p.p_mm, self.fk.residual_mm), None
+
+    # ------------------------------------------------------------------ tick
+    def tick(self, inp: TickInput) -> TickOutput:
+        self.counters.ticks += 1
+        now = inp.now_ns
+        # the measured period, but a late tick integrates at most two nominal periods: a stalled process must
+        # not make the PID's integral or the limiter jump (the leg-step limit would then cut it into a step)
+        dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / NS_PER_S
+        events: list[dict[str, Any]] = []
+        controls: list[tuple[int, Action]] = []
+        measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
+        est, fk_error = self._estimate(inp.feedback)
+        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self.targets_mm)
+        if fk_error is not None:
+            faults.append(Fault("fk_failure", None, fk_error))
+        if not inp.bus_ok:
+            faults.append(Fault("bus_error", None, "sending to the bus fails"))
+        if self.state != ServiceState.STOPPING and any(
+            hb is not None and hb.state == FirmwareState.ESTOP and hb.stamp_ns > self.timers.clear_sent_ns + _IN_FLIGHT_NS
+            for hb in inp.heartbeat
+        ):
+            self.estop_latched = True  # someone else e-stopped the actuators
+        events += self._fault_events(faults)
+        self.faults = faults
+        events += self._freshness(now, inp.setpoint)
+
+        if inp.requests.estop:
+            self.estop_latched = True
+        previous = self.state
+        if inp.requests.stop and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
+            self.state = ServiceState.STOPPING
+            self.timers.stop_since_ns = now
+        elif self.estop_latched and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
+            if inp.requests.clear:
+                self.estop_latched = False
+                controls.append((GROUP_NODE, Action.CLEAR_FAULT))
+                self.timers.clear_sent_ns = now
+                self.state = ServiceState.WAITING
+            else:
+                self.state = ServiceState.ESTOP
+
+        group: tuple[float, float, float] | None = None
+        if self.state == ServiceState.ESTOP:
+            if now - self.timers.estop_sent_ns >= _REPEAT_NS:
+                controls.append((GROUP_NODE, Action.ESTOP))
+                self.timers.estop_sent_ns = now
+        elif self.state == ServiceState.STOPPING:
+            group = self._stopping(now, dt, est, inp, controls)
+        elif self.state != ServiceState.STOPPED:
+            group = self._run(now, dt, est, measured, faults, inp, controls)  # type: ignore[arg-type]
+
+        if group is not None:
+            group = self._inside_stroke(group)
+            self.targets_mm = group
+        if self.state != previous:
+            events.append(
+                {"event": "state", "state": self.state.value, "previous": previous.value, "faults": [f.kind for f in faults]}
+            )
+        status = self._status(inp, est, measured, group)
+        return TickOutput(group, tuple(controls), status, tuple(events))
+
+    def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The last line of defence: no target ever leaves the stroke (a measured overshoot must not leak in)."""
+        lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
+        inside = tuple(min(hi, max(lo, x)) for x in legs)
+        if inside != legs:
+            self.counters.stroke_clamped += 1
+            self.controller.hold(inside)  # type: ignore[arg-type]
+        return inside  # type: ignore[return-value]
+
+    def _fault_events(self, faults: list[Fault]) -> list[dict[str, Any]]:
+        old = {(f.kind, f.leg) for f in self.faults}
+        new = {(f.kind, f.leg) for f in faults}
+        out = [{"event": "fault", "kind": f.kind, "leg": f.leg, "detail": f.detail} for f in faults if (f.kind, f.leg) not in old]
+        out += [{"event": "fault_cleared", "kind": k, "leg": leg} for k, leg in sorted(old - new, key=str)]
+        return out
+
+    def _action_for(self, faults: list[Fault]) -> str | None:
+        actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults}
+        if "disable" in actions:
+            return "disable"
+        return "hold" if actions else None
+
+    def _run(
+        self,
+        now: int,
+        dt: float,
+        est: Estimate | None,
+        measured: tuple[float, float, float],
+        faults: list[Fault],
+        inp: TickInput,
+        controls: list,
+    ) -> tuple[float, float, float] | None:
+        action = self._action_for(faults)
+        heard = all(f is not None for f in inp.feedback) and all(h is not None for h in inp.heartbeat)
+        if self.state == ServiceState.WAITING and (not heard or any(f.kind == "silent" for f in faults)):
+            return None  # still waiting for the actuators to be heard: reported, not acted on
+        if action is not None:
+            return self._faulted(now, action, measured, faults, inp, controls)
+        if self.state in (ServiceState.WAITING, ServiceState.HOLD, ServiceState.DISABLED):
+            self.state = ServiceState.ENABLING
+        if now - self.timers.clear_sent_ns > _RETRY_RESET_FACTOR * self.cfg.control.fault_retry_s * NS_PER_S:
+            self.timers.clears = 0
+        if self.state == ServiceState.ENABLING:
+            states = [f.state for f in inp.feedback]  # type: ignore[union-attr]
+            idle = [i for i, s in enumerate(states) if s == FirmwareState.IDLE]
+            if idle:
+                if now - self.timers.enable_sent_ns >= self.cfg.control.enable_timeout_s * NS_PER_S:
+                    controls.extend((self.nodes[i], Action.ENABLE) for i in idle)
+                    self.timers.enable_sent_ns = now
+                return None
+            if all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states) and est is not None:
+                self.limiter.reset(est.alpha_rad, est.beta_rad)
+                self.controller.reset(measured)
+                self._rate_target = None
+                self.state = ServiceState.ACTIVE
+            else:
+                return None
+        return self._track(now, dt, est, inp)
+
+    def _faulted(
+        self, now: int, action: str, measured: tuple[float, float, float], faults: list[Fault], inp: TickInput, controls: list
+    ) -> tuple[float, float, float] | None:
+        if action == "disable":
+            if self.state != ServiceState.DISABLED or now - self.timers.disable_sent_ns >= _REPEAT_NS * 5:
+                controls.append((GROUP_NODE, Action.DISABLE))
+                self.timers.disable_sent_ns = now
+            self.state = ServiceState.DISABLED
+            self.hold_mm = None
+            if (
+                any(f.kind == "actuator_fault" for f in faults)
+                and self.timers.clears < self.cfg.control.fault_retries
+                and now - self.timers.clear_sent_ns >= self.cfg.control.fault_retry_s * NS_PER_S
+            ):
+                for f in faults:
+                    if f.kind == "actuator_fault" and f.leg is not None:
+                        controls.append((self.nodes[f.leg], Action.CLEAR_FAULT))
+                self.timers.clear_sent_ns = now
+                self.timers.clears += 1
+            return None
+        if self.state != ServiceState.HOLD or self.hold_mm is None:
+            self.hold_mm = self._hold_lengths(measured)
+        self.state = ServiceState.HOLD
+        if self.hold_mm is None:
+            return None
+        self.controller.hold(self.hold_mm)  # type: ignore[arg-type]
+        return self.hold_mm
+
+    def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
+        """Where to hold: the last targets (a faulty reading must not move a leg), else plausible measurements."""
+        if self.targets_mm is not None:
+            return self.targets_mm
+        lim = self.cfg.limits
+        if all(lim.stroke_min_mm <= m <= lim.stroke_max_mm for m in measured):
+            return measured
+        return None
+
+    def _freshness(self, now: int, sp: Setpoint | None) -> list[dict[str, Any]]:
+        """Is the newest setpoint younger than the timeout? Tracked every tick, whatever the state; the
+        changes are events (received, lost, resumed)."""
+        timeout_s = self.cfg.control.setpoint_timeout_s
+        fresh = sp is not None and now - sp.stamp_ns <= timeout_s * NS_PER_S
+        events: list[dict[str, Any]] = []
+        if self.setpoint_fresh and not fresh:
+            self.counters.setpoint_timeouts += 1
+            events.append(
+                {
+                    "event": "setpoint",
+                    "kind": "lost",
+                    "origin": sp.origin if sp else None,
+                    "detail": f"no setpoint for {timeout_s:g} s: {self.cfg.control.fault_actions.setpoint_timeout}",
+                }
+            )
+        elif fresh and not self.setpoint_fresh:
+            kind = "resumed" if self._setpoint_seen else "received"
+            events.append({"event": "setpoint", "kind": kind, "origin": sp.origin, "detail": f"from {sp.origin}"})  # type: ignore[union-attr]
+            self._setpoint_seen = True
+        self.setpoint_fresh = fresh
+        return events
+
+    def _wanted(self, now: int, dt: float, sp: Setpoint | None) -> tuple[float, float] | None:
+        """The tilt the setpoint asks for, or None when it is stale (neutral or hold per config)."""
+        if not self.setpoint_fresh or sp is None:
+            self._rate_target = None
+            return None
+        if sp.mode == SetpointMode.NEUTRAL:
+            self._rate_target = None
+            return 0.0, 0.0
+        if sp.mode == SetpointMode.RATE:
+            a0, b0 = self._rate_target or (self.limiter.alpha, self.limiter.beta)
+            asked = (a0 + sp.alpha_rate_rads * dt, b0 + sp.beta_rate_rads * dt)
+            # a step that would leave the reachable set is not taken: the target stops at the boundary (within
+            # one tick's step) and does not slide along it, so an axis that is not commanded does not move
+            outside = self.ws.clamp(*asked).clamped or math.hypot(*asked) > self.tilt_max_rad
+            self._rate_target = (a0, b0) if outside else asked
+            self._requested = asked  # the integrated rate before the limit: what the limit flags compare
+            return self._rate_target
+        self._rate_target = None
+        return sp.alpha_rad, sp.beta_rad
+
+    def _track(self, now: int, dt: float, est: Estimate | None, inp: TickInput) -> tuple[float, float, float] | None:
+        if est is None:
+            return None
+        self._requested = None
+        wanted = self._wanted(now, dt, inp.setpoint)
+        if wanted is None:
+            if self.cfg.control.fault_actions.setpoint_timeout == "hold":
+                wanted = (self.limiter.alpha, self.limiter.beta)
+            else:
+                wanted = (0.0, 0.0)
+        requested = self._requested or wanted
+        self._requested = requested
+        rho = math.hypot(*wanted)
+        if rho > self.tilt_max_rad:  # the field's tilt limit: the limiter then approaches it at its rates
+            wanted = (wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho)
+        lim = self.limiter.update(wanted[0], wanted[1], dt)
+        if requested != wanted and not lim.at_limit:
+            lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
+        out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        self._last_limited = lim
+        self._last_control = out
+        if lim.at_limit:
+            self.counters.clamped_ticks += 1
+        if out.leg_step_limited:
+            self.counters.leg_step_limited += 1
+        return out.legs_mm
+
+    def _stopping(
+        self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list
+    ) -> tuple[float, float, float] | None:
+        elapsed = now - (self.timers.stop_since_ns or now)
+        limit_ns = self.cfg.control.stop_timeout_s * NS_PER_S
+        states = [f.state if f else None for f in inp.feedback]
+        neutral_ok = est is not None and all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states)
+        if neutral_ok and elapsed < 0.6 * limit_ns:
+            assert est is not None
+            lim = self.limiter.update(0.0, 0.0, dt)
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+            if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
+                return out.legs_mm
+        if all(s in (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None) for s in states) or elapsed >= limit_ns:
+            self.state = ServiceState.STOPPED
+            return None
+        if now - self.timers.disable_sent_ns >= _REPEAT_NS:
+            controls.append((GROUP_NODE, Action.DISABLE))
+            self.timers.disable_sent_ns = now
+        return None
+
+    # ------------------------------------------------------------------ status
+    def _status(self, inp: TickInput, est: Estimate | None, measured: tuple, group: tuple | None) -> dict[str, Any]:
+        sp = inp.setpoint
+        lim = getattr(self, "_last_limited", None)
+        ctl = getattr(self, "_last_control", None)
+        active = self.state == ServiceState.ACTIVE
+        return {
+            "state": self.state.value,
+            "faults": [{"kind": f.kind, "leg": f.leg, "detail": f.detail} for f in self.faults],
+            "setpoint": None
+            if sp is None
+            else {
+                "mode": sp.mode.value,
+                "origin": sp.origin,
+                "alpha_deg": math.degrees(sp.alpha_rad),
+                "beta_deg": math.degrees(sp.beta_rad),
+                "age_s": (inp.now_ns - sp.stamp_ns) / NS_PER_S,
+            },
+            "setpoint_fresh": self.setpoint_fresh,
+            "setpoint_timeout_s": self.cfg.control.setpoint_timeout_s,
+            "tilt_max_deg": math.degrees(self.tilt_max_rad),
+            "limited": None
+            if lim is None or not active
+            else {
+                "alpha_deg": math.degrees(lim.alpha_rad),
+                "beta_deg": math.degrees(lim.beta_rad),
+                "at_limit": lim.at_limit,
+                "rate_limited": lim.rate_limited,
+                "requested_deg": [math.degrees(x) for x in self._requested or (0.0, 0.0)],
+            },
+            "correction_deg": None
+            if ctl is None or not active
+            else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
+            "estimate": None
+            if est is None
+            else {
+                "alpha_deg": math.degrees(est.alpha_rad),
+                "beta_deg": math.degrees(est.beta_rad),
+                "gamma_deg": math.degrees(est.gamma_rad),
+                "p_mm": list(est.p_mm),
+                "residual_mm": est.residual_mm,
+            },
+            "legs_target_mm": None if group is None else list(group),
+            "legs_measured_mm": [None if math.isnan(m) else m for m in measured],
+            "forces_n": [f.force_n if f else None for f in inp.feedback],
+            "actuators": [
+                None if f is None else {"state": f.state.name, "flags": int(f.flags), "counter": f.counter} for f in inp.feedback
+            ],
+            "heartbeats": [
+                None
+                if h is None
+                else {"state": h.state.name, "error_flags": int(h.error_flags), "rejected_frames": h.rejected_frames}
+                for h in inp.heartbeat
+            ],
+            "counters": dict(self.counters.__dict__),
+        }

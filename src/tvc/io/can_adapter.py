@@ -1,0 +1,148 @@
+"""Adapter: the actuators' CAN bus. Receives into ``BusState``, sends a tick's frames, never raises into the loop.
+
+Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN).
+
+``send`` failures (python-can raises ``CanOperationError`` at once on ENOBUFS, #2004) are counted and the
+frame is dropped: the next tick sends fresh targets anyway. A bus that fails to receive (interface down or
+gone) is closed and reopened at most once a second. ``bus_ok`` turns false after sends have failed
+continuously for ``_BUS_DOWN_S``; the supervisor then applies its ``bus_error`` action.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import can
+
+from tvc.control.bus_state import BusState
+from tvc.io.can_io import FrameIO
+from tvc.io.log import EventLog
+
+_BUS_DOWN_S = 0.1
+_REOPEN_S = 1.0
+_DRAIN_MAX = 256
+
+
+class ActuatorBus:
+    def __init__(
+        self,
+        open_bus: Callable[[], can.BusABC],
+        state: BusState,
+        log: EventLog,
+        raw_sink: Callable[[can.Message, bool], None] | None = None,
+    ) -> None:
+        self._open = open_bus
+        self.state = state
+        self.log = log
+        self.raw_sink = raw_sink  # (message, sent) for the recorder; must not block
+        self.bus: can.BusABC | None = None
+        self.io: FrameIO | None = None
+        self.send_errors = 0
+        self.recv_errors = 0
+        self.reopens = 0
+        self._failing_since_ns: int | None = None
+        self._next_open_ns = 0
+        self._ensure_open(time.monotonic_ns())
+
+    def _ensure_open(self, now_ns: int) -> bool:
+        if self.bus is not None:
+            return True
+        if now_ns < self._next_open_ns:
+            return False
+        self._next_open_ns = now_ns + int(_REOPEN_S * 1e9)
+        try:
+            self.bus = self._open()
+            self.io = FrameIO(self.bus)
+            self.reopens += 1
+            if self.reopens > 1:
+                self.log.event("can_reopened", reopens=self.reopens - 1)
+            return True
+        except (can.CanError, OSError, ValueError) as exc:
+            self.log.event("can_open_failed", level="error", error=str(exc))
+            return False
+
+    def counters(self) -> dict[str, int]:
+        """What went wrong on the bus itself besides failed sends (``can_send_errors``): error frames heard,
+        failed receives, reopens."""
+        return {"error_frames": self.state.error_frames, "receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
+
+    def _drop_bus(self, exc: Exception) -> None:
+        self.recv_errors += 1
+        self.log.event("can_receive_failed", level="error", error=str(exc), count=self.recv_errors)
+        try:
+            if self.bus is not None:
+                self.bus.shutdown()
+        except (can.CanError, OSError):
+            pass
+        self.bus = None
+        self.io = None
+
+    def receive_until(self, deadline_ns: int, now_ns: int) -> int:
+        """Sleep until the deadline, then take every frame that came meanwhile; return the clock at the wake.
+
+        ``now_ns`` is the caller's latest clock reading. One wake and one clock read per tick, however many
+        frames arrive: a frame is only used at the tick, and on some kernels (user-mode Linux) every wake and
+        clock read is expensive. Frames are stamped with the wake time (at most one period late) and keep
+        the bus's own receive time for rates. At most ``_DRAIN_MAX`` frames are taken per tick; a flood
+        beyond that waits in the socket for the next tick.
+        """
+        now = now_ns
+        if deadline_ns > now:
+            time.sleep((deadline_ns - now) / 1e9)
+            now = time.monotonic_ns()
+        if not self._ensure_open(now):
+            return now
+        assert self.io is not None
+        ingest, raw_sink, recv = self.state.ingest, self.raw_sink, self.io.recv_nowait
+        for _ in range(_DRAIN_MAX):
+            try:
+                msg = recv()
+            except (can.CanError, OSError) as exc:
+                self._drop_bus(exc)
+                return now
+            if msg is None:
+                break
+            ingest(
+                msg.arbitration_id,
+                bytes(msg.data),
+                now,
+                msg.is_extended_id,
+                msg.is_error_frame,
+                msg.is_remote_frame,
+                frame_time_s=msg.timestamp,
+            )
+            if raw_sink is not None:
+                raw_sink(msg, False)
+        return now
+
+    def send(self, frames: list[tuple[int, bytes]], now_ns: int) -> None:
+        for arbitration_id, data in frames:
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+            if not self._ensure_open(now_ns):
+                self._failed(now_ns, "bus not open")
+                continue
+            assert self.io is not None
+            try:
+                self.io.send(msg)
+            except (can.CanError, OSError) as exc:
+                self._failed(now_ns, str(exc))
+                continue
+            self._failing_since_ns = None
+            if self.raw_sink is not None:
+                self.raw_sink(msg, True)
+
+    def _failed(self, now: int, error: str) -> None:
+        self.send_errors += 1
+        if self._failing_since_ns is None:
+            self._failing_since_ns = now
+        self.log.limited("can_send_failed", "can_send_failed", error=error)
+
+    def bus_ok(self, now_ns: int) -> bool:
+        return self._failing_since_ns is None or now_ns - self._failing_since_ns < _BUS_DOWN_S * 1e9
+
+    def close(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+            self.io = None

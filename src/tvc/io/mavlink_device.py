@@ -1,0 +1,484 @@
+"""Adapter: the thruster as a MAVLink Gimbal Protocol v2 gimbal device. The only module that imports pymavlink.
+
+Like ArduPilot's AP_Mount frontend, it decodes, validates (NaNs, modes, targets) and answers with an
+honest MAV_RESULT; the control loop never waits for it. Its own thread receives and sends:
+- HEARTBEAT at 1 Hz as MAV_TYPE_GIMBAL, system_status from the service state;
+- MAV_CMD_REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION) → COMMAND_ACK + the message, limits from the workspace;
+  MAV_CMD_DO_FLIGHTTERMINATION param1=1 → e-stop, param1=0 → clear; every other command → UNSUPPORTED;
+- GIMBAL_DEVICE_SET_ATTITUDE (angle or rate mode, RETRACT/NEUTRAL) → the setpoint mailbox;
+- GIMBAL_DEVICE_ATTITUDE_STATUS at ``status_rate_hz`` from the FK estimate, failure flags from the faults;
+- the parameter protocol over ``tvc.control.params``; MAVLink 2 signing with a persisted timestamp;
+- STATUSTEXT when the setpoint link is lost (neutral) and when it returns.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from tvc.config import Config
+from tvc.control.params import ParamStore
+from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
+from tvc.errors import ConfigError
+from tvc.io.log import EventLog
+from tvc.io.worker import Worker
+from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
+from tvc.mechanism.workspace import Workspace
+
+GIMBAL_DEVICE_INFORMATION = 283
+FLAG_RETRACT, FLAG_NEUTRAL, FLAG_ROLL_LOCK, FLAG_PITCH_LOCK, FLAG_YAW_LOCK = 1, 2, 4, 8, 16
+FLAG_YAW_IN_VEHICLE_FRAME, FLAG_YAW_IN_EARTH_FRAME = 32, 64
+FAIL_AT_PITCH_LIMIT, FAIL_AT_YAW_LIMIT, FAIL_ENCODER, FAIL_MOTOR, FAIL_SOFTWARE, FAIL_COMMS = 2, 4, 8, 32, 64, 128
+CAP_HAS_NEUTRAL, CAP_HAS_PITCH_AXIS, CAP_HAS_PITCH_FOLLOW, CAP_HAS_YAW_AXIS, CAP_HAS_YAW_FOLLOW = 2, 16, 32, 128, 256
+CAP_HAS_RETRACT = 1
+_MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
+_AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
+_FAULT_FLAGS = {
+    "silent": FAIL_COMMS,
+    "bus_error": FAIL_COMMS,
+    "actuator_fault": FAIL_MOTOR,
+    "sensor_jump": FAIL_ENCODER,
+    "sensor_stuck": FAIL_ENCODER,
+    "out_of_stroke": FAIL_ENCODER,
+    "fk_failure": FAIL_SOFTWARE,
+}
+_SYSTEM_STATUS = {
+    "waiting": mavlink2.MAV_STATE_BOOT,
+    "enabling": mavlink2.MAV_STATE_BOOT,
+    "hold": mavlink2.MAV_STATE_CRITICAL,
+    "disabled": mavlink2.MAV_STATE_CRITICAL,
+    "estop": mavlink2.MAV_STATE_EMERGENCY,
+    "stopping": mavlink2.MAV_STATE_POWEROFF,
+    "stopped": mavlink2.MAV_STATE_POWEROFF,
+}
+_UNIT_TOLERANCE = 1e-3
+
+
+class _MAVLink(mavlink2.MAVLink):
+    """pymavlink's protocol object, with the signature checked before a stream's timestamp is recorded.
+
+    pymavlink records the timestamp first, so a frame with a wrong key that claims a real peer's stream and
+    a future timestamp would make that peer's valid frames look like replays. Here a bad signature changes
+    nothing.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        h = hashlib.new("sha256")
+        h.update(self.signing.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return bool(super().check_signature(msgbuf, srcSystem, srcComponent))
+
+
+def mavlink2_connection(url: str, system_id: int, component_id: int) -> Any:
+    """A pymavlink connection that speaks MAVLink 2 from the first byte, without touching os.environ.
+
+    pymavlink's default dialect is MAVLink 1; its auto-switch on the first v2 frame sets MAVLINK20 for the
+    whole process and replaces ``conn.mav`` (losing any signing setup). So the v2 protocol object is put in
+    place here and the auto-switch is turned off.
+    """
+    conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id)
+    conn.mav = _MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
+    conn.mav.robust_parsing = True  # bad bytes become BAD_DATA messages (counted), not exceptions
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    conn.first_byte = False
+    return conn
+
+
+def _finite(*values: float) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+class GimbalDevice(Worker):
+    thread_name = "mavlink"
+
+    def __init__(
+        self,
+        cfg: Config,
+        mailbox: SetpointMailbox,
+        status: Callable[[], dict[str, Any]],
+        workspace: Workspace,
+        params: ParamStore,
+        on_estop: Callable[[], None],
+        on_clear: Callable[[], None],
+        log: EventLog,
+        connection: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.mcfg = cfg.mavlink
+        self.mailbox = mailbox
+        self.status = status
+        self.ws = workspace
+        self.params = params
+        self.on_estop = on_estop
+        self.on_clear = on_clear
+        self.log = log
+        self.map = GimbalMap(self.mcfg.mount_rpy_deg)
+        self.url = connection or self.mcfg.connection
+        self.counters: Counter[str] = Counter()
+        self.started_ns = time.monotonic_ns()
+        self.peer: tuple[int, int] | None = None
+        self.conn = mavlink2_connection(self.url, self.mcfg.system_id, self.mcfg.component_id)
+        self.state_dir = Path(self.mcfg.state_dir)
+        self._signing_ts_file = self.state_dir / "signing_timestamp"
+        if self.mcfg.signing_key_file:
+            self._setup_signing()
+        self._was_fresh = False
+        self._ever_fresh = False
+
+    # ------------------------------------------------------------------ setup
+    def _setup_signing(self) -> None:
+        path = self.mcfg.signing_key_file
+        try:
+            key = bytes.fromhex(Path(path).read_text().strip())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError("mavlink.signing_key_file", f"cannot read {path}: {exc}") from None
+        except ValueError:
+            raise ConfigError("mavlink.signing_key_file", f"{path} must hold the 32-byte key as 64 hex digits") from None
+        if len(key) != 32:
+            raise ConfigError("mavlink.signing_key_file", f"{path}: a MAVLink signing key has 32 bytes, found {len(key)}")
+        saved = 0
+        if self._signing_ts_file.exists():
+            try:
+                saved = int(self._signing_ts_file.read_text().strip())
+            except ValueError:
+                saved = 0
+        now_ts = int((time.time() - 1420070400) * 1e5)  # 10 µs units since 2015-01-01, the MAVLink epoch
+        required = self.mcfg.signing_required
+
+        def allow_unsigned(mav: Any, msg_id: int) -> bool:
+            # asked for unsigned and for badly signed frames alike; the autopilot's heartbeats may be unsigned
+            return not required or msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+
+        self.conn.setup_signing(
+            key, sign_outgoing=True, allow_unsigned_callback=allow_unsigned, initial_timestamp=max(saved + 1, now_ts), link_id=0
+        )
+
+    def _limits(self, tilt_max_rad: float) -> dict[str, float]:
+        """Pitch and yaw reach along each axis (the set is not a box: these are its extremes on the axes),
+        within the tilt limit in force."""
+        out = {}
+        for axis in ("pitch", "yaw"):
+            for sign in (1.0, -1.0):
+                lo, hi = 0.0, math.radians(45.0)
+                for _ in range(40):
+                    mid = 0.5 * (lo + hi)
+                    p, y = (sign * mid, 0.0) if axis == "pitch" else (0.0, sign * mid)
+                    a, b = self.map.tilt_for(p, y)
+                    lo, hi = (mid, hi) if self.ws.feasible(a, b) and math.hypot(a, b) <= tilt_max_rad else (lo, mid)
+                out[f"{axis}_{'max' if sign > 0 else 'min'}"] = sign * lo
+        return out
+
+    def _after_stop(self) -> None:
+        self._persist_signing()
+        self.conn.close()
+
+    # ------------------------------------------------------------------ loop
+    def _run(self) -> None:
+        """Drain what came, do the periodic sends that are due, then block on the link until the next one.
+
+        The thread wakes only for a message or a due send (at most ``_MAX_WAIT_S`` apart), not at a polling
+        rate: it shares the interpreter with the control loop.
+        """
+        hb_period = 1.0 / self.mcfg.heartbeat_rate_hz
+        next_hb = next_status = time.monotonic()
+        next_persist = time.monotonic() + 10.0
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError) as exc:  # a broken link or undecodable bytes: counted, never fatal
+                self.counters["receive_errors"] += 1
+                self.log.event("mavlink_receive_failed", level="warning", error=str(exc))
+                time.sleep(0.05)
+                msg = None
+            if msg is not None:
+                try:
+                    self._handle(msg)
+                except Exception as exc:  # a bug or an odd message must never stop the endpoint
+                    self.counters["internal_errors"] += 1
+                    self.log.event("mavlink_handler_failed", level="error", message=msg.get_type(), error=repr(exc))
+            now = time.monotonic()
+            status = self.status()
+            if now >= next_hb:
+                next_hb = now + hb_period
+                self._send(self._heartbeat, status)
+            rate = self.params.get("TVC_ATT_HZ") or self.mcfg.status_rate_hz
+            if now >= next_status and status:
+                next_status = now + 1.0 / rate
+                self._send(self._attitude_status, status)
+            self._link_text(status)
+            if now >= next_persist:
+                next_persist = now + 10.0
+                self._persist_signing()
+            if msg is None:
+                due = min(next_hb, next_status if status else now + _MAX_WAIT_S)  # no status yet: nothing to report
+                self.conn.select(min(max(due - now, 0.0), _MAX_WAIT_S))
+
+    def _send(self, fn: Callable[[dict[str, Any]], None], status: dict[str, Any]) -> None:
+        try:
+            fn(status)
+        except OSError as exc:  # no peer yet (udpin) or the link is down: try again next time
+            self.counters["send_errors"] += 1
+            if self.counters["send_errors"] in (1, 100):
+                self.log.event("mavlink_send_failed", level="warning", error=str(exc))
+
+    def _persist_signing(self) -> None:
+        signing = getattr(self.conn.mav, "signing", None)
+        if signing is None or not getattr(signing, "secret_key", None):
+            return
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+            tmp = self._signing_ts_file.with_suffix(".tmp")
+            tmp.write_text(str(int(signing.timestamp)))
+            os.replace(tmp, self._signing_ts_file)
+        except OSError as exc:
+            self.log.event("signing_timestamp_not_saved", level="warning", error=str(exc))
+
+    def _boot_ms(self) -> int:
+        return (time.monotonic_ns() - self.started_ns) // 1_000_000 & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------ outgoing
+    def _heartbeat(self, status: dict[str, Any]) -> None:
+        state = status.get("state", "waiting")
+        if state == "active":
+            system_status = mavlink2.MAV_STATE_ACTIVE if status.get("setpoint_fresh") else mavlink2.MAV_STATE_STANDBY
+        else:
+            system_status = _SYSTEM_STATUS.get(state, mavlink2.MAV_STATE_BOOT)
+        self.conn.mav.heartbeat_send(mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status)
+
+    def _attitude_status(self, status: dict[str, Any]) -> None:
+        est = status.get("estimate")
+        flags = 0
+        if est is None:
+            q = (math.nan,) * 4
+        else:
+            pitch, yaw = self.map.attitude_for(math.radians(est["alpha_deg"]), math.radians(est["beta_deg"]))
+            q = quaternion_from_euler(0.0, pitch, yaw)
+        failure = 0
+        for f in status.get("faults", []):
+            failure |= _FAULT_FLAGS.get(f["kind"], FAIL_SOFTWARE)
+        lim = status.get("limited")
+        if lim and lim.get("at_limit"):
+            failure |= self._limit_flags(lim)
+        if status.get("state") == "estop":
+            failure |= FAIL_MOTOR
+        self.conn.mav.gimbal_device_attitude_status_send(
+            self.peer[0] if self.peer else 0,
+            self.peer[1] if self.peer else 0,
+            self._boot_ms(),
+            flags,
+            list(q),
+            math.nan,
+            math.nan,
+            math.nan,
+            failure,
+            math.nan,
+            math.nan,
+            0,
+        )
+
+    def _limit_flags(self, lim: dict[str, Any]) -> int:
+        """AT_PITCH_LIMIT / AT_YAW_LIMIT for the axes on which the request (angle, or integrated rate) was cut."""
+        p_req, y_req = self.map.attitude_for(*(math.radians(x) for x in lim["requested_deg"]))
+        p_lim, y_lim = self.map.attitude_for(math.radians(lim["alpha_deg"]), math.radians(lim["beta_deg"]))
+        cut_pitch, cut_yaw = abs(p_req) - abs(p_lim), abs(y_req) - abs(y_lim)
+        largest = max(cut_pitch, cut_yaw)
+        if largest <= 1e-7:
+            return FAIL_AT_PITCH_LIMIT | FAIL_AT_YAW_LIMIT  # at the limit, no axis discernible
+        # the mapping couples the axes slightly: an axis counts when its cut is a fair share of the largest
+        out = FAIL_AT_PITCH_LIMIT if cut_pitch > _AXIS_SHARE * largest else 0
+        return out | (FAIL_AT_YAW_LIMIT if cut_yaw > _AXIS_SHARE * largest else 0)
+
+    def _information(self) -> None:
+        tilt_max_deg = self.status().get("tilt_max_deg", self.cfg.limits.tilt_max_deg)
+        lim = self._limits(math.radians(tilt_max_deg))
+        caps = CAP_HAS_RETRACT | CAP_HAS_NEUTRAL | CAP_HAS_PITCH_AXIS | CAP_HAS_YAW_AXIS
+        self.conn.mav.gimbal_device_information_send(
+            self._boot_ms(),
+            b"tvc",
+            b"3-RPS vectored thruster",
+            b"",
+            0x00010000,
+            0x00010000,
+            0,
+            caps,
+            0,
+            0.0,
+            0.0,
+            lim["pitch_min"],
+            lim["pitch_max"],
+            lim["yaw_min"],
+            lim["yaw_max"],
+            0,
+        )
+
+    def _link_text(self, status: dict[str, Any]) -> None:
+        fresh = bool(status.get("setpoint_fresh"))
+        if fresh == self._was_fresh:
+            return
+        self._was_fresh = fresh
+        origin = (status.get("setpoint") or {}).get("origin", "?")
+        if fresh:
+            text = "TVC setpoints resumed" if self._ever_fresh else "TVC setpoints received"
+            self._ever_fresh = True
+        else:
+            timeout_s = status.get("setpoint_timeout_s", self.cfg.control.setpoint_timeout_s)
+            text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout}"
+        self.log.event("setpoint_link", fresh=fresh, origin=origin)
+        self._send(
+            lambda _: self.conn.mav.statustext_send(
+                mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text.encode()
+            ),
+            status,
+        )
+
+    # ------------------------------------------------------------------ incoming
+    def _for_me(self, msg: Any) -> bool:
+        """Addressed to this system and component (or broadcast)? Others are ignored and counted."""
+        mine = msg.target_system in (0, self.mcfg.system_id) and msg.target_component in (0, self.mcfg.component_id)
+        if not mine:
+            self.counters["not_for_me"] += 1
+        return mine
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counters["bad_signature" if "signature" in str(getattr(msg, "reason", "")) else "bad_data"] += 1
+            return
+        if kind.startswith("UNKNOWN_"):
+            self.counters["unknown_message"] += 1
+            return
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() != self.mcfg.component_id:
+                self.peer = (msg.get_srcSystem(), msg.get_srcComponent())
+            return
+        handler = {
+            "COMMAND_LONG": self._command,
+            "GIMBAL_DEVICE_SET_ATTITUDE": self._set_attitude,
+            "PARAM_REQUEST_LIST": self._param_list,
+            "PARAM_REQUEST_READ": self._param_read,
+            "PARAM_SET": self._param_set,
+        }.get(kind)
+        if handler is None:
+            return
+        if self.mcfg.signing_required and not msg.get_signed():  # pymavlink drops them already; defence in depth
+            self.counters["rejected_unsigned"] += 1
+            return
+        handler(msg)
+
+    def _ack(self, msg: Any, result: int) -> None:
+        self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _command(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        if msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            if int(msg.param1) == GIMBAL_DEVICE_INFORMATION:
+                self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
+                self._information()
+            else:
+                self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
+        elif msg.command == mavlink2.MAV_CMD_DO_FLIGHTTERMINATION:
+            if not _finite(msg.param1):
+                self._ack(msg, mavlink2.MAV_RESULT_DENIED)
+            elif msg.param1 >= 0.5:
+                self.on_estop()
+                self.log.event("estop_requested", origin="mavlink", system=msg.get_srcSystem())
+                self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
+            else:
+                self.on_clear()
+                self.log.event("clear_requested", origin="mavlink", system=msg.get_srcSystem())
+                self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
+        else:
+            self.counters["unsupported_command"] += 1
+            self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
+
+    def _set_attitude(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        now = time.monotonic_ns()
+        flags = int(msg.flags)
+        if flags & (FLAG_RETRACT | FLAG_NEUTRAL):
+            self.mailbox.put(Setpoint(SetpointMode.NEUTRAL, now, "mavlink"))
+            return
+        if flags & FLAG_YAW_IN_EARTH_FRAME:
+            self.mailbox.reject("mavlink_earth_frame")  # the device knows no vehicle attitude
+            return
+        q = tuple(float(v) for v in msg.q)
+        rates = (float(msg.angular_velocity_x), float(msg.angular_velocity_y), float(msg.angular_velocity_z))
+        if _finite(*q):
+            norm = math.sqrt(sum(v * v for v in q))
+            if abs(norm - 1.0) > _UNIT_TOLERANCE:
+                self.mailbox.reject("mavlink_not_unit_quaternion")
+                return
+            _, pitch, yaw = euler_from_quaternion(tuple(v / norm for v in q))  # type: ignore[arg-type]
+            a, b = self.map.tilt_for(pitch, yaw)
+            self.mailbox.put(Setpoint(SetpointMode.ANGLE, now, "mavlink", a, b))
+        elif all(math.isnan(v) for v in q) and _finite(rates[1], rates[2]):
+            st = self.status().get("limited") or {"alpha_deg": 0.0, "beta_deg": 0.0}
+            da, db = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], rates[2])
+            self.mailbox.put(Setpoint(SetpointMode.RATE, now, "mavlink", alpha_rate_rads=da, beta_rate_rads=db))
+        else:
+            self.mailbox.reject("mavlink_no_valid_attitude")
+
+    def _param_value(self, name: str, index: int) -> None:
+        value = self.params.get(name)
+        self.conn.mav.param_value_send(
+            name.encode(),
+            float(value if value is not None else math.nan),
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(self.params.names()),
+            index,
+        )
+
+    def _param_list(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        for i, name in enumerate(self.params.names()):
+            self._param_value(name, i)
+
+    def _param_read(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        names = self.params.names()
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+        name = name.rstrip("\x00")
+        if msg.param_index >= 0 and msg.param_index < len(names):
+            name = names[msg.param_index]
+        if name in names:
+            self._param_value(name, names.index(name))
+
+    def _param_set(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        names = self.params.names()
+        name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")).rstrip("\x00")
+        if name not in names:
+            self.counters["param_unknown"] += 1
+            return
+        ok, reason = self.params.set(name, float(msg.param_value))
+        if not ok:
+            self.counters["param_refused"] += 1
+            self.log.event("param_refused", level="warning", name=name, value=float(msg.param_value), reason=reason)
+        else:
+            self.log.event("param_set", name=name, value=float(msg.param_value))
+        self._param_value(name, names.index(name))
+
+    def snapshot_counters(self) -> dict[str, int]:
+        out = dict(self.counters)
+        signing = getattr(self.conn.mav, "signing", None)
+        if signing is not None and getattr(signing, "secret_key", None):
+            out["signing_rejected"] = int(signing.reject_count)
+            out["signed_ok"] = int(signing.goodsig_count)
+        return out

@@ -1,0 +1,125 @@
+"""The reachable tilt set, pure.
+
+A tilt is a point (α, β) of the tilt plane; its direction is φ = atan2(β, α) and its size ρ = |(α, β)|.
+The reachable set is every tilt whose pose keeps each leg inside its stroke, each joint inside its
+angle limits and the thrust axis inside the tilt cone. It is star-shaped around (0, 0) and not a
+circle. ``Workspace`` tabulates its boundary ρ_max(φ) once; ``clamp`` scales a requested tilt back
+along its own direction and checks the result exactly, so it never leaves the set. Where the table
+overshoots (it interpolates across the corners of the set) the boundary on the ray is the root of the
+continuous ``limit_margin``, found by the Illinois method in a few evaluations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tvc.config import LimitsConfig
+from tvc.mechanism.kinematics import Kinematics, limit_margin, limit_violations
+
+_RHO_CAP_RAD = math.radians(60.0)
+_TOL_RAD = 1e-10
+_ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
+_BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
+
+
+@dataclass(frozen=True)
+class Clamped:
+    alpha_rad: float
+    beta_rad: float
+    clamped: bool
+    scale: float  # 1.0 when the request was inside
+
+
+class Workspace:
+    def __init__(self, kin: Kinematics, limits: LimitsConfig, h_mm: float | None = None, directions: int = 720) -> None:
+        self.kin = kin
+        self.limits = limits
+        self.h_mm = kin.h_mm if h_mm is None else h_mm
+        if limit_violations(kin, limits, kin.inverse(0.0, 0.0, self.h_mm)):
+            raise ValueError("the home pose itself is outside the limits")
+        self._n = directions
+        self._phi_step = 2.0 * math.pi / directions
+        self._rho = [self.max_tilt_exact(k * self._phi_step) for k in range(directions)]
+
+    def margin(self, alpha_rad: float, beta_rad: float) -> float:
+        return limit_margin(self.kin, self.limits, self.kin.inverse(alpha_rad, beta_rad, self.h_mm))
+
+    def feasible(self, alpha_rad: float, beta_rad: float) -> bool:
+        return self.margin(alpha_rad, beta_rad) >= 0.0
+
+    def binding_limits(self, phi_rad: float) -> tuple[str, ...]:
+        """What stops the tilt in direction φ: the violations just beyond the boundary."""
+        rho = self.max_tilt_exact(phi_rad) * (1.0 + 1e-6) + 1e-9
+        pose = self.kin.inverse(rho * math.cos(phi_rad), rho * math.sin(phi_rad), self.h_mm)
+        return limit_violations(self.kin, self.limits, pose)
+
+    def max_tilt_exact(self, phi_rad: float, tol_rad: float = _TOL_RAD) -> float:
+        """Largest ρ such that ρ·(cos φ, sin φ) is reachable (to ``tol_rad``)."""
+        c, s = math.cos(phi_rad), math.sin(phi_rad)
+        f_hi = self.margin(_RHO_CAP_RAD * c, _RHO_CAP_RAD * s)
+        if f_hi >= 0.0:
+            return _RHO_CAP_RAD
+        return self._root(c, s, 0.0, self.margin(0.0, 0.0), _RHO_CAP_RAD, f_hi, tol_rad)
+
+    def _root(self, c: float, s: float, lo: float, f_lo: float, hi: float, f_hi: float, tol_rad: float) -> float:
+        """The reachable end of a bracket [lo reachable, hi not] shrunk to ``tol_rad`` around the boundary.
+
+        Illinois (regula falsi that halves the stale end's value); a point closer than half the tolerance
+        to an end is moved to that distance, so a root next to an end closes the bracket at once. After
+        ``_ILLINOIS_STEPS`` steps it bisects, so it always ends."""
+        side = steps = 0
+        while hi - lo > tol_rad:
+            steps += 1
+            if f_hi != f_lo and steps <= _ILLINOIS_STEPS:
+                x = hi - f_hi * (hi - lo) / (f_hi - f_lo)
+            else:
+                x = 0.5 * (lo + hi)
+            x = min(max(x, lo + 0.5 * tol_rad), hi - 0.5 * tol_rad)
+            f = self.margin(x * c, x * s)
+            if f >= 0.0:
+                lo, f_lo = x, f
+                if side == 1:
+                    f_hi *= 0.5
+                side = 1
+            else:
+                hi, f_hi = x, f
+                if side == -1:
+                    f_lo *= 0.5
+                side = -1
+        return lo
+
+    def max_tilt(self, phi_rad: float) -> float:
+        """ρ_max(φ) interpolated from the table (fast; may exceed the exact value near corners)."""
+        x = (phi_rad % (2.0 * math.pi)) / self._phi_step
+        k = int(x)
+        f = x - k
+        return (1.0 - f) * self._rho[k % self._n] + f * self._rho[(k + 1) % self._n]
+
+    def boundary(self) -> list[tuple[float, float]]:
+        """(φ, ρ_max) for every tabulated direction, rad."""
+        return [(k * self._phi_step, r) for k, r in enumerate(self._rho)]
+
+    def clamp(self, alpha_rad: float, beta_rad: float) -> Clamped:
+        """The requested tilt if reachable, else the reachable tilt on its own ray nearest to it."""
+        rho = math.hypot(alpha_rad, beta_rad)
+        if rho == 0.0:
+            return Clamped(0.0, 0.0, False, 1.0)
+        phi = math.atan2(beta_rad, alpha_rad)
+        rmax = self.max_tilt(phi)
+        c, s = alpha_rad / rho, beta_rad / rho
+        if rho <= rmax:
+            target, f_t = rho, self.margin(alpha_rad, beta_rad)
+            if f_t >= 0.0:
+                return Clamped(alpha_rad, beta_rad, False, 1.0)
+        else:
+            target = rmax
+            f_t = self.margin(target * c, target * s)
+        if f_t < 0.0:
+            lo = _BRACKET * target
+            f_lo = self.margin(lo * c, lo * s)
+            if f_lo < 0.0:
+                lo, f_lo = 0.0, self.margin(0.0, 0.0)
+            target = self._root(c, s, lo, f_lo, target, f_t, _TOL_RAD)
+        scale = target / rho
+        return Clamped(target * c, target * s, True, scale)

@@ -1,0 +1,421 @@
+"""The actuator CAN protocol, pure: typed messages ↔ (arbitration id, bytes), through ``config/actuators.dbc``.
+
+The DBC is the single definition of the wire format; this module only maps its messages to typed
+Python values and back, and rejects what does not fit (unknown id, wrong length, a value outside its
+signal's range) with a CodecError whose ``reason`` is a short counter key. The bits are packed by
+``_Layout``, built once per message from cantools' signal definitions (start bit, length, sign, scale,
+offset, float) and checked against cantools' own encoder and decoder in the tests: every signal of the
+protocol is little-endian, so a frame is one integer, and this is several times cheaper per frame
+than cantools' general path (the simulator sends some 600 frames a second). Identifiers follow ODrive's CAN Simple: an 11-bit
+id is
+``node_id << 5 | command``; node 0 addresses all three actuators at once. Every node uses the same
+layout, so the codec serves any node id from 1 to 63 from the DBC's node-1 templates.
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+
+from tvc.config import data_path
+from tvc.errors import TvcError
+
+GROUP_NODE = 0
+PROTOCOL_VERSION = 1
+MAX_NODE = 63
+
+
+class Command(enum.IntEnum):
+    HEARTBEAT = 0x01
+    CONTROL = 0x02
+    TARGET = 0x03
+    FEEDBACK = 0x04
+    PARAM_READ = 0x05
+    PARAM_WRITE = 0x06
+    PARAM_ANSWER = 0x07
+    SIM_FAULT = 0x1F
+
+
+class FirmwareState(enum.IntEnum):
+    BOOT = 0
+    IDLE = 1
+    ENABLED = 2
+    HOLDING = 3
+    FAULT = 4
+    ESTOP = 5
+
+
+class Action(enum.IntEnum):
+    ENABLE = 1
+    DISABLE = 2
+    CLEAR_FAULT = 3
+    ESTOP = 4
+    HOME = 5
+    SET_WATCHDOG = 6
+    REBOOT = 7
+
+
+class ParamId(enum.IntEnum):
+    KP = 1
+    KI = 2
+    KD = 3
+    FORCE_LIMIT_N = 4
+    STROKE_MIN_MM = 5
+    STROKE_MAX_MM = 6
+    FEEDBACK_RATE_HZ = 7
+    WATCHDOG_TIMEOUT_MS = 8
+    HOME_LENGTH_MM = 9
+    MAX_VELOCITY_MM_S = 10
+    PROTOCOL_VERSION = 11
+    FIRMWARE_VERSION = 12
+
+
+class ParamStatus(enum.IntEnum):
+    OK = 0
+    UNKNOWN_PARAM = 1
+    OUT_OF_RANGE = 2
+    READ_ONLY = 3
+    NOT_ALLOWED_IN_STATE = 4
+
+
+class FaultMode(enum.IntEnum):
+    NONE = 0
+    SILENT = 1
+    SENSOR_STUCK = 2
+    SENSOR_DRIFT = 3
+    SENSOR_SPIKE = 4
+    JAM = 5
+    STALL = 6
+    CORRUPT_FRAMES = 7
+    DELAY_FEEDBACK = 8
+    REBOOT = 9
+
+
+class ErrorFlag(enum.IntFlag):
+    """Heartbeat ErrorFlags: latched until CLEAR_FAULT."""
+
+    WATCHDOG = 1 << 0
+    TARGET_OUT_OF_STROKE = 1 << 1
+    BAD_FRAME = 1 << 2
+    UNKNOWN_COMMAND = 1 << 3
+    NOT_ENABLED = 1 << 4
+    FORCE_LIMIT = 1 << 5
+    END_STOP = 1 << 6
+    SENSOR_FAULT = 1 << 7
+    JAM = 1 << 8
+    ESTOP = 1 << 9
+    PARAM_REJECTED = 1 << 10
+    REBOOTED = 1 << 11
+
+
+FAULT_CLASS = ErrorFlag.SENSOR_FAULT | ErrorFlag.JAM
+"""Errors that put the firmware into FAULT; the others are only reported."""
+
+
+class FeedbackFlag(enum.IntFlag):
+    ERROR = 1 << 0
+    WATCHDOG = 1 << 1
+    AT_LIMIT = 1 << 2
+    SENSOR = 1 << 3
+
+
+class CodecError(TvcError):
+    """A frame that does not fit the protocol. ``reason``: unknown_id, bad_length, extended_id, bad_value."""
+
+    def __init__(self, reason: str, arbitration_id: int, detail: str) -> None:
+        self.reason = reason
+        self.arbitration_id = arbitration_id
+        super().__init__(f"frame 0x{arbitration_id:03X}: {detail}")
+
+
+def frame_id(node: int, command: int) -> int:
+    return (node << 5) | command
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    return arbitration_id >> 5, arbitration_id & 0x1F
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    node: int
+    state: FirmwareState
+    error_flags: ErrorFlag
+    rejected_frames: int
+    uptime_ms: int
+    protocol_version: int = PROTOCOL_VERSION
+
+
+@dataclass(frozen=True)
+class Control:
+    node: int  # GROUP_NODE for all
+    action: Action
+    argument: int = 0
+
+
+@dataclass(frozen=True)
+class Target:
+    node: int
+    length_mm: float
+    counter: int
+
+
+@dataclass(frozen=True)
+class GroupTarget:
+    lengths_mm: tuple[float, float, float]
+    counter: int
+
+
+@dataclass(frozen=True)
+class Feedback:
+    node: int
+    length_mm: float
+    velocity_mms: float
+    force_n: float
+    state: FirmwareState
+    flags: FeedbackFlag
+    counter: int
+
+
+@dataclass(frozen=True)
+class ParamRead:
+    node: int
+    param: int
+
+
+@dataclass(frozen=True)
+class ParamWrite:
+    node: int
+    param: int
+    value: float
+
+
+@dataclass(frozen=True)
+class ParamAnswer:
+    node: int
+    param: int
+    status: ParamStatus
+    value: float
+
+
+@dataclass(frozen=True)
+class SimFault:
+    node: int
+    mode: FaultMode
+    value: float = 0.0
+
+
+Message = Heartbeat | Control | Target | GroupTarget | Feedback | ParamRead | ParamWrite | ParamAnswer | SimFault
+
+_PER_NODE = {
+    Command.HEARTBEAT: "Heartbeat",
+    Command.CONTROL: "Control",
+    Command.TARGET: "Target",
+    Command.FEEDBACK: "Feedback",
+    Command.PARAM_READ: "ParamRead",
+    Command.PARAM_WRITE: "ParamWrite",
+    Command.PARAM_ANSWER: "ParamAnswer",
+    Command.SIM_FAULT: "SimFault",
+}
+_GROUP = {Command.CONTROL: "GroupControl", Command.TARGET: "GroupTarget"}
+
+
+class Codec:
+    def __init__(self, db: cantools.database.can.Database) -> None:
+        self.db = db
+        self._node_templates = {cmd: db.get_message_by_name(f"{name}_1") for cmd, name in _PER_NODE.items()}
+        self._group_templates = {cmd: db.get_message_by_name(name) for cmd, name in _GROUP.items()}
+        self._layouts = {m.name: _Layout(m) for m in (*self._node_templates.values(), *self._group_templates.values())}
+
+    @classmethod
+    def from_file(cls, path: str | Path | None = None) -> Codec:
+        return cls(cantools.database.load_file(str(path or default_dbc_path()), strict=True))
+
+    def _template(self, node: int, cmd: int, arbitration_id: int):
+        if node == GROUP_NODE:
+            msg = self._group_templates.get(cmd)  # type: ignore[call-overload]
+        elif node <= MAX_NODE:
+            msg = self._node_templates.get(cmd)  # type: ignore[call-overload]
+        else:
+            msg = None
+        if msg is None:
+            raise CodecError("unknown_id", arbitration_id, f"node {node} command 0x{cmd:02X} is not in the protocol")
+        return msg
+
+    # ------------------------------------------------------------------ decode
+    def decode(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> Message:
+        if is_extended_id:
+            raise CodecError("extended_id", arbitration_id, "29-bit ids are not part of the protocol")
+        node, cmd = split_id(arbitration_id)
+        msg = self._template(node, cmd, arbitration_id)
+        if len(data) != msg.length:
+            raise CodecError(
+                "bad_length", arbitration_id, f"{msg.name.rsplit('_', 1)[0]} needs {msg.length} bytes, got {len(data)}"
+            )
+        s = self._layouts[msg.name].unpack(data)
+        try:
+            return self._typed(node, cmd, s)
+        except ValueError as exc:
+            raise CodecError("bad_value", arbitration_id, str(exc)) from exc
+
+    def _typed(self, node: int, cmd: int, s: dict) -> Message:
+        if node == GROUP_NODE:
+            if cmd == Command.TARGET:
+                return GroupTarget((s["TargetLength1"], s["TargetLength2"], s["TargetLength3"]), int(s["Counter"]))
+            return Control(GROUP_NODE, Action(int(s["Action"])), int(s["Argument"]))
+        if cmd == Command.FEEDBACK:
+            return Feedback(
+                node,
+                s["Length"],
+                s["Velocity"],
+                s["Force"],
+                FirmwareState(int(s["State"])),
+                FeedbackFlag(int(s["Flags"])),
+                int(s["Counter"]),
+            )
+        if cmd == Command.HEARTBEAT:
+            return Heartbeat(
+                node,
+                FirmwareState(int(s["State"])),
+                ErrorFlag(int(s["ErrorFlags"])),
+                int(s["RejectedFrames"]),
+                int(s["Uptime"]),
+                int(s["ProtocolVersion"]),
+            )
+        if cmd == Command.TARGET:
+            return Target(node, s["TargetLength"], int(s["Counter"]))
+        if cmd == Command.CONTROL:
+            return Control(node, Action(int(s["Action"])), int(s["Argument"]))
+        if cmd == Command.PARAM_READ:
+            return ParamRead(node, int(s["ParamId"]))
+        if cmd == Command.PARAM_WRITE:
+            return ParamWrite(node, int(s["ParamId"]), float(s["Value"]))
+        if cmd == Command.PARAM_ANSWER:
+            return ParamAnswer(node, int(s["ParamId"]), ParamStatus(int(s["Status"])), float(s["Value"]))
+        return SimFault(node, FaultMode(int(s["Mode"])), float(s["Value"]))
+
+    # ------------------------------------------------------------------ encode
+    def encode(self, m: Message) -> tuple[int, bytes]:
+        """(arbitration id, data) for a message. Values outside a signal's range raise CodecError."""
+        if isinstance(m, GroupTarget):
+            node, cmd = GROUP_NODE, Command.TARGET
+            values = {
+                "TargetLength1": m.lengths_mm[0],
+                "TargetLength2": m.lengths_mm[1],
+                "TargetLength3": m.lengths_mm[2],
+                "Counter": m.counter & 0xF,
+            }
+        elif isinstance(m, Control):
+            node, cmd = m.node, Command.CONTROL
+            values = {"Action": int(m.action), "Argument": m.argument}
+        elif isinstance(m, Target):
+            node, cmd = m.node, Command.TARGET
+            values = {"TargetLength": m.length_mm, "Counter": m.counter & 0xF}
+        elif isinstance(m, Feedback):
+            node, cmd = m.node, Command.FEEDBACK
+            values = {
+                "Length": m.length_mm,
+                "Velocity": m.velocity_mms,
+                "Force": m.force_n,
+                "State": int(m.state),
+                "Flags": int(m.flags),
+                "Counter": m.counter & 0xF,
+            }
+        elif isinstance(m, Heartbeat):
+            node, cmd = m.node, Command.HEARTBEAT
+            values = {
+                "State": int(m.state),
+                "ProtocolVersion": m.protocol_version,
+                "ErrorFlags": int(m.error_flags),
+                "RejectedFrames": m.rejected_frames & 0xFF,
+                "Uptime": m.uptime_ms & 0xFFFFFFFF,
+            }
+        elif isinstance(m, ParamRead):
+            node, cmd = m.node, Command.PARAM_READ
+            values = {"ParamId": m.param}
+        elif isinstance(m, ParamWrite):
+            node, cmd = m.node, Command.PARAM_WRITE
+            values = {"ParamId": m.param, "Value": m.value}
+        elif isinstance(m, ParamAnswer):
+            node, cmd = m.node, Command.PARAM_ANSWER
+            values = {"ParamId": m.param, "Status": int(m.status), "Value": m.value}
+        else:
+            node, cmd = m.node, Command.SIM_FAULT
+            values = {"Mode": int(m.mode), "Value": m.value}
+        arbitration_id = frame_id(node, cmd)
+        msg = self._template(node, cmd, arbitration_id)
+        try:
+            data = self._layouts[msg.name].pack(values)
+        except (ValueError, KeyError, OverflowError, struct.error) as exc:
+            raise CodecError("bad_value", arbitration_id, f"cannot encode {type(m).__name__}: {exc}") from exc
+        return arbitration_id, bytes(data)
+
+
+_F32 = struct.Struct("<I")  # a float32 signal's bits as an integer
+
+
+class _Layout:
+    """One message's little-endian bit layout: values ↔ bytes as cantools would encode and decode them."""
+
+    def __init__(self, msg: cantools.database.can.Message) -> None:
+        if any(sig.byte_order != "little_endian" or (sig.is_float and sig.length != 32) for sig in msg.signals):
+            raise ValueError(f"{msg.name}: only little-endian integer and float32 signals are supported")
+        self.length = msg.length
+        self.signals = tuple(
+            (
+                sig.name,
+                sig.start,
+                sig.length,
+                (1 << sig.length) - 1,
+                sig.is_signed,
+                sig.is_float,
+                sig.conversion,
+                *_signal_range(sig),
+            )
+            for sig in msg.signals
+        )
+
+    def pack(self, values: dict[str, float]) -> bytes:
+        """Raise ValueError for a value outside its signal's range (or NaN): cantools' strict check."""
+        word = 0
+        for name, start, _, mask, _, is_float, conv, lo, hi in self.signals:
+            v = values[name]
+            if not lo <= v <= hi:
+                raise ValueError(f"signal {name} value {v} outside [{lo:g}, {hi:g}]")
+            raw = conv.numeric_scaled_to_raw(v)
+            if is_float:
+                raw = _F32.unpack(struct.pack("<f", raw))[0]
+            word |= (int(raw) & mask) << start
+        return word.to_bytes(self.length, "little")
+
+    def unpack(self, data: bytes) -> dict[str, float]:
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, length, mask, signed, is_float, conv, _, _ in self.signals:
+            raw = (word >> start) & mask
+            if is_float:
+                raw = struct.unpack("<f", _F32.pack(raw))[0]
+            elif signed and raw >> (length - 1):
+                raw -= 1 << length
+            out[name] = conv.raw_to_scaled(raw, decode_choices=False)
+        return out
+
+
+def _signal_range(sig: cantools.database.can.Signal) -> tuple[float, float]:
+    """The physical range a signal accepts: its DBC minimum/maximum (with cantools' rounding slack), or,
+    where the DBC gives none, what its raw bits can hold."""
+    scale, offset = sig.conversion.scale, sig.conversion.offset
+    raw = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+    ends = sorted((raw[0] * scale + offset, raw[1] * scale + offset))
+    slack = abs(scale) * 1e-6
+    lo = sig.minimum - slack if sig.minimum is not None else ends[0]
+    hi = sig.maximum + slack if sig.maximum is not None else ends[1]
+    return lo, hi
+
+
+def default_dbc_path() -> Path:
+    return data_path("actuators.dbc")

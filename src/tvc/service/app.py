@@ -1,0 +1,166 @@
+"""The composition root: one function builds the service from the validated configuration."""
+
+from __future__ import annotations
+
+import signal
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from tvc.config import Config
+from tvc.control.bus_state import BusState
+from tvc.control.params import ParamStore
+from tvc.control.setpoint import SetpointMailbox, script
+from tvc.errors import InputError
+from tvc.io.can_adapter import ActuatorBus
+from tvc.io.log import EventLog
+from tvc.io.notify import Notifier
+from tvc.io.recorder import McapRecorder
+from tvc.io.script_player import ScriptPlayer
+from tvc.io.telemetry import TOPICS, TelemetryHub
+from tvc.protocol.codec import Codec
+from tvc.service.loop import RequestBox, Service
+
+
+@dataclass
+class Built:
+    service: Service
+    cleanups: list[Callable[[], None]] = field(default_factory=list)
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def close(self) -> None:
+        for fn in reversed(self.cleanups):
+            try:
+                fn()
+            except Exception as exc:  # cleanup must go on
+                self.service.log.event("cleanup_failed", level="warning", error=repr(exc))
+
+
+def build(
+    cfg: Config,
+    *,
+    with_sim: bool = False,
+    interface: str | None = None,
+    channel: str | None = None,
+    script_name: str | None = None,
+    mavlink: str | None = None,
+    zenoh_connect: tuple[str, ...] | None = None,
+    record_dir: str | None = None,
+    log: EventLog | None = None,
+) -> Built:
+    log = log or EventLog("tvc")
+    codec = Codec.from_file()
+    cleanups: list[Callable[[], None]] = []
+    extras: dict[str, Any] = {}
+    if with_sim:
+        from firmware_sim.runner import SimRunner
+        from firmware_sim.sim import Simulator
+
+        interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
+        sim_bus = can.Bus(interface=interface, channel=channel)
+        runner = SimRunner(
+            Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim", log.stream)
+        ).start()
+        extras["sim"] = runner
+        cleanups += [sim_bus.shutdown, runner.stop]
+    interface = interface or cfg.can.interface
+    channel = channel or cfg.can.channel
+    if interface == "udp_multicast":
+        raise InputError("the udp_multicast interface would leave this machine; use socketcan or virtual")
+
+    def open_bus() -> can.BusABC:
+        return can.Bus(interface=interface, channel=channel)
+
+    actuators = ActuatorBus(open_bus, BusState(codec, cfg.can.node_ids), log)
+    cleanups.append(actuators.close)
+    mailbox = SetpointMailbox()
+    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
+    params = ParamStore(
+        cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json", cfg.limits.tilt_max_deg
+    )
+    for problem in params.load_errors:
+        log.event("params_file_problem", level="warning", detail=problem)
+    service.params = params
+    if cfg.mavlink.enabled or mavlink:
+        from tvc.io.mavlink_device import GimbalDevice
+
+        device = GimbalDevice(
+            cfg,
+            mailbox,
+            service.status,
+            service.core.ws,
+            params,
+            service.requests.estop,
+            service.requests.clear,
+            log,
+            connection=mavlink,
+        ).start()
+        service.counter_sources["mavlink"] = device.snapshot_counters
+        extras["mavlink"] = device
+        cleanups.append(device.stop)
+    _telemetry(cfg, service, mailbox, actuators, log, cleanups, extras, zenoh_connect, record_dir)
+    if script_name:
+        player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
+        extras["script"] = player
+        cleanups.append(player.stop)
+    return Built(service, cleanups, extras)
+
+
+def _telemetry(
+    cfg: Config,
+    service: Service,
+    mailbox: SetpointMailbox,
+    actuators: ActuatorBus,
+    log: EventLog,
+    cleanups: list,
+    extras: dict,
+    zenoh_connect: tuple[str, ...] | None,
+    record_dir: str | None,
+) -> None:
+    tel = cfg.telemetry
+    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
+    service.add_sink(hub)
+    mailbox.listeners.append(hub.setpoint_sink)
+    extras["telemetry"] = hub
+    if tel.record:
+        topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
+        if tel.record_can:
+            actuators.raw_sink = hub.can_sink
+        recorder = McapRecorder(
+            Path(record_dir or tel.record_dir),
+            hub.queue("mcap"),
+            log,
+            topics,
+            int(tel.rotate_size_mb * 2**20),
+            tel.rotate_duration_s,
+            metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)},
+        ).start()
+        service.io_sources["recorder"] = recorder.counters
+        extras["recorder"] = recorder
+        cleanups.append(recorder.stop)
+    if tel.zenoh_enabled:
+        from tvc.io.zenoh_pub import ZenohPublisher
+
+        def counters() -> dict:
+            return service.status().get("rejected", {})
+
+        commands = {"estop": service.requests.estop, "clear": service.requests.clear} if tel.zenoh_commands else None
+        publisher = ZenohPublisher(
+            tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
+        ).start()
+        service.io_sources["zenoh"] = publisher.snapshot
+        extras["zenoh"] = publisher
+        cleanups.append(publisher.stop)
+
+
+def install_signal_handlers(service: Service) -> None:
+    """SIGTERM and SIGINT: a clean stop; SIGUSR1: e-stop (latched); SIGUSR2: clear the e-stop."""
+    signal.signal(signal.SIGTERM, lambda *_: service.requests.stop())
+    signal.signal(signal.SIGINT, lambda *_: service.requests.stop())
+    signal.signal(signal.SIGUSR1, lambda *_: service.requests.estop())
+    signal.signal(signal.SIGUSR2, lambda *_: service.requests.clear())

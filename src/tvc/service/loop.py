@@ -1,0 +1,215 @@
+"""The driver service: the fixed-rate loop around ``ControlCore``, with systemd notify and structured logs.
+
+Each tick: sleep until the deadline and take the frames that came meanwhile (``ActuatorBus.receive_until``,
+which returns the wake time), tick the pure core with the measured period, send its frames, hand the
+status to the telemetry sinks (which must not block), log events. Two clock reads per tick: the wake and
+the end of the work (which is also where the next wait starts); the counters of the adapters are gathered
+into the status at ``_COUNTERS_HZ``, not every tick. A tick that starts more than one period after its
+deadline is late and counted; after five periods of delay the schedule restarts from now instead of
+trying to catch up.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from tvc.config import Config
+from tvc.control.params import ParamStore
+from tvc.control.setpoint import SetpointMailbox
+from tvc.control.tick import ControlCore, Requests, ServiceState, TickInput, TickOutput
+from tvc.io.can_adapter import ActuatorBus
+from tvc.io.log import EventLog
+from tvc.io.notify import Notifier
+
+Sink = Callable[[int, dict[str, Any], tuple[dict[str, Any], ...]], None]  # (now_ns, status, events)
+_COUNTERS_HZ = 20.0
+
+
+class RequestBox:
+    """E-stop, clear and stop requests from any thread or interface, taken by the loop once per tick."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._estop = self._clear = self._stop = False
+
+    def estop(self) -> None:
+        with self._lock:
+            self._estop = True
+
+    def clear(self) -> None:
+        with self._lock:
+            self._clear = True
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stop = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop
+
+    def take(self) -> Requests:
+        with self._lock:
+            r = Requests(self._estop, self._clear, self._stop)
+            self._estop = self._clear = False
+            return r
+
+
+@dataclass
+class LoopStats:
+    period_ns: int
+    ticks: int = 0
+    late_ticks: int = 0
+    resyncs: int = 0
+    last_period_ns: int = 0
+    tick_work_ns: int = 0
+    max_tick_work_ns: int = 0
+    recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "rate_hz": 1e9 / self.period_ns,
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "resyncs": self.resyncs,
+            "last_period_ms": self.last_period_ns / 1e6,
+            "tick_work_us": self.tick_work_ns / 1e3,
+            "max_tick_work_us": self.max_tick_work_ns / 1e3,
+        }
+
+
+class Service:
+    def __init__(
+        self,
+        cfg: Config,
+        actuators: ActuatorBus,
+        mailbox: SetpointMailbox,
+        log: EventLog,
+        notifier: Notifier | None = None,
+        requests: RequestBox | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.core = ControlCore(cfg)
+        self.actuators = actuators
+        self.mailbox = mailbox
+        self.log = log
+        self.notifier = notifier or Notifier({})
+        self.requests = requests or RequestBox()
+        self.sinks: list[Sink] = []
+        self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
+        self.counter_sources: dict[str, Callable[[], dict[str, int]]] = {}  # adapters' rejected-input counters
+        self.io_sources: dict[str, Callable[[], dict[str, Any]]] = {}  # telemetry consumers: written, dropped
+        self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
+        self.last_output: TickOutput | None = None
+        self.ready_sent = False
+        self._last_watchdog_ns = 0
+
+    def add_sink(self, sink: Sink) -> None:
+        self.sinks.append(sink)
+
+    def status(self) -> dict[str, Any]:
+        """The newest status record (for queries); never blocks the loop."""
+        out = self.last_output
+        return {} if out is None else out.status
+
+    def run(self, duration_s: float | None = None) -> int:
+        period = self.stats.period_ns
+        start = time.monotonic_ns()
+        end = None if duration_s is None else start + int(duration_s * 1e9)
+        deadline = last = work_end = start
+        self.notifier.notify(STATUS="waiting for actuators")
+        self.log.event("started", rate_hz=self.cfg.control.rate_hz, nodes=list(self.cfg.can.node_ids))
+        stop_logged = False
+        counters: dict[str, Any] = {}
+        next_counters = start
+        while True:
+            deadline += period
+            now = self.actuators.receive_until(deadline, work_end)
+            late = now - deadline > period
+            if late:
+                self.stats.late_ticks += 1
+            self.stats.recent_late.append(late)
+            if now - deadline > 5 * period:
+                deadline = now
+                self.stats.resyncs += 1
+            if end is not None and now >= end:
+                self.requests.stop()
+            if self.requests.stopping and not stop_logged:
+                stop_logged = True
+                self.notifier.notify(STOPPING="1", STATUS="stopping: neutral, then disable")
+                self.log.event("stopping")
+            if self.params is not None and (tuned := self.params.take_control()) is not None:
+                self.core.reconfigure(tuned)
+            if self.params is not None and (tilt_max_deg := self.params.take_tilt_max()) is not None:
+                self.core.set_tilt_max(tilt_max_deg)
+            feedback, heartbeat = self.actuators.state.snapshot()
+            inp = TickInput(
+                now,
+                now - last,
+                feedback,
+                heartbeat,
+                self.mailbox.latest(),
+                self.requests.take(),  # type: ignore[arg-type]
+                self.actuators.bus_ok(now),
+            )
+            out = self.core.tick(inp)
+            self.actuators.send(self.actuators.state.frames_for(out), now)
+            last = now
+            self.stats.ticks += 1
+            self.stats.last_period_ns = inp.period_ns
+            if now >= next_counters or out.events:
+                next_counters = now + int(1e9 / _COUNTERS_HZ)
+                counters = self._counters()
+            out.status.update(counters)
+            out.status["loop"] = self.stats.as_dict()
+            self.last_output = out
+            self._after_tick(now, out)
+            work_end = time.monotonic_ns()
+            self.stats.tick_work_ns = work = work_end - now
+            self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
+            if self.core.state == ServiceState.STOPPED:
+                self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
+                return 0
+
+    def _counters(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "rejected": {
+                "can": dict(self.actuators.state.rejected),
+                "can_send_errors": self.actuators.send_errors,
+                "can_bus": self.actuators.counters(),
+                "setpoints": self.mailbox.counters(),
+                **{name: fn() for name, fn in self.counter_sources.items()},
+            }
+        }
+        if self.io_sources:
+            out["io"] = {name: fn() for name, fn in self.io_sources.items()}
+        return out
+
+    def _after_tick(self, now: int, out: TickOutput) -> None:
+        for ev in out.events:
+            level = "warning" if ev["event"] == "fault" or ev.get("kind") == "lost" else "info"
+            self.log.event(ev["event"], level=level, **{k: v for k, v in ev.items() if k != "event"})
+            if ev["event"] == "state":
+                self.notifier.notify(STATUS=f"{ev['state']}" + (f" ({', '.join(ev['faults'])})" if ev["faults"] else ""))
+        if not self.ready_sent and self.core.state != ServiceState.WAITING:
+            self.ready_sent = True
+            self.notifier.notify(READY="1", STATUS=self.core.state.value)
+        interval = self.notifier.watchdog_interval_s
+        if interval and now - self._last_watchdog_ns >= interval * 0.5e9 and self.healthy(now):
+            self._last_watchdog_ns = now
+            self.notifier.notify(WATCHDOG="1")
+        for sink in self.sinks:
+            try:
+                sink(now, out.status, out.events)
+            except Exception as exc:  # a telemetry bug must never stop the thruster's loop
+                self.log.event("sink_failed", level="error", error=repr(exc))
+
+    def healthy(self, now_ns: int) -> bool:
+        recent = self.stats.recent_late
+        late_ratio = sum(recent) / len(recent) if recent else 0.0
+        return self.actuators.bus_ok(now_ns) and late_ratio < 0.5

@@ -1,0 +1,452 @@
+"""The ``tvc`` command line. Every command takes ``--config``; ``--json`` prints one JSON object.
+
+Exit status: 0 success, 1 the request cannot be met (outside the workspace, no FK solution),
+2 bad usage or configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tvc.config import Config, load_config
+from tvc.errors import ConfigError, InputError, KinematicsError, TvcError
+from tvc.mechanism.kinematics import Kinematics, limit_violations
+
+EXIT_UNREACHABLE = 1
+EXIT_USAGE = 2
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def _emit(args: argparse.Namespace, data: dict[str, Any], lines: list[str]) -> None:
+    if args.json:
+        print(json.dumps(data, allow_nan=False))
+    else:
+        print("\n".join(lines))
+
+
+def _fmt(v: Any) -> str:
+    return ", ".join(f"{x:.6f}" for x in v)
+
+
+def cmd_ik(cfg: Config, args: argparse.Namespace) -> int:
+    kin = Kinematics(cfg.geometry)
+    pose = kin.inverse(math.radians(args.alpha_deg), math.radians(args.beta_deg), args.h_mm)
+    violations = limit_violations(kin, cfg.limits, pose)
+    joints = kin.joint_angles(pose)
+    data = {
+        "alpha_deg": args.alpha_deg,
+        "beta_deg": args.beta_deg,
+        "h_mm": pose.p_mm[2],
+        "legs_mm": list(pose.legs_mm),
+        "p_mm": list(pose.p_mm),
+        "R": [list(r) for r in pose.R],
+        "gamma_deg": math.degrees(pose.gamma_rad),
+        "revolute_deg": list(joints.revolute_deg),
+        "spherical_deg": list(joints.spherical_deg),
+        "within_limits": not violations,
+        "violations": list(violations),
+    }
+    _emit(
+        args,
+        data,
+        [
+            f"legs_mm   {_fmt(pose.legs_mm)}",
+            f"p_mm      {_fmt(pose.p_mm)}",
+            f"gamma_deg {math.degrees(pose.gamma_rad):.6f}",
+            "R         " + " | ".join(_fmt(r) for r in pose.R),
+            f"revolute_deg  {_fmt(joints.revolute_deg)}",
+            f"spherical_deg {_fmt(joints.spherical_deg)}",
+            "within limits" if not violations else "OUTSIDE LIMITS: " + "; ".join(violations),
+        ],
+    )
+    return _limits_status(violations)
+
+
+def _limits_status(violations: tuple[str, ...]) -> int:
+    """Outside the workspace is an answer (printed) and a failure (exit 1, reason on stderr)."""
+    if violations:
+        print("tvc: outside the workspace: " + "; ".join(violations), file=sys.stderr)
+        return EXIT_UNREACHABLE
+    return 0
+
+
+def cmd_fk(cfg: Config, args: argparse.Namespace) -> int:
+    kin = Kinematics(cfg.geometry)
+    sol = kin.forward(tuple(args.legs_mm))
+    pose = sol.pose
+    violations = limit_violations(kin, cfg.limits, pose)
+    data = {
+        "legs_mm": list(pose.legs_mm),
+        "alpha_deg": math.degrees(pose.alpha_rad),
+        "beta_deg": math.degrees(pose.beta_rad),
+        "gamma_deg": math.degrees(pose.gamma_rad),
+        "p_mm": list(pose.p_mm),
+        "R": [list(r) for r in pose.R],
+        "residual_mm": sol.residual_mm,
+        "iterations": sol.iterations,
+        "branch": sol.branch,
+        "within_limits": not violations,
+        "violations": list(violations),
+    }
+    _emit(
+        args,
+        data,
+        [
+            f"alpha_deg {data['alpha_deg']:.6f}",
+            f"beta_deg  {data['beta_deg']:.6f}",
+            f"gamma_deg {data['gamma_deg']:.6f}",
+            f"p_mm      {_fmt(pose.p_mm)}",
+            f"residual_mm {sol.residual_mm:.3g} after {sol.iterations} iterations, branch {sol.branch}",
+            "within limits" if not violations else "OUTSIDE LIMITS: " + "; ".join(violations),
+        ],
+    )
+    return _limits_status(violations)
+
+
+def cmd_statics(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.mechanism.dynamics import Dynamics
+
+    over: dict[str, Any] = {}
+    if args.gravity is not None:
+        if math.sqrt(sum(g * g for g in args.gravity)) < 1e-9:
+            raise InputError("--gravity needs a direction of non-zero length")
+        over.setdefault("environment", {})["gravity_direction"] = list(args.gravity)
+    if args.flow_speed_ms is not None:
+        over.setdefault("environment", {})["flow_speed_ms"] = args.flow_speed_ms
+    if args.thrust_n is not None:
+        over.setdefault("platform", {})["thrust_n"] = args.thrust_n
+    if over:
+        cfg = load_config(args.config, overrides=over)
+    dyn = Dynamics(cfg)
+    q = np.array([math.radians(args.alpha_deg), math.radians(args.beta_deg), dyn.kin.h_mm * 1e-3])
+    pose = dyn.kin.inverse(float(q[0]), float(q[1]))
+    violations = limit_violations(dyn.kin, cfg.limits, pose)
+    eq = dyn.equilibrium(q)
+    forces = dyn.statics(q)
+    data = {
+        "alpha_deg": args.alpha_deg,
+        "beta_deg": args.beta_deg,
+        "forces_n": [float(f) for f in forces],
+        "revolute_constraint_n": [float(f) for f in eq.constraint_n],
+        "legs_mm": list(pose.legs_mm),
+        "gravity_direction": list(cfg.environment.gravity_direction),
+        "thrust_n": cfg.platform.thrust_n,
+        "flow_speed_ms": cfg.environment.flow_speed_ms,
+        "within_limits": not violations,
+        "violations": list(violations),
+    }
+    _emit(
+        args,
+        data,
+        [
+            f"forces_n  {_fmt(forces)}   (positive: the leg pushes the platform away from the base)",
+            f"revolute constraint forces (perpendicular to each leg's plane) N  {_fmt(eq.constraint_n)}",
+            "within limits" if not violations else "OUTSIDE LIMITS: " + "; ".join(violations),
+        ],
+    )
+    return _limits_status(violations)
+
+
+def cmd_workspace(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.mechanism.workspace import Workspace
+
+    kin = Kinematics(cfg.geometry)
+    ws = Workspace(kin, cfg.limits, directions=args.directions)
+    boundary = ws.boundary()
+    rho = [r for _, r in boundary]
+    k_min = int(np.argmin(rho))
+    data = {
+        "directions": len(boundary),
+        "phi_deg": [math.degrees(p) for p, _ in boundary],
+        "max_tilt_deg": [math.degrees(r) for r in rho],
+        "min_max_tilt_deg": math.degrees(min(rho)),
+        "min_at_phi_deg": math.degrees(boundary[k_min][0]),
+        "max_max_tilt_deg": math.degrees(max(rho)),
+        "limits": cfg.to_dict()["limits"],
+    }
+    if args.plot:
+        from tvc.tools.analysis import plot_workspace
+
+        plot_workspace(ws, Path(args.plot))
+        data["plot"] = str(args.plot)
+    lines = [
+        f"reachable tilt |(α, β)| over {len(boundary)} directions: "
+        f"{data['min_max_tilt_deg']:.3f}° (at φ = {data['min_at_phi_deg']:.1f}°) to {data['max_max_tilt_deg']:.3f}°",
+    ]
+    for deg in range(0, 360, 30):
+        phi = math.radians(deg)
+        lines.append(f"  φ {deg:3d}°  {math.degrees(ws.max_tilt(phi)):7.3f}°  bound by: {'; '.join(ws.binding_limits(phi))}")
+    if args.plot:
+        lines.append(f"plot written to {args.plot}")
+    _emit(args, {k: v for k, v in data.items()}, lines)
+    return 0
+
+
+def cmd_analyze(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.tools.analysis import run_analyses
+
+    written = run_analyses(cfg, Path(args.out))
+    _emit(
+        args,
+        {"out": str(args.out), "files": [str(p) for p in written]},
+        [f"wrote {len(written)} files to {args.out}; see {Path(args.out) / 'index.md'}"],
+    )
+    return 0
+
+
+def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
+    data = {"source": cfg.source, "config": cfg.to_dict()}
+    if args.json:
+        print(json.dumps(data))
+    else:
+        print(f"configuration OK ({cfg.source})")
+        for section, values in cfg.to_dict().items():
+            if section == "source":
+                continue
+            print(f"[{section}]")
+            for key, value in values.items():
+                print(f"{key} = {json.dumps(value)}")
+    return 0
+
+
+def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.service.app import build, install_signal_handlers
+
+    if args.no_mavlink:
+        cfg = load_config(args.config, overrides={"mavlink": {"enabled": False}})
+    built = build(
+        cfg,
+        with_sim=args.with_sim,
+        interface=args.interface,
+        channel=args.channel,
+        script_name=args.script,
+        mavlink=None if args.no_mavlink else args.mavlink,
+        zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None,
+        record_dir=args.record_dir,
+    )
+    install_signal_handlers(built.service)
+    try:
+        return built.service.run(args.duration_s)
+    finally:
+        built.close()
+
+
+def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.tools.demo import run_demo
+
+    return run_demo(args.out, args.duration_s, args.config)
+
+
+def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.tools.review import ReviewError, plot, read, render_text, summarize, write_csv
+
+    try:
+        rec = read(list(args.files))
+    except ReviewError as exc:
+        print(f"tvc review: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    summary = summarize(rec)
+    if args.plot:
+        plot(rec, args.plot, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
+        summary["plot"] = str(args.plot)
+    if args.csv:
+        summary["csv"] = [str(p) for p in write_csv(rec, args.csv)]
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        print(render_text(summary))
+        if args.plot:
+            print(f"plot: {args.plot}")
+    return 0
+
+
+def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    import zenoh
+
+    from tvc.io.zenoh_pub import session_config
+
+    connect = tuple(args.zenoh_connect or cfg.telemetry.zenoh_connect)
+    if not connect:
+        raise InputError(
+            "no Zenoh endpoint to reach the service: give --zenoh-connect ENDPOINT "
+            "(a router, or the service's telemetry.zenoh_listen) or set telemetry.zenoh_connect"
+        )
+    command = "clear" if args.clear else "estop"
+    key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
+    try:
+        with zenoh.open(session_config(replace(cfg.telemetry, zenoh_mode="client"), connect)) as session:
+            replies = [r.ok for r in session.get(key, timeout=args.timeout_s) if r.ok is not None]
+    except zenoh.ZError as exc:
+        print(f"tvc estop: cannot reach {', '.join(connect)}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    if not replies:
+        print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    answers = [json.loads(r.payload.to_string()) for r in replies]
+    _emit(
+        args,
+        {"key": key, "replies": answers},
+        [f"{key}: {'accepted' if a.get('accepted') else 'refused'} (service state was {a.get('state')})" for a in answers],
+    )
+    return 0
+
+
+def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
+    from tvc.protocol.document import render
+
+    text = render()
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        print(text, end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tvc", description="Thrust-vector control driver for a 3-RPS vectored thruster.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def add(name: str, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("--config", type=Path, default=None, help="TOML file laid over the packaged config/tvc.toml")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        return p
+
+    p = add("ik", "inverse kinematics: tilt → leg lengths and pose")
+    p.add_argument("--alpha-deg", type=_finite_float, required=True)
+    p.add_argument("--beta-deg", type=_finite_float, required=True)
+    p.add_argument("--h-mm", type=_finite_float, default=None)
+    p.set_defaults(func=cmd_ik)
+
+    p = add("fk", "forward kinematics: leg lengths → pose")
+    p.add_argument("--legs-mm", type=_finite_float, nargs=3, required=True, metavar=("L1", "L2", "L3"))
+    p.set_defaults(func=cmd_fk)
+
+    p = add("statics", "quasi-static actuator forces at a tilt")
+    p.add_argument("--alpha-deg", type=_finite_float, required=True)
+    p.add_argument("--beta-deg", type=_finite_float, required=True)
+    p.add_argument(
+        "--gravity",
+        type=_finite_float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        default=None,
+        help="gravity direction in the base frame",
+    )
+    p.add_argument("--thrust-n", type=_finite_float, default=None)
+    p.add_argument("--flow-speed-ms", type=_finite_float, default=None)
+    p.set_defaults(func=cmd_statics)
+
+    p = add("workspace", "the reachable tilt set")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png")
+    p.add_argument("--directions", type=int, default=720)
+    p.set_defaults(func=cmd_workspace)
+
+    p = add("analyze", "reproduce the paper's analyses as PNG plots and CSV files")
+    p.add_argument("--out", type=Path, default=Path("analysis"))
+    p.set_defaults(func=cmd_analyze)
+
+    p = add("protocol-doc", "print the actuator CAN protocol document generated from config/actuators.dbc")
+    p.add_argument("--out", type=Path, default=None, help="write it to this file instead of stdout")
+    p.set_defaults(func=cmd_protocol_doc)
+
+    sub.add_parser("sim", help="the simulated actuators on a CAN bus (tvc sim --help)", add_help=False)
+
+    p = add("run", "the driver service: control loop, supervisor, setpoints, telemetry")
+    p.add_argument("--with-sim", action="store_true", help="simulated actuators in this process on a virtual bus")
+    p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
+    p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
+    p.add_argument("--script", default=None, choices=("circle", "demo"), help="play a local setpoint script")
+    p.add_argument(
+        "--mavlink",
+        default=None,
+        metavar="CONNECTION",
+        help="MAVLink endpoint, e.g. udpin:127.0.0.1:14600 (default: [mavlink].connection)",
+    )
+    p.add_argument("--no-mavlink", action="store_true", help="no MAVLink endpoint")
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument("--record-dir", default=None, metavar="DIR", help="MCAP recordings go here")
+    p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
+    p.set_defaults(func=cmd_run)
+
+    p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
+    p.add_argument("--out", type=Path, default=Path("demo-out"))
+    p.add_argument("--duration-s", type=_finite_float, default=None, help="scale the script to this long (default 35 s)")
+    p.set_defaults(func=cmd_demo)
+
+    p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")
+    p.add_argument("--clear", action="store_true", help="clear a latched e-stop")
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="where the service is reachable, e.g. tcp/127.0.0.1:7447 (default: telemetry.zenoh_connect)",
+    )
+    p.add_argument("--timeout-s", type=_finite_float, default=2.0)
+    p.set_defaults(func=cmd_estop)
+
+    p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
+    p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png")
+    p.add_argument("--csv", type=Path, default=None, metavar="DIR")
+    p.set_defaults(func=cmd_review)
+
+    p = add("check-config", "validate a configuration file and print the effective configuration")
+    p.add_argument("file", type=Path, nargs="?", default=None)
+    p.set_defaults(func=cmd_check_config)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["sim"]:
+        from firmware_sim.cli import main as sim_main
+
+        return sim_main(argv[1:], prog="tvc sim")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        path = args.file if args.command == "check-config" and args.file is not None else args.config
+        cfg = load_config(path)
+        return int(args.func(cfg, args))
+    except ConfigError as exc:
+        print(f"tvc: configuration error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except InputError as exc:
+        print(f"tvc: invalid input: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KinematicsError as exc:
+        print(f"tvc: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except TvcError as exc:
+        print(f"tvc: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,61 @@
+"""`tvc demo`, the README's main job: in one process here, as separate processes on vcan."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run_demo(tmp_path, seconds):
+    r = subprocess.run(
+        [sys.executable, "-m", "tvc", "demo", "--out", str(tmp_path), "--duration-s", str(seconds)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout, json.loads((tmp_path / "summary.json").read_text())
+
+
+def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True):
+    assert "tvc demo:" in out and "link loss" in out and "paper circle" in out  # progress is shown
+    assert all(summary["closed"].values()) and summary["topics"]["/tvc/state"]["messages"] > 100
+    assert summary["tracking_error_deg"]["alpha_deg"]["rms"] < rms_bound_deg  # steps and a sped-up circle included
+    assert "TVC setpoints received; TVC no setpoint for 1s: neutral; TVC setpoints resumed" in out
+    assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
+    assert (tmp_path / "demo.png").stat().st_size > 50_000
+    states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
+    assert states[0] == "enabling" and "active" in states and states[-1] == "stopped"
+    if straight_to_active:
+        assert states[:2] == ["enabling", "active"]
+    # a starved loop (the guest's one CPU) may see an actuator silent for a moment; nothing else is a fault
+    assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
+
+
+def test_demo_in_one_process(tmp_path):
+    out, summary = run_demo(tmp_path, 16)
+    assert "virtual bus" in out
+    check(out, summary, tmp_path, 3.0)
+    assert not [e for e in summary["timeline"] if e["event"] == "fault"]  # booting actuators are not faults
+
+
+@pytest.mark.vcan
+def test_demo_as_separate_processes_on_vcan(vcan, tmp_path, capsys):
+    out, summary = run_demo(tmp_path, 24)
+    faults = sorted({e["kind"] for e in summary["timeline"] if e["event"] == "fault"})
+    with capsys.disabled():
+        print(
+            f"\n[report] tvc demo on vcan: alpha tracking RMS {summary['tracking_error_deg']['alpha_deg']['rms']:.2f}°, "
+            f"beta {summary['tracking_error_deg']['beta_deg']['rms']:.2f}°, faults {faults}: "
+            + "; ".join(
+                f"{e['t_s']} s {e['kind']} leg {e['leg']} {e.get('detail', '')}"
+                for e in summary["timeline"]
+                if e["event"] == "fault"
+            )[:400]
+        )
+    assert "native vcan0, simulator and driver as separate processes" in out
+    # the guest's one CPU, shared by four processes that start together, costs some tracking (measured 1.1°, in one
+    # process 0.9°), and can starve the simulator for more than the 100 ms feedback timeout while they start: a
+    # silent actuator then holds the service for a moment before it goes active
+    check(out, summary, tmp_path, 4.0, straight_to_active=False)

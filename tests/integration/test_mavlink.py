@@ -1,0 +1,382 @@
+"""The gimbal device over real UDP on loopback, with a pymavlink "autopilot" (and MAVProxy as a ground station)."""
+
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from tests.support.rig import RunningService
+from tvc.io.mavlink_device import mavlink2_connection
+from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_euler
+
+NAN = math.nan
+
+
+def free_udp_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Device(RunningService):
+    """The service with simulated actuators, its MAVLink endpoint on a free UDP port."""
+
+    def __init__(self, tmp_path, **mavlink):
+        self.port = free_udp_port()
+        super().__init__(
+            tmp_path, {"mavlink": {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state"), **mavlink}}
+        )
+
+    def counters(self):
+        return self.service.status().get("rejected", {})
+
+
+class Autopilot:
+    def __init__(self, port, key=None, system=1, component=1):
+        self.c = mavlink2_connection(f"udpout:127.0.0.1:{port}", system, component)
+        if key is not None:
+            self.c.setup_signing(key, sign_outgoing=True, link_id=0)
+        self.heartbeat()
+
+    def heartbeat(self):
+        self.c.mav.heartbeat_send(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mav.MAV_STATE_ACTIVE)
+
+    def set_attitude(self, pitch_deg=None, yaw_deg=None, flags=0, rates_dps=(NAN, NAN, NAN), q=None, target=(1, 154)):
+        if q is None:
+            q = (
+                list(quaternion_from_euler(0.0, math.radians(pitch_deg), math.radians(yaw_deg)))
+                if pitch_deg is not None
+                else [NAN] * 4
+            )
+        r = [math.radians(x) if not math.isnan(x) else NAN for x in rates_dps]
+        self.c.mav.gimbal_device_set_attitude_send(target[0], target[1], flags, q, r[0], r[1], r[2])
+
+    def collect(self, seconds, every=None, period=0.02):
+        out = []
+        end = time.monotonic() + seconds
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            if every is not None and time.monotonic() >= nxt:
+                every()
+                nxt += period
+            m = self.c.recv_match(blocking=True, timeout=0.005)
+            if m is not None:
+                out.append(m)
+        return out
+
+    def close(self):
+        self.c.close()
+
+
+def of(msgs, kind):
+    return [m for m in msgs if m.get_type() == kind]
+
+
+def attitude(msg):
+    _, pitch, yaw = euler_from_quaternion(tuple(msg.q))
+    return math.degrees(pitch), math.degrees(yaw)
+
+
+@pytest.fixture
+def device(tmp_path):
+    with Device(tmp_path) as d:
+        yield d
+
+
+def discover(ap):
+    """As ArduPilot's AP_Mount_MAVLink does: REQUEST_MESSAGE(283) about once a second until it gets the information."""
+    for _ in range(10):
+        ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
+        msgs = ap.collect(1.0, every=ap.heartbeat, period=1.0)
+        info = of(msgs, "GIMBAL_DEVICE_INFORMATION")
+        if info:
+            return msgs, info[0]
+    raise AssertionError("no GIMBAL_DEVICE_INFORMATION")
+
+
+def test_discovery_heartbeat_and_information(device):
+    ap = Autopilot(device.port)
+    msgs, info = discover(ap)
+    acks = [m for m in of(msgs, "COMMAND_ACK") if m.command == mav.MAV_CMD_REQUEST_MESSAGE]
+    assert acks and acks[0].result == mav.MAV_RESULT_ACCEPTED
+    ws = device.service.core.ws  # the reachable set the loop clamps to; the default mounting maps pitch → β, yaw → α
+    assert info.pitch_max == pytest.approx(ws.max_tilt_exact(math.pi / 2), abs=1e-4)
+    assert info.pitch_min == pytest.approx(-ws.max_tilt_exact(3 * math.pi / 2), abs=1e-4)
+    assert info.yaw_max == pytest.approx(ws.max_tilt_exact(0.0), abs=1e-4)
+    assert info.yaw_min == pytest.approx(-ws.max_tilt_exact(math.pi), abs=1e-4)
+    assert 14.0 < math.degrees(info.pitch_max) < 20.1
+    assert info.roll_min == info.roll_max == 0.0
+    assert info.cap_flags & mav.GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL
+    hb = of(ap.collect(1.2), "HEARTBEAT")
+    assert hb and hb[-1].type == mav.MAV_TYPE_GIMBAL and hb[-1].autopilot == mav.MAV_AUTOPILOT_INVALID
+    assert hb[-1].get_srcComponent() == 154
+    assert hb[-1].system_status == mav.MAV_STATE_STANDBY  # ready, no setpoint yet
+    ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_SET_SERVO, 0, 1, 1500, 0, 0, 0, 0, 0)
+    acks = [m for m in of(ap.collect(0.5), "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_SET_SERVO]
+    assert acks and acks[0].result == mav.MAV_RESULT_UNSUPPORTED
+    ap.close()
+
+
+def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device):
+    ap = Autopilot(device.port)
+    discover(ap)
+    ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
+
+    def terminate(param1):
+        ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, param1, 0, 0, 0, 0, 0, 0)
+        msgs = ap.collect(1.2, every=lambda: ap.set_attitude(5.0, 0.0))
+        return [m.result for m in of(msgs, "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_FLIGHTTERMINATION], msgs
+
+    acks, msgs = terminate(1.0)
+    assert acks == [mav.MAV_RESULT_ACCEPTED]
+    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_EMERGENCY
+    assert of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1].failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    assert device.service.core.state.value == "estop"  # setpoints keep coming: it stays latched
+    acks, _ = terminate(NAN)
+    assert acks == [mav.MAV_RESULT_DENIED] and device.service.core.state.value == "estop"
+    acks, msgs = terminate(0.0)
+    assert acks == [mav.MAV_RESULT_ACCEPTED]
+    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_ACTIVE
+    assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(5.0, abs=0.5)
+    ap.close()
+
+
+def test_angle_rate_neutral_setpoints_and_status(device):
+    ap = Autopilot(device.port)
+    discover(ap)
+    msgs = ap.collect(2.5, every=lambda: ap.set_attitude(10.0, -5.0))
+    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
+    assert 20 <= len(st) <= 30  # 10 Hz
+    pitch, yaw = attitude(st[-1])
+    assert pitch == pytest.approx(10.0, abs=0.3) and yaw == pytest.approx(-5.0, abs=0.3)
+    assert st[-1].failure_flags == 0
+    hb = of(msgs, "HEARTBEAT")
+    assert hb[-1].system_status == mav.MAV_STATE_ACTIVE
+    msgs = ap.collect(1.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 8.0)))  # rate mode: yaw 8°/s
+    pitch2, yaw2 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert yaw2 - yaw == pytest.approx(8.0, abs=1.5) and pitch2 == pytest.approx(pitch, abs=0.5)
+    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 20.0)))  # yaw rate into the limit
+    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+    assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT  # only the axis that was cut
+    assert attitude(st)[0] == pytest.approx(pitch, abs=0.5)
+    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL))
+    pitch3, yaw3 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert abs(pitch3) < 0.3 and abs(yaw3) < 0.3
+    ap.close()
+
+
+def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
+    ap = Autopilot(device.port)
+    discover(ap)
+    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(35.0, 0.0))
+    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints received"]  # the first ever: not "resumed"
+    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+    assert st.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
+    assert attitude(st)[0] == pytest.approx(math.degrees(device.service.core.ws.max_tilt_exact(math.pi / 2)), abs=1.0)
+    t0 = time.monotonic()
+    msgs = ap.collect(3.0)  # the autopilot goes quiet
+    texts = [(m, time.monotonic()) for m in of(msgs, "STATUSTEXT")]
+    assert any("no setpoint" in m.text for m, _ in texts)
+    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert abs(pitch) < 0.5 and abs(yaw) < 0.5
+    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-8.0, 6.0))
+    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints resumed"]
+    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert pitch == pytest.approx(-8.0, abs=0.5) and yaw == pytest.approx(6.0, abs=0.5)
+    assert time.monotonic() - t0 < 10
+    ap.close()
+
+
+def test_bad_input_is_counted_and_never_moves_the_thruster(device):
+    ap = Autopilot(device.port)
+    discover(ap)
+    ap.collect(2.0, every=lambda: ap.set_attitude(6.0, 4.0))
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    good = ap.c.mav.gimbal_device_set_attitude_encode(1, 154, 0, list(quaternion_from_euler(0, 0.3, 0.3)), NAN, NAN, NAN)
+    frame = bytearray(good.pack(ap.c.mav))
+    frame[-1] ^= 0xFF  # bad CRC
+    for _ in range(20):
+        raw.sendto(os.urandom(40), ("127.0.0.1", device.port))
+        raw.sendto(bytes(frame), ("127.0.0.1", device.port))
+    bad = [
+        dict(q=[1.0, 0.2, 0.0, 0.0]),  # not a unit quaternion
+        dict(q=[NAN] * 4, rates_dps=(NAN, NAN, NAN)),  # neither angle nor rate
+        dict(q=[1.0, NAN, 0.0, 0.0]),  # half NaN
+        dict(pitch_deg=15.0, yaw_deg=0.0, target=(1, 155)),  # another component
+        dict(pitch_deg=15.0, yaw_deg=0.0, target=(7, 154)),  # another system
+        dict(pitch_deg=15.0, yaw_deg=0.0, flags=mav.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME),
+    ]
+
+    def flood_bad():
+        for b in bad:
+            ap.set_attitude(**b)
+        ap.set_attitude(6.0, 4.0)  # the autopilot's real setpoint keeps coming, 50 Hz
+
+    msgs = ap.collect(2.0, every=flood_bad)
+    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert pitch == pytest.approx(6.0, abs=0.3) and yaw == pytest.approx(4.0, abs=0.3)
+    c = device.counters()
+    sp = c["setpoints"]
+    assert sp["rejected_mavlink_not_unit_quaternion"] >= 50 and sp["rejected_mavlink_no_valid_attitude"] >= 100
+    assert sp["rejected_mavlink_earth_frame"] >= 50
+    assert c["mavlink"]["not_for_me"] >= 100 and c["mavlink"]["bad_data"] >= 20
+    assert device.service.stats.late_ticks < 0.05 * device.service.stats.ticks  # the flood does not slow the loop
+    raw.close()
+    ap.close()
+
+
+def test_parameters_list_set_refuse_and_persist(tmp_path):
+    with Device(tmp_path) as d:
+        ap = Autopilot(d.port)
+        discover(ap)
+        ap.c.mav.param_request_list_send(1, 154)
+        values = {m.param_id: m for m in of(ap.collect(1.0), "PARAM_VALUE")}
+        assert {"TVC_KP", "TVC_KI", "TVC_RATE_MAX", "TVC_SP_TMO", "TVC_ATT_HZ"} <= set(values)
+        assert values["TVC_KP"].param_count == len(values) and values["TVC_KP"].param_value == 3.0
+        ap.c.mav.param_set_send(1, 154, b"TVC_RATE_MAX", 30.0, mav.MAV_PARAM_TYPE_REAL32)
+        ap.c.mav.param_set_send(1, 154, b"TVC_KP", 500.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond [0, 20]
+        answers = {m.param_id: m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE")}
+        assert answers == {"TVC_RATE_MAX": 30.0, "TVC_KP": 3.0}  # the refused one answers the value in force
+        ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 0.0))
+        ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 10.0))
+        assert d.service.core.limiter.rate_max == pytest.approx(math.radians(30.0))  # applied to the loop
+        ap.close()
+    with Device(tmp_path) as d:  # a restart keeps the tuned value
+        ap = Autopilot(d.port)
+        ap.c.mav.param_request_read_send(1, 154, b"TVC_RATE_MAX", -1)
+        got = of(ap.collect(1.0, every=ap.heartbeat, period=0.3), "PARAM_VALUE")
+        assert got and got[0].param_value == 30.0
+        assert d.service.core.cfg.control.tilt_rate_max_deg_s == 30.0
+        ap.close()
+
+
+def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_never_widens_them(tmp_path):
+    with Device(tmp_path) as d:
+        ap = Autopilot(d.port)
+        _, info = discover(ap)
+        assert math.degrees(info.pitch_max) > 15.0
+        ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 25.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond the configured 20°
+        ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 10.0, mav.MAV_PARAM_TYPE_REAL32)
+        answers = [m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE") if m.param_id == "TVC_TILT_MAX"]
+        assert answers == [20.0, 10.0]  # the refused one answers the value in force
+        msgs = ap.collect(2.0, every=lambda: ap.set_attitude(15.0, 0.0))
+        st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+        assert attitude(st)[0] == pytest.approx(10.0, abs=0.5)
+        assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
+        _, info = discover(ap)
+        assert math.degrees(info.pitch_max) == pytest.approx(10.0, abs=1e-3)
+        assert math.degrees(info.yaw_min) == pytest.approx(-10.0, abs=1e-3)
+        ap.close()
+    with Device(tmp_path) as d:  # persisted: in force from the start
+        assert d.service.params.get("TVC_TILT_MAX") == 10.0
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and d.service.status().get("tilt_max_deg") != pytest.approx(10.0):
+            time.sleep(0.05)
+        assert d.service.status()["tilt_max_deg"] == pytest.approx(10.0)
+
+
+def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_timestamp(tmp_path):
+    key = bytes(range(32))
+    (tmp_path / "key.hex").write_text(key.hex())
+    opts = {"signing_key_file": str(tmp_path / "key.hex"), "signing_required": True}
+    with Device(tmp_path, **opts) as d:
+        signed = Autopilot(d.port, key=key)
+        discover(signed)
+        msgs = signed.collect(2.0, every=lambda: signed.set_attitude(8.0, 0.0))
+        assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.3)
+        assert all(m.get_signed() for m in msgs)
+        unsigned = Autopilot(d.port)
+        wrong = Autopilot(d.port, key=bytes(32))
+
+        def both() -> None:
+            unsigned.set_attitude(-10.0, 0.0)
+            wrong.set_attitude(-10.0, 0.0)
+            signed.set_attitude(8.0, 0.0)
+            unsigned.c.mav.param_set_send(1, 154, b"TVC_KP", 1.0, mav.MAV_PARAM_TYPE_REAL32)
+
+        msgs = signed.collect(1.5, every=both)
+        assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.5)
+        assert d.service.params.get("TVC_KP") == 3.0
+        m = d.counters()["mavlink"]
+        assert m["bad_signature"] >= 100 and m["signing_rejected"] >= 100
+        for a in (signed, unsigned, wrong):
+            a.close()
+    first = int((tmp_path / "state" / "signing_timestamp").read_text())
+    with Device(tmp_path, **opts) as d:
+        signed = Autopilot(d.port, key=key)
+        discover(signed)
+        signed.close()
+    assert int((tmp_path / "state" / "signing_timestamp").read_text()) > first
+
+
+@pytest.mark.skipif(
+    shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) is None,
+    reason="MAVProxy is not installed (pip install mavproxy; ./test installs it)",
+)
+def test_mavproxy_lists_and_sets_parameters(tmp_path):
+    with Device(tmp_path) as d:
+        script = "sleep 3; echo 'param show TVC*'; echo 'param set TVC_KI 12'; sleep 2; echo 'param show TVC_KI'; sleep 1"
+        cmd = (
+            f"({script}) | {os.path.dirname(sys.executable)}/mavproxy.py --master=udpout:127.0.0.1:{d.port} "
+            "--source-system=255 --source-component=190 --target-system=1 --target-component=154 --no-state "
+            "--default-modules=param --cmd='set param_ftp 0'"
+        )
+        r = subprocess.run(
+            ["bash", "-c", cmd],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+            env={**os.environ, "HOME": str(tmp_path)},
+        )
+        assert "TVC_KP" in r.stdout and "TVC_SP_TMO" in r.stdout, r.stdout[-3000:]
+        assert d.service.params.get("TVC_KI") == 12.0
+        assert "TVC_KI           12.0" in r.stdout or "TVC_KI 12.0" in " ".join(r.stdout.split())
+
+
+@pytest.mark.parametrize("content, says", [(None, "cannot read"), ("not hex", "64 hex digits"), ("00" * 16, "found 16")])
+def test_a_bad_signing_key_file_is_a_configuration_error_naming_the_key(tmp_path, content, says):
+    key = tmp_path / "key.hex"
+    if content is not None:
+        key.write_text(content)
+    vehicle = tmp_path / "vehicle.toml"
+    vehicle.write_text(f'[mavlink]\nconnection = "udpin:127.0.0.1:0"\nsigning_key_file = "{key}"\nstate_dir = "{tmp_path}"\n')
+    r = subprocess.run(
+        [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(vehicle), "--duration-s", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "tvc: configuration error: mavlink.signing_key_file:" in r.stderr and says in r.stderr
+
+
+def test_tvc_run_process_with_mavlink_override(tmp_path):
+    """The autopilot and `tvc run --with-sim --mavlink ...` as separate processes, as on the vehicle."""
+    port = free_udp_port()
+    with (tmp_path / "run.log").open("w") as log:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "tvc", "run", "--with-sim", "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=log, cwd=tmp_path
+        )
+    ap = Autopilot(port)
+    try:
+        _, info = discover(ap)
+        assert info.get_srcComponent() == 154
+        msgs = ap.collect(2.5, every=lambda: ap.set_attitude(-6.0, 9.0))
+        pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+        assert pitch == pytest.approx(-6.0, abs=0.4) and yaw == pytest.approx(9.0, abs=0.4)
+        p.terminate()
+        assert p.wait(10) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        ap.close()

@@ -1,0 +1,119 @@
+"""firmware_sim on python-can's virtual bus (one process, real threads and clock)."""
+
+import time
+import uuid
+
+import can
+import pytest
+
+from firmware_sim.runner import SimRunner
+from firmware_sim.sim import Simulator
+from tvc.config import load_config
+from tvc.mechanism.kinematics import Kinematics
+from tvc.protocol.codec import (
+    GROUP_NODE,
+    Action,
+    Codec,
+    Control,
+    Feedback,
+    FirmwareState,
+    GroupTarget,
+    Heartbeat,
+    ParamAnswer,
+    ParamId,
+    ParamRead,
+)
+
+
+@pytest.fixture
+def bus_pair():
+    channel = f"tvc-test-{uuid.uuid4().hex}"
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    client = can.Bus(interface="virtual", channel=channel)
+    cfg = load_config()
+    runner = SimRunner(Simulator(cfg, start_ns=time.monotonic_ns()), sim_bus).start()
+    yield cfg, client
+    runner.stop()
+    sim_bus.shutdown()
+    client.shutdown()
+
+
+def collect(client, codec, seconds, send=None):
+    out = []
+    end = time.monotonic() + seconds
+    next_send = time.monotonic()
+    while time.monotonic() < end:
+        if send and time.monotonic() >= next_send:
+            for m in send():
+                aid, data = codec.encode(m)
+                client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+            next_send += 0.005
+        msg = client.recv(timeout=0.002)
+        if msg is not None:
+            out.append(codec.decode(msg.arbitration_id, bytes(msg.data)))
+    return out
+
+
+def test_client_and_simulator_exchange_the_protocol(bus_pair):
+    cfg, client = bus_pair
+    codec = Codec.from_file()
+    kin = Kinematics(cfg.geometry)
+    boot = collect(client, codec, 0.5)
+    assert {m.node for m in boot if isinstance(m, Heartbeat)} == {1, 2, 3}
+    counter = iter(range(10**6))
+    msgs = collect(client, codec, 0.2, send=lambda: [Control(GROUP_NODE, Action.ENABLE), ParamRead(2, ParamId.KP)])
+    assert any(isinstance(m, ParamAnswer) and m.value == 60000.0 for m in msgs)
+    target = kin.legs(0.05, 0.0)
+    msgs = collect(client, codec, 1.5, send=lambda: [GroupTarget(target, next(counter))])
+    fbs = [m for m in msgs if isinstance(m, Feedback) and m.node == 1]
+    assert len(fbs) > 200  # one per target at 200 Hz
+    assert fbs[-1].state == FirmwareState.ENABLED
+    assert fbs[-1].length_mm == pytest.approx(target[0], abs=1.0)
+    assert fbs[0].length_mm == pytest.approx(322.49, abs=0.5)
+
+
+class StallingBus(can.BusABC):
+    """A virtual bus whose receive stalls the runner once, as a starved process is stalled."""
+
+    def __init__(self, channel, stall_s):
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.stall_s, self.stall_at = stall_s, None
+        super().__init__(channel=channel)
+
+    def send(self, msg, timeout=None):
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        if self.stall_at is not None and time.monotonic() >= self.stall_at:
+            self.stall_at = None
+            time.sleep(self.stall_s)
+        return self.inner._recv_internal(timeout)
+
+    def shutdown(self):
+        self.inner.shutdown()
+        super().shutdown()
+
+
+def test_after_a_stall_the_simulator_sends_its_newest_feedback_not_a_backlog():
+    channel = f"tvc-stall-{uuid.uuid4().hex}"
+    sim_bus, client = StallingBus(channel, 0.2), can.Bus(interface="virtual", channel=channel)
+    codec = Codec.from_file()
+    runner = SimRunner(Simulator(load_config(), start_ns=time.monotonic_ns()), sim_bus).start()
+    try:
+        time.sleep(0.5)
+        arrivals = []
+        start = time.monotonic()
+        sim_bus.stall_at = start + 0.1  # frames from before the stall are in the record too
+        while time.monotonic() < start + 0.7:
+            m = client.recv(timeout=0.01)
+            if m is not None and isinstance(codec.decode(m.arbitration_id, bytes(m.data)), Feedback):
+                arrivals.append((m.timestamp, m.arbitration_id >> 5))  # stamped by the sender: when it was sent
+    finally:
+        runner.stop()
+        sim_bus.shutdown()
+        client.shutdown()
+    gap = max(range(1, len(arrivals)), key=lambda k: arrivals[k][0] - arrivals[k - 1][0])
+    burst = [n for t, n in arrivals[gap:] if t - arrivals[gap][0] < 0.003]  # what went out at once after the stall
+    assert arrivals[gap][0] - arrivals[gap - 1][0] > 0.15  # the stall
+    assert max(burst.count(n) for n in (1, 2, 3)) <= 2  # not 20 readings per node computed while catching up
+    assert runner.backlog_dropped >= 3 * 15  # ~20 per node at 100 Hz over 0.2 s, dropped

@@ -1,0 +1,486 @@
+"""Telemetry for real: a Zenoh router process and sessions on loopback, MCAP files read back, kill -9, a full disk."""
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from tests.support import ROOT
+from tests.support.rig import RunningService
+
+ROUTER = """
+import sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
+s = zenoh.open(c)
+print("ready", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def free_tcp_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def start_router(port):
+    p = subprocess.Popen([sys.executable, "-c", ROUTER, str(port)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    return p
+
+
+def client_session(port):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    return zenoh.open(c)
+
+
+class Service(RunningService):
+    """The service with simulated actuators and the circle script, telemetry to a Zenoh router on ``port``."""
+
+    def __init__(self, tmp_path, port, **telemetry):
+        tel = {
+            "zenoh_mode": "client",
+            "zenoh_connect": [f"tcp/127.0.0.1:{port}"],
+            "record_dir": str(tmp_path / "rec"),
+            **telemetry,
+        }
+        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}}, script_name="circle")
+
+
+@pytest.fixture
+def router():
+    port = free_tcp_port()
+    p = start_router(port)
+    yield port, p
+    p.kill()
+    p.wait()
+    p.stdout.close()
+
+
+def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
+    port, _ = router
+    sub_session = client_session(port)
+    got = {}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append((time.monotonic(), sample.payload.to_bytes()))
+
+    sub = sub_session.declare_subscriber("auv/tvc/**", on_sample)
+    with Service(tmp_path, port) as svc:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and svc.service.core.state.value != "active":
+            time.sleep(0.1)
+        time.sleep(1.0)
+        with lock:
+            got.clear()
+        time.sleep(3.0)
+        with lock:
+            snapshot = {k: list(v) for k, v in got.items()}
+        alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
+        state_replies = list(sub_session.get("auv/tvc/query/state", timeout=2.0))
+        config_replies = list(sub_session.get("auv/tvc/query/config", timeout=2.0))
+    sub.undeclare()
+    sub_session.close()
+    rates = {k: len(v) / 3.0 for k, v in snapshot.items()}
+    assert rates["auv/tvc/state"] == pytest.approx(20.0, abs=3.0)
+    assert rates["auv/tvc/legs"] == pytest.approx(20.0, abs=3.0) and rates["auv/tvc/tf"] == pytest.approx(20.0, abs=3.0)
+    assert rates["auv/tvc/setpoints"] == pytest.approx(50.0, abs=8.0)  # the local script plays at 50 Hz
+    assert 2 <= rates["auv/tvc/counters"] * 3 <= 4
+    state = json.loads(snapshot["auv/tvc/state"][-1][1])
+    assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state
+    assert set(state) >= {
+        "setpoint",
+        "limited",
+        "estimate",
+        "legs_target_mm",
+        "forces_n",
+        "actuators",
+        "faults",
+        "loop",
+        "rejected",
+    }
+    tf = json.loads(snapshot["auv/tvc/tf"][-1][1])
+    assert tf["parent_frame_id"] == "tvc_base" and tf["translation"]["z"] == pytest.approx(0.33, abs=0.005)
+    assert len(alive) == 1 and str(alive[0].ok.key_expr) == "auv/tvc/alive"
+    queried = json.loads(state_replies[0].ok.payload.to_string())
+    assert queried["state"] in ("active", "stopping")
+    assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
+
+
+def estop_cli(port, *args):
+    return subprocess.run(
+        [sys.executable, "-m", "tvc", "estop", "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--json", *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+
+
+def wait_state(svc, state, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and svc.service.core.state.value != state:
+        time.sleep(0.02)
+    return svc.service.core.state.value
+
+
+def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port) as svc:
+        assert wait_state(svc, "active", 10.0) == "active"
+        r = estop_cli(port)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["replies"] == [{"command": "estop", "accepted": True, "state": "active"}]
+        assert wait_state(svc, "estop", 0.5) == "estop"
+        time.sleep(0.5)
+        beats = svc.service.status()["heartbeats"]
+        assert [b["state"] for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
+        assert svc.service.core.state.value == "estop"  # latched
+        r = estop_cli(port, "--clear")
+        assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["state"] == "estop"
+        assert wait_state(svc, "active", 3.0) == "active"
+    with Service(tmp_path, port, zenoh_commands=False) as svc:
+        assert wait_state(svc, "active", 10.0) == "active"
+        r = estop_cli(port, "--timeout-s", "1")
+        assert r.returncode == 1 and "no service answered auv/tvc/cmd/estop" in r.stderr
+        assert svc.service.core.state.value == "active"
+
+
+def test_no_router_at_start_counts_what_could_not_be_sent_and_connects_when_it_comes(tmp_path):
+    port = free_tcp_port()
+    with Service(tmp_path, port) as svc:
+        time.sleep(2.5)
+        io = svc.service.status()["io"]["zenoh"]
+        assert io["open"] is False and io["unsent"] > 40 and io["published"] == 0  # 20 Hz state alone: 50 in 2.5 s
+        assert svc.service.core.state.value == "active"
+        router = start_router(port)
+        try:
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and not svc.service.status()["io"]["zenoh"]["open"]:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            io = svc.service.status()["io"]["zenoh"]
+        finally:
+            router.kill()
+            router.wait()
+            router.stdout.close()
+    assert io["open"] is True and io["published"] > 0
+
+
+def test_router_killed_and_restarted_under_a_running_service(tmp_path):
+    port = free_tcp_port()
+    router = start_router(port)
+    with Service(tmp_path, port) as svc:
+        time.sleep(2.0)
+        ticks_before = svc.service.stats.ticks
+        late_before = svc.service.stats.late_ticks
+        router.kill()
+        router.wait()
+        router.stdout.close()
+        time.sleep(2.0)
+        assert svc.service.core.state.value == "active"  # the thruster does not care
+        assert svc.service.stats.ticks - ticks_before > 0.9 * 2.0 * 200
+        router = start_router(port)
+        session = client_session(port)
+        got = []
+        sub = session.declare_subscriber("auv/tvc/state", lambda s: got.append(time.monotonic()))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 15 and len(got) < 10:
+            time.sleep(0.1)
+        assert len(got) >= 10, "no state after the router came back"
+        reconnect_s = got[0] - t0
+        sub.undeclare()
+        session.close()
+        late = svc.service.stats.late_ticks - late_before
+    router.kill()
+    router.wait()
+    router.stdout.close()
+    assert late <= 5
+    print(f"[report] zenoh router restart: state flowing again {reconnect_s:.1f} s after the router returned")
+
+
+def test_mcap_file_reads_back_with_foxglove_schemas(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port, record_can=True):
+        time.sleep(3.0)
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    assert len(files) == 1
+    with files[0].open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        topics = {c.topic: c for c in summary.channels.values()}
+        counts = summary.statistics.channel_message_counts
+        by_topic = {topics_name: counts.get(c.id, 0) for topics_name, c in topics.items()}
+        tf = next(json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/tf"]))
+    assert {"foxglove.FrameTransform", "tvc.State", "tvc.Legs", "tvc.Event", "tvc.Setpoint", "tvc.CanFrame"} <= schemas
+    assert all(c.message_encoding == "json" for c in topics.values())
+    assert by_topic["/tvc/state"] > 40 and by_topic["/tf"] > 40 and by_topic["/tvc/can"] > 500
+    assert set(tf) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
+    assert sum(v * v for v in tf["rotation"].values()) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_kill_9_leaves_a_readable_file_and_review_says_it_was_not_closed(tmp_path):
+    with (tmp_path / "run.log").open("w") as log:
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tvc",
+                "run",
+                "--with-sim",
+                "--script",
+                "circle",
+                "--no-mavlink",
+                "--record-dir",
+                str(tmp_path / "rec"),
+            ],
+            stderr=log,
+            cwd=tmp_path,
+        )
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not list((tmp_path / "rec").glob("*.mcap")):
+        time.sleep(0.1)
+    time.sleep(4.0)
+    killed_at_ns = time.time_ns()
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", *map(str, files), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["closed"] == {str(files[0]): False}
+    assert summary["topics"]["/tvc/state"]["messages"] > 50
+    from tvc.tools.review import read
+
+    last = read(files).messages["/tvc/state"][-1][0]
+    assert (killed_at_ns - last) / 1e9 < 1.2  # everything older than about a second before the kill is there
+    text = subprocess.run([sys.executable, "-m", "tvc", "review", *map(str, files)], capture_output=True, text=True).stdout
+    assert "NOT CLOSED" in text
+
+
+def test_review_summary_plot_csv_and_refusals(tmp_path, router):
+    port, _ = router
+    with Service(tmp_path, port):
+        time.sleep(4.0)
+    files = sorted((tmp_path / "rec").glob("*.mcap"))
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tvc",
+            "review",
+            *map(str, files),
+            "--plot",
+            str(tmp_path / "p.png"),
+            "--csv",
+            str(tmp_path / "csv"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    s = json.loads(r.stdout)
+    assert s["closed"][str(files[0])] is True and s["duration_s"] > 3.0
+    assert s["tracking_error_deg"]["alpha_deg"]["rms"] < 1.0
+    assert [e["state"] for e in s["timeline"] if e["event"] == "state"][:2] == ["enabling", "active"]
+    assert (tmp_path / "p.png").stat().st_size > 30_000
+    with (tmp_path / "csv" / "state.csv").open() as f:
+        rows = [r for r in csv.DictReader(f)]
+    active = [r for r in rows if r["state"] == "active"]
+    assert len(rows) > 60 and len(active) > 50
+    assert [active[-1][f"actuator{k}_state"] for k in (1, 2, 3)] == ["ENABLED"] * 3  # the firmware states over time
+    assert [rows[0][f"actuator{k}_state"] for k in (1, 2, 3)] != ["ENABLED"] * 3  # before the enable
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_text("this is not a recording")
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", str(bogus)], capture_output=True, text=True)
+    assert r.returncode == 2 and "not an MCAP file" in r.stderr
+    truncated = tmp_path / "truncated.mcap"
+    data = files[0].read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])
+    r = subprocess.run([sys.executable, "-m", "tvc", "review", str(truncated), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout)["closed"][str(truncated)] is False
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root")
+def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
+    port, _ = router
+    disk = tmp_path / "small"
+    disk.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(disk)], check=True)
+    try:
+        with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
+            time.sleep(5.0)
+            io = svc.service.status()["io"]["recorder"]
+            assert io["failed"] and "No space left" in io["failed"]
+            assert svc.service.core.state.value == "active"
+            assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
+        log = (tmp_path / "tvc.io.log").read_text()
+        assert '"recording_stopped"' in log and '"level": "error"' in log
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)
+
+
+TLS_ROUTER = """
+import json, sys, time, zenoh
+port, certs = sys.argv[1], sys.argv[2]
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", json.dumps(["tls/127.0.0.1:" + port]))
+c.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": certs + "/ca.pem", "enable_mtls": True,
+    "listen_private_key": certs + "/server.key", "listen_certificate": certs + "/server.pem"}))
+s = zenoh.open(c)
+print("ready", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def make_certs(d):
+    d.mkdir()
+
+    def sh(*args):
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    sh(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=tvc-test-ca",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+    )
+    for who, cn in (("server", "localhost"), ("tvc", "tvc"), ("other", "other")):
+        sh("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={cn}", "-keyout", f"{who}.key", "-out", f"{who}.csr")
+        (d / f"{who}.ext").write_text(
+            "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+            "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
+        )
+        sh(
+            "x509",
+            "-req",
+            "-in",
+            f"{who}.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-extfile",
+            f"{who}.ext",
+            "-out",
+            f"{who}.pem",
+        )
+
+
+@pytest.mark.skipif(subprocess.run(["which", "openssl"], capture_output=True).returncode != 0, reason="no openssl")
+def test_the_tls_example_configuration_works_with_mutual_tls(tmp_path):
+    certs = tmp_path / "certs"
+    make_certs(certs)
+    example = (ROOT / "config" / "zenoh-tls-example.json5").read_text()
+    (tmp_path / "zenoh.json5").write_text(example.replace("/etc/tvc/zenoh", str(certs)))
+    port = free_tcp_port()
+    router = subprocess.Popen([sys.executable, "-c", TLS_ROUTER, str(port), str(certs)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout.readline().strip() == "ready"
+        sub_conf = zenoh.Config()
+        sub_conf.insert_json5("mode", '"client"')
+        sub_conf.insert_json5("scouting/multicast/enabled", "false")
+        sub_conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+        sub_conf.insert_json5(
+            "transport/link/tls",
+            json.dumps(
+                {
+                    "root_ca_certificate": str(certs / "ca.pem"),
+                    "connect_private_key": str(certs / "other.key"),
+                    "connect_certificate": str(certs / "other.pem"),
+                    "enable_mtls": True,
+                }
+            ),
+        )
+        session = zenoh.open(sub_conf)
+        got = []
+        sub = session.declare_subscriber("auv/tvc/state", lambda s: got.append(1))
+        with Service(tmp_path, port, zenoh_connect=[f"tls/127.0.0.1:{port}"], zenoh_config_file=str(tmp_path / "zenoh.json5")):
+            time.sleep(3.0)
+        sub.undeclare()
+        session.close()
+        assert len(got) > 20  # state over mutual TLS, the access-control rules allowing auv/tvc/**
+        plain = zenoh.Config()
+        plain.insert_json5("mode", '"client"')
+        plain.insert_json5("scouting/multicast/enabled", "false")
+        plain.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(plain)  # no plain TCP into a TLS router
+    finally:
+        router.kill()
+        router.wait()
+        router.stdout.close()
+
+
+def test_the_queue_drops_its_oldest_and_counts_them():
+    from tvc.io.telemetry import BoundedQueue, Item
+
+    q = BoundedQueue(5)
+    for k in range(12):
+        q.put(Item("state", k, k, {"k": k}))
+    assert q.dropped == 7 and [i.payload["k"] for i in q.get_all(0.0)] == [7, 8, 9, 10, 11]
+    t0 = time.monotonic()
+    assert q.get_all(0.05) == [] and time.monotonic() - t0 >= 0.04  # an empty queue waits, bounded
+
+
+def read_mcap(path):
+    with path.open("rb") as f:
+        return [(ch.topic, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+
+
+@pytest.mark.parametrize("by", ["size", "duration"])
+def test_the_recording_rotates_by_size_and_by_duration_and_every_file_is_complete(tmp_path, by):
+    from tvc.io.log import EventLog
+    from tvc.io.recorder import McapRecorder
+    from tvc.io.telemetry import BoundedQueue, Item
+
+    q = BoundedQueue(10_000)
+    size, duration = (20_000, 600.0) if by == "size" else (64 * 2**20, 0.4)
+    with open(os.devnull, "w") as null:
+        rec = McapRecorder(tmp_path, q, EventLog("tvc", null), ("state",), size, duration, flush_s=0.1).start()
+        for k in range(600):
+            q.put(Item("state", k, time.time_ns(), {"stamp_ns": k, "state": "active", "pad": os.urandom(40).hex()}))
+            time.sleep(0.002)
+        time.sleep(0.3)
+        rec.stop()
+    files = sorted(tmp_path.glob("tvc-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
+    assert len(files) >= 3 and rec.counters()["files"] == len(files) and rec.failed is None
+    got = [m["stamp_ns"] for f in files for _, m in read_mcap(f)]
+    assert got == list(range(600))  # nothing lost or repeated across the rotations, in order
+    if by == "size":
+        assert all(f.stat().st_size < 3 * 20_000 for f in files[:-1])  # rotated soon after the size is passed
