@@ -4,11 +4,16 @@ Like ArduPilot's AP_Mount frontend, it decodes, validates (NaNs, modes, targets)
 honest MAV_RESULT; the control loop never waits for it. Its own thread receives and sends:
 - HEARTBEAT at 1 Hz as MAV_TYPE_GIMBAL, system_status from the service state;
 - MAV_CMD_REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION) → COMMAND_ACK + the message, limits from the workspace;
-  MAV_CMD_DO_FLIGHTTERMINATION param1=1 → e-stop, param1=0 → clear; every other command → UNSUPPORTED;
+  MAV_CMD_DO_FLIGHTTERMINATION param1 > 0.5 → e-stop, param1 = 0 exactly → clear, any other value → DENIED;
+  every other command → UNSUPPORTED;
 - GIMBAL_DEVICE_SET_ATTITUDE (angle or rate mode, RETRACT/NEUTRAL) → the setpoint mailbox;
-- GIMBAL_DEVICE_ATTITUDE_STATUS at ``status_rate_hz`` from the FK estimate, failure flags from the faults;
+- GIMBAL_DEVICE_ATTITUDE_STATUS at ``status_rate_hz`` from the FK estimate (none before the first one; every
+  field finite), failure flags from the faults;
 - the parameter protocol over ``tvc.control.params``; MAVLink 2 signing with a persisted timestamp;
 - STATUSTEXT when the setpoint link is lost (neutral) and when it returns.
+
+Refused input of any kind is counted by reason and logged through ``EventLog.limited`` (the first at once,
+then one record per reason every 10 s with the count and how many were suppressed).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tvc.config import Config
 from tvc.control.params import ParamStore
-from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
+from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMailbox, SetpointMode
 from tvc.errors import ConfigError
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
@@ -61,6 +66,8 @@ _SYSTEM_STATUS = {
     "stopped": mavlink2.MAV_STATE_POWEROFF,
 }
 _UNIT_TOLERANCE = 1e-3
+_MESSAGE_ID_END = 1 << 24  # MAVLink 2 message ids have 24 bits
+_CONE_MARGIN_RAD = math.radians(1.0)  # a request is turned onto the cone this much beyond the reachable set
 
 
 class _MAVLink(mavlink2.MAVLink):
@@ -124,7 +131,7 @@ class GimbalDevice(Worker):
         self.on_estop = on_estop
         self.on_clear = on_clear
         self.log = log
-        self.map = GimbalMap(self.mcfg.mount_rpy_deg)
+        self.map = GimbalMap(self.mcfg.mount_rpy_deg, workspace.reach_rad() + _CONE_MARGIN_RAD)
         self.url = connection or self.mcfg.connection
         self.counters: Counter[str] = Counter()
         self.started_ns = time.monotonic_ns()
@@ -136,6 +143,7 @@ class GimbalDevice(Worker):
             self._setup_signing()
         self._was_fresh = False
         self._ever_fresh = False
+        self._attitude: tuple[int, float, float] | None = None  # (monotonic ns, pitch, yaw) of the last estimate
 
     # ------------------------------------------------------------------ setup
     def _setup_signing(self) -> None:
@@ -175,8 +183,9 @@ class GimbalDevice(Worker):
                 for _ in range(40):
                     mid = 0.5 * (lo + hi)
                     p, y = (sign * mid, 0.0) if axis == "pitch" else (0.0, sign * mid)
-                    a, b = self.map.tilt_for(p, y)
-                    lo, hi = (mid, hi) if self.ws.feasible(a, b) and math.hypot(a, b) <= tilt_max_rad else (lo, mid)
+                    tilt = self.map.tilt_for(p, y)
+                    inside = tilt is not None and self.ws.feasible(*tilt) and math.hypot(*tilt) <= tilt_max_rad
+                    lo, hi = (mid, hi) if inside else (lo, mid)
                 out[f"{axis}_{'max' if sign > 0 else 'min'}"] = sign * lo
         return out
 
@@ -198,16 +207,16 @@ class GimbalDevice(Worker):
             try:
                 msg = self.conn.recv_match(blocking=False)
             except (OSError, ValueError) as exc:  # a broken link or undecodable bytes: counted, never fatal
-                self.counters["receive_errors"] += 1
-                self.log.event("mavlink_receive_failed", level="warning", error=str(exc))
+                self._refused("receive_errors", event="mavlink_receive_failed", error=str(exc))
                 time.sleep(0.05)
                 msg = None
             if msg is not None:
                 try:
                     self._handle(msg)
                 except Exception as exc:  # a bug or an odd message must never stop the endpoint
-                    self.counters["internal_errors"] += 1
-                    self.log.event("mavlink_handler_failed", level="error", message=msg.get_type(), error=repr(exc))
+                    self._refused(
+                        "internal_errors", event="mavlink_handler_failed", level="error", message=msg.get_type(), error=repr(exc)
+                    )
             now = time.monotonic()
             status = self.status()
             if now >= next_hb:
@@ -229,9 +238,7 @@ class GimbalDevice(Worker):
         try:
             fn(status)
         except OSError as exc:  # no peer yet (udpin) or the link is down: try again next time
-            self.counters["send_errors"] += 1
-            if self.counters["send_errors"] in (1, 100):
-                self.log.event("mavlink_send_failed", level="warning", error=str(exc))
+            self._refused("send_errors", event="mavlink_send_failed", error=str(exc))
 
     def _persist_signing(self) -> None:
         signing = getattr(self.conn.mav, "signing", None)
@@ -258,13 +265,27 @@ class GimbalDevice(Worker):
         self.conn.mav.heartbeat_send(mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status)
 
     def _attitude_status(self, status: dict[str, Any]) -> None:
+        """The attitude of the newest FK estimate, or of the last one while there is none (the failure flags
+        then say why); nothing before the first estimate. The angular velocities are the change of the
+        attitude since the previous status; delta_yaw and its rate are 0, ignored by the receiver as neither
+        frame flag is set. No field is ever NaN or infinite."""
         est = status.get("estimate")
-        flags = 0
-        if est is None:
-            q = (math.nan,) * 4
-        else:
+        now_ns = time.monotonic_ns()
+        previous = self._attitude
+        if est is not None:
             pitch, yaw = self.map.attitude_for(math.radians(est["alpha_deg"]), math.radians(est["beta_deg"]))
-            q = quaternion_from_euler(0.0, pitch, yaw)
+            if _finite(pitch, yaw):
+                self._attitude = (now_ns, pitch, yaw)
+        if self._attitude is None:
+            return
+        _, pitch, yaw = self._attitude
+        rate_pitch = rate_yaw = 0.0
+        if previous is not None and self._attitude[0] > previous[0]:
+            dt_s = (self._attitude[0] - previous[0]) / 1e9
+            rate_pitch = (pitch - previous[1]) / dt_s
+            rate_yaw = math.remainder(yaw - previous[2], math.tau) / dt_s
+        q = quaternion_from_euler(0.0, pitch, yaw)
+        flags = 0
         failure = 0
         for f in status.get("faults", []):
             failure |= _FAULT_FLAGS.get(f["kind"], FAIL_SOFTWARE)
@@ -279,12 +300,12 @@ class GimbalDevice(Worker):
             self._boot_ms(),
             flags,
             list(q),
-            math.nan,
-            math.nan,
-            math.nan,
+            0.0,
+            rate_pitch,
+            rate_yaw,
             failure,
-            math.nan,
-            math.nan,
+            0.0,
+            0.0,
             0,
         )
 
@@ -348,16 +369,30 @@ class GimbalDevice(Worker):
         """Addressed to this system and component (or broadcast)? Others are ignored and counted."""
         mine = msg.target_system in (0, self.mcfg.system_id) and msg.target_component in (0, self.mcfg.component_id)
         if not mine:
-            self.counters["not_for_me"] += 1
+            self._refused("not_for_me", system=msg.target_system, component=msg.target_component)
         return mine
+
+    def _refused(self, reason: str, event: str = "mavlink_input_refused", level: str = "warning", **fields: Any) -> None:
+        """Count refused input under ``reason`` and log it rate-limited per reason (``EventLog.limited``)."""
+        self.counters[reason] += 1
+        self.log.limited(f"mavlink_{reason}", event, level=level, **fields)
+
+    def _refuse_setpoint(self, reason: str) -> None:
+        """A setpoint refused before the mailbox: counted there (``rejected.setpoints``), logged rate-limited."""
+        self.mailbox.reject(reason)
+        self.log.limited(reason, "mavlink_setpoint_refused")
+
+    def _put_setpoint(self, sp: Setpoint) -> None:
+        if not self.mailbox.put(sp):  # the mailbox's own validation refused it (and counted it)
+            self.log.limited(f"{sp.origin}_invalid", "mavlink_setpoint_refused", mode=sp.mode.value)
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.counters["bad_signature" if "signature" in str(getattr(msg, "reason", "")) else "bad_data"] += 1
+            self._refused("bad_signature" if "signature" in str(getattr(msg, "reason", "")) else "bad_data")
             return
         if kind.startswith("UNKNOWN_"):
-            self.counters["unknown_message"] += 1
+            self._refused("unknown_message")
             return
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != self.mcfg.component_id:
@@ -373,7 +408,7 @@ class GimbalDevice(Worker):
         if handler is None:
             return
         if self.mcfg.signing_required and not msg.get_signed():  # pymavlink drops them already; defence in depth
-            self.counters["rejected_unsigned"] += 1
+            self._refused("rejected_unsigned", message=kind)
             return
         handler(msg)
 
@@ -383,25 +418,33 @@ class GimbalDevice(Worker):
     def _command(self, msg: Any) -> None:
         if not self._for_me(msg):
             return
+        p1 = float(msg.param1)
         if msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
-            if int(msg.param1) == GIMBAL_DEVICE_INFORMATION:
+            # param1 is a message id: a whole number of 24 bits, else the request is invalid (DENIED)
+            if not (_finite(p1) and p1 == math.floor(p1) and 0 <= p1 < _MESSAGE_ID_END):
+                self._refused("request_message_invalid", param1=p1)
+                self._ack(msg, mavlink2.MAV_RESULT_DENIED)
+            elif int(p1) == GIMBAL_DEVICE_INFORMATION:
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
                 self._information()
             else:
+                self._refused("request_message_unsupported", param1=p1)
                 self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
         elif msg.command == mavlink2.MAV_CMD_DO_FLIGHTTERMINATION:
-            if not _finite(msg.param1):
-                self._ack(msg, mavlink2.MAV_RESULT_DENIED)
-            elif msg.param1 >= 0.5:
+            # MAVLink: "Flight termination activated if > 0.5"; only an exact 0 clears; anything else is ambiguous
+            if _finite(p1) and p1 > 0.5:
                 self.on_estop()
                 self.log.event("estop_requested", origin="mavlink", system=msg.get_srcSystem())
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
-            else:
+            elif p1 == 0.0:
                 self.on_clear()
                 self.log.event("clear_requested", origin="mavlink", system=msg.get_srcSystem())
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
+            else:
+                self._refused("flight_termination_ambiguous", param1=p1)
+                self._ack(msg, mavlink2.MAV_RESULT_DENIED)
         else:
-            self.counters["unsupported_command"] += 1
+            self._refused("unsupported_command", command=msg.command)
             self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
 
     def _set_attitude(self, msg: Any) -> None:
@@ -410,27 +453,38 @@ class GimbalDevice(Worker):
         now = time.monotonic_ns()
         flags = int(msg.flags)
         if flags & (FLAG_RETRACT | FLAG_NEUTRAL):
-            self.mailbox.put(Setpoint(SetpointMode.NEUTRAL, now, "mavlink"))
+            self._put_setpoint(Setpoint(SetpointMode.NEUTRAL, now, "mavlink"))
             return
         if flags & FLAG_YAW_IN_EARTH_FRAME:
-            self.mailbox.reject("mavlink_earth_frame")  # the device knows no vehicle attitude
+            self._refuse_setpoint("mavlink_earth_frame")  # the device knows no vehicle attitude
             return
         q = tuple(float(v) for v in msg.q)
         rates = (float(msg.angular_velocity_x), float(msg.angular_velocity_y), float(msg.angular_velocity_z))
         if _finite(*q):
             norm = math.sqrt(sum(v * v for v in q))
             if abs(norm - 1.0) > _UNIT_TOLERANCE:
-                self.mailbox.reject("mavlink_not_unit_quaternion")
+                self._refuse_setpoint("mavlink_not_unit_quaternion")
                 return
             _, pitch, yaw = euler_from_quaternion(tuple(v / norm for v in q))  # type: ignore[arg-type]
-            a, b = self.map.tilt_for(pitch, yaw)
-            self.mailbox.put(Setpoint(SetpointMode.ANGLE, now, "mavlink", a, b))
+            # any direction: beyond the reachable set it is turned back on its own azimuth (the loop's clamp
+            # then takes it to the boundary); only a force asked straight backwards has no direction to turn to
+            tilt = self.map.tilt_for(pitch, yaw)
+            if tilt is None:
+                self._refuse_setpoint("mavlink_no_thrust_direction")
+                return
+            self._put_setpoint(Setpoint(SetpointMode.ANGLE, now, "mavlink", tilt[0], tilt[1]))
         elif all(math.isnan(v) for v in q) and _finite(rates[1], rates[2]):
+            if max(abs(rates[1]), abs(rates[2])) > MAX_RATE_RADS:
+                self._refuse_setpoint("mavlink_rate_out_of_range")
+                return
             st = self.status().get("limited") or {"alpha_deg": 0.0, "beta_deg": 0.0}
-            da, db = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], rates[2])
-            self.mailbox.put(Setpoint(SetpointMode.RATE, now, "mavlink", alpha_rate_rads=da, beta_rate_rads=db))
+            step = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], rates[2])
+            if step is None:
+                self._refuse_setpoint("mavlink_no_thrust_direction")
+                return
+            self._put_setpoint(Setpoint(SetpointMode.RATE, now, "mavlink", alpha_rate_rads=step[0], beta_rate_rads=step[1]))
         else:
-            self.mailbox.reject("mavlink_no_valid_attitude")
+            self._refuse_setpoint("mavlink_no_valid_attitude")
 
     def _param_value(self, name: str, index: int) -> None:
         value = self.params.get(name)
@@ -465,12 +519,11 @@ class GimbalDevice(Worker):
         names = self.params.names()
         name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")).rstrip("\x00")
         if name not in names:
-            self.counters["param_unknown"] += 1
+            self._refused("param_unknown", name=name[:16])
             return
         ok, reason = self.params.set(name, float(msg.param_value))
         if not ok:
-            self.counters["param_refused"] += 1
-            self.log.event("param_refused", level="warning", name=name, value=float(msg.param_value), reason=reason)
+            self._refused("param_refused", event="param_refused", name=name, value=float(msg.param_value), why=reason)
         else:
             self.log.event("param_set", name=name, value=float(msg.param_value))
         self._param_value(name, names.index(name))

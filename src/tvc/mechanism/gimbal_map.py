@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from tvc.mechanism.kinematics import Kinematics, Vec3
+from tvc.mechanism.kinematics import DIRECTION_CONE_RAD, Kinematics, Vec3
 
 Mat = tuple[Vec3, Vec3, Vec3]
 
@@ -68,14 +68,23 @@ def euler_from_quaternion(q: tuple[float, float, float, float]) -> tuple[float, 
 
 
 class GimbalMap:
-    def __init__(self, mount_rpy_deg: tuple[float, float, float]) -> None:
-        self.R = rotation_rpy(*(math.radians(a) for a in mount_rpy_deg))  # base → body
+    """``cone_rad``: how far off the base normal a requested thrust axis may point before it is turned back
+    onto that cone on its own azimuth (the device passes a little more than its reachable set, so a request
+    beyond reach keeps its direction into the workspace clamp; at most ``DIRECTION_CONE_RAD``)."""
 
-    def tilt_for(self, pitch_rad: float, yaw_rad: float) -> tuple[float, float]:
-        """(α, β) that points the thrust force along the device's (pitch, yaw)."""
+    def __init__(self, mount_rpy_deg: tuple[float, float, float], cone_rad: float = DIRECTION_CONE_RAD) -> None:
+        self.R = rotation_rpy(*(math.radians(a) for a in mount_rpy_deg))  # base → body
+        self.cone_rad = cone_rad
+
+    def tilt_for(self, pitch_rad: float, yaw_rad: float) -> tuple[float, float] | None:
+        """(α, β) that points the thrust force along the device's (pitch, yaw), or, for a direction beyond
+        ``cone_rad``, towards it as far as that cone; None when no tilt turns towards it (the force asked
+        straight backwards, or non-finite angles)."""
+        if not (math.isfinite(pitch_rad) and math.isfinite(yaw_rad)):
+            return None
         force_body = (math.cos(pitch_rad) * math.cos(yaw_rad), math.cos(pitch_rad) * math.sin(yaw_rad), -math.sin(pitch_rad))
         n_base = _mul_t(self.R, (-force_body[0], -force_body[1], -force_body[2]))
-        return Kinematics.tilt_for_direction(n_base)
+        return Kinematics.tilt_toward(n_base, self.cone_rad)
 
     def attitude_for(self, alpha_rad: float, beta_rad: float) -> tuple[float, float]:
         """(pitch, yaw) of the thrust force for a tilt."""
@@ -85,8 +94,11 @@ class GimbalMap:
 
     def rates_for(
         self, alpha_rad: float, beta_rad: float, pitch_rate: float, yaw_rate: float, dt: float = 1e-3
-    ) -> tuple[float, float]:
-        """(α̇, β̇) for device rates at the current tilt (by a small step through the map)."""
+    ) -> tuple[float, float] | None:
+        """(α̇, β̇) for device rates at the current tilt (by a small step through the map); None where the
+        map has no tilt for the step (see ``tilt_for``)."""
         p, y = self.attitude_for(alpha_rad, beta_rad)
-        a2, b2 = self.tilt_for(p + pitch_rate * dt, y + yaw_rate * dt)
-        return (a2 - alpha_rad) / dt, (b2 - beta_rad) / dt
+        step = self.tilt_for(p + pitch_rate * dt, y + yaw_rate * dt)
+        if step is None:
+            return None
+        return (step[0] - alpha_rad) / dt, (step[1] - beta_rad) / dt

@@ -25,6 +25,10 @@ _SQRT3 = math.sqrt(3.0)
 # a larger jump may have crossed to another assembly mode, so the solver re-follows the home branch.
 _WARM_STEP_MAX_RAD = 0.15
 _CONTINUATION_STEPS_MAX = 1000  # the home-branch continuation takes 10 mm steps, at most this many
+# the thrust-direction solve converges on every direction within this cone around z (checked on the whole cone
+# in test_kinematics.py; at 80° it fails on a sixth of the azimuths); no reachable tilt is near it
+DIRECTION_CONE_RAD = math.radians(60.0)
+NO_AZIMUTH = 1e-9  # a direction closer than this (sine) to -z has no azimuth to turn along
 
 
 @dataclass(frozen=True)
@@ -334,12 +338,41 @@ class Kinematics:
 
     @staticmethod
     def tilt_for_direction(direction: Vec3, tol: float = 1e-12) -> tuple[float, float]:
-        """The tilt (α, β) whose platform normal points along ``direction`` (z component > 0)."""
+        """The tilt (α, β) whose platform normal points along ``direction``: within ``DIRECTION_CONE_RAD`` of
+        the base normal z, else InputError (``tilt_toward`` turns any direction into that cone)."""
         _finite("direction", *direction)
-        norm = math.sqrt(sum(v * v for v in direction))
+        norm = math.hypot(*direction)
         if norm < 1e-12 or direction[2] <= 0.0:
             raise InputError(f"a thrust direction needs a positive z component, got {direction!r}")
         d = (direction[0] / norm, direction[1] / norm, direction[2] / norm)
+        if math.atan2(math.hypot(d[0], d[1]), d[2]) > DIRECTION_CONE_RAD + 1e-12:
+            raise InputError(f"a thrust direction more than {math.degrees(DIRECTION_CONE_RAD):g}° off z, got {direction!r}")
+        return Kinematics._solve_direction(d, tol)
+
+    @staticmethod
+    def tilt_toward(direction: Vec3, cone_rad: float = DIRECTION_CONE_RAD) -> tuple[float, float] | None:
+        """The tilt whose thrust axis points along ``direction``, for any direction: one more than ``cone_rad``
+        (at most ``DIRECTION_CONE_RAD``) off the base normal z is first turned back onto that cone on its own
+        azimuth, so the axis turns towards it as far as the cone allows. None only where no such tilt is
+        defined: a zero or non-finite vector, or one pointing straight back (within ``NO_AZIMUTH`` of -z)."""
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in direction):
+            return None
+        norm = math.hypot(*direction)
+        if not 0.0 < norm < math.inf:
+            return None
+        d = (direction[0] / norm, direction[1] / norm, direction[2] / norm)
+        cone = min(max(cone_rad, 0.0), DIRECTION_CONE_RAD)
+        lateral = math.hypot(d[0], d[1])
+        if math.atan2(lateral, d[2]) > cone:
+            if lateral < NO_AZIMUTH and d[2] < 0.0:
+                return None
+            s = math.sin(cone) / lateral
+            d = (d[0] * s, d[1] * s, math.cos(cone))
+        return Kinematics._solve_direction(d, 1e-12)
+
+    @staticmethod
+    def _solve_direction(d: Vec3, tol: float) -> tuple[float, float]:
+        """Newton on the unit direction ``d`` (at most ``DIRECTION_CONE_RAD`` off z, where it converges)."""
         a = -math.asin(max(-1.0, min(1.0, d[1])))
         b = math.atan2(d[0], d[2])
         for _ in range(30):

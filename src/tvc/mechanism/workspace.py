@@ -96,6 +96,10 @@ class Workspace:
         f = x - k
         return (1.0 - f) * self._rho[k % self._n] + f * self._rho[(k + 1) % self._n]
 
+    def reach_rad(self) -> float:
+        """The largest tabulated ρ_max: no reachable tilt is much further from neutral."""
+        return max(self._rho)
+
     def boundary(self) -> list[tuple[float, float]]:
         """(φ, ρ_max) for every tabulated direction, rad."""
         return [(k * self._phi_step, r) for k, r in enumerate(self._rho)]
