@@ -57,7 +57,9 @@ def test_tilt_toward_points_along_any_direction_or_turns_towards_it_on_its_azimu
             assert math.remainder(n_azimuth - d_azimuth, math.tau) == pytest.approx(0.0, abs=1e-6)  # ... on its azimuth
 
 
-@pytest.mark.parametrize("bad", [(0.0, 0.0, 0.0), (math.nan, 0.0, 1.0), (0.0, math.inf, 1.0), (0.0, 0.0, -1.0), (0.0, 0.0, -5e-300)])
+@pytest.mark.parametrize(
+    "bad", [(0.0, 0.0, 0.0), (math.nan, 0.0, 1.0), (0.0, math.inf, 1.0), (0.0, 0.0, -1.0), (0.0, 0.0, -5e-300)]
+)
 def test_tilt_toward_refuses_what_has_no_direction(bad):
     assert Kinematics.tilt_toward(bad) is None
 
