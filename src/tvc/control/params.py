@@ -1,8 +1,10 @@
 """Field-tunable parameters, pure apart from the state file: names, ranges, validation, persistence.
 
 The MAVLink parameter protocol serves exactly this list. A value outside its range is refused (the
-current one stays); accepted values are written to a JSON state file and override the configuration at
-the next start. The control loop picks changes up between ticks through ``ParamStore.take_control``.
+current one stays). The bounds are compared as MAVLink carries values, in float32: a value whose float32
+is a bound's float32 is that bound (float32(0.01) < 0.01 is the documented minimum 0.01). Accepted values
+are written to a JSON state file and override the configuration at the next start. The control loop
+picks changes up between ticks through ``ParamStore.take_control``.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -50,6 +53,14 @@ PARAMS: tuple[ParamDef, ...] = (
     ),
 )
 BY_NAME = {p.name: p for p in PARAMS}
+
+
+def wire_float(value: float) -> float:
+    """``value`` as the parameter protocol carries it (IEEE float32, rounded to nearest)."""
+    result: float = struct.unpack("<f", struct.pack("<f", value))[0]
+    return result
+
+
 assert all(len(p.name) <= 16 for p in PARAMS)
 
 
@@ -78,7 +89,15 @@ class ParamStore:
         if name not in BY_NAME or isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             return False
         lo, hi = self.range(name)
-        return lo <= value <= hi
+        return min(lo, wire_float(lo)) <= value <= max(hi, wire_float(hi))
+
+    def _on_range(self, name: str, value: float) -> float:
+        """An accepted value, a bound where float32 could not tell it from that bound."""
+        lo, hi = self.range(name)
+        for bound in (lo, hi):
+            if wire_float(value) == wire_float(bound):
+                return bound
+        return float(value)
 
     def _load(self) -> None:
         if self.state_file is None or not self.state_file.exists():
@@ -92,7 +111,7 @@ class ParamStore:
             if not self._accepts(name, value):
                 self.load_errors.append(f"{self.state_file}: ignored {name}={value!r}")
                 continue
-            self.values[name] = float(value)
+            self.values[name] = self._on_range(name, value)
 
     def _apply(self, control: ControlConfig) -> ControlConfig:
         return replace(control, **{p.key: self.values[p.name] for p in PARAMS if p.section == "control"})
@@ -112,12 +131,13 @@ class ParamStore:
         if not self._accepts(name, value):
             lo, hi = self.range(name)
             return False, f"out of range [{lo}, {hi}]"
+        value = self._on_range(name, value)
         with self._lock:
-            self.values[name] = float(value)
+            self.values[name] = value
             if p.section == "control":
                 self._pending = self._apply(self._control)
             elif p.section == "limits":
-                self._pending_tilt = float(value)
+                self._pending_tilt = value
             self._save()
         return True, "ok"
 
