@@ -34,7 +34,7 @@ from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMailbox, SetpointMode
 from tvc.errors import ConfigError
-from tvc.io.log import EventLog
+from tvc.io.log import LIMITED_INTERVAL_S, EventLog
 from tvc.io.worker import Worker
 from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
 from tvc.mechanism.workspace import Workspace
@@ -108,6 +108,7 @@ def _finite(*values: float) -> bool:
 
 class GimbalDevice(Worker):
     thread_name = "mavlink"
+    refusal_log_interval_s = LIMITED_INTERVAL_S  # one log record per refusal reason at most this often
 
     def __init__(
         self,
@@ -375,16 +376,18 @@ class GimbalDevice(Worker):
     def _refused(self, reason: str, event: str = "mavlink_input_refused", level: str = "warning", **fields: Any) -> None:
         """Count refused input under ``reason`` and log it rate-limited per reason (``EventLog.limited``)."""
         self.counters[reason] += 1
-        self.log.limited(f"mavlink_{reason}", event, level=level, **fields)
+        self.log.limited(f"mavlink_{reason}", event, level=level, interval_s=self.refusal_log_interval_s, **fields)
 
     def _refuse_setpoint(self, reason: str) -> None:
         """A setpoint refused before the mailbox: counted there (``rejected.setpoints``), logged rate-limited."""
         self.mailbox.reject(reason)
-        self.log.limited(reason, "mavlink_setpoint_refused")
+        self.log.limited(reason, "mavlink_setpoint_refused", interval_s=self.refusal_log_interval_s)
 
     def _put_setpoint(self, sp: Setpoint) -> None:
         if not self.mailbox.put(sp):  # the mailbox's own validation refused it (and counted it)
-            self.log.limited(f"{sp.origin}_invalid", "mavlink_setpoint_refused", mode=sp.mode.value)
+            self.log.limited(
+                f"{sp.origin}_invalid", "mavlink_setpoint_refused", interval_s=self.refusal_log_interval_s, mode=sp.mode.value
+            )
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
