@@ -19,7 +19,7 @@ from tvc.control.controller import TiltController
 from tvc.control.limiter import TiltLimiter
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.supervisor import Fault, Health, LegFeedback, LegHeartbeat
-from tvc.errors import ForwardKinematicsError
+from tvc.errors import ForwardKinematicsError, InputError
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
 from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState
@@ -147,7 +147,7 @@ class ControlCore:
         legs = tuple(f.length_mm for f in feedback)  # type: ignore[union-attr]
         try:
             self.fk = self.kin.forward(legs, self.fk.leg_angles_rad if self.fk else None)  # type: ignore[arg-type]
-        except ForwardKinematicsError as exc:
+        except (ForwardKinematicsError, InputError) as exc:  # InputError: a length ≤ 0, forged or broken, fits no pose
             self.counters.fk_failures += 1
             self.fk = None
             return None, str(exc)
