@@ -515,6 +515,8 @@ class GimbalDevice(Worker):
             name = names[msg.param_index]
         if name in names:
             self._param_value(name, names.index(name))
+        else:
+            self._refused("param_unknown", name=name[:16], index=msg.param_index)
 
     def _param_set(self, msg: Any) -> None:
         if not self._for_me(msg):
