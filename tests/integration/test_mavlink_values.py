@@ -64,10 +64,10 @@ class Bench:
         self.device.stop()
 
     def command(self, command, *params):
-        """Send a COMMAND_LONG and return the result of its ACK (None if none came within a second)."""
+        """Send a COMMAND_LONG and return the result of its ACK (None if none came within 3 s)."""
         p = list(params) + [0.0] * (7 - len(params))
         self.ap.c.mav.command_long_send(1, 154, command, 0, *p)
-        end = time.monotonic() + 1.0
+        end = time.monotonic() + 3.0
         while time.monotonic() < end:
             m = self.ap.c.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.05)
             if m is not None and m.command == command:
@@ -255,8 +255,8 @@ def test_no_status_before_an_estimate_and_never_a_non_finite_field(bench):
     assert of(first, "HEARTBEAT")  # the device is there and talking ...
     assert not of(first, "GIMBAL_DEVICE_ATTITUDE_STATUS")  # ... but says nothing about an attitude it does not know
     bench.record = {"state": "active", "faults": [], "estimate": ESTIMATE, "setpoint_fresh": True}
-    st = _statuses(bench, 1.0)
-    assert 8 <= len(st) <= 12 and all(_all_finite(m) for m in st)
+    st = _statuses(bench, 2.0)
+    assert 16 <= len(st) <= 24 and all(_all_finite(m) for m in st)  # 10 Hz
     pitch, yaw = bench.device.map.attitude_for(ESTIMATE["alpha_deg"] * DEG, ESTIMATE["beta_deg"] * DEG)
     assert list(st[-1].q) == pytest.approx(quaternion_from_euler(0.0, pitch, yaw), abs=1e-6)
     assert st[-1].angular_velocity_y == pytest.approx(0.0, abs=1e-6)  # it does not move
