@@ -6,6 +6,7 @@ TvcError
  |    +-- WorkspaceError    the pose exists but leaves the stroke, joint or tilt limits
  |    +-- ForwardKinematicsError   no assembly mode on the home branch fits the leg lengths
  +-- InputError             a request (CLI argument, setpoint) is malformed or non-finite
+ +-- ZenohUnreachable       no Zenoh session could be opened to the given endpoints
 """
 
 from __future__ import annotations
@@ -49,3 +50,7 @@ class ForwardKinematicsError(KinematicsError):
             f"forward kinematics failed for legs {', '.join(f'{x:.7g}' for x in legs_mm)} mm: "
             f"{reason} (residual {residual_mm:.3g} mm)"
         )
+
+
+class ZenohUnreachable(TvcError):
+    """No Zenoh session could be opened to the given endpoints."""

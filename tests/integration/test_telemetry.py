@@ -270,7 +270,7 @@ def test_kill_9_leaves_a_readable_file_and_review_says_it_was_not_closed(tmp_pat
     summary = json.loads(r.stdout)
     assert summary["closed"] == {str(files[0]): False}
     assert summary["topics"]["/tvc/state"]["messages"] > 50
-    from tvc.tools.review import read
+    from tvc.io.recorder import read
 
     last = read(files).messages["/tvc/state"][-1][0]
     assert (killed_at_ns - last) / 1e9 < 1.2  # everything older than about a second before the kill is there
@@ -334,7 +334,7 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
             assert io["failed"] and "No space left" in io["failed"]
             assert svc.service.core.state.value == "active"
             assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
-        log = (tmp_path / "tvc.io.log").read_text()
+        log = (tmp_path / "tvc.log").read_text()
         assert '"recording_stopped"' in log and '"level": "error"' in log
     finally:
         subprocess.run(["umount", str(disk)], check=False)

@@ -76,7 +76,7 @@ class RunningService:
     def __init__(self, tmp_path, overrides: dict, script_name: str | None = None):
         self.overrides = overrides
         self.script_name = script_name
-        self.log_file = open(tmp_path / "tvc.io.log", "a")
+        self.log_file = open(tmp_path / "tvc.log", "a")
 
     def __enter__(self):
         import threading

@@ -12,13 +12,16 @@ from tests.support import ROOT, vcan_harness
 REASON = "no CAN here: this reason is the test's own"
 
 
+NODE = "tests/vcan/test_vcan.py::test_kernel_side_filters"
+
+
 def pytest_on_a_machine_without_any_route(ci: bool) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("CI", vcan_harness.CHANNEL_ENV)}
     env[vcan_harness.UNAVAILABLE_ENV] = REASON
     if ci:
         env["CI"] = "true"
     return subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", "tests/test_vcan.py::test_kernel_side_filters"],
+        [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", NODE],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -30,7 +33,7 @@ def pytest_on_a_machine_without_any_route(ci: bool) -> subprocess.CompletedProce
 def test_without_a_route_the_vcan_tests_are_skipped_with_the_reason():
     r = pytest_on_a_machine_without_any_route(ci=False)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"vcan route: {REASON}" in r.stdout and "1 skipped" in r.stdout and "SKIPPED [1] tests/test_vcan.py" in r.stdout
+    assert f"vcan route: {REASON}" in r.stdout and "1 skipped" in r.stdout and "SKIPPED [1] tests/vcan/test_vcan.py" in r.stdout
     assert REASON in r.stdout.split("SKIPPED")[1]
 
 

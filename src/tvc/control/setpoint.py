@@ -100,6 +100,7 @@ class ScriptStep:
     kind: str  # "hold", "circle", "silence"
     alpha_deg: float = 0.0
     beta_deg: float = 0.0
+    name: str = ""
 
 
 PAPER_AMPLITUDE_RAD = math.pi / 9
@@ -117,6 +118,10 @@ class ScriptedSource:
         self.steps = steps
         self.origin = origin
         self.duration_s = steps[-1].until_s if steps else 0.0
+
+    def step_at(self, t_s: float) -> ScriptStep | None:
+        """The step that plays at t_s (None after the end)."""
+        return next((step for step in self.steps if t_s < step.until_s), None)
 
     def at(self, t_s: float, now_ns: int) -> Setpoint | None:
         """The setpoint to send at t_s, or None during a 'silence' step (link loss)."""
@@ -140,16 +145,25 @@ def script(name: str) -> ScriptedSource:
     if name == "circle":
         return ScriptedSource([ScriptStep(1e9, "circle")])
     if name == "demo":
-        return ScriptedSource(
-            [
-                ScriptStep(2.0, "hold"),
-                ScriptStep(2.0 + 4 * math.pi, "circle"),
-                ScriptStep(17.0, "hold", 10.0, 0.0),
-                ScriptStep(20.0, "hold", -8.0, 8.0),
-                ScriptStep(23.0, "hold", 0.0, -12.0),
-                ScriptStep(26.0, "silence"),
-                ScriptStep(29.0, "hold", 5.0, 5.0),
-                ScriptStep(31.0, "hold"),
-            ]
-        )
+        return demo_script()
     raise InputError(f"unknown script {name!r}: 'circle' or 'demo'")
+
+
+def demo_script() -> ScriptedSource:
+    """The demo's flight, flown by ``tvc demo``'s autopilot over MAVLink and by ``--script demo`` locally:
+    neutral, the paper's circle, three steps, a link loss and the return."""
+    steps = [
+        (2.0, "hold", 0.0, 0.0, "neutral"),
+        (4 * math.pi, "circle", 0.0, 0.0, "paper circle α=(π/9)sin t, β=(π/9)cos t (clamped to the reachable set)"),
+        (3.0, "hold", 0.0, 10.0, "step: β +10°"),
+        (3.0, "hold", -12.0, 0.0, "step: α -12°"),
+        (3.0, "hold", 8.0, -8.0, "step: α +8°, β -8°"),
+        (3.0, "silence", 0.0, 0.0, "link loss: the autopilot goes quiet"),
+        (3.0, "hold", 6.0, 6.0, "link back: α +6°, β +6°"),
+        (2.0, "hold", 0.0, 0.0, "neutral"),
+    ]
+    out, until_s = [], 0.0
+    for seconds, kind, alpha_deg, beta_deg, label in steps:
+        until_s += seconds
+        out.append(ScriptStep(until_s, kind, alpha_deg, beta_deg, label))
+    return ScriptedSource(out)

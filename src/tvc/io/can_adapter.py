@@ -16,12 +16,20 @@ from collections.abc import Callable
 import can
 
 from tvc.control.bus_state import BusState
+from tvc.errors import InputError
 from tvc.io.can_io import FrameIO
 from tvc.io.log import EventLog
 
 _BUS_DOWN_S = 0.1
 _REOPEN_S = 1.0
 _DRAIN_MAX = 256
+
+
+def open_bus(interface: str, channel: str) -> can.BusABC:
+    """A python-can bus; ``udp_multicast`` is refused (it would send the bus's frames off this machine)."""
+    if interface == "udp_multicast":
+        raise InputError("the udp_multicast interface would leave this machine; use socketcan or virtual")
+    return can.Bus(interface=interface, channel=channel)
 
 
 class ActuatorBus:

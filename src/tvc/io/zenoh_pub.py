@@ -14,14 +14,17 @@ loop never waits: the queue drops its oldest item when Zenoh is slow.
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from tvc.config import TelemetryConfig
+from tvc.errors import ZenohUnreachable
 from tvc.io.log import EventLog
 from tvc.io.telemetry import BoundedQueue
 from tvc.io.worker import Worker
@@ -43,6 +46,46 @@ def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None)
         conf.insert_json5("connect/timeout_ms", "0")  # fail at once when no router answers: the thread retries
     conf.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2}")
     return conf
+
+
+def query(tel: TelemetryConfig, connect: tuple[str, ...], key: str, timeout_s: float) -> list[str]:
+    """One query as a client of ``connect``: the payloads of the good replies. Raises ``ZenohUnreachable``."""
+    try:
+        with zenoh.open(session_config(replace(tel, zenoh_mode="client"), connect)) as session:
+            return [r.ok.payload.to_string() for r in session.get(key, timeout=timeout_s) if r.ok is not None]
+    except zenoh.ZError as exc:
+        raise ZenohUnreachable(f"cannot reach {', '.join(connect)}: {exc}") from exc
+
+
+class LoopbackRouter:
+    """A Zenoh router on loopback in this process (multicast scouting off), with a client that counts every
+    sample below ``key_prefix`` (the demo's view of what was published)."""
+
+    def __init__(self, port: int, key_prefix: str = "auv/tvc") -> None:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"router"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        self.session = zenoh.open(c)
+        sc = zenoh.Config()
+        sc.insert_json5("mode", '"client"')
+        sc.insert_json5("scouting/multicast/enabled", "false")
+        sc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        self.client = zenoh.open(sc)
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self.sub = self.client.declare_subscriber(f"{key_prefix}/**", self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            key = str(sample.key_expr)
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.client.close()
+        self.session.close()
 
 
 class ZenohPublisher(Worker):

@@ -8,16 +8,12 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import can
 
 from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
-from tvc.errors import InputError
-from tvc.io.can_adapter import ActuatorBus
+from tvc.io.can_adapter import ActuatorBus, open_bus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.recorder import McapRecorder
@@ -31,7 +27,6 @@ from tvc.service.loop import RequestBox, Service
 class Built:
     service: Service
     cleanups: list[Callable[[], None]] = field(default_factory=list)
-    extras: dict[str, Any] = field(default_factory=dict)
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -56,27 +51,20 @@ def build(
     log = log or EventLog("tvc")
     codec = Codec.from_file()
     cleanups: list[Callable[[], None]] = []
-    extras: dict[str, Any] = {}
     if with_sim:
         from firmware_sim.runner import SimRunner
         from firmware_sim.sim import Simulator
 
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
-        sim_bus = can.Bus(interface=interface, channel=channel)
+        sim_bus = open_bus(interface, channel)
         runner = SimRunner(
             Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim", log.stream)
         ).start()
-        extras["sim"] = runner
         cleanups += [sim_bus.shutdown, runner.stop]
-    interface = interface or cfg.can.interface
-    channel = channel or cfg.can.channel
-    if interface == "udp_multicast":
-        raise InputError("the udp_multicast interface would leave this machine; use socketcan or virtual")
-
-    def open_bus() -> can.BusABC:
-        return can.Bus(interface=interface, channel=channel)
-
-    actuators = ActuatorBus(open_bus, BusState(codec, cfg.can.node_ids), log)
+    bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
+    if bus_interface == "udp_multicast":
+        open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
+    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), BusState(codec, cfg.can.node_ids), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
@@ -101,14 +89,12 @@ def build(
             connection=mavlink,
         ).start()
         service.counter_sources["mavlink"] = device.snapshot_counters
-        extras["mavlink"] = device
         cleanups.append(device.stop)
-    _telemetry(cfg, service, mailbox, actuators, log, cleanups, extras, zenoh_connect, record_dir)
+    _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
-        extras["script"] = player
         cleanups.append(player.stop)
-    return Built(service, cleanups, extras)
+    return Built(service, cleanups)
 
 
 def _telemetry(
@@ -117,8 +103,7 @@ def _telemetry(
     mailbox: SetpointMailbox,
     actuators: ActuatorBus,
     log: EventLog,
-    cleanups: list,
-    extras: dict,
+    cleanups: list[Callable[[], None]],
     zenoh_connect: tuple[str, ...] | None,
     record_dir: str | None,
 ) -> None:
@@ -126,7 +111,6 @@ def _telemetry(
     hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
-    extras["telemetry"] = hub
     if tel.record:
         topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
         if tel.record_can:
@@ -141,7 +125,6 @@ def _telemetry(
             metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)},
         ).start()
         service.io_sources["recorder"] = recorder.counters
-        extras["recorder"] = recorder
         cleanups.append(recorder.stop)
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
@@ -154,7 +137,6 @@ def _telemetry(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
         ).start()
         service.io_sources["zenoh"] = publisher.snapshot
-        extras["zenoh"] = publisher
         cleanups.append(publisher.stop)
 
 

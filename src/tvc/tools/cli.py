@@ -254,7 +254,8 @@ def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
-    from tvc.tools.review import ReviewError, plot, read, render_text, summarize, write_csv
+    from tvc.io.recorder import ReviewError, read
+    from tvc.tools.review import plot, render_text, summarize, write_csv
 
     try:
         rec = read(list(args.files))
@@ -277,11 +278,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    import zenoh
-
-    from tvc.io.zenoh_pub import session_config
+    from tvc.errors import ZenohUnreachable
+    from tvc.io.zenoh_pub import query
 
     connect = tuple(args.zenoh_connect or cfg.telemetry.zenoh_connect)
     if not connect:
@@ -292,15 +290,14 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
     command = "clear" if args.clear else "estop"
     key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
     try:
-        with zenoh.open(session_config(replace(cfg.telemetry, zenoh_mode="client"), connect)) as session:
-            replies = [r.ok for r in session.get(key, timeout=args.timeout_s) if r.ok is not None]
-    except zenoh.ZError as exc:
-        print(f"tvc estop: cannot reach {', '.join(connect)}: {exc}", file=sys.stderr)
+        replies = query(cfg.telemetry, connect, key, args.timeout_s)
+    except ZenohUnreachable as exc:
+        print(f"tvc estop: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     if not replies:
         print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s", file=sys.stderr)
         return EXIT_UNREACHABLE
-    answers = [json.loads(r.payload.to_string()) for r in replies]
+    answers = [json.loads(r) for r in replies]
     _emit(
         args,
         {"key": key, "replies": answers},

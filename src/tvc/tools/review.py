@@ -7,65 +7,15 @@ last complete chunk, and says so. Anything that is not MCAP is refused with a cl
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections import Counter
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import NonSeekingReader
-
+from tvc.io.recorder import Recording
 from tvc.protocol.codec import FirmwareState
 
-MAGIC = b"\x89MCAP0\r\n"
 _LEG_COLORS = ("tab:blue", "tab:orange", "tab:green")
-
-
-class ReviewError(Exception):
-    """The input cannot be reviewed (not MCAP, unreadable)."""
-
-
-@dataclass
-class Recording:
-    paths: list[Path]
-    closed: dict[str, bool] = field(default_factory=dict)
-    truncated: dict[str, str] = field(default_factory=dict)
-    messages: dict[str, list[tuple[int, dict[str, Any]]]] = field(default_factory=dict)
-
-
-def read(paths: list[Path]) -> Recording:
-    rec = Recording(paths)
-    for path in paths:
-        try:
-            with path.open("rb") as f:
-                head = f.read(8)
-                if head != MAGIC:
-                    raise ReviewError(f"{path}: not an MCAP file (it does not start with the MCAP magic)")
-                f.seek(0, 2)
-                size = f.tell()
-                f.seek(max(0, size - 37))
-                tail = f.read(37)  # a closed file ends with a Footer record (opcode 2, length 20) and the magic
-                rec.closed[str(path)] = (
-                    len(tail) == 37 and tail[-8:] == MAGIC and tail[0] == 0x02 and int.from_bytes(tail[1:9], "little") == 20
-                )
-                f.seek(0)
-                try:
-                    # not time-ordered: the ordered reader reads everything first and loses it all at a cut
-                    reader = NonSeekingReader(f, validate_crcs=True)
-                    for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                        try:
-                            payload = json.loads(message.data)
-                        except ValueError:
-                            continue
-                        rec.messages.setdefault(channel.topic, []).append((message.log_time, payload))
-                except Exception as exc:  # the cut end of an unfinished file: EndOfFile, struct.error, ...
-                    rec.truncated[str(path)] = f"{type(exc).__name__}: {exc}"
-        except OSError as exc:
-            raise ReviewError(f"{path}: {exc.strerror or exc}") from exc
-    for msgs in rec.messages.values():
-        msgs.sort(key=lambda m: m[0])
-    return rec
 
 
 def _rms(values: list[float]) -> float | None:
