@@ -89,6 +89,10 @@ class _Table:
             raise ConfigError(self.key(name), f"must be a list of {n} numbers, found {value!r}")
         return tuple(_check_number(f"{self.key(name)}[{i}]", v, lo, hi, unit) for i, v in enumerate(value))
 
+    def vec3(self, name: str, lo: float, hi: float, default: Any = _REQUIRED, unit: str = "") -> tuple[float, float, float]:
+        x, y, z = self.vector(name, 3, lo, hi, default, unit)
+        return x, y, z
+
     def numbers(self, name: str, lo: float, hi: float, default: Any = _REQUIRED, min_len: int = 1) -> tuple[float, ...]:
         value = self._get(name, default)
         if not isinstance(value, (list, tuple)) or len(value) < min_len:
@@ -392,7 +396,7 @@ def _platform(t: _Table) -> PlatformConfig:
         cg_mm=t.number("cg_mm", -1000.0, 1000.0, unit="mm"),
         buoyancy_n=t.number("buoyancy_n", 0.0, 1e4, unit="N"),
         cb_mm=t.number("cb_mm", -1000.0, 1000.0, unit="mm"),
-        inertia_kgm2=t.vector("inertia_kgm2", 3, 1e-6, 1e3, unit="kg·m²"),
+        inertia_kgm2=t.vec3("inertia_kgm2", 1e-6, 1e3, unit="kg·m²"),
         thrust_n=t.number("thrust_n", 0.0, 1e4, unit="N"),
         thrust_sign=t.number("thrust_sign", -1.0, 1.0),
     )
@@ -411,7 +415,7 @@ def _actuator(t: _Table) -> ActuatorConfig:
         cylinder_diameter_mm=t.number("cylinder_diameter_mm", 0.0, 1000.0, unit="mm"),
         rod_diameter_mm=t.number("rod_diameter_mm", 0.0, 1000.0, unit="mm"),
         cylinder_length_mm=t.number("cylinder_length_mm", 0.0, 5000.0, unit="mm"),
-        inertia_kgm2=t.vector("inertia_kgm2", 3, 0.0, 1e3, unit="kg·m²"),
+        inertia_kgm2=t.vec3("inertia_kgm2", 0.0, 1e3, unit="kg·m²"),
         moving_mass_kg=t.number("moving_mass_kg", 0.0, 100.0, unit="kg"),
         pid_p=t.number("pid_p", 0.0, 1e9, unit="N/m"),
         pid_i=t.number("pid_i", 0.0, 1e9, unit="N/(m·s)"),
@@ -468,7 +472,7 @@ def _sim(t: _Table) -> SimConfig:
         heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.5, 100.0, unit="Hz"),
         sensor_resolution_mm=t.number("sensor_resolution_mm", 0.0, 1.0, unit="mm"),
         sensor_noise_mm=t.number("sensor_noise_mm", 0.0, 10.0, unit="mm"),
-        sensor_bias_mm=t.vector("sensor_bias_mm", 3, -10.0, 10.0, unit="mm"),
+        sensor_bias_mm=t.vec3("sensor_bias_mm", -10.0, 10.0, unit="mm"),
         sensor_rate_hz=t.number("sensor_rate_hz", 1.0, 20000.0, unit="Hz"),
         sensor_latency_ms=t.number("sensor_latency_ms", 0.0, 100.0, unit="ms"),
         boot_time_s=t.number("boot_time_s", 0.0, 60.0, unit="s"),
@@ -528,7 +532,7 @@ def _mavlink(t: _Table) -> MavlinkConfig:
         component_id=t.integer("component_id", 1, 255),
         status_rate_hz=t.number("status_rate_hz", 1.0, 50.0, unit="Hz"),
         heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.2, 10.0, unit="Hz"),
-        mount_rpy_deg=t.vector("mount_rpy_deg", 3, -180.0, 180.0, unit="deg"),
+        mount_rpy_deg=t.vec3("mount_rpy_deg", -180.0, 180.0, unit="deg"),
         signing_key_file=t.string("signing_key_file"),
         signing_required=t.boolean("signing_required"),
         state_dir=t.string("state_dir"),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from tvc.control.supervisor import LegFeedback, LegHeartbeat
+from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
 from tvc.control.tick import TickOutput
 from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, Control, Feedback, GroupTarget, Heartbeat, ParamAnswer, split_id
 
@@ -68,8 +68,9 @@ class BusState:
         else:
             self.rejected["unexpected_command"] += 1  # another driver on the bus, or an echo
 
-    def snapshot(self) -> tuple[tuple[LegFeedback | None, ...], tuple[LegHeartbeat | None, ...]]:
-        return tuple(self.feedback), tuple(self.heartbeat)
+    def snapshot(self) -> tuple[Legs[LegFeedback], Legs[LegHeartbeat]]:
+        (f1, f2, f3), (h1, h2, h3) = self.feedback, self.heartbeat
+        return (f1, f2, f3), (h1, h2, h3)
 
     def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
         frames = [self.codec.encode(Control(node, action)) for node, action in out.controls]

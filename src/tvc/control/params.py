@@ -13,6 +13,7 @@ import os
 import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from tvc.config import ControlConfig
 
@@ -95,7 +96,8 @@ class ParamStore:
             self.values[name] = float(value)
 
     def _apply(self, control: ControlConfig) -> ControlConfig:
-        return replace(control, **{p.key: self.values[p.name] for p in PARAMS if p.section == "control"})
+        tuned: dict[str, Any] = {p.key: self.values[p.name] for p in PARAMS if p.section == "control"}
+        return replace(control, **tuned)
 
     def names(self) -> list[str]:
         return [p.name for p in PARAMS]

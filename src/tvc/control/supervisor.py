@@ -10,12 +10,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypeAlias, TypeVar
 
 from tvc.config import ControlConfig, LimitsConfig
 from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
 STROKE_TOLERANCE_MM = 0.5
+
+_T = TypeVar("_T")
+Legs: TypeAlias = tuple[_T | None, _T | None, _T | None]  # one per leg; None: not heard yet
 
 
 @dataclass(frozen=True, kw_only=True)

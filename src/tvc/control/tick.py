@@ -244,7 +244,7 @@ class ControlCore:
         measured: tuple[float, float, float],
         faults: list[Fault],
         inp: TickInput,
-        controls: list,
+        controls: list[tuple[int, Action]],
     ) -> tuple[float, float, float] | None:
         action = self._action_for(faults)
         heard = all(f is not None for f in inp.feedback) and all(h is not None for h in inp.heartbeat)
@@ -274,7 +274,13 @@ class ControlCore:
         return self._track(now, dt, est, inp)
 
     def _faulted(
-        self, now: int, action: str, measured: tuple[float, float, float], faults: list[Fault], inp: TickInput, controls: list
+        self,
+        now: int,
+        action: str,
+        measured: tuple[float, float, float],
+        faults: list[Fault],
+        inp: TickInput,
+        controls: list[tuple[int, Action]],
     ) -> tuple[float, float, float] | None:
         if action == "disable":
             if self.state != ServiceState.DISABLED or now - self.timers.disable_sent_ns >= _REPEAT_NS * 5:
@@ -298,7 +304,7 @@ class ControlCore:
         self.state = ServiceState.HOLD
         if self.hold_mm is None:
             return None
-        self.controller.hold(self.hold_mm)  # type: ignore[arg-type]
+        self.controller.hold(self.hold_mm)
         return self.hold_mm
 
     def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
@@ -381,7 +387,7 @@ class ControlCore:
         return out.legs_mm
 
     def _stopping(
-        self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list
+        self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list[tuple[int, Action]]
     ) -> tuple[float, float, float] | None:
         elapsed = now - (self.timers.stop_since_ns or now)
         limit_ns = self.cfg.control.stop_timeout_s * NS_PER_S
@@ -402,7 +408,9 @@ class ControlCore:
         return None
 
     # ------------------------------------------------------------------ status
-    def _status(self, inp: TickInput, est: Estimate | None, measured: tuple, group: tuple | None) -> dict[str, Any]:
+    def _status(
+        self, inp: TickInput, est: Estimate | None, measured: tuple[float, ...], group: tuple[float, float, float] | None
+    ) -> dict[str, Any]:
         sp = inp.setpoint
         lim = getattr(self, "_last_limited", None)
         ctl = getattr(self, "_last_control", None)

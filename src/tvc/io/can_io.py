@@ -18,8 +18,10 @@ import can
 
 try:
     from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame, capture_message
+
+    HAVE_SOCKETCAN = True
 except (ImportError, AttributeError):  # not Linux: no SocketCAN
-    SocketcanBus = None
+    HAVE_SOCKETCAN = False
 
 
 class FrameIO:
@@ -27,7 +29,7 @@ class FrameIO:
         self.bus = bus
         self._sock: socket.socket | None = None
         self._pending: can.Message | None = None  # taken by ``wait`` on a generic bus
-        if SocketcanBus is not None and isinstance(bus, SocketcanBus):
+        if HAVE_SOCKETCAN and isinstance(bus, SocketcanBus):
             self._sock = bus.socket
             self._sock.setblocking(False)
 

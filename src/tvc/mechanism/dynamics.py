@@ -184,6 +184,15 @@ class _State:
         self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
 
 
+@dataclass(frozen=True)
+class ExternalForces:
+    """The loads as forces at named points of the platform, each leg's share at its spherical joint, and a couple."""
+
+    platform_points: tuple[tuple[str, np.ndarray], ...]
+    leg_share: np.ndarray  # (3, 3): one force per leg, N
+    couple: np.ndarray  # N·m
+
+
 class Dynamics:
     def __init__(self, cfg: Config, kin: Kinematics | None = None) -> None:
         self.cfg = cfg
@@ -250,14 +259,14 @@ class Dynamics:
         J, Jw, _ = self._jacobians(st)
         forces = self.external_forces(st, loads, flow_speed_ms)
         Q = np.zeros(3)
-        for point, f in forces["platform_points"]:
+        for point, f in forces.platform_points:
             Q += f @ J[point]
         for i in range(3):
-            Q += forces["leg_share"][i] @ J["C"][i]
-        Q += forces["couple"] @ Jw
+            Q += forces.leg_share[i] @ J["C"][i]
+        Q += forces.couple @ Jw
         return Q
 
-    def external_forces(self, st: _State, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> dict:
+    def external_forces(self, st: _State, loads: Loads = Loads(), flow_speed_ms: float | None = None) -> ExternalForces:
         """The loads as forces at points: on the platform, and each leg's share at its spherical joint."""
         p, a = self.cfg.platform, self.cfg.actuator
         gvec = self.g_dir
@@ -278,21 +287,21 @@ class Dynamics:
             d = self.duct_loads(st, flow_speed_ms)
             plat.append(("duct_cp", d.force_n))
             couple = couple + d.moment_vec_nm
-        return {"platform_points": plat, "leg_share": leg_share, "couple": couple}
+        return ExternalForces(tuple(plat), leg_share, couple)
 
     # --------------------------------------------------------------- mass matrix and velocity terms
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         st = self.state(q)
         return self._mass(st, *self._jacobians(st))
 
-    def _mass(self, st: _State, J: dict, Jw: np.ndarray, Jth: np.ndarray) -> np.ndarray:
+    def _mass(self, st: _State, J: dict[str, np.ndarray], Jw: np.ndarray, Jth: np.ndarray) -> np.ndarray:
         a = self.cfg.actuator
         M = self.m_platform * J["platform_cg"].T @ J["platform_cg"]
         Iw = st.R @ self.I_platform @ st.R.T
         M += Jw.T @ Iw @ Jw
         legs_cg, C = J["legs_cg"].reshape(9, 3), J["C"].reshape(9, 3)  # the three legs stacked: Σ_i J_iᵀ J_i = JᵀJ
         M += self.m_leg * legs_cg.T @ legs_cg + a.moving_mass_kg * C.T @ C + a.inertia_kgm2[0] * Jth.T @ Jth
-        return M
+        return np.asarray(M)
 
     def velocity_terms(self, q: np.ndarray, qd: np.ndarray, st0: _State | None = None) -> np.ndarray:
         """c(q, q̇): Coriolis and centripetal generalized forces (``st0``: the state at q, when already known)."""
@@ -318,7 +327,7 @@ class Dynamics:
             c += self.m_leg * acc["legs_cg"][i] @ J["legs_cg"][i]
             c += a.moving_mass_kg * acc["C"][i] @ J["C"][i]
             c += a.inertia_kgm2[0] * th_acc[i] * Jth[i]
-        return c
+        return np.asarray(c)
 
     def terms(
         self, q: np.ndarray, qd: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None
@@ -329,8 +338,8 @@ class Dynamics:
         J, Jw, Jth = self._jacobians(st)
         M = self._mass(st, J, Jw, Jth)
         forces = self.external_forces(st, loads, flow_speed_ms)
-        Q = sum((f @ J[point] for point, f in forces["platform_points"]), np.zeros(3))
-        Q = Q + sum(forces["leg_share"][i] @ J["C"][i] for i in range(3)) + forces["couple"] @ Jw
+        Q = sum((f @ J[point] for point, f in forces.platform_points), np.zeros(3))
+        Q = Q + sum(forces.leg_share[i] @ J["C"][i] for i in range(3)) + forces.couple @ Jw
         J_L = (st.s[:, :, None] * st.dC).sum(axis=1)  # dL_i/dq = s_i · dC_i/dq: leg_jacobian without a second pass
         return M, Q, self.velocity_terms(q, qd, st), J_L  # c = 0 at once when q̇ = 0
 
@@ -370,13 +379,13 @@ class Dynamics:
         ext = self.external_forces(st, loads, flow_speed_ms)
         points = self._points(st)
         F = np.zeros(3)
-        M = np.array(ext["couple"], dtype=float)
-        for name, f in ext["platform_points"]:
+        M = np.array(ext.couple, dtype=float)
+        for name, f in ext.platform_points:
             F += f
             M += np.cross(points[name] - st.P, f)
         for i in range(3):
-            F += ext["leg_share"][i]
-            M += np.cross(st.C[i] - st.P, ext["leg_share"][i])
+            F += ext.leg_share[i]
+            M += np.cross(st.C[i] - st.P, ext.leg_share[i])
         A = np.zeros((6, 6))
         for i in range(3):
             r = st.C[i] - st.P

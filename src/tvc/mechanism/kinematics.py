@@ -225,7 +225,7 @@ class Kinematics:
         home = self.home_leg_mm
         span = max(abs(x - home) for x in legs)
         steps = min(_CONTINUATION_STEPS_MAX, max(1, math.ceil(span / 10.0)))
-        theta: Vec3 = (self.home_leg_angle_rad,) * 3  # type: ignore[assignment]
+        theta: Vec3 = (self.home_leg_angle_rad, self.home_leg_angle_rad, self.home_leg_angle_rad)
         total = 0
         res = 0.0
         for k in range(1, steps + 1):

@@ -22,7 +22,7 @@ from pathlib import Path
 import cantools
 
 from tvc.config import data_path
-from tvc.errors import TvcError
+from tvc.errors import ConfigError, TvcError
 
 GROUP_NODE = 0
 PROTOCOL_VERSION = 1
@@ -233,15 +233,17 @@ class Codec:
 
     @classmethod
     def from_file(cls, path: str | Path | None = None) -> Codec:
-        return cls(cantools.database.load_file(str(path or default_dbc_path()), strict=True))
+        db = cantools.database.load_file(str(path or default_dbc_path()), strict=True)
+        if not isinstance(db, cantools.database.can.Database):
+            raise ConfigError("can.dbc", f"{path or default_dbc_path()} is not a CAN database")
+        return cls(db)
 
-    def _template(self, node: int, cmd: int, arbitration_id: int):
+    def _template(self, node: int, cmd: int, arbitration_id: int) -> cantools.database.can.Message:
+        msg: cantools.database.can.Message | None = None
         if node == GROUP_NODE:
             msg = self._group_templates.get(cmd)  # type: ignore[call-overload]
         elif node <= MAX_NODE:
             msg = self._node_templates.get(cmd)  # type: ignore[call-overload]
-        else:
-            msg = None
         if msg is None:
             raise CodecError("unknown_id", arbitration_id, f"node {node} command 0x{cmd:02X} is not in the protocol")
         return msg
@@ -262,7 +264,7 @@ class Codec:
         except ValueError as exc:
             raise CodecError("bad_value", arbitration_id, str(exc)) from exc
 
-    def _typed(self, node: int, cmd: int, s: dict) -> Message:
+    def _typed(self, node: int, cmd: int, s: dict[str, float]) -> Message:
         if node == GROUP_NODE:
             if cmd == Command.TARGET:
                 return GroupTarget((s["TargetLength1"], s["TargetLength2"], s["TargetLength3"]), int(s["Counter"]))
@@ -394,14 +396,14 @@ class _Layout:
 
     def unpack(self, data: bytes) -> dict[str, float]:
         word = int.from_bytes(data, "little")
-        out = {}
+        out: dict[str, float] = {}
         for name, start, length, mask, signed, is_float, conv, _, _ in self.signals:
             raw = (word >> start) & mask
             if is_float:
                 raw = struct.unpack("<f", _F32.pack(raw))[0]
             elif signed and raw >> (length - 1):
                 raw -= 1 << length
-            out[name] = conv.raw_to_scaled(raw, decode_choices=False)
+            out[name] = float(conv.raw_to_scaled(raw, decode_choices=False))  # type: ignore[arg-type]
         return out
 
 

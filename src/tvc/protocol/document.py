@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import cantools
+
 from tvc.config import Config, load_config
 from tvc.protocol.codec import Codec, ErrorFlag, FeedbackFlag, split_id
 
@@ -69,7 +71,7 @@ def render(codec: Codec | None = None, cfg: Config | None = None) -> str:
         "| command | id (node 1, 2, 3 / group) | name | bytes | from | cycle | what |",
         "|---|---|---|---|---|---|---|",
     ]
-    seen: dict[str, list] = {}
+    seen: dict[str, list[cantools.database.can.Message]] = {}
     for m in sorted(db.messages, key=lambda m: (split_id(m.frame_id)[1], split_id(m.frame_id)[0])):
         base = m.name.rsplit("_", 1)[0] if m.name[-2:] in ("_1", "_2", "_3") else m.name
         seen.setdefault(base, []).append(m)

@@ -154,7 +154,7 @@ class Service:
                 feedback,
                 heartbeat,
                 self.mailbox.latest(),
-                self.requests.take(),  # type: ignore[arg-type]
+                self.requests.take(),
                 self.actuators.bus_ok(now),
             )
             out = self.core.tick(inp)

@@ -15,6 +15,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 
 from tvc.config import Config
 from tvc.errors import ForwardKinematicsError
@@ -35,7 +36,7 @@ def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[float]
     return path
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -314,9 +315,9 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
     # Fig. 11: joint angles along α = (π/9) sin(πt/36), β = (π/9) cos(πt/36)
     t11 = np.linspace(0.0, 72.0, 289)
     q11, _, _ = _trajectory(t11, True, rate=math.pi / 36.0)
-    ja = [kin.joint_angles(kin.inverse(float(a), float(b))) for a, b in q11]
-    rev = np.array([j.revolute_deg for j in ja])
-    sph = np.array([j.spherical_deg for j in ja])
+    ja11 = [kin.joint_angles(kin.inverse(float(a), float(b))) for a, b in q11]
+    rev = np.array([j.revolute_deg for j in ja11])
+    sph = np.array([j.spherical_deg for j in ja11])
     home_j = kin.joint_angles(kin.home)
     written.append(
         _write_csv(

@@ -37,7 +37,7 @@ def _free_port(kind: int) -> int:
 
 def native_vcan(channel: str = "vcan0") -> bool:
     try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()  # type: ignore[attr-defined]
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
     except (OSError, AttributeError):
         return False
     if Path(f"/sys/class/net/{channel}").exists():

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import math
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +37,10 @@ def summarize(rec: Recording) -> dict[str, Any]:
     states = rec.messages.get("/tvc/state", [])
     err: dict[str, list[float]] = {"alpha_deg": [], "beta_deg": []}
     at_limit = active = 0
-    state_time: Counter[str] = Counter()
+    state_time: dict[str, float] = {}
     for k, (t, s) in enumerate(states):
         dt = (states[k + 1][0] - t) / 1e9 if k + 1 < len(states) else 0.0
-        state_time[s.get("state", "?")] += dt
+        state_time[s.get("state", "?")] = state_time.get(s.get("state", "?"), 0.0) + dt
         lim, est = s.get("limited"), s.get("estimate")
         if s.get("state") == "active" and lim and est:
             active += 1
