@@ -12,12 +12,14 @@ lengths come from the exact inverse kinematics every step.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from tvc.config import Config
 from tvc.mechanism.dynamics import Dynamics
+from tvc.mechanism.spatial import Mat3, inverse3, mat_mul, mat_vec, transpose
 
 _MM = 1e-3
 
@@ -31,46 +33,8 @@ class LegCommand:
     locked: bool = False  # brake engaged or mechanism jammed
 
 
-Mat = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-
-
-def _t(A: np.ndarray) -> Mat:
+def _t(A: np.ndarray) -> Mat3:
     return tuple(tuple(float(x) for x in row) for row in A)  # type: ignore[return-value]
-
-
-def _mv(A: Mat, v: list[float]) -> list[float]:
-    return [
-        A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
-        A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
-        A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2],
-    ]
-
-
-def _mm(A: Mat, B: Mat) -> Mat:
-    return tuple(
-        tuple(A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3))  # type: ignore[return-value]
-        for i in range(3)
-    )
-
-
-def _tr(A: Mat) -> Mat:
-    return ((A[0][0], A[1][0], A[2][0]), (A[0][1], A[1][1], A[2][1]), (A[0][2], A[1][2], A[2][2]))
-
-
-def _inv(A: Mat) -> Mat:
-    """3×3 inverse by the adjugate (the plant's matrices are well conditioned: M and K are positive definite,
-    J_L is regular everywhere in the workspace)."""
-    (a, b, c), (d, e, f), (g, h, i) = A
-    co = (e * i - f * h, f * g - d * i, d * h - e * g)
-    det = a * co[0] + b * co[1] + c * co[2]
-    if det == 0.0:
-        raise ZeroDivisionError("singular 3x3 matrix")
-    r = 1.0 / det
-    return (
-        (co[0] * r, (c * h - b * i) * r, (b * f - c * e) * r),
-        (co[1] * r, (a * i - c * g) * r, (c * d - a * f) * r),
-        (co[2] * r, (b * g - a * h) * r, (a * e - b * d) * r),
-    )
 
 
 def _solve(A: list[list[float]], b: list[float]) -> list[float]:
@@ -104,7 +68,7 @@ class Plant:
         self.stroke_m = ((cfg.limits.stroke_min_mm - margin) * _MM, (cfg.limits.stroke_max_mm + margin) * _MM)
         self.vmax_ms = cfg.sim.max_velocity_mm_s * _MM
         self._q = [float(x) for x in self.dyn.home_q()]
-        self._qd = [0.0, 0.0, 0.0]
+        self._qd: Sequence[float] = [0.0, 0.0, 0.0]
         self.t_s = 0.0
         self._forces = [0.0, 0.0, 0.0]
         self.at_end_stop = [False, False, False]
@@ -130,16 +94,16 @@ class Plant:
             self._c = c
         c = self._c
         self.M, self.J = _t(M), _t(J)
-        self.Jinv = _inv(self.J)
+        self.Jinv = inverse3(self.J)
         self._J_np = J
-        self.JT = _tr(self.J)
+        self.JT = transpose(self.J)
         self.Qc = [float(Q[k] - c[k]) for k in range(3)]
         self.Q = Q
         self._holding: np.ndarray | None = None
         self._leg_v_mms: list[float] | None = None
-        self._K_cache: dict[tuple[float, float, float], tuple[Mat, Mat, Mat]] = {}
+        self._K_cache: dict[tuple[float, float, float], tuple[Mat3, Mat3, Mat3]] = {}
 
-    def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat, Mat, Mat]:
+    def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat3, Mat3, Mat3]:
         """(K⁻¹, J·K⁻¹·Jᵀ, K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation): cached per refresh."""
         hit = self._K_cache.get(D)
         if hit is None:
@@ -151,9 +115,9 @@ class Plant:
                 )
                 for i in range(3)
             )
-            Kinv = _inv(K)  # type: ignore[arg-type]
-            KinvJT = _mm(Kinv, JT)
-            hit = self._K_cache[D] = (Kinv, _mm(J, KinvJT), KinvJT)
+            Kinv = inverse3(K)  # type: ignore[arg-type]
+            KinvJT = mat_mul(Kinv, JT)
+            hit = self._K_cache[D] = (Kinv, mat_mul(J, KinvJT), KinvJT)
         return hit
 
     def _lengths(self) -> list[float]:
@@ -166,12 +130,12 @@ class Plant:
 
     @property
     def leg_velocities_mms(self) -> np.ndarray:
-        return np.array(_mv(self.J, self._qd)) / _MM
+        return np.array(mat_vec(self.J, self._qd)) / _MM
 
     def leg_velocities_list_mms(self) -> list[float]:
         """L̇ (mm/s) with the held J_L; computed once per step (the firmware models read it twice)."""
         if self._leg_v_mms is None:
-            self._leg_v_mms = [v / _MM for v in _mv(self.J, self._qd)]
+            self._leg_v_mms = [v / _MM for v in mat_vec(self.J, self._qd)]
         return self._leg_v_mms
 
     @property
@@ -193,11 +157,11 @@ class Plant:
         )
         Fe = [0.0 if c.locked else c.force_n for c in legs]
         Kinv, A_full, KinvJT = self._implicit(D)
-        JtF = _mv(self.JT, Fe)
-        Mqd = _mv(self.M, self._qd)
+        JtF = mat_vec(self.JT, Fe)
+        Mqd = mat_vec(self.M, self._qd)
         r = [Mqd[k] + dt * (JtF[k] + self.Qc[k]) for k in range(3)]
-        qd = _mv(Kinv, r)
-        v_free = _mv(self.J, qd)
+        qd: Sequence[float] = mat_vec(Kinv, r)
+        v_free = mat_vec(self.J, qd)
         L = self._legs_m
         lo, hi = self.stroke_m
         targets: dict[int, float] = {}
@@ -216,11 +180,11 @@ class Plant:
             x = _solve([[A_full[i][j] for j in S] for i in S], [targets[i] - v_free[i] for i in S])
             for i, xi in zip(S, x):
                 lam[i] = xi / dt
-            dq = _mv(KinvJT, lam)
+            dq = mat_vec(KinvJT, lam)
             qd = [qd[k] + dt * dq[k] for k in range(3)]
         self._qd = qd
         self._leg_v_mms = None
-        v = _mv(self.J, qd)
+        v = mat_vec(self.J, qd)
         self._forces = [Fe[i] - D[i] * v[i] + lam[i] for i in range(3)]
         for i, c in enumerate(legs):
             if not c.locked:
@@ -236,7 +200,7 @@ class Plant:
                 want[i] = at
         fix = [want[i] - self._legs_m[i] for i in range(3)]
         if max(abs(f) for f in fix) > 1e-12:
-            dq = _mv(self.Jinv, fix)
+            dq = mat_vec(self.Jinv, fix)
             self._q = [self._q[k] + dq[k] for k in range(3)]
             self._legs_m = self._lengths()
             ends = [e or (f != 0.0 and self._locked_at_m[i] is None) for i, (e, f) in enumerate(zip(ends, fix))]

@@ -195,8 +195,9 @@ def latency(channel: str, seconds: float) -> dict:
 
     from tvc.config import load_config
     from tvc.io.mavlink_device import mavlink2_connection
-    from tvc.mechanism.gimbal_map import GimbalMap, quaternion_from_euler
+    from tvc.mechanism.gimbal_map import GimbalMap
     from tvc.mechanism.kinematics import Kinematics
+    from tvc.mechanism.spatial import quaternion_from_euler
     from tvc.protocol.codec import Codec, GroupTarget
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

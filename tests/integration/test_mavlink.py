@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from tests.support.rig import RunningService
 from tvc.io.mavlink_device import mavlink2_connection
-from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_euler
+from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan
 

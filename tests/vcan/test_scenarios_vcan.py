@@ -24,8 +24,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from tvc.config import load_config
 from tvc.io.mavlink_device import mavlink2_connection
-from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_euler
 from tvc.mechanism.kinematics import Kinematics
+from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 from tvc.protocol.codec import Codec, Feedback, Heartbeat
 
 pytestmark = pytest.mark.vcan

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mav
 from tvc.control.setpoint import ScriptedSource
 from tvc.io.mavlink_device import mavlink2_connection
 from tvc.io.worker import Worker
-from tvc.mechanism.gimbal_map import quaternion_from_euler
+from tvc.mechanism.spatial import quaternion_from_euler
 
 SEND_PERIOD_S = 0.02  # ArduPilot's mount update: 50 Hz
 REQUEST_PERIOD_S = 1.0

@@ -31,7 +31,8 @@ from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
 from tvc.errors import ConfigError
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
-from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
+from tvc.mechanism.gimbal_map import GimbalMap
+from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 from tvc.mechanism.workspace import Workspace
 
 GIMBAL_DEVICE_INFORMATION = 283

@@ -16,7 +16,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from tvc.mechanism.kinematics import rotation_matrix
+from tvc.mechanism.spatial import quaternion_from_matrix, rotation_zyx
 from tvc.units import NS_PER_S
 
 STATE_SCHEMA = {
@@ -159,36 +159,20 @@ TOPICS = {
 }
 
 
-def quaternion_xyzw(R: tuple) -> dict[str, float]:
-    """Rotation matrix → quaternion (Shepperd's method), as Foxglove's {x, y, z, w}."""
-    t = R[0][0] + R[1][1] + R[2][2]
-    if t > 0:
-        s = math.sqrt(t + 1.0) * 2
-        return {"w": 0.25 * s, "x": (R[2][1] - R[1][2]) / s, "y": (R[0][2] - R[2][0]) / s, "z": (R[1][0] - R[0][1]) / s}
-    if R[0][0] > R[1][1] and R[0][0] > R[2][2]:
-        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2
-        return {"w": (R[2][1] - R[1][2]) / s, "x": 0.25 * s, "y": (R[0][1] + R[1][0]) / s, "z": (R[0][2] + R[2][0]) / s}
-    if R[1][1] > R[2][2]:
-        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2
-        return {"w": (R[0][2] - R[2][0]) / s, "x": (R[0][1] + R[1][0]) / s, "y": 0.25 * s, "z": (R[1][2] + R[2][1]) / s}
-    s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2
-    return {"w": (R[1][0] - R[0][1]) / s, "x": (R[0][2] + R[2][0]) / s, "y": (R[1][2] + R[2][1]) / s, "z": 0.25 * s}
-
-
 def frame_transform(status: dict[str, Any], wall_ns: int) -> dict[str, Any] | None:
     """base → platform from the FK estimate, in metres, for Foxglove's 3D panel."""
     est = status.get("estimate")
     if not est:
         return None
     a, b, g = (math.radians(est[k]) for k in ("alpha_deg", "beta_deg", "gamma_deg"))
-    R = rotation_matrix(a, b, g)
+    R = rotation_zyx(a, b, g)
     p = est["p_mm"]
     return {
         "timestamp": {"sec": wall_ns // NS_PER_S, "nsec": wall_ns % NS_PER_S},
         "parent_frame_id": "tvc_base",
         "child_frame_id": "tvc_platform",
         "translation": {"x": p[0] / 1000, "y": p[1] / 1000, "z": p[2] / 1000},
-        "rotation": quaternion_xyzw(R),
+        "rotation": dict(zip("wxyz", quaternion_from_matrix(R), strict=True)),
     }
 
 

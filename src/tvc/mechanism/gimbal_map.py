@@ -12,74 +12,23 @@ from __future__ import annotations
 
 import math
 
-from tvc.mechanism.kinematics import Kinematics, Vec3
-
-Mat = tuple[Vec3, Vec3, Vec3]
-
-
-def rotation_rpy(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Mat:
-    """R = Rz(yaw)·Ry(pitch)·Rx(roll): columns are the rotated frame's axes in the reference frame."""
-    cr, sr, cp, sp, cy, sy = (
-        math.cos(roll_rad),
-        math.sin(roll_rad),
-        math.cos(pitch_rad),
-        math.sin(pitch_rad),
-        math.cos(yaw_rad),
-        math.sin(yaw_rad),
-    )
-    return (
-        (cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
-        (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
-        (-sp, cp * sr, cp * cr),
-    )
-
-
-def _mul(R: Mat, v: Vec3) -> Vec3:
-    return (
-        R[0][0] * v[0] + R[0][1] * v[1] + R[0][2] * v[2],
-        R[1][0] * v[0] + R[1][1] * v[1] + R[1][2] * v[2],
-        R[2][0] * v[0] + R[2][1] * v[1] + R[2][2] * v[2],
-    )
-
-
-def _mul_t(R: Mat, v: Vec3) -> Vec3:
-    return (
-        R[0][0] * v[0] + R[1][0] * v[1] + R[2][0] * v[2],
-        R[0][1] * v[0] + R[1][1] * v[1] + R[2][1] * v[2],
-        R[0][2] * v[0] + R[1][2] * v[1] + R[2][2] * v[2],
-    )
-
-
-def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of Rz(yaw)·Ry(pitch)·Rx(roll), MAVLink's order."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
-
-
-def euler_from_quaternion(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) of a unit quaternion (w, x, y, z), Z-Y-X."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+from tvc.mechanism.kinematics import Kinematics
+from tvc.mechanism.spatial import mat_t_vec, mat_vec, rotation_zyx
 
 
 class GimbalMap:
     def __init__(self, mount_rpy_deg: tuple[float, float, float]) -> None:
-        self.R = rotation_rpy(*(math.radians(a) for a in mount_rpy_deg))  # base → body
+        self.R = rotation_zyx(*(math.radians(a) for a in mount_rpy_deg))  # base → body
 
     def tilt_for(self, pitch_rad: float, yaw_rad: float) -> tuple[float, float]:
         """(α, β) that points the thrust force along the device's (pitch, yaw)."""
         force_body = (math.cos(pitch_rad) * math.cos(yaw_rad), math.cos(pitch_rad) * math.sin(yaw_rad), -math.sin(pitch_rad))
-        n_base = _mul_t(self.R, (-force_body[0], -force_body[1], -force_body[2]))
+        n_base = mat_t_vec(self.R, (-force_body[0], -force_body[1], -force_body[2]))
         return Kinematics.tilt_for_direction(n_base)
 
     def attitude_for(self, alpha_rad: float, beta_rad: float) -> tuple[float, float]:
         """(pitch, yaw) of the thrust force for a tilt."""
-        n_body = _mul(self.R, Kinematics.normal(alpha_rad, beta_rad))
+        n_body = mat_vec(self.R, Kinematics.normal(alpha_rad, beta_rad))
         f = (-n_body[0], -n_body[1], -n_body[2])
         return math.asin(max(-1.0, min(1.0, -f[2]))), math.atan2(f[1], f[0])
 

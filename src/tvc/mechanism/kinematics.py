@@ -15,9 +15,7 @@ from dataclasses import dataclass
 
 from tvc.config import GeometryConfig, LimitsConfig
 from tvc.errors import ForwardKinematicsError, InputError, WorkspaceError
-
-Vec3 = tuple[float, float, float]
-Mat3 = tuple[Vec3, Vec3, Vec3]
+from tvc.mechanism.spatial import Mat3, Vec3, all_finite, rotation_zyx, solve3
 
 LEG_AZIMUTH_DEG = (-90.0, 30.0, 150.0)
 _SQRT3 = math.sqrt(3.0)
@@ -60,26 +58,14 @@ class JointAngles:
     spherical_deg: Vec3  # leg against the platform normal (7.125° at home)
 
 
-def rotation_matrix(alpha: float, beta: float, gamma: float) -> Mat3:
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    cb, sb = math.cos(beta), math.sin(beta)
-    cg, sg = math.cos(gamma), math.sin(gamma)
-    return (
-        (cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa),
-        (sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa),
-        (-sb, cb * sa, cb * ca),
-    )
-
-
 def parasitic_gamma(alpha_rad: float, beta_rad: float) -> float:
     """The dependent rotation about z that keeps every leg in its radial plane."""
     return math.atan2(math.sin(alpha_rad) * math.sin(beta_rad), math.cos(alpha_rad) + math.cos(beta_rad))
 
 
 def _finite(name: str, *values: float) -> None:
-    for v in values:
-        if not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise InputError(f"{name} must be finite numbers, got {values!r}")
+    if not all_finite(*values):
+        raise InputError(f"{name} must be finite numbers, got {values!r}")
 
 
 class Kinematics:
@@ -107,7 +93,7 @@ class Kinematics:
         h = self.h_mm if h_mm is None else h_mm
         _finite("alpha, beta and h", alpha_rad, beta_rad, h)
         gamma = parasitic_gamma(alpha_rad, beta_rad)
-        R = rotation_matrix(alpha_rad, beta_rad, gamma)
+        R = rotation_zyx(alpha_rad, beta_rad, gamma)
         r2 = self.r2_mm
         p = (r2 * R[0][1], 0.5 * r2 * (R[0][0] - R[1][1]), h)
         return self._pose(alpha_rad, beta_rad, gamma, p, R)
@@ -129,7 +115,7 @@ class Kinematics:
     def leg_lengths_mm(self, alpha_rad: float, beta_rad: float, h_mm: float) -> Vec3:
         """The leg lengths of ``inverse`` alone, for finite arguments, without building the pose (the
         simulator's plant needs them every physics step)."""
-        R = rotation_matrix(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
+        R = rotation_zyx(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
         r2 = self.r2_mm
         px, py = r2 * R[0][1], 0.5 * r2 * (R[0][0] - R[1][1])
         (r00, r01, _), (r10, r11, _), (r20, r21, _) = R
@@ -212,7 +198,7 @@ class Kinematics:
             res = self._residual_mm(f)
             if res <= tol_mm:
                 return (t0, t1, t2), res, it - 1
-            d = _solve3(J, f)
+            d = solve3(J, f)
             if d is None:
                 return (t0, t1, t2), math.inf, it
             step = max(abs(d[0]), abs(d[1]), abs(d[2]))
@@ -329,7 +315,7 @@ class Kinematics:
     @staticmethod
     def normal(alpha_rad: float, beta_rad: float) -> Vec3:
         """Unit thrust axis (platform normal) in the base frame for a tilt."""
-        R = rotation_matrix(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
+        R = rotation_zyx(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
         return (R[0][2], R[1][2], R[2][2])
 
     @staticmethod
@@ -401,15 +387,3 @@ def check_pose(kin: Kinematics, limits: LimitsConfig, pose: Pose) -> Pose:
     if v:
         raise WorkspaceError(v)
     return pose
-
-
-def _solve3(J: tuple[Vec3, Vec3, Vec3], f: Vec3) -> Vec3 | None:
-    """J·x = f by Cramer's rule; None when J is singular."""
-    (a, b, c), (d, e, g), (h, i, k) = J
-    det = a * (e * k - g * i) - b * (d * k - g * h) + c * (d * i - e * h)
-    if abs(det) < 1e-300:
-        return None
-    x0 = (f[0] * (e * k - g * i) - b * (f[1] * k - g * f[2]) + c * (f[1] * i - e * f[2])) / det
-    x1 = (a * (f[1] * k - g * f[2]) - f[0] * (d * k - g * h) + c * (d * f[2] - f[1] * h)) / det
-    x2 = (a * (e * f[2] - f[1] * i) - b * (d * f[2] - f[1] * h) + f[0] * (d * i - e * h)) / det
-    return (x0, x1, x2)

@@ -8,8 +8,9 @@ from hypothesis import strategies as st
 
 from tvc.config import load_config
 from tvc.errors import ConfigError
-from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
+from tvc.mechanism.gimbal_map import GimbalMap
 from tvc.mechanism.kinematics import Kinematics
+from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 DEG = math.pi / 180
 angle = st.floats(-25 * DEG, 25 * DEG)
