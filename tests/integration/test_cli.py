@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -138,3 +139,35 @@ def test_the_simulator_refuses_the_udp_multicast_interface():
         timeout=60,
     )
     assert r.returncode == 2 and "udp_multicast" in r.stderr
+
+
+def test_version_names_the_package_version():
+    from tvc import __version__
+
+    r = tvc("--version")
+    assert r.stdout.strip() == f"tvc {__version__}"
+
+
+def test_a_closed_pipe_ends_quietly():
+    """`tvc ik ... | head -2` where the reader has gone before tvc writes: no traceback, exit 0."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write now fails with EPIPE
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "tvc", "ik", "--alpha-deg", "5", "--beta-deg", "0"],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=60,
+        )
+    finally:
+        os.close(write_end)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+
+
+def test_run_with_json_prints_a_final_summary():
+    r = tvc("run", "--with-sim", "--no-mavlink", "--script", "circle", "--duration-s", "1.5", "--json")
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
+    assert 300 <= out["ticks"] <= 600  # 1.5 s at 200 Hz, then the stop (neutral, disable)

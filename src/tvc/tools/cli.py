@@ -9,16 +9,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tvc import __version__
 from tvc.config import Config, load_config
 from tvc.errors import ConfigError, InputError, KinematicsError, TvcError
 from tvc.mechanism.kinematics import Kinematics, limit_violations
 
+EXIT_OK = 0
 EXIT_UNREACHABLE = 1
 EXIT_USAGE = 2
 
@@ -242,15 +245,28 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     )
     install_signal_handlers(built.service)
     try:
-        return built.service.run(args.duration_s)
+        rc = built.service.run(args.duration_s)
     finally:
         built.close()
+    if args.json:
+        svc = built.service
+        summary = {
+            "exit": rc,
+            "state": svc.core.state.value,
+            "faults": [f.kind for f in svc.core.faults],
+            "ticks": svc.stats.ticks,
+            "late_ticks": svc.stats.late_ticks,
+            "resyncs": svc.stats.resyncs,
+            "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
+        }
+        print(json.dumps(summary))
+    return rc
 
 
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.demo import run_demo
 
-    return run_demo(args.out, args.duration_s, args.config)
+    return run_demo(args.out, args.duration_s, args.config, as_json=args.json)
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
@@ -319,6 +335,7 @@ def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tvc", description="Thrust-vector control driver for a 3-RPS vectored thruster.")
+    parser.add_argument("--version", action="version", version=f"tvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def add(name: str, help_text: str) -> argparse.ArgumentParser:
@@ -427,6 +444,15 @@ def main(argv: list[str] | None = None) -> int:
         return sim_main(argv[1:], prog="tvc sim")
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except BrokenPipeError:  # the reader went away (tvc ik ... | head -2): end quietly, as cat does
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         path = args.file if args.command == "check-config" and args.file is not None else args.config
         cfg = load_config(path)

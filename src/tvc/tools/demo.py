@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TextIO
 
 from tvc.config import load_config
 from tvc.control.setpoint import demo_script
@@ -49,9 +50,13 @@ def native_vcan(channel: str = "vcan0") -> bool:
     return ok and subprocess.run(["ip", "link", "set", "up", channel], capture_output=True).returncode == 0
 
 
-def run_demo(out: Path, duration_s: float | None = None, config: Path | None = None) -> int:
+def run_demo(out: Path, duration_s: float | None = None, config: Path | None = None, as_json: bool = False) -> int:
     from tvc.io.recorder import read
     from tvc.tools.review import plot, render_text, summarize
+
+    def say(*parts: object, file: TextIO | None = None, flush: bool = False) -> None:
+        """Progress and the text summary; with as_json they go to stderr and stdout carries only the JSON."""
+        print(*parts, file=file or (sys.stderr if as_json else sys.stdout), flush=flush)
 
     out.mkdir(parents=True, exist_ok=True)
     flight = demo_script()
@@ -67,8 +72,8 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
         if vcan
         else "no SocketCAN here: simulator and driver in this process on python-can's virtual bus"
     )
-    print(f"tvc demo: {route}")
-    print(f"  MAVLink udp 127.0.0.1:{mav_port}, Zenoh router tcp/127.0.0.1:{zenoh_port}, recording in {rec_dir}")
+    say(f"tvc demo: {route}")
+    say(f"  MAVLink udp 127.0.0.1:{mav_port}, Zenoh router tcp/127.0.0.1:{zenoh_port}, recording in {rec_dir}")
     router = LoopbackRouter(zenoh_port)
     overrides = {
         "telemetry": {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{zenoh_port}"], "record_dir": str(rec_dir)},
@@ -120,13 +125,13 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
             if now - last_print >= 1.0:
                 last_print = now
                 if ap.info is None:
-                    print(f"  [{now - t0:5.1f} s] discovering the gimbal device (MAV_CMD_REQUEST_MESSAGE 283)", flush=True)
+                    say(f"  [{now - t0:5.1f} s] discovering the gimbal device (MAV_CMD_REQUEST_MESSAGE 283)", flush=True)
                     if now - t0 > 30:
-                        print("tvc demo: the gimbal device did not answer in 30 s; see tvc.log", file=sys.stderr)
+                        say("tvc demo: the gimbal device did not answer in 30 s; see tvc.log", file=sys.stderr)
                         return 1
                 else:
                     t = now - ap.started_s if ap.started_s else 0.0
-                    print(f"  [{t:5.1f} / {ap.duration_s:4.1f} s] {ap.phase}", flush=True)
+                    say(f"  [{t:5.1f} / {ap.duration_s:4.1f} s] {ap.phase}", flush=True)
         ap.stop()
     finally:
         if built is not None and thread is not None:
@@ -144,17 +149,19 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
     summary = summarize(rec)
     png = plot(rec, out / "demo.png", (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-    print()
-    print(render_text(summary))
-    print()
+    say()
+    say(render_text(summary))
+    say()
     if ap.info is not None:
-        print(
+        say(
             f"MAVLink: gimbal found; pitch {math.degrees(ap.info.pitch_min):.1f}..{math.degrees(ap.info.pitch_max):.1f}°, "
             f"yaw {math.degrees(ap.info.yaw_min):.1f}..{math.degrees(ap.info.yaw_max):.1f}°; {ap.status_count} attitude "
             f"status messages; STATUSTEXT: {'; '.join(ap.texts) or 'none'}"
         )
-    print("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
-    print(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
+    say("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
+    say(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
+    if as_json:
+        print(json.dumps({"summary": summary, "plot": str(png), "log": str(out / "tvc.log")}, default=str))
     return 0
 
 
