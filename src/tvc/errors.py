@@ -7,6 +7,7 @@ TvcError
  |    +-- ForwardKinematicsError   no assembly mode on the home branch fits the leg lengths
  +-- InputError             a request (CLI argument, setpoint) is malformed or non-finite
  +-- ZenohUnreachable       no Zenoh session could be opened to the given endpoints
+ +-- MissingExtra           an optional dependency (plotting) is not installed
 """
 
 from __future__ import annotations
@@ -54,3 +55,7 @@ class ForwardKinematicsError(KinematicsError):
 
 class ZenohUnreachable(TvcError):
     """No Zenoh session could be opened to the given endpoints."""
+
+
+class MissingExtra(TvcError):
+    """A command needs an optional dependency that is not installed (``pip install 'tvc[plot]'``)."""

@@ -171,3 +171,27 @@ def test_run_with_json_prints_a_final_summary():
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
     assert 300 <= out["ticks"] <= 600  # 1.5 s at 200 Hz, then the stop (neutral, disable)
+
+
+BLOCK_MATPLOTLIB = "import sys; sys.modules['matplotlib'] = None; from tvc.tools.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def test_the_service_does_not_need_the_plot_extra(tmp_path):
+    """`pip install tvc` has no matplotlib: the driver runs, and the plotting commands name the extra."""
+    run = subprocess.run(
+        [sys.executable, "-c", BLOCK_MATPLOTLIB, "run", "--with-sim", "--no-mavlink", "--duration-s", "0.5", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.strip().splitlines()[-1])["state"] == "stopped"
+    plot = subprocess.run(
+        [sys.executable, "-c", BLOCK_MATPLOTLIB, "analyze", "--out", str(tmp_path / "a")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert plot.returncode == 1
+    assert "pip install 'tvc[plot]'" in plot.stderr and "Traceback" not in plot.stderr

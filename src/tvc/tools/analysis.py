@@ -9,19 +9,21 @@ import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.figure import Figure
 
 from tvc.config import Config
 from tvc.errors import ForwardKinematicsError
 from tvc.mechanism.dynamics import Dynamics, Loads, actuator_buoyancy
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
+from tvc.tools.plotting import pyplot
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+plt = pyplot()
 
 AMPLITUDE_RAD = math.pi / 9.0
 LEG_STYLES = ("-", "--", ":")

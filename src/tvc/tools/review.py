@@ -13,6 +13,7 @@ from typing import Any
 
 from tvc.io.recorder import Recording
 from tvc.protocol.codec import FirmwareState
+from tvc.tools.plotting import pyplot
 
 _LEG_COLORS = ("tab:blue", "tab:orange", "tab:green")
 
@@ -214,11 +215,7 @@ def write_csv(rec: Recording, directory: Path) -> list[Path]:
 
 
 def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = None) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     s = _series(rec)
     fig, axes = plt.subplots(6, 1, figsize=(10, 15), sharex=True)
     for ax, axis, name in ((axes[0], "a", "α"), (axes[1], "b", "β")):
