@@ -9,7 +9,7 @@ import csv
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +36,15 @@ def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[float]
         for row in rows:
             w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
     return path
+
+
+def _fk_contour(fig: Figure, ax: Any, grid: np.ndarray, z: np.ndarray, title: str) -> None:
+    """One panel of the forward-kinematics grid: z over (L1, L2)."""
+    cs = ax.contourf(grid, grid, z.T, levels=20, cmap="viridis")
+    fig.colorbar(cs, ax=ax)
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("L1 (mm)")
+    ax.set_ylabel("L2 (mm)")
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -278,12 +287,7 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
     for r, L3 in enumerate((310.0, 325.0, 340.0)):
         sub = arr[arr[:, 2] == L3]
         for c, (col, title) in enumerate(((3, "α (deg)"), (4, "β (deg)"), (5, "γ (deg)"), (8, "Pz (mm)"))):
-            z = sub[:, col].reshape(n, n)
-            cs = axes[r, c].contourf(grid, grid, z.T, levels=20, cmap="viridis")
-            fig.colorbar(cs, ax=axes[r, c])
-            axes[r, c].set_title(f"{title}, L3 = {L3:.0f} mm", fontsize=9)
-            axes[r, c].set_xlabel("L1 (mm)")
-            axes[r, c].set_ylabel("L2 (mm)")
+            _fk_contour(fig, axes[r, c], grid, sub[:, col].reshape(n, n), f"{title}, L3 = {L3:.0f} mm")
     fig.suptitle("Fig. 8: pose by forward kinematics, L1, L2 ∈ [310, 340] mm", fontsize=11)
     written.append(_save(fig, out / "fig08_fk.png"))
     notes.append(
@@ -297,12 +301,7 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
     fig, axes = plt.subplots(2, 3, figsize=(13, 7))
     for leg in range(3):
         for r, (base, name) in enumerate(((9, "revolute θr"), (12, "spherical θt"))):
-            z = sub[:, base + leg].reshape(n, n)
-            cs = axes[r, leg].contourf(grid, grid, z.T, levels=20, cmap="viridis")
-            fig.colorbar(cs, ax=axes[r, leg])
-            axes[r, leg].set_title(f"{name} leg {leg + 1} (deg), L3 = 325 mm", fontsize=9)
-            axes[r, leg].set_xlabel("L1 (mm)")
-            axes[r, leg].set_ylabel("L2 (mm)")
+            _fk_contour(fig, axes[r, leg], grid, sub[:, base + leg].reshape(n, n), f"{name} leg {leg + 1} (deg), L3 = 325 mm")
     fig.suptitle("Fig. 10: joint angles by forward kinematics", fontsize=11)
     written.append(_save(fig, out / "fig10_joint_angles_fk.png"))
     notes.append(
