@@ -1,7 +1,10 @@
 """tvc: the thrust-vector control driver for a 3-RPS vectored thruster.
 
-Layers: pure computation (``kinematics``, ``workspace``, ``dynamics``) with no I/O and no clock;
-``config`` loads and validates the one TOML file; ``cli`` and ``analysis`` are the adapters.
+Packages by layer, each importing only those below it (checked by the import contract in pyproject.toml):
+``tools`` (command line, analysis, review, demo) → ``service`` (the loop and the composition root) →
+``io`` (the adapters: CAN, MAVLink, Zenoh, MCAP, systemd, logs) → ``control`` (the pure control tick) →
+``protocol`` (the CAN codec) → ``mechanism`` (kinematics, workspace, dynamics). ``config``, ``errors``
+and ``units`` are shared by all. See docs/architecture.md.
 """
 
 from tvc.config import Config, load_config

@@ -1,9 +1,8 @@
 """Actuator health, pure: which faults are active this tick, and why.
 
-Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the checks are
-the ones the service state machine (``tvc.control.tick``) acts on:
-
-The faults, their conditions and their default actions are tabled once, in docs/faults.md.
+Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the service state
+machine (``tvc.control.tick``) acts on the faults found. The faults, their conditions and their default
+actions are tabled once, in docs/faults.md.
 """
 
 from __future__ import annotations
