@@ -4,17 +4,22 @@ Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sample
 ``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
 ``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
 queryable ``query/state`` and ``query/config``; with ``telemetry.zenoh_commands``, the queryables
-``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). Multicast scouting
-is always off; endpoints come from the configuration (loopback by default). When the session cannot open (a client whose
-router is down) the
-thread retries every second; a router that dies and returns is reconnected by Zenoh itself. The control
-loop never waits: the queue drops its oldest item when Zenoh is slow.
+``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). A command acts only
+on a get whose key expression is exactly its key and whose payload is its name (``b"estop"``,
+``b"clear"``); anything else (a wildcard such as ``auv/tvc/**`` or ``auv/tvc/cmd/*``, a wrong or missing
+payload) never acts and gets an error reply ``{"command", "accepted": false, "reason"}``, counted by reason.
+Who may send commands at all is the router's access control (config/zenoh-router-roles.json5). Multicast
+scouting is always off; endpoints come from the configuration (loopback by default). When the session
+cannot open (a client whose router is down) the thread retries every second; a router that dies and
+returns is reconnected by Zenoh itself. The control loop never waits: the queue drops its oldest item
+when Zenoh is slow.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -73,6 +78,9 @@ class ZenohPublisher(Worker):
         self.published = 0
         self.unsent = 0  # dropped while there was no session
         self.errors = 0
+        self.handler_errors = 0  # exceptions caught in a query handler (a bug or hostile input): should stay 0
+        self.accepted: Counter[str] = Counter()  # commands that acted, by name
+        self.refused: Counter[str] = Counter()  # command queries that did not act, by reason
         self.session: Any = None
         self._decl: list[Any] = []
         self._pubs: dict[str, Any] = {}
@@ -91,8 +99,8 @@ class ZenohPublisher(Worker):
         self._pubs = {k: s.declare_publisher(f"{self.prefix}/{k}") for k in (*PUBLISHED, "counters")}
         self._decl = [
             s.liveliness().declare_token(f"{self.prefix}/alive"),
-            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._reply(q, self.status)),
-            s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._reply(q, self.config_dict)),
+            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._answer(q, "query/state", self.status)),
+            s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._answer(q, "query/config", self.config_dict)),
         ]
         self._decl += [
             s.declare_queryable(f"{self.prefix}/cmd/{name}", lambda q, name=name: self._command(q, name))
@@ -101,17 +109,44 @@ class ZenohPublisher(Worker):
         self.log.event("zenoh_open", mode=self.tel.zenoh_mode, prefix=self.prefix)
         return True
 
-    def _reply(self, query: Any, fn: Callable[[], dict[str, Any]]) -> None:
+    def _answer(self, query: Any, key: str, fn: Callable[[], dict[str, Any]]) -> None:
+        """Reply on the queryable's own key (never on the query's, which may be a wildcard)."""
         try:
-            query.reply(query.key_expr, json.dumps(fn(), default=str))
+            query.reply(f"{self.prefix}/{key}", json.dumps(fn(), default=str))
         except Exception as exc:  # never let a query break the publisher
-            self.errors += 1
-            self.log.event("zenoh_reply_failed", level="warning", error=str(exc))
+            self.handler_errors += 1
+            self.log.limited("zenoh_reply_failed", "zenoh_reply_failed", error=repr(exc))
 
     def _command(self, query: Any, name: str) -> None:
-        self.commands[name]()
-        self.log.event(f"{name}_requested", origin="zenoh")
-        self._reply(query, lambda: {"command": name, "accepted": True, "state": self.status().get("state")})
+        key = f"{self.prefix}/cmd/{name}"
+        try:
+            reason = self._refusal(query, key, name)
+            if reason is None:
+                self.commands[name]()
+                self.accepted[name] += 1
+                self.log.event(f"{name}_requested", origin="zenoh")
+                self._answer(
+                    query, f"cmd/{name}", lambda: {"command": name, "accepted": True, "state": self.status().get("state")}
+                )
+                return
+            self.refused[reason] += 1
+            self.log.limited(f"zenoh_command_{reason}", "zenoh_command_refused", command=name)
+            query.reply_err(json.dumps({"command": name, "accepted": False, "reason": reason}))
+        except Exception as exc:  # never let a query break the publisher
+            self.handler_errors += 1
+            self.log.limited("zenoh_command_failed", "zenoh_command_failed", command=name, error=repr(exc))
+
+    @staticmethod
+    def _refusal(query: Any, key: str, name: str) -> str | None:
+        """Why this query may not act as command ``name`` on ``key`` (None: it may)."""
+        if str(query.key_expr) != key:
+            return "wildcard"
+        payload = query.payload
+        if payload is None:
+            return "no_payload"
+        if payload.to_bytes() != name.encode():
+            return "wrong_payload"
+        return None
 
     def _close(self) -> None:
         for d in self._decl:
@@ -158,7 +193,14 @@ class ZenohPublisher(Worker):
             "dropped": self.queue.dropped,
             "unsent": self.unsent,
             "open": self.session is not None,
+            "handler_errors": self.handler_errors,
+            "commands": dict(self.accepted),
+            "commands_refused": dict(self.refused),
         }
+
+    def refusals(self) -> dict[str, int]:
+        """Refused command queries by reason (the service's rejected-input counters)."""
+        return {f"command_{reason}": n for reason, n in dict(self.refused).items()}
 
 
 def example_config_path() -> Path:

@@ -154,6 +154,7 @@ def _telemetry(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
         ).start()
         service.io_sources["zenoh"] = publisher.snapshot
+        service.counter_sources["zenoh"] = publisher.refusals
         extras["zenoh"] = publisher
         cleanups.append(publisher.stop)
 

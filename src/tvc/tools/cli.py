@@ -293,20 +293,26 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
     key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
     try:
         with zenoh.open(session_config(replace(cfg.telemetry, zenoh_mode="client"), connect)) as session:
-            replies = [r.ok for r in session.get(key, timeout=args.timeout_s) if r.ok is not None]
+            # the payload names the command: the service acts on nothing else (no wildcard, no empty get)
+            replies = [r.ok or r.err for r in session.get(key, payload=command.encode(), timeout=args.timeout_s)]
     except zenoh.ZError as exc:
         print(f"tvc estop: cannot reach {', '.join(connect)}: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     if not replies:
         print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s", file=sys.stderr)
         return EXIT_UNREACHABLE
-    answers = [json.loads(r.payload.to_string()) for r in replies]
+    answers = [json.loads(r.payload.to_string()) for r in replies if r is not None]
     _emit(
         args,
         {"key": key, "replies": answers},
-        [f"{key}: {'accepted' if a.get('accepted') else 'refused'} (service state was {a.get('state')})" for a in answers],
+        [
+            f"{key}: accepted (service state was {a.get('state')})"
+            if a.get("accepted")
+            else f"{key}: refused ({a.get('reason')})"
+            for a in answers
+        ],
     )
-    return 0
+    return 0 if any(a.get("accepted") for a in answers) else EXIT_UNREACHABLE
 
 
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:

@@ -1,0 +1,100 @@
+"""Zenoh commands act only on their exact key with their name as payload (issue 15.1): real sessions on loopback."""
+
+import json
+import time
+
+import pytest
+import zenoh
+
+from tests.support.rig import RunningService
+from tests.support.zenoh_tls import client_config, free_tcp_port
+
+
+class Service(RunningService):
+    """The service with simulated actuators, a Zenoh peer listening on ``port`` (no router needed)."""
+
+    def __init__(self, tmp_path, port):
+        tel = {"zenoh_mode": "peer", "zenoh_listen": [f"tcp/127.0.0.1:{port}"], "record": False}
+        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}})
+
+
+def wait_state(svc, state, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and svc.service.core.state.value != state:
+        time.sleep(0.02)
+    return svc.service.core.state.value
+
+
+def replies(session, key, payload=None):
+    out = []
+    for r in session.get(key, payload=payload, timeout=2.0):
+        if r.ok is not None:
+            out.append(("ok", str(r.ok.key_expr), json.loads(r.ok.payload.to_string())))
+        else:
+            out.append(("err", None, json.loads(r.err.payload.to_string())))
+    return sorted(out, key=lambda r: (r[0], r[1] or "", json.dumps(r[2], sort_keys=True)))
+
+
+@pytest.fixture
+def running(tmp_path):
+    port = free_tcp_port()
+    with Service(tmp_path, port) as svc:
+        assert wait_state(svc, "active", 10.0) == "active"
+        session = None
+        deadline = time.monotonic() + 5.0
+        while session is None:
+            try:
+                session = zenoh.open(client_config(port, None, "tcp"))
+            except zenoh.ZError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        yield svc, session
+        session.close()
+
+
+def test_a_wildcard_get_never_releases_a_latched_estop(running):
+    svc, session = running
+    zen = svc.built.extras["zenoh"]
+    assert [r[0] for r in replies(session, "auv/tvc/cmd/estop", b"estop")] == ["ok"]
+    assert wait_state(svc, "estop", 1.0) == "estop"
+    browsed = replies(session, "auv/tvc/**")  # a monitoring tool browsing the key space
+    time.sleep(0.5)  # a clear would release within a tick or two
+    assert svc.service.core.state.value == "estop"  # e76c776: cmd/estop and cmd/clear both acted, estop -> active
+    assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/state"]
+    assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop"]
+    assert {r[2]["reason"] for r in browsed if r[0] == "err"} == {"wildcard"}
+    # the right payload on a wildcard key acts neither
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard", "wildcard"]
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard", "wildcard"]
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/cl$*", b"clear")] == ["wildcard"]
+    time.sleep(0.5)  # a clear would release within a tick or two
+    assert svc.service.core.state.value == "estop"
+    assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 7}
+    assert svc.service.status()["rejected"]["zenoh"] == {"command_wildcard": 7}
+    assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
+    assert wait_state(svc, "active", 3.0) == "active"
+    assert zen.accepted == {"estop": 1, "clear": 1} and zen.handler_errors == 0
+
+
+NEAR_MISSES = [(None, "no_payload"), (b"", "wrong_payload"), (b"clear", "wrong_payload"), (b"ESTOP", "wrong_payload")]
+NEAR_MISSES += [(b"estop\n", "wrong_payload"), (b" estop", "wrong_payload"), (b'{"command": "estop"}', "wrong_payload")]
+
+
+def test_a_command_acts_only_with_its_name_as_payload(running):
+    svc, session = running
+    zen = svc.built.extras["zenoh"]
+    for payload, reason in NEAR_MISSES:
+        got = replies(session, "auv/tvc/cmd/estop", payload)
+        assert got == [("err", None, {"command": "estop", "accepted": False, "reason": reason})], payload
+    time.sleep(0.3)
+    assert svc.service.core.state.value == "active" and zen.accepted == {}
+    assert zen.refused == {"no_payload": 1, "wrong_payload": len(NEAR_MISSES) - 1}
+    assert replies(session, "auv/tvc/cmd/estop", b"estop")[0][2] == {"command": "estop", "accepted": True, "state": "active"}
+    assert wait_state(svc, "estop", 1.0) == "estop"
+    for payload in (None, b"", b"estop", b"CLEAR", b"clear\n", b" clear", b'{"command": "clear"}'):
+        got = replies(session, "auv/tvc/cmd/clear", payload)  # the clear likewise: nothing but b"clear" clears
+        assert [(r[0], r[2]["accepted"]) for r in got] == [("err", False)], payload
+    time.sleep(0.3)
+    assert svc.service.core.state.value == "estop" and zen.accepted == {"estop": 1}
+    assert sum(zen.refused.values()) == 2 * len(NEAR_MISSES) and zen.handler_errors == 0
