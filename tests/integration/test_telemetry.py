@@ -14,7 +14,6 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from tests.support import ROOT
 from tests.support.rig import RunningService
 
 ROUTER = """
@@ -338,113 +337,6 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
         assert '"recording_stopped"' in log and '"level": "error"' in log
     finally:
         subprocess.run(["umount", str(disk)], check=False)
-
-
-TLS_ROUTER = """
-import json, sys, time, zenoh
-port, certs = sys.argv[1], sys.argv[2]
-c = zenoh.Config()
-c.insert_json5("mode", '"router"')
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints", json.dumps(["tls/127.0.0.1:" + port]))
-c.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": certs + "/ca.pem", "enable_mtls": True,
-    "listen_private_key": certs + "/server.key", "listen_certificate": certs + "/server.pem"}))
-s = zenoh.open(c)
-print("ready", flush=True)
-while True:
-    time.sleep(1)
-"""
-
-
-def make_certs(d):
-    d.mkdir()
-
-    def sh(*args):
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
-
-    sh(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=tvc-test-ca",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-    )
-    for who, cn in (("server", "localhost"), ("tvc", "tvc"), ("other", "other")):
-        sh("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={cn}", "-keyout", f"{who}.key", "-out", f"{who}.csr")
-        (d / f"{who}.ext").write_text(
-            "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
-            "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n"
-        )
-        sh(
-            "x509",
-            "-req",
-            "-in",
-            f"{who}.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-days",
-            "2",
-            "-extfile",
-            f"{who}.ext",
-            "-out",
-            f"{who}.pem",
-        )
-
-
-@pytest.mark.skipif(subprocess.run(["which", "openssl"], capture_output=True).returncode != 0, reason="no openssl")
-def test_the_tls_example_configuration_works_with_mutual_tls(tmp_path):
-    certs = tmp_path / "certs"
-    make_certs(certs)
-    example = (ROOT / "config" / "zenoh-tls-example.json5").read_text()
-    (tmp_path / "zenoh.json5").write_text(example.replace("/etc/tvc/zenoh", str(certs)))
-    port = free_tcp_port()
-    router = subprocess.Popen([sys.executable, "-c", TLS_ROUTER, str(port), str(certs)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "ready"
-        sub_conf = zenoh.Config()
-        sub_conf.insert_json5("mode", '"client"')
-        sub_conf.insert_json5("scouting/multicast/enabled", "false")
-        sub_conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
-        sub_conf.insert_json5(
-            "transport/link/tls",
-            json.dumps(
-                {
-                    "root_ca_certificate": str(certs / "ca.pem"),
-                    "connect_private_key": str(certs / "other.key"),
-                    "connect_certificate": str(certs / "other.pem"),
-                    "enable_mtls": True,
-                }
-            ),
-        )
-        session = zenoh.open(sub_conf)
-        got = []
-        sub = session.declare_subscriber("auv/tvc/state", lambda s: got.append(1))
-        with Service(tmp_path, port, zenoh_connect=[f"tls/127.0.0.1:{port}"], zenoh_config_file=str(tmp_path / "zenoh.json5")):
-            time.sleep(3.0)
-        sub.undeclare()
-        session.close()
-        assert len(got) > 20  # state over mutual TLS, the access-control rules allowing auv/tvc/**
-        plain = zenoh.Config()
-        plain.insert_json5("mode", '"client"')
-        plain.insert_json5("scouting/multicast/enabled", "false")
-        plain.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        with pytest.raises(zenoh.ZError):
-            zenoh.open(plain)  # no plain TCP into a TLS router
-    finally:
-        router.kill()
-        router.wait()
-        router.stdout.close()
 
 
 def test_the_queue_drops_its_oldest_and_counts_them():

@@ -74,12 +74,12 @@ class Router:
         self.close()
 
 
-def client_config(port: int, tls: dict[str, object] | None, scheme: str = "tls") -> zenoh.Config:
+def client_config(port: int, tls: dict[str, object] | None, scheme: str = "tls", timeout_ms: int = 2000) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("connect/endpoints", json.dumps([f"{scheme}/127.0.0.1:{port}"]))
-    c.insert_json5("connect/timeout_ms", "2000")
+    c.insert_json5("connect/timeout_ms", str(timeout_ms))
     if tls is not None:
         c.insert_json5("transport/link/tls", json.dumps(tls))
     return c
