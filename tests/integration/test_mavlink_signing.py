@@ -12,6 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from tests.integration.test_mavlink import Autopilot, Device, attitude, discover, of
+from tests.support import ROOT
 from tvc.mechanism.gimbal_map import quaternion_from_euler
 
 KEY = bytes(range(32))
@@ -105,3 +106,19 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
             ap.collect(0.1, every=lambda: ap.set_attitude(8.0, 0.0))
         assert d.service.core.state.value == "active"
         ap.close()
+
+
+def test_the_vehicle_drop_in_hands_the_service_its_keys_as_credentials():
+    """The deployment the docs describe hangs together: each key the configuration reads from the service's
+    credentials directory is one the drop-in loads (docs/security.md)."""
+    dropin = (ROOT / "config" / "systemd" / "tvc.service.d" / "vehicle.conf.example").read_text()
+    loaded = {line.split("=", 1)[1].split(":", 1)[0] for line in dropin.splitlines() if line.startswith("LoadCredential=")}
+    wanted = {"mavlink-signing.key", "zenoh-driver.key"}
+    assert loaded == wanted
+    assert 'signing_key_file = "/run/credentials/tvc.service/mavlink-signing.key"' in dropin
+    assert "signing_required = true" in dropin
+    driver = (ROOT / "config" / "zenoh-tls-example.json5").read_text()
+    assert 'connect_private_key: "/run/credentials/tvc.service/zenoh-driver.key"' in driver
+    security = (ROOT / "docs" / "security.md").read_text()
+    for name in wanted:
+        assert f"/run/credentials/tvc.service/{name}" in security

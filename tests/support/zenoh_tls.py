@@ -41,8 +41,10 @@ def make_certs(out: Path) -> Path:
 
 
 def configured(name: str, certs: Path, port: int, dest: Path) -> Path:
-    """A copy of ``config/NAME`` with the certificate paths in ``certs`` and the endpoint on ``port``."""
+    """A copy of ``config/NAME`` with the certificate paths (and the driver's credential) in ``certs`` and the
+    endpoint on ``port``."""
     text = (ROOT / "config" / name).read_text().replace("/etc/tvc/zenoh", str(certs))
+    text = text.replace("/run/credentials/tvc.service/zenoh-", f"{certs}/")
     path = dest / name
     path.write_text(text.replace("127.0.0.1:7447", f"127.0.0.1:{port}"))
     return path
