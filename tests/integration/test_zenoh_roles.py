@@ -16,8 +16,8 @@ from tests.support.zenoh_tls import Router, client_config, configured, make_cert
 pytestmark = pytest.mark.skipif(subprocess.run(["which", "openssl"], capture_output=True).returncode != 0, reason="no openssl")
 
 
-@pytest.fixture(scope="module")
-def certs(tmp_path_factory):
+@pytest.fixture(scope="session")
+def certs(tmp_path_factory):  # made once per test session, outside the repository
     return make_certs(tmp_path_factory.mktemp("zenoh-certs") / "certs")
 
 
