@@ -151,3 +151,26 @@ def test_no_certificate_another_ca_or_plain_tcp_cannot_connect(vehicle, certs):
             zenoh.open(conf).close()
             pytest.fail(f"{what}: a session opened")
     role_session(certs, port, "operator").close()  # the same router takes a certificate of its CA
+
+
+def test_a_monitor_can_neither_publish_telemetry_nor_answer_for_the_driver(vehicle, certs):
+    """Default deny: a monitor's puts below auv/tvc and its queryables never reach an operator."""
+    op = role_session(certs, vehicle.router.port, "operator")
+    got = []
+    sub = op.declare_subscriber("auv/tvc/state", lambda s: got.append(json.loads(s.payload.to_bytes())))
+    fake = [
+        vehicle.monitor.declare_queryable(f"auv/tvc/{k}", lambda q: q.reply(q.key_expr, b'{"state": "fake"}'))
+        for k in ("query/state", "cmd/estop")
+    ]
+    time.sleep(0.3)
+    for _ in range(20):
+        vehicle.monitor.put("auv/tvc/state", b'{"state": "estop"}')
+        time.sleep(0.01)
+    time.sleep(0.5)
+    sub.undeclare()
+    states = [json.loads(r.ok.payload.to_string())["state"] for r in op.get("auv/tvc/query/state", timeout=1.0) if r.ok]
+    for q in fake:
+        q.undeclare()
+    op.close()
+    assert got and all("loop" in s for s in got), got[-1]  # only the driver's samples
+    assert states == ["active"]  # one reply, the driver's
