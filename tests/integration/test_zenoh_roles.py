@@ -103,6 +103,7 @@ def test_a_monitor_receives_state_at_20_hz_and_its_commands_never_reach_the_driv
     time.sleep(3.0)
     sub.undeclare()
     gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    print(json.dumps({"monitor_state_rate_hz": round(len(stamps) / 3.0, 1), "worst_gap_s": round(max(gaps), 3)}))
     assert len(stamps) / 3.0 == pytest.approx(20.0, abs=3.0) and max(gaps) < 0.25, (len(stamps), max(gaps))
     for key, payload in (
         ("auv/tvc/cmd/estop", b"estop"),
