@@ -8,6 +8,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tvc.config import Config
 from tvc.control.bus_state import BusState
@@ -22,11 +23,17 @@ from tvc.io.telemetry import TOPICS, TelemetryHub
 from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
 
+if TYPE_CHECKING:
+    from tvc.io.zenoh_pub import ZenohPublisher
+
 
 @dataclass
 class Built:
+    """The service and the adapters built around it (None: not configured), and how to close them."""
+
     service: Service
     cleanups: list[Callable[[], None]] = field(default_factory=list)
+    zenoh: ZenohPublisher | None = None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -90,11 +97,11 @@ def build(
         ).start()
         service.counter_sources["mavlink"] = device.snapshot_counters
         cleanups.append(device.stop)
-    _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
+    zenoh = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
-    return Built(service, cleanups)
+    return Built(service, cleanups, zenoh)
 
 
 def _telemetry(
@@ -106,7 +113,7 @@ def _telemetry(
     cleanups: list[Callable[[], None]],
     zenoh_connect: tuple[str, ...] | None,
     record_dir: str | None,
-) -> None:
+) -> ZenohPublisher | None:
     tel = cfg.telemetry
     hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
     service.add_sink(hub)
@@ -137,7 +144,10 @@ def _telemetry(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
         ).start()
         service.io_sources["zenoh"] = publisher.snapshot
+        service.counter_sources["zenoh"] = publisher.refusals
         cleanups.append(publisher.stop)
+        return publisher
+    return None
 
 
 def install_signal_handlers(service: Service) -> None:

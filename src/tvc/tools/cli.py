@@ -306,7 +306,8 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
     command = "clear" if args.clear else "estop"
     key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
     try:
-        replies = query(cfg.telemetry, connect, key, args.timeout_s)
+        # the payload names the command: the service acts on nothing else (no wildcard, no empty get)
+        replies = query(cfg.telemetry, connect, key, args.timeout_s, payload=command.encode())
     except ZenohUnreachable as exc:
         print(f"tvc estop: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
@@ -317,9 +318,14 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
     _emit(
         args,
         {"key": key, "replies": answers},
-        [f"{key}: {'accepted' if a.get('accepted') else 'refused'} (service state was {a.get('state')})" for a in answers],
+        [
+            f"{key}: accepted (service state was {a.get('state')})"
+            if a.get("accepted")
+            else f"{key}: refused ({a.get('reason')})"
+            for a in answers
+        ],
     )
-    return 0
+    return 0 if any(a.get("accepted") for a in answers) else EXIT_UNREACHABLE
 
 
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
