@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import ROOT, vcan_harness
+from tests.support import ROOT, node, vcan_harness
 from tvc.config import Config, load_config
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
@@ -46,6 +46,17 @@ def vcan(request) -> str:
             pytest.fail(f"vcan tests cannot run and CI=true forbids skipping them: {reason}")
         pytest.skip(reason)
     return route.channel
+
+
+@pytest.fixture(scope="session")
+def node_checks() -> node.NodeChecks:
+    """Node.js with Foxglove's libraries (tests/js/), installed into the cache; a clear skip, or a failure under CI."""
+    checks = node.install()
+    if checks.unavailable:
+        if in_ci():
+            pytest.fail(f"the Foxglove Node checks cannot run and CI=true forbids skipping them: {checks.unavailable}")
+        pytest.skip(checks.unavailable)
+    return checks
 
 
 class GuestSuite(pytest.Item):

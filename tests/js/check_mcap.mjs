@@ -72,7 +72,7 @@ async function indexedRead() {
 }
 
 function streamedRead(bytes) {
-  const reader = new McapStreamReader({ decompressHandlers, validateCrcs: true });
+  const reader = new McapStreamReader({ decompressHandlers, validateCrcs: true, includeChunks: true });
   const records = {};
   const schemas = new Map();
   const channels = new Map();
