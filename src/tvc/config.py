@@ -305,6 +305,8 @@ class TelemetryConfig:
     rotate_size_mb: float
     rotate_duration_s: float
     queue_size: int
+    foxglove: str = ""  # HOST:PORT of the live view (Foxglove WebSocket); "" = off
+    foxglove_backlog: int = 256
 
 
 @dataclass(frozen=True)
@@ -561,6 +563,15 @@ def _endpoints(t: _Table, name: str) -> tuple[str, ...]:
     return tuple(value)
 
 
+def host_port(text: str, key: str) -> tuple[str, int]:
+    """``HOST:PORT`` (an IPv6 host in brackets) → (host, port); port 0 lets the system choose one."""
+    host, sep, port = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ConfigError(key, f"{text!r} is not HOST:PORT, e.g. 127.0.0.1:8765")
+    return host, int(port)
+
+
 def _telemetry(t: _Table) -> TelemetryConfig:
     tel = TelemetryConfig(
         key_prefix=t.string("key_prefix"),
@@ -577,8 +588,12 @@ def _telemetry(t: _Table) -> TelemetryConfig:
         rotate_size_mb=t.number("rotate_size_mb", 0.01, 100000.0, unit="MB"),
         rotate_duration_s=t.number("rotate_duration_s", 1.0, 86400.0, unit="s"),
         queue_size=t.integer("queue_size", 10, 1_000_000),
+        foxglove=t.string("foxglove", ""),
+        foxglove_backlog=t.integer("foxglove_backlog", 16, 100_000, 256),
     )
     t.finish()
+    if tel.foxglove:
+        host_port(tel.foxglove, t.key("foxglove"))
     prefix = tel.key_prefix
     if not prefix or prefix.startswith("/") or prefix.endswith("/") or any(c in prefix for c in "*$?#"):
         raise ConfigError(t.key("key_prefix"), f"{prefix!r} is not a Zenoh key expression without wildcards")

@@ -18,7 +18,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from tvc.io.log import EventLog
-from tvc.io.telemetry import TOPICS, BoundedQueue, Item
+from tvc.io.telemetry import TOPICS, BoundedQueue, Item, channel_topic
 from tvc.io.worker import Worker
 
 
@@ -69,7 +69,7 @@ class McapRecorder(Worker):
             name, schema = TOPICS[topic]
             sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(
-                topic=f"/tvc/{topic}" if topic != "tf" else "/tf", message_encoding="json", schema_id=sid
+                topic=channel_topic(topic), message_encoding="json", schema_id=sid
             )
         self._opened_at = time.monotonic()
         self.files.append(path)

@@ -159,6 +159,11 @@ TOPICS = {
 }
 
 
+def channel_topic(topic: str) -> str:
+    """The MCAP and Foxglove topic of a telemetry topic: ``/tvc/state`` ..., and ``/tf`` for the transforms."""
+    return "/tf" if topic == "tf" else f"/tvc/{topic}"
+
+
 def quaternion_xyzw(R: tuple) -> dict[str, float]:
     """Rotation matrix → quaternion (Shepperd's method), as Foxglove's {x, y, z, w}."""
     t = R[0][0] + R[1][1] + R[2][2]

@@ -16,7 +16,7 @@ from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
-from tvc.errors import InputError
+from tvc.errors import ConfigError, InputError
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
@@ -127,10 +127,10 @@ def _telemetry(
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
     extras["telemetry"] = hub
+    topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
+    if tel.record_can and (tel.record or tel.foxglove):
+        actuators.raw_sink = hub.can_sink
     if tel.record:
-        topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
-        if tel.record_can:
-            actuators.raw_sink = hub.can_sink
         recorder = McapRecorder(
             Path(record_dir or tel.record_dir),
             hub.queue("mcap"),
@@ -156,6 +156,15 @@ def _telemetry(
         service.io_sources["zenoh"] = publisher.snapshot
         extras["zenoh"] = publisher
         cleanups.append(publisher.stop)
+    if tel.foxglove:
+        try:
+            from tvc.io.foxglove_ws import FoxgloveServer
+        except ImportError as exc:
+            raise ConfigError("telemetry.foxglove", f"the live view needs foxglove-sdk: pip install 'tvc[live]' ({exc})") from exc
+        live = FoxgloveServer(tel.foxglove, hub.queue("foxglove"), log, topics, tel.foxglove_backlog).start()
+        service.io_sources["foxglove"] = live.snapshot
+        extras["foxglove"] = live
+        cleanups.append(live.stop)
 
 
 def install_signal_handlers(service: Service) -> None:

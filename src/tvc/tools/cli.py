@@ -228,8 +228,13 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.service.app import build, install_signal_handlers
 
+    overrides: dict[str, dict[str, Any]] = {}
     if args.no_mavlink:
-        cfg = load_config(args.config, overrides={"mavlink": {"enabled": False}})
+        overrides["mavlink"] = {"enabled": False}
+    if args.foxglove is not None:
+        overrides["telemetry"] = {"foxglove": args.foxglove}
+    if overrides:
+        cfg = load_config(args.config, overrides=overrides)
     built = build(
         cfg,
         with_sim=args.with_sim,
@@ -250,7 +255,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.demo import run_demo
 
-    return run_demo(args.out, args.duration_s, args.config)
+    return run_demo(args.out, args.duration_s, args.config, foxglove=args.foxglove)
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
@@ -390,12 +395,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     p.add_argument("--record-dir", default=None, metavar="DIR", help="MCAP recordings go here")
+    p.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="HOST:PORT",
+        help='live view for Foxglove/Lichtblick over the Foxglove WebSocket protocol, e.g. 127.0.0.1:8765 ("" = off; '
+        "default: [telemetry].foxglove)",
+    )
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.set_defaults(func=cmd_run)
 
     p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
     p.add_argument("--out", type=Path, default=Path("demo-out"))
     p.add_argument("--duration-s", type=_finite_float, default=None, help="scale the script to this long (default 35 s)")
+    p.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="HOST:PORT",
+        help="also serve the live view at ws://HOST:PORT (Foxglove WebSocket protocol), e.g. 127.0.0.1:8765",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")

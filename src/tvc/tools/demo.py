@@ -182,7 +182,7 @@ class Autopilot(threading.Thread):
         self.c.close()
 
 
-def run_demo(out: Path, duration_s: float | None = None, config: Path | None = None) -> int:
+def run_demo(out: Path, duration_s: float | None = None, config: Path | None = None, foxglove: str | None = None) -> int:
     from tvc.tools.review import plot, read, render_text, summarize
 
     out.mkdir(parents=True, exist_ok=True)
@@ -203,10 +203,17 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
     print(f"  MAVLink udp 127.0.0.1:{mav_port}, Zenoh router tcp/127.0.0.1:{zenoh_port}, recording in {rec_dir}")
     router = Router(zenoh_port)
     overrides = {
-        "telemetry": {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{zenoh_port}"], "record_dir": str(rec_dir)},
+        "telemetry": {
+            "zenoh_mode": "client",
+            "zenoh_connect": [f"tcp/127.0.0.1:{zenoh_port}"],
+            "record_dir": str(rec_dir),
+            **({"foxglove": foxglove} if foxglove is not None else {}),
+        },
         "mavlink": {"connection": f"udpin:127.0.0.1:{mav_port}", "state_dir": str(out / "state")},
     }
     cfg = load_config(config, overrides=overrides)
+    if cfg.telemetry.foxglove:
+        print(f"  live view: ws://{cfg.telemetry.foxglove} (Foxglove or Lichtblick: open connection, Foxglove WebSocket)")
     procs: list[subprocess.Popen] = []
     built = None
     thread = None
