@@ -99,6 +99,7 @@ class FoxgloveServer(Worker):
         sdk_logger = logging.getLogger("foxglove")
         sdk_logger.addHandler(self._sdk_log)
         sdk_logger.propagate = False  # into the event log only, never Python's root logger
+        sdk_logger.setLevel(logging.INFO)  # the full-outbox reports are INFO
         context = self._context = foxglove.Context()  # held: the channels close with it
         for topic in self.topics:
             name, schema = TOPICS[topic]

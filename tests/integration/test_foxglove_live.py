@@ -1,0 +1,225 @@
+"""The live view (``tvc run --foxglove``) against an independent client of the Foxglove WebSocket protocol.
+
+The service runs as a process; tests/js/live_client.mjs (@foxglove/ws-protocol's FoxgloveClient over `ws`)
+reads the channel list, the schemas and the messages; a client that subscribes and never reads again
+must not grow the service's memory nor make the loop late; a slow client's backlog is bounded and its
+drops are counted.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.support.node import NodeChecks
+from tvc.io.log import EventLog
+from tvc.io.telemetry import TOPICS, BoundedQueue, Item, channel_topic
+
+STATE_RATE_HZ = 20.0
+WATCH_S = 4.0
+SLOW_S = 10.0
+BASELINE_S = 5.0
+
+
+def rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+class LiveService:
+    """``tvc run --with-sim --script circle --foxglove 127.0.0.1:0`` as a process; ``url`` from its event log."""
+
+    def __init__(self, tmp: Path, **telemetry) -> None:
+        tel = {"record_can": True, "zenoh_enabled": False, **telemetry}
+        conf = tmp / "live.toml"
+        conf.write_text(
+            "[telemetry]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in tel.items()) + "[mavlink]\nenabled = false\n"
+        )
+        self.record_dir = tmp / "rec"
+        cmd = [sys.executable, "-m", "tvc", "run", "--config", str(conf), "--with-sim", "--script", "circle"]
+        cmd += ["--foxglove", "127.0.0.1:0", "--record-dir", str(self.record_dir)]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp)
+        self.events: list[dict] = []
+        self._url = threading.Event()
+        self.url = ""
+        self._reader = threading.Thread(target=self._read_log, daemon=True)
+        self._reader.start()
+        assert self._url.wait(20), f"no foxglove_server event: {self.events[-5:]}"
+
+    def _read_log(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                continue
+            self.events.append(ev)
+            if ev.get("event") == "foxglove_server":
+                self.url = ev["url"]
+                self._url.set()
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(15)
+        self._reader.join(5)
+        assert self.proc.stderr is not None
+        self.proc.stderr.close()
+        return rc
+
+
+@pytest.fixture
+def live(tmp_path):
+    svc = LiveService(tmp_path)
+    yield svc
+    svc.stop()
+
+
+def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live, node_checks: NodeChecks):
+    out = node_checks.run("live_client.mjs", "watch", live.url, str(WATCH_S), "2.0")
+    assert live.stop() == 0
+    assert out["error"] is None and out["serverInfo"]["name"] == "tvc"
+    channels = out["channels"]
+    assert set(channels) == {channel_topic(t) for t in TOPICS}  # every topic, /tvc/can included (record_can)
+    for topic, ch in channels.items():
+        name, schema = TOPICS[topic.rsplit("/", 1)[1]]
+        assert (ch["schemaName"], ch["schemaEncoding"], ch["encoding"]) == (name, "jsonschema", "json")
+        assert ch["schema"] == schema  # the recording's schema, byte for byte as JSON
+    assert {t: (c["invalid"], c["officialInvalid"], c["errors"]) for t, c in channels.items()} == {
+        t: (0, 0, []) for t in channels
+    }
+    assert channels["/tf"]["official"] == "foxglove.FrameTransform"
+    rates = {t: c["rateHz"] for t, c in channels.items()}
+    # 20 Hz configured; the hub's sampling drifts to about 19 Hz today (issue 13 item 5), hence 10 %, not 5 %
+    for topic in ("/tvc/state", "/tvc/legs", "/tf"):
+        assert rates[topic] == pytest.approx(STATE_RATE_HZ, rel=0.10), rates
+    assert rates["/tvc/setpoints"] == pytest.approx(50.0, rel=0.10)  # the script plays at 50 Hz
+    assert rates["/tvc/can"] > 20 * rates["/tvc/state"]
+    # nothing lost or added on the way: the client got exactly what the recorder wrote in the same window
+    from mcap.reader import make_reader
+
+    (path,) = sorted(live.record_dir.glob("*.mcap"))
+    with path.open("rb") as f:
+        recorded = [(c.topic, m.log_time) for _, c, m in make_reader(f).iter_messages()]
+    for topic in ("/tvc/state", "/tf", "/tvc/setpoints"):
+        ch = channels[topic]
+        first, last = int(ch["firstLogTime"]), int(ch["lastLogTime"])
+        window = [t for tp, t in recorded if tp == topic and first <= t <= last]
+        assert len(window) == ch["received"], topic
+    state = out["lastState"]
+    assert state["io"]["foxglove"]["clients"] == 1 and state["io"]["foxglove"]["subscriptions"] == len(TOPICS)
+    assert state["io"]["foxglove"]["dropped"] == 0 and state["io"]["foxglove"]["errors"] == 0
+
+
+def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live, node_checks: NodeChecks):
+    time.sleep(2.0)  # past the start-up (enabling, the first FK solutions)
+    slow = node_checks.popen("live_client.mjs", "slow", live.url, str(SLOW_S), str(BASELINE_S))
+    rss = []
+    while slow.poll() is None:
+        rss.append(rss_kb(live.proc.pid))
+        time.sleep(0.5)
+    stdout, stderr = slow.communicate()
+    assert slow.returncode == 0, stderr
+    out = json.loads(stdout)
+    assert live.stop() == 0
+    samples = out["samples"]
+    base = [s for s in samples if not s["slow"]]
+    during = [s for s in samples if s["slow"]]
+    assert out["slowSubscribed"] == len(TOPICS) and len(base) >= BASELINE_S - 1 and len(during) >= SLOW_S - 1
+    rss_before = rss[int(BASELINE_S / 0.5) - 1]  # just before the slow client connected
+    first, last = base[-1], during[-1]
+    span_s = last["t_s"] - first["t_s"]
+    assert last["ticks"] - first["ticks"] == pytest.approx(200 * span_s, rel=0.02)  # the loop kept its rate
+    late_base = (base[-1]["late_ticks"] - base[0]["late_ticks"]) / (base[-1]["t_s"] - base[0]["t_s"]) * span_s
+    late_slow = last["late_ticks"] - first["late_ticks"]
+    fox = last["foxglove"]
+    growth_mb = (max(rss) - rss_before) / 1024
+    print(
+        f"[report] client that never reads, {span_s:.0f} s: {fox['logged'] - first['foxglove']['logged']} messages logged, "
+        f"RSS growth {growth_mb:.1f} MB, late ticks {late_slow} (at the rate without it: {late_base:.1f})"
+    )
+    # a tick more than a period late is rare and comes with the machine's load (2 shared cores): the client
+    # may add no more than 0.5 % of the ticks to the rate seen without it (tests/bench/run.py measures p99)
+    assert late_slow <= late_base + 0.005 * (last["ticks"] - first["ticks"]), samples
+    assert fox["clients"] == 2 and fox["subscriptions"] == len(TOPICS) + 1
+    assert fox["dropped"] == 0 and fox["errors"] == 0 and last["dropped"]["foxglove"] == 0
+    assert growth_mb < 16
+
+
+def _slow_raw_client(port: int) -> socket.socket:
+    """The WebSocket handshake and a subscription to every channel, by hand; then this socket is never read."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall(
+        (
+            f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n"
+        ).encode()
+    )
+    head = b""
+    while b"advertise" not in head:
+        head += s.recv(65536)
+    assert head.startswith(b"HTTP/1.1 101"), head[:200]
+    body = json.dumps({"op": "subscribe", "subscriptions": [{"id": i, "channelId": i + 1} for i in range(len(TOPICS))]}).encode()
+    mask = os.urandom(4)
+    header = bytes([0x81, 0xFE]) + len(body).to_bytes(2, "big") + mask  # a masked text frame, 16-bit length
+    s.sendall(header + bytes(b ^ mask[i % 4] for i, b in enumerate(body)))
+    return s
+
+
+def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
+    """Far more than a socket buffer holds (about 100 MB) to a client that reads nothing: the SDK's outbox
+    overflows (counted), the process does not grow with it, and the logging thread never blocks."""
+    from tvc.io.foxglove_ws import FoxgloveServer
+
+    queue = BoundedQueue(100)
+    log_lines: list[str] = []
+
+    class Sink:
+        def write(self, s: str) -> None:
+            log_lines.append(s)
+
+        def flush(self) -> None:
+            pass
+
+    server = FoxgloveServer("127.0.0.1:0", queue, EventLog("test", Sink()), backlog=64).start()
+    try:
+        client = _slow_raw_client(server.port)
+        deadline = time.monotonic() + 5
+        while server.snapshot()["subscriptions"] < len(TOPICS) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        rss_before = rss_kb(os.getpid())
+        payload = {"stamp_ns": 0, "state": "active", "padding": "x" * 16_000}
+        n, t0 = 6000, time.monotonic()
+        for i in range(n):
+            queue.put(Item("state", i, time.time_ns(), payload))
+            if i % 50 == 0:
+                time.sleep(0.001)  # let the thread drain the hub queue: its drops are not what this tests
+        while server.logged + queue.dropped < n and time.monotonic() - t0 < 30:
+            time.sleep(0.01)
+        took_s = time.monotonic() - t0
+        growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
+        snap = server.snapshot()
+        client.close()
+    finally:
+        server.stop()
+    sent_mb = n * 16_000 / 2**20
+    print(f"[report] slow raw client: {sent_mb:.0f} MB logged in {took_s:.1f} s, RSS growth {growth_mb:.1f} MB, {snap}")
+    assert snap["logged"] + snap["dropped"] == n and snap["logged"] > n * 0.9
+    assert snap["outbox_full"] >= 1  # the SDK reported the full outbox (and dropped for that client only)
+    assert growth_mb < 0.25 * sent_mb
+    assert any("foxglove_client_slow" in line for line in log_lines)
