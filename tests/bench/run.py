@@ -7,6 +7,8 @@ Kernel costs in-process; the simulator's real-time factor; the loop over vcan ag
 process at 200 Hz, 500 Hz and 1 kHz (period error, late ticks, driver CPU, bus load), the setpoint → bus
 latency, and the loop with telemetry on and off. Where the kernel has no CAN the vcan part runs inside
 the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON says so.
+`--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
+against the same run without them.
 """
 
 from __future__ import annotations
@@ -288,6 +290,79 @@ def latency(channel: str, seconds: float) -> dict:
     }
 
 
+def live_view(quick: bool) -> dict:
+    """The loop's period error with the live view serving two clients, against the same run without clients.
+
+    One service (200 Hz, simulated actuators in this process, recording and the live view on); phases
+    without and with two clients (tests/js/live_client.mjs in their own processes, subscribed to every
+    channel and reading all of it, decoding nothing) alternate twice, and each kind's period errors are pooled.
+    """
+    from tests.support import node
+    from tvc.config import load_config
+    from tvc.io.log import EventLog
+    from tvc.service.app import build
+
+    checks = node.install()
+    if checks.unavailable:
+        return {"skipped": checks.unavailable}
+    phase_s, warm_s = (4.0, 2.0) if quick else (15.0, 3.0)
+    tmp = Path(f"/tmp/tvc-bench-live-{os.getpid()}")
+    cfg = load_config(
+        overrides={
+            "mavlink": {"enabled": False},
+            "telemetry": {"zenoh_enabled": False, "record_dir": str(tmp), "foxglove": "127.0.0.1:0"},
+        }
+    )
+    built = build(cfg, with_sim=True, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
+    live = built.extras["foxglove"]
+    periods: list[int] = []
+    built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
+    t = threading.Thread(target=built.service.run, kwargs={"duration_s": warm_s + 4 * phase_s + 10}, daemon=True)
+    t.start()
+    time.sleep(warm_s)
+    pooled: dict[bool, list[int]] = {False: [], True: []}
+    late: dict[bool, int] = {False: 0, True: 0}
+    received: list[dict] = []
+    for with_clients in (False, True, False, True):
+        clients = []
+        if with_clients:
+            url = f"ws://127.0.0.1:{live.port}"
+            clients = [checks.popen("live_client.mjs", "count", url, str(phase_s + 1.0)) for _ in range(2)]
+            time.sleep(1.0)  # connected and subscribed: measure from here
+        start, late0 = len(periods), built.service.stats.late_ticks
+        time.sleep(phase_s - (0.5 if with_clients else 0.0))
+        pooled[with_clients] += periods[start:]
+        late[with_clients] += built.service.stats.late_ticks - late0
+        for c in clients:
+            out, _ = c.communicate(timeout=30)
+            chans = json.loads(out)["channels"]
+            received.append({topic: ch["received"] for topic, ch in chans.items()})
+    built.service.requests.stop()
+    t.join(15)
+    built.close()
+    for f in tmp.glob("*.mcap"):
+        f.unlink()
+    period_ns = 1e9 / cfg.control.rate_hz
+
+    def p99_ms(samples: list[int]) -> float:
+        err = sorted(abs(p - period_ns) for p in samples)
+        return err[int(0.99 * (len(err) - 1))] / 1e6
+
+    off, on = p99_ms(pooled[False]), p99_ms(pooled[True])
+    ratio = on / max(off, 1e-9)
+    return {
+        "conditions": f"200 Hz, simulated actuators in-process, recording on; 2 x {phase_s:g} s without and with 2 clients",
+        "ticks": {"without_clients": len(pooled[False]), "with_clients": len(pooled[True])},
+        "late_ticks": {"without_clients": late[False], "with_clients": late[True]},
+        "p99_period_error_ms_without_clients": off,
+        "p99_period_error_ms_with_two_clients": on,
+        "ratio": ratio,
+        "within_20_percent": ratio <= 1.2,
+        "messages_per_client": received,
+        "io": live.snapshot(),
+    }
+
+
 def vcan_part(channel: str, quick: bool) -> dict:
     secs, warm = (3.0, 1.5) if quick else (60.0, 3.0)
     out = {"loops": [loop_over_vcan(channel, r, secs, False, warm) for r in (200.0, 500.0, 1000.0)]}
@@ -307,9 +382,16 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="shorter runs (about a minute)")
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--vcan-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--live", action="store_true", help="only the live view's section (loop with two Foxglove clients)")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
+    if args.live:
+        text = json.dumps({"date": time.strftime("%Y-%m-%d"), "quick": args.quick, "live_view": live_view(args.quick)}, indent=1)
+        print(text)
+        if args.json:
+            args.json.write_text(text)
+        return 0
     from tests.support import vcan_harness
 
     if args.vcan_only:  # inside the guest

@@ -6,6 +6,8 @@
 //     validates each against its advertised schema (ajv) and foxglove.* ones against @foxglove/schemas;
 //     prints the server info, the channels (with Studio's field-list problems of their schemas), rates
 //     (from the receive count and from the messages' log times) and the last /tvc/state.
+//   node live_client.mjs count URL SECONDS
+//     subscribes to every channel and counts what arrives, decoding nothing (the benchmark's clients).
 //   node live_client.mjs slow URL SECONDS WARMUP_S
 //     samples /tvc/state (loop and io counters) once a second, WARMUP_S alone, then SECONDS while a
 //     second connection subscribes to every channel and never reads again (its socket paused).
@@ -165,6 +167,19 @@ async function slow() {
   print({ slowSubscribed, samples });
 }
 
+async function count() {
+  // reads everything, counts per topic, decodes nothing: a client costing this machine little CPU
+  const perTopic = {};
+  const { client, state } = connect(
+    (channels) => channels,
+    (ch) => (perTopic[ch.topic] = (perTopic[ch.topic] ?? 0) + 1),
+  );
+  await sleep(seconds * 1000);
+  client.close();
+  print({ error: state.error, channels: Object.fromEntries(Object.entries(perTopic).map(([t, n]) => [t, { received: n }])) });
+}
+
 if (mode === "watch") await watch();
+else if (mode === "count") await count();
 else if (mode === "slow") await slow();
 else throw new Error(`unknown mode ${mode}: watch or slow`);
