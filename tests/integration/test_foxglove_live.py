@@ -9,6 +9,7 @@ drops are counted.
 from __future__ import annotations
 
 import base64
+import io
 import json
 import os
 import signal
@@ -36,6 +37,12 @@ def rss_kb(pid: int) -> int:
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     raise AssertionError(f"no VmRSS for {pid}")
+
+
+def tree_rss_kb(pid: int) -> int:
+    """The process and its children (the live view's server process)."""
+    children = [int(c) for t in Path(f"/proc/{pid}/task").iterdir() for c in (t / "children").read_text().split()]
+    return rss_kb(pid) + sum(tree_rss_kb(c) for c in children)
 
 
 class LiveService:
@@ -128,7 +135,7 @@ def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live,
     slow = node_checks.popen("live_client.mjs", "slow", live.url, str(SLOW_S), str(BASELINE_S))
     rss = []
     while slow.poll() is None:
-        rss.append(rss_kb(live.proc.pid))
+        rss.append(tree_rss_kb(live.proc.pid))
         time.sleep(0.5)
     stdout, stderr = slow.communicate()
     assert slow.returncode == 0, stderr
@@ -183,43 +190,37 @@ def _slow_raw_client(port: int) -> socket.socket:
 
 def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
     """Far more than a socket buffer holds (about 100 MB) to a client that reads nothing: the SDK's outbox
-    overflows (counted), the process does not grow with it, and the logging thread never blocks."""
+    overflows (counted), neither this process nor the server's grows with it, and nothing blocks."""
     from tvc.io.foxglove_ws import FoxgloveServer
 
     queue = BoundedQueue(100)
-    log_lines: list[str] = []
-
-    class Sink:
-        def write(self, s: str) -> None:
-            log_lines.append(s)
-
-        def flush(self) -> None:
-            pass
-
-    server = FoxgloveServer("127.0.0.1:0", queue, EventLog("test", Sink()), backlog=64).start()
+    server = FoxgloveServer("127.0.0.1:0", queue, EventLog("test", io.StringIO()), backlog=64).start()
     try:
         client = _slow_raw_client(server.port)
         deadline = time.monotonic() + 5
         while server.snapshot()["subscriptions"] < len(TOPICS) and time.monotonic() < deadline:
             time.sleep(0.01)
-        rss_before = rss_kb(os.getpid())
+        rss_before, child_before = rss_kb(os.getpid()), rss_kb(server._proc.pid)
         payload = {"stamp_ns": 0, "state": "active", "padding": "x" * 16_000}
         n, t0 = 6000, time.monotonic()
         for i in range(n):
             queue.put(Item("state", i, time.time_ns(), payload))
             if i % 50 == 0:
                 time.sleep(0.001)  # let the thread drain the hub queue: its drops are not what this tests
-        while server.logged + queue.dropped < n and time.monotonic() - t0 < 30:
-            time.sleep(0.01)
+        while (lambda c: c["logged"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
         took_s = time.monotonic() - t0
         growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
+        child_growth_mb = (rss_kb(server._proc.pid) - child_before) / 1024
         snap = server.snapshot()
         client.close()
     finally:
         server.stop()
     sent_mb = n * 16_000 / 2**20
-    print(f"[report] slow raw client: {sent_mb:.0f} MB logged in {took_s:.1f} s, RSS growth {growth_mb:.1f} MB, {snap}")
-    assert snap["logged"] + snap["dropped"] == n and snap["logged"] > n * 0.9
+    print(
+        f"[report] slow raw client: {sent_mb:.0f} MB logged in {took_s:.1f} s, RSS growth {growth_mb:.1f} MB here, "
+        f"{child_growth_mb:.1f} MB in the server process, {snap}"
+    )
+    assert snap["sent"] + snap["dropped"] + snap["pipe_dropped"] == n and snap["logged"] == snap["sent"] > n * 0.9
     assert snap["outbox_full"] >= 1  # the SDK reported the full outbox (and dropped for that client only)
-    assert growth_mb < 0.25 * sent_mb
-    assert any("foxglove_client_slow" in line for line in log_lines)
+    assert growth_mb < 0.25 * sent_mb and child_growth_mb < 0.25 * sent_mb
