@@ -224,3 +224,28 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
     assert snap["sent"] + snap["dropped"] + snap["pipe_dropped"] == n and snap["logged"] == snap["sent"] > n * 0.9
     assert snap["outbox_full"] >= 1  # the SDK reported the full outbox (and dropped for that client only)
     assert growth_mb < 0.25 * sent_mb and child_growth_mb < 0.25 * sent_mb
+
+
+@pytest.mark.parametrize(
+    ("address", "status", "message"),
+    [
+        ("nonsense", 2, "telemetry.foxglove: 'nonsense' is not HOST:PORT, e.g. 127.0.0.1:8765"),
+        ("127.0.0.1:70000", 2, "telemetry.foxglove: '127.0.0.1:70000' is not HOST:PORT"),
+        ("in-use", 1, "Address already in use"),
+    ],
+)
+def test_a_bad_or_busy_address_is_a_clear_error(tmp_path, address, status, message):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        if address == "in-use":
+            address = f"127.0.0.1:{busy.getsockname()[1]}"
+        r = subprocess.run(
+            [sys.executable, "-m", "tvc", "run", "--with-sim", "--no-mavlink", "--foxglove", address, "--duration-s", "1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
+    assert r.returncode == status and message in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr

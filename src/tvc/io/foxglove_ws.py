@@ -81,15 +81,18 @@ class FoxgloveServer(Worker):
         except (ImportError, AttributeError, OSError):
             pass  # the default pipe size: fewer messages in flight, the same bounds
         os.set_blocking(proc.stdin.fileno(), False)
-        first = proc.stdout.readline()  # {"port": N} once it listens, or EOF when it failed
+        first = proc.stdout.readline()  # {"port": N} once it listens, {"error": ...} or EOF when it failed
         try:
             self.child = json.loads(first)
             self.port = int(self.child["port"])
         except (ValueError, KeyError, TypeError):
             proc.kill()
             proc.wait()
+            proc.stdout.close()
+            proc.stdin.close()
+            why = self.child.get("error") if isinstance(self.child, dict) else None
             raise TvcError(
-                f"the live view did not start on {self.host}:{self.requested_port} (exit {proc.returncode}; see its log above)"
+                f"the live view did not start on {self.host}:{self.requested_port}: {why or f'exit {proc.returncode}'}"
             ) from None
         os.set_blocking(proc.stdout.fileno(), False)
         self.log.event("foxglove_server", url=f"ws://{self.host}:{self.port}", subprotocol=SUBPROTOCOL, topics=len(self.topics))
@@ -256,10 +259,15 @@ def serve(host: str, port: int, backlog: int, topics: tuple[str, ...]) -> int:
         )
         for topic in topics
     }
-    server = foxglove.start_server(
-        name="tvc", host=host, port=port, context=context, server_listener=Listener(), message_backlog_size=backlog
-    )
     out = sys.stdout.buffer
+    try:
+        server = foxglove.start_server(
+            name="tvc", host=host, port=port, context=context, server_listener=Listener(), message_backlog_size=backlog
+        )
+    except RuntimeError as exc:  # FoxgloveError: the address is taken or not this machine's
+        out.write(json.dumps({"error": str(exc)}).encode() + b"\n")
+        out.flush()
+        return 1
     out.write(counters.line(server.port))
     out.flush()
     done = threading.Event()

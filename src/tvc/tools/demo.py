@@ -212,11 +212,10 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
         "mavlink": {"connection": f"udpin:127.0.0.1:{mav_port}", "state_dir": str(out / "state")},
     }
     cfg = load_config(config, overrides=overrides)
-    if cfg.telemetry.foxglove:
-        print(f"  live view: ws://{cfg.telemetry.foxglove} (Foxglove or Lichtblick: open connection, Foxglove WebSocket)")
     procs: list[subprocess.Popen] = []
     built = None
     thread = None
+    live_counters = None
     logs = (out / "tvc.io.log").open("w")
     try:
         if vcan:
@@ -250,6 +249,10 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
             built = build(cfg, with_sim=True, log=EventLog("tvc", logs))
             thread = threading.Thread(target=built.service.run, daemon=True)
             thread.start()
+        if cfg.telemetry.foxglove:
+            live = built.extras["foxglove"] if built else None
+            url = f"ws://{live.host}:{live.port}" if live else f"ws://{cfg.telemetry.foxglove} (the service's log has the port)"
+            print(f"  live view: {url} (Foxglove or Lichtblick: Open connection, Foxglove WebSocket)", flush=True)
         ap = Autopilot(mav_port, PHASES, scale)
         ap.start()
         t0 = time.monotonic()
@@ -270,6 +273,7 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
         ap.close()
     finally:
         if built is not None and thread is not None:
+            live_counters = built.extras["foxglove"].snapshot() if "foxglove" in built.extras else None
             built.service.requests.stop()
             thread.join(10)
             built.close()
@@ -294,6 +298,8 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
             f"status messages; STATUSTEXT: {'; '.join(ap.texts) or 'none'}"
         )
     print("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
+    if live_counters is not None:
+        print("Foxglove live view: " + ", ".join(f"{k} {v}" for k, v in live_counters.items()))
     print(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.io.log'}")
     return 0
 
