@@ -567,7 +567,7 @@ def host_port(text: str, key: str) -> tuple[str, int]:
     """``HOST:PORT`` (an IPv6 host in brackets) → (host, port); port 0 lets the system choose one."""
     host, sep, port = text.rpartition(":")
     host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if not sep or not host or not port.isdigit() or int(port) > 65535:
+    if not sep or not host or not (port.isascii() and port.isdigit()) or int(port) > 65535:
         raise ConfigError(key, f"{text!r} is not HOST:PORT, e.g. 127.0.0.1:8765")
     return host, int(port)
 
