@@ -200,7 +200,7 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
         deadline = time.monotonic() + 5
         while server.snapshot()["subscriptions"] < len(TOPICS) and time.monotonic() < deadline:
             time.sleep(0.01)
-        rss_before, child_before = rss_kb(os.getpid()), rss_kb(server._proc.pid)
+        rss_before, child_before = rss_kb(os.getpid()), rss_kb(server.pid)
         payload = {"stamp_ns": 0, "state": "active", "padding": "x" * 16_000}
         n, t0 = 6000, time.monotonic()
         for i in range(n):
@@ -211,7 +211,7 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
             time.sleep(0.05)
         took_s = time.monotonic() - t0
         growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
-        child_growth_mb = (rss_kb(server._proc.pid) - child_before) / 1024
+        child_growth_mb = (rss_kb(server.pid) - child_before) / 1024
         snap = server.snapshot()
         client.close()
     finally:
@@ -249,3 +249,46 @@ def test_a_bad_or_busy_address_is_a_clear_error(tmp_path, address, status, messa
         )
     assert r.returncode == status and message in r.stderr, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
+
+
+def test_the_server_process_survives_any_input_line_and_counts_the_bad_ones():
+    """Seeded fuzz of the pipe's line format: valid lines are logged, any other line is counted and skipped."""
+    import random
+
+    rng = random.Random(13)
+    lines, valid = [], 0
+    for i in range(600):
+        if i % 3 == 0:
+            lines.append(b'state %d {"stamp_ns":%d}' % (time.time_ns(), i))
+            valid += 1
+        else:
+            junk = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 60))).replace(b"\n", b"")
+            lines.append(rng.choice([b"", b"state ", b"tf x ", b"nosuch 1 "]) + junk)
+    expected_bad = 0
+    for line in lines[1::3] + lines[2::3]:
+        parts = line.split(b" ", 2)
+        try:
+            ok = len(parts) == 3 and parts[0].decode() in TOPICS and int(parts[1]) is not None
+        except (ValueError, UnicodeDecodeError):
+            ok = False
+        valid += ok
+        expected_bad += not ok
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tvc.io.foxglove_ws", "--host", "127.0.0.1", "--port", "0"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    assert json.loads(proc.stdout.readline())["port"] > 0
+    proc.stdin.write(b"\n".join(lines) + b"\n")
+    proc.stdin.flush()
+    deadline = time.monotonic() + 10
+    report = {}
+    while time.monotonic() < deadline and report.get("logged", 0) + report.get("errors", 0) < len(lines):
+        report = json.loads(proc.stdout.readline())
+    alive = proc.poll() is None
+    proc.stdin.close()
+    assert proc.wait(10) == 0
+    proc.stdout.close()
+    assert alive and report["logged"] == valid and report["errors"] == expected_bad == len(lines) - valid

@@ -157,6 +157,11 @@ class FoxgloveServer(Worker):
         if proc.stdout is not None:
             proc.stdout.close()
 
+    @property
+    def pid(self) -> int | None:
+        """The server process."""
+        return self._proc.pid if self._proc is not None else None
+
     def snapshot(self) -> dict[str, Any]:
         c = self.child
         return {
@@ -283,12 +288,16 @@ def serve(host: str, port: int, backlog: int, topics: tuple[str, ...]) -> int:
     threading.Thread(target=report, name="report", daemon=True).start()
     try:
         for line in sys.stdin.buffer:
-            topic, stamp, payload = line.rstrip(b"\n").split(b" ", 2)
-            channel = channels.get(topic)
-            if channel is None:
+            try:
+                topic, stamp, payload = line.rstrip(b"\n").split(b" ", 2)
+                channel, log_time = channels[topic], int(stamp)
+            except (ValueError, KeyError):  # not a line of FoxgloveServer's: counted, skipped
+                with counters.lock:
+                    counters.errors += 1
+                log.limited("foxglove_bad_line", "foxglove_bad_line", level="warning", line=line[:80].decode(errors="replace"))
                 continue
             try:
-                channel.log(payload, log_time=int(stamp))
+                channel.log(payload, log_time=log_time)
                 with counters.lock:
                     counters.logged += 1
             except Exception as exc:  # the SDK raises its own errors; the live view goes on
