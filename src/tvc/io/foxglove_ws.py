@@ -77,7 +77,7 @@ class FoxgloveServer(Worker):
         try:
             import fcntl
 
-            fcntl.fcntl(proc.stdin.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)  # type: ignore[attr-defined]
+            fcntl.fcntl(proc.stdin.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
         except (ImportError, AttributeError, OSError):
             pass  # the default pipe size: fewer messages in flight, the same bounds
         os.set_blocking(proc.stdin.fileno(), False)
