@@ -205,9 +205,11 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
         n, t0 = 6000, time.monotonic()
         for i in range(n):
             queue.put(Item("state", i, time.time_ns(), payload))
-            if i % 50 == 0:
-                time.sleep(0.001)  # let the thread drain the hub queue: its drops are not what this tests
-        while (lambda c: c["logged"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() - t0 < 30:
+            # paced by the pipe, as the hub's drops and the pipe's are not what this tests (a loaded machine
+            # drains more slowly); the SDK's outbox for the client still overflows many times over
+            while i % 20 == 0 and (lambda c: i - c["sent"] + c["pending_bytes"] / 16_000)(server.snapshot()) > 40:
+                time.sleep(0.001)
+        while (lambda c: c["logged"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() - t0 < 60:
             time.sleep(0.05)
         took_s = time.monotonic() - t0
         growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
@@ -221,7 +223,7 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
         f"[report] slow raw client: {sent_mb:.0f} MB logged in {took_s:.1f} s, RSS growth {growth_mb:.1f} MB here, "
         f"{child_growth_mb:.1f} MB in the server process, {snap}"
     )
-    assert snap["sent"] + snap["dropped"] + snap["pipe_dropped"] == n and snap["logged"] == snap["sent"] > n * 0.9
+    assert snap["sent"] + snap["dropped"] + snap["pipe_dropped"] == n and snap["logged"] == snap["sent"] == n
     assert snap["outbox_full"] >= 1  # the SDK reported the full outbox (and dropped for that client only)
     assert growth_mb < 0.25 * sent_mb and child_growth_mb < 0.25 * sent_mb
 
@@ -292,3 +294,45 @@ def test_the_server_process_survives_any_input_line_and_counts_the_bad_ones():
     assert proc.wait(10) == 0
     proc.stdout.close()
     assert alive and report["logged"] == valid and report["errors"] == expected_bad == len(lines) - valid
+
+
+def test_a_stalled_server_process_costs_the_service_nothing_but_counted_drops():
+    """The server process stopped (SIGSTOP): the pipe and what waits for it fill to their bound, the rest is
+    dropped and counted, and nothing in this process waits or grows; SIGCONT and it serves again."""
+    from tvc.io.foxglove_ws import PIPE_BYTES, FoxgloveServer
+
+    queue = BoundedQueue(100)
+    server = FoxgloveServer("127.0.0.1:0", queue, EventLog("test", io.StringIO())).start()
+    assert server.pid is not None
+    payload = {"stamp_ns": 0, "state": "active", "padding": "x" * 16_000}
+    n = 3000
+    try:
+        os.kill(server.pid, signal.SIGSTOP)
+        rss_before = rss_kb(os.getpid())
+        t0 = time.monotonic()
+        for i in range(n):
+            queue.put(Item("state", i, time.time_ns(), payload))
+            if i % 50 == 0:
+                time.sleep(0.002)  # the hub queue's drops are not what this tests
+        put_s = time.monotonic() - t0
+        deadline = time.monotonic() + 10
+        while (lambda c: c["sent"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() < deadline:
+            time.sleep(0.02)
+        stalled = server.snapshot()
+        growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
+        os.kill(server.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 10
+        while server.snapshot()["logged"] < stalled["sent"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        queue.put(Item("state", n, time.time_ns(), payload))  # the pipe drained: this one goes through
+        while server.snapshot()["logged"] < stalled["sent"] + 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        resumed = server.snapshot()
+    finally:
+        os.kill(server.pid, signal.SIGCONT)
+        server.stop()
+    print(f"[report] stalled server: {n} messages put in {put_s:.2f} s, {stalled}, RSS growth {growth_mb:.1f} MB")
+    assert stalled["sent"] + stalled["dropped"] + stalled["pipe_dropped"] == n and stalled["pipe_dropped"] > n / 2
+    assert stalled["sent"] * 16_000 < 2.5 * PIPE_BYTES and stalled["pending_bytes"] <= PIPE_BYTES + 17_000
+    assert growth_mb < 8 and put_s < 5
+    assert resumed["logged"] == stalled["sent"] + 1 and resumed["running"]

@@ -21,6 +21,7 @@ import json
 import logging
 import os
 import re
+import select
 import subprocess
 import sys
 import threading
@@ -81,7 +82,8 @@ class FoxgloveServer(Worker):
         except (ImportError, AttributeError, OSError):
             pass  # the default pipe size: fewer messages in flight, the same bounds
         os.set_blocking(proc.stdin.fileno(), False)
-        first = proc.stdout.readline()  # {"port": N} once it listens, {"error": ...} or EOF when it failed
+        answered = select.select([proc.stdout], [], [], self.start_timeout_s)[0]
+        first = proc.stdout.readline() if answered else b""  # {"port": N}, {"error": ...}, or EOF when it failed
         try:
             self.child = json.loads(first)
             self.port = int(self.child["port"])
@@ -91,6 +93,7 @@ class FoxgloveServer(Worker):
             proc.stdout.close()
             proc.stdin.close()
             why = self.child.get("error") if isinstance(self.child, dict) else None
+            why = why or (f"no answer within {self.start_timeout_s:g} s" if not answered else None)
             raise TvcError(
                 f"the live view did not start on {self.host}:{self.requested_port}: {why or f'exit {proc.returncode}'}"
             ) from None
@@ -110,7 +113,7 @@ class FoxgloveServer(Worker):
                 self.sent += 1
             if self._pending and self.exited is None:
                 try:
-                    self._pending = self._pending[os.write(fd, self._pending) :]
+                    del self._pending[: os.write(fd, self._pending)]
                 except BlockingIOError:
                     pass  # the pipe is full: the rest waits, bounded by PIPE_BYTES
                 except OSError as exc:  # the child is gone
@@ -169,6 +172,7 @@ class FoxgloveServer(Worker):
             "sent": self.sent,
             "dropped": self.queue.dropped,
             "pipe_dropped": self.pipe_dropped,
+            "pending_bytes": len(self._pending),
             "logged": c.get("logged", 0),
             "errors": c.get("errors", 0),
             "clients": c.get("clients", 0),
