@@ -101,7 +101,7 @@ def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live
     channels = out["channels"]
     assert set(channels) == {channel_topic(t) for t in TOPICS}  # every topic, /tvc/can included (record_can)
     for topic, ch in channels.items():
-        name, schema = TOPICS[topic.rsplit("/", 1)[1]]
+        name, schema = TOPICS[{channel_topic(k): k for k in TOPICS}[topic]]
         assert (ch["schemaName"], ch["schemaEncoding"], ch["encoding"]) == (name, "jsonschema", "json")
         assert ch["schema"] == schema  # the recording's schema, byte for byte as JSON
     assert {t: (c["invalid"], c["officialInvalid"], c["errors"]) for t, c in channels.items()} == {

@@ -19,12 +19,12 @@ import pytest
 
 from tests.support import ROOT
 from tests.support.node import NodeChecks
-from tvc.io.telemetry import TOPICS
+from tvc.io.telemetry import TOPICS, channel_topic
 
 RUN_S = 6.0
 KILL_AFTER_S = 5.0
 STATE_RATE_HZ = 20.0
-EXPECTED_TOPICS = {"/tf" if t == "tf" else f"/tvc/{t}" for t in TOPICS}
+EXPECTED_TOPICS = {channel_topic(t) for t in TOPICS}
 OLD_SCHEMAS = ROOT / "tests" / "js" / "fixtures" / "schemas-e76c776.json"
 
 
@@ -123,7 +123,8 @@ def test_every_foxglove_message_validates_against_the_official_schema(which, req
 def test_every_channels_schema_passes_studios_field_list_rules(finished):
     problems = {t: c["fieldListProblems"] for t, c in finished["channels"].items()}
     assert set(problems) == EXPECTED_TOPICS
-    assert {t: p for t, p in problems.items() if p} == {}
+    unreadable = {t: p for t, p in problems.items() if p}
+    assert not unreadable, "Studio drops these topics:\n" + "\n".join(f"{t}: {'; '.join(p)}" for t, p in unreadable.items())
 
 
 def test_the_field_list_rules_accept_every_official_schema_and_find_the_known_defects(node_checks: NodeChecks):
