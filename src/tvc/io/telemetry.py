@@ -159,6 +159,11 @@ TOPICS = {
 }
 
 
+def channel_topic(topic: str) -> str:
+    """The MCAP and Foxglove topic of a telemetry topic: ``/tvc/state`` ..., and ``/tf`` for the transforms."""
+    return "/tf" if topic == "tf" else f"/tvc/{topic}"
+
+
 def frame_transform(status: dict[str, Any], wall_ns: int) -> dict[str, Any] | None:
     """base → platform from the FK estimate, in metres, for Foxglove's 3D panel."""
     est = status.get("estimate")

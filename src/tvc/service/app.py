@@ -14,6 +14,7 @@ from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
+from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
@@ -24,6 +25,7 @@ from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
 
 if TYPE_CHECKING:
+    from tvc.io.foxglove_ws import FoxgloveServer
     from tvc.io.zenoh_pub import ZenohPublisher
 
 
@@ -34,6 +36,7 @@ class Built:
     service: Service
     cleanups: list[Callable[[], None]] = field(default_factory=list)
     zenoh: ZenohPublisher | None = None
+    foxglove: FoxgloveServer | None = None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -97,11 +100,11 @@ def build(
         ).start()
         service.counter_sources["mavlink"] = device.snapshot_counters
         cleanups.append(device.stop)
-    zenoh = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
+    zenoh, foxglove = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
-    return Built(service, cleanups, zenoh)
+    return Built(service, cleanups, zenoh, foxglove)
 
 
 def _telemetry(
@@ -113,15 +116,16 @@ def _telemetry(
     cleanups: list[Callable[[], None]],
     zenoh_connect: tuple[str, ...] | None,
     record_dir: str | None,
-) -> ZenohPublisher | None:
+) -> tuple[ZenohPublisher | None, FoxgloveServer | None]:
+    """The telemetry hub and its consumers: MCAP recorder, Zenoh publisher, Foxglove live view."""
     tel = cfg.telemetry
     hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
+    topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
+    if tel.record_can and (tel.record or tel.foxglove):
+        actuators.raw_sink = hub.can_sink
     if tel.record:
-        topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
-        if tel.record_can:
-            actuators.raw_sink = hub.can_sink
         recorder = McapRecorder(
             Path(record_dir or tel.record_dir),
             hub.queue("mcap"),
@@ -133,6 +137,7 @@ def _telemetry(
         ).start()
         service.io_sources["recorder"] = recorder.counters
         cleanups.append(recorder.stop)
+    publisher: ZenohPublisher | None = None
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
 
@@ -146,8 +151,16 @@ def _telemetry(
         service.io_sources["zenoh"] = publisher.snapshot
         service.counter_sources["zenoh"] = publisher.refusals
         cleanups.append(publisher.stop)
-        return publisher
-    return None
+    live: FoxgloveServer | None = None
+    if tel.foxglove:
+        try:
+            from tvc.io.foxglove_ws import FoxgloveServer
+        except ImportError as exc:
+            raise ConfigError("telemetry.foxglove", f"the live view needs foxglove-sdk: pip install 'tvc[live]' ({exc})") from exc
+        live = FoxgloveServer(tel.foxglove, hub.queue("foxglove"), log, topics, tel.foxglove_backlog).start()
+        service.io_sources["foxglove"] = live.snapshot
+        cleanups.append(live.stop)
+    return publisher, live
 
 
 def install_signal_handlers(service: Service) -> None:

@@ -50,7 +50,9 @@ def native_vcan(channel: str = "vcan0") -> bool:
     return ok and subprocess.run(["ip", "link", "set", "up", channel], capture_output=True).returncode == 0
 
 
-def run_demo(out: Path, duration_s: float | None = None, config: Path | None = None, as_json: bool = False) -> int:
+def run_demo(
+    out: Path, duration_s: float | None = None, config: Path | None = None, as_json: bool = False, foxglove: str | None = None
+) -> int:
     from tvc.io.recorder import read
     from tvc.tools.review import plot, render_text, summarize
 
@@ -76,13 +78,19 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
     say(f"  MAVLink udp 127.0.0.1:{mav_port}, Zenoh router tcp/127.0.0.1:{zenoh_port}, recording in {rec_dir}")
     router = LoopbackRouter(zenoh_port)
     overrides = {
-        "telemetry": {"zenoh_mode": "client", "zenoh_connect": [f"tcp/127.0.0.1:{zenoh_port}"], "record_dir": str(rec_dir)},
+        "telemetry": {
+            "zenoh_mode": "client",
+            "zenoh_connect": [f"tcp/127.0.0.1:{zenoh_port}"],
+            "record_dir": str(rec_dir),
+            **({"foxglove": foxglove} if foxglove is not None else {}),
+        },
         "mavlink": {"connection": f"udpin:127.0.0.1:{mav_port}", "state_dir": str(out / "state")},
     }
     cfg = load_config(config, overrides=overrides)
     procs: list[subprocess.Popen] = []
     built = None
     thread = None
+    live_counters = None
     logs = (out / "tvc.log").open("w")
     try:
         if vcan:
@@ -116,6 +124,10 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
             built = build(cfg, with_sim=True, log=EventLog("tvc", logs))
             thread = threading.Thread(target=built.service.run, daemon=True)
             thread.start()
+        if cfg.telemetry.foxglove:
+            live = built.foxglove if built else None
+            url = f"ws://{live.host}:{live.port}" if live else f"ws://{cfg.telemetry.foxglove} (the service's log has the port)"
+            say(f"  live view: {url} (Foxglove or Lichtblick: Open connection, Foxglove WebSocket)", flush=True)
         ap = ScriptedAutopilot(mav_port, flight, scale).start()
         t0 = time.monotonic()
         last_print = 0.0
@@ -135,6 +147,7 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
         ap.stop()
     finally:
         if built is not None and thread is not None:
+            live_counters = built.foxglove.snapshot() if built.foxglove is not None else None
             built.service.requests.stop()
             thread.join(10)
             built.close()
@@ -159,6 +172,8 @@ def run_demo(out: Path, duration_s: float | None = None, config: Path | None = N
             f"status messages; STATUSTEXT: {'; '.join(ap.texts) or 'none'}"
         )
     say("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
+    if live_counters is not None:
+        say("Foxglove live view: " + ", ".join(f"{k} {v}" for k, v in live_counters.items()))
     say(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
     if as_json:
         print(json.dumps({"summary": summary, "plot": str(png), "log": str(out / "tvc.log")}, default=str))
