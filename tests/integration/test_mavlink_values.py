@@ -23,7 +23,7 @@ from tvc.control.params import ParamStore, wire_float
 from tvc.control.setpoint import SetpointMailbox, SetpointMode
 from tvc.io.log import EventLog
 from tvc.io.mavlink_device import GimbalDevice
-from tvc.mechanism.gimbal_map import quaternion_from_euler
+from tvc.mechanism.spatial import quaternion_from_euler
 
 NAN, INF = math.nan, math.inf
 DEG = math.pi / 180

@@ -16,6 +16,7 @@ import struct
 import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from tvc.config import ControlConfig
 
@@ -114,7 +115,8 @@ class ParamStore:
             self.values[name] = self._on_range(name, value)
 
     def _apply(self, control: ControlConfig) -> ControlConfig:
-        return replace(control, **{p.key: self.values[p.name] for p in PARAMS if p.section == "control"})
+        tuned: dict[str, Any] = {p.key: self.values[p.name] for p in PARAMS if p.section == "control"}
+        return replace(control, **tuned)
 
     def names(self) -> list[str]:
         return [p.name for p in PARAMS]

@@ -1,21 +1,24 @@
 """Actuator health, pure: which faults are active this tick, and why.
 
-Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the checks are
-the ones the service state machine (``tvc.control.tick``) acts on:
-
-The faults, their conditions and their default actions are tabled once, in docs/faults.md.
+Inputs are the newest feedback and heartbeat of each actuator with their arrival times; the service state
+machine (``tvc.control.tick``) acts on the faults found. The faults, their conditions and their default
+actions are tabled once, in docs/faults.md.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypeAlias, TypeVar
 
 from tvc.config import ControlConfig, LimitsConfig
 from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
 STROKE_TOLERANCE_MM = 0.5
+
+_T = TypeVar("_T")
+Legs: TypeAlias = tuple[_T | None, _T | None, _T | None]  # one per leg; None: not heard yet
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -8,16 +8,14 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import can
+from typing import TYPE_CHECKING
 
 from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
-from tvc.errors import InputError
-from tvc.io.can_adapter import ActuatorBus
+from tvc.errors import ConfigError
+from tvc.io.can_adapter import ActuatorBus, open_bus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.recorder import McapRecorder
@@ -26,12 +24,19 @@ from tvc.io.telemetry import TOPICS, TelemetryHub
 from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
 
+if TYPE_CHECKING:
+    from tvc.io.foxglove_ws import FoxgloveServer
+    from tvc.io.zenoh_pub import ZenohPublisher
+
 
 @dataclass
 class Built:
+    """The service and the adapters built around it (None: not configured), and how to close them."""
+
     service: Service
     cleanups: list[Callable[[], None]] = field(default_factory=list)
-    extras: dict[str, Any] = field(default_factory=dict)
+    zenoh: ZenohPublisher | None = None
+    foxglove: FoxgloveServer | None = None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -56,27 +61,20 @@ def build(
     log = log or EventLog("tvc")
     codec = Codec.from_file()
     cleanups: list[Callable[[], None]] = []
-    extras: dict[str, Any] = {}
     if with_sim:
         from firmware_sim.runner import SimRunner
         from firmware_sim.sim import Simulator
 
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
-        sim_bus = can.Bus(interface=interface, channel=channel)
+        sim_bus = open_bus(interface, channel)
         runner = SimRunner(
             Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim", log.stream)
         ).start()
-        extras["sim"] = runner
         cleanups += [sim_bus.shutdown, runner.stop]
-    interface = interface or cfg.can.interface
-    channel = channel or cfg.can.channel
-    if interface == "udp_multicast":
-        raise InputError("the udp_multicast interface would leave this machine; use socketcan or virtual")
-
-    def open_bus() -> can.BusABC:
-        return can.Bus(interface=interface, channel=channel)
-
-    actuators = ActuatorBus(open_bus, BusState(codec, cfg.can.node_ids), log)
+    bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
+    if bus_interface == "udp_multicast":
+        open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
+    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), BusState(codec, cfg.can.node_ids), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
@@ -101,14 +99,12 @@ def build(
             connection=mavlink,
         ).start()
         service.counter_sources["mavlink"] = device.snapshot_counters
-        extras["mavlink"] = device
         cleanups.append(device.stop)
-    _telemetry(cfg, service, mailbox, actuators, log, cleanups, extras, zenoh_connect, record_dir)
+    zenoh, foxglove = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
-        extras["script"] = player
         cleanups.append(player.stop)
-    return Built(service, cleanups, extras)
+    return Built(service, cleanups, zenoh, foxglove)
 
 
 def _telemetry(
@@ -117,20 +113,19 @@ def _telemetry(
     mailbox: SetpointMailbox,
     actuators: ActuatorBus,
     log: EventLog,
-    cleanups: list,
-    extras: dict,
+    cleanups: list[Callable[[], None]],
     zenoh_connect: tuple[str, ...] | None,
     record_dir: str | None,
-) -> None:
+) -> tuple[ZenohPublisher | None, FoxgloveServer | None]:
+    """The telemetry hub and its consumers: MCAP recorder, Zenoh publisher, Foxglove live view."""
     tel = cfg.telemetry
     hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
-    extras["telemetry"] = hub
+    topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
+    if tel.record_can and (tel.record or tel.foxglove):
+        actuators.raw_sink = hub.can_sink
     if tel.record:
-        topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
-        if tel.record_can:
-            actuators.raw_sink = hub.can_sink
         recorder = McapRecorder(
             Path(record_dir or tel.record_dir),
             hub.queue("mcap"),
@@ -141,8 +136,8 @@ def _telemetry(
             metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)},
         ).start()
         service.io_sources["recorder"] = recorder.counters
-        extras["recorder"] = recorder
         cleanups.append(recorder.stop)
+    publisher: ZenohPublisher | None = None
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
 
@@ -154,8 +149,18 @@ def _telemetry(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
         ).start()
         service.io_sources["zenoh"] = publisher.snapshot
-        extras["zenoh"] = publisher
+        service.counter_sources["zenoh"] = publisher.refusals
         cleanups.append(publisher.stop)
+    live: FoxgloveServer | None = None
+    if tel.foxglove:
+        try:
+            from tvc.io.foxglove_ws import FoxgloveServer
+        except ImportError as exc:
+            raise ConfigError("telemetry.foxglove", f"the live view needs foxglove-sdk: pip install 'tvc[live]' ({exc})") from exc
+        live = FoxgloveServer(tel.foxglove, hub.queue("foxglove"), log, topics, tel.foxglove_backlog).start()
+        service.io_sources["foxglove"] = live.snapshot
+        cleanups.append(live.stop)
+    return publisher, live
 
 
 def install_signal_handlers(service: Service) -> None:

@@ -9,16 +9,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tvc import __version__
 from tvc.config import Config, load_config
 from tvc.errors import ConfigError, InputError, KinematicsError, TvcError
 from tvc.mechanism.kinematics import Kinematics, limit_violations
 
+EXIT_OK = 0
 EXIT_UNREACHABLE = 1
 EXIT_USAGE = 2
 
@@ -228,8 +231,13 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.service.app import build, install_signal_handlers
 
+    overrides: dict[str, dict[str, Any]] = {}
     if args.no_mavlink:
-        cfg = load_config(args.config, overrides={"mavlink": {"enabled": False}})
+        overrides["mavlink"] = {"enabled": False}
+    if args.foxglove is not None:
+        overrides["telemetry"] = {"foxglove": args.foxglove}
+    if overrides:
+        cfg = load_config(args.config, overrides=overrides)
     built = build(
         cfg,
         with_sim=args.with_sim,
@@ -242,19 +250,33 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     )
     install_signal_handlers(built.service)
     try:
-        return built.service.run(args.duration_s)
+        rc = built.service.run(args.duration_s)
     finally:
         built.close()
+    if args.json:
+        svc = built.service
+        summary = {
+            "exit": rc,
+            "state": svc.core.state.value,
+            "faults": [f.kind for f in svc.core.faults],
+            "ticks": svc.stats.ticks,
+            "late_ticks": svc.stats.late_ticks,
+            "resyncs": svc.stats.resyncs,
+            "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
+        }
+        print(json.dumps(summary))
+    return rc
 
 
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.demo import run_demo
 
-    return run_demo(args.out, args.duration_s, args.config)
+    return run_demo(args.out, args.duration_s, args.config, as_json=args.json, foxglove=args.foxglove)
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
-    from tvc.tools.review import ReviewError, plot, read, render_text, summarize, write_csv
+    from tvc.io.recorder import ReviewError, read
+    from tvc.tools.review import plot, render_text, summarize, write_csv
 
     try:
         rec = read(list(args.files))
@@ -277,11 +299,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    import zenoh
-
-    from tvc.io.zenoh_pub import session_config
+    from tvc.errors import ZenohUnreachable
+    from tvc.io.zenoh_pub import query
 
     connect = tuple(args.zenoh_connect or cfg.telemetry.zenoh_connect)
     if not connect:
@@ -292,21 +311,26 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
     command = "clear" if args.clear else "estop"
     key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
     try:
-        with zenoh.open(session_config(replace(cfg.telemetry, zenoh_mode="client"), connect)) as session:
-            replies = [r.ok for r in session.get(key, timeout=args.timeout_s) if r.ok is not None]
-    except zenoh.ZError as exc:
-        print(f"tvc estop: cannot reach {', '.join(connect)}: {exc}", file=sys.stderr)
+        # the payload names the command: the service acts on nothing else (no wildcard, no empty get)
+        replies = query(cfg.telemetry, connect, key, args.timeout_s, payload=command.encode())
+    except ZenohUnreachable as exc:
+        print(f"tvc estop: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     if not replies:
         print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s", file=sys.stderr)
         return EXIT_UNREACHABLE
-    answers = [json.loads(r.payload.to_string()) for r in replies]
+    answers = [json.loads(r) for r in replies]
     _emit(
         args,
         {"key": key, "replies": answers},
-        [f"{key}: {'accepted' if a.get('accepted') else 'refused'} (service state was {a.get('state')})" for a in answers],
+        [
+            f"{key}: accepted (service state was {a.get('state')})"
+            if a.get("accepted")
+            else f"{key}: refused ({a.get('reason')})"
+            for a in answers
+        ],
     )
-    return 0
+    return 0 if any(a.get("accepted") for a in answers) else EXIT_UNREACHABLE
 
 
 def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
@@ -322,6 +346,7 @@ def cmd_protocol_doc(cfg: Config, args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tvc", description="Thrust-vector control driver for a 3-RPS vectored thruster.")
+    parser.add_argument("--version", action="version", version=f"tvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def add(name: str, help_text: str) -> argparse.ArgumentParser:
@@ -390,12 +415,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     p.add_argument("--record-dir", default=None, metavar="DIR", help="MCAP recordings go here")
+    p.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="HOST:PORT",
+        help='live view for Foxglove/Lichtblick over the Foxglove WebSocket protocol, e.g. 127.0.0.1:8765 ("" = off; '
+        "default: [telemetry].foxglove)",
+    )
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.set_defaults(func=cmd_run)
 
     p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
     p.add_argument("--out", type=Path, default=Path("demo-out"))
     p.add_argument("--duration-s", type=_finite_float, default=None, help="scale the script to this long (default 35 s)")
+    p.add_argument(
+        "--foxglove",
+        default=None,
+        metavar="HOST:PORT",
+        help="also serve the live view at ws://HOST:PORT (Foxglove WebSocket protocol), e.g. 127.0.0.1:8765",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")
@@ -430,6 +468,15 @@ def main(argv: list[str] | None = None) -> int:
         return sim_main(argv[1:], prog="tvc sim")
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except BrokenPipeError:  # the reader went away (tvc ik ... | head -2): end quietly, as cat does
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     try:
         path = args.file if args.command == "check-config" and args.file is not None else args.config
         cfg = load_config(path)
