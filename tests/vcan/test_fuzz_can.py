@@ -11,6 +11,7 @@ and answering at the end, and a clean exit.
 """
 
 import json
+import math
 import subprocess
 import sys
 import threading
@@ -155,17 +156,25 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
 
         # 3. a flood at 50 % of a 1 Mbit/s bus for 2 s, by two cangen processes: heartbeats of an unknown node (9),
         #    and random lengths and payloads on an id of leg 1 that the protocol does not define (command 8)
-        # bursts of 34 frames every 10 ms, at most 3400 frames/s each; the guest's sleeps overshoot by 3-5 ms
-        per_process = 2000  # frames sent by each: about 2 s
+        # cangen sends a burst every 10 ms; the guest's sleeps overshoot by 3-15 ms with the host's load, so the
+        # burst size comes from a 10-burst calibration run: 62 % of the bus between the two processes (two at once
+        # fall a little short of it; what counts is at least 50 %)
         flood = [
             ["cangen", vcan, "-I", f"{frame_id(9, Command.HEARTBEAT):03X}", "-L", "8", "-D", "r"],
             ["cangen", vcan, "-I", f"{frame_id(1, 8):03X}", "-L", "r", "-D", "r"],
         ]
         t0 = time.monotonic()
-        procs = [subprocess.Popen([*c, "-g", "10", "-c", "34", "-n", str(2 * per_process), "-p", "10"]) for c in flood]
+        subprocess.run([*flood[0], "-g", "10", "-c", "30", "-n", "300", "-p", "10"], check=True)
+        burst_s = (time.monotonic() - t0) / 10
+        per_process_fps = frames_per_s(0.62) / 2
+        burst = math.ceil(per_process_fps * burst_s)
+        report["flood_burst"] = burst
+        per_process = round(2.0 * per_process_fps)  # about 2 s
+        t0 = time.monotonic()
+        procs = [subprocess.Popen([*c, "-g", "10", "-c", str(burst), "-n", str(per_process), "-p", "10"]) for c in flood]
         assert all(p.wait(30) == 0 for p in procs)
         elapsed = time.monotonic() - t0
-        report["flood_frames_per_s"] = round(2 * 2 * per_process / elapsed)
+        report["flood_frames_per_s"] = round(2 * per_process / elapsed)
         report["flood_load_percent"] = round(100 * report["flood_frames_per_s"] / frames_per_s(1.0), 1)
         assert report["flood_load_percent"] >= 50.0, report
         flood_states = len(events(run_log, "state"))
