@@ -7,6 +7,7 @@ Units are in the key names (``_mm``, ``_deg``, ``_n``, ``_hz``, ``_s``).
 
 from __future__ import annotations
 
+import enum
 import itertools
 import math
 import tomllib
@@ -15,6 +16,7 @@ from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
+from tvc.control.status import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.errors import ConfigError
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -229,24 +231,22 @@ class SimConfig:
     seed: int
 
 
-FAULT_KINDS = ("silent", "actuator_fault", "out_of_stroke", "sensor_jump", "sensor_stuck", "fk_failure", "bus_error")
-
-
 @dataclass(frozen=True)
 class FaultActions:
-    """What the supervisor does for each fault: "hold" the measured lengths or "disable" (brakes)."""
+    """What the supervisor does for each fault kind (one field per ``FaultKind``, same name as its value)."""
 
-    silent: str
-    actuator_fault: str
-    out_of_stroke: str
-    sensor_jump: str
-    sensor_stuck: str
-    fk_failure: str
-    bus_error: str
-    setpoint_timeout: str  # "neutral" (α = β = 0, smoothly) or "hold"
+    silent: FaultAction
+    actuator_fault: FaultAction
+    out_of_stroke: FaultAction
+    sensor_jump: FaultAction
+    sensor_stuck: FaultAction
+    fk_failure: FaultAction
+    bus_error: FaultAction
+    setpoint_timeout: SetpointTimeoutAction
 
-    def for_kind(self, kind: str) -> str:
-        return str(getattr(self, kind))
+    def for_kind(self, kind: FaultKind) -> FaultAction:
+        action: FaultAction = getattr(self, kind.value)
+        return action
 
 
 @dataclass(frozen=True)
@@ -332,6 +332,8 @@ def _as_dict(obj: Any) -> Any:
         return {f.name: _as_dict(getattr(obj, f.name)) for f in fields(obj)}
     if isinstance(obj, tuple):
         return [_as_dict(v) for v in obj]
+    if isinstance(obj, enum.Enum):
+        return obj.value
     return obj
 
 
@@ -482,10 +484,12 @@ def _sim(t: _Table) -> SimConfig:
 
 
 def _fault_actions(t: _Table) -> FaultActions:
-    hold_or_disable = ("hold", "disable")
+    actions = tuple(a.value for a in FaultAction)
     fa = FaultActions(
-        **{kind: t.string(kind, choices=hold_or_disable) for kind in FAULT_KINDS},
-        setpoint_timeout=t.string("setpoint_timeout", choices=("neutral", "hold")),
+        **{kind.value: FaultAction(t.string(kind.value, choices=actions)) for kind in FaultKind},
+        setpoint_timeout=SetpointTimeoutAction(
+            t.string("setpoint_timeout", choices=tuple(a.value for a in SetpointTimeoutAction))
+        ),
     )
     t.finish()
     return fa

@@ -8,7 +8,8 @@ from firmware_sim.sim import Frame, Simulator
 from tvc.config import load_config
 from tvc.control.bus_state import BusState
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
-from tvc.control.tick import ControlCore, Requests, ServiceState, TickInput
+from tvc.control.status import ServiceState
+from tvc.control.tick import ControlCore, Requests, TickInput
 
 MS = 1_000_000
 

@@ -4,7 +4,8 @@ import sys
 
 import pytest
 
-from tvc.config import config_from_dict, load_config
+from tvc.config import FaultActions, config_from_dict, load_config
+from tvc.control.status import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.errors import ConfigError
 
 
@@ -20,6 +21,15 @@ def test_default_config_carries_the_paper_tables(cfg):
 def test_config_is_frozen(cfg):
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.geometry.base_radius_mm = 1.0  # type: ignore[misc]
+
+
+def test_fault_actions_are_one_enum_per_fault_kind(cfg):
+    fa = cfg.control.fault_actions
+    assert [f.name for f in dataclasses.fields(FaultActions)] == [k.value for k in FaultKind] + ["setpoint_timeout"]
+    assert {k: fa.for_kind(k) for k in FaultKind}[FaultKind.ACTUATOR_FAULT] == FaultAction.DISABLE
+    assert all(isinstance(fa.for_kind(k), FaultAction) for k in FaultKind)
+    assert fa.setpoint_timeout == SetpointTimeoutAction.NEUTRAL
+    assert cfg.to_dict()["control"]["fault_actions"]["sensor_jump"] == fa.sensor_jump.value
 
 
 @pytest.mark.parametrize(

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 
 from tvc.config import ControlConfig, LimitsConfig
+from tvc.control.status import Fault, FaultKind
 from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
@@ -31,13 +32,6 @@ class LegHeartbeat(Heartbeat):
     """A heartbeat frame as heard."""
 
     stamp_ns: int  # monotonic arrival
-
-
-@dataclass(frozen=True)
-class Fault:
-    kind: str
-    leg: int | None  # 0-based leg, None for the whole service
-    detail: str
 
 
 @dataclass
@@ -73,28 +67,34 @@ class Health:
             if (fb is None or hb is None) and booting:
                 pass
             elif fb is None and hb is None:
-                faults.append(Fault("silent", i, f"not heard within {c.startup_timeout_s:g} s of start"))
+                faults.append(Fault(FaultKind.SILENT, i, f"not heard within {c.startup_timeout_s:g} s of start"))
             elif fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * NS_PER_S:
                 faults.append(
-                    Fault("silent", i, "no feedback" if fb is None else f"no feedback for {(now_ns - fb.stamp_ns) / 1e6:.0f} ms")
+                    Fault(
+                        FaultKind.SILENT,
+                        i,
+                        "no feedback" if fb is None else f"no feedback for {(now_ns - fb.stamp_ns) / 1e6:.0f} ms",
+                    )
                 )
             elif hb is None or now_ns - hb.stamp_ns > c.heartbeat_timeout_s * NS_PER_S:
                 faults.append(
                     Fault(
-                        "silent", i, "no heartbeat" if hb is None else f"no heartbeat for {(now_ns - hb.stamp_ns) / 1e6:.0f} ms"
+                        FaultKind.SILENT,
+                        i,
+                        "no heartbeat" if hb is None else f"no heartbeat for {(now_ns - hb.stamp_ns) / 1e6:.0f} ms",
                     )
                 )
             if hb is not None and (hb.state == FirmwareState.FAULT or hb.error_flags & FAULT_CLASS):
-                faults.append(Fault("actuator_fault", i, f"firmware {hb.state.name}, errors {hb.error_flags!r}"))
+                faults.append(Fault(FaultKind.ACTUATOR_FAULT, i, f"firmware {hb.state.name}, errors {hb.error_flags!r}"))
             elif fb is not None and fb.state == FirmwareState.FAULT:
-                faults.append(Fault("actuator_fault", i, "firmware FAULT"))
+                faults.append(Fault(FaultKind.ACTUATOR_FAULT, i, "firmware FAULT"))
             if fb is None:
                 continue
             L = fb.length_mm
             if not self.limits.stroke_min_mm - STROKE_TOLERANCE_MM <= L <= self.limits.stroke_max_mm + STROKE_TOLERANCE_MM:
                 faults.append(
                     Fault(
-                        "out_of_stroke",
+                        FaultKind.OUT_OF_STROKE,
                         i,
                         f"length {L:.3f} mm outside [{self.limits.stroke_min_mm}, {self.limits.stroke_max_mm}] mm",
                     )
@@ -114,7 +114,7 @@ class Health:
                     w.frozen_since_ns = fb.stamp_ns
                 w.last_stamp_ns, w.last_length_mm = fb.stamp_ns, L
             if now_ns < w.jump_until_ns:
-                faults.append(Fault("sensor_jump", i, f"length jumped by more than {c.max_leg_jump_mm} mm"))
+                faults.append(Fault(FaultKind.SENSOR_JUMP, i, f"length jumped by more than {c.max_leg_jump_mm} mm"))
             if (
                 w.frozen_since_ns is not None
                 and targets_mm is not None
@@ -122,5 +122,5 @@ class Health:
                 and now_ns - w.frozen_since_ns > c.stuck_time_s * NS_PER_S
                 and abs(targets_mm[i] - L) > c.stuck_error_mm
             ):
-                faults.append(Fault("sensor_stuck", i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
+                faults.append(Fault(FaultKind.SENSOR_STUCK, i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
         return faults

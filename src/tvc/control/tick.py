@@ -9,16 +9,35 @@ The service states and their transitions are tabled once, in docs/driver.md.
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass, replace
-from typing import Any
 
 from tvc.config import Config, ControlConfig
-from tvc.control.controller import TiltController
-from tvc.control.limiter import TiltLimiter
+from tvc.control.controller import ControlOutput, TiltController
+from tvc.control.limiter import Limited, TiltLimiter
 from tvc.control.setpoint import Setpoint, SetpointMode
-from tvc.control.supervisor import Fault, Health, LegFeedback, LegHeartbeat
+from tvc.control.status import (
+    ActuatorView,
+    Estimate,
+    EstimateView,
+    Event,
+    Fault,
+    FaultAction,
+    FaultCleared,
+    FaultKind,
+    FaultRaised,
+    HeartbeatView,
+    LimitedView,
+    ServiceState,
+    SetpointChange,
+    SetpointEvent,
+    SetpointTimeoutAction,
+    SetpointView,
+    StateChanged,
+    TickCounters,
+    TickStatus,
+)
+from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat
 from tvc.errors import ForwardKinematicsError
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
@@ -29,17 +48,6 @@ _REPEAT_NS = 100_000_000  # control frames that must get through are repeated th
 _NEUTRAL_DONE_RAD = math.radians(0.2)
 _IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
 _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
-
-
-class ServiceState(enum.Enum):
-    WAITING = "waiting"
-    ENABLING = "enabling"
-    ACTIVE = "active"
-    HOLD = "hold"
-    DISABLED = "disabled"
-    ESTOP = "estop"
-    STOPPING = "stopping"
-    STOPPED = "stopped"
 
 
 @dataclass(frozen=True)
@@ -61,20 +69,11 @@ class TickInput:
 
 
 @dataclass(frozen=True)
-class Estimate:
-    alpha_rad: float
-    beta_rad: float
-    gamma_rad: float
-    p_mm: tuple[float, float, float]
-    residual_mm: float
-
-
-@dataclass(frozen=True)
 class TickOutput:
     group_target_mm: tuple[float, float, float] | None
     controls: tuple[tuple[int, Action], ...]  # (node or GROUP_NODE, action)
-    status: dict[str, Any]
-    events: tuple[dict[str, Any], ...]
+    status: TickStatus
+    events: tuple[Event, ...]
 
 
 @dataclass
@@ -85,16 +84,6 @@ class _Timers:
     clear_sent_ns: int = -(10**18)
     clears: int = 0
     stop_since_ns: int | None = None
-
-
-@dataclass
-class Counters:
-    ticks: int = 0
-    fk_failures: int = 0
-    clamped_ticks: int = 0
-    leg_step_limited: int = 0
-    setpoint_timeouts: int = 0
-    stroke_clamped: int = 0
 
 
 class ControlCore:
@@ -117,13 +106,18 @@ class ControlCore:
         self.targets_mm: tuple[float, float, float] | None = None
         self.fk: FKSolution | None = None
         self.timers = _Timers()
-        self.counters = Counters()
+        self.counters = TickCounters()
         self.setpoint_fresh = False
         self._setpoint_seen = False
         self.estop_latched = False
         self._rate_target: tuple[float, float] | None = None
         self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
+        self._last_limited: Limited | None = None
+        self._last_control: ControlOutput | None = None
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
+
+    def _count(self, name: str) -> None:
+        self.counters = replace(self.counters, **{name: getattr(self.counters, name) + 1})
 
     def set_tilt_max(self, tilt_max_deg: float) -> None:
         """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
@@ -148,7 +142,7 @@ class ControlCore:
         try:
             self.fk = self.kin.forward(legs, self.fk.leg_angles_rad if self.fk else None)  # type: ignore[arg-type]
         except ForwardKinematicsError as exc:
-            self.counters.fk_failures += 1
+            self._count("fk_failures")
             self.fk = None
             return None, str(exc)
         p = self.fk.pose
@@ -156,20 +150,20 @@ class ControlCore:
 
     # ------------------------------------------------------------------ tick
     def tick(self, inp: TickInput) -> TickOutput:
-        self.counters.ticks += 1
+        self._count("ticks")
         now = inp.now_ns
         # the measured period, but a late tick integrates at most two nominal periods: a stalled process must
         # not make the PID's integral or the limiter jump (the leg-step limit would then cut it into a step)
         dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / NS_PER_S
-        events: list[dict[str, Any]] = []
+        events: list[Event] = []
         controls: list[tuple[int, Action]] = []
         measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
         est, fk_error = self._estimate(inp.feedback)
         faults = self.health.assess(now, inp.feedback, inp.heartbeat, self.targets_mm)
         if fk_error is not None:
-            faults.append(Fault("fk_failure", None, fk_error))
+            faults.append(Fault(FaultKind.FK_FAILURE, None, fk_error))
         if not inp.bus_ok:
-            faults.append(Fault("bus_error", None, "sending to the bus fails"))
+            faults.append(Fault(FaultKind.BUS_ERROR, None, "sending to the bus fails"))
         if self.state != ServiceState.STOPPING and any(
             hb is not None and hb.state == FirmwareState.ESTOP and hb.stamp_ns > self.timers.clear_sent_ns + _IN_FLIGHT_NS
             for hb in inp.heartbeat
@@ -208,9 +202,7 @@ class ControlCore:
             group = self._inside_stroke(group)
             self.targets_mm = group
         if self.state != previous:
-            events.append(
-                {"event": "state", "state": self.state.value, "previous": previous.value, "faults": [f.kind for f in faults]}
-            )
+            events.append(StateChanged(self.state, previous, tuple(f.kind for f in faults)))
         status = self._status(inp, est, measured, group)
         return TickOutput(group, tuple(controls), status, tuple(events))
 
@@ -219,22 +211,22 @@ class ControlCore:
         lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
         inside = tuple(min(hi, max(lo, x)) for x in legs)
         if inside != legs:
-            self.counters.stroke_clamped += 1
+            self._count("stroke_clamped")
             self.controller.hold(inside)  # type: ignore[arg-type]
         return inside  # type: ignore[return-value]
 
-    def _fault_events(self, faults: list[Fault]) -> list[dict[str, Any]]:
+    def _fault_events(self, faults: list[Fault]) -> list[Event]:
         old = {(f.kind, f.leg) for f in self.faults}
         new = {(f.kind, f.leg) for f in faults}
-        out = [{"event": "fault", "kind": f.kind, "leg": f.leg, "detail": f.detail} for f in faults if (f.kind, f.leg) not in old]
-        out += [{"event": "fault_cleared", "kind": k, "leg": leg} for k, leg in sorted(old - new, key=str)]
+        out: list[Event] = [FaultRaised(f.kind, f.leg, f.detail) for f in faults if (f.kind, f.leg) not in old]
+        out += [FaultCleared(k, leg) for k, leg in sorted(old - new, key=lambda kl: (kl[0].value, str(kl[1])))]
         return out
 
-    def _action_for(self, faults: list[Fault]) -> str | None:
+    def _action_for(self, faults: list[Fault]) -> FaultAction | None:
         actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults}
-        if "disable" in actions:
-            return "disable"
-        return "hold" if actions else None
+        if FaultAction.DISABLE in actions:
+            return FaultAction.DISABLE
+        return FaultAction.HOLD if actions else None
 
     def _run(
         self,
@@ -248,7 +240,7 @@ class ControlCore:
     ) -> tuple[float, float, float] | None:
         action = self._action_for(faults)
         heard = all(f is not None for f in inp.feedback) and all(h is not None for h in inp.heartbeat)
-        if self.state == ServiceState.WAITING and (not heard or any(f.kind == "silent" for f in faults)):
+        if self.state == ServiceState.WAITING and (not heard or any(f.kind == FaultKind.SILENT for f in faults)):
             return None  # still waiting for the actuators to be heard: reported, not acted on
         if action is not None:
             return self._faulted(now, action, measured, faults, inp, controls)
@@ -274,21 +266,27 @@ class ControlCore:
         return self._track(now, dt, est, inp)
 
     def _faulted(
-        self, now: int, action: str, measured: tuple[float, float, float], faults: list[Fault], inp: TickInput, controls: list
+        self,
+        now: int,
+        action: FaultAction,
+        measured: tuple[float, float, float],
+        faults: list[Fault],
+        inp: TickInput,
+        controls: list,
     ) -> tuple[float, float, float] | None:
-        if action == "disable":
+        if action == FaultAction.DISABLE:
             if self.state != ServiceState.DISABLED or now - self.timers.disable_sent_ns >= _REPEAT_NS * 5:
                 controls.append((GROUP_NODE, Action.DISABLE))
                 self.timers.disable_sent_ns = now
             self.state = ServiceState.DISABLED
             self.hold_mm = None
             if (
-                any(f.kind == "actuator_fault" for f in faults)
+                any(f.kind == FaultKind.ACTUATOR_FAULT for f in faults)
                 and self.timers.clears < self.cfg.control.fault_retries
                 and now - self.timers.clear_sent_ns >= self.cfg.control.fault_retry_s * NS_PER_S
             ):
                 for f in faults:
-                    if f.kind == "actuator_fault" and f.leg is not None:
+                    if f.kind == FaultKind.ACTUATOR_FAULT and f.leg is not None:
                         controls.append((self.nodes[f.leg], Action.CLEAR_FAULT))
                 self.timers.clear_sent_ns = now
                 self.timers.clears += 1
@@ -310,25 +308,21 @@ class ControlCore:
             return measured
         return None
 
-    def _freshness(self, now: int, sp: Setpoint | None) -> list[dict[str, Any]]:
+    def _freshness(self, now: int, sp: Setpoint | None) -> list[Event]:
         """Is the newest setpoint younger than the timeout? Tracked every tick, whatever the state; the
         changes are events (received, lost, resumed)."""
         timeout_s = self.cfg.control.setpoint_timeout_s
         fresh = sp is not None and now - sp.stamp_ns <= timeout_s * NS_PER_S
-        events: list[dict[str, Any]] = []
+        events: list[Event] = []
         if self.setpoint_fresh and not fresh:
-            self.counters.setpoint_timeouts += 1
+            self._count("setpoint_timeouts")
+            action = self.cfg.control.fault_actions.setpoint_timeout
             events.append(
-                {
-                    "event": "setpoint",
-                    "kind": "lost",
-                    "origin": sp.origin if sp else None,
-                    "detail": f"no setpoint for {timeout_s:g} s: {self.cfg.control.fault_actions.setpoint_timeout}",
-                }
+                SetpointEvent(SetpointChange.LOST, sp.origin if sp else None, f"no setpoint for {timeout_s:g} s: {action.value}")
             )
-        elif fresh and not self.setpoint_fresh:
-            kind = "resumed" if self._setpoint_seen else "received"
-            events.append({"event": "setpoint", "kind": kind, "origin": sp.origin, "detail": f"from {sp.origin}"})  # type: ignore[union-attr]
+        elif fresh and sp is not None and not self.setpoint_fresh:
+            kind = SetpointChange.RESUMED if self._setpoint_seen else SetpointChange.RECEIVED
+            events.append(SetpointEvent(kind, sp.origin, f"from {sp.origin}"))
             self._setpoint_seen = True
         self.setpoint_fresh = fresh
         return events
@@ -359,7 +353,7 @@ class ControlCore:
         self._requested = None
         wanted = self._wanted(now, dt, inp.setpoint)
         if wanted is None:
-            if self.cfg.control.fault_actions.setpoint_timeout == "hold":
+            if self.cfg.control.fault_actions.setpoint_timeout == SetpointTimeoutAction.HOLD:
                 wanted = (self.limiter.alpha, self.limiter.beta)
             else:
                 wanted = (0.0, 0.0)
@@ -375,9 +369,9 @@ class ControlCore:
         self._last_limited = lim
         self._last_control = out
         if lim.at_limit:
-            self.counters.clamped_ticks += 1
+            self._count("clamped_ticks")
         if out.leg_step_limited:
-            self.counters.leg_step_limited += 1
+            self._count("leg_step_limited")
         return out.legs_mm
 
     def _stopping(
@@ -402,58 +396,63 @@ class ControlCore:
         return None
 
     # ------------------------------------------------------------------ status
-    def _status(self, inp: TickInput, est: Estimate | None, measured: tuple, group: tuple | None) -> dict[str, Any]:
+    def _status(
+        self, inp: TickInput, est: Estimate | None, measured: tuple[float, ...], group: tuple[float, float, float] | None
+    ) -> TickStatus:
         sp = inp.setpoint
-        lim = getattr(self, "_last_limited", None)
-        ctl = getattr(self, "_last_control", None)
+        lim, ctl = self._last_limited, self._last_control
         active = self.state == ServiceState.ACTIVE
-        return {
-            "state": self.state.value,
-            "faults": [{"kind": f.kind, "leg": f.leg, "detail": f.detail} for f in self.faults],
-            "setpoint": None
+        fb = inp.feedback
+        return TickStatus(
+            state=self.state,
+            faults=tuple(self.faults),
+            setpoint_fresh=self.setpoint_fresh,
+            setpoint_timeout_s=self.cfg.control.setpoint_timeout_s,
+            tilt_max_deg=math.degrees(self.tilt_max_rad),
+            actuators=(_actuator(0, fb[0]), _actuator(1, fb[1]), _actuator(2, fb[2])),
+            heartbeats=(_heartbeat(0, inp.heartbeat[0]), _heartbeat(1, inp.heartbeat[1]), _heartbeat(2, inp.heartbeat[2])),
+            counters=self.counters,
+            setpoint=None
             if sp is None
-            else {
-                "mode": sp.mode.value,
-                "origin": sp.origin,
-                "alpha_deg": math.degrees(sp.alpha_rad),
-                "beta_deg": math.degrees(sp.beta_rad),
-                "age_s": (inp.now_ns - sp.stamp_ns) / NS_PER_S,
-            },
-            "setpoint_fresh": self.setpoint_fresh,
-            "setpoint_timeout_s": self.cfg.control.setpoint_timeout_s,
-            "tilt_max_deg": math.degrees(self.tilt_max_rad),
-            "limited": None
+            else SetpointView(
+                sp.mode.value,
+                sp.origin,
+                math.degrees(sp.alpha_rad),
+                math.degrees(sp.beta_rad),
+                (inp.now_ns - sp.stamp_ns) / NS_PER_S,
+            ),
+            limited=None
             if lim is None or not active
-            else {
-                "alpha_deg": math.degrees(lim.alpha_rad),
-                "beta_deg": math.degrees(lim.beta_rad),
-                "at_limit": lim.at_limit,
-                "rate_limited": lim.rate_limited,
-                "requested_deg": [math.degrees(x) for x in self._requested or (0.0, 0.0)],
-            },
-            "correction_deg": None
-            if ctl is None or not active
-            else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
-            "estimate": None
+            else LimitedView(
+                math.degrees(lim.alpha_rad),
+                math.degrees(lim.beta_rad),
+                lim.at_limit,
+                lim.rate_limited,
+                _deg2(self._requested or (0.0, 0.0)),
+            ),
+            correction_deg=None if ctl is None or not active else _deg2((ctl.correction_alpha_rad, ctl.correction_beta_rad)),
+            estimate=None
             if est is None
-            else {
-                "alpha_deg": math.degrees(est.alpha_rad),
-                "beta_deg": math.degrees(est.beta_rad),
-                "gamma_deg": math.degrees(est.gamma_rad),
-                "p_mm": list(est.p_mm),
-                "residual_mm": est.residual_mm,
-            },
-            "legs_target_mm": None if group is None else list(group),
-            "legs_measured_mm": [None if math.isnan(m) else m for m in measured],
-            "forces_n": [f.force_n if f else None for f in inp.feedback],
-            "actuators": [
-                None if f is None else {"state": f.state.name, "flags": int(f.flags), "counter": f.counter} for f in inp.feedback
-            ],
-            "heartbeats": [
-                None
-                if h is None
-                else {"state": h.state.name, "error_flags": int(h.error_flags), "rejected_frames": h.rejected_frames}
-                for h in inp.heartbeat
-            ],
-            "counters": dict(self.counters.__dict__),
-        }
+            else EstimateView(
+                math.degrees(est.alpha_rad), math.degrees(est.beta_rad), math.degrees(est.gamma_rad), est.p_mm, est.residual_mm
+            ),
+            legs_target_mm=group,
+            legs_measured_mm=None if fb[0] is None or fb[1] is None or fb[2] is None else (measured[0], measured[1], measured[2]),
+            forces_n=None if fb[0] is None or fb[1] is None or fb[2] is None else (fb[0].force_n, fb[1].force_n, fb[2].force_n),
+        )
+
+
+def _deg2(rad: tuple[float, float]) -> tuple[float, float]:
+    return math.degrees(rad[0]), math.degrees(rad[1])
+
+
+def _actuator(leg: int, f: LegFeedback | None) -> ActuatorView:
+    if f is None:
+        return ActuatorView(leg, False)
+    return ActuatorView(leg, True, f.state, int(f.flags), f.counter, f.length_mm, f.force_n)
+
+
+def _heartbeat(leg: int, h: LegHeartbeat | None) -> HeartbeatView:
+    if h is None:
+        return HeartbeatView(leg, False)
+    return HeartbeatView(leg, True, h.state, int(h.error_flags), h.rejected_frames)

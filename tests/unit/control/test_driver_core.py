@@ -7,7 +7,15 @@ import pytest
 
 from tests.support.rig import Rig
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
-from tvc.control.tick import Requests, ServiceState
+from tvc.control.status import (
+    FaultCleared,
+    FaultKind,
+    FaultRaised,
+    ServiceState,
+    SetpointChange,
+    SetpointEvent,
+)
+from tvc.control.tick import Requests
 from tvc.mechanism.kinematics import limit_violations
 from tvc.protocol.codec import Action, FaultMode, FirmwareState
 
@@ -16,12 +24,8 @@ def tilt_errors_deg(outs, after_s=0.0):
     errs = []
     for o in outs:
         s = o.status
-        if s["state"] == "active" and s["limited"] and s["estimate"]:
-            errs.append(
-                math.hypot(
-                    s["estimate"]["alpha_deg"] - s["limited"]["alpha_deg"], s["estimate"]["beta_deg"] - s["limited"]["beta_deg"]
-                )
-            )
+        if s.state == ServiceState.ACTIVE and s.limited and s.estimate:
+            errs.append(math.hypot(s.estimate.alpha_deg - s.limited.alpha_deg, s.estimate.beta_deg - s.limited.beta_deg))
     return np.array(errs)
 
 
@@ -41,9 +45,9 @@ def assert_targets_safe(rig, outs):
         t = o.group_target_mm
         if t is not None:
             assert all(lim.stroke_min_mm <= x <= lim.stroke_max_mm for x in t), t
-        if t is not None and prev is not None and o.status["state"] == "active":
+        if t is not None and prev is not None and o.status.state == ServiceState.ACTIVE:
             assert max(abs(a - b) for a, b in zip(t, prev)) <= step  # while tracking, never a step
-        prev = t if o.status["state"] == "active" else None
+        prev = t if o.status.state == ServiceState.ACTIVE else None
 
 
 def test_starts_waits_enables_and_tracks_the_circle_within_limits():
@@ -53,9 +57,9 @@ def test_starts_waits_enables_and_tracks_the_circle_within_limits():
     assert errs.size > 1000
     assert np.sqrt(np.mean(errs**2)) < 0.6 and errs.max() < 1.5  # the largest errors follow the set's corners
     assert_targets_safe(rig, outs)
-    legs = np.array([o.status["legs_measured_mm"] for o in outs])
+    legs = np.array([o.status.legs_measured_mm for o in outs])
     assert legs.min() >= rig.cfg.limits.stroke_min_mm - 0.5 and legs.max() <= rig.cfg.limits.stroke_max_mm + 0.5
-    assert any(o.status["limited"]["at_limit"] for o in outs)  # the 20° circle is clamped in places
+    assert any(o.status.limited.at_limit for o in outs)  # the 20° circle is clamped in places
 
 
 @pytest.mark.parametrize("rate_hz", [500.0, 1000.0])
@@ -91,7 +95,7 @@ def test_step_response_does_not_overshoot_much():
     rig = Rig().active()
     rig.run(1.0, rig.angle(0, 0))
     outs = rig.run(4.0, rig.angle(10.0, 0.0))
-    alpha = np.array([o.status["estimate"]["alpha_deg"] for o in outs])
+    alpha = np.array([o.status.estimate.alpha_deg for o in outs])
     assert alpha.max() < 11.5  # the actuators' own loop (the paper's gains) overshoots about 1.3°, feedforward alone too
     assert abs(alpha[-1] - 10.0) < 0.1
     t_90 = np.argmax(alpha > 9.0) * rig.period_ns / 1e9
@@ -102,16 +106,16 @@ def test_setpoint_timeout_goes_to_neutral_smoothly_and_resumes_from_where_it_is(
     rig = Rig().active()
     rig.run(2.0, rig.angle(12.0, 5.0))
     outs = rig.run(3.0, None)  # no setpoint: after 1 s neutral
-    before = [o for o in outs if o.status["setpoint_fresh"]]
+    before = [o for o in outs if o.status.setpoint_fresh]
     assert len(before) == pytest.approx(200, abs=2)
-    est = [o.status["estimate"] for o in outs]
-    assert math.hypot(est[-1]["alpha_deg"], est[-1]["beta_deg"]) < 0.3
-    lim = np.array([[o.status["limited"]["alpha_deg"], o.status["limited"]["beta_deg"]] for o in outs])
+    est = [o.status.estimate for o in outs]
+    assert math.hypot(est[-1].alpha_deg, est[-1].beta_deg) < 0.3
+    lim = np.array([[o.status.limited.alpha_deg, o.status.limited.beta_deg] for o in outs])
     rates = np.abs(np.diff(lim, axis=0)) * rig.cfg.control.rate_hz
     assert rates.max() <= rig.cfg.control.tilt_rate_max_deg_s + 1e-6
     assert rig.core.counters.setpoint_timeouts == 1
     outs = rig.run(0.05, rig.angle(-10.0, 0.0))
-    assert abs(outs[0].status["limited"]["alpha_deg"]) < 1.0  # resumes from where it is: no jump
+    assert abs(outs[0].status.limited.alpha_deg) < 1.0  # resumes from where it is: no jump
 
 
 def test_neutral_and_rate_setpoints():
@@ -119,17 +123,17 @@ def test_neutral_and_rate_setpoints():
     rig.run(1.5, rig.angle(8.0, 0.0))
     rate = Setpoint(SetpointMode.RATE, 0, "test", 0.0, 0.0, 0.0, math.radians(10.0))
     outs = rig.run(1.0, rate)
-    assert outs[-1].status["limited"]["beta_deg"] == pytest.approx(10.0, abs=0.3)
-    assert outs[-1].status["limited"]["alpha_deg"] == pytest.approx(8.0, abs=0.05)
-    assert not any(o.status["limited"]["at_limit"] for o in outs)
+    assert outs[-1].status.limited.beta_deg == pytest.approx(10.0, abs=0.3)
+    assert outs[-1].status.limited.alpha_deg == pytest.approx(8.0, abs=0.05)
+    assert not any(o.status.limited.at_limit for o in outs)
     outs = rig.run(2.0, Setpoint(SetpointMode.RATE, 0, "test", 0.0, 0.0, math.radians(20.0), 0.0))  # α into the boundary
-    last = outs[-1].status["limited"]
-    a, b = math.radians(last["alpha_deg"]), math.radians(last["beta_deg"])
-    assert last["at_limit"] and last["requested_deg"][0] > last["alpha_deg"]  # the cut is reported
-    assert last["beta_deg"] == pytest.approx(10.0, abs=0.3)  # the axis not commanded stays
+    last = outs[-1].status.limited
+    a, b = math.radians(last.alpha_deg), math.radians(last.beta_deg)
+    assert last.at_limit and last.requested_deg[0] > last.alpha_deg  # the cut is reported
+    assert last.beta_deg == pytest.approx(10.0, abs=0.3)  # the axis not commanded stays
     assert rig.core.ws.margin(a, b) >= 0.0 and rig.core.ws.clamp(a * 1.01, b * 1.01).clamped  # on the boundary
     outs = rig.run(1.5, Setpoint(SetpointMode.NEUTRAL, 0, "test"))
-    assert math.hypot(outs[-1].status["limited"]["alpha_deg"], outs[-1].status["limited"]["beta_deg"]) < 1e-6
+    assert math.hypot(outs[-1].status.limited.alpha_deg, outs[-1].status.limited.beta_deg) < 1e-6
 
 
 def test_the_setpoint_stream_received_lost_and_resumed_are_events():
@@ -138,17 +142,17 @@ def test_the_setpoint_stream_received_lost_and_resumed_are_events():
 
     def setpoint_events(outs):
         return [
-            (round(k * rig.period_ns / 1e9, 3), e["kind"])
+            (round(k * rig.period_ns / 1e9, 3), e.kind)
             for k, o in enumerate(outs)
             for e in o.events
-            if e["event"] == "setpoint"
+            if isinstance(e, SetpointEvent)
         ]
 
-    assert setpoint_events(rig.run(1.0, rig.angle(5.0, 0.0))) == [(0.0, "received")]
+    assert setpoint_events(rig.run(1.0, rig.angle(5.0, 0.0))) == [(0.0, SetpointChange.RECEIVED)]
     outs = rig.run(timeout_s + 0.5)  # the autopilot goes quiet
-    assert [k for _, k in setpoint_events(outs)] == ["lost"]
+    assert [k for _, k in setpoint_events(outs)] == [SetpointChange.LOST]
     assert setpoint_events(outs)[0][0] == pytest.approx(timeout_s, abs=2 * rig.period_ns / 1e9)
-    assert setpoint_events(rig.run(0.5, rig.angle(5.0, 0.0))) == [(0.0, "resumed")]
+    assert setpoint_events(rig.run(0.5, rig.angle(5.0, 0.0))) == [(0.0, SetpointChange.RESUMED)]
     assert rig.core.counters.setpoint_timeouts == 1
 
 
@@ -156,10 +160,10 @@ def test_out_of_workspace_setpoints_are_clamped_and_reported(kin):
     rig = Rig().active()
     outs = rig.run(2.0, rig.angle(30.0, -30.0))
     last = outs[-1].status
-    assert last["limited"]["at_limit"]
-    a, b = math.radians(last["limited"]["alpha_deg"]), math.radians(last["limited"]["beta_deg"])
+    assert last.limited.at_limit
+    a, b = math.radians(last.limited.alpha_deg), math.radians(last.limited.beta_deg)
     assert not limit_violations(kin, rig.cfg.limits, kin.inverse(a, b))
-    assert last["limited"]["alpha_deg"] == pytest.approx(-last["limited"]["beta_deg"], abs=1e-6)  # along its own direction
+    assert last.limited.alpha_deg == pytest.approx(-last.limited.beta_deg, abs=1e-6)  # along its own direction
     assert_targets_safe(rig, outs)
 
 
@@ -195,32 +199,32 @@ def test_an_actuator_unheard_at_start_is_booting_until_the_startup_timeout_then_
     grace_s = rig.cfg.control.startup_timeout_s
     outs = rig.run(grace_s - 0.05)
     events = [e for o in outs for e in o.events]
-    assert not [e for e in events if e["event"] == "fault"]  # booting actuators are not faults
+    assert not [e for e in events if isinstance(e, FaultRaised)]  # booting actuators are not faults
     assert rig.state == ServiceState.WAITING and all(o.group_target_mm is None and not o.controls for o in outs)
     outs = rig.run(0.1)
-    faults = [e for o in outs for e in o.events if e["event"] == "fault"]
-    assert [(e["kind"], e["leg"]) for e in faults] == [("silent", 2)] and "not heard within 2 s" in faults[0]["detail"]
+    faults = [e for o in outs for e in o.events if isinstance(e, FaultRaised)]
+    assert [(e.kind, e.leg) for e in faults] == [(FaultKind.SILENT, 2)] and "not heard within 2 s" in faults[0].detail
     assert rig.state == ServiceState.WAITING
     rig.sim.inject(3, FaultMode.NONE)
-    outs = rig.run(1.0, until=lambda o: o.status["state"] == "active")
+    outs = rig.run(1.0, until=lambda o: o.status.state == ServiceState.ACTIVE)
     assert rig.state == ServiceState.ACTIVE
-    assert ("fault_cleared", "silent", 2) in [(e["event"], e.get("kind"), e.get("leg")) for o in outs for e in o.events]
+    assert FaultCleared(FaultKind.SILENT, 2) in [e for o in outs for e in o.events]
 
 
 def test_silent_actuator_holds_then_recovers_from_the_measured_position():
     rig = fault_rig()
     rig.sim.inject(2, FaultMode.SILENT)
     outs = rig.run(1.0, rig.angle(-6.0, 0.0))
-    k = first(outs, lambda o: o.status["state"] == "hold")
+    k = first(outs, lambda o: o.status.state == ServiceState.HOLD)
     assert k is not None and k * rig.period_ns / 1e9 <= rig.cfg.control.feedback_timeout_s + 0.03
     held = outs[-1].group_target_mm
     assert all(o.group_target_mm == held for o in outs[k + 1 :])
-    assert any(f["kind"] == "silent" and f["leg"] == 1 for f in outs[-1].status["faults"])
+    assert any(f.kind == FaultKind.SILENT and f.leg == 1 for f in outs[-1].status.faults)
     rig.sim.inject(2, FaultMode.NONE)
     outs = rig.run(2.0, rig.angle(-6.0, 0.0))
-    k = first(outs, lambda o: o.status["state"] == "active")
+    k = first(outs, lambda o: o.status.state == ServiceState.ACTIVE)
     assert k is not None
-    measured = outs[k].status["legs_measured_mm"]
+    measured = outs[k].status.legs_measured_mm
     assert max(abs(a - b) for a, b in zip(outs[k].group_target_mm, measured)) < 1.0  # from measured, not stale
     assert_targets_safe(rig, outs)
 
@@ -229,7 +233,7 @@ def test_jammed_actuator_disables_and_clear_fault_is_retried_a_bounded_number_of
     rig = fault_rig(control={"fault_retry_s": 0.5, "fault_retries": 2})
     rig.sim.inject(1, FaultMode.JAM)
     outs = rig.run(12.0, lambda t: rig.angle(14.0 * math.sin(t), 0.0))
-    k = first(outs, lambda o: o.status["state"] == "disabled")
+    k = first(outs, lambda o: o.status.state == ServiceState.DISABLED)
     assert k is not None
     clears = [o for o in outs if any(a == Action.CLEAR_FAULT for _, a in o.controls)]
     assert len(clears) == 2
@@ -241,18 +245,18 @@ def test_sensor_spike_holds_and_recovers():
     rig = fault_rig(control={"fault_actions": {"actuator_fault": "hold"}})
     rig.sim.inject(3, FaultMode.SENSOR_SPIKE, 4.0)  # below the firmware's own 5 mm check
     outs = rig.run(1.2, rig.angle(6.0, 3.0))
-    assert any(any(f["kind"] == "sensor_jump" for f in o.status["faults"]) for o in outs)
-    assert any(o.status["state"] == "hold" for o in outs)
+    assert any(any(f.kind == FaultKind.SENSOR_JUMP for f in o.status.faults) for o in outs)
+    assert any(o.status.state == ServiceState.HOLD for o in outs)
     rig.sim.inject(3, FaultMode.NONE)
     outs = rig.run(2.0, rig.angle(6.0, 3.0))
-    assert outs[-1].status["state"] == "active"
+    assert outs[-1].status.state == ServiceState.ACTIVE
 
 
 def test_stuck_sensor_is_detected_and_disables():
     rig = fault_rig()
     rig.sim.inject(1, FaultMode.SENSOR_STUCK)
     outs = rig.run(2.0, lambda t: rig.angle(12.0 * math.sin(3 * t), 0.0))
-    k = first(outs, lambda o: any(f["kind"] == "sensor_stuck" for f in o.status["faults"]))
+    k = first(outs, lambda o: any(f.kind == FaultKind.SENSOR_STUCK for f in o.status.faults))
     assert k is not None
     assert rig.core.state == ServiceState.DISABLED
 
@@ -261,7 +265,7 @@ def test_length_outside_the_stroke_disables():
     rig = fault_rig()
     rig.sim.inject(2, FaultMode.SENSOR_DRIFT, 40.0)  # the reading runs away at 40 mm/s
     outs = rig.run(1.5, rig.angle(6.0, 3.0))
-    assert any(any(f["kind"] == "out_of_stroke" for f in o.status["faults"]) for o in outs)
+    assert any(any(f.kind == FaultKind.OUT_OF_STROKE for f in o.status.faults) for o in outs)
     assert rig.core.state == ServiceState.DISABLED
 
 
@@ -269,10 +273,10 @@ def test_bus_error_holds_and_recovers():
     rig = fault_rig()
     rig.bus_ok = False
     outs = rig.run(0.2, rig.angle(-5.0, 0.0))
-    assert outs[-1].status["state"] == "hold"
+    assert outs[-1].status.state == ServiceState.HOLD
     rig.bus_ok = True
     outs = rig.run(1.0, rig.angle(-5.0, 0.0))
-    assert outs[-1].status["state"] == "active"
+    assert outs[-1].status.state == ServiceState.ACTIVE
 
 
 def test_fk_failure_is_a_fault_not_a_crash():
@@ -288,32 +292,32 @@ def test_fk_failure_is_a_fault_not_a_crash():
     )
     hb = tuple(LegHeartbeat(n, FirmwareState.ENABLED, ErrorFlag(0), 0, 1, stamp_ns=t) for n in rig.cfg.can.node_ids)
     out = rig.core.tick(TickInput(t, rig.period_ns, fb, hb, None))
-    kinds = {f["kind"] for f in out.status["faults"]}
-    assert "fk_failure" in kinds and out.status["estimate"] is None
-    assert out.status["state"] == "hold" and rig.core.counters.fk_failures == 1
+    kinds = {f.kind for f in out.status.faults}
+    assert FaultKind.FK_FAILURE in kinds and out.status.estimate is None
+    assert out.status.state == ServiceState.HOLD and rig.core.counters.fk_failures == 1
     assert out.group_target_mm == rig.outputs[-1].group_target_mm  # held where it was
 
 
 def test_estop_latches_until_cleared_then_restarts():
     rig = fault_rig()
     out = rig.tick(rig.angle(6.0, 3.0), Requests(estop=True))
-    assert out.status["state"] == "estop" and (0, Action.ESTOP) in out.controls
+    assert out.status.state == ServiceState.ESTOP and (0, Action.ESTOP) in out.controls
     rig.run(0.5, rig.angle(6.0, 3.0))
     assert all(fw.state == FirmwareState.ESTOP for fw in rig.sim.nodes)
     assert rig.core.state == ServiceState.ESTOP
     rig.tick(rig.angle(6.0, 3.0), Requests(clear=True))
     outs = rig.run(2.0, rig.angle(6.0, 3.0))
-    assert outs[-1].status["state"] == "active"
+    assert outs[-1].status.state == ServiceState.ACTIVE
 
 
 def test_stop_goes_to_neutral_then_disables():
     rig = fault_rig()
     rig.run(1.0, rig.angle(12.0, 0.0))
     outs = [rig.tick(None, Requests(stop=True))]
-    outs += rig.run(3.0, until=lambda o: o.status["state"] == "stopped")
-    assert outs[-1].status["state"] == "stopped"
-    est = [o.status["estimate"] for o in outs if o.group_target_mm is not None]
-    assert math.hypot(est[-1]["alpha_deg"], est[-1]["beta_deg"]) < 0.5
+    outs += rig.run(3.0, until=lambda o: o.status.state == ServiceState.STOPPED)
+    assert outs[-1].status.state == ServiceState.STOPPED
+    est = [o.status.estimate for o in outs if o.group_target_mm is not None]
+    assert math.hypot(est[-1].alpha_deg, est[-1].beta_deg) < 0.5
     assert any((0, Action.DISABLE) in o.controls for o in outs)
     assert all(fw.state == FirmwareState.IDLE for fw in rig.sim.nodes)
     assert len(outs) * rig.period_ns / 1e9 < rig.cfg.control.stop_timeout_s

@@ -1,0 +1,300 @@
+"""The records that leave the control tick, pure: status, events, estimate, and the enums they use.
+
+One frozen record per thing that crosses a boundary. ``ControlCore.tick`` returns a ``TickStatus`` and a tuple
+of events; the service loop adds its own parts (loop statistics, rejected inputs, adapter counters) by building
+a new record with ``dataclasses.replace``, never by changing one that was handed on. Telemetry serializes these
+records and generates its JSON schemas from them (``tvc.io.records``), so the field names, types and units
+written here are the published ones; a field's description is its ``Annotated`` string. ``None`` means "does
+not exist (yet)" and is left out of the JSON.
+
+The enums for the service state, fault kinds and fault actions are defined here once and used by the
+configuration, the supervisor, the tick, the MAVLink device, telemetry and review.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Annotated, ClassVar
+
+from tvc.protocol.codec import FirmwareState
+
+
+class ServiceState(enum.Enum):
+    """The driver's state machine; its table is in docs/driver.md."""
+
+    WAITING = "waiting"
+    ENABLING = "enabling"
+    ACTIVE = "active"
+    HOLD = "hold"
+    DISABLED = "disabled"
+    ESTOP = "estop"
+    STOPPING = "stopping"
+    STOPPED = "stopped"
+
+
+class FaultKind(enum.Enum):
+    """What the supervisor detects; conditions and default actions are tabled in docs/faults.md."""
+
+    SILENT = "silent"
+    ACTUATOR_FAULT = "actuator_fault"
+    OUT_OF_STROKE = "out_of_stroke"
+    SENSOR_JUMP = "sensor_jump"
+    SENSOR_STUCK = "sensor_stuck"
+    FK_FAILURE = "fk_failure"
+    BUS_ERROR = "bus_error"
+
+
+class FaultAction(enum.Enum):
+    """What the service does while a fault is active: hold the lengths, or disable the actuators (brakes)."""
+
+    HOLD = "hold"
+    DISABLE = "disable"
+
+
+class SetpointTimeoutAction(enum.Enum):
+    """What the service does when the setpoint stream stops: go to neutral (smoothly) or hold the tilt."""
+
+    NEUTRAL = "neutral"
+    HOLD = "hold"
+
+
+class SetpointChange(enum.Enum):
+    RECEIVED = "received"
+    LOST = "lost"
+    RESUMED = "resumed"
+
+
+class EventKind(enum.Enum):
+    STATE = "state"
+    FAULT = "fault"
+    FAULT_CLEARED = "fault_cleared"
+    SETPOINT = "setpoint"
+
+
+@dataclass(frozen=True, slots=True)
+class Counts(Mapping[str, int]):
+    """Counters by reason (an open set of names), e.g. rejected CAN frames by decode error."""
+
+    items_: tuple[tuple[str, int], ...] = ()
+
+    @classmethod
+    def of(cls, counts: Mapping[str, int]) -> Counts:
+        return cls(tuple(sorted((str(k), int(v)) for k, v in counts.items())))
+
+    def __getitem__(self, name: str) -> int:
+        for k, v in self.items_:
+            if k == name:
+                return v
+        raise KeyError(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return (k for k, _ in self.items_)
+
+    def __len__(self) -> int:
+        return len(self.items_)
+
+
+# ---------------------------------------------------------------------- the tick's own records
+@dataclass(frozen=True, slots=True)
+class Fault:
+    kind: Annotated[FaultKind, "what was detected"]
+    leg: Annotated[int | None, "0-based leg; left out for the whole service"]
+    detail: Annotated[str, "why, in words"]
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """The platform pose from forward kinematics (radians; the tick's own value)."""
+
+    alpha_rad: float
+    beta_rad: float
+    gamma_rad: float
+    p_mm: tuple[float, float, float]
+    residual_mm: float
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateView:
+    alpha_deg: Annotated[float, "tilt about the pitch axis, from FK"]
+    beta_deg: Annotated[float, "tilt about the yaw axis, from FK"]
+    gamma_deg: Annotated[float, "parasitic twist, from FK"]
+    p_mm: Annotated[tuple[float, float, float], "platform centre in the base frame"]
+    residual_mm: Annotated[float, "FK residual"]
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointView:
+    mode: Annotated[str, "angle, rate or neutral"]
+    origin: Annotated[str, "mavlink, local, script, test ..."]
+    alpha_deg: float
+    beta_deg: float
+    age_s: Annotated[float, "time since it arrived"]
+
+
+@dataclass(frozen=True, slots=True)
+class LimitedView:
+    alpha_deg: Annotated[float, "the setpoint after the reachable-set, rate and acceleration limits"]
+    beta_deg: float
+    at_limit: Annotated[bool, "the request was outside the reachable set or the field's tilt limit"]
+    rate_limited: bool
+    requested_deg: Annotated[tuple[float, float], "the tilt asked for (integrated rate in rate mode), before any limit"]
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorView:
+    """A leg's newest feedback frame; only ``leg`` and ``heard`` until one was heard."""
+
+    leg: Annotated[int, "0-based leg"]
+    heard: Annotated[bool, "a feedback frame has been heard"]
+    state: Annotated[FirmwareState | None, "firmware state in the feedback frame"] = None
+    flags: Annotated[int | None, "FeedbackFlag bits"] = None
+    counter: Annotated[int | None, "the frame's rolling counter"] = None
+    length_mm: Annotated[float | None, "measured length"] = None
+    force_n: Annotated[float | None, "measured force"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatView:
+    leg: Annotated[int, "0-based leg"]
+    heard: Annotated[bool, "a heartbeat has been heard"]
+    state: Annotated[FirmwareState | None, "firmware state"] = None
+    error_flags: Annotated[int | None, "ErrorFlag bits, latched until CLEAR_FAULT"] = None
+    rejected_frames: Annotated[int | None, "frames the firmware refused"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class TickCounters:
+    ticks: int = 0
+    fk_failures: int = 0
+    clamped_ticks: int = 0
+    leg_step_limited: int = 0
+    setpoint_timeouts: int = 0
+    stroke_clamped: int = 0
+
+
+# ---------------------------------------------------------------------- what the loop adds
+@dataclass(frozen=True, slots=True)
+class LoopView:
+    rate_hz: Annotated[float, "the loop's nominal rate"]
+    ticks: int
+    late_ticks: Annotated[int, "ticks that started more than a period after their deadline"]
+    resyncs: Annotated[int, "schedule restarts after five periods of delay"]
+    last_period_ms: float
+    tick_work_us: float
+    max_tick_work_us: float
+
+
+@dataclass(frozen=True, slots=True)
+class CanBusCounts:
+    error_frames: int
+    receive_errors: int
+    reopens: int
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointCounts:
+    accepted: int
+    superseded: Annotated[int, "accepted, then replaced before a tick took it"]
+    rejected: Annotated[Counts, "by origin and reason"]
+
+
+@dataclass(frozen=True, slots=True)
+class Rejected:
+    """Rejected inputs by interface (bad input is refused, counted and reported)."""
+
+    can: Annotated[Counts, "CAN frames refused by reason"]
+    can_send_errors: Annotated[int, "sends that failed (tx queue full, bus down)"]
+    can_bus: CanBusCounts
+    setpoints: SetpointCounts
+    mavlink: Annotated[Counts | None, "MAVLink endpoint counters (when MAVLink is on)"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderCounts:
+    written: int
+    dropped: int
+    files: int
+    failed: Annotated[str | None, "why the recording stopped, if it did"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class ZenohCounts:
+    published: int
+    errors: int
+    dropped: int
+    unsent: Annotated[int, "dropped while there was no session"]
+    open: bool
+
+
+@dataclass(frozen=True, slots=True)
+class IoCounts:
+    recorder: RecorderCounts | None = None
+    zenoh: ZenohCounts | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryCounts:
+    dropped: Annotated[Counts, "items dropped per consumer queue"]
+
+
+@dataclass(frozen=True, slots=True)
+class TickStatus:
+    """The status after one tick; the loop and telemetry complete it into new records (``with_*``)."""
+
+    state: ServiceState
+    faults: Annotated[tuple[Fault, ...], "the faults active this tick"]
+    setpoint_fresh: Annotated[bool, "the newest setpoint is younger than the timeout"]
+    setpoint_timeout_s: float
+    tilt_max_deg: Annotated[float, "the field tilt limit in force"]
+    actuators: tuple[ActuatorView, ActuatorView, ActuatorView]
+    heartbeats: tuple[HeartbeatView, HeartbeatView, HeartbeatView]
+    counters: TickCounters
+    setpoint: Annotated[SetpointView | None, "the newest setpoint (fresh or not)"] = None
+    limited: Annotated[LimitedView | None, "while active"] = None
+    correction_deg: Annotated[tuple[float, float] | None, "PID correction (alpha, beta), while active"] = None
+    estimate: Annotated[EstimateView | None, "FK estimate, when all three lengths are known and FK converged"] = None
+    legs_target_mm: Annotated[tuple[float, float, float] | None, "targets sent this tick"] = None
+    legs_measured_mm: Annotated[tuple[float, float, float] | None, "when all three were heard"] = None
+    forces_n: Annotated[tuple[float, float, float] | None, "when all three were heard"] = None
+    loop: Annotated[LoopView | None, "added by the service loop"] = None
+    rejected: Annotated[Rejected | None, "added by the service loop (refreshed at 20 Hz and on events)"] = None
+    io: Annotated[IoCounts | None, "telemetry consumers' counters, added by the service loop"] = None
+    telemetry: Annotated[TelemetryCounts | None, "added by the telemetry hub on the published sample"] = None
+
+
+# ---------------------------------------------------------------------- events
+@dataclass(frozen=True, slots=True)
+class StateChanged:
+    event: ClassVar[EventKind] = EventKind.STATE
+    state: ServiceState
+    previous: ServiceState
+    faults: Annotated[tuple[FaultKind, ...], "the faults active at the change"]
+
+
+@dataclass(frozen=True, slots=True)
+class FaultRaised:
+    event: ClassVar[EventKind] = EventKind.FAULT
+    kind: FaultKind
+    leg: Annotated[int | None, "0-based leg; left out for the whole service"]
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class FaultCleared:
+    event: ClassVar[EventKind] = EventKind.FAULT_CLEARED
+    kind: FaultKind
+    leg: Annotated[int | None, "0-based leg; left out for the whole service"]
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointEvent:
+    event: ClassVar[EventKind] = EventKind.SETPOINT
+    kind: SetpointChange
+    origin: Annotated[str | None, "where the setpoints come (came) from"] = None
+    detail: Annotated[str, "in words"] = ""
+
+
+Event = StateChanged | FaultRaised | FaultCleared | SetpointEvent
+EVENT_TYPES: tuple[type, ...] = (StateChanged, FaultRaised, FaultCleared, SetpointEvent)
