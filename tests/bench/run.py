@@ -139,7 +139,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     )
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
     periods: list[int] = []
-    built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
+    built.service.add_sink(lambda now, status, events: periods.append(int(status.loop.last_period_ms * 1e6)))
     counts: dict[int, int] = {}
     t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + warm_s}, daemon=True)
     t.start()

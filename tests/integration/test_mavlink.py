@@ -36,7 +36,7 @@ class Device(RunningService):
         )
 
     def counters(self):
-        return self.service.status().get("rejected", {})
+        return self.service.status().rejected
 
 
 class Autopilot:
@@ -224,10 +224,10 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.3) and yaw == pytest.approx(4.0, abs=0.3)
     c = device.counters()
-    sp = c["setpoints"]
-    assert sp["rejected_mavlink_not_unit_quaternion"] >= 50 and sp["rejected_mavlink_no_valid_attitude"] >= 100
-    assert sp["rejected_mavlink_earth_frame"] >= 50
-    assert c["mavlink"]["not_for_me"] >= 100 and c["mavlink"]["bad_data"] >= 20
+    sp = c.setpoints.rejected
+    assert sp["mavlink_not_unit_quaternion"] >= 50 and sp["mavlink_no_valid_attitude"] >= 100
+    assert sp["mavlink_earth_frame"] >= 50
+    assert c.mavlink["not_for_me"] >= 100 and c.mavlink["bad_data"] >= 20
     assert device.service.stats.late_ticks < 0.05 * device.service.stats.ticks  # the flood does not slow the loop
     raw.close()
     ap.close()
@@ -278,9 +278,9 @@ def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_neve
     with Device(tmp_path) as d:  # persisted: in force from the start
         assert d.service.params.get("TVC_TILT_MAX") == 10.0
         deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and d.service.status().get("tilt_max_deg") != pytest.approx(10.0):
+        while time.monotonic() < deadline and getattr(d.service.status(), "tilt_max_deg", None) != pytest.approx(10.0):
             time.sleep(0.05)
-        assert d.service.status()["tilt_max_deg"] == pytest.approx(10.0)
+        assert d.service.status().tilt_max_deg == pytest.approx(10.0)
 
 
 def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_timestamp(tmp_path):
@@ -305,7 +305,7 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
         msgs = signed.collect(1.5, every=both)
         assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.5)
         assert d.service.params.get("TVC_KP") == 3.0
-        m = d.counters()["mavlink"]
+        m = d.counters().mavlink
         assert m["bad_signature"] >= 100 and m["signing_rejected"] >= 100
         for a in (signed, unsigned, wrong):
             a.close()

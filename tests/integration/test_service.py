@@ -178,7 +178,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
     notifier = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "200000"})
     service = Service(cfg, actuators, mailbox, log, notifier)
     states = []
-    service.add_sink(lambda now, status, events: states.append(status["state"]))
+    service.add_sink(lambda now, status, events: states.append(status.state.value))
     duration_s = 8.0
     t = threading.Thread(target=service.run, kwargs={"duration_s": duration_s})
     t.start()
@@ -194,7 +194,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         time.sleep(0.3)
         drain(sock)
         beats_failing = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
-        assert states[-1] == "hold", service.last_output.status.get("faults")
+        assert states[-1] == "hold", service.last_output.status.faults
         buses[-1].failing = False
         beats_healthy = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
         assert beats_failing == [] and len(beats_healthy) >= 3  # systemd would restart a service whose bus is gone
@@ -206,9 +206,9 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         sim_bus.send(can.Message(arbitration_id=0x4, is_error_frame=True, is_extended_id=False, dlc=8))  # CAN_ERR_CRTL
         time.sleep(0.3)
         assert states[-1] == "active"
-        bus_counters = service.last_output.status["rejected"]["can_bus"]
-        assert bus_counters["error_frames"] == 1 and bus_counters["reopens"] == 1 and bus_counters["receive_errors"] == 1
-        assert service.last_output.status["rejected"]["can_send_errors"] == actuators.send_errors > 0
+        bus_counters = service.last_output.status.rejected.can_bus
+        assert bus_counters.error_frames == 1 and bus_counters.reopens == 1 and bus_counters.receive_errors == 1
+        assert service.last_output.status.rejected.can_send_errors == actuators.send_errors > 0
     finally:
         t.join(10)
         player.stop()

@@ -152,8 +152,8 @@ def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
         assert json.loads(r.stdout)["replies"] == [{"command": "estop", "accepted": True, "state": "active"}]
         assert wait_state(svc, "estop", 0.5) == "estop"
         time.sleep(0.5)
-        beats = svc.service.status()["heartbeats"]
-        assert [b["state"] for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
+        beats = svc.service.status().heartbeats
+        assert [b.state.name for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
         assert svc.service.core.state.value == "estop"  # latched
         r = estop_cli(port, "--clear")
         assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["state"] == "estop"
@@ -169,21 +169,21 @@ def test_no_router_at_start_counts_what_could_not_be_sent_and_connects_when_it_c
     port = free_tcp_port()
     with Service(tmp_path, port) as svc:
         time.sleep(2.5)
-        io = svc.service.status()["io"]["zenoh"]
-        assert io["open"] is False and io["unsent"] > 40 and io["published"] == 0  # 20 Hz state alone: 50 in 2.5 s
+        io = svc.service.status().io.zenoh
+        assert io.open is False and io.unsent > 40 and io.published == 0  # 20 Hz state alone: 50 in 2.5 s
         assert svc.service.core.state.value == "active"
         router = start_router(port)
         try:
             deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline and not svc.service.status()["io"]["zenoh"]["open"]:
+            while time.monotonic() < deadline and not svc.service.status().io.zenoh.open:
                 time.sleep(0.05)
             time.sleep(0.5)
-            io = svc.service.status()["io"]["zenoh"]
+            io = svc.service.status().io.zenoh
         finally:
             router.kill()
             router.wait()
             router.stdout.close()
-    assert io["open"] is True and io["published"] > 0
+    assert io.open is True and io.published > 0
 
 
 def test_router_killed_and_restarted_under_a_running_service(tmp_path):
@@ -330,8 +330,8 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
     try:
         with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
             time.sleep(5.0)
-            io = svc.service.status()["io"]["recorder"]
-            assert io["failed"] and "No space left" in io["failed"]
+            io = svc.service.status().io.recorder
+            assert io.failed and "No space left" in io.failed
             assert svc.service.core.state.value == "active"
             assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
         log = (tmp_path / "tvc.io.log").read_text()
@@ -479,7 +479,7 @@ def test_the_recording_rotates_by_size_and_by_duration_and_every_file_is_complet
         time.sleep(0.3)
         rec.stop()
     files = sorted(tmp_path.glob("tvc-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
-    assert len(files) >= 3 and rec.counters()["files"] == len(files) and rec.failed is None
+    assert len(files) >= 3 and rec.counters().files == len(files) and rec.failed is None
     got = [m["stamp_ns"] for f in files for _, m in read_mcap(f)]
     assert got == list(range(600))  # nothing lost or repeated across the rotations, in order
     if by == "size":

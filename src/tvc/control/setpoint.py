@@ -14,6 +14,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from tvc.control.status import Counts, SetpointCounts
 from tvc.errors import InputError
 
 MAX_ANGLE_RAD = math.radians(90.0)
@@ -85,13 +86,9 @@ class SetpointMailbox:
         with self._lock:
             return self._latest
 
-    def counters(self) -> dict[str, int]:
+    def counts(self) -> SetpointCounts:
         with self._lock:
-            return {
-                "accepted": self.accepted,
-                "superseded": self.superseded,
-                **{f"rejected_{k}": v for k, v in self.rejected.items()},
-            }
+            return SetpointCounts(self.accepted, self.superseded, Counts.of(self.rejected))
 
 
 @dataclass(frozen=True)

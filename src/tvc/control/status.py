@@ -66,6 +66,12 @@ class SetpointChange(enum.Enum):
     RESUMED = "resumed"
 
 
+class Severity(enum.Enum):
+    INFO = "info"
+    WARNING = "warning"
+    ERROR = "error"
+
+
 class EventKind(enum.Enum):
     STATE = "state"
     FAULT = "fault"
@@ -279,6 +285,7 @@ class FaultRaised:
     kind: FaultKind
     leg: Annotated[int | None, "0-based leg; left out for the whole service"]
     detail: str
+    action: Annotated[FaultAction, "what the configuration does about it"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,3 +305,13 @@ class SetpointEvent:
 
 Event = StateChanged | FaultRaised | FaultCleared | SetpointEvent
 EVENT_TYPES: tuple[type, ...] = (StateChanged, FaultRaised, FaultCleared, SetpointEvent)
+
+
+def severity(ev: Event) -> Severity:
+    """How loud an event is, in the log and in Foxglove's Log panel: a fault that disables is an error, one
+    that holds and a lost setpoint stream are warnings, the rest (state changes, faults cleared) information."""
+    if isinstance(ev, FaultRaised):
+        return Severity.ERROR if ev.action == FaultAction.DISABLE else Severity.WARNING
+    if isinstance(ev, SetpointEvent) and ev.kind == SetpointChange.LOST:
+        return Severity.WARNING
+    return Severity.INFO

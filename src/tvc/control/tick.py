@@ -218,7 +218,10 @@ class ControlCore:
     def _fault_events(self, faults: list[Fault]) -> list[Event]:
         old = {(f.kind, f.leg) for f in self.faults}
         new = {(f.kind, f.leg) for f in faults}
-        out: list[Event] = [FaultRaised(f.kind, f.leg, f.detail) for f in faults if (f.kind, f.leg) not in old]
+        actions = self.cfg.control.fault_actions
+        out: list[Event] = [
+            FaultRaised(f.kind, f.leg, f.detail, actions.for_kind(f.kind)) for f in faults if (f.kind, f.leg) not in old
+        ]
         out += [FaultCleared(k, leg) for k, leg in sorted(old - new, key=lambda kl: (kl[0].value, str(kl[1])))]
         return out
 

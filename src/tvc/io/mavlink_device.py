@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
+from tvc.control.status import FaultKind, LimitedView, ServiceState, TickStatus
 from tvc.errors import ConfigError
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
@@ -43,22 +44,22 @@ CAP_HAS_RETRACT = 1
 _MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
 _AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
 _FAULT_FLAGS = {
-    "silent": FAIL_COMMS,
-    "bus_error": FAIL_COMMS,
-    "actuator_fault": FAIL_MOTOR,
-    "sensor_jump": FAIL_ENCODER,
-    "sensor_stuck": FAIL_ENCODER,
-    "out_of_stroke": FAIL_ENCODER,
-    "fk_failure": FAIL_SOFTWARE,
+    FaultKind.SILENT: FAIL_COMMS,
+    FaultKind.BUS_ERROR: FAIL_COMMS,
+    FaultKind.ACTUATOR_FAULT: FAIL_MOTOR,
+    FaultKind.SENSOR_JUMP: FAIL_ENCODER,
+    FaultKind.SENSOR_STUCK: FAIL_ENCODER,
+    FaultKind.OUT_OF_STROKE: FAIL_ENCODER,
+    FaultKind.FK_FAILURE: FAIL_SOFTWARE,
 }
 _SYSTEM_STATUS = {
-    "waiting": mavlink2.MAV_STATE_BOOT,
-    "enabling": mavlink2.MAV_STATE_BOOT,
-    "hold": mavlink2.MAV_STATE_CRITICAL,
-    "disabled": mavlink2.MAV_STATE_CRITICAL,
-    "estop": mavlink2.MAV_STATE_EMERGENCY,
-    "stopping": mavlink2.MAV_STATE_POWEROFF,
-    "stopped": mavlink2.MAV_STATE_POWEROFF,
+    ServiceState.WAITING: mavlink2.MAV_STATE_BOOT,
+    ServiceState.ENABLING: mavlink2.MAV_STATE_BOOT,
+    ServiceState.HOLD: mavlink2.MAV_STATE_CRITICAL,
+    ServiceState.DISABLED: mavlink2.MAV_STATE_CRITICAL,
+    ServiceState.ESTOP: mavlink2.MAV_STATE_EMERGENCY,
+    ServiceState.STOPPING: mavlink2.MAV_STATE_POWEROFF,
+    ServiceState.STOPPED: mavlink2.MAV_STATE_POWEROFF,
 }
 _UNIT_TOLERANCE = 1e-3
 
@@ -106,7 +107,7 @@ class GimbalDevice(Worker):
         self,
         cfg: Config,
         mailbox: SetpointMailbox,
-        status: Callable[[], dict[str, Any]],
+        status: Callable[[], TickStatus | None],
         workspace: Workspace,
         params: ParamStore,
         on_estop: Callable[[], None],
@@ -225,7 +226,7 @@ class GimbalDevice(Worker):
                 due = min(next_hb, next_status if status else now + _MAX_WAIT_S)  # no status yet: nothing to report
                 self.conn.select(min(max(due - now, 0.0), _MAX_WAIT_S))
 
-    def _send(self, fn: Callable[[dict[str, Any]], None], status: dict[str, Any]) -> None:
+    def _send(self, fn: Callable[[TickStatus | None], None], status: TickStatus | None) -> None:
         try:
             fn(status)
         except OSError as exc:  # no peer yet (udpin) or the link is down: try again next time
@@ -249,29 +250,31 @@ class GimbalDevice(Worker):
         return (time.monotonic_ns() - self.started_ns) // 1_000_000 & 0xFFFFFFFF
 
     # ------------------------------------------------------------------ outgoing
-    def _heartbeat(self, status: dict[str, Any]) -> None:
-        state = status.get("state", "waiting")
-        if state == "active":
-            system_status = mavlink2.MAV_STATE_ACTIVE if status.get("setpoint_fresh") else mavlink2.MAV_STATE_STANDBY
+    def _heartbeat(self, status: TickStatus | None) -> None:
+        state = ServiceState.WAITING if status is None else status.state
+        if status is not None and state == ServiceState.ACTIVE:
+            system_status = mavlink2.MAV_STATE_ACTIVE if status.setpoint_fresh else mavlink2.MAV_STATE_STANDBY
         else:
             system_status = _SYSTEM_STATUS.get(state, mavlink2.MAV_STATE_BOOT)
         self.conn.mav.heartbeat_send(mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status)
 
-    def _attitude_status(self, status: dict[str, Any]) -> None:
-        est = status.get("estimate")
+    def _attitude_status(self, status: TickStatus | None) -> None:
+        if status is None:
+            return  # nothing measured yet: nothing to report
+        est = status.estimate
         flags = 0
         if est is None:
             q = (math.nan,) * 4
         else:
-            pitch, yaw = self.map.attitude_for(math.radians(est["alpha_deg"]), math.radians(est["beta_deg"]))
+            pitch, yaw = self.map.attitude_for(math.radians(est.alpha_deg), math.radians(est.beta_deg))
             q = quaternion_from_euler(0.0, pitch, yaw)
         failure = 0
-        for f in status.get("faults", []):
-            failure |= _FAULT_FLAGS.get(f["kind"], FAIL_SOFTWARE)
-        lim = status.get("limited")
-        if lim and lim.get("at_limit"):
+        for f in status.faults:
+            failure |= _FAULT_FLAGS.get(f.kind, FAIL_SOFTWARE)
+        lim = status.limited
+        if lim and lim.at_limit:
             failure |= self._limit_flags(lim)
-        if status.get("state") == "estop":
+        if status.state == ServiceState.ESTOP:
             failure |= FAIL_MOTOR
         self.conn.mav.gimbal_device_attitude_status_send(
             self.peer[0] if self.peer else 0,
@@ -288,10 +291,10 @@ class GimbalDevice(Worker):
             0,
         )
 
-    def _limit_flags(self, lim: dict[str, Any]) -> int:
+    def _limit_flags(self, lim: LimitedView) -> int:
         """AT_PITCH_LIMIT / AT_YAW_LIMIT for the axes on which the request (angle, or integrated rate) was cut."""
-        p_req, y_req = self.map.attitude_for(*(math.radians(x) for x in lim["requested_deg"]))
-        p_lim, y_lim = self.map.attitude_for(math.radians(lim["alpha_deg"]), math.radians(lim["beta_deg"]))
+        p_req, y_req = self.map.attitude_for(*(math.radians(x) for x in lim.requested_deg))
+        p_lim, y_lim = self.map.attitude_for(math.radians(lim.alpha_deg), math.radians(lim.beta_deg))
         cut_pitch, cut_yaw = abs(p_req) - abs(p_lim), abs(y_req) - abs(y_lim)
         largest = max(cut_pitch, cut_yaw)
         if largest <= 1e-7:
@@ -301,7 +304,8 @@ class GimbalDevice(Worker):
         return out | (FAIL_AT_YAW_LIMIT if cut_yaw > _AXIS_SHARE * largest else 0)
 
     def _information(self) -> None:
-        tilt_max_deg = self.status().get("tilt_max_deg", self.cfg.limits.tilt_max_deg)
+        status = self.status()
+        tilt_max_deg = self.cfg.limits.tilt_max_deg if status is None else status.tilt_max_deg
         lim = self._limits(math.radians(tilt_max_deg))
         caps = CAP_HAS_RETRACT | CAP_HAS_NEUTRAL | CAP_HAS_PITCH_AXIS | CAP_HAS_YAW_AXIS
         self.conn.mav.gimbal_device_information_send(
@@ -323,18 +327,18 @@ class GimbalDevice(Worker):
             0,
         )
 
-    def _link_text(self, status: dict[str, Any]) -> None:
-        fresh = bool(status.get("setpoint_fresh"))
+    def _link_text(self, status: TickStatus | None) -> None:
+        fresh = status is not None and status.setpoint_fresh
         if fresh == self._was_fresh:
             return
         self._was_fresh = fresh
-        origin = (status.get("setpoint") or {}).get("origin", "?")
+        origin = status.setpoint.origin if status is not None and status.setpoint is not None else "?"
         if fresh:
             text = "TVC setpoints resumed" if self._ever_fresh else "TVC setpoints received"
             self._ever_fresh = True
         else:
-            timeout_s = status.get("setpoint_timeout_s", self.cfg.control.setpoint_timeout_s)
-            text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout}"
+            timeout_s = self.cfg.control.setpoint_timeout_s if status is None else status.setpoint_timeout_s
+            text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout.value}"
         self.log.event("setpoint_link", fresh=fresh, origin=origin)
         self._send(
             lambda _: self.conn.mav.statustext_send(
@@ -426,8 +430,10 @@ class GimbalDevice(Worker):
             a, b = self.map.tilt_for(pitch, yaw)
             self.mailbox.put(Setpoint(SetpointMode.ANGLE, now, "mavlink", a, b))
         elif all(math.isnan(v) for v in q) and _finite(rates[1], rates[2]):
-            st = self.status().get("limited") or {"alpha_deg": 0.0, "beta_deg": 0.0}
-            da, db = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], rates[2])
+            status = self.status()
+            lim = None if status is None else status.limited
+            a0, b0 = (0.0, 0.0) if lim is None else (math.radians(lim.alpha_deg), math.radians(lim.beta_deg))
+            da, db = self.map.rates_for(a0, b0, rates[1], rates[2])
             self.mailbox.put(Setpoint(SetpointMode.RATE, now, "mavlink", alpha_rate_rads=da, beta_rate_rads=db))
         else:
             self.mailbox.reject("mavlink_no_valid_attitude")

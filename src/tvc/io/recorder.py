@@ -13,12 +13,13 @@ import json
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from mcap.writer import CompressionType, Writer
 
+from tvc.control.status import RecorderCounts
 from tvc.io.log import EventLog
-from tvc.io.telemetry import TOPICS, BoundedQueue, Item
+from tvc.io.telemetry import SCHEMA_VERSION, TOPICS, BoundedQueue, Item, mcap_topic
 from tvc.io.worker import Worker
 
 
@@ -62,14 +63,16 @@ class McapRecorder(Worker):
         self._stream = path.open("wb")
         self._writer = Writer(self._stream, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="tvc")
-        if self.metadata:
-            self._writer.add_metadata("tvc", self.metadata)
+        self._writer.add_metadata("tvc", {**self.metadata, "schema_version": str(SCHEMA_VERSION)})
         self._channels = {}
         for topic in self.topics:
             name, schema = TOPICS[topic]
             sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(
-                topic=f"/tvc/{topic}" if topic != "tf" else "/tf", message_encoding="json", schema_id=sid
+                topic=mcap_topic(topic),
+                message_encoding="json",
+                schema_id=sid,
+                metadata={"schema_version": str(SCHEMA_VERSION)} if name.startswith("tvc.") else {},
             )
         self._opened_at = time.monotonic()
         self.files.append(path)
@@ -130,5 +133,5 @@ class McapRecorder(Worker):
         self._writer.add_message(channel_id=channel, log_time=item.wall_ns, publish_time=item.wall_ns, data=item.json())
         self.written += 1
 
-    def counters(self) -> dict[str, Any]:
-        return {"written": self.written, "dropped": self.queue.dropped, "failed": self.failed, "files": len(self.files)}
+    def counters(self) -> RecorderCounts:
+        return RecorderCounts(self.written, self.queue.dropped, len(self.files), self.failed)

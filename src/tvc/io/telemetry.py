@@ -1,9 +1,16 @@
-"""What the service publishes and records: message shapes (JSON schemas), and the bounded handoff from the loop.
+"""What the service publishes and records: the topics and their schemas, and the bounded handoff from the loop.
 
 The control loop calls ``TelemetryHub.__call__`` once per tick (it is a service sink). The hub samples the
-status at ``state_rate_hz``, passes events at once, and puts both into one bounded queue per consumer
-(Zenoh publisher, MCAP recorder); a full queue drops its oldest item and counts it. Nothing here blocks:
-the consumers run in their own threads.
+status at ``state_rate_hz`` on a fixed schedule (slot ``k`` at ``t0 + k·period``, so the rate does not drift
+with the loop's jitter), passes events at once, and puts both into one bounded queue per consumer (Zenoh
+publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks and
+nothing is serialized on the loop's thread: an ``Item`` carries the frozen record, and the consumer turns it
+into JSON once (``Item.json``, shared by all consumers).
+
+``TOPICS`` maps each topic to its schema name and JSON schema; the ``tvc.*`` schemas are generated from the
+records (``tvc.io.records``), the ``foxglove.*`` ones are Foxglove's own. ``SCHEMA_VERSION`` is carried in
+each ``tvc.*`` schema's ``$comment``, in the MCAP metadata and channel metadata, and on Zenoh's
+``query/schemas``; docs/telemetry.md says what changed.
 """
 
 from __future__ import annotations
@@ -13,194 +20,114 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Annotated, Any
 
-from tvc.mechanism.kinematics import rotation_matrix
-from tvc.units import NS_PER_S
+from tvc.control.setpoint import Setpoint
+from tvc.control.status import (
+    EVENT_TYPES,
+    Counts,
+    Event,
+    Rejected,
+    TelemetryCounts,
+    TickStatus,
+)
+from tvc.io.foxglove_views import SceneBuilder, frame_transform, log_message, official_schema
+from tvc.io.records import record_schema, to_json, union_schema
 
-STATE_SCHEMA = {
-    "title": "tvc.State",
-    "type": "object",
-    "description": "The service's state, sampled from the control loop",
-    "properties": {
-        "stamp_ns": {"type": "integer", "description": "monotonic time of the tick, ns"},
-        "state": {
-            "type": "string",
-            "enum": ["waiting", "enabling", "active", "hold", "disabled", "estop", "stopping", "stopped"],
-        },
-        "faults": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {"kind": {"type": "string"}, "leg": {"type": ["integer", "null"]}, "detail": {"type": "string"}},
-            },
-        },
-        "setpoint": {"type": ["object", "null"], "description": "newest setpoint: mode, origin, alpha_deg, beta_deg, age_s"},
-        "setpoint_fresh": {"type": "boolean"},
-        "limited": {
-            "type": ["object", "null"],
-            "description": "limited setpoint: alpha_deg, beta_deg, at_limit, rate_limited, requested_deg [2]",
-        },
-        "correction_deg": {"type": ["array", "null"], "items": {"type": "number"}},
-        "estimate": {
-            "type": ["object", "null"],
-            "description": "FK estimate: alpha_deg, beta_deg, gamma_deg, p_mm[3], residual_mm",
-        },
-        "legs_target_mm": {"type": ["array", "null"], "items": {"type": "number"}},
-        "legs_measured_mm": {"type": "array", "items": {"type": ["number", "null"]}},
-        "forces_n": {"type": "array", "items": {"type": ["number", "null"]}},
-        "actuators": {"type": "array", "description": "per leg: firmware state, feedback flags, counter"},
-        "heartbeats": {"type": "array", "description": "per leg: firmware state, error flags, rejected frames"},
-        "counters": {
-            "type": "object",
-            "description": "ticks, fk_failures, clamped_ticks, leg_step_limited, setpoint_timeouts, stroke_clamped",
-        },
-        "loop": {
-            "type": "object",
-            "description": "rate_hz, ticks, late_ticks, resyncs, last_period_ms, tick_work_us, max_tick_work_us",
-        },
-        "rejected": {"type": "object", "description": "rejected inputs by interface: can, can_send_errors, setpoints, mavlink"},
-        "telemetry": {"type": "object", "description": "dropped items per consumer queue"},
-        "io": {"type": "object", "description": "recorder (written, dropped, failed, files) and zenoh (published, errors, open)"},
-    },
-    "required": ["stamp_ns", "state"],
-}
-EVENT_SCHEMA = {
-    "title": "tvc.Event",
-    "type": "object",
-    "description": "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed",
-    "properties": {
-        "stamp_ns": {"type": "integer"},
-        "event": {"type": "string", "enum": ["state", "fault", "fault_cleared", "setpoint"]},
-        "state": {"type": "string"},
-        "previous": {"type": "string"},
-        "kind": {"type": "string", "description": "the fault; for setpoint: received, lost, resumed"},
-        "leg": {"type": ["integer", "null"]},
-        "detail": {"type": "string"},
-        "origin": {"type": ["string", "null"]},
-        "faults": {"type": "array", "description": "state: the faults active at the change"},
-    },
-    "required": ["stamp_ns", "event"],
-}
-SETPOINT_SCHEMA = {
-    "title": "tvc.Setpoint",
-    "type": "object",
-    "properties": {
-        "stamp_ns": {"type": "integer"},
-        "mode": {"type": "string"},
-        "origin": {"type": "string"},
-        "alpha_deg": {"type": "number"},
-        "beta_deg": {"type": "number"},
-        "alpha_rate_dps": {"type": "number"},
-        "beta_rate_dps": {"type": "number"},
-    },
-}
-LEGS_SCHEMA = {
-    "title": "tvc.Legs",
-    "type": "object",
-    "description": "Leg lengths, shaped for Foxglove's plot panel: /tvc/legs.measured_mm[0] etc.",
-    "properties": {
-        "stamp_ns": {"type": "integer"},
-        "target_mm": {
-            "type": ["array", "null"],
-            "items": {"type": "number"},
-            "description": "null when no target was sent that tick (waiting, disabled, e-stop)",
-        },
-        "measured_mm": {"type": "array", "items": {"type": "number"}},
-        "stroke_mm": {"type": "array"},
-    },
-}
-CAN_SCHEMA = {
-    "title": "tvc.CanFrame",
-    "type": "object",
-    "properties": {
-        "stamp_ns": {"type": "integer"},
-        "id": {"type": "integer"},
-        "data": {"type": "string", "description": "hex"},
-        "tx": {"type": "boolean"},
-        "extended": {"type": "boolean"},
-        "error": {"type": "boolean"},
-    },
-}
-FRAME_TRANSFORM_SCHEMA = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-            },
-        },
-        "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": {
-            "type": "object",
-            "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
-        },
-        "rotation": {
-            "type": "object",
-            "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}},
-        },
-    },
-}
+SCHEMA_VERSION = 2  # 1: the hand-written schemas with null unions (until 2026-12); 2: generated from the records
+_VERSION_NOTE = f"tvc telemetry schema version {SCHEMA_VERSION}"
+_STAMP = {"stamp_ns": {"type": "integer", "description": "monotonic time of the tick (or of arrival), ns"}}
 
-# topic → (schema name, schema); keys below the prefix for Zenoh, the same names as MCAP topics
-TOPICS = {
+
+@dataclass(frozen=True, slots=True)
+class LegsSample:
+    """Leg lengths, shaped for Foxglove's plot panel: /tvc/legs.measured_mm[0] etc."""
+
+    measured_mm: tuple[float, float, float]
+    stroke_mm: Annotated[tuple[float, float], "the configured stroke (min, max)"]
+    target_mm: Annotated[tuple[float, float, float] | None, "left out when no target was sent (waiting, disabled, e-stop)"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointSample:
+    """A setpoint as received (before any limit)."""
+
+    mode: Annotated[str, "angle, rate or neutral"]
+    origin: str
+    alpha_deg: float
+    beta_deg: float
+    alpha_rate_dps: float
+    beta_rate_dps: float
+
+
+@dataclass(frozen=True, slots=True)
+class CanFrameSample:
+    """A CAN frame as sent or received (with telemetry.record_can)."""
+
+    id: int
+    data: Annotated[str, "hex"]
+    tx: Annotated[bool, "sent by the service"]
+    extended: bool
+    error: Annotated[bool, "an error frame"]
+
+
+def _tvc(cls: type, title: str, description: str = "") -> dict[str, Any]:
+    return record_schema(cls, title, description, prefix=_STAMP, comment=_VERSION_NOTE)
+
+
+STATE_SCHEMA = _tvc(TickStatus, "tvc.State", "The service's state, sampled from the control loop")
+EVENT_SCHEMA = union_schema(
+    EVENT_TYPES,
+    "tvc.Event",
+    "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed",
+    "event",
+    prefix=_STAMP,
+    comment=_VERSION_NOTE,
+)
+SETPOINT_SCHEMA = _tvc(SetpointSample, "tvc.Setpoint")
+LEGS_SCHEMA = _tvc(LegsSample, "tvc.Legs")
+CAN_SCHEMA = _tvc(CanFrameSample, "tvc.CanFrame")
+COUNTERS_SCHEMA = record_schema(Rejected, "tvc.Counters", comment=_VERSION_NOTE)  # Zenoh ``counters`` only, 1 Hz
+
+# topic → (schema name, schema); keys below the prefix for Zenoh, the same names as MCAP topics (``mcap_topic``)
+TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
     "state": ("tvc.State", STATE_SCHEMA),
     "events": ("tvc.Event", EVENT_SCHEMA),
     "setpoints": ("tvc.Setpoint", SETPOINT_SCHEMA),
     "legs": ("tvc.Legs", LEGS_SCHEMA),
     "can": ("tvc.CanFrame", CAN_SCHEMA),
-    "tf": ("foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA),
+    "tf": ("foxglove.FrameTransform", official_schema("foxglove.FrameTransform")),
+    "log": ("foxglove.Log", official_schema("foxglove.Log")),
+    "scene": ("foxglove.SceneUpdate", official_schema("foxglove.SceneUpdate")),
 }
 
 
-def quaternion_xyzw(R: tuple) -> dict[str, float]:
-    """Rotation matrix → quaternion (Shepperd's method), as Foxglove's {x, y, z, w}."""
-    t = R[0][0] + R[1][1] + R[2][2]
-    if t > 0:
-        s = math.sqrt(t + 1.0) * 2
-        return {"w": 0.25 * s, "x": (R[2][1] - R[1][2]) / s, "y": (R[0][2] - R[2][0]) / s, "z": (R[1][0] - R[0][1]) / s}
-    if R[0][0] > R[1][1] and R[0][0] > R[2][2]:
-        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2
-        return {"w": (R[2][1] - R[1][2]) / s, "x": 0.25 * s, "y": (R[0][1] + R[1][0]) / s, "z": (R[0][2] + R[2][0]) / s}
-    if R[1][1] > R[2][2]:
-        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2
-        return {"w": (R[0][2] - R[2][0]) / s, "x": (R[0][1] + R[1][0]) / s, "y": 0.25 * s, "z": (R[1][2] + R[2][1]) / s}
-    s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2
-    return {"w": (R[1][0] - R[0][1]) / s, "x": (R[0][2] + R[2][0]) / s, "y": (R[1][2] + R[2][1]) / s, "z": 0.25 * s}
+def mcap_topic(topic: str) -> str:
+    """The MCAP (and Foxglove) topic of a telemetry topic: ``/tf`` for the transforms, else ``/tvc/<topic>``."""
+    return "/tf" if topic == "tf" else f"/tvc/{topic}"
 
 
-def frame_transform(status: dict[str, Any], wall_ns: int) -> dict[str, Any] | None:
-    """base → platform from the FK estimate, in metres, for Foxglove's 3D panel."""
-    est = status.get("estimate")
-    if not est:
-        return None
-    a, b, g = (math.radians(est[k]) for k in ("alpha_deg", "beta_deg", "gamma_deg"))
-    R = rotation_matrix(a, b, g)
-    p = est["p_mm"]
-    return {
-        "timestamp": {"sec": wall_ns // NS_PER_S, "nsec": wall_ns % NS_PER_S},
-        "parent_frame_id": "tvc_base",
-        "child_frame_id": "tvc_platform",
-        "translation": {"x": p[0] / 1000, "y": p[1] / 1000, "z": p[2] / 1000},
-        "rotation": quaternion_xyzw(R),
-    }
-
-
-@dataclass
+@dataclass(frozen=True)
 class Item:
+    """One message for the consumers: a record (or a Foxglove message as JSON data) and its times."""
+
     topic: str
     stamp_ns: int  # monotonic
     wall_ns: int
-    payload: dict[str, Any]
+    payload: Any  # a frozen record of tvc.control.status / this module, or JSON data in a foxglove.* shape
+    prefix: tuple[tuple[str, Any], ...] = field(default=())  # fields written first (stamp_ns, the event's tag)
+
+    @cached_property
+    def data(self) -> dict[str, Any]:
+        """The message as JSON data (records through the one serializer, ``tvc.io.records.to_json``)."""
+        if isinstance(self.payload, dict):
+            return {**dict(self.prefix), **self.payload}
+        return to_json(self.payload, self.prefix)
 
     def json(self) -> bytes:
-        return json.dumps(self.payload, allow_nan=False, default=str, separators=(",", ":")).encode()
+        return json.dumps(self.data, allow_nan=False, separators=(",", ":")).encode()
 
 
 class BoundedQueue:
@@ -227,26 +154,18 @@ class BoundedQueue:
             return items
 
 
-def _clean(value: Any) -> Any:
-    """NaN and inf are not JSON: they become null."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    return value
-
-
 class TelemetryHub:
     """The service sink: samples the status, forwards events, feeds every consumer's queue."""
 
-    def __init__(self, state_rate_hz: float, stroke_mm: tuple[float, float], queue_size: int = 2000) -> None:
-        self.period_ns = int(1e9 / state_rate_hz)
+    def __init__(
+        self, state_rate_hz: float, stroke_mm: tuple[float, float], queue_size: int = 2000, scene: SceneBuilder | None = None
+    ) -> None:
+        self.period_ns = round(1e9 / state_rate_hz)
         self.stroke_mm = stroke_mm
+        self.scene = scene
         self.queues: dict[str, BoundedQueue] = {}
         self.queue_size = queue_size
-        self._next_ns = 0
+        self._next_ns: int | None = None
 
     def queue(self, name: str) -> BoundedQueue:
         q = self.queues[name] = BoundedQueue(self.queue_size)
@@ -255,62 +174,57 @@ class TelemetryHub:
     def dropped(self) -> dict[str, int]:
         return {name: q.dropped for name, q in self.queues.items()}
 
-    def put(self, topic: str, payload: dict[str, Any], stamp_ns: int | None = None) -> None:
+    def put(
+        self, topic: str, payload: Any, stamp_ns: int | None = None, stamped: bool = True, wall_ns: int | None = None
+    ) -> None:
         now = time.monotonic_ns() if stamp_ns is None else stamp_ns
-        item = Item(topic, now, time.time_ns(), payload)
+        prefix = (("stamp_ns", now),) if stamped else ()
+        item = Item(topic, now, time.time_ns() if wall_ns is None else wall_ns, payload, prefix)
         for q in self.queues.values():
             q.put(item)
 
-    def __call__(self, now: int, status: dict[str, Any], events: tuple[dict[str, Any], ...]) -> None:
-        for ev in events:
-            self.put("events", _clean({"stamp_ns": now, **ev}), now)
-        if now < self._next_ns or not status:
-            return
-        self._next_ns = now + self.period_ns
-        status["telemetry"] = {"dropped": self.dropped()}
-        state = _clean({"stamp_ns": now, **status})
-        self.put("state", state, now)
-        measured = [m for m in status.get("legs_measured_mm", []) if m is not None]
-        if len(measured) == 3:
-            self.put(
-                "legs",
-                {
-                    "stamp_ns": now,
-                    "target_mm": status.get("legs_target_mm"),  # null: none sent this tick
-                    "measured_mm": measured,
-                    "stroke_mm": list(self.stroke_mm),
-                },
-                now,
-            )
-        tf = frame_transform(status, time.time_ns())
-        if tf is not None:
-            self.put("tf", tf, now)
+    def _due(self, now: int) -> bool:
+        """Slot k at t0 + k·period: a sample is taken by the first tick at or after its slot; a stall longer
+        than a period restarts the schedule from now (no burst of catch-up samples)."""
+        if self._next_ns is not None and now < self._next_ns:
+            return False
+        nxt = (now if self._next_ns is None else self._next_ns) + self.period_ns
+        self._next_ns = nxt if nxt > now else now + self.period_ns
+        return True
 
-    def setpoint_sink(self, sp: Any) -> None:
+    def __call__(self, now: int, status: TickStatus, events: tuple[Event, ...]) -> None:
+        wall = time.time_ns()
+        for ev in events:
+            item = Item("events", now, wall, ev, (("stamp_ns", now), ("event", ev.event.value)))
+            for q in self.queues.values():
+                q.put(item)
+            self.put("log", log_message(ev, wall), now, stamped=False, wall_ns=wall)
+        if not self._due(now):
+            return
+        published = replace(status, telemetry=TelemetryCounts(Counts.of(self.dropped())))
+        self.put("state", published, now, wall_ns=wall)
+        if status.legs_measured_mm is not None:
+            self.put("legs", LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm), now, wall_ns=wall)
+        if status.estimate is not None:
+            self.put("tf", frame_transform(status.estimate, wall), now, stamped=False, wall_ns=wall)
+            scene = self.scene.scene(status, wall) if self.scene is not None else None
+            if scene is not None:
+                self.put("scene", scene, now, stamped=False, wall_ns=wall)
+
+    def setpoint_sink(self, sp: Setpoint) -> None:
         """Every setpoint as received (hooked on the mailbox)."""
         self.put(
             "setpoints",
-            {
-                "stamp_ns": sp.stamp_ns,
-                "mode": sp.mode.value,
-                "origin": sp.origin,
-                "alpha_deg": math.degrees(sp.alpha_rad),
-                "beta_deg": math.degrees(sp.beta_rad),
-                "alpha_rate_dps": math.degrees(sp.alpha_rate_rads),
-                "beta_rate_dps": math.degrees(sp.beta_rate_rads),
-            },
+            SetpointSample(
+                sp.mode.value,
+                sp.origin,
+                math.degrees(sp.alpha_rad),
+                math.degrees(sp.beta_rad),
+                math.degrees(sp.alpha_rate_rads),
+                math.degrees(sp.beta_rate_rads),
+            ),
             sp.stamp_ns,
         )
 
     def can_sink(self, msg: Any, sent: bool) -> None:
-        self.put(
-            "can",
-            {
-                "stamp_ns": time.monotonic_ns(),
-                "id": msg.arbitration_id,
-                "data": bytes(msg.data).hex(),
-                "tx": sent,
-                "extended": msg.is_extended_id,
-                "error": msg.is_error_frame,
-            },
-        )
+        self.put("can", CanFrameSample(msg.arbitration_id, bytes(msg.data).hex(), sent, msg.is_extended_id, msg.is_error_frame))

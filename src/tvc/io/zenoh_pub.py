@@ -1,12 +1,13 @@
 """Adapter: telemetry on Eclipse Zenoh, in its own thread behind a bounded queue.
 
 Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sampled status, JSON),
-``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
-``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
-queryable ``query/state`` and ``query/config``; with ``telemetry.zenoh_commands``, the queryables
-``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). Multicast scouting
-is always off; endpoints come from the configuration (loopback by default). When the session cannot open (a client whose
-router is down) the
+``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, ``log``,
+``scene`` (the same messages and schemas as the recording, ``tvc.io.telemetry.TOPICS``), and ``counters``
+(rejected inputs, 1 Hz, ``tvc.Counters``). A liveliness token ``alive`` while the service runs; the
+queryables ``query/state``, ``query/config`` and ``query/schemas`` (the schema version, and every key's
+schema name and schema); with ``telemetry.zenoh_commands``, the queryables ``cmd/estop`` and ``cmd/clear``
+(a get is the request, the reply its acknowledgement). Multicast scouting is always off; endpoints come from
+the configuration (loopback by default). When the session cannot open (a client whose router is down) the
 thread retries every second; a router that dies and returns is reconnected by Zenoh itself. The control
 loop never waits: the queue drops its oldest item when Zenoh is slow.
 """
@@ -22,11 +23,13 @@ from typing import Any
 import zenoh
 
 from tvc.config import TelemetryConfig
+from tvc.control.status import Rejected, TickStatus, ZenohCounts
 from tvc.io.log import EventLog
-from tvc.io.telemetry import BoundedQueue
+from tvc.io.records import to_json
+from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, BoundedQueue
 from tvc.io.worker import Worker
 
-PUBLISHED = ("state", "events", "setpoints", "legs", "tf")
+PUBLISHED = ("state", "events", "setpoints", "legs", "tf", "log", "scene")
 
 
 def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None) -> zenoh.Config:
@@ -53,9 +56,9 @@ class ZenohPublisher(Worker):
         self,
         tel: TelemetryConfig,
         queue: BoundedQueue,
-        status: Callable[[], dict[str, Any]],
+        status: Callable[[], TickStatus | None],
         config_dict: Callable[[], dict[str, Any]],
-        counters: Callable[[], dict[str, Any]],
+        counters: Callable[[], Rejected | None],
         log: EventLog,
         connect: tuple[str, ...] | None = None,
         commands: dict[str, Callable[[], None]] | None = None,
@@ -91,8 +94,9 @@ class ZenohPublisher(Worker):
         self._pubs = {k: s.declare_publisher(f"{self.prefix}/{k}") for k in (*PUBLISHED, "counters")}
         self._decl = [
             s.liveliness().declare_token(f"{self.prefix}/alive"),
-            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._reply(q, self.status)),
+            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._reply(q, self._state)),
             s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._reply(q, self.config_dict)),
+            s.declare_queryable(f"{self.prefix}/query/schemas", lambda q: self._reply(q, schemas)),
         ]
         self._decl += [
             s.declare_queryable(f"{self.prefix}/cmd/{name}", lambda q, name=name: self._command(q, name))
@@ -101,9 +105,13 @@ class ZenohPublisher(Worker):
         self.log.event("zenoh_open", mode=self.tel.zenoh_mode, prefix=self.prefix)
         return True
 
+    def _state(self) -> dict[str, Any]:
+        status = self.status()
+        return {} if status is None else to_json(status)
+
     def _reply(self, query: Any, fn: Callable[[], dict[str, Any]]) -> None:
         try:
-            query.reply(query.key_expr, json.dumps(fn(), default=str))
+            query.reply(query.key_expr, json.dumps(fn(), allow_nan=False))
         except Exception as exc:  # never let a query break the publisher
             self.errors += 1
             self.log.event("zenoh_reply_failed", level="warning", error=str(exc))
@@ -111,7 +119,9 @@ class ZenohPublisher(Worker):
     def _command(self, query: Any, name: str) -> None:
         self.commands[name]()
         self.log.event(f"{name}_requested", origin="zenoh")
-        self._reply(query, lambda: {"command": name, "accepted": True, "state": self.status().get("state")})
+        status = self.status()
+        state = None if status is None else status.state.value
+        self._reply(query, lambda: {"command": name, "accepted": True, "state": state})
 
     def _close(self) -> None:
         for d in self._decl:
@@ -147,18 +157,20 @@ class ZenohPublisher(Worker):
             if time.monotonic() >= next_counters:
                 next_counters = time.monotonic() + 1.0
                 try:
-                    self._pubs["counters"].put(json.dumps(self.counters(), default=str))
+                    rejected = self.counters()
+                    self._pubs["counters"].put(json.dumps({} if rejected is None else to_json(rejected)))
                 except Exception:
                     self.errors += 1
 
-    def snapshot(self) -> dict[str, Any]:
-        return {
-            "published": self.published,
-            "errors": self.errors,
-            "dropped": self.queue.dropped,
-            "unsent": self.unsent,
-            "open": self.session is not None,
-        }
+    def snapshot(self) -> ZenohCounts:
+        return ZenohCounts(self.published, self.errors, self.queue.dropped, self.unsent, self.session is not None)
+
+
+def schemas() -> dict[str, Any]:
+    """What ``query/schemas`` answers: the schema version, and per key its schema name and JSON schema."""
+    keys = {k: {"name": name, "schema": schema} for k, (name, schema) in TOPICS.items() if k in PUBLISHED}
+    keys["counters"] = {"name": "tvc.Counters", "schema": COUNTERS_SCHEMA}
+    return {"schema_version": SCHEMA_VERSION, "keys": keys}
 
 
 def example_config_path() -> Path:

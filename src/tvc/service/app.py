@@ -16,8 +16,10 @@ from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
+from tvc.control.status import Rejected
 from tvc.errors import InputError
 from tvc.io.can_adapter import ActuatorBus
+from tvc.io.foxglove_views import SceneBuilder
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.recorder import McapRecorder
@@ -123,7 +125,7 @@ def _telemetry(
     record_dir: str | None,
 ) -> None:
     tel = cfg.telemetry
-    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
+    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size, SceneBuilder(cfg))
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
     extras["telemetry"] = hub
@@ -146,8 +148,9 @@ def _telemetry(
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
 
-        def counters() -> dict:
-            return service.status().get("rejected", {})
+        def counters() -> Rejected | None:
+            status = service.status()
+            return None if status is None else status.rejected
 
         commands = {"estop": service.requests.estop, "clear": service.requests.clear} if tel.zenoh_commands else None
         publisher = ZenohPublisher(

@@ -4,9 +4,10 @@ Each tick: sleep until the deadline and take the frames that came meanwhile (``A
 which returns the wake time), tick the pure core with the measured period, send its frames, hand the
 status to the telemetry sinks (which must not block), log events. Two clock reads per tick: the wake and
 the end of the work (which is also where the next wait starts); the counters of the adapters are gathered
-into the status at ``_COUNTERS_HZ``, not every tick. A tick that starts more than one period after its
-deadline is late and counted; after five periods of delay the schedule restarts from now instead of
-trying to catch up.
+at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record built once
+per tick from the core's (``dataclasses.replace`` with the loop's parts); nothing changes it afterwards.
+A tick that starts more than one period after its deadline is late and counted; after five periods of
+delay the schedule restarts from now instead of trying to catch up.
 """
 
 from __future__ import annotations
@@ -14,19 +15,32 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox
-from tvc.control.tick import ControlCore, Requests, ServiceState, TickInput, TickOutput
+from tvc.control.status import (
+    CanBusCounts,
+    Counts,
+    Event,
+    IoCounts,
+    LoopView,
+    Rejected,
+    ServiceState,
+    StateChanged,
+    TickStatus,
+    severity,
+)
+from tvc.control.tick import ControlCore, Requests, TickInput, TickOutput
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
+from tvc.io.records import to_json
 
-Sink = Callable[[int, dict[str, Any], tuple[dict[str, Any], ...]], None]  # (now_ns, status, events)
+Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 _COUNTERS_HZ = 20.0
 
 
@@ -71,16 +85,16 @@ class LoopStats:
     max_tick_work_ns: int = 0
     recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
 
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "rate_hz": 1e9 / self.period_ns,
-            "ticks": self.ticks,
-            "late_ticks": self.late_ticks,
-            "resyncs": self.resyncs,
-            "last_period_ms": self.last_period_ns / 1e6,
-            "tick_work_us": self.tick_work_ns / 1e3,
-            "max_tick_work_us": self.max_tick_work_ns / 1e3,
-        }
+    def view(self) -> LoopView:
+        return LoopView(
+            rate_hz=1e9 / self.period_ns,
+            ticks=self.ticks,
+            late_ticks=self.late_ticks,
+            resyncs=self.resyncs,
+            last_period_ms=self.last_period_ns / 1e6,
+            tick_work_us=self.tick_work_ns / 1e3,
+            max_tick_work_us=self.max_tick_work_ns / 1e3,
+        )
 
 
 class Service:
@@ -102,8 +116,10 @@ class Service:
         self.requests = requests or RequestBox()
         self.sinks: list[Sink] = []
         self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
-        self.counter_sources: dict[str, Callable[[], dict[str, int]]] = {}  # adapters' rejected-input counters
-        self.io_sources: dict[str, Callable[[], dict[str, Any]]] = {}  # telemetry consumers: written, dropped
+        # adapters' rejected-input counters by ``Rejected`` field (``mavlink``), and the telemetry consumers'
+        # counters by ``IoCounts`` field (``recorder``, ``zenoh``): each a function returning that field's value
+        self.counter_sources: dict[str, Callable[[], Mapping[str, int]]] = {}
+        self.io_sources: dict[str, Callable[[], Any]] = {}
         self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
         self.last_output: TickOutput | None = None
         self.ready_sent = False
@@ -112,10 +128,10 @@ class Service:
     def add_sink(self, sink: Sink) -> None:
         self.sinks.append(sink)
 
-    def status(self) -> dict[str, Any]:
-        """The newest status record (for queries); never blocks the loop."""
+    def status(self) -> TickStatus | None:
+        """The newest status record (for queries), None before the first tick; never blocks the loop."""
         out = self.last_output
-        return {} if out is None else out.status
+        return None if out is None else out.status
 
     def run(self, duration_s: float | None = None) -> int:
         period = self.stats.period_ns
@@ -125,7 +141,8 @@ class Service:
         self.notifier.notify(STATUS="waiting for actuators")
         self.log.event("started", rate_hz=self.cfg.control.rate_hz, nodes=list(self.cfg.can.node_ids))
         stop_logged = False
-        counters: dict[str, Any] = {}
+        rejected: Rejected | None = None
+        io: IoCounts | None = None
         next_counters = start
         while True:
             deadline += period
@@ -164,9 +181,8 @@ class Service:
             self.stats.last_period_ns = inp.period_ns
             if now >= next_counters or out.events:
                 next_counters = now + int(1e9 / _COUNTERS_HZ)
-                counters = self._counters()
-            out.status.update(counters)
-            out.status["loop"] = self.stats.as_dict()
+                rejected, io = self._counters()
+            out = replace(out, status=replace(out.status, loop=self.stats.view(), rejected=rejected, io=io))
             self.last_output = out
             self._after_tick(now, out)
             work_end = time.monotonic_ns()
@@ -176,26 +192,23 @@ class Service:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
 
-    def _counters(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "rejected": {
-                "can": dict(self.actuators.state.rejected),
-                "can_send_errors": self.actuators.send_errors,
-                "can_bus": self.actuators.counters(),
-                "setpoints": self.mailbox.counters(),
-                **{name: fn() for name, fn in self.counter_sources.items()},
-            }
-        }
-        if self.io_sources:
-            out["io"] = {name: fn() for name, fn in self.io_sources.items()}
-        return out
+    def _counters(self) -> tuple[Rejected, IoCounts | None]:
+        rejected = Rejected(
+            can=Counts.of(self.actuators.state.rejected),
+            can_send_errors=self.actuators.send_errors,
+            can_bus=CanBusCounts(**self.actuators.counters()),
+            setpoints=self.mailbox.counts(),
+            **{name: Counts.of(fn()) for name, fn in self.counter_sources.items()},
+        )
+        io = IoCounts(**{name: fn() for name, fn in self.io_sources.items()}) if self.io_sources else None
+        return rejected, io
 
     def _after_tick(self, now: int, out: TickOutput) -> None:
         for ev in out.events:
-            level = "warning" if ev["event"] == "fault" or ev.get("kind") == "lost" else "info"
-            self.log.event(ev["event"], level=level, **{k: v for k, v in ev.items() if k != "event"})
-            if ev["event"] == "state":
-                self.notifier.notify(STATUS=f"{ev['state']}" + (f" ({', '.join(ev['faults'])})" if ev["faults"] else ""))
+            self.log.event(ev.event.value, level=severity(ev).value, **to_json(ev))
+            if isinstance(ev, StateChanged):
+                faults = f" ({', '.join(k.value for k in ev.faults)})" if ev.faults else ""
+                self.notifier.notify(STATUS=ev.state.value + faults)
         if not self.ready_sent and self.core.state != ServiceState.WAITING:
             self.ready_sent = True
             self.notifier.notify(READY="1", STATUS=self.core.state.value)

@@ -2,6 +2,9 @@
 
 Reads with the streaming reader, so files that were never closed (a killed service) are read up to their
 last complete chunk, and says so. Anything that is not MCAP is refused with a clear message.
+
+Reads telemetry schema version 2 (docs/telemetry.md: a value that does not exist is left out) and version 1
+recordings (nulls, per-leg lists with null entries, flat setpoint counters) alike.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import Any
 
 from mcap.reader import NonSeekingReader
 
+from tvc.control.status import ServiceState
 from tvc.protocol.codec import FirmwareState
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -148,15 +152,7 @@ def render_text(summary: dict[str, Any]) -> str:
         else:
             where = "" if e.get("leg") is None else f" leg {e['leg']}"
             lines.append(f"  {e['t_s']:8.3f} s  {e['event']} {e.get('kind')}{where} {e.get('detail', '')}".rstrip())
-    rejected = summary["rejected"]
-    flat = {}
-    for k, v in rejected.items():
-        if isinstance(v, dict):
-            flat.update(
-                {f"{k}.{kk}": vv for kk, vv in v.items() if vv and not kk.startswith(("accepted", "superseded", "signed_ok"))}
-            )
-        elif v:
-            flat[k] = v
+    flat = {k: v for k, v in _flat(summary["rejected"]).items() if v and not k.split(".")[-1].startswith(_NOT_REJECTED)}
     lines.append("rejected inputs: " + (", ".join(f"{k} {v}" for k, v in sorted(flat.items())) or "none"))
     loop = summary["loop"]
     if loop:
@@ -165,6 +161,20 @@ def render_text(summary: dict[str, Any]) -> str:
             f"max tick work {loop.get('max_tick_work_us', 0):.0f} µs"
         )
     return "\n".join(lines)
+
+
+_NOT_REJECTED = ("accepted", "superseded", "signed_ok")
+
+
+def _flat(counts: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested counters as ``a.b.c`` keys (version 2 nests the setpoints' rejections one level deeper)."""
+    out: dict[str, Any] = {}
+    for k, v in counts.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _series(rec: Recording) -> dict[str, list]:
@@ -185,12 +195,12 @@ def _series(rec: Recording) -> dict[str, list]:
         out["lim_b"].append(lim.get("beta_deg", nan))
         out["est_a"].append(est.get("alpha_deg", nan))
         out["est_b"].append(est.get("beta_deg", nan))
-        legs = s.get("legs_measured_mm") or [None] * 3
+        actuators = [a if a and a.get("heard", True) else {} for a in s.get("actuators") or [None] * 3]
+        legs = s.get("legs_measured_mm") or [a.get("length_mm") for a in actuators]  # v2 leaves out the list
         targets = s.get("legs_target_mm") or [None] * 3
-        forces = s.get("forces_n") or [None] * 3
-        actuators = s.get("actuators") or [None] * 3
+        forces = s.get("forces_n") or [a.get("force_n") for a in actuators]
         for k in range(3):
-            out[f"A{k}"].append(actuators[k]["state"] if actuators[k] else None)
+            out[f"A{k}"].append(actuators[k].get("state"))
             out[f"L{k}"].append(nan if legs[k] is None else legs[k])
             out[f"T{k}"].append(nan if targets[k] is None else targets[k])
             out[f"F{k}"].append(nan if forces[k] is None else forces[k])
@@ -289,7 +299,7 @@ def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = Non
     axes[2].legend(fontsize=6, ncol=3, loc="upper right")
     axes[3].set_ylabel("force (N)")
     axes[3].legend(fontsize=7, loc="upper right")
-    names = ["waiting", "enabling", "active", "hold", "disabled", "estop", "stopping", "stopped"]
+    names = [state.value for state in ServiceState]
     axes[4].step(s["t"], [names.index(x) if x in names else -1 for x in s["state"]], where="post")
     axes[4].set_yticks(range(len(names)), names, fontsize=7)
     axes[4].set_ylabel("service")

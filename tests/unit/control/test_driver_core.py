@@ -177,7 +177,7 @@ def test_bad_setpoints_are_rejected_and_never_move_the_thruster(bad):
         for rig in rigs:
             rig.tick()
     assert rigs[0].outputs[-50:] == rigs[1].outputs[-50:]  # the same ticks as a twin that got nothing bad
-    assert rigs[0].mailbox.counters()["rejected_test_invalid"] == 50
+    assert rigs[0].mailbox.counts().rejected["test_invalid"] == 50
 
 
 def fault_rig(**overrides):
