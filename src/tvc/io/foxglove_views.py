@@ -137,9 +137,9 @@ def _pose(position: tuple[float, float, float] = (0.0, 0.0, 0.0), orientation: d
     return {"position": _xyz(position), "orientation": orientation}
 
 
-def _entity(wall_ns: int, frame: str, name: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+def _entity(frame: str, name: str, **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+    """A scene entity without its timestamp (added per update)."""
     out: dict[str, Any] = {
-        "timestamp": _time(wall_ns),
         "frame_id": frame,
         "id": name,
         "lifetime": {"sec": 0, "nsec": 0},  # until replaced by the next update of the same id
@@ -176,44 +176,14 @@ class SceneBuilder:
         self.duct_diameter_mm = cfg.duct.reference_area_m2 / cfg.duct.reference_length_m * 1000.0  # area = diameter x chord
         self.duct_centre_mm = cfg.duct.center_of_pressure_mm
 
-    def scene(self, status: TickStatus, wall_ns: int) -> dict[str, Any] | None:
-        """A ``foxglove.SceneUpdate``; None without an estimate (the legs' far ends are not known)."""
-        est = status.estimate
-        if est is None:
-            return None
-        pose = self.kin.inverse(math.radians(est.alpha_deg), math.radians(est.beta_deg), est.p_mm[2])
-        kin = self.kin
-        base = _entity(
-            wall_ns,
+        kin, d = self.kin, self.duct_diameter_mm
+        # the plates, the duct and the arrow never change shape: built once, stamped per update
+        self._base = _entity(
             BASE_FRAME,
             "base",
             cylinders=[_cylinder((0.0, 0.0, -self.PLATE_MM / 2), 2.3 * kin.r1_mm, self.PLATE_MM, _rgba(0.45, 0.5, 0.55))],
         )
-        legs = _entity(
-            wall_ns,
-            BASE_FRAME,
-            "legs",
-            lines=[
-                {
-                    "type": _LINE_STRIP,
-                    "pose": _pose(),
-                    "thickness": self.LEG_MM * _MM,
-                    "scale_invariant": False,
-                    "points": [_xyz(kin.b_mm[i]), _xyz(pose.joints_mm[i])],
-                    "color": leg_color(status.actuators[i], self.force_full_scale_n),
-                    "colors": [],
-                    "indices": [],
-                }
-                for i in range(3)
-            ],
-        )
-        legs["metadata"] = [
-            {"key": f"leg{i + 1}", "value": a.state.name if a.state is not None else "unheard"}
-            for i, a in enumerate(status.actuators)
-        ]
-        d = self.duct_diameter_mm
-        platform = _entity(
-            wall_ns,
+        self._platform = _entity(
             PLATFORM_FRAME,
             "platform",
             cylinders=[
@@ -231,4 +201,35 @@ class SceneBuilder:
                 }
             ],
         )
-        return {"deletions": [], "entities": [base, legs, platform]}
+        self._base_joints = tuple(_xyz(b) for b in kin.b_mm)
+
+    def scene(self, status: TickStatus, wall_ns: int) -> dict[str, Any] | None:
+        """A ``foxglove.SceneUpdate``; None without an estimate (the legs' far ends are not known)."""
+        est = status.estimate
+        if est is None:
+            return None
+        pose = self.kin.inverse(math.radians(est.alpha_deg), math.radians(est.beta_deg), est.p_mm[2])
+        t = _time(wall_ns)
+        legs = _entity(
+            BASE_FRAME,
+            "legs",
+            lines=[
+                {
+                    "type": _LINE_STRIP,
+                    "pose": _pose(),
+                    "thickness": self.LEG_MM * _MM,
+                    "scale_invariant": False,
+                    "points": [self._base_joints[i], _xyz(pose.joints_mm[i])],
+                    "color": leg_color(status.actuators[i], self.force_full_scale_n),
+                    "colors": [],
+                    "indices": [],
+                }
+                for i in range(3)
+            ],
+        )
+        legs["metadata"] = [
+            {"key": f"leg{i + 1}", "value": a.state.name if a.state is not None else "unheard"}
+            for i, a in enumerate(status.actuators)
+        ]
+        entities = [{**self._base, "timestamp": t}, {**legs, "timestamp": t}, {**self._platform, "timestamp": t}]
+        return {"deletions": [], "entities": entities}

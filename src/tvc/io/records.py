@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from tvc.control.status import Counts
@@ -37,29 +38,56 @@ def to_json(record: Any, prefix: tuple[tuple[str, Any], ...] = ()) -> dict[str, 
 
 
 def _value(v: Any) -> Any:
-    if v is None:
-        return _MISSING
-    if isinstance(v, bool | int | str):
-        return int(v) if isinstance(v, enum.IntFlag) else _enum(v) if isinstance(v, enum.Enum) else v
-    if isinstance(v, float):
-        return v if math.isfinite(v) else _MISSING
-    if isinstance(v, enum.Enum):
-        return _enum(v)
-    if isinstance(v, Counts):
-        return dict(v.items_)
-    if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        out = {}
-        for f in dataclasses.fields(v):
-            j = _value(getattr(v, f.name))
-            if j is not _MISSING:
-                out[f.name] = j
-        return out
-    if isinstance(v, tuple | list):
-        items = [_value(x) for x in v]
-        return _MISSING if any(x is _MISSING for x in items) else items
-    if isinstance(v, Mapping):
-        return {str(k): x for k, x in ((k, _value(x)) for k, x in v.items()) if x is not _MISSING}
-    raise TypeError(f"no JSON for {type(v).__name__}")
+    return _MISSING if v is None else _encoder(type(v))(v)
+
+
+def _same(v: Any) -> Any:
+    return v
+
+
+def _finite(v: float) -> Any:
+    return v if math.isfinite(v) else _MISSING
+
+
+def _sequence(v: Any) -> Any:
+    items = [_value(x) for x in v]
+    return _MISSING if _MISSING in items else items
+
+
+def _mapping(v: Any) -> Any:
+    return {str(k): x for k, x in ((k, _value(x)) for k, x in v.items()) if x is not _MISSING}
+
+
+@functools.cache
+def _encoder(cls: type) -> Callable[[Any], Any]:
+    """How to write a value of this type (looked up once per type: the serializer runs on the loop's thread)."""
+    if issubclass(cls, enum.IntFlag):
+        return int
+    if issubclass(cls, enum.Enum):
+        return _enum
+    if cls in (bool, int, str) or issubclass(cls, bool | int | str):
+        return _same
+    if issubclass(cls, float):
+        return _finite
+    if cls is Counts:
+        return lambda v: dict(v.items_)
+    if dataclasses.is_dataclass(cls):
+        names = tuple(f.name for f in dataclasses.fields(cls))
+
+        def record(v: Any) -> dict[str, Any]:
+            out = {}
+            for name in names:
+                x = getattr(v, name)
+                if x is not None and (j := _encoder(type(x))(x)) is not _MISSING:
+                    out[name] = j
+            return out
+
+        return record
+    if issubclass(cls, tuple | list):
+        return _sequence
+    if issubclass(cls, Mapping):
+        return _mapping
+    raise TypeError(f"no JSON for {cls.__name__}")
 
 
 def _enum(v: enum.Enum) -> Any:

@@ -3,9 +3,10 @@
 The control loop calls ``TelemetryHub.__call__`` once per tick (it is a service sink). The hub samples the
 status at ``state_rate_hz`` on a fixed schedule (slot ``k`` at ``t0 + k·period``, so the rate does not drift
 with the loop's jitter), passes events at once, and puts both into one bounded queue per consumer (Zenoh
-publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks and
-nothing is serialized on the loop's thread: an ``Item`` carries the frozen record, and the consumer turns it
-into JSON once (``Item.json``, shared by all consumers).
+publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks. The
+records become JSON data here, on the loop's thread, after the tick's work (``tvc.io.records.to_json``, about
+50 µs for the state); the bytes are made once, by the first consumer that asks (``Item.json``). Python work in
+the consumer threads is kept small on purpose: while one of them holds the GIL, the loop's wake-up waits.
 
 ``TOPICS`` maps each topic to its schema name and JSON schema; the ``tvc.*`` schemas are generated from the
 records (``tvc.io.records``), the ``foxglove.*`` ones are Foxglove's own. ``SCHEMA_VERSION`` is carried in
@@ -20,7 +21,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Annotated, Any
 
@@ -111,23 +112,19 @@ def mcap_topic(topic: str) -> str:
 
 @dataclass(frozen=True)
 class Item:
-    """One message for the consumers: a record (or a Foxglove message as JSON data) and its times."""
+    """One message for the consumers: JSON data (a record through ``to_json``, or a foxglove.* message)."""
 
     topic: str
     stamp_ns: int  # monotonic
     wall_ns: int
-    payload: Any  # a frozen record of tvc.control.status / this module, or JSON data in a foxglove.* shape
-    prefix: tuple[tuple[str, Any], ...] = field(default=())  # fields written first (stamp_ns, the event's tag)
+    payload: dict[str, Any]
 
     @cached_property
-    def data(self) -> dict[str, Any]:
-        """The message as JSON data (records through the one serializer, ``tvc.io.records.to_json``)."""
-        if isinstance(self.payload, dict):
-            return {**dict(self.prefix), **self.payload}
-        return to_json(self.payload, self.prefix)
+    def _bytes(self) -> bytes:
+        return json.dumps(self.payload, allow_nan=False, separators=(",", ":")).encode()
 
     def json(self) -> bytes:
-        return json.dumps(self.data, allow_nan=False, separators=(",", ":")).encode()
+        return self._bytes
 
 
 class BoundedQueue:
@@ -174,14 +171,17 @@ class TelemetryHub:
     def dropped(self) -> dict[str, int]:
         return {name: q.dropped for name, q in self.queues.items()}
 
-    def put(
-        self, topic: str, payload: Any, stamp_ns: int | None = None, stamped: bool = True, wall_ns: int | None = None
-    ) -> None:
+    def put(self, topic: str, payload: dict[str, Any], stamp_ns: int | None = None, wall_ns: int | None = None) -> None:
+        """A message as JSON data (foxglove.* topics) to every consumer."""
         now = time.monotonic_ns() if stamp_ns is None else stamp_ns
-        prefix = (("stamp_ns", now),) if stamped else ()
-        item = Item(topic, now, time.time_ns() if wall_ns is None else wall_ns, payload, prefix)
+        item = Item(topic, now, time.time_ns() if wall_ns is None else wall_ns, payload)
         for q in self.queues.values():
             q.put(item)
+
+    def put_record(self, topic: str, record: Any, stamp_ns: int | None = None, wall_ns: int | None = None, **first: Any) -> None:
+        """A record (tvc.* topics), written with ``stamp_ns`` and ``first`` ahead of its fields."""
+        now = time.monotonic_ns() if stamp_ns is None else stamp_ns
+        self.put(topic, to_json(record, (("stamp_ns", now), *first.items())), now, wall_ns)
 
     def _due(self, now: int) -> bool:
         """Slot k at t0 + k·period: a sample is taken by the first tick at or after its slot; a stall longer
@@ -193,27 +193,28 @@ class TelemetryHub:
         return True
 
     def __call__(self, now: int, status: TickStatus, events: tuple[Event, ...]) -> None:
+        due = self._due(now)
+        if not (events or due):
+            return
         wall = time.time_ns()
         for ev in events:
-            item = Item("events", now, wall, ev, (("stamp_ns", now), ("event", ev.event.value)))
-            for q in self.queues.values():
-                q.put(item)
-            self.put("log", log_message(ev, wall), now, stamped=False, wall_ns=wall)
-        if not self._due(now):
+            self.put_record("events", ev, now, wall, event=ev.event.value)
+            self.put("log", log_message(ev, wall), now, wall)
+        if not due:
             return
         published = replace(status, telemetry=TelemetryCounts(Counts.of(self.dropped())))
-        self.put("state", published, now, wall_ns=wall)
+        self.put_record("state", published, now, wall)
         if status.legs_measured_mm is not None:
-            self.put("legs", LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm), now, wall_ns=wall)
+            self.put_record("legs", LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm), now, wall)
         if status.estimate is not None:
-            self.put("tf", frame_transform(status.estimate, wall), now, stamped=False, wall_ns=wall)
+            self.put("tf", frame_transform(status.estimate, wall), now, wall)
             scene = self.scene.scene(status, wall) if self.scene is not None else None
             if scene is not None:
-                self.put("scene", scene, now, stamped=False, wall_ns=wall)
+                self.put("scene", scene, now, wall)
 
     def setpoint_sink(self, sp: Setpoint) -> None:
         """Every setpoint as received (hooked on the mailbox)."""
-        self.put(
+        self.put_record(
             "setpoints",
             SetpointSample(
                 sp.mode.value,
@@ -227,4 +228,6 @@ class TelemetryHub:
         )
 
     def can_sink(self, msg: Any, sent: bool) -> None:
-        self.put("can", CanFrameSample(msg.arbitration_id, bytes(msg.data).hex(), sent, msg.is_extended_id, msg.is_error_frame))
+        self.put_record(
+            "can", CanFrameSample(msg.arbitration_id, bytes(msg.data).hex(), sent, msg.is_extended_id, msg.is_error_frame)
+        )
