@@ -9,13 +9,16 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 
+import jsonschema
 import pytest
 import zenoh
 from mcap.reader import make_reader
 
 from tests.support import ROOT
 from tests.support.rig import RunningService
+from tvc.io.telemetry import SCHEMA_VERSION
 
 ROUTER = """
 import sys, time, zenoh
@@ -99,6 +102,7 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
         alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
         state_replies = list(sub_session.get("auv/tvc/query/state", timeout=2.0))
         config_replies = list(sub_session.get("auv/tvc/query/config", timeout=2.0))
+        schema_replies = list(sub_session.get("auv/tvc/query/schemas", timeout=2.0))
     sub.undeclare()
     sub_session.close()
     rates = {k: len(v) / 3.0 for k, v in snapshot.items()}
@@ -125,6 +129,14 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     queried = json.loads(state_replies[0].ok.payload.to_string())
     assert queried["state"] in ("active", "stopping")
     assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
+    served = json.loads(schema_replies[0].ok.payload.to_string())
+    assert served["schema_version"] == SCHEMA_VERSION and served["keys"]["scene"]["name"] == "foxglove.SceneUpdate"
+    assert rates["auv/tvc/scene"] == pytest.approx(20.0, abs=3.0)
+    for key, samples in snapshot.items():  # Zenoh carries the recording's messages: the same schemas
+        name = key.removeprefix("auv/tvc/")
+        validator = jsonschema.Draft7Validator(served["keys"][name]["schema"])
+        for _, payload in samples:
+            validator.validate(json.loads(payload))
 
 
 def estop_cli(port, *args):
@@ -232,11 +244,28 @@ def test_mcap_file_reads_back_with_foxglove_schemas(tmp_path, router):
         counts = summary.statistics.channel_message_counts
         by_topic = {topics_name: counts.get(c.id, 0) for topics_name, c in topics.items()}
         tf = next(json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/tf"]))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        validators, checked, state_times = {}, Counter(), []
+        for schema, channel, message in reader.iter_messages():  # every message against its channel's own schema
+            if channel.id not in validators:
+                validators[channel.id] = jsonschema.Draft7Validator(json.loads(schema.data))
+            validators[channel.id].validate(json.loads(message.data))
+            checked[channel.topic] += 1
+            if channel.topic == "/tvc/state":
+                state_times.append(message.log_time)
     assert {"foxglove.FrameTransform", "tvc.State", "tvc.Legs", "tvc.Event", "tvc.Setpoint", "tvc.CanFrame"} <= schemas
+    assert {"foxglove.Log", "foxglove.SceneUpdate"} <= schemas and {"/tvc/log", "/tvc/scene"} <= set(topics)
     assert all(c.message_encoding == "json" for c in topics.values())
     assert by_topic["/tvc/state"] > 40 and by_topic["/tf"] > 40 and by_topic["/tvc/can"] > 500
+    assert by_topic["/tvc/scene"] > 40 and by_topic["/tvc/log"] >= 2  # enabling, active
     assert set(tf) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
     assert sum(v * v for v in tf["rotation"].values()) == pytest.approx(1.0, abs=1e-9)
+    assert dict(checked) == {t: n for t, n in by_topic.items() if n}
+    assert metadata["tvc"]["schema_version"] == str(SCHEMA_VERSION)
+    assert topics["/tvc/state"].metadata == {"schema_version": str(SCHEMA_VERSION)}
+    rate_hz = (len(state_times) - 1) / ((state_times[-1] - state_times[0]) / 1e9)
+    print(f"[report] recorded /tvc/state at {rate_hz:.3f} Hz over {len(state_times)} messages")
+    assert rate_hz == pytest.approx(20.0, rel=0.02)  # 1 % over 60 s: the virtual-time test of the hub
 
 
 def test_kill_9_leaves_a_readable_file_and_review_says_it_was_not_closed(tmp_path):
