@@ -16,8 +16,8 @@ from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from tvc.control.status import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.errors import ConfigError
+from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 

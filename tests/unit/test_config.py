@@ -5,8 +5,8 @@ import sys
 import pytest
 
 from tvc.config import FaultActions, config_from_dict, load_config
-from tvc.control.status import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.errors import ConfigError
+from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 
 
 def test_default_config_carries_the_paper_tables(cfg):

@@ -7,8 +7,8 @@ records and generates its JSON schemas from them (``tvc.io.records``), so the fi
 written here are the published ones; a field's description is its ``Annotated`` string. ``None`` means "does
 not exist (yet)" and is left out of the JSON.
 
-The enums for the service state, fault kinds and fault actions are defined here once and used by the
-configuration, the supervisor, the tick, the MAVLink device, telemetry and review.
+The service state is defined here once; the fault kinds and actions once in ``tvc.faults`` (the configuration
+validates with them, and the simulator's configuration must not import the driver's control package).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Annotated, ClassVar
 
+from tvc.faults import FaultAction, FaultKind
 from tvc.protocol.codec import FirmwareState
 
 
@@ -32,32 +33,6 @@ class ServiceState(enum.Enum):
     ESTOP = "estop"
     STOPPING = "stopping"
     STOPPED = "stopped"
-
-
-class FaultKind(enum.Enum):
-    """What the supervisor detects; conditions and default actions are tabled in docs/faults.md."""
-
-    SILENT = "silent"
-    ACTUATOR_FAULT = "actuator_fault"
-    OUT_OF_STROKE = "out_of_stroke"
-    SENSOR_JUMP = "sensor_jump"
-    SENSOR_STUCK = "sensor_stuck"
-    FK_FAILURE = "fk_failure"
-    BUS_ERROR = "bus_error"
-
-
-class FaultAction(enum.Enum):
-    """What the service does while a fault is active: hold the lengths, or disable the actuators (brakes)."""
-
-    HOLD = "hold"
-    DISABLE = "disable"
-
-
-class SetpointTimeoutAction(enum.Enum):
-    """What the service does when the setpoint stream stops: go to neutral (smoothly) or hold the tilt."""
-
-    NEUTRAL = "neutral"
-    HOLD = "hold"
 
 
 class SetpointChange(enum.Enum):

@@ -12,7 +12,8 @@ import math
 from dataclasses import dataclass, field
 
 from tvc.config import ControlConfig, LimitsConfig
-from tvc.control.status import Fault, FaultKind
+from tvc.control.status import Fault
+from tvc.faults import FaultKind
 from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 

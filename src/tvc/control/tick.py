@@ -22,16 +22,13 @@ from tvc.control.status import (
     EstimateView,
     Event,
     Fault,
-    FaultAction,
     FaultCleared,
-    FaultKind,
     FaultRaised,
     HeartbeatView,
     LimitedView,
     ServiceState,
     SetpointChange,
     SetpointEvent,
-    SetpointTimeoutAction,
     SetpointView,
     StateChanged,
     TickCounters,
@@ -39,6 +36,7 @@ from tvc.control.status import (
 )
 from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat
 from tvc.errors import ForwardKinematicsError
+from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
 from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState

@@ -28,8 +28,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
-from tvc.control.status import FaultKind, LimitedView, ServiceState, TickStatus
+from tvc.control.status import LimitedView, ServiceState, TickStatus
 from tvc.errors import ConfigError
+from tvc.faults import FaultKind
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
 from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 import math
 import types
 import typing
@@ -58,9 +57,18 @@ def _mapping(v: Any) -> Any:
     return {str(k): x for k, x in ((k, _value(x)) for k, x in v.items()) if x is not _MISSING}
 
 
-@functools.cache
+_ENCODERS: dict[type, Callable[[Any], Any]] = {}
+
+
 def _encoder(cls: type) -> Callable[[Any], Any]:
-    """How to write a value of this type (looked up once per type: the serializer runs on the loop's thread)."""
+    """How to write a value of this type (found once per type: the serializer runs on the loop's thread)."""
+    try:
+        return _ENCODERS[cls]
+    except KeyError:
+        return _ENCODERS.setdefault(cls, _new_encoder(cls))
+
+
+def _new_encoder(cls: type) -> Callable[[Any], Any]:
     if issubclass(cls, enum.IntFlag):
         return int
     if issubclass(cls, enum.Enum):

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cantools
 
+from tvc.config import data_path
 from tvc.errors import TvcError
 
 GROUP_NODE = 0
@@ -417,6 +418,4 @@ def _signal_range(sig: cantools.database.can.Signal) -> tuple[float, float]:
 
 
 def default_dbc_path() -> Path:
-    from tvc.config import data_path  # here, not at import: the configuration imports this package's enums
-
     return data_path("actuators.dbc")

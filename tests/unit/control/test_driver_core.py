@@ -7,15 +7,9 @@ import pytest
 
 from tests.support.rig import Rig
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
-from tvc.control.status import (
-    FaultCleared,
-    FaultKind,
-    FaultRaised,
-    ServiceState,
-    SetpointChange,
-    SetpointEvent,
-)
+from tvc.control.status import FaultCleared, FaultRaised, ServiceState, SetpointChange, SetpointEvent
 from tvc.control.tick import Requests
+from tvc.faults import FaultKind
 from tvc.mechanism.kinematics import limit_violations
 from tvc.protocol.codec import Action, FaultMode, FirmwareState
 
