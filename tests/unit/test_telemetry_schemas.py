@@ -4,14 +4,17 @@ Messages come from the pure core and the simulator in virtual time (tests.suppor
 ``TelemetryHub``; the recording of a running service is checked the same way in tests/integration/test_telemetry.py.
 """
 
+import json
 import math
 import random
+import re
 from dataclasses import replace
 
 import can
 import jsonschema
 import pytest
 
+from tests.support import ROOT
 from tests.support.rig import Rig
 from tvc.control.status import (
     CanBusCounts,
@@ -25,9 +28,9 @@ from tvc.control.status import (
     ZenohCounts,
 )
 from tvc.control.tick import Requests
-from tvc.io.foxglove_views import SceneBuilder
+from tvc.io.foxglove_views import BASE_FRAME, SceneBuilder
 from tvc.io.records import to_json
-from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, TelemetryHub
+from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, TelemetryHub, mcap_topic
 from tvc.protocol.codec import FaultMode
 
 _STUDIO_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
@@ -249,3 +252,34 @@ def test_one_serializer_leaves_out_what_does_not_exist():
     assert to_json(replace(out.status, io=IoCounts(recorder=RecorderCounts(1, 0, 1))))["io"] == {
         "recorder": {"written": 1, "dropped": 0, "files": 1}
     }
+
+
+def _field(path):
+    """A Foxglove message path (``/tvc/state.setpoint.alpha_deg``, ``/tvc/legs.measured_mm[0]``) → its schema node."""
+    topic, _, rest = path.partition(".")
+    name, node = {mcap_topic(t): v for t, v in TOPICS.items()}[topic]
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", rest):
+        node = node["items"] if part.startswith("[") else node["properties"][part]
+    return name, node
+
+
+def test_the_layout_shows_fields_that_exist_in_the_recordings_schemas():
+    layout = json.loads((ROOT / "config" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel is placed, none twice
+    kinds = {pid.split("!")[0] for pid in panels}
+    assert kinds == {"3D", "Plot", "StateTransitions", "RosOut"}
+    plotted = [p["value"] for pid, c in panels.items() if pid.startswith("Plot!") for p in c["paths"]]
+    assert all(_field(v)[1]["type"] == "number" for v in plotted)
+    assert {"/tvc/state.setpoint.alpha_deg", "/tvc/state.limited.alpha_deg", "/tvc/state.estimate.alpha_deg"} <= set(plotted)
+    assert {"/tvc/legs.measured_mm[2]", "/tvc/legs.target_mm[2]", "/tvc/state.forces_n[2]"} <= set(plotted)
+    states = [p["value"] for p in panels["StateTransitions!state"]["paths"]]
+    assert all(_field(v)[1]["type"] == "string" and "enum" in _field(v)[1] for v in states)
+    assert _field(panels["RosOut!log"]["topicToRender"])[0] == "foxglove.Log"
+    scene = panels["3D!tvc"]
+    assert {_field(t)[0] for t in scene["topics"]} == {"foxglove.SceneUpdate", "foxglove.FrameTransform"}
+    assert scene["followTf"] == BASE_FRAME
