@@ -323,6 +323,8 @@ def test_review_summary_plot_csv_and_refusals(tmp_path, router):
             str(tmp_path / "p.png"),
             "--csv",
             str(tmp_path / "csv"),
+            "--layout-png",
+            str(tmp_path / "layout.png"),
             "--json",
         ],
         capture_output=True,
@@ -333,6 +335,7 @@ def test_review_summary_plot_csv_and_refusals(tmp_path, router):
     assert s["tracking_error_deg"]["alpha_deg"]["rms"] < 1.0
     assert [e["state"] for e in s["timeline"] if e["event"] == "state"][:2] == ["enabling", "active"]
     assert (tmp_path / "p.png").stat().st_size > 30_000
+    assert (tmp_path / "layout.png").stat().st_size > 100_000 and s["layout_png"] == str(tmp_path / "layout.png")
     with (tmp_path / "csv" / "state.csv").open() as f:
         rows = [r for r in csv.DictReader(f)]
     active = [r for r in rows if r["state"] == "active"]

@@ -267,6 +267,12 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
         summary["plot"] = str(args.plot)
     if args.csv:
         summary["csv"] = [str(p) for p in write_csv(rec, args.csv)]
+    if args.layout_png:
+        from tvc.config import data_path
+        from tvc.tools.foxglove_preview import render
+
+        render(rec, data_path("foxglove-layout.json"), args.layout_png, args.at_s)
+        summary["layout_png"] = str(args.layout_png)
     if args.json:
         print(json.dumps(summary, default=str))
     else:
@@ -414,6 +420,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")
     p.add_argument("--plot", type=Path, default=None, metavar="OUT.png")
     p.add_argument("--csv", type=Path, default=None, metavar="DIR")
+    p.add_argument(
+        "--layout-png", type=Path, default=None, metavar="OUT.png", help="config/foxglove-layout.json's panels, drawn here"
+    )
+    p.add_argument("--at-s", type=_finite_float, default=None, help="the 3D panel's instant (default: the largest tilt)")
     p.set_defaults(func=cmd_review)
 
     p = add("check-config", "validate a configuration file and print the effective configuration")
