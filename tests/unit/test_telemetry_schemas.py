@@ -283,3 +283,11 @@ def test_the_layout_shows_fields_that_exist_in_the_recordings_schemas():
     scene = panels["3D!tvc"]
     assert {_field(t)[0] for t in scene["topics"]} == {"foxglove.SceneUpdate", "foxglove.FrameTransform"}
     assert scene["followTf"] == BASE_FRAME
+
+
+def test_the_field_reference_in_docs_telemetry_md_is_generated_from_the_schemas():
+    from tvc.io.telemetry_doc import render_tables
+
+    text = (ROOT / "docs" / "telemetry.md").read_text()
+    assert render_tables() in text, "run `python -m tvc.io.telemetry_doc docs/telemetry.md`"
+    assert "| `faults[k].leg` | integer | when known |" in text and "`actuators[k].length_mm`" in text
