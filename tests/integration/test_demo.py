@@ -49,7 +49,7 @@ def test_demo_as_separate_processes_on_vcan(vcan, tmp_path, capsys):
             f"\n[report] tvc demo on vcan: alpha tracking RMS {summary['tracking_error_deg']['alpha_deg']['rms']:.2f}°, "
             f"beta {summary['tracking_error_deg']['beta_deg']['rms']:.2f}°, faults {faults}: "
             + "; ".join(
-                f"{e['t_s']} s {e['kind']} leg {e['leg']} {e.get('detail', '')}"
+                f"{e['t_s']} s {e['kind']} leg {e.get('leg', '-')} {e.get('detail', '')}"
                 for e in summary["timeline"]
                 if e["event"] == "fault"
             )[:400]

@@ -85,7 +85,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
                 p.wait(10)
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
-    faults = [(e["kind"], e["leg"], e["detail"]) for e in events if e["event"] == "fault"]
+    faults = [(e["kind"], e.get("leg"), e["detail"]) for e in events if e["event"] == "fault"]  # no leg: the whole service
     # the guest's starved loop may see an actuator silent for a moment: reported, not judged
     report = f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}"
     assert any("STOPPING=1" in n for n in notes)

@@ -104,7 +104,7 @@ class ControlCore:
         self.targets_mm: tuple[float, float, float] | None = None
         self.fk: FKSolution | None = None
         self.timers = _Timers()
-        self.counters = TickCounters()
+        self._counts = dict.fromkeys(TickCounters.__dataclass_fields__, 0)  # counted here, published as TickCounters
         self.setpoint_fresh = False
         self._setpoint_seen = False
         self.estop_latched = False
@@ -112,10 +112,17 @@ class ControlCore:
         self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
         self._last_limited: Limited | None = None
         self._last_control: ControlOutput | None = None
+        # a leg's view is rebuilt only when a new frame replaced the one it shows (feedback 100 Hz, heartbeats 10 Hz)
+        self._actuator_views: list[tuple[LegFeedback | None, ActuatorView]] = [(None, _actuator(i, None)) for i in range(3)]
+        self._heartbeat_views: list[tuple[LegHeartbeat | None, HeartbeatView]] = [(None, _heartbeat(i, None)) for i in range(3)]
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
 
     def _count(self, name: str) -> None:
-        self.counters = replace(self.counters, **{name: getattr(self.counters, name) + 1})
+        self._counts[name] += 1
+
+    @property
+    def counters(self) -> TickCounters:
+        return TickCounters(**self._counts)
 
     def set_tilt_max(self, tilt_max_deg: float) -> None:
         """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
@@ -410,8 +417,12 @@ class ControlCore:
             setpoint_fresh=self.setpoint_fresh,
             setpoint_timeout_s=self.cfg.control.setpoint_timeout_s,
             tilt_max_deg=math.degrees(self.tilt_max_rad),
-            actuators=(_actuator(0, fb[0]), _actuator(1, fb[1]), _actuator(2, fb[2])),
-            heartbeats=(_heartbeat(0, inp.heartbeat[0]), _heartbeat(1, inp.heartbeat[1]), _heartbeat(2, inp.heartbeat[2])),
+            actuators=(self._actuator_view(0, fb[0]), self._actuator_view(1, fb[1]), self._actuator_view(2, fb[2])),
+            heartbeats=(
+                self._heartbeat_view(0, inp.heartbeat[0]),
+                self._heartbeat_view(1, inp.heartbeat[1]),
+                self._heartbeat_view(2, inp.heartbeat[2]),
+            ),
             counters=self.counters,
             setpoint=None
             if sp is None
@@ -441,6 +452,20 @@ class ControlCore:
             legs_measured_mm=None if fb[0] is None or fb[1] is None or fb[2] is None else (measured[0], measured[1], measured[2]),
             forces_n=None if fb[0] is None or fb[1] is None or fb[2] is None else (fb[0].force_n, fb[1].force_n, fb[2].force_n),
         )
+
+    def _actuator_view(self, leg: int, f: LegFeedback | None) -> ActuatorView:
+        seen, view = self._actuator_views[leg]
+        if f is not seen:
+            view = _actuator(leg, f)
+            self._actuator_views[leg] = (f, view)
+        return view
+
+    def _heartbeat_view(self, leg: int, h: LegHeartbeat | None) -> HeartbeatView:
+        seen, view = self._heartbeat_views[leg]
+        if h is not seen:
+            view = _heartbeat(leg, h)
+            self._heartbeat_views[leg] = (h, view)
+        return view
 
 
 def _deg2(rad: tuple[float, float]) -> tuple[float, float]:
