@@ -5,7 +5,7 @@ status at ``state_rate_hz`` on a fixed schedule (slot ``k`` at ``t0 + k·period`
 with the loop's jitter), passes events at once, and puts both into one bounded queue per consumer (Zenoh
 publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks. The
 records become JSON data here, on the loop's thread, after the tick's work (``tvc.io.records.to_json``, about
-50 µs for the state); the bytes are made once, by the first consumer that asks (``Item.json``). Python work in
+20 µs for the state); the bytes are made once, by the first consumer that asks (``Item.json``). Python work in
 the consumer threads is kept small on purpose: while one of them holds the GIL, the loop's wake-up waits.
 
 ``TOPICS`` maps each topic to its schema name and JSON schema; the ``tvc.*`` schemas are generated from the
