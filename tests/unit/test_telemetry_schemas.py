@@ -291,3 +291,33 @@ def test_the_field_reference_in_docs_telemetry_md_is_generated_from_the_schemas(
     text = (ROOT / "docs" / "telemetry.md").read_text()
     assert render_tables() in text, "run `python -m tvc.io.telemetry_doc docs/telemetry.md`"
     assert "| `faults[k].leg` | integer | when known |" in text and "`actuators[k].length_mm`" in text
+
+
+def test_review_reads_version_2_and_version_1_states_alike():
+    from pathlib import Path
+
+    from tvc.tools.review import Recording, _flat, _series
+
+    v1 = {
+        "state": "hold",
+        "legs_measured_mm": [300.0, None, 310.0],
+        "forces_n": [90.0, None, 95.0],
+        "actuators": [{"state": "ENABLED"}, None, {"state": "HOLDING"}],
+    }
+    heard = {"heard": True, "state": "ENABLED", "length_mm": 300.0, "force_n": 90.0}
+    v2 = {
+        "state": "hold",
+        "actuators": [
+            {"leg": 0, **heard},
+            {"leg": 1, "heard": False},
+            {**heard, "leg": 2, "state": "HOLDING", "length_mm": 310.0},
+        ],
+    }
+    for state in (v1, v2):
+        s = _series(Recording([Path("x.mcap")], messages={"/tvc/state": [(0, state)]}))
+        assert [s[f"A{k}"][0] for k in range(3)] == ["ENABLED", None, "HOLDING"]
+        assert s["L0"][0] == 300.0 and math.isnan(s["L1"][0]) and s["L2"][0] == 310.0
+        assert math.isnan(s["F1"][0]) and s["F0"][0] == 90.0
+    v1_rejected = {"setpoints": {"accepted": 5, "rejected_mavlink_bad": 2}, "can": {"bad_length": 1}}
+    v2_rejected = {"setpoints": {"accepted": 5, "superseded": 0, "rejected": {"mavlink_bad": 2}}, "can": {"bad_length": 1}}
+    assert _flat(v1_rejected)["setpoints.rejected_mavlink_bad"] == 2 and _flat(v2_rejected)["setpoints.rejected.mavlink_bad"] == 2
