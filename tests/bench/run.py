@@ -24,7 +24,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from tests.support import ROOT
@@ -141,7 +141,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     )
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
     periods: list[int] = []
-    built.service.add_sink(lambda now, status, events: periods.append(int(status["loop"]["last_period_ms"] * 1e6)))
+    built.service.add_sink(lambda now, status, events: periods.append(int(status.loop.last_period_ms * 1e6)))
     counts: dict[int, int] = {}
     t = threading.Thread(target=built.service.run, kwargs={"duration_s": seconds + warm_s}, daemon=True)
     t.start()
@@ -361,7 +361,7 @@ def live_view(quick: bool) -> dict:
         "ratio": ratio,
         "within_20_percent": ratio <= 1.2,
         "messages_per_client": received,
-        "io": live.snapshot(),
+        "io": asdict(live.snapshot()),
     }
 
 

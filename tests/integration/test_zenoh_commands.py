@@ -62,7 +62,7 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     browsed = replies(session, "auv/tvc/**")  # a monitoring tool browsing the key space
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"  # e76c776: cmd/estop and cmd/clear both acted, estop -> active
-    assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/state"]
+    assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/schemas", "auv/tvc/query/state"]
     assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop"]
     assert {r[2]["reason"] for r in browsed if r[0] == "err"} == {"wildcard"}
     # the right payload on a wildcard key acts neither
@@ -72,7 +72,9 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"
     assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 7}
-    assert svc.service.status()["rejected"]["zenoh"] == {"command_wildcard": 7}
+    status = svc.service.status()
+    assert status is not None and status.rejected is not None
+    assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 7}
     assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
     assert wait_state(svc, "active", 3.0) == "active"
     assert zen.accepted == {"estop": 1, "clear": 1} and zen.handler_errors == 0

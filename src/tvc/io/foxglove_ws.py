@@ -29,6 +29,7 @@ import time
 from typing import Any
 
 from tvc.config import host_port
+from tvc.control.status import FoxgloveCounts
 from tvc.errors import TvcError
 from tvc.io.log import EventLog
 from tvc.io.telemetry import TOPICS, BoundedQueue, channel_topic
@@ -165,22 +166,22 @@ class FoxgloveServer(Worker):
         """The server process."""
         return self._proc.pid if self._proc is not None else None
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> FoxgloveCounts:
         c = self.child
-        return {
-            "port": self.port,
-            "sent": self.sent,
-            "dropped": self.queue.dropped,
-            "pipe_dropped": self.pipe_dropped,
-            "pending_bytes": len(self._pending),
-            "logged": c.get("logged", 0),
-            "errors": c.get("errors", 0),
-            "clients": c.get("clients", 0),
-            "subscriptions": c.get("subscriptions", 0),
-            "outbox_full": c.get("outbox_full", 0),
-            "outbox_dropped_reported": c.get("outbox_dropped_reported", 0),
-            "running": self.exited is None,
-        }
+        return FoxgloveCounts(
+            port=self.port or 0,
+            sent=self.sent,
+            dropped=self.queue.dropped,
+            pipe_dropped=self.pipe_dropped,
+            pending_bytes=len(self._pending),
+            logged=c.get("logged", 0),
+            errors=c.get("errors", 0),
+            clients=c.get("clients", 0),
+            subscriptions=c.get("subscriptions", 0),
+            outbox_full=c.get("outbox_full", 0),
+            outbox_dropped_reported=c.get("outbox_dropped_reported", 0),
+            running=self.exited is None,
+        )
 
 
 # ---------------------------------------------------------------------------------------------- the child

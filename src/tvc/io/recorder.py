@@ -19,8 +19,9 @@ from typing import IO, Any
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from tvc.control.status import RecorderCounts
 from tvc.io.log import EventLog
-from tvc.io.telemetry import TOPICS, BoundedQueue, Item, channel_topic
+from tvc.io.telemetry import SCHEMA_VERSION, TOPICS, BoundedQueue, Item, channel_topic
 from tvc.io.worker import Worker
 
 
@@ -64,14 +65,16 @@ class McapRecorder(Worker):
         self._stream = path.open("wb")
         self._writer = Writer(self._stream, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="tvc")
-        if self.metadata:
-            self._writer.add_metadata("tvc", self.metadata)
+        self._writer.add_metadata("tvc", {**self.metadata, "schema_version": str(SCHEMA_VERSION)})
         self._channels = {}
         for topic in self.topics:
             name, schema = TOPICS[topic]
             sid = self._writer.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(
-                topic=channel_topic(topic), message_encoding="json", schema_id=sid
+                topic=channel_topic(topic),
+                message_encoding="json",
+                schema_id=sid,
+                metadata={"schema_version": str(SCHEMA_VERSION)} if name.startswith("tvc.") else {},
             )
         self._opened_at = time.monotonic()
         self.files.append(path)
@@ -132,8 +135,8 @@ class McapRecorder(Worker):
         self._writer.add_message(channel_id=channel, log_time=item.wall_ns, publish_time=item.wall_ns, data=item.json())
         self.written += 1
 
-    def counters(self) -> dict[str, Any]:
-        return {"written": self.written, "dropped": self.queue.dropped, "failed": self.failed, "files": len(self.files)}
+    def counters(self) -> RecorderCounts:
+        return RecorderCounts(self.written, self.queue.dropped, len(self.files), self.failed)
 
 
 # ---------------------------------------------------------------------- reading back

@@ -1,9 +1,11 @@
 """Adapter: telemetry on Eclipse Zenoh, in its own thread behind a bounded queue.
 
 Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sampled status, JSON),
-``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, and
-``counters`` (rejected inputs and drops, 1 Hz). A liveliness token ``alive`` while the service runs; a
-queryable ``query/state`` and ``query/config``; with ``telemetry.zenoh_commands``, the queryables
+``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, ``log``,
+``scene`` (the same messages and schemas as the recording, ``tvc.io.telemetry.TOPICS``), and ``counters``
+(rejected inputs, 1 Hz, ``tvc.Counters``). A liveliness token ``alive`` while the service runs; the
+queryables ``query/state``, ``query/config`` and ``query/schemas`` (the schema version, and every key's
+schema name and schema), each answering on its own key; with ``telemetry.zenoh_commands``, the queryables
 ``cmd/estop`` and ``cmd/clear`` (a get is the request, the reply its acknowledgement). A command acts only
 on a get whose key expression is exactly its key and whose payload is its name (``b"estop"``,
 ``b"clear"``); anything else (a wildcard such as ``auv/tvc/**`` or ``auv/tvc/cmd/*``, a wrong or missing
@@ -29,12 +31,14 @@ from typing import Any
 import zenoh
 
 from tvc.config import TelemetryConfig
+from tvc.control.status import Counts, Rejected, TickStatus, ZenohCounts
 from tvc.errors import ZenohUnreachable
 from tvc.io.log import EventLog
-from tvc.io.telemetry import BoundedQueue
+from tvc.io.records import to_json
+from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, BoundedQueue
 from tvc.io.worker import Worker
 
-PUBLISHED = ("state", "events", "setpoints", "legs", "tf")
+PUBLISHED = ("state", "events", "setpoints", "legs", "tf", "log", "scene")
 
 
 def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None) -> zenoh.Config:
@@ -102,9 +106,9 @@ class ZenohPublisher(Worker):
         self,
         tel: TelemetryConfig,
         queue: BoundedQueue,
-        status: Callable[[], dict[str, Any]],
+        status: Callable[[], TickStatus | None],
         config_dict: Callable[[], dict[str, Any]],
-        counters: Callable[[], dict[str, Any]],
+        counters: Callable[[], Rejected | None],
         log: EventLog,
         connect: tuple[str, ...] | None = None,
         commands: dict[str, Callable[[], None]] | None = None,
@@ -143,8 +147,9 @@ class ZenohPublisher(Worker):
         self._pubs = {k: s.declare_publisher(f"{self.prefix}/{k}") for k in (*PUBLISHED, "counters")}
         self._decl = [
             s.liveliness().declare_token(f"{self.prefix}/alive"),
-            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._answer(q, "query/state", self.status)),
+            s.declare_queryable(f"{self.prefix}/query/state", lambda q: self._answer(q, "query/state", self._state)),
             s.declare_queryable(f"{self.prefix}/query/config", lambda q: self._answer(q, "query/config", self.config_dict)),
+            s.declare_queryable(f"{self.prefix}/query/schemas", lambda q: self._answer(q, "query/schemas", schemas)),
         ]
         self._decl += [
             s.declare_queryable(f"{self.prefix}/cmd/{name}", lambda q, name=name: self._command(q, name))
@@ -153,10 +158,14 @@ class ZenohPublisher(Worker):
         self.log.event("zenoh_open", mode=self.tel.zenoh_mode, prefix=self.prefix)
         return True
 
+    def _state(self) -> dict[str, Any]:
+        status = self.status()
+        return {} if status is None else to_json(status)
+
     def _answer(self, query: Any, key: str, fn: Callable[[], dict[str, Any]]) -> None:
         """Reply on the queryable's own key (never on the query's, which may be a wildcard)."""
         try:
-            query.reply(f"{self.prefix}/{key}", json.dumps(fn(), default=str))
+            query.reply(f"{self.prefix}/{key}", json.dumps(fn(), allow_nan=False))
         except Exception as exc:  # never let a query break the publisher
             self.handler_errors += 1
             self.log.limited("zenoh_reply_failed", "zenoh_reply_failed", error=repr(exc))
@@ -169,9 +178,9 @@ class ZenohPublisher(Worker):
                 self.commands[name]()
                 self.accepted[name] += 1
                 self.log.event(f"{name}_requested", origin="zenoh")
-                self._answer(
-                    query, f"cmd/{name}", lambda: {"command": name, "accepted": True, "state": self.status().get("state")}
-                )
+                status = self.status()
+                state = None if status is None else status.state.value
+                self._answer(query, f"cmd/{name}", lambda: {"command": name, "accepted": True, "state": state})
                 return
             self.refused[reason] += 1
             self.log.limited(f"zenoh_command_{reason}", "zenoh_command_refused", command=name)
@@ -226,25 +235,33 @@ class ZenohPublisher(Worker):
             if time.monotonic() >= next_counters:
                 next_counters = time.monotonic() + 1.0
                 try:
-                    self._pubs["counters"].put(json.dumps(self.counters(), default=str))
+                    rejected = self.counters()
+                    self._pubs["counters"].put(json.dumps({} if rejected is None else to_json(rejected)))
                 except Exception:
                     self.errors += 1
 
-    def snapshot(self) -> dict[str, Any]:
-        return {
-            "published": self.published,
-            "errors": self.errors,
-            "dropped": self.queue.dropped,
-            "unsent": self.unsent,
-            "open": self.session is not None,
-            "handler_errors": self.handler_errors,
-            "commands": dict(self.accepted),
-            "commands_refused": dict(self.refused),
-        }
+    def snapshot(self) -> ZenohCounts:
+        return ZenohCounts(
+            self.published,
+            self.errors,
+            self.queue.dropped,
+            self.unsent,
+            self.session is not None,
+            self.handler_errors,
+            Counts.of(self.accepted),
+            Counts.of(self.refused),
+        )
 
     def refusals(self) -> dict[str, int]:
         """Refused command queries by reason (the service's rejected-input counters)."""
         return {f"command_{reason}": n for reason, n in dict(self.refused).items()}
+
+
+def schemas() -> dict[str, Any]:
+    """What ``query/schemas`` answers: the schema version, and per key its schema name and JSON schema."""
+    keys = {k: {"name": name, "schema": schema} for k, (name, schema) in TOPICS.items() if k in PUBLISHED}
+    keys["counters"] = {"name": "tvc.Counters", "schema": COUNTERS_SCHEMA}
+    return {"schema_version": SCHEMA_VERSION, "keys": keys}
 
 
 def example_config_path() -> Path:

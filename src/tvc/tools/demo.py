@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import TextIO
 
@@ -173,7 +174,7 @@ def run_demo(
         )
     say("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
     if live_counters is not None:
-        say("Foxglove live view: " + ", ".join(f"{k} {v}" for k, v in live_counters.items()))
+        say("Foxglove live view: " + ", ".join(f"{k} {v}" for k, v in asdict(live_counters).items()))
     say(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
     if as_json:
         print(json.dumps({"summary": summary, "plot": str(png), "log": str(out / "tvc.log")}, default=str))
