@@ -226,7 +226,7 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     c = device.counters()
     sp = c["setpoints"]
     assert sp["rejected_mavlink_not_unit_quaternion"] >= 50 and sp["rejected_mavlink_no_valid_attitude"] >= 100
-    assert sp["rejected_mavlink_earth_frame"] >= 50
+    assert sp["rejected_mavlink_earth_frame_no_vehicle_attitude"] >= 50  # no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
     assert c["mavlink"]["not_for_me"] >= 100 and c["mavlink"]["bad_data"] >= 20
     assert device.service.stats.late_ticks < 0.05 * device.service.stats.ticks  # the flood does not slow the loop
     raw.close()

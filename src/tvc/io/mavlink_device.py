@@ -5,10 +5,17 @@ honest MAV_RESULT; the control loop never waits for it. Its own thread receives 
 - HEARTBEAT at 1 Hz as MAV_TYPE_GIMBAL, system_status from the service state;
 - MAV_CMD_REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION) → COMMAND_ACK + the message, limits from the workspace;
   MAV_CMD_DO_FLIGHTTERMINATION param1=1 → e-stop, param1=0 → clear; every other command → UNSUPPORTED;
-- GIMBAL_DEVICE_SET_ATTITUDE (angle or rate mode, RETRACT/NEUTRAL) → the setpoint mailbox;
-- GIMBAL_DEVICE_ATTITUDE_STATUS at ``status_rate_hz`` from the FK estimate, failure flags from the faults;
+  as COMMAND_LONG or COMMAND_INT alike;
+- GIMBAL_DEVICE_SET_ATTITUDE (angle or rate mode, RETRACT/NEUTRAL) → the setpoint mailbox; an earth-frame
+  yaw (YAW_IN_EARTH_FRAME, or YAW_LOCK without a frame flag, as ArduPilot sends it) is turned into a
+  vehicle-frame yaw with the heading from AUTOPILOT_STATE_FOR_GIMBAL_DEVICE, and refused while that is stale;
+- GIMBAL_DEVICE_ATTITUDE_STATUS broadcast (target 0/0) at ``status_rate_hz`` from the FK estimate, yaw in
+  the vehicle frame, failure flags from the faults;
 - the parameter protocol over ``tvc.control.params``; MAVLink 2 signing with a persisted timestamp;
 - STATUSTEXT when the setpoint link is lost (neutral) and when it returns.
+Over UDP each datagram is parsed on its own and output goes to a bounded set of live peers
+(``tvc.io.mavlink_link``); answers to a request go to its sender. pymavlink's ``mavfile`` bookkeeping (per
+source and per message id, unbounded) is not used: the device parses with the protocol object only.
 """
 
 from __future__ import annotations
@@ -19,27 +26,44 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+import tvc
 from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
 from tvc.errors import ConfigError
 from tvc.io.log import EventLog
+from tvc.io.mavlink_link import Address, UdpLink
 from tvc.io.worker import Worker
 from tvc.mechanism.gimbal_map import GimbalMap, euler_from_quaternion, quaternion_from_euler
 from tvc.mechanism.workspace import Workspace
 
-GIMBAL_DEVICE_INFORMATION = 283
-FLAG_RETRACT, FLAG_NEUTRAL, FLAG_ROLL_LOCK, FLAG_PITCH_LOCK, FLAG_YAW_LOCK = 1, 2, 4, 8, 16
-FLAG_YAW_IN_VEHICLE_FRAME, FLAG_YAW_IN_EARTH_FRAME = 32, 64
-FAIL_AT_PITCH_LIMIT, FAIL_AT_YAW_LIMIT, FAIL_ENCODER, FAIL_MOTOR, FAIL_SOFTWARE, FAIL_COMMS = 2, 4, 8, 32, 64, 128
-CAP_HAS_NEUTRAL, CAP_HAS_PITCH_AXIS, CAP_HAS_PITCH_FOLLOW, CAP_HAS_YAW_AXIS, CAP_HAS_YAW_FOLLOW = 2, 16, 32, 128, 256
-CAP_HAS_RETRACT = 1
+GIMBAL_DEVICE_INFORMATION: int = mavlink2.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION
+FLAG_RETRACT: int = mavlink2.GIMBAL_DEVICE_FLAGS_RETRACT
+FLAG_NEUTRAL: int = mavlink2.GIMBAL_DEVICE_FLAGS_NEUTRAL
+FLAG_YAW_LOCK: int = mavlink2.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+FLAG_YAW_IN_VEHICLE_FRAME: int = mavlink2.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME
+FLAG_YAW_IN_EARTH_FRAME: int = mavlink2.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
+FAIL_AT_PITCH_LIMIT: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
+FAIL_AT_YAW_LIMIT: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT
+FAIL_ENCODER: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_ENCODER_ERROR
+FAIL_MOTOR: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+FAIL_SOFTWARE: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
+FAIL_COMMS: int = mavlink2.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR
+CAPS: int = (
+    mavlink2.GIMBAL_DEVICE_CAP_FLAGS_HAS_RETRACT
+    | mavlink2.GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL
+    | mavlink2.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_AXIS
+    | mavlink2.GIMBAL_DEVICE_CAP_FLAGS_HAS_YAW_AXIS
+)
+VEHICLE_ATTITUDE_MAX_AGE_S = 0.5  # AUTOPILOT_STATE_FOR_GIMBAL_DEVICE comes at 50 Hz: older than this is stale
+_EARTH_FRAME_TEXT_INTERVAL_S = 5.0
 _MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
 _AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
 _FAULT_FLAGS = {
@@ -79,6 +103,21 @@ class _MAVLink(mavlink2.MAVLink):
             return False
         return bool(super().check_signature(msgbuf, srcSystem, srcComponent))
 
+    def parse_datagram(self, data: bytes) -> tuple[list[Any], int]:
+        """The messages of one datagram, parsed from a clean state, and how many bytes were left over
+        (a frame cut short); nothing carries over to the next datagram."""
+        self.reset_parser()
+        msgs = self.parse_buffer(data) or []
+        leftover = self.buf_len()
+        self.reset_parser()
+        return msgs, leftover
+
+    def reset_parser(self) -> None:
+        self.buf = bytearray()
+        self.buf_index = 0
+        self.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        self.have_prefix_error = False
+
 
 def mavlink2_connection(url: str, system_id: int, component_id: int) -> Any:
     """A pymavlink connection that speaks MAVLink 2 from the first byte, without touching os.environ.
@@ -97,6 +136,70 @@ def mavlink2_connection(url: str, system_id: int, component_id: int) -> Any:
 
 def _finite(*values: float) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+
+
+def mavlink_version(version: str) -> int:
+    """A version string as GIMBAL_DEVICE_INFORMATION's firmware_version/hardware_version carry it:
+    major in bits 0-7, minor 8-15, patch 16-23, dev 24-31 (``0.1.0`` → 0x00000100; ``1.2.3.dev4`` → 0x04030201)."""
+    parts = [int("".join(c for c in p if c.isdigit()) or 0) for p in version.split(".")[:4]]
+    parts += [0] * (4 - len(parts))
+    return sum(min(v, 255) << (8 * i) for i, v in enumerate(parts))
+
+
+def _wrap_pi(angle_rad: float) -> float:
+    return math.remainder(angle_rad, math.tau)
+
+
+class _Link(Protocol):
+    counters: Counter[str]
+    datagrams: bool
+
+    def receive(self) -> tuple[bytes, Address | None] | None: ...
+    def heard(self, addr: Address) -> None: ...
+    def write(self, buf: bytes) -> None: ...
+    def replying(self, addr: Address | None) -> AbstractContextManager[None]: ...
+    def wait(self, timeout_s: float) -> None: ...
+    def close(self) -> None: ...
+
+
+class _DatagramLink(UdpLink):
+    datagrams = True
+
+
+class _StreamLink:
+    """tcp or serial through pymavlink's ``mavfile`` (bytes only): a stream, so the parser keeps its state."""
+
+    datagrams = False
+
+    def __init__(self, url: str, system_id: int, component_id: int, parser: Callable[[], Any]) -> None:
+        self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id)
+        self.counters: Counter[str] = Counter()
+        self._parser = parser
+
+    def receive(self) -> tuple[bytes, Address | None] | None:
+        data = self.conn.recv(self._parser().bytes_needed())
+        return (bytes(data, "latin-1") if isinstance(data, str) else bytes(data), None) if data else None
+
+    def heard(self, addr: Address) -> None:
+        pass
+
+    def write(self, buf: bytes) -> None:
+        self.conn.write(buf)
+
+    def replying(self, addr: Address | None) -> AbstractContextManager[None]:
+        return nullcontext()
+
+    def wait(self, timeout_s: float) -> None:
+        self.conn.select(timeout_s)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _open_link(url: str, system_id: int, component_id: int, parser: Callable[[], Any]) -> _Link:
+    if url.split(":", 1)[0] in ("udpin", "udp", "udpout"):
+        return _DatagramLink(url)
+    return _StreamLink(url, system_id, component_id, parser)
 
 
 class GimbalDevice(Worker):
@@ -126,16 +229,22 @@ class GimbalDevice(Worker):
         self.log = log
         self.map = GimbalMap(self.mcfg.mount_rpy_deg)
         self.url = connection or self.mcfg.connection
-        self.counters: Counter[str] = Counter()
+        self.counters: Counter[str] = Counter(internal_errors=0)  # internal_errors: a handler raised (always shown)
         self.started_ns = time.monotonic_ns()
-        self.peer: tuple[int, int] | None = None
-        self.conn = mavlink2_connection(self.url, self.mcfg.system_id, self.mcfg.component_id)
+        self.link = _open_link(self.url, self.mcfg.system_id, self.mcfg.component_id, lambda: self.mav)
+        self.mav = _MAVLink(self.link, srcSystem=self.mcfg.system_id, srcComponent=self.mcfg.component_id)
+        self.mav.robust_parsing = True  # bad bytes become BAD_DATA messages (counted), not exceptions
         self.state_dir = Path(self.mcfg.state_dir)
         self._signing_ts_file = self.state_dir / "signing_timestamp"
         if self.mcfg.signing_key_file:
             self._setup_signing()
         self._was_fresh = False
         self._ever_fresh = False
+        self._vehicle_yaw_rad = math.nan  # heading from AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
+        self._vehicle_yaw_rate_rads = 0.0
+        self._vehicle_ns: int | None = None
+        self._earth_text_ns: int | None = None
+        self._sender: Address | None = None  # the address of the datagram being handled
 
     # ------------------------------------------------------------------ setup
     def _setup_signing(self) -> None:
@@ -161,9 +270,12 @@ class GimbalDevice(Worker):
             # asked for unsigned and for badly signed frames alike; the autopilot's heartbeats may be unsigned
             return not required or msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT
 
-        self.conn.setup_signing(
-            key, sign_outgoing=True, allow_unsigned_callback=allow_unsigned, initial_timestamp=max(saved + 1, now_ts), link_id=0
-        )
+        signing = self.mav.signing  # as pymavlink's mavfile.setup_signing does it
+        signing.secret_key = key
+        signing.sign_outgoing = True
+        signing.allow_unsigned_callback = allow_unsigned
+        signing.link_id = 0
+        signing.timestamp = max(saved + 1, now_ts)
 
     def _limits(self, tilt_max_rad: float) -> dict[str, float]:
         """Pitch and yaw reach along each axis (the set is not a box: these are its extremes on the axes),
@@ -182,32 +294,20 @@ class GimbalDevice(Worker):
 
     def _after_stop(self) -> None:
         self._persist_signing()
-        self.conn.close()
+        self.link.close()
 
     # ------------------------------------------------------------------ loop
     def _run(self) -> None:
-        """Drain what came, do the periodic sends that are due, then block on the link until the next one.
+        """Handle what came, do the periodic sends that are due, then block on the link until the next one.
 
-        The thread wakes only for a message or a due send (at most ``_MAX_WAIT_S`` apart), not at a polling
+        The thread wakes only for a datagram or a due send (at most ``_MAX_WAIT_S`` apart), not at a polling
         rate: it shares the interpreter with the control loop.
         """
         hb_period = 1.0 / self.mcfg.heartbeat_rate_hz
         next_hb = next_status = time.monotonic()
         next_persist = time.monotonic() + 10.0
         while not self._stop.is_set():
-            try:
-                msg = self.conn.recv_match(blocking=False)
-            except (OSError, ValueError) as exc:  # a broken link or undecodable bytes: counted, never fatal
-                self.counters["receive_errors"] += 1
-                self.log.event("mavlink_receive_failed", level="warning", error=str(exc))
-                time.sleep(0.05)
-                msg = None
-            if msg is not None:
-                try:
-                    self._handle(msg)
-                except Exception as exc:  # a bug or an odd message must never stop the endpoint
-                    self.counters["internal_errors"] += 1
-                    self.log.event("mavlink_handler_failed", level="error", message=msg.get_type(), error=repr(exc))
+            got = self._receive_one()
             now = time.monotonic()
             status = self.status()
             if now >= next_hb:
@@ -221,21 +321,62 @@ class GimbalDevice(Worker):
             if now >= next_persist:
                 next_persist = now + 10.0
                 self._persist_signing()
-            if msg is None:
+            if not got:
                 due = min(next_hb, next_status if status else now + _MAX_WAIT_S)  # no status yet: nothing to report
-                self.conn.select(min(max(due - now, 0.0), _MAX_WAIT_S))
+                self.link.wait(min(max(due - now, 0.0), _MAX_WAIT_S))
+
+    def _receive_one(self) -> bool:
+        """Read one datagram (or one read of a stream) and handle its messages; False when nothing came."""
+        try:
+            got = self.link.receive()
+        except OSError as exc:  # a broken link: counted, never fatal
+            self.counters["receive_errors"] += 1
+            self.log.limited("mavlink_receive_failed", "mavlink_receive_failed", error=str(exc))
+            time.sleep(0.05)
+            return False
+        if got is None:
+            return False
+        data, self._sender = got
+        try:
+            if self.link.datagrams:
+                msgs, leftover = self.mav.parse_datagram(data)
+                if leftover:
+                    self.counters["truncated_datagram"] += 1
+            else:
+                msgs = self.mav.parse_buffer(data) or []
+        except Exception as exc:  # pymavlink's parser must never stop the endpoint either
+            self.counters["internal_errors"] += 1
+            self.log.limited("mavlink_parse_failed", "mavlink_parse_failed", level="error", error=repr(exc))
+            return True
+        for msg in msgs:
+            try:
+                self._handle(msg)
+            except Exception as exc:  # a bug or an odd message must never stop the endpoint
+                self.counters["internal_errors"] += 1
+                self.log.limited(
+                    f"mavlink_handler_failed:{msg.get_type()}",
+                    "mavlink_handler_failed",
+                    level="error",
+                    message=msg.get_type(),
+                    error=repr(exc),
+                )
+        self._sender = None
+        return True
 
     def _send(self, fn: Callable[[dict[str, Any]], None], status: dict[str, Any]) -> None:
         try:
             fn(status)
-        except OSError as exc:  # no peer yet (udpin) or the link is down: try again next time
+        except OSError as exc:  # the link is down: try again next time
             self.counters["send_errors"] += 1
-            if self.counters["send_errors"] in (1, 100):
-                self.log.event("mavlink_send_failed", level="warning", error=str(exc))
+            self.log.limited("mavlink_send_failed", "mavlink_send_failed", error=str(exc))
+
+    def _reply(self) -> AbstractContextManager[None]:
+        """Sends within go to the sender of the message being handled only."""
+        return self.link.replying(self._sender)
 
     def _persist_signing(self) -> None:
-        signing = getattr(self.conn.mav, "signing", None)
-        if signing is None or not getattr(signing, "secret_key", None):
+        signing = self.mav.signing
+        if not signing.secret_key:
             return
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
@@ -255,11 +396,12 @@ class GimbalDevice(Worker):
             system_status = mavlink2.MAV_STATE_ACTIVE if status.get("setpoint_fresh") else mavlink2.MAV_STATE_STANDBY
         else:
             system_status = _SYSTEM_STATUS.get(state, mavlink2.MAV_STATE_BOOT)
-        self.conn.mav.heartbeat_send(mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status)
+        self.mav.heartbeat_send(mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, system_status)
 
     def _attitude_status(self, status: dict[str, Any]) -> None:
+        """Broadcast (target 0/0) as the message definition says: ArduPilot's router hands the mount driver only
+        what is addressed to 0 or to the autopilot. Yaw is relative to the vehicle (YAW_IN_VEHICLE_FRAME)."""
         est = status.get("estimate")
-        flags = 0
         if est is None:
             q = (math.nan,) * 4
         else:
@@ -273,11 +415,11 @@ class GimbalDevice(Worker):
             failure |= self._limit_flags(lim)
         if status.get("state") == "estop":
             failure |= FAIL_MOTOR
-        self.conn.mav.gimbal_device_attitude_status_send(
-            self.peer[0] if self.peer else 0,
-            self.peer[1] if self.peer else 0,
+        self.mav.gimbal_device_attitude_status_send(
+            0,
+            0,
             self._boot_ms(),
-            flags,
+            FLAG_YAW_IN_VEHICLE_FRAME,
             list(q),
             math.nan,
             math.nan,
@@ -303,16 +445,16 @@ class GimbalDevice(Worker):
     def _information(self) -> None:
         tilt_max_deg = self.status().get("tilt_max_deg", self.cfg.limits.tilt_max_deg)
         lim = self._limits(math.radians(tilt_max_deg))
-        caps = CAP_HAS_RETRACT | CAP_HAS_NEUTRAL | CAP_HAS_PITCH_AXIS | CAP_HAS_YAW_AXIS
-        self.conn.mav.gimbal_device_information_send(
+        version = mavlink_version(tvc.__version__)
+        self.mav.gimbal_device_information_send(
             self._boot_ms(),
             b"tvc",
             b"3-RPS vectored thruster",
             b"",
-            0x00010000,
-            0x00010000,
+            version,
+            version,
             0,
-            caps,
+            CAPS,
             0,
             0.0,
             0.0,
@@ -322,6 +464,9 @@ class GimbalDevice(Worker):
             lim["yaw_max"],
             0,
         )
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self._send(lambda _: self.mav.statustext_send(severity, text.encode()[:50]), {})
 
     def _link_text(self, status: dict[str, Any]) -> None:
         fresh = bool(status.get("setpoint_fresh"))
@@ -336,12 +481,7 @@ class GimbalDevice(Worker):
             timeout_s = status.get("setpoint_timeout_s", self.cfg.control.setpoint_timeout_s)
             text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout}"
         self.log.event("setpoint_link", fresh=fresh, origin=origin)
-        self._send(
-            lambda _: self.conn.mav.statustext_send(
-                mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text.encode()
-            ),
-            status,
-        )
+        self._statustext(mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text)
 
     # ------------------------------------------------------------------ incoming
     def _for_me(self, msg: Any) -> bool:
@@ -359,13 +499,13 @@ class GimbalDevice(Worker):
         if kind.startswith("UNKNOWN_"):
             self.counters["unknown_message"] += 1
             return
-        if kind == "HEARTBEAT":
-            if msg.get_srcComponent() != self.mcfg.component_id:
-                self.peer = (msg.get_srcSystem(), msg.get_srcComponent())
-            return
+        if self._sender is not None:
+            self.link.heard(self._sender)  # a valid message: its sender is a peer (bounded, expires when silent)
         handler = {
             "COMMAND_LONG": self._command,
+            "COMMAND_INT": self._command,
             "GIMBAL_DEVICE_SET_ATTITUDE": self._set_attitude,
+            "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE": self._vehicle_state,
             "PARAM_REQUEST_LIST": self._param_list,
             "PARAM_REQUEST_READ": self._param_read,
             "PARAM_SET": self._param_set,
@@ -378,15 +518,18 @@ class GimbalDevice(Worker):
         handler(msg)
 
     def _ack(self, msg: Any, result: int) -> None:
-        self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        with self._reply():
+            self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
     def _command(self, msg: Any) -> None:
+        """COMMAND_LONG and COMMAND_INT alike: the same commands, params and ACKs (param1 is a float in both)."""
         if not self._for_me(msg):
             return
         if msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
             if int(msg.param1) == GIMBAL_DEVICE_INFORMATION:
                 self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED)
-                self._information()
+                with self._reply():
+                    self._information()
             else:
                 self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
         elif msg.command == mavlink2.MAV_CMD_DO_FLIGHTTERMINATION:
@@ -404,6 +547,34 @@ class GimbalDevice(Worker):
             self.counters["unsupported_command"] += 1
             self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED)
 
+    def _vehicle_state(self, msg: Any) -> None:
+        """AUTOPILOT_STATE_FOR_GIMBAL_DEVICE from the vehicle's own system: its heading, for earth-frame yaw."""
+        if not self._for_me(msg):
+            return
+        if msg.get_srcSystem() != self.mcfg.system_id:
+            self.counters["vehicle_state_other_system"] += 1
+            return
+        q = tuple(float(v) for v in msg.q)
+        norm = math.sqrt(sum(v * v for v in q)) if _finite(*q) else math.nan
+        if not abs(norm - 1.0) <= _UNIT_TOLERANCE:
+            self.counters["vehicle_state_invalid"] += 1
+            return
+        self._vehicle_yaw_rad = euler_from_quaternion(tuple(v / norm for v in q))[2]  # type: ignore[arg-type]
+        rate = float(msg.angular_velocity_z)
+        self._vehicle_yaw_rate_rads = rate if _finite(rate) else 0.0
+        self._vehicle_ns = time.monotonic_ns()
+        self.counters["vehicle_state"] += 1
+
+    def _vehicle_fresh(self, now_ns: int) -> bool:
+        return self._vehicle_ns is not None and now_ns - self._vehicle_ns <= VEHICLE_ATTITUDE_MAX_AGE_S * 1e9
+
+    def _refuse_earth_frame(self, now_ns: int) -> None:
+        """Counted in the mailbox; a STATUSTEXT names why (the first time, then at most every few seconds)."""
+        self.mailbox.reject("mavlink_earth_frame_no_vehicle_attitude")
+        if self._earth_text_ns is None or now_ns - self._earth_text_ns >= _EARTH_FRAME_TEXT_INTERVAL_S * 1e9:
+            self._earth_text_ns = now_ns
+            self._statustext(mavlink2.MAV_SEVERITY_WARNING, "TVC earth-frame yaw refused: no vehicle attitude")
+
     def _set_attitude(self, msg: Any) -> None:
         if not self._for_me(msg):
             return
@@ -412,8 +583,12 @@ class GimbalDevice(Worker):
         if flags & (FLAG_RETRACT | FLAG_NEUTRAL):
             self.mailbox.put(Setpoint(SetpointMode.NEUTRAL, now, "mavlink"))
             return
-        if flags & FLAG_YAW_IN_EARTH_FRAME:
-            self.mailbox.reject("mavlink_earth_frame")  # the device knows no vehicle attitude
+        # yaw relative to North: YAW_IN_EARTH_FRAME, or (as ArduPilot marks it) YAW_LOCK without a frame flag
+        earth = bool(flags & FLAG_YAW_IN_EARTH_FRAME) or (
+            bool(flags & FLAG_YAW_LOCK) and not flags & (FLAG_YAW_IN_VEHICLE_FRAME | FLAG_YAW_IN_EARTH_FRAME)
+        )
+        if earth and not self._vehicle_fresh(now):
+            self._refuse_earth_frame(now)
             return
         q = tuple(float(v) for v in msg.q)
         rates = (float(msg.angular_velocity_x), float(msg.angular_velocity_y), float(msg.angular_velocity_z))
@@ -423,18 +598,21 @@ class GimbalDevice(Worker):
                 self.mailbox.reject("mavlink_not_unit_quaternion")
                 return
             _, pitch, yaw = euler_from_quaternion(tuple(v / norm for v in q))  # type: ignore[arg-type]
+            if earth:
+                yaw = _wrap_pi(yaw - self._vehicle_yaw_rad)
             a, b = self.map.tilt_for(pitch, yaw)
             self.mailbox.put(Setpoint(SetpointMode.ANGLE, now, "mavlink", a, b))
         elif all(math.isnan(v) for v in q) and _finite(rates[1], rates[2]):
+            yaw_rate = rates[2] - self._vehicle_yaw_rate_rads if earth else rates[2]
             st = self.status().get("limited") or {"alpha_deg": 0.0, "beta_deg": 0.0}
-            da, db = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], rates[2])
+            da, db = self.map.rates_for(math.radians(st["alpha_deg"]), math.radians(st["beta_deg"]), rates[1], yaw_rate)
             self.mailbox.put(Setpoint(SetpointMode.RATE, now, "mavlink", alpha_rate_rads=da, beta_rate_rads=db))
         else:
             self.mailbox.reject("mavlink_no_valid_attitude")
 
     def _param_value(self, name: str, index: int) -> None:
         value = self.params.get(name)
-        self.conn.mav.param_value_send(
+        self.mav.param_value_send(
             name.encode(),
             float(value if value is not None else math.nan),
             mavlink2.MAV_PARAM_TYPE_REAL32,
@@ -445,8 +623,9 @@ class GimbalDevice(Worker):
     def _param_list(self, msg: Any) -> None:
         if not self._for_me(msg):
             return
-        for i, name in enumerate(self.params.names()):
-            self._param_value(name, i)
+        with self._reply():
+            for i, name in enumerate(self.params.names()):
+                self._param_value(name, i)
 
     def _param_read(self, msg: Any) -> None:
         if not self._for_me(msg):
@@ -457,9 +636,11 @@ class GimbalDevice(Worker):
         if msg.param_index >= 0 and msg.param_index < len(names):
             name = names[msg.param_index]
         if name in names:
-            self._param_value(name, names.index(name))
+            with self._reply():
+                self._param_value(name, names.index(name))
 
     def _param_set(self, msg: Any) -> None:
+        """Answered with a PARAM_VALUE to every peer (the parameter protocol broadcasts a change)."""
         if not self._for_me(msg):
             return
         names = self.params.names()
@@ -475,10 +656,17 @@ class GimbalDevice(Worker):
             self.log.event("param_set", name=name, value=float(msg.param_value))
         self._param_value(name, names.index(name))
 
+    def peers(self) -> list[Address]:
+        """Where the periodic output goes now (configured peers, then the live ones)."""
+        return self.link.targets() if isinstance(self.link, UdpLink) else []
+
     def snapshot_counters(self) -> dict[str, int]:
         out = dict(self.counters)
-        signing = getattr(self.conn.mav, "signing", None)
-        if signing is not None and getattr(signing, "secret_key", None):
+        out.update(self.link.counters)
+        if isinstance(self.link, UdpLink):
+            out["peers"] = len(self.link.peers)
+        signing = self.mav.signing
+        if signing.secret_key:
             out["signing_rejected"] = int(signing.reject_count)
             out["signed_ok"] = int(signing.goodsig_count)
         return out
