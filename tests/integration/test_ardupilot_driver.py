@@ -1,0 +1,233 @@
+"""ArduPilot's mount driver for MAVLink gimbal devices (MNT1_TYPE 6: AP_Mount_Gremsy in 4.5/4.6, AP_Mount_MAVLink on
+master) played as its source describes (../shared/design/ardupilot-mount-driver.md), over real UDP on loopback
+against the running service with simulated actuators.
+
+What is played, on one link: ArduSub's HEARTBEAT (MAV_TYPE_SUBMARINE) and, just after it, the GCS heartbeat
+(255/190) ArduPilot forwards; REQUEST_MESSAGE(283) at most once a second until GIMBAL_DEVICE_INFORMATION (the
+ACK ignored); then the 50 Hz update: AUTOPILOT_STATE_FOR_GIMBAL_DEVICE and one GIMBAL_DEVICE_SET_ATTITUDE per
+update (two for the 4.5 retract). What is judged as ArduPilot does: a status is processed only if addressed to
+system 0 or to the autopilot's own (MAVLink_routing.cpp), and the mount is healthy while the last processed
+status is at most 1 s old and carries none of ENCODER, POWER, MOTOR, SOFTWARE, COMMS. (The 10 s wait after
+boot before the driver looks for the gimbal is not played.)
+"""
+
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from tests.integration.test_mavlink import Device
+from tvc.io.mavlink_device import mavlink2_connection
+from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_euler
+
+NAN = math.nan
+AUTOPILOT = (1, 1)
+GIMBAL = (1, 154)
+EARTH_FRAME = mav.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | mav.GIMBAL_DEVICE_FLAGS_PITCH_LOCK | mav.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+CRITICAL = (
+    mav.GIMBAL_DEVICE_ERROR_FLAGS_ENCODER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_POWER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR
+)
+RC_RATE_RADS = math.radians(30.0)  # MNT1_RC_RATE = 30 °/s: ArduSub's tilt/pan buttons
+UPDATE_S = 0.02  # the 50 Hz update
+HEALTH_AGE_S = 1.0
+
+
+def angle(pitch_deg, yaw_deg, flags=0):
+    """Quaternion::from_euler (ZYX), rates NaN; flags 0 (body-frame yaw) or 28 (earth-frame yaw)."""
+    return flags, list(quaternion_from_euler(0.0, math.radians(pitch_deg), math.radians(yaw_deg))), (NAN, NAN, NAN)
+
+
+def rate(pitch_rads, yaw_rads, flags=0):
+    return flags, [NAN] * 4, (0.0, pitch_rads, yaw_rads)
+
+
+RETRACT = (mav.GIMBAL_DEVICE_FLAGS_RETRACT, [NAN] * 4, (0.0, 0.0, 0.0))
+
+
+class ArduPilotMount:
+    """The autopilot side of one link: the driver's sends, its router's rule and its health rule."""
+
+    def __init__(self, port):
+        self.c = mavlink2_connection(f"udpout:127.0.0.1:{port}", *AUTOPILOT)
+        self.gcs = mav.MAVLink(self.c, srcSystem=255, srcComponent=190)  # forwarded as is, on the same link
+        self.info = None
+        self.requests = []  # times of the REQUEST_MESSAGE sends
+        self.last_request = -math.inf
+        self.next_heartbeat = -math.inf
+        self.status = None  # the last processed status
+        self.status_at = None
+        self.routed_away = 0  # statuses ArduPilot's router would have forwarded elsewhere
+        self.processed = 0
+        self.unhealthy = []  # (time, why) of every update at which the mount was not healthy
+        self.heading_rad = 0.0
+        self.send_vehicle_state = True  # AUTOPILOT_STATE_FOR_GIMBAL_DEVICE, once informed
+
+    def _receive(self, until):
+        while True:
+            m = self.c.recv_match(blocking=True, timeout=max(0.0, until - time.monotonic()))
+            if m is None:
+                return
+            kind = m.get_type()
+            if kind == "GIMBAL_DEVICE_INFORMATION" and (m.get_srcSystem(), m.get_srcComponent()) == GIMBAL:
+                if self.info is None:
+                    self.info, self.info_at = m, time.monotonic()
+            elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                if m.target_system not in (0, AUTOPILOT[0]):  # MAVLink_routing.cpp: forwarded, never seen locally
+                    self.routed_away += 1
+                elif (m.get_srcSystem(), m.get_srcComponent()) == GIMBAL:
+                    self.status, self.status_at = m, time.monotonic()
+                    self.processed += 1
+
+    def healthy(self, now):
+        if self.info is None or self.status is None:
+            return False, "not found or not informed"
+        if now - self.status_at > HEALTH_AGE_S:
+            return False, f"no status for {now - self.status_at:.2f} s"
+        if self.status.failure_flags & CRITICAL:
+            return False, f"failure_flags {self.status.failure_flags}"
+        return True, ""
+
+    def update(self, targets, check_health=True):
+        """One 50 Hz update of the driver: heartbeats when due, the request loop or the target stream."""
+        now = time.monotonic()
+        if now >= self.next_heartbeat:
+            self.next_heartbeat = now + 1.0
+            self.c.mav.heartbeat_send(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mav.MAV_STATE_ACTIVE)
+            self.gcs.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+        if self.info is None:
+            if now - self.last_request >= 1.0:
+                self.last_request = now
+                self.requests.append(now)
+                self.c.mav.command_long_send(*GIMBAL, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
+            return
+        if self.send_vehicle_state:
+            q = list(quaternion_from_euler(0.0, 0.0, self.heading_rad))
+            self.c.mav.autopilot_state_for_gimbal_device_send(
+                AUTOPILOT[0], 0, int(now * 1e6) & 0xFFFFFFFFFFFFFFFF, q, 0, 0.0, 0.0, 0.0, 0, NAN, 0, 0, 0.0
+            )
+        for flags, q, rates in targets:
+            self.c.mav.gimbal_device_set_attitude_send(*GIMBAL, flags, q, *rates)
+        if check_health:
+            ok, why = self.healthy(now)
+            if not ok:
+                self.unhealthy.append((now, why))
+
+    def run(self, seconds, targets, check_health=True):
+        """``targets``: the messages of every update (a list), or a function of the time since the start."""
+        start = time.monotonic()
+        next_update = start
+        while (now := time.monotonic()) < start + seconds:
+            if now >= next_update:
+                next_update += UPDATE_S
+                self.update(targets(now - start) if callable(targets) else targets, check_health)
+            self._receive(min(next_update, start + seconds))
+
+    def reported(self):
+        """(pitch, yaw) in degrees as ArduPilot logs them: Euler ZYX, body-frame yaw."""
+        _, pitch, yaw = euler_from_quaternion(tuple(self.status.q))
+        return math.degrees(pitch), math.degrees(yaw)
+
+
+def assert_at(mount, pitch_deg, yaw_deg, what):
+    pitch, yaw = mount.reported()
+    assert pitch == pytest.approx(pitch_deg, abs=0.5) and yaw == pytest.approx(yaw_deg, abs=0.5), (what, pitch, yaw)
+
+
+def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path):
+    with Device(tmp_path) as d:
+        mount = ArduPilotMount(d.port)
+        t0 = time.monotonic()
+        mount.run(6.0, [], check_health=False)  # discovery: the request loop until the information comes
+        assert mount.info is not None, "no GIMBAL_DEVICE_INFORMATION"
+        found_after_s = mount.info_at - t0
+        assert len(mount.requests) <= found_after_s + 1.0  # at most once a second
+        assert all(b - a >= 0.99 for a, b in zip(mount.requests, mount.requests[1:]))
+        # MNT1 limits: the information's, rounded to whole degrees toward zero
+        lim = {k: int(math.degrees(getattr(mount.info, k))) for k in ("pitch_min", "pitch_max", "yaw_min", "yaw_max")}
+        assert lim["pitch_max"] >= 14 and lim["yaw_max"] >= 14 and lim["pitch_min"] <= -14 and lim["yaw_min"] <= -14
+        fw = mount.info.firmware_version
+        assert [fw & 0xFF, fw >> 8 & 0xFF, fw >> 16 & 0xFF] == [0, 1, 0]  # tvc 0.1.0 as "fw:0.1.0.0"
+
+        # ArduSub's default: RC targeting, MNT1_RC_RATE 30 °/s; a 50 Hz stream of zeros, a button held for a while
+        mount.run(1.0, [rate(0.0, 0.0)])
+        assert_at(mount, 0.0, 0.0, "rate 0 holds neutral")
+        pitch0, yaw0 = mount.reported()
+        held = {}
+
+        def button(t, axis, sign, hold_s):
+            if t < hold_s:
+                held.setdefault("first", time.monotonic())
+                held["last"] = time.monotonic()
+                return [rate(sign * RC_RATE_RADS, 0.0) if axis == "pitch" else rate(0.0, sign * RC_RATE_RADS)]
+            held.setdefault("released", time.monotonic())
+            return [rate(0.0, 0.0)]
+
+        mount.run(1.4, lambda t: button(t, "pitch", +1, 0.4))
+        travel = 30.0 * (held["released"] - held["first"])  # what the stream asked for: 30 °/s while held
+        assert 11.0 < travel < 13.5
+        pitch1, yaw1 = mount.reported()
+        assert pitch1 - pitch0 == pytest.approx(travel, abs=0.5) and yaw1 == pytest.approx(yaw0, abs=0.5)
+        held.clear()
+        mount.run(1.3, lambda t: button(t, "yaw", -1, 0.3))
+        travel = -30.0 * (held["released"] - held["first"])
+        pitch2, yaw2 = mount.reported()
+        assert yaw2 - yaw1 == pytest.approx(travel, abs=0.5) and pitch2 == pytest.approx(pitch1, abs=0.5)
+
+        # MAVLink targeting: an angle, body-frame yaw (flags 0)
+        mount.run(1.5, [angle(-10.0, 8.0)])
+        assert_at(mount, -10.0, 8.0, "angle")
+        assert mount.status.flags & mav.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME
+
+        # earth-frame yaw (flags 28) at a heading of 32.6°: 38.6° from North is 6° right of the nose
+        mount.heading_rad = math.radians(32.6)
+        mount.run(1.5, [angle(5.0, 38.6, EARTH_FRAME)])
+        assert_at(mount, 5.0, 6.0, "earth-frame yaw")
+        mount.heading_rad = math.radians(-20.0)  # the vehicle turns: the thruster keeps pointing at 38.6° from North
+        mount.run(1.5, [angle(5.0, -12.0, EARTH_FRAME)])
+        assert_at(mount, 5.0, 8.0, "earth-frame yaw after a turn")
+
+        # RETRACT as 4.5/4.6 send it: the retract message, then an angle-0 message with flags 0, every update
+        mount.run(1.5, [RETRACT, angle(0.0, 0.0)])
+        assert_at(mount, 0.0, 0.0, "retract (4.5)")
+        mount.run(1.5, [angle(8.0, -6.0)])
+        assert_at(mount, 8.0, -6.0, "angle")
+        mount.run(1.5, [RETRACT])  # master: the retract message only
+        assert_at(mount, 0.0, 0.0, "retract (master)")
+        mount.run(1.5, [angle(-6.0, 4.0)])
+        mount.run(1.5, [angle(0.0, 0.0)])  # NEUTRAL: MNT1_NEUTRAL_x (0, 0, 0) as an angle, flags 0
+        assert_at(mount, 0.0, 0.0, "neutral")
+
+        assert mount.unhealthy == [], mount.unhealthy[:5]  # "Mount: not healthy" never
+        assert mount.routed_away == 0 and mount.processed >= 150  # 10 Hz, every status reaches the mount driver
+        rejected = d.counters()["setpoints"]
+        assert not any(k.startswith("rejected_") for k in rejected), rejected
+        assert d.service.status()["rejected"]["mavlink"]["internal_errors"] == 0
+        mount.c.close()
+
+
+def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tmp_path):
+    with Device(tmp_path) as d:
+        mount = ArduPilotMount(d.port)
+        mount.send_vehicle_state = False
+        mount.run(3.0, [], check_health=False)
+        assert mount.info is not None
+        mount.run(1.5, [angle(6.0, 4.0)])
+        texts = []
+        start = time.monotonic()
+        while time.monotonic() < start + 1.5:  # earth-frame targets, no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
+            for flags, q, rates in (angle(5.0, 38.6, EARTH_FRAME), angle(6.0, 4.0)):
+                mount.c.mav.gimbal_device_set_attitude_send(*GIMBAL, flags, q, *rates)
+            m = mount.c.recv_match(type=["STATUSTEXT", "GIMBAL_DEVICE_ATTITUDE_STATUS"], blocking=True, timeout=UPDATE_S)
+            if m is not None and m.get_type() == "STATUSTEXT":
+                texts.append(m.text)
+            elif m is not None:
+                mount.status = m
+        assert_at(mount, 6.0, 4.0, "the refused target does not move the thruster")
+        assert "TVC earth-frame yaw refused: no vehicle attitude" in texts
+        assert d.counters()["setpoints"]["rejected_mavlink_earth_frame_no_vehicle_attitude"] >= 50
+        mount.c.close()
