@@ -65,6 +65,7 @@ CAPS: int = (
 VEHICLE_ATTITUDE_MAX_AGE_S = 0.5  # AUTOPILOT_STATE_FOR_GIMBAL_DEVICE comes at 50 Hz: older than this is stale
 _EARTH_FRAME_TEXT_INTERVAL_S = 5.0
 _MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees a stop request)
+_MAX_BATCH = 64  # datagrams handled before the periodic sends are looked at again
 _AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
 _FAULT_FLAGS = {
     "silent": FAIL_COMMS,
@@ -307,7 +308,11 @@ class GimbalDevice(Worker):
         next_hb = next_status = time.monotonic()
         next_persist = time.monotonic() + 10.0
         while not self._stop.is_set():
-            got = self._receive_one()
+            got = False
+            for _ in range(_MAX_BATCH):  # what has come, up to a batch; then the periodic sends get their turn
+                if not self._receive_one():
+                    break
+                got = True
             now = time.monotonic()
             status = self.status()
             if now >= next_hb:
@@ -337,6 +342,7 @@ class GimbalDevice(Worker):
         if got is None:
             return False
         data, self._sender = got
+        self.counters["datagrams" if self.link.datagrams else "reads"] += 1
         try:
             if self.link.datagrams:
                 msgs, leftover = self.mav.parse_datagram(data)
