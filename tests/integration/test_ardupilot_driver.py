@@ -17,8 +17,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from tests.integration.test_mavlink import Device
-from tvc.io.mavlink_device import mavlink2_connection
+from tests.integration.test_mavlink import Autopilot, Device, discover, of
+from tvc.io.mavlink_device import mavlink2_connection, mavlink_version
 from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan
@@ -231,3 +231,47 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
         assert "TVC earth-frame yaw refused: no vehicle attitude" in texts
         assert d.counters()["setpoints"]["rejected_mavlink_earth_frame_no_vehicle_attitude"] >= 50
         mount.c.close()
+
+
+def test_command_int_is_handled_like_command_long(tmp_path):
+    with Device(tmp_path) as d:
+        ap = Autopilot(d.port)
+        discover(ap)
+
+        def ask(kind, command, param1):
+            if kind == "long":
+                ap.c.mav.command_long_send(*GIMBAL, command, 0, param1, 0, 0, 0, 0, 0, 0)
+            else:
+                ap.c.mav.command_int_send(*GIMBAL, mav.MAV_FRAME_GLOBAL, command, 0, 0, param1, 0, 0, 0, 0, 0, 0.0)
+            msgs = ap.collect(0.6, every=lambda: ap.set_attitude(3.0, 0.0))
+            acks = [m.result for m in of(msgs, "COMMAND_ACK") if m.command == command]
+            return acks, len(of(msgs, "GIMBAL_DEVICE_INFORMATION")), d.service.core.state.value
+
+        asked = [
+            (mav.MAV_CMD_REQUEST_MESSAGE, 283),
+            (mav.MAV_CMD_REQUEST_MESSAGE, 33),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 1.0),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, NAN),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 0.0),
+            (mav.MAV_CMD_DO_SET_SERVO, 1),
+        ]
+        answers = {kind: [ask(kind, c, p) for c, p in asked] for kind in ("long", "int")}
+        assert answers["int"] == answers["long"]
+        assert [a[0] for a in answers["int"]] == [
+            [mav.MAV_RESULT_ACCEPTED],
+            [mav.MAV_RESULT_UNSUPPORTED],
+            [mav.MAV_RESULT_ACCEPTED],
+            [mav.MAV_RESULT_DENIED],
+            [mav.MAV_RESULT_ACCEPTED],
+            [mav.MAV_RESULT_UNSUPPORTED],
+        ]
+        assert answers["int"][0][1] == 1 and answers["int"][2][2] == "estop" and answers["int"][4][2] == "active"
+        ap.close()
+
+
+@pytest.mark.parametrize(
+    "version, encoded",
+    [("0.1.0", 0x00000100), ("1.2.3", 0x00030201), ("2.10.7.4", 0x04070A02), ("1.2.3.dev4", 0x04030201), ("3", 3)],
+)
+def test_versions_are_encoded_as_mavlink_defines_them(version, encoded):
+    assert mavlink_version(version) == encoded
