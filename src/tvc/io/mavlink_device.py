@@ -505,7 +505,7 @@ class GimbalDevice(Worker):
         if kind.startswith("UNKNOWN_"):
             self.counters["unknown_message"] += 1
             return
-        if self._sender is not None:
+        if self._sender is not None and (msg.get_signed() or not self.mcfg.signing_required):
             self.link.heard(self._sender)  # a valid message: its sender is a peer (bounded, expires when silent)
         handler = {
             "COMMAND_LONG": self._command,
