@@ -24,6 +24,7 @@ from tvc.mechanism.gimbal_map import euler_from_quaternion, quaternion_from_eule
 NAN = math.nan
 AUTOPILOT = (1, 1)
 GIMBAL = (1, 154)
+INFORMATION = mav.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION
 EARTH_FRAME = mav.GIMBAL_DEVICE_FLAGS_ROLL_LOCK | mav.GIMBAL_DEVICE_FLAGS_PITCH_LOCK | mav.GIMBAL_DEVICE_FLAGS_YAW_LOCK
 CRITICAL = (
     mav.GIMBAL_DEVICE_ERROR_FLAGS_ENCODER_ERROR
@@ -103,7 +104,7 @@ class ArduPilotMount:
             if now - self.last_request >= 1.0:
                 self.last_request = now
                 self.requests.append(now)
-                self.c.mav.command_long_send(*GIMBAL, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
+                self.c.mav.command_long_send(*GIMBAL, mav.MAV_CMD_REQUEST_MESSAGE, 0, INFORMATION, 0, 0, 0, 0, 0, 0)
             return
         if self.send_vehicle_state:
             q = list(quaternion_from_euler(0.0, 0.0, self.heading_rad))
@@ -117,11 +118,11 @@ class ArduPilotMount:
             if not ok:
                 self.unhealthy.append((now, why))
 
-    def run(self, seconds, targets, check_health=True):
+    def run(self, seconds, targets, check_health=True, until=None):
         """``targets``: the messages of every update (a list), or a function of the time since the start."""
         start = time.monotonic()
         next_update = start
-        while (now := time.monotonic()) < start + seconds:
+        while (now := time.monotonic()) < start + seconds and not (until and until()):
             if now >= next_update:
                 next_update += UPDATE_S
                 self.update(targets(now - start) if callable(targets) else targets, check_health)
@@ -142,7 +143,8 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path):
     with Device(tmp_path) as d:
         mount = ArduPilotMount(d.port)
         t0 = time.monotonic()
-        mount.run(6.0, [], check_health=False)  # discovery: the request loop until the information comes
+        # discovery: the request loop until the information (and the first status) has come
+        mount.run(6.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
         assert mount.info is not None, "no GIMBAL_DEVICE_INFORMATION"
         found_after_s = mount.info_at - t0
         assert len(mount.requests) <= found_after_s + 1.0  # at most once a second
@@ -214,7 +216,7 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
     with Device(tmp_path) as d:
         mount = ArduPilotMount(d.port)
         mount.send_vehicle_state = False
-        mount.run(3.0, [], check_health=False)
+        mount.run(3.0, [], check_health=False, until=lambda: mount.info is not None)
         assert mount.info is not None
         mount.run(1.5, [angle(6.0, 4.0)])
         texts = []
@@ -243,13 +245,13 @@ def test_command_int_is_handled_like_command_long(tmp_path):
                 ap.c.mav.command_long_send(*GIMBAL, command, 0, param1, 0, 0, 0, 0, 0, 0)
             else:
                 ap.c.mav.command_int_send(*GIMBAL, mav.MAV_FRAME_GLOBAL, command, 0, 0, param1, 0, 0, 0, 0, 0, 0.0)
-            msgs = ap.collect(0.6, every=lambda: ap.set_attitude(3.0, 0.0))
+            msgs = ap.collect(0.4, every=lambda: ap.set_attitude(3.0, 0.0))
             acks = [m.result for m in of(msgs, "COMMAND_ACK") if m.command == command]
             return acks, len(of(msgs, "GIMBAL_DEVICE_INFORMATION")), d.service.core.state.value
 
         asked = [
-            (mav.MAV_CMD_REQUEST_MESSAGE, 283),
-            (mav.MAV_CMD_REQUEST_MESSAGE, 33),
+            (mav.MAV_CMD_REQUEST_MESSAGE, INFORMATION),
+            (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT),
             (mav.MAV_CMD_DO_FLIGHTTERMINATION, 1.0),
             (mav.MAV_CMD_DO_FLIGHTTERMINATION, NAN),
             (mav.MAV_CMD_DO_FLIGHTTERMINATION, 0.0),

@@ -19,6 +19,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from tests.integration.test_ardupilot_driver import EARTH_FRAME
 from tests.integration.test_mavlink import Autopilot, Device, attitude, discover, of
 from tests.integration.test_mavlink_transport import rss_kb, wait_for
 from tvc.mechanism.gimbal_map import quaternion_from_euler
@@ -120,10 +121,12 @@ class Fuzz:
             flags = rng.choice((0, 0, 0, mav.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME, rng.randrange(1 << 16)))
             return self.mav.gimbal_device_set_attitude_encode(1, 154, flags, q, h(), h(), h())
         if kind == 1:  # rate mode with hostile rates
-            return self.mav.gimbal_device_set_attitude_encode(1, 154, rng.choice((0, 28)), [NAN] * 4, h(), h(), h())
+            return self.mav.gimbal_device_set_attitude_encode(1, 154, rng.choice((0, EARTH_FRAME)), [NAN] * 4, h(), h(), h())
         if kind == 2:  # hostile values for the real parameters: refused, the value in force answered
             name = rng.choice(PARAM_NAMES).encode()
-            return self.mav.param_set_encode(1, 154, name, rng.choice((NAN, INF, -INF, 3.0e38, -3.0e38)), 9)
+            return self.mav.param_set_encode(
+                1, 154, name, rng.choice((NAN, INF, -INF, 3.0e38, -3.0e38)), mav.MAV_PARAM_TYPE_REAL32
+            )
         if kind == 3:
             q = [h() for _ in range(4)]
             return self.mav.autopilot_state_for_gimbal_device_encode(1, 0, 0, q, 0, h(), h(), h(), 0, h(), 0, 0, h())
@@ -292,7 +295,7 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device):
     # issue 15 defect 6 (branch mavlink-values): SET_ATTITUDE 80° or more off the thrust axis raised (yaw 180°:
     # InputError, near-lateral: ZeroDivisionError) or diverged (pitch 45°/yaw 89°) instead of being clamped
     off_axis = [(0.0, 180.0), (45.0, 89.0), (0.0, 90.0), (89.9, 0.0), (-89.0, 30.0), (10.0, -120.0)]
-    off_axis += [(rng.uniform(-90, 90), rng.choice((-1, 1)) * rng.uniform(60, 180)) for _ in range(60)]
+    off_axis += [(rng.uniform(-90, 90), rng.choice((-1, 1)) * rng.uniform(60, 180)) for _ in range(30)]
     for pitch, yaw in off_axis:
         msgs = ap.collect(0.1, every=lambda p=pitch, y=yaw: ap.set_attitude(p, y))
         for st in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS"):

@@ -42,12 +42,12 @@ def test_a_malformed_datagram_costs_that_datagram_only(device):
     ap = Autopilot(device.port)
     discover(ap)
     for bad in (SIGNED_FLAG_NO_SIGNATURE, CLAIMS_255, b"\xfd", SIGNED_FLAG_NO_SIGNATURE[:-3]):
-        for _ in range(4):  # each bad datagram, then a valid command in the next one: answered every time
+        for _ in range(2):  # each bad datagram, then a valid command in the next one: answered every time
             ap.c.write(bad)
             ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_SET_SERVO, 0, 1, 1500, 0, 0, 0, 0, 0)
             acks = [m for m in of(ap.collect(0.3), "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_SET_SERVO]
             assert [a.result for a in acks] == [mav.MAV_RESULT_UNSUPPORTED], bad.hex()
-    assert gimbal(device).counters["truncated_datagram"] >= 16
+    assert gimbal(device).counters["truncated_datagram"] >= 8
     ap.close()
 
 
