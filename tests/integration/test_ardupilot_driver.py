@@ -139,9 +139,10 @@ def assert_at(mount, pitch_deg, yaw_deg, what):
     assert pitch == pytest.approx(pitch_deg, abs=0.5) and yaw == pytest.approx(yaw_deg, abs=0.5), (what, pitch, yaw)
 
 
-def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path):
+def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing):
     with Device(tmp_path) as d:
         mount = ArduPilotMount(d.port)
+        closing(mount.c)
         t0 = time.monotonic()
         # discovery: the request loop until the information (and the first status) has come
         mount.run(6.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
@@ -209,12 +210,12 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path):
         rejected = d.counters()["setpoints"]
         assert not any(k.startswith("rejected_") for k in rejected), rejected
         assert d.service.status()["rejected"]["mavlink"]["internal_errors"] == 0
-        mount.c.close()
 
 
-def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tmp_path):
+def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tmp_path, closing):
     with Device(tmp_path) as d:
         mount = ArduPilotMount(d.port)
+        closing(mount.c)
         mount.send_vehicle_state = False
         mount.run(3.0, [], check_health=False, until=lambda: mount.info is not None)
         assert mount.info is not None
@@ -232,12 +233,11 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
         assert_at(mount, 6.0, 4.0, "the refused target does not move the thruster")
         assert "TVC earth-frame yaw refused: no vehicle attitude" in texts
         assert d.counters()["setpoints"]["rejected_mavlink_earth_frame_no_vehicle_attitude"] >= 50
-        mount.c.close()
 
 
-def test_command_int_is_handled_like_command_long(tmp_path):
+def test_command_int_is_handled_like_command_long(tmp_path, closing):
     with Device(tmp_path) as d:
-        ap = Autopilot(d.port)
+        ap = closing(Autopilot(d.port))
         discover(ap)
 
         def ask(kind, command, param1):
@@ -268,7 +268,6 @@ def test_command_int_is_handled_like_command_long(tmp_path):
             [mav.MAV_RESULT_UNSUPPORTED],
         ]
         assert answers["int"][0][1] == 1 and answers["int"][2][2] == "estop" and answers["int"][4][2] == "active"
-        ap.close()
 
 
 @pytest.mark.parametrize(

@@ -191,15 +191,16 @@ def send_paced(d, socks, datagrams):
     return dev.counters["datagrams"] - base
 
 
-def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_its_limits(fuzz_device):
+def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_its_limits(fuzz_device, closing):
     d = fuzz_device
     dev = d.built.extras["mavlink"]
     rng = random.Random(SEED)
     fuzz = Fuzz(rng)
     watcher = Watcher(d.port)
+    closing(watcher.ap)
     discover(watcher.ap)
     watcher.start()
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(CLIENTS)]
+    socks = [closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(CLIENTS)]
     for s in socks:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the device's output to the fuzz is not read
     params_before = params_of(d)
@@ -247,18 +248,15 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     assert rss_growth_kb < 8 * 1024
     assert counters["peers"] <= CLIENTS + 1
     assert pitch == pytest.approx(6.0, abs=0.5) and yaw == pytest.approx(-4.0, abs=0.5)
-    for s in socks:
-        s.close()
-    ap.close()
 
 
-def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device):
+def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing):
     """Hostile values where the device must decide, not just survive. Each group names the defect of issue 15 it
     found on e76c776; those are fixed on branch mavlink-values (not here), so this test passes once both are merged."""
     d = fuzz_device
     dev = d.built.extras["mavlink"]
     rng = random.Random(SEED + 1)
-    ap = Autopilot(d.port)
+    ap = closing(Autopilot(d.port))
     discover(ap)
     ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
     tilt_max_deg = d.service.status()["tilt_max_deg"]
@@ -305,4 +303,3 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device):
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-6.0, 5.0))
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-6.0, abs=0.5) and yaw == pytest.approx(5.0, abs=0.5)
-    ap.close()
