@@ -38,8 +38,8 @@ def wait_for(pred, timeout_s=10.0):
     return pred()
 
 
-def test_a_malformed_datagram_costs_that_datagram_only(device):
-    ap = Autopilot(device.port)
+def test_a_malformed_datagram_costs_that_datagram_only(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     for bad in (SIGNED_FLAG_NO_SIGNATURE, CLAIMS_255, b"\xfd", SIGNED_FLAG_NO_SIGNATURE[:-3]):
         for _ in range(2):  # each bad datagram, then a valid command in the next one: answered every time
@@ -48,17 +48,16 @@ def test_a_malformed_datagram_costs_that_datagram_only(device):
             acks = [m for m in of(ap.collect(0.3), "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_SET_SERVO]
             assert [a.result for a in acks] == [mav.MAV_RESULT_UNSUPPORTED], bad.hex()
     assert gimbal(device).counters["truncated_datagram"] >= 8
-    ap.close()
 
 
-def test_output_goes_to_live_peers_only_and_answers_to_the_requester(device):
-    ap = Autopilot(device.port)
+def test_output_goes_to_live_peers_only_and_answers_to_the_requester(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
-    one_byte = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    one_byte = closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
     one_byte.bind(("127.0.0.1", 0))
     one_byte.settimeout(0.05)
     one_byte.sendto(b"\x00", ("127.0.0.1", device.port))  # not a MAVLink message: not a peer
-    gcs = Autopilot(device.port, system=255, component=190)  # a second peer (its heartbeat makes it one)
+    gcs = closing(Autopilot(device.port, system=255, component=190))  # a second peer (its heartbeat makes it one)
     ap.c.mav.param_request_list_send(1, 154)  # answered to the requester only
     got = ap.collect(2.0, every=ap.heartbeat, period=0.5)
     at_gcs = gcs.collect(0.3)
@@ -76,14 +75,11 @@ def test_output_goes_to_live_peers_only_and_answers_to_the_requester(device):
     assert len(statuses) >= 15 and {(m.target_system, m.target_component) for m in statuses} == {(0, 0)}
     assert of(gcs.collect(1.2), "HEARTBEAT")  # periodic output goes to every live peer
     assert len(gimbal(device).peers()) == 2
-    for c in (ap, gcs):
-        c.close()
-    one_byte.close()
 
 
-def test_the_peer_table_is_bounded_keeps_the_talking_peers_and_expires_the_silent():
-    link = UdpLink("udpin:127.0.0.1:0", max_peers=3, peer_timeout_s=PEER_TIMEOUT_S)
-    receivers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(5)]
+def test_the_peer_table_is_bounded_keeps_the_talking_peers_and_expires_the_silent(closing):
+    link = closing(UdpLink("udpin:127.0.0.1:0", max_peers=3, peer_timeout_s=PEER_TIMEOUT_S))
+    receivers = [closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(5)]
     for r in receivers:
         r.bind(("127.0.0.1", 0))
         r.setblocking(False)
@@ -108,16 +104,13 @@ def test_the_peer_table_is_bounded_keeps_the_talking_peers_and_expires_the_silen
     with link.replying(addrs[4]):
         link.write(b"y")
     assert receivers[4].recv(10) == b"y"
-    for r in receivers:
-        r.close()
-    link.close()
 
 
-def test_memory_stays_bounded_for_50000_unknown_ids_and_2000_sources(device):
-    ap = Autopilot(device.port)
+def test_memory_stays_bounded_for_50000_unknown_ids_and_2000_sources(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     dev = gimbal(device)
-    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw = closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
 
     def unknown_ids(first, count):
         """12-byte MAVLink 2 frames, no payload, counting ids no dialect knows (no CRC check is possible)."""
@@ -155,5 +148,3 @@ def test_memory_stays_bounded_for_50000_unknown_ids_and_2000_sources(device):
     assert len(dev.link.peers) <= MAX_PEERS and dev.counters["internal_errors"] == 0
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(4.0, -3.0))  # the autopilot, heard first, still served
     assert len(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")) >= 10
-    raw.close()
-    ap.close()
