@@ -174,11 +174,13 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing)
         travel = 30.0 * (held["released"] - held["first"])  # what the stream asked for: 30 °/s while held
         assert 11.0 < travel < 13.5
         pitch1, yaw1 = mount.reported()
+        print(f"rate mode: pitch travel {pitch1 - pitch0:.3f}° for {travel:.3f}° commanded")
         assert pitch1 - pitch0 == pytest.approx(travel, abs=0.5) and yaw1 == pytest.approx(yaw0, abs=0.5)
         held.clear()
         mount.run(1.3, lambda t: button(t, "yaw", -1, 0.3))
         travel = -30.0 * (held["released"] - held["first"])
         pitch2, yaw2 = mount.reported()
+        print(f"rate mode: yaw travel {yaw2 - yaw1:.3f}° for {travel:.3f}° commanded")
         assert yaw2 - yaw1 == pytest.approx(travel, abs=0.5) and pitch2 == pytest.approx(pitch1, abs=0.5)
 
         # MAVLink targeting: an angle, body-frame yaw (flags 0)

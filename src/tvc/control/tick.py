@@ -357,7 +357,10 @@ class ControlCore:
         if est is None:
             return None
         self._requested = None
-        wanted = self._wanted(now, dt, inp.setpoint)
+        # a rate integrates over the time that really passed (the commanded travel is rate × time), also across a
+        # late tick; the limiter below still moves at most its step per tick
+        rate_dt = min(max(inp.period_ns, 1) / NS_PER_S, self.cfg.control.setpoint_timeout_s)
+        wanted = self._wanted(now, rate_dt, inp.setpoint)
         if wanted is None:
             if self.cfg.control.fault_actions.setpoint_timeout == "hold":
                 wanted = (self.limiter.alpha, self.limiter.beta)
