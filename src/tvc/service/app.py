@@ -28,6 +28,7 @@ from tvc.service.loop import RequestBox, Service
 
 if TYPE_CHECKING:
     from tvc.io.foxglove_ws import FoxgloveServer
+    from tvc.io.mavlink_device import GimbalDevice
     from tvc.io.zenoh_pub import ZenohPublisher
 
 
@@ -39,6 +40,7 @@ class Built:
     cleanups: list[Callable[[], None]] = field(default_factory=list)
     zenoh: ZenohPublisher | None = None
     foxglove: FoxgloveServer | None = None
+    mavlink: GimbalDevice | None = None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -86,6 +88,7 @@ def build(
     for problem in params.load_errors:
         log.event("params_file_problem", level="warning", detail=problem)
     service.params = params
+    device: GimbalDevice | None = None
     if cfg.mavlink.enabled or mavlink:
         from tvc.io.mavlink_device import GimbalDevice
 
@@ -106,7 +109,7 @@ def build(
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
-    return Built(service, cleanups, zenoh, foxglove)
+    return Built(service, cleanups, zenoh, foxglove, device)
 
 
 def _telemetry(
