@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -198,7 +199,7 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
     try:
         client = _slow_raw_client(server.port)
         deadline = time.monotonic() + 5
-        while server.snapshot()["subscriptions"] < len(TOPICS) and time.monotonic() < deadline:
+        while asdict(server.snapshot())["subscriptions"] < len(TOPICS) and time.monotonic() < deadline:
             time.sleep(0.01)
         rss_before, child_before = rss_kb(os.getpid()), rss_kb(server.pid)
         payload = {"stamp_ns": 0, "state": "active", "padding": "x" * 16_000}
@@ -207,14 +208,16 @@ def test_a_slow_clients_backlog_is_bounded_and_its_drops_are_counted():
             queue.put(Item("state", i, time.time_ns(), payload))
             # paced by the pipe, as the hub's drops and the pipe's are not what this tests (a loaded machine
             # drains more slowly); the SDK's outbox for the client still overflows many times over
-            while i % 20 == 0 and (lambda c: i - c["sent"] + c["pending_bytes"] / 16_000)(server.snapshot()) > 40:
+            while i % 20 == 0 and (lambda c: i - c["sent"] + c["pending_bytes"] / 16_000)(asdict(server.snapshot())) > 40:
                 time.sleep(0.001)
-        while (lambda c: c["logged"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() - t0 < 60:
+        while (lambda c: c["logged"] + c["dropped"] + c["pipe_dropped"])(
+            asdict(server.snapshot())
+        ) < n and time.monotonic() - t0 < 60:
             time.sleep(0.05)
         took_s = time.monotonic() - t0
         growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
         child_growth_mb = (rss_kb(server.pid) - child_before) / 1024
-        snap = server.snapshot()
+        snap = asdict(server.snapshot())
         client.close()
     finally:
         server.stop()
@@ -316,18 +319,20 @@ def test_a_stalled_server_process_costs_the_service_nothing_but_counted_drops():
                 time.sleep(0.002)  # the hub queue's drops are not what this tests
         put_s = time.monotonic() - t0
         deadline = time.monotonic() + 10
-        while (lambda c: c["sent"] + c["dropped"] + c["pipe_dropped"])(server.snapshot()) < n and time.monotonic() < deadline:
+        while (lambda c: c["sent"] + c["dropped"] + c["pipe_dropped"])(
+            asdict(server.snapshot())
+        ) < n and time.monotonic() < deadline:
             time.sleep(0.02)
-        stalled = server.snapshot()
+        stalled = asdict(server.snapshot())
         growth_mb = (rss_kb(os.getpid()) - rss_before) / 1024
         os.kill(server.pid, signal.SIGCONT)
         deadline = time.monotonic() + 10
-        while server.snapshot()["logged"] < stalled["sent"] and time.monotonic() < deadline:
+        while asdict(server.snapshot())["logged"] < stalled["sent"] and time.monotonic() < deadline:
             time.sleep(0.05)
         queue.put(Item("state", n, time.time_ns(), payload))  # the pipe drained: this one goes through
-        while server.snapshot()["logged"] < stalled["sent"] + 1 and time.monotonic() < deadline:
+        while asdict(server.snapshot())["logged"] < stalled["sent"] + 1 and time.monotonic() < deadline:
             time.sleep(0.05)
-        resumed = server.snapshot()
+        resumed = asdict(server.snapshot())
     finally:
         os.kill(server.pid, signal.SIGCONT)
         server.stop()

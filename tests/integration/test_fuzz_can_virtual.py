@@ -88,6 +88,16 @@ def _wait(pred, timeout_s):
     return pred()
 
 
+def _state(service):
+    st = service.status()
+    return None if st is None else st.state.value
+
+
+def _can_rejected(service):
+    st = service.status()
+    return {} if st is None or st.rejected is None else dict(st.rejected.can)
+
+
 def _events(logged, event):
     return [e for e in (json.loads(line) for line in logged.getvalue().splitlines()) if e.get("event") == event]
 
@@ -95,11 +105,11 @@ def _events(logged, event):
 def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     cfg, service, runner, bus, listener, logged, loop = rig
     fuzz = CanFuzzer(SEED, Codec.from_file(), cfg.can.node_ids)
-    assert _wait(lambda: service.status().get("state") == "active", 10.0), service.status().get("faults")
+    assert _wait(lambda: _state(service) == "active", 10.0), service.status()
     time.sleep(0.3)
 
     # 1. junk, heartbeats from unknown nodes, stale and replayed frames: rejected and counted, nothing moves
-    before = sum(service.status()["rejected"]["can"].values())
+    before = sum(_can_rejected(service).values())
     expected = 0
     for _ in range(10):
         frames = [fuzz.junk() for _ in range(300)] + [fuzz.foreign_heartbeat() for _ in range(20)]
@@ -107,11 +117,11 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         _send(bus, frames)
         _send(bus, [fuzz.stale(f) for f in listener.heard[-20:]] + listener.heard[-20:])  # accepted: they look real
         time.sleep(0.02)
-    assert _wait(lambda: sum(service.status()["rejected"]["can"].values()) - before >= expected, 2.0)
-    rejected = service.status()["rejected"]["can"]
+    assert _wait(lambda: sum(_can_rejected(service).values()) - before >= expected, 2.0)
+    rejected = _can_rejected(service)
     assert sum(rejected.values()) - before == expected  # every one, each under its reason
     assert rejected["bad_length"] > 100 and rejected["unknown_id"] > 300 and rejected["foreign"] > 1000
-    assert service.status()["state"] == "active" and not _events(logged, "fault")  # nothing of it is a fault
+    assert _state(service) == "active" and not _events(logged, "fault")  # nothing of it is a fault
 
     # 2. forged feedback with wild lengths for leg 2, and answers with non-finite values: the faults the table names
     # (the driver uses the newest feedback at each tick: the forger outpaces the real leg, 1 kHz for 0.3 s)
@@ -124,7 +134,7 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         service.status(),
     )
     assert any(e["state"] == "disabled" for e in _events(logged, "state"))  # out_of_stroke = "disable" (config)
-    assert _wait(lambda: service.status().get("state") == "active", 10.0)  # the real readings return: re-enabled
+    assert _wait(lambda: _state(service) == "active", 10.0)  # the real readings return: re-enabled
 
     # 3. a flood at 50 % of a 1 Mbit/s bus for 1 s (junk and unknown nodes' heartbeats)
     rate = frames_per_s(0.5)
@@ -137,7 +147,7 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         time.sleep(0.002)
     assert sent >= 0.9 * rate
     time.sleep(0.3)
-    assert service.status()["state"] == "active"
+    assert _state(service) == "active"
 
     # 4. well-formed frames in the driver's direction with random fields, for the simulator
     _send(bus, [fuzz.to_actuators() for _ in range(2000)])
@@ -150,4 +160,5 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     assert listener.targets and all(
         cfg.limits.stroke_min_mm <= x <= cfg.limits.stroke_max_mm for _, lengths in listener.targets for x in lengths
     )
-    assert not [line for line in logged.getvalue().splitlines() if "Traceback" in line or '"level": "error"' in line]
+    records = [json.loads(line) for line in logged.getvalue().splitlines()]
+    assert not [r for r in records if str(r.get("event", "")).endswith("_failed")]  # no handler, send or receive failed

@@ -49,7 +49,7 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
         discover(ap)
         ap.collect(1.5, every=lambda: ap.set_attitude(8.0, 0.0))  # settled on the signed setpoint
         params_before = {name: d.service.params.get(name) for name in d.service.params.names()}
-        before = d.counters()["mavlink"]
+        before = dict(d.counters().mavlink or {})
         past = int(ap.c.mav.signing.timestamp) - 200_000  # 2 s ago: a captured frame replayed later
         forgers = {"unsigned": encoder(), "wrong_key": encoder(bytes(32)), "replayed": encoder(KEY, timestamp=past)}
         builders = {kind: forged_messages(enc) for kind, enc in forgers.items()}
@@ -67,7 +67,7 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
 
         msgs = ap.collect(3.0, every=interleaved, period=0.01)
         time.sleep(1.2)  # the counters the status carries refresh once a second
-        after = d.counters()["mavlink"]
+        after = dict(d.counters().mavlink or {})
         status = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
         pitches = [attitude(m)[0] for m in status]
         yaws = [attitude(m)[1] for m in status]

@@ -9,12 +9,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 
+import jsonschema
 import pytest
 import zenoh
 from mcap.reader import make_reader
 
 from tests.support.rig import RunningService
+from tvc.io.telemetry import SCHEMA_VERSION
 
 ROUTER = """
 import sys, time, zenoh
@@ -98,6 +101,7 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
         alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
         state_replies = list(sub_session.get("auv/tvc/query/state", timeout=2.0))
         config_replies = list(sub_session.get("auv/tvc/query/config", timeout=2.0))
+        schema_replies = list(sub_session.get("auv/tvc/query/schemas", timeout=2.0))
     sub.undeclare()
     sub_session.close()
     rates = {k: len(v) / 3.0 for k, v in snapshot.items()}
@@ -124,6 +128,14 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     queried = json.loads(state_replies[0].ok.payload.to_string())
     assert queried["state"] in ("active", "stopping")
     assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
+    served = json.loads(schema_replies[0].ok.payload.to_string())
+    assert served["schema_version"] == SCHEMA_VERSION and served["keys"]["scene"]["name"] == "foxglove.SceneUpdate"
+    assert rates["auv/tvc/scene"] == pytest.approx(20.0, abs=3.0)
+    for key, samples in snapshot.items():  # Zenoh carries the recording's messages: the same schemas
+        name = key.removeprefix("auv/tvc/")
+        validator = jsonschema.Draft7Validator(served["keys"][name]["schema"])
+        for _, payload in samples:
+            validator.validate(json.loads(payload))
 
 
 def estop_cli(port, *args):
@@ -151,8 +163,8 @@ def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
         assert json.loads(r.stdout)["replies"] == [{"command": "estop", "accepted": True, "state": "active"}]
         assert wait_state(svc, "estop", 0.5) == "estop"
         time.sleep(0.5)
-        beats = svc.service.status()["heartbeats"]
-        assert [b["state"] for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
+        beats = svc.service.status().heartbeats
+        assert [b.state.name for b in beats] == ["ESTOP"] * 3  # the actuators themselves are e-stopped
         assert svc.service.core.state.value == "estop"  # latched
         r = estop_cli(port, "--clear")
         assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["state"] == "estop"
@@ -168,21 +180,21 @@ def test_no_router_at_start_counts_what_could_not_be_sent_and_connects_when_it_c
     port = free_tcp_port()
     with Service(tmp_path, port) as svc:
         time.sleep(2.5)
-        io = svc.service.status()["io"]["zenoh"]
-        assert io["open"] is False and io["unsent"] > 40 and io["published"] == 0  # 20 Hz state alone: 50 in 2.5 s
+        io = svc.service.status().io.zenoh
+        assert io.open is False and io.unsent > 40 and io.published == 0  # 20 Hz state alone: 50 in 2.5 s
         assert svc.service.core.state.value == "active"
         router = start_router(port)
         try:
             deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline and not svc.service.status()["io"]["zenoh"]["open"]:
+            while time.monotonic() < deadline and not svc.service.status().io.zenoh.open:
                 time.sleep(0.05)
             time.sleep(0.5)
-            io = svc.service.status()["io"]["zenoh"]
+            io = svc.service.status().io.zenoh
         finally:
             router.kill()
             router.wait()
             router.stdout.close()
-    assert io["open"] is True and io["published"] > 0
+    assert io.open is True and io.published > 0
 
 
 def test_router_killed_and_restarted_under_a_running_service(tmp_path):
@@ -231,11 +243,28 @@ def test_mcap_file_reads_back_with_foxglove_schemas(tmp_path, router):
         counts = summary.statistics.channel_message_counts
         by_topic = {topics_name: counts.get(c.id, 0) for topics_name, c in topics.items()}
         tf = next(json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/tf"]))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        validators, checked, state_times = {}, Counter(), []
+        for schema, channel, message in reader.iter_messages():  # every message against its channel's own schema
+            if channel.id not in validators:
+                validators[channel.id] = jsonschema.Draft7Validator(json.loads(schema.data))
+            validators[channel.id].validate(json.loads(message.data))
+            checked[channel.topic] += 1
+            if channel.topic == "/tvc/state":
+                state_times.append(message.log_time)
     assert {"foxglove.FrameTransform", "tvc.State", "tvc.Legs", "tvc.Event", "tvc.Setpoint", "tvc.CanFrame"} <= schemas
+    assert {"foxglove.Log", "foxglove.SceneUpdate"} <= schemas and {"/tvc/log", "/tvc/scene"} <= set(topics)
     assert all(c.message_encoding == "json" for c in topics.values())
     assert by_topic["/tvc/state"] > 40 and by_topic["/tf"] > 40 and by_topic["/tvc/can"] > 500
+    assert by_topic["/tvc/scene"] > 40 and by_topic["/tvc/log"] >= 2  # enabling, active
     assert set(tf) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
     assert sum(v * v for v in tf["rotation"].values()) == pytest.approx(1.0, abs=1e-9)
+    assert dict(checked) == {t: n for t, n in by_topic.items() if n}
+    assert metadata["tvc"]["schema_version"] == str(SCHEMA_VERSION)
+    assert topics["/tvc/state"].metadata == {"schema_version": str(SCHEMA_VERSION)}
+    rate_hz = (len(state_times) - 1) / ((state_times[-1] - state_times[0]) / 1e9)
+    print(f"[report] recorded /tvc/state at {rate_hz:.3f} Hz over {len(state_times)} messages")
+    assert rate_hz == pytest.approx(20.0, rel=0.02)  # 1 % over 60 s: the virtual-time test of the hub
 
 
 def test_kill_9_leaves_a_readable_file_and_review_says_it_was_not_closed(tmp_path):
@@ -293,6 +322,8 @@ def test_review_summary_plot_csv_and_refusals(tmp_path, router):
             str(tmp_path / "p.png"),
             "--csv",
             str(tmp_path / "csv"),
+            "--layout-png",
+            str(tmp_path / "layout.png"),
             "--json",
         ],
         capture_output=True,
@@ -303,6 +334,7 @@ def test_review_summary_plot_csv_and_refusals(tmp_path, router):
     assert s["tracking_error_deg"]["alpha_deg"]["rms"] < 1.0
     assert [e["state"] for e in s["timeline"] if e["event"] == "state"][:2] == ["enabling", "active"]
     assert (tmp_path / "p.png").stat().st_size > 30_000
+    assert (tmp_path / "layout.png").stat().st_size > 100_000 and s["layout_png"] == str(tmp_path / "layout.png")
     with (tmp_path / "csv" / "state.csv").open() as f:
         rows = [r for r in csv.DictReader(f)]
     active = [r for r in rows if r["state"] == "active"]
@@ -329,8 +361,8 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
     try:
         with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
             time.sleep(5.0)
-            io = svc.service.status()["io"]["recorder"]
-            assert io["failed"] and "No space left" in io["failed"]
+            io = svc.service.status().io.recorder
+            assert io.failed and "No space left" in io.failed
             assert svc.service.core.state.value == "active"
             assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
         log = (tmp_path / "tvc.log").read_text()
@@ -371,7 +403,7 @@ def test_the_recording_rotates_by_size_and_by_duration_and_every_file_is_complet
         time.sleep(0.3)
         rec.stop()
     files = sorted(tmp_path.glob("tvc-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
-    assert len(files) >= 3 and rec.counters()["files"] == len(files) and rec.failed is None
+    assert len(files) >= 3 and rec.counters().files == len(files) and rec.failed is None
     got = [m["stamp_ns"] for f in files for _, m in read_mcap(f)]
     assert got == list(range(600))  # nothing lost or repeated across the rotations, in order
     if by == "size":

@@ -14,8 +14,10 @@ from tvc.config import Config
 from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
+from tvc.control.status import Rejected
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
+from tvc.io.foxglove_views import SceneBuilder
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.recorder import McapRecorder
@@ -26,6 +28,7 @@ from tvc.service.loop import RequestBox, Service
 
 if TYPE_CHECKING:
     from tvc.io.foxglove_ws import FoxgloveServer
+    from tvc.io.mavlink_device import GimbalDevice
     from tvc.io.zenoh_pub import ZenohPublisher
 
 
@@ -37,6 +40,7 @@ class Built:
     cleanups: list[Callable[[], None]] = field(default_factory=list)
     zenoh: ZenohPublisher | None = None
     foxglove: FoxgloveServer | None = None
+    mavlink: GimbalDevice | None = None
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -84,6 +88,7 @@ def build(
     for problem in params.load_errors:
         log.event("params_file_problem", level="warning", detail=problem)
     service.params = params
+    device: GimbalDevice | None = None
     if cfg.mavlink.enabled or mavlink:
         from tvc.io.mavlink_device import GimbalDevice
 
@@ -104,7 +109,7 @@ def build(
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
-    return Built(service, cleanups, zenoh, foxglove)
+    return Built(service, cleanups, zenoh, foxglove, device)
 
 
 def _telemetry(
@@ -119,7 +124,7 @@ def _telemetry(
 ) -> tuple[ZenohPublisher | None, FoxgloveServer | None]:
     """The telemetry hub and its consumers: MCAP recorder, Zenoh publisher, Foxglove live view."""
     tel = cfg.telemetry
-    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size)
+    hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size, SceneBuilder(cfg))
     service.add_sink(hub)
     mailbox.listeners.append(hub.setpoint_sink)
     topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
@@ -141,8 +146,9 @@ def _telemetry(
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
 
-        def counters() -> dict:
-            return service.status().get("rejected", {})
+        def counters() -> Rejected | None:
+            status = service.status()
+            return None if status is None else status.rejected
 
         commands = {"estop": service.requests.estop, "clear": service.requests.clear} if tel.zenoh_commands else None
         publisher = ZenohPublisher(

@@ -37,13 +37,13 @@ def test_forged_feedback_with_wild_lengths_is_a_fault_never_a_raise_or_a_target_
     fuzz = CanFuzzer(15, rig.sim.codec, rig.cfg.can.node_ids)
     for length in WILD_LENGTHS_MM:  # the forger's frame is the newest at every tick
         outs = _forged_ticks(rig, fuzz, lambda _, length=length: [fuzz.forged_feedback(2, length)], 20)
-        kinds = {f["kind"] for o in outs for f in o.status["faults"]}
+        kinds = {f.kind.value for o in outs for f in o.status.faults}
         assert "out_of_stroke" in kinds or "sensor_jump" in kinds, (length, kinds)
         assert _inside(rig, outs)
     assert rig.core.counters.fk_failures > 0  # 0 mm and the 20-bit maximum have no pose
     assert rig.core.state == ServiceState.DISABLED  # out_of_stroke = "disable"
-    outs = rig.run(4.0, rig.angle(6.0, 3.0), until=lambda o: o.status["state"] == "active")
-    assert outs[-1].status["state"] == "active" and _inside(rig, outs)  # the real readings back: re-enabled
+    outs = rig.run(4.0, rig.angle(6.0, 3.0), until=lambda o: o.status.state == ServiceState.ACTIVE)
+    assert outs[-1].status.state == ServiceState.ACTIVE and _inside(rig, outs)  # the real readings back: re-enabled
 
 
 def test_a_seeded_stream_of_every_hostile_kind_never_raises_and_never_leaves_the_stroke():
@@ -63,6 +63,6 @@ def test_a_seeded_stream_of_every_hostile_kind_never_raises_and_never_leaves_the
     assert _inside(rig, outs)
     rejected = rig.bus.rejected
     assert rejected["bad_length"] > 500 and rejected["unknown_id"] > 1000 and rejected["foreign"] > 2000
-    assert outs[-1].status["state"] == "active", outs[-1].status["faults"]  # none of it is a fault
+    assert outs[-1].status.state == ServiceState.ACTIVE, outs[-1].status.faults  # none of it is a fault
     # the simulator's firmwares counted what was addressed to them and did not fit (8-bit rolling counters)
     assert all(fw.rejected > 0 for fw in rig.sim.nodes)
