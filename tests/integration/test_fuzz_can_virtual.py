@@ -129,7 +129,7 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     while time.monotonic() - start < 0.3:
         _send(bus, [fuzz.forged_feedback(2, 0.0 if time.monotonic() - start < 0.15 else 1048.575), fuzz.forged_param_answer(2)])
         time.sleep(0.001)
-    assert _wait(lambda: any(e["kind"] == "out_of_stroke" and e["leg"] == 1 for e in _events(logged, "fault")), 2.0), (
+    assert _wait(lambda: any(e["kind"] == "out_of_stroke" and e.get("leg") == 1 for e in _events(logged, "fault")), 2.0), (
         logged.getvalue()[-3000:],
         service.status(),
     )

@@ -132,7 +132,7 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
             time.sleep(0.05)
         time.sleep(0.5)
         report["junk_s"] = round(time.monotonic() - t0, 2)
-        faults = [(e["kind"], e["leg"], e["detail"]) for e in events(run_log, "fault")]
+        faults = [(e["kind"], e.get("leg"), e["detail"]) for e in events(run_log, "fault")]
         # none of it is a fault; only "silent" can show: the guest's one CPU runs the fuzzer, the simulator and the
         # driver, and a starved simulator misses the 100 ms feedback timeout now and then (held, then recovered)
         assert all(kind == "silent" for kind, _, _ in faults), faults
@@ -149,7 +149,7 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
             fuzzer.send([fuzz.forged_feedback(2, length), fuzz.forged_param_answer(2)])
             time.sleep(0.001)
         assert wait_state(run_log, "disabled", n_states, 5, now=False), events(run_log, "state")[n_states:]
-        kinds = {(e["kind"], e["leg"]) for e in events(run_log, "fault")}
+        kinds = {(e["kind"], e.get("leg")) for e in events(run_log, "fault")}
         assert ("out_of_stroke", 1) in kinds, kinds  # the table's action for it: disable
         assert wait_state(run_log, "active", n_states, 15), [e["state"] for e in events(run_log, "state")[n_states:]]
         report["forged_recovered_s"] = round(time.monotonic() - t0, 2)
