@@ -276,6 +276,9 @@ class ControlConfig:
     fault_retry_s: float
     fault_retries: int
     stop_timeout_s: float
+    load_feedforward: bool
+    feedforward_lead_s: float
+    feedforward_offset_max_mm: float
     fault_actions: FaultActions
 
 
@@ -518,6 +521,9 @@ def _control(t: _Table) -> ControlConfig:
         fault_retry_s=t.number("fault_retry_s", 0.1, 600.0, unit="s"),
         fault_retries=t.integer("fault_retries", 0, 1000),
         stop_timeout_s=t.number("stop_timeout_s", 0.1, 60.0, unit="s"),
+        load_feedforward=t.boolean("load_feedforward"),
+        feedforward_lead_s=t.number("feedforward_lead_s", 0.0, 0.1, unit="s"),
+        feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
     )
     t.finish()

@@ -36,7 +36,9 @@ class Rig:
             self.mailbox.put(setpoint)
         fb, hb = self.bus.snapshot()
         out = self.core.tick(
-            TickInput(self.now_ns, self.period_ns, fb, hb, self.mailbox.latest(), requests or Requests(), self.bus_ok)
+            TickInput(
+                self.now_ns, self.period_ns, fb, hb, self.mailbox.latest(), requests or Requests(), self.bus_ok, self.bus.gains()
+            )
         )
         for aid, data in self.bus.frames_for(out):
             if not self.drop_tx:

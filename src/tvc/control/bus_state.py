@@ -9,9 +9,22 @@ from __future__ import annotations
 
 from collections import Counter
 
+from tvc.control.feedforward import ActuatorGains
 from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
-from tvc.control.tick import TickOutput
-from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, Control, Feedback, GroupTarget, Heartbeat, ParamAnswer, split_id
+from tvc.control.tick import GAIN_PARAMS, TickOutput
+from tvc.protocol.codec import (
+    GROUP_NODE,
+    Codec,
+    CodecError,
+    Control,
+    Feedback,
+    GroupTarget,
+    Heartbeat,
+    ParamAnswer,
+    ParamRead,
+    ParamStatus,
+    split_id,
+)
 
 
 class BusState:
@@ -22,6 +35,7 @@ class BusState:
         self.feedback: list[LegFeedback | None] = [None, None, None]
         self.heartbeat: list[LegHeartbeat | None] = [None, None, None]
         self.param_answers: list[ParamAnswer] = []
+        self._gain_values: list[dict[int, float]] = [{}, {}, {}]  # KP, KI, KD as answered (read or written)
         self.rejected: Counter[str] = Counter()
         self.received = 0
         self.error_frames = 0
@@ -65,6 +79,8 @@ class BusState:
         elif isinstance(msg, ParamAnswer):
             self.param_answers.append(msg)
             del self.param_answers[:-32]
+            if msg.status == ParamStatus.OK and msg.param in GAIN_PARAMS:
+                self._gain_values[leg][msg.param] = msg.value
         else:
             self.rejected["unexpected_command"] += 1  # another driver on the bus, or an echo
 
@@ -72,8 +88,21 @@ class BusState:
         (f1, f2, f3), (h1, h2, h3) = self.feedback, self.heartbeat
         return (f1, f2, f3), (h1, h2, h3)
 
+    def gains(self) -> Legs[ActuatorGains]:
+        """Each actuator's loop gains once it has answered all three (ParamRead at start, or a ParamWrite)."""
+
+        def of(values: dict[int, float]) -> ActuatorGains | None:
+            if len(values) < len(GAIN_PARAMS):
+                return None
+            kp, ki, kd = (values[p] for p in GAIN_PARAMS)
+            return ActuatorGains(kp, ki, kd, "read")
+
+        g1, g2, g3 = (of(v) for v in self._gain_values)
+        return g1, g2, g3
+
     def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
         frames = [self.codec.encode(Control(node, action)) for node, action in out.controls]
+        frames += [self.codec.encode(ParamRead(node, param)) for node, param in out.param_reads]
         if out.group_target_mm is not None:
             frames.append(self.codec.encode(GroupTarget(out.group_target_mm, self.counter)))
             self.counter = (self.counter + 1) & 0xF

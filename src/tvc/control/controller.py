@@ -4,7 +4,8 @@ The error is the limited setpoint minus the tilt estimated by forward kinematics
 lengths. The PID has its derivative on the measurement (low-pass filtered), an output limit, and
 anti-windup by conditional integration with the integral clamped to the output limit. Its output is a
 tilt correction; setpoint + correction is clamped into the reachable set and turned into leg lengths by
-inverse kinematics. No leg target moves further than ``leg_speed_max`` allows in one tick.
+inverse kinematics. No kinematic leg target moves further than ``leg_speed_max`` allows in one tick; the load
+feedforward's offsets (tvc.control.feedforward) are added after that limit.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ class ControlOutput:
     correction_alpha_rad: float
     correction_beta_rad: float
     legs_mm: tuple[float, float, float]
+    kinematic_mm: tuple[float, float, float]  # the step-limited inverse kinematics of the command, before any offset
     saturated: bool
     leg_step_limited: bool
 
@@ -73,7 +75,17 @@ class TiltController:
         self.pid_beta.reset()
         self.last_legs_mm = measured_legs_mm
 
-    def update(self, sp_alpha: float, sp_beta: float, est_alpha: float, est_beta: float, dt_s: float) -> ControlOutput:
+    def update(
+        self,
+        sp_alpha: float,
+        sp_beta: float,
+        est_alpha: float,
+        est_beta: float,
+        dt_s: float,
+        offsets_mm: tuple[float, float, float] | None = None,
+    ) -> ControlOutput:
+        """``offsets_mm``: the load feedforward's, added after the step limit (which bounds the kinematic targets:
+        the offsets are forces in the firmware's units, and carry a change of load at once)."""
         ca, sat_a = self.pid_alpha.update(sp_alpha, est_alpha, dt_s)
         cb, sat_b = self.pid_beta.update(sp_beta, est_beta, dt_s)
         cmd = self.ws.clamp(sp_alpha + ca, sp_beta + cb)
@@ -84,8 +96,10 @@ class TiltController:
             moved = tuple(max(-step, min(step, new - old)) for new, old in zip(legs, self.last_legs_mm))
             limited = any(abs(m - (new - old)) > 1e-9 for m, new, old in zip(moved, legs, self.last_legs_mm))
             legs = tuple(old + m for old, m in zip(self.last_legs_mm, moved))  # type: ignore[assignment]
-        self.last_legs_mm = legs
-        return ControlOutput(cmd.alpha_rad, cmd.beta_rad, ca, cb, legs, sat_a or sat_b or cmd.clamped, limited)
+        self.last_legs_mm = kinematic = legs
+        if offsets_mm is not None:
+            legs = (legs[0] + offsets_mm[0], legs[1] + offsets_mm[1], legs[2] + offsets_mm[2])
+        return ControlOutput(cmd.alpha_rad, cmd.beta_rad, ca, cb, legs, kinematic, sat_a or sat_b or cmd.clamped, limited)
 
     def hold(self, legs_mm: tuple[float, float, float]) -> None:
         """Targets set elsewhere (hold, stop): remember them so the next tick does not step."""

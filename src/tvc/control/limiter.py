@@ -26,10 +26,14 @@ class Limited:
 
 def _axis(x: float, v: float, target: float, dt: float, v_max: float, a_max: float) -> tuple[float, float, bool]:
     err = target - x
-    if abs(err) <= a_max * dt * dt:
+    adt2 = a_max * dt * dt
+    if abs(err) <= adt2:
         v_des = err / dt
     else:
-        v_des = math.copysign(min(v_max, math.sqrt(2.0 * a_max * abs(err))), err)
+        # the fastest speed that still stops on the target in whole ticks, braking by a·dt each:
+        # v = n·a·dt covers a·dt²·n(n+1)/2 before it stops (the continuous √(2·a·err) overshoots by about v·dt/2)
+        n = 0.5 * (math.sqrt(1.0 + 8.0 * abs(err) / adt2) - 1.0)
+        v_des = math.copysign(min(v_max, n * a_max * dt), err)
     dv = max(-a_max * dt, min(a_max * dt, v_des - v))
     v_new = max(-v_max, min(v_max, v + dv))
     limited = abs(v_new - err / dt) > 1e-12
@@ -49,6 +53,14 @@ class TiltLimiter:
         c = self.ws.clamp(alpha_rad, beta_rad)
         self.alpha, self.beta = c.alpha_rad, c.beta_rad
         self.v_alpha = self.v_beta = 0.0
+
+    def peek(self, alpha_rad: float, beta_rad: float, dt_s: float) -> Limited:
+        """The next tick's output for the same wanted tilt, without taking the step (what the feedforward needs)."""
+        state = self.alpha, self.beta, self.v_alpha, self.v_beta
+        try:
+            return self.update(alpha_rad, beta_rad, dt_s)
+        finally:
+            self.alpha, self.beta, self.v_alpha, self.v_beta = state
 
     def update(self, alpha_rad: float, beta_rad: float, dt_s: float) -> Limited:
         want = self.ws.clamp(alpha_rad, beta_rad)

@@ -15,20 +15,25 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from tvc.config import Config, ControlConfig
-from tvc.control.controller import TiltController
-from tvc.control.limiter import TiltLimiter
+from tvc.control.controller import ControlOutput, TiltController
+from tvc.control.feedforward import ActuatorGains, FeedforwardOutput, LoadFeedforward, load_table
+from tvc.control.limiter import Limited, TiltLimiter
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.supervisor import Fault, Health, LegFeedback, LegHeartbeat
 from tvc.errors import ForwardKinematicsError
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
-from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState
+from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState, ParamId
 from tvc.units import NS_PER_S
 
 _REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
 _NEUTRAL_DONE_RAD = math.radians(0.2)
 _IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
 _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
+_GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
+_GAIN_READS = 3  # ... this many times, then the configured gains stay
+GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
+_NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
 
 class ServiceState(enum.Enum):
@@ -58,6 +63,7 @@ class TickInput:
     setpoint: Setpoint | None
     requests: Requests = Requests()
     bus_ok: bool = True
+    gains: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = _NO_GAINS  # read from each actuator
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,7 @@ class TickOutput:
     controls: tuple[tuple[int, Action], ...]  # (node or GROUP_NODE, action)
     status: dict[str, Any]
     events: tuple[dict[str, Any], ...]
+    param_reads: tuple[tuple[int, ParamId], ...] = ()  # (node, parameter) to read
 
 
 @dataclass
@@ -124,6 +131,20 @@ class ControlCore:
         self._rate_target: tuple[float, float] | None = None
         self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
+        configured = ActuatorGains.configured(cfg.actuator)
+        self.gains: list[ActuatorGains] = [configured, configured, configured]
+        self._gain_reads_ns = -(10**18)
+        self._gain_reads = 0
+        self.feedforward = (
+            LoadFeedforward(
+                load_table(cfg), (configured, configured, configured), c.feedforward_lead_s, math.radians(c.tilt_accel_max_deg_s2)
+            )
+            if c.load_feedforward
+            else None
+        )
+        self._last_ff: FeedforwardOutput | None = None
+        self._kinematic_mm: tuple[float, float, float] | None = None  # the targets without the offsets (health)
+        self._last_dt = 1.0 / c.rate_hz
 
     def set_tilt_max(self, tilt_max_deg: float) -> None:
         """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
@@ -139,6 +160,9 @@ class ControlCore:
             pid.kp, pid.ki, pid.kd, pid.limit = control.kp, control.ki, control.kd, limit
         self.controller.leg_speed_max_mm_s = control.leg_speed_max_mm_s
         self.health.control = control
+        if self.feedforward is not None:
+            self.feedforward.lead_s = control.feedforward_lead_s
+            self.feedforward.accel_max = math.radians(control.tilt_accel_max_deg_s2)
 
     # ------------------------------------------------------------------ estimate
     def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
@@ -161,11 +185,14 @@ class ControlCore:
         # the measured period, but a late tick integrates at most two nominal periods: a stalled process must
         # not make the PID's integral or the limiter jump (the leg-step limit would then cut it into a step)
         dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / NS_PER_S
+        self._last_dt = dt
         events: list[dict[str, Any]] = []
         controls: list[tuple[int, Action]] = []
         measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
         est, fk_error = self._estimate(inp.feedback)
-        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self.targets_mm)
+        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self._kinematic_mm or self.targets_mm)
+        self._kinematic_mm = None  # set by this tick's control, if it runs
+        param_reads = self._gains(now, inp, events)
         if fk_error is not None:
             faults.append(Fault("fk_failure", None, fk_error))
         if not inp.bus_ok:
@@ -212,7 +239,32 @@ class ControlCore:
                 {"event": "state", "state": self.state.value, "previous": previous.value, "faults": [f.kind for f in faults]}
             )
         status = self._status(inp, est, measured, group)
-        return TickOutput(group, tuple(controls), status, tuple(events))
+        return TickOutput(group, tuple(controls), status, tuple(events), param_reads)
+
+    def _gains(self, now: int, inp: TickInput, events: list[dict[str, Any]]) -> tuple[tuple[int, ParamId], ...]:
+        """Adopt the gains the actuators reported; ask the ones that have not (at start, a bounded number of times)."""
+        changed = False
+        for i, g in enumerate(inp.gains):
+            if g is not None and g != self.gains[i]:
+                self.gains[i] = g
+                changed = True
+                events.append({"event": "actuator_gains", "leg": i, "kp": g.kp, "ki": g.ki, "kd": g.kd, "source": g.source})
+        if changed and self.feedforward is not None:
+            self.feedforward.set_gains((self.gains[0], self.gains[1], self.gains[2]))
+        missing = [
+            i
+            for i, (g, hb) in enumerate(zip(inp.gains, inp.heartbeat))
+            if g is None and hb is not None and hb.state != FirmwareState.BOOT
+        ]
+        if not missing or self._gain_reads >= _GAIN_READS or now - self._gain_reads_ns < _GAIN_READ_NS:
+            return ()
+        self._gain_reads += 1
+        self._gain_reads_ns = now
+        if self._gain_reads == _GAIN_READS:
+            events.append(
+                {"event": "actuator_gains", "leg": None, "source": "configured", "detail": f"legs {missing} did not answer"}
+            )
+        return tuple((self.nodes[i], p) for i in missing for p in GAIN_PARAMS)
 
     def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:
         """The last line of defence: no target ever leaves the stroke (a measured overshoot must not leak in)."""
@@ -220,7 +272,14 @@ class ControlCore:
         inside = tuple(min(hi, max(lo, x)) for x in legs)
         if inside != legs:
             self.counters.stroke_clamped += 1
-            self.controller.hold(inside)  # type: ignore[arg-type]
+            kin = self._kinematic_mm
+            if kin is None:
+                self.controller.hold(inside)  # type: ignore[arg-type]
+            else:  # the kinematic part stays the step limit's base; the feedforward's integral follows what is sent
+                self.controller.hold(tuple(min(hi, max(lo, x)) for x in kin))  # type: ignore[arg-type]
+                if self.feedforward is not None and self._last_ff is not None:
+                    sent = tuple(x - k for x, k in zip(inside, kin))
+                    self.feedforward.delivered(sent, tuple(x - k for x, k in zip(legs, kin)), self._last_dt)  # type: ignore[arg-type]
         return inside  # type: ignore[return-value]
 
     def _fault_events(self, faults: list[Fault]) -> list[dict[str, Any]]:
@@ -267,6 +326,8 @@ class ControlCore:
             if all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states) and est is not None:
                 self.limiter.reset(est.alpha_rad, est.beta_rad)
                 self.controller.reset(measured)
+                if self.feedforward is not None:
+                    self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
                 self._rate_target = None
                 self.state = ServiceState.ACTIVE
             else:
@@ -377,7 +438,7 @@ class ControlCore:
         lim = self.limiter.update(wanted[0], wanted[1], dt)
         if requested != wanted and not lim.at_limit:
             lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
-        out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        out = self._control(lim, wanted, est, dt)
         self._last_limited = lim
         self._last_control = out
         if lim.at_limit:
@@ -385,6 +446,24 @@ class ControlCore:
         if out.leg_step_limited:
             self.counters.leg_step_limited += 1
         return out.legs_mm
+
+    def _control(self, lim: Limited, wanted: tuple[float, float], est: Estimate, dt: float) -> ControlOutput:
+        """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on."""
+        ff = self.feedforward
+        if ff is None or not self.cfg.control.load_feedforward:
+            self._last_ff = None
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        else:
+            nxt = self.limiter.peek(wanted[0], wanted[1], dt)
+            rates = (lim.alpha_rate_rads, lim.beta_rate_rads)
+            self._last_ff = f = ff.update(lim.alpha_rad, lim.beta_rad, rates, (nxt.alpha_rate_rads, nxt.beta_rate_rads), dt)
+            m = self.cfg.control.feedforward_offset_max_mm
+            offsets = tuple(max(-m, min(m, x)) for x in f.offsets_mm)
+            if offsets != f.offsets_mm:
+                ff.delivered(offsets, f.offsets_mm, dt)  # type: ignore[arg-type]
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, offsets)  # type: ignore[arg-type]
+        self._kinematic_mm = out.kinematic_mm
+        return out
 
     def _stopping(
         self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list[tuple[int, Action]]
@@ -396,7 +475,7 @@ class ControlCore:
         if neutral_ok and elapsed < 0.6 * limit_ns:
             assert est is not None
             lim = self.limiter.update(0.0, 0.0, dt)
-            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+            out = self._control(lim, (0.0, 0.0), est, dt)
             if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
                 return out.legs_mm
         if all(s in (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None) for s in states) or elapsed >= limit_ns:
@@ -442,6 +521,13 @@ class ControlCore:
             "correction_deg": None
             if ctl is None or not active
             else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
+            "feedforward": None
+            if self._last_ff is None or not active
+            else {
+                "offsets_mm": list(self._last_ff.offsets_mm),
+                "force_pred_n": list(self._last_ff.force_pred_n),
+                "gains_source": [g.source for g in self.gains],
+            },
             "estimate": None
             if est is None
             else {

@@ -156,6 +156,7 @@ class Service:
                 self.mailbox.latest(),
                 self.requests.take(),
                 self.actuators.bus_ok(now),
+                self.actuators.state.gains(),
             )
             out = self.core.tick(inp)
             self.actuators.send(self.actuators.state.frames_for(out), now)

@@ -1,0 +1,177 @@
+"""Load feedforward, pure: the model's leg forces along the limited trajectory, as length-target offsets.
+
+The actuators' firmware (the paper's PID, firmware_sim/firmware.py) drives each leg with
+
+    F = Kp·e + Ki·∫e dt − Kd·L̇,        e = target − reading                              (1)
+
+so it needs an error to carry a change of load, and its integral (Ki/Kp = 0.67/s) takes seconds to
+take it over; the damping −Kd·L̇ alone costs Kd·L̇ = 900 N at 60 mm/s. If the leg is to follow the
+trajectory r(t) exactly (reading = r) while pushing the force F_pred that the model predicts for it,
+the target must be r + δ with
+
+    Kp·δ + Ki·∫δ dt = F_pred + Kd·ṙ − F₀ =: G                                              (2)
+
+(F₀: the load the firmware's integral already carries when the loop starts; its ENABLE is bumpless, so
+F₀ is the static load at that pose). Solved for δ with the driver's copy S of the integral of δ:
+
+    δ = (G − Ki·S) / Kp,      S ← S + δ·dt                                                 (3)
+
+A change of load is carried by the proportional term at once (δ = ΔG/Kp) and handed over to the
+firmware's integral as that grows (δ decays with Kp/Ki); a constant load leaves δ → 0, so the steady
+state is the firmware's own. F_pred = statics (gravity, buoyancy, thrust, duct at the configured flow
+speed) plus inertia J_L⁻ᵀ·M·q̈, both from ``tvc.mechanism.dynamics``, tabulated once over the tilt plane
+(bilinear per tick: the model itself costs 0.2-0.5 ms a call); the velocity terms (≤ 4 N at 1 rad/s)
+are left out. The target is held for a period: it leads the trajectory by ṙ·(dt/2 + ``lead_s``), so it
+stands for the middle of that period (``lead_s``, 0 by default, adds to it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvc.config import ActuatorConfig, Config
+from tvc.mechanism.dynamics import Dynamics
+
+_MM = 1e-3
+_SPAN_DEG = 22.0  # the table covers |α|, |β| ≤ this (the reachable set ends near 20°); clamped beyond
+_STEP_DEG = 1.0
+_N = 15  # per node: statics (3), inertia map J_L⁻ᵀ·M[:, :2] (3x2), leg Jacobian J_L[:, :2] (3x2)
+
+
+@dataclass(frozen=True)
+class ActuatorGains:
+    """One actuator's loop gains in the firmware's units (N/m, N/(m·s), N·s/m) and where they came from."""
+
+    kp: float
+    ki: float
+    kd: float
+    source: str  # "read" (ParamRead at start) or "configured" (the fallback)
+
+    @staticmethod
+    def configured(a: ActuatorConfig) -> ActuatorGains:
+        return ActuatorGains(a.pid_p, a.pid_i, a.pid_d, "configured")
+
+
+@dataclass(frozen=True)
+class LegLoads:
+    """The model at one point of the trajectory, per leg: force (N) and speed (m/s)."""
+
+    force_n: tuple[float, float, float]
+    speed_ms: tuple[float, float, float]
+
+
+class LoadTable:
+    """Statics, the inertia map and the leg Jacobian over a grid of (α, β), bilinear in between."""
+
+    def __init__(self, cfg: Config) -> None:
+        dyn = Dynamics(cfg)
+        h = float(dyn.home_q()[2])
+        self.n = int(round(2 * _SPAN_DEG / _STEP_DEG)) + 1
+        self.lo = -math.radians(_SPAN_DEG)
+        self.step = math.radians(_STEP_DEG)
+        zero = np.zeros(3)
+        rows: list[list[tuple[float, ...]]] = []
+        for i in range(self.n):
+            row = []
+            for j in range(self.n):
+                q = np.array([self.lo + i * self.step, self.lo + j * self.step, h])
+                M, Q, _, J = dyn.terms(q, zero)
+                JTinv = np.linalg.inv(J.T)
+                node = np.concatenate([-JTinv @ Q, (JTinv @ M[:, :2]).ravel(), J[:, :2].ravel()])
+                row.append(tuple(float(x) for x in node))
+            rows.append(row)
+        self.rows = rows
+
+    def node(self, alpha_rad: float, beta_rad: float) -> list[float]:
+        """The 15 tabulated values at (α, β): plain floats (numpy costs more than the arithmetic here)."""
+        top = self.n - 1 - 1e-9
+        x = min(max((alpha_rad - self.lo) / self.step, 0.0), top)
+        y = min(max((beta_rad - self.lo) / self.step, 0.0), top)
+        i, j = int(x), int(y)
+        fx, fy = x - i, y - j
+        a, b = self.rows[i][j], self.rows[i][j + 1]
+        c, d = self.rows[i + 1][j], self.rows[i + 1][j + 1]
+        w00, w01, w10, w11 = (1 - fx) * (1 - fy), (1 - fx) * fy, fx * (1 - fy), fx * fy
+        return [w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k] for k in range(_N)]
+
+    def loads(self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], accel_rads2: tuple[float, float]) -> LegLoads:
+        v = self.node(alpha_rad, beta_rad)
+        da, db = accel_rads2
+        ra, rb = rates_rads
+        force = tuple(v[k] + v[3 + 2 * k] * da + v[4 + 2 * k] * db for k in range(3))
+        speed = tuple(v[9 + 2 * k] * ra + v[10 + 2 * k] * rb for k in range(3))
+        return LegLoads(force, speed)  # type: ignore[arg-type]
+
+
+_TABLES: dict[tuple[object, ...], LoadTable] = {}
+
+
+def load_table(cfg: Config) -> LoadTable:
+    """The table for the model parts of ``cfg``, built once per process for each model (about 0.3 s)."""
+    key = (cfg.geometry, cfg.environment, cfg.platform, cfg.actuator, cfg.duct)
+    table = _TABLES.get(key)
+    if table is None:
+        if len(_TABLES) >= 8:
+            _TABLES.pop(next(iter(_TABLES)))
+        table = _TABLES[key] = LoadTable(cfg)
+    return table
+
+
+@dataclass(frozen=True)
+class FeedforwardOutput:
+    offsets_mm: tuple[float, float, float]  # added to the kinematic length targets
+    force_pred_n: tuple[float, float, float]  # the model's force for each leg (statics + inertia)
+    accel_rads2: tuple[float, float]
+
+
+class LoadFeedforward:
+    """Equations (2)-(3) of the module docstring, one leg each, fed with the limited trajectory."""
+
+    def __init__(self, table: LoadTable, gains: tuple[ActuatorGains, ActuatorGains, ActuatorGains], lead_s: float, accel_max_rads2: float) -> None:
+        self.table = table
+        self.gains = gains
+        self.lead_s = lead_s
+        self.accel_max = accel_max_rads2
+        self.integral_ms = [0.0, 0.0, 0.0]  # S: ∫δ dt, m·s
+        self.base_n = [0.0, 0.0, 0.0]  # F₀
+
+    def reset(self, alpha_rad: float, beta_rad: float) -> None:
+        """The loop starts at rest at (α, β): the firmware's integral carries the static load there (F₀)."""
+        self.base_n = list(self.table.loads(alpha_rad, beta_rad, (0.0, 0.0), (0.0, 0.0)).force_n)
+        self.integral_ms = [0.0, 0.0, 0.0]
+
+    def set_gains(self, gains: tuple[ActuatorGains, ActuatorGains, ActuatorGains]) -> None:
+        """New gains between two ticks: the force the firmware's integral carries (Ki·S) is kept."""
+        for i, (old, new) in enumerate(zip(self.gains, gains)):
+            self.integral_ms[i] = self.integral_ms[i] * old.ki / new.ki if new.ki > 0 else 0.0
+        self.gains = gains
+
+    def update(
+        self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], next_rates_rads: tuple[float, float], dt_s: float
+    ) -> FeedforwardOutput:
+        """The offsets for the target held from now to the next tick: the trajectory is at (α, β) now with
+        ``rates_rads`` (its last step) and takes its next step at ``next_rates_rads`` (the limiter's peek), so
+        the speed and acceleration are those of the coming period."""
+        amax = self.accel_max
+        acc = (
+            max(-amax, min(amax, (next_rates_rads[0] - rates_rads[0]) / dt_s)),
+            max(-amax, min(amax, (next_rates_rads[1] - rates_rads[1]) / dt_s)),
+        )
+        loads = self.table.loads(alpha_rad, beta_rad, next_rates_rads, acc)
+        offsets = [0.0, 0.0, 0.0]
+        for i, g in enumerate(self.gains):
+            if g.kp <= 0.0:
+                continue  # no proportional term: nothing to carry the load with
+            demand = loads.force_n[i] + g.kd * loads.speed_ms[i] - self.base_n[i]
+            delta_m = (demand - g.ki * self.integral_ms[i]) / g.kp
+            self.integral_ms[i] += delta_m * dt_s
+            offsets[i] = (delta_m + loads.speed_ms[i] * (0.5 * dt_s + self.lead_s)) / _MM
+        return FeedforwardOutput((offsets[0], offsets[1], offsets[2]), loads.force_n, acc)
+
+    def delivered(self, sent_mm: tuple[float, float, float], wanted_mm: tuple[float, float, float], dt_s: float) -> None:
+        """The leg-step limit cut this tick's offsets: the integral follows what was sent, not what was wanted."""
+        for i in range(3):
+            self.integral_ms[i] += (sent_mm[i] - wanted_mm[i]) * _MM * dt_s
