@@ -143,6 +143,9 @@ class ActuatorFirmware:
             int(sim.sensor_latency_ms * 1e6),
             rng,
         )
+        self.force_bias_n = sim.mismatch.force_bias_n[leg_index]
+        self.force_noise_n = sim.mismatch.force_noise_n
+        self._force_noise: list[float] = []
         self.specs = {
             ParamId.KP: ParamSpec(0.0, 1e7),
             ParamId.KI: ParamSpec(0.0, 1e7),
@@ -412,6 +415,11 @@ class ActuatorFirmware:
             if errors & _SENSOR_FAULT:
                 flags |= _SENSOR
             length = min(max(self.reading_mm, 0.0), 1048.575)
+            force_n += self.force_bias_n
+            if self.force_noise_n:
+                if not self._force_noise:
+                    self._force_noise = self.rng.normal(0.0, self.force_noise_n, 4096).tolist()
+                force_n += self._force_noise.pop()
             fb = Feedback(
                 self.node,
                 length,

@@ -12,8 +12,9 @@ lengths come from the exact inverse kinematics every step.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,6 +32,46 @@ class LegCommand:
     force_n: float = 0.0  # explicit part of the motor force (positive pushes)
     damping_ns_m: float = 0.0  # D: force -D·L̇ computed with the new velocity
     locked: bool = False  # brake engaged or mechanism jammed
+
+
+def plant_config(cfg: Config) -> Config:
+    """The configuration the plant is built from: the driver's, with ``sim.mismatch`` applied to its model.
+
+    Masses scale the weights and the translating mass; buoyancy scales the platform's and the actuators'
+    (the fixed figure, or the displaced volume through the diameters); the duct's tables scale per coefficient.
+    """
+    m = cfg.sim.mismatch
+    p, a, d = cfg.platform, cfg.actuator, cfg.duct
+    volume = math.sqrt(m.buoyancy_scale)
+
+    def scaled(table: tuple[tuple[float, ...], ...], k: float) -> tuple[tuple[float, ...], ...]:
+        return tuple(tuple(v * k for v in row) for row in table)
+
+    ip, ia = p.inertia_kgm2, a.inertia_kgm2
+    return replace(
+        cfg,
+        platform=replace(
+            p,
+            weight_n=p.weight_n * m.mass_scale,
+            buoyancy_n=p.buoyancy_n * m.buoyancy_scale,
+            inertia_kgm2=(ip[0] * m.inertia_scale, ip[1] * m.inertia_scale, ip[2] * m.inertia_scale),
+        ),
+        actuator=replace(
+            a,
+            weight_n=a.weight_n * m.mass_scale,
+            moving_mass_kg=a.moving_mass_kg * m.mass_scale,
+            inertia_kgm2=(ia[0] * m.inertia_scale, ia[1] * m.inertia_scale, ia[2] * m.inertia_scale),
+            buoyancy_fixed_n=a.buoyancy_fixed_n * m.buoyancy_scale,
+            cylinder_diameter_mm=a.cylinder_diameter_mm * volume,
+            rod_diameter_mm=a.rod_diameter_mm * volume,
+        ),
+        duct=replace(
+            d,
+            lift_coefficient=scaled(d.lift_coefficient, m.duct_lift_scale),
+            drag_coefficient=scaled(d.drag_coefficient, m.duct_drag_scale),
+            moment_coefficient=scaled(d.moment_coefficient, m.duct_moment_scale),
+        ),
+    )
 
 
 def _t(A: np.ndarray) -> Mat3:
@@ -59,8 +100,9 @@ class Plant:
     than the arithmetic at this size. The model terms themselves come from ``tvc.mechanism.dynamics`` (numpy)."""
 
     def __init__(self, cfg: Config, dyn: Dynamics | None = None) -> None:
+        """``cfg``: the driver's configuration; the plant's own model is ``plant_config(cfg)`` (``sim.mismatch``)."""
         self.cfg = cfg
-        self.dyn = dyn or Dynamics(cfg)
+        self.dyn = dyn or Dynamics(plant_config(cfg))
         self.kin = self.dyn.kin
         self.dt_s = 1.0 / cfg.sim.physics_rate_hz
         self.refresh_every = max(1, round(cfg.sim.physics_rate_hz / cfg.sim.model_refresh_hz))

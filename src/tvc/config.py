@@ -212,6 +212,20 @@ class CanConfig:
 
 
 @dataclass(frozen=True)
+class MismatchConfig:
+    """firmware_sim: how the simulated plant differs from the model the driver is configured with (all 1 / 0: it does not)."""
+
+    mass_scale: float  # platform and actuator weights (and masses), the actuators' translating mass
+    inertia_scale: float  # platform and actuator inertias
+    buoyancy_scale: float  # platform and actuator buoyancy
+    duct_lift_scale: float
+    duct_drag_scale: float
+    duct_moment_scale: float
+    force_bias_n: tuple[float, float, float]  # added to each actuator's reported force
+    force_noise_n: float  # RMS noise on the reported force
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """firmware_sim: the simulated actuators' firmware, sensors and plant."""
 
@@ -231,6 +245,7 @@ class SimConfig:
     boot_time_s: float
     end_stop_margin_mm: float
     seed: int
+    mismatch: MismatchConfig
 
 
 FAULT_KINDS = ("silent", "actuator_fault", "out_of_stroke", "sensor_jump", "sensor_stuck", "fk_failure", "bus_error")
@@ -279,6 +294,7 @@ class ControlConfig:
     load_feedforward: bool
     feedforward_lead_s: float
     feedforward_offset_max_mm: float
+    feedforward_step_max_mm: float
     fault_actions: FaultActions
 
 
@@ -463,6 +479,21 @@ def _can(t: _Table) -> CanConfig:
     return c
 
 
+def _mismatch(t: _Table) -> MismatchConfig:
+    m = MismatchConfig(
+        mass_scale=t.number("mass_scale", 0.1, 10.0),
+        inertia_scale=t.number("inertia_scale", 0.1, 10.0),
+        buoyancy_scale=t.number("buoyancy_scale", 0.0, 10.0),
+        duct_lift_scale=t.number("duct_lift_scale", 0.0, 10.0),
+        duct_drag_scale=t.number("duct_drag_scale", 0.0, 10.0),
+        duct_moment_scale=t.number("duct_moment_scale", 0.0, 10.0),
+        force_bias_n=t.vec3("force_bias_n", -1000.0, 1000.0, unit="N"),
+        force_noise_n=t.number("force_noise_n", 0.0, 1000.0, unit="N"),
+    )
+    t.finish()
+    return m
+
+
 def _sim(t: _Table) -> SimConfig:
     c = SimConfig(
         physics_rate_hz=t.number("physics_rate_hz", 1000.0, 20000.0, unit="Hz"),
@@ -481,6 +512,7 @@ def _sim(t: _Table) -> SimConfig:
         boot_time_s=t.number("boot_time_s", 0.0, 60.0, unit="s"),
         end_stop_margin_mm=t.number("end_stop_margin_mm", 0.0, 100.0, unit="mm"),
         seed=t.integer("seed", 0, 2**31 - 1),
+        mismatch=_mismatch(t.table("mismatch")),
     )
     t.finish()
     if c.model_refresh_hz > c.physics_rate_hz:
@@ -524,6 +556,7 @@ def _control(t: _Table) -> ControlConfig:
         load_feedforward=t.boolean("load_feedforward"),
         feedforward_lead_s=t.number("feedforward_lead_s", 0.0, 0.1, unit="s"),
         feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
+        feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
     )
     t.finish()

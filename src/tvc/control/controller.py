@@ -29,8 +29,8 @@ class AxisPid:
         self.prev_measured: float | None = None
         self.d_filtered = 0.0
 
-    def update(self, setpoint: float, measured: float, dt_s: float) -> tuple[float, bool]:
-        """(correction, saturated)."""
+    def update(self, setpoint: float, measured: float, dt_s: float, integrate: bool = True) -> tuple[float, bool]:
+        """(correction, saturated); ``integrate`` false: the integral is held."""
         err = setpoint - measured
         if self.prev_measured is not None and dt_s > 0:
             rate = (measured - self.prev_measured) / dt_s
@@ -40,7 +40,7 @@ class AxisPid:
         p, d = self.kp * err, -self.kd * self.d_filtered
         trial = self.integral + self.ki * err * dt_s
         out = p + trial + d
-        if abs(out) <= self.limit or (out > 0) != (err > 0):
+        if integrate and (abs(out) <= self.limit or (out > 0) != (err > 0)):
             self.integral = max(-self.limit, min(self.limit, trial))
         out = p + self.integral + d
         saturated = abs(out) > self.limit
@@ -83,11 +83,13 @@ class TiltController:
         est_beta: float,
         dt_s: float,
         offsets_mm: tuple[float, float, float] | None = None,
+        integrate: bool = True,
     ) -> ControlOutput:
         """``offsets_mm``: the load feedforward's, added after the step limit (which bounds the kinematic targets:
-        the offsets are forces in the firmware's units, and carry a change of load at once)."""
-        ca, sat_a = self.pid_alpha.update(sp_alpha, est_alpha, dt_s)
-        cb, sat_b = self.pid_beta.update(sp_beta, est_beta, dt_s)
+        the offsets are forces in the firmware's units, and carry a change of load at once). ``integrate`` false:
+        the PID's integrals are held."""
+        ca, sat_a = self.pid_alpha.update(sp_alpha, est_alpha, dt_s, integrate)
+        cb, sat_b = self.pid_beta.update(sp_beta, est_beta, dt_s, integrate)
         cmd = self.ws.clamp(sp_alpha + ca, sp_beta + cb)
         legs = self.kin.legs(cmd.alpha_rad, cmd.beta_rad)
         limited = False

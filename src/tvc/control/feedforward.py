@@ -128,20 +128,40 @@ class FeedforwardOutput:
 
 
 class LoadFeedforward:
-    """Equations (2)-(3) of the module docstring, one leg each, fed with the limited trajectory."""
+    """Equations (2)-(3) of the module docstring, one leg each, fed with the limited trajectory.
 
-    def __init__(self, table: LoadTable, gains: tuple[ActuatorGains, ActuatorGains, ActuatorGains], lead_s: float, accel_max_rads2: float) -> None:
+    The offsets are bounded (``offset_max_mm``) and change by at most ``step_max_mm`` a tick (a force step of
+    Kp·step); the speed the model is fed changes by at most ``accel_max``·dt a tick, so a kink of the path
+    (the reachable set's clamp) does not step the damping term. What is cut is what the firmware does not
+    integrate: S follows the offsets sent.
+    """
+
+    def __init__(
+        self,
+        table: LoadTable,
+        gains: tuple[ActuatorGains, ActuatorGains, ActuatorGains],
+        lead_s: float,
+        accel_max_rads2: float,
+        offset_max_mm: float,
+        step_max_mm: float,
+    ) -> None:
         self.table = table
         self.gains = gains
         self.lead_s = lead_s
         self.accel_max = accel_max_rads2
+        self.offset_max_mm = offset_max_mm
+        self.step_max_mm = step_max_mm
         self.integral_ms = [0.0, 0.0, 0.0]  # S: ∫δ dt, m·s
         self.base_n = [0.0, 0.0, 0.0]  # F₀
+        self._speed = (0.0, 0.0)
+        self._sent = (0.0, 0.0, 0.0)
 
     def reset(self, alpha_rad: float, beta_rad: float) -> None:
         """The loop starts at rest at (α, β): the firmware's integral carries the static load there (F₀)."""
         self.base_n = list(self.table.loads(alpha_rad, beta_rad, (0.0, 0.0), (0.0, 0.0)).force_n)
         self.integral_ms = [0.0, 0.0, 0.0]
+        self._speed = (0.0, 0.0)
+        self._sent = (0.0, 0.0, 0.0)
 
     def set_gains(self, gains: tuple[ActuatorGains, ActuatorGains, ActuatorGains]) -> None:
         """New gains between two ticks: the force the firmware's integral carries (Ki·S) is kept."""
@@ -149,29 +169,35 @@ class LoadFeedforward:
             self.integral_ms[i] = self.integral_ms[i] * old.ki / new.ki if new.ki > 0 else 0.0
         self.gains = gains
 
-    def update(
-        self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], next_rates_rads: tuple[float, float], dt_s: float
-    ) -> FeedforwardOutput:
-        """The offsets for the target held from now to the next tick: the trajectory is at (α, β) now with
-        ``rates_rads`` (its last step) and takes its next step at ``next_rates_rads`` (the limiter's peek), so
-        the speed and acceleration are those of the coming period."""
-        amax = self.accel_max
-        acc = (
-            max(-amax, min(amax, (next_rates_rads[0] - rates_rads[0]) / dt_s)),
-            max(-amax, min(amax, (next_rates_rads[1] - rates_rads[1]) / dt_s)),
+    def update(self, alpha_rad: float, beta_rad: float, next_rates_rads: tuple[float, float], dt_s: float) -> FeedforwardOutput:
+        """The offsets for the target held from now to the next tick: the trajectory is at (α, β) now and takes
+        its next step at ``next_rates_rads`` (the limiter's peek), so speed and acceleration are the coming period's."""
+        step = self.accel_max * dt_s
+        s0, s1 = self._speed
+        speed = (
+            s0 + max(-step, min(step, next_rates_rads[0] - s0)),
+            s1 + max(-step, min(step, next_rates_rads[1] - s1)),
         )
-        loads = self.table.loads(alpha_rad, beta_rad, next_rates_rads, acc)
+        acc = ((speed[0] - s0) / dt_s, (speed[1] - s1) / dt_s)
+        self._speed = speed
+        loads = self.table.loads(alpha_rad, beta_rad, speed, acc)
         offsets = [0.0, 0.0, 0.0]
+        lead_s = 0.5 * dt_s + self.lead_s
+        m, dm = self.offset_max_mm, self.step_max_mm
         for i, g in enumerate(self.gains):
             if g.kp <= 0.0:
                 continue  # no proportional term: nothing to carry the load with
             demand = loads.force_n[i] + g.kd * loads.speed_ms[i] - self.base_n[i]
             delta_m = (demand - g.ki * self.integral_ms[i]) / g.kp
-            self.integral_ms[i] += delta_m * dt_s
-            offsets[i] = (delta_m + loads.speed_ms[i] * (0.5 * dt_s + self.lead_s)) / _MM
-        return FeedforwardOutput((offsets[0], offsets[1], offsets[2]), loads.force_n, acc)
+            wanted = (delta_m + loads.speed_ms[i] * lead_s) / _MM
+            sent = max(-m, min(m, self._sent[i] + max(-dm, min(dm, wanted - self._sent[i]))))
+            self.integral_ms[i] += (delta_m + (sent - wanted) * _MM) * dt_s
+            offsets[i] = sent
+        self._sent = (offsets[0], offsets[1], offsets[2])
+        return FeedforwardOutput(self._sent, loads.force_n, acc)
 
     def delivered(self, sent_mm: tuple[float, float, float], wanted_mm: tuple[float, float, float], dt_s: float) -> None:
-        """The leg-step limit cut this tick's offsets: the integral follows what was sent, not what was wanted."""
+        """The stroke cut this tick's offsets: the integral follows what was sent, not what was wanted."""
         for i in range(3):
             self.integral_ms[i] += (sent_mm[i] - wanted_mm[i]) * _MM * dt_s
+        self._sent = sent_mm

@@ -33,6 +33,8 @@ _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT
 _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
 GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
+_GROSS_ERROR_RAD = math.radians(1.0)  # with the feedforward on, the tilt PID integrates in motion only beyond this
+_EXTRAPOLATE_NS = 50_000_000  # the wanted tilt is extrapolated for the feedforward at most this long after it changed
 _NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
 
@@ -122,6 +124,7 @@ class ControlCore:
         self.faults: list[Fault] = []
         self.hold_mm: tuple[float, float, float] | None = None
         self.targets_mm: tuple[float, float, float] | None = None
+        self.kinematic_targets_mm: tuple[float, float, float] | None = None  # the last targets without the offsets
         self.fk: FKSolution | None = None
         self.timers = _Timers()
         self.counters = Counters()
@@ -137,7 +140,12 @@ class ControlCore:
         self._gain_reads = 0
         self.feedforward = (
             LoadFeedforward(
-                load_table(cfg), (configured, configured, configured), c.feedforward_lead_s, math.radians(c.tilt_accel_max_deg_s2)
+                load_table(cfg),
+                (configured, configured, configured),
+                c.feedforward_lead_s,
+                math.radians(c.tilt_accel_max_deg_s2),
+                c.feedforward_offset_max_mm,
+                c.feedforward_step_max_mm,
             )
             if c.load_feedforward
             else None
@@ -145,6 +153,7 @@ class ControlCore:
         self._last_ff: FeedforwardOutput | None = None
         self._kinematic_mm: tuple[float, float, float] | None = None  # the targets without the offsets (health)
         self._last_dt = 1.0 / c.rate_hz
+        self._wanted_change: tuple[float, float, int, int, float, float] | None = None  # α, β, when, interval, α̇, β̇
 
     def set_tilt_max(self, tilt_max_deg: float) -> None:
         """A field tilt limit for the setpoint, at most the configured one (the reachable set is built with that)."""
@@ -163,6 +172,8 @@ class ControlCore:
         if self.feedforward is not None:
             self.feedforward.lead_s = control.feedforward_lead_s
             self.feedforward.accel_max = math.radians(control.tilt_accel_max_deg_s2)
+            self.feedforward.offset_max_mm = control.feedforward_offset_max_mm
+            self.feedforward.step_max_mm = control.feedforward_step_max_mm
 
     # ------------------------------------------------------------------ estimate
     def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
@@ -234,6 +245,9 @@ class ControlCore:
         if group is not None:
             group = self._inside_stroke(group)
             self.targets_mm = group
+            kin = self._kinematic_mm
+            lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
+            self.kinematic_targets_mm = group if kin is None else (min(hi, max(lo, kin[0])), min(hi, max(lo, kin[1])), min(hi, max(lo, kin[2])))
         if self.state != previous:
             events.append(
                 {"event": "state", "state": self.state.value, "previous": previous.value, "faults": [f.kind for f in faults]}
@@ -328,6 +342,7 @@ class ControlCore:
                 self.controller.reset(measured)
                 if self.feedforward is not None:
                     self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
+                self._wanted_change = None
                 self._rate_target = None
                 self.state = ServiceState.ACTIVE
             else:
@@ -370,8 +385,8 @@ class ControlCore:
 
     def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
         """Where to hold: the last targets (a faulty reading must not move a leg), else plausible measurements."""
-        if self.targets_mm is not None:
-            return self.targets_mm
+        if self.kinematic_targets_mm is not None:  # without the feedforward's offsets: where the legs were sent
+            return self.kinematic_targets_mm
         lim = self.cfg.limits
         if all(lim.stroke_min_mm <= m <= lim.stroke_max_mm for m in measured):
             return measured
@@ -438,7 +453,7 @@ class ControlCore:
         lim = self.limiter.update(wanted[0], wanted[1], dt)
         if requested != wanted and not lim.at_limit:
             lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
-        out = self._control(lim, wanted, est, dt)
+        out = self._control(lim, self._next_wanted(now, wanted, dt), est, dt)
         self._last_limited = lim
         self._last_control = out
         if lim.at_limit:
@@ -447,8 +462,24 @@ class ControlCore:
             self.counters.leg_step_limited += 1
         return out.legs_mm
 
+    def _next_wanted(self, now: int, wanted: tuple[float, float], dt: float) -> tuple[float, float]:
+        """The wanted tilt at the next tick, extrapolated from its last change while the next change is due (a
+        stream moves on at its own rate; a step, or a stream that stopped, stays)."""
+        w = self._wanted_change
+        if w is None or (w[0], w[1]) != wanted:
+            rate, interval = (0.0, 0.0), 0
+            if w is not None and 0 < now - w[2] <= _EXTRAPOLATE_NS:
+                interval = now - w[2]
+                rate = ((wanted[0] - w[0]) * NS_PER_S / interval, (wanted[1] - w[1]) * NS_PER_S / interval)
+            w = self._wanted_change = (wanted[0], wanted[1], now, interval, rate[0], rate[1])
+        if now - w[2] >= w[3]:
+            return wanted
+        ahead_s = (now - w[2]) / NS_PER_S + dt
+        return wanted[0] + w[4] * ahead_s, wanted[1] + w[5] * ahead_s
+
     def _control(self, lim: Limited, wanted: tuple[float, float], est: Estimate, dt: float) -> ControlOutput:
-        """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on."""
+        """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on
+        (``wanted``: what the limiter approaches next, for its peek at the coming period's speed and acceleration)."""
         ff = self.feedforward
         if ff is None or not self.cfg.control.load_feedforward:
             self._last_ff = None
@@ -456,12 +487,15 @@ class ControlCore:
         else:
             nxt = self.limiter.peek(wanted[0], wanted[1], dt)
             rates = (lim.alpha_rate_rads, lim.beta_rate_rads)
-            self._last_ff = f = ff.update(lim.alpha_rad, lim.beta_rad, rates, (nxt.alpha_rate_rads, nxt.beta_rate_rads), dt)
-            m = self.cfg.control.feedforward_offset_max_mm
-            offsets = tuple(max(-m, min(m, x)) for x in f.offsets_mm)
-            if offsets != f.offsets_mm:
-                ff.delivered(offsets, f.offsets_mm, dt)  # type: ignore[arg-type]
-            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, offsets)  # type: ignore[arg-type]
+            self._last_ff = f = ff.update(lim.alpha_rad, lim.beta_rad, (nxt.alpha_rate_rads, nxt.beta_rate_rads), dt)
+            # the model carries the motion: the PID's integral learns what it gets wrong while the setpoint rests
+            # (in motion it would integrate the reading's delay and overshoot when the setpoint stops), or when
+            # the error is gross (a leg that cannot follow: the integral drives its firmware into its force limit)
+            resting = rates == (0.0, 0.0) and (nxt.alpha_rate_rads, nxt.beta_rate_rads) == (0.0, 0.0)
+            gross = math.hypot(lim.alpha_rad - est.alpha_rad, lim.beta_rad - est.beta_rad) > _GROSS_ERROR_RAD
+            out = self.controller.update(
+                lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, f.offsets_mm, resting or gross
+            )
         self._kinematic_mm = out.kinematic_mm
         return out
 
@@ -522,9 +556,9 @@ class ControlCore:
             if ctl is None or not active
             else [math.degrees(ctl.correction_alpha_rad), math.degrees(ctl.correction_beta_rad)],
             "feedforward": None
-            if self._last_ff is None or not active
+            if self._last_ff is None or not active or group is None or self._kinematic_mm is None
             else {
-                "offsets_mm": list(self._last_ff.offsets_mm),
+                "offsets_mm": [g - k for g, k in zip(group, self._kinematic_mm)],  # as sent (after the stroke clamp)
                 "force_pred_n": list(self._last_ff.force_pred_n),
                 "gains_source": [g.source for g in self.gains],
             },

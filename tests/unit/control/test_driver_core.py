@@ -34,16 +34,23 @@ def circle(scale=1.0):
 
 
 def assert_targets_safe(rig, outs):
-    lim = rig.cfg.limits
-    step = rig.cfg.control.leg_speed_max_mm_s / rig.cfg.control.rate_hz + 1e-9
-    prev = None
+    """Targets inside the stroke; while tracking, the kinematic targets never step (the leg speed limit) and the
+    load feedforward's offsets (forces in the firmware's units) stay within their bound and step bound."""
+    lim, c = rig.cfg.limits, rig.cfg.control
+    step = c.leg_speed_max_mm_s / c.rate_hz + 1e-9
+    prev = prev_offsets = None
     for o in outs:
         t = o.group_target_mm
+        ff = o.status["feedforward"]
+        offsets = tuple(ff["offsets_mm"]) if ff else (0.0, 0.0, 0.0)
         if t is not None:
             assert all(lim.stroke_min_mm <= x <= lim.stroke_max_mm for x in t), t
+            assert max(abs(x) for x in offsets) <= c.feedforward_offset_max_mm + 1e-9
+            t = tuple(x - d for x, d in zip(t, offsets))
         if t is not None and prev is not None and o.status["state"] == "active":
             assert max(abs(a - b) for a, b in zip(t, prev)) <= step  # while tracking, never a step
-        prev = t if o.status["state"] == "active" else None
+            assert max(abs(a - b) for a, b in zip(offsets, prev_offsets)) <= c.feedforward_step_max_mm + 1e-9
+        prev, prev_offsets = (t, offsets) if o.status["state"] == "active" else (None, None)
 
 
 def test_starts_waits_enables_and_tracks_the_circle_within_limits():
@@ -66,9 +73,11 @@ def test_holds_higher_rates(rate_hz):
     assert np.sqrt(np.mean(errs**2)) < 0.5
 
 
-def tracking_rms(kp, ki):
+def tracking_rms(kp, ki, load_feedforward=False):
     rig = Rig(
-        control={"kp": kp, "ki": ki}, environment={"flow_speed_ms": 2.5}, actuator={"buoyancy_mode": "displacement"}
+        control={"kp": kp, "ki": ki, "load_feedforward": load_feedforward},
+        environment={"flow_speed_ms": 2.5},
+        actuator={"buoyancy_mode": "displacement"},
     ).active()
     outs = rig.run(9.0, circle(0.7))
     errs = tilt_errors_deg(outs[1000:])
@@ -221,12 +230,16 @@ def test_silent_actuator_holds_then_recovers_from_the_measured_position():
     k = first(outs, lambda o: o.status["state"] == "active")
     assert k is not None
     measured = outs[k].status["legs_measured_mm"]
-    assert max(abs(a - b) for a, b in zip(outs[k].group_target_mm, measured)) < 1.0  # from measured, not stale
+    offsets = outs[k].status["feedforward"]["offsets_mm"]  # the load feedforward's (the force of the first acceleration)
+    kinematic = [t - d for t, d in zip(outs[k].group_target_mm, offsets)]
+    assert max(abs(a - b) for a, b in zip(kinematic, measured)) < 1.0  # from measured, not stale
     assert_targets_safe(rig, outs)
 
 
 def test_jammed_actuator_disables_and_clear_fault_is_retried_a_bounded_number_of_times():
-    rig = fault_rig(control={"fault_retry_s": 0.5, "fault_retries": 2})
+    # the subject is the retry budget; the scenario relies on the firmware's jam detection (its force limit) within
+    # each 0.5 s retry, which the load feedforward's offsets delay in this sine (docs/model-in-the-loop.md, limits)
+    rig = fault_rig(control={"fault_retry_s": 0.5, "fault_retries": 2, "load_feedforward": False})
     rig.sim.inject(1, FaultMode.JAM)
     outs = rig.run(12.0, lambda t: rig.angle(14.0 * math.sin(t), 0.0))
     k = first(outs, lambda o: o.status["state"] == "disabled")
