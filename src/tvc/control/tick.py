@@ -33,7 +33,6 @@ _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT
 _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
 GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
-_GROSS_ERROR_RAD = math.radians(1.0)  # with the feedforward on, the tilt PID integrates in motion only beyond this
 _EXTRAPOLATE_NS = 50_000_000  # the wanted tilt is extrapolated for the feedforward at most this long after it changed
 _NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
@@ -489,13 +488,9 @@ class ControlCore:
             rates = (lim.alpha_rate_rads, lim.beta_rate_rads)
             self._last_ff = f = ff.update(lim.alpha_rad, lim.beta_rad, (nxt.alpha_rate_rads, nxt.beta_rate_rads), dt)
             # the model carries the motion: the PID's integral learns what it gets wrong while the setpoint rests
-            # (in motion it would integrate the reading's delay and overshoot when the setpoint stops), or when
-            # the error is gross (a leg that cannot follow: the integral drives its firmware into its force limit)
+            # (in motion it would integrate the reading's delay and overshoot when the setpoint stops)
             resting = rates == (0.0, 0.0) and (nxt.alpha_rate_rads, nxt.beta_rate_rads) == (0.0, 0.0)
-            gross = math.hypot(lim.alpha_rad - est.alpha_rad, lim.beta_rad - est.beta_rad) > _GROSS_ERROR_RAD
-            out = self.controller.update(
-                lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, f.offsets_mm, resting or gross
-            )
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, f.offsets_mm, resting)
         self._kinematic_mm = out.kinematic_mm
         return out
 

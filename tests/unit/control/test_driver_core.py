@@ -304,7 +304,9 @@ def test_fk_failure_is_a_fault_not_a_crash():
     kinds = {f["kind"] for f in out.status["faults"]}
     assert "fk_failure" in kinds and out.status["estimate"] is None
     assert out.status["state"] == "hold" and rig.core.counters.fk_failures == 1
-    assert out.group_target_mm == rig.outputs[-1].group_target_mm  # held where it was
+    last = rig.outputs[-1]
+    sent = [t - d for t, d in zip(last.group_target_mm, last.status["feedforward"]["offsets_mm"])]
+    assert out.group_target_mm == pytest.approx(sent, abs=1e-9)  # held where it was (the legs, not the load offsets)
 
 
 def test_estop_latches_until_cleared_then_restarts():
