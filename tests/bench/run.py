@@ -55,6 +55,7 @@ def timed(fn, n: int) -> list[int]:
 def kernels(quick: bool) -> dict:
     from tests.support.rig import Rig
     from tvc.config import load_config
+    from tvc.control.setpoint import Setpoint
     from tvc.control.tick import TickInput
     from tvc.mechanism.kinematics import Kinematics
 
@@ -63,43 +64,47 @@ def kernels(quick: bool) -> dict:
     n = 2000 if quick else 20000
     legs = kin.legs(0.1, 0.2)
     guess = kin.forward(kin.legs(0.099, 0.2)).leg_angles_rad
-    rig = Rig().active()
-    rig.run(1.0, rig.angle(8.0, 4.0))
-    fb, hb = rig.bus.snapshot()
-    core, bus = rig.core, rig.bus
-    t = [rig.now_ns]
 
-    def make_tick(alpha_deg: float, beta_deg: float):
+    def make_tick(load_feedforward: bool, alpha_deg: float, beta_deg: float):
+        rig = Rig(control={"load_feedforward": load_feedforward}).active()
+        rig.run(1.0, rig.angle(8.0, 4.0))
+        fb, hb = rig.bus.snapshot()
+        core, bus = rig.core, rig.bus
+        t = [rig.now_ns]
+        mode = rig.mailbox.latest().mode
+
         def tick():
             t[0] += rig.period_ns
-            fresh = tuple(replace(f, stamp_ns=t[0], frame_ns=t[0]) for f in fb)
+            # readings that flicker by one resolution step, as a real sensor's: frozen ones are a stuck sensor
+            # (before this, the tick measured was the disabled one after that fault)
+            flicker = 0.001 * ((t[0] // rig.period_ns) % 2)
+            fresh = tuple(replace(f, stamp_ns=t[0], frame_ns=t[0], length_mm=f.length_mm + flicker) for f in fb)
             beat = tuple(replace(h, stamp_ns=t[0]) for h in hb)
-            out = core.tick(
-                TickInput(
-                    t[0],
-                    rig.period_ns,
-                    fresh,
-                    beat,
-                    rig.mailbox.latest().__class__(
-                        rig.mailbox.latest().mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg)
-                    ),
-                )
-            )
+            sp = Setpoint(mode, t[0], "bench", math.radians(alpha_deg), math.radians(beta_deg))
+            out = core.tick(TickInput(t[0], rig.period_ns, fresh, beat, sp, gains=bus.gains()))
             bus.frames_for(out)
 
+        tick.core = core  # type: ignore[attr-defined]
         return tick
 
-    inside, outside = make_tick(8.0, 4.0), make_tick(20.0 * math.cos(1.0), 20.0 * math.sin(1.0))
-    for f in (lambda: kin.inverse(0.1, 0.2), inside, outside):
+    edge = (20.0 * math.cos(1.0), 20.0 * math.sin(1.0))
+    inside, outside = make_tick(False, 8.0, 4.0), make_tick(False, *edge)
+    inside_ff, outside_ff = make_tick(True, 8.0, 4.0), make_tick(True, *edge)
+    for f in (lambda: kin.inverse(0.1, 0.2), inside, outside, inside_ff, outside_ff):
         timed(f, 200)
+    for f in (inside, outside, inside_ff, outside_ff):
+        assert f.core.state.value == "active", (f.core.state, f.core.faults)  # the tick measured is the tracking one
     return {
         "ik": stats_us(timed(lambda: kin.inverse(0.1, 0.2), n)),
         "fk_warm": stats_us(timed(lambda: kin.forward(legs, guess), n)),
         "fk_cold": stats_us(timed(lambda: kin.forward(legs), n // 4)),
         "controller_tick_no_io": stats_us(timed(inside, n // 4)),
         "controller_tick_no_io_clamped": stats_us(timed(outside, n // 4)),
+        "controller_tick_no_io_feedforward": stats_us(timed(inside_ff, n // 4)),
+        "controller_tick_no_io_feedforward_clamped": stats_us(timed(outside_ff, n // 4)),
         "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
-        "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad)",
+        "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad); "
+        "without (control.load_feedforward = false) and with the load feedforward (its table lookup and the limiter's peek)",
     }
 
 

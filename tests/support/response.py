@@ -67,7 +67,9 @@ def circle_tracking(rig: Rig, seconds: float = 9.0, skip_s: float = 5.0, scale: 
     for o in outs[round(skip_s * rig.cfg.control.rate_hz) :]:
         s = o.status
         errs.append(
-            math.hypot(s["estimate"]["alpha_deg"] - s["limited"]["alpha_deg"], s["estimate"]["beta_deg"] - s["limited"]["beta_deg"])
+            math.hypot(
+                s["estimate"]["alpha_deg"] - s["limited"]["alpha_deg"], s["estimate"]["beta_deg"] - s["limited"]["beta_deg"]
+            )
         )
     e = np.array(errs)
     return float(np.sqrt(np.mean(e**2))), float(e.max())

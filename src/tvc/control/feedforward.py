@@ -69,7 +69,7 @@ class LoadTable:
     def __init__(self, cfg: Config) -> None:
         dyn = Dynamics(cfg)
         h = float(dyn.home_q()[2])
-        self.n = int(round(2 * _SPAN_DEG / _STEP_DEG)) + 1
+        self.n = round(2 * _SPAN_DEG / _STEP_DEG) + 1
         self.lo = -math.radians(_SPAN_DEG)
         self.step = math.radians(_STEP_DEG)
         zero = np.zeros(3)
@@ -97,7 +97,9 @@ class LoadTable:
         w00, w01, w10, w11 = (1 - fx) * (1 - fy), (1 - fx) * fy, fx * (1 - fy), fx * fy
         return [w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k] for k in range(_N)]
 
-    def loads(self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], accel_rads2: tuple[float, float]) -> LegLoads:
+    def loads(
+        self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], accel_rads2: tuple[float, float]
+    ) -> LegLoads:
         v = self.node(alpha_rad, beta_rad)
         da, db = accel_rads2
         ra, rb = rates_rads

@@ -54,13 +54,24 @@ class TiltLimiter:
         self.alpha, self.beta = c.alpha_rad, c.beta_rad
         self.v_alpha = self.v_beta = 0.0
 
+    def _inside_approx(self, alpha_rad: float, beta_rad: float) -> tuple[float, float]:
+        """The clamp into the set by its tabulated boundary alone (no root search): close enough for a prediction."""
+        rho = math.hypot(alpha_rad, beta_rad)
+        if rho == 0.0:
+            return alpha_rad, beta_rad
+        rmax = self.ws.max_tilt(math.atan2(beta_rad, alpha_rad))
+        return (alpha_rad, beta_rad) if rho <= rmax else (alpha_rad * rmax / rho, beta_rad * rmax / rho)
+
     def peek(self, alpha_rad: float, beta_rad: float, dt_s: float) -> Limited:
-        """The next tick's output for the same wanted tilt, without taking the step (what the feedforward needs)."""
-        state = self.alpha, self.beta, self.v_alpha, self.v_beta
-        try:
-            return self.update(alpha_rad, beta_rad, dt_s)
-        finally:
-            self.alpha, self.beta, self.v_alpha, self.v_beta = state
+        """The next tick's output for the wanted tilt, without taking the step (the feedforward's look ahead at the
+        coming period's speed and acceleration). The reachable set is the tabulated boundary here: a prediction."""
+        wa, wb = self._inside_approx(alpha_rad, beta_rad)
+        a, va, la = _axis(self.alpha, self.v_alpha, wa, dt_s, self.rate_max, self.accel_max)
+        b, vb, lb = _axis(self.beta, self.v_beta, wb, dt_s, self.rate_max, self.accel_max)
+        ia, ib = self._inside_approx(a, b)
+        if (ia, ib) != (a, b):
+            va, vb = (ia - self.alpha) / dt_s, (ib - self.beta) / dt_s
+        return Limited(ia, ib, va, vb, (wa, wb) != (alpha_rad, beta_rad), la or lb)
 
     def update(self, alpha_rad: float, beta_rad: float, dt_s: float) -> Limited:
         want = self.ws.clamp(alpha_rad, beta_rad)

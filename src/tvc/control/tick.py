@@ -246,7 +246,9 @@ class ControlCore:
             self.targets_mm = group
             kin = self._kinematic_mm
             lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
-            self.kinematic_targets_mm = group if kin is None else (min(hi, max(lo, kin[0])), min(hi, max(lo, kin[1])), min(hi, max(lo, kin[2])))
+            self.kinematic_targets_mm = (
+                group if kin is None else (min(hi, max(lo, kin[0])), min(hi, max(lo, kin[1])), min(hi, max(lo, kin[2])))
+            )
         if self.state != previous:
             events.append(
                 {"event": "state", "state": self.state.value, "previous": previous.value, "faults": [f.kind for f in faults]}

@@ -43,6 +43,10 @@ STATE_SCHEMA = {
             "description": "limited setpoint: alpha_deg, beta_deg, at_limit, rate_limited, requested_deg [2]",
         },
         "correction_deg": {"type": ["array", "null"], "items": {"type": "number"}},
+        "feedforward": {
+            "type": ["object", "null"],
+            "description": "load feedforward: offsets_mm[3] as sent, force_pred_n[3] (statics + inertia), gains_source[3]",
+        },
         "estimate": {
             "type": ["object", "null"],
             "description": "FK estimate: alpha_deg, beta_deg, gamma_deg, p_mm[3], residual_mm",
@@ -69,10 +73,11 @@ STATE_SCHEMA = {
 EVENT_SCHEMA = {
     "title": "tvc.Event",
     "type": "object",
-    "description": "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed",
+    "description": "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed, "
+    "the actuators' gains read (or the configured ones kept)",
     "properties": {
         "stamp_ns": {"type": "integer"},
-        "event": {"type": "string", "enum": ["state", "fault", "fault_cleared", "setpoint"]},
+        "event": {"type": "string", "enum": ["state", "fault", "fault_cleared", "setpoint", "actuator_gains"]},
         "state": {"type": "string"},
         "previous": {"type": "string"},
         "kind": {"type": "string", "description": "the fault; for setpoint: received, lost, resumed"},
@@ -80,6 +85,8 @@ EVENT_SCHEMA = {
         "detail": {"type": "string"},
         "origin": {"type": ["string", "null"]},
         "faults": {"type": "array", "description": "state: the faults active at the change"},
+        "source": {"type": "string", "description": "actuator_gains: read, or configured"},
+        "kp": {"type": "number", "description": "actuator_gains: N/m (also ki N/(m·s), kd N·s/m)"},
     },
     "required": ["stamp_ns", "event"],
 }

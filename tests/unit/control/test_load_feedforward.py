@@ -51,7 +51,10 @@ def test_steps_overshoot_at_most_0_3_deg_and_settle_within_0_2_deg_by_0_25_s(cap
     report(
         capsys,
         "steps with the load feedforward (overshoot°, error° from 0.25 s, settling s): "
-        + "; ".join(f"{a:g},{b:g}: {f.overshoot_deg:.3f} {f.settle_error_deg:.3f} {f.settling_time_s:.3f}" for (a, b), f in figures.items()),
+        + "; ".join(
+            f"{a:g},{b:g}: {f.overshoot_deg:.3f} {f.settle_error_deg:.3f} {f.settling_time_s:.3f}"
+            for (a, b), f in figures.items()
+        ),
     )
     for f in figures.values():
         assert f.overshoot_deg <= OVERSHOOT_DEG
@@ -67,7 +70,9 @@ def test_driving_into_the_reach_edge_passes_it_by_at_most_0_3_deg(capsys):
 def test_paper_circle_tracks_to_0_08_deg_rms_and_worse_without_the_feedforward(capsys):
     on = circle_tracking(duct_rig().active())
     off = circle_tracking(duct_rig(control={"load_feedforward": False}).active())
-    report(capsys, f"14° circle, duct at 2.5 m/s: RMS {on[0]:.4f}° max {on[1]:.4f}° (feedforward off: {off[0]:.3f}° {off[1]:.3f}°)")
+    report(
+        capsys, f"14° circle, duct at 2.5 m/s: RMS {on[0]:.4f}° max {on[1]:.4f}° (feedforward off: {off[0]:.3f}° {off[1]:.3f}°)"
+    )
     assert on[0] <= CIRCLE_RMS_DEG
     assert off[0] > CIRCLE_RMS_DEG and off[0] > 4 * on[0]
 
