@@ -248,6 +248,13 @@ class Dynamics:
         J[:, :2] *= _MM
         return J
 
+    def point_forces(self, q: np.ndarray, forces: tuple[tuple[str, np.ndarray], ...]) -> np.ndarray:
+        """The generalized forces of forces (base frame, N) at named points of the platform (``P``, ``duct_cp``,
+        ``platform_cg``, ``platform_cb``), one column each: what a load estimator solves for."""
+        st = self.state(np.asarray(q, dtype=float))
+        J, _, _ = self._jacobians(st)
+        return np.array([f @ J[point] for point, f in forces]).T
+
     # --------------------------------------------------------------- loads
     def duct_loads(self, st: _State, speed_ms: float | None = None) -> DuctLoads:
         v = self.cfg.environment.flow_speed_ms if speed_ms is None else speed_ms

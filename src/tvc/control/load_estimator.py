@@ -1,0 +1,97 @@
+"""Thrust and lateral-load estimation from the measured actuator forces, pure (issue 16.3, first part).
+
+The equations of motion (tvc.mechanism.dynamics), with the loads the model knows (gravity, buoyancy, the
+duct at the configured flow speed) and three unknowns x = (T, f_i, f_j):
+
+    J_Lᵀ·F + Q_known(q) + A(q)·x = M(q)·q̈ + c(q, q̇)
+
+T: the propeller thrust along the axis (positive as ``platform.thrust_sign`` points it); f_i, f_j: a lateral
+force at the duct's centre of pressure along the platform's i and j axes — what the duct model does not
+explain (a rope, weed, a wrong duct table). A's columns are the generalized forces of a unit thrust at P
+and of unit lateral forces at the duct. Three equations, three unknowns; A is well conditioned (thrust is
+mostly h, the lateral forces mostly α and β).
+
+q, q̇, q̈ and F come from a quadratic least-squares fit over a sliding window of samples (FK pose, measured
+forces), evaluated at the window's centre (Savitzky-Golay): the estimate is ``window_s``/2 old. Its
+uncertainty is the force fit's residual, through the centre value's variance and A⁻¹·J_Lᵀ (the pose's
+noise, 0.002 mm, is left out). The model costs about 1 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
+in the tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvc.config import Config
+from tvc.mechanism.dynamics import Dynamics, Loads
+from tvc.units import NS_PER_S
+
+
+@dataclass(frozen=True)
+class LoadEstimate:
+    stamp_ns: int  # the time the estimate is for (the window's centre)
+    thrust_n: float
+    lateral_n: tuple[float, float]  # at the duct's centre of pressure, along the platform's i and j axes
+    thrust_sigma_n: float
+    lateral_sigma_n: tuple[float, float]
+    force_residual_n: float  # RMS of the measured forces about their fit in the window
+
+
+class LoadEstimator:
+    def __init__(self, cfg: Config, window_s: float = 0.1, rate_hz: float = 50.0) -> None:
+        self.cfg = cfg
+        self.dyn = Dynamics(cfg)
+        self.window_ns = int(window_s * NS_PER_S)
+        self.period_ns = int(NS_PER_S / rate_hz)
+        self.samples: deque[tuple[int, float, float, float, float, float, float]] = deque()
+        self.next_ns: int | None = None
+        self._known = Loads(thrust=False)
+
+    def add(
+        self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]
+    ) -> LoadEstimate | None:
+        """One sample (the FK pose and the three measured forces); an estimate every 1/``rate_hz``."""
+        if not all(math.isfinite(x) for x in (alpha_rad, beta_rad, h_mm, *forces_n)):
+            return None
+        self.samples.append((stamp_ns, alpha_rad, beta_rad, h_mm * 1e-3, *forces_n))
+        while self.samples and self.samples[0][0] < stamp_ns - self.window_ns:
+            self.samples.popleft()
+        if self.next_ns is None:
+            self.next_ns = stamp_ns + self.window_ns
+        if stamp_ns < self.next_ns or len(self.samples) < 8:
+            return None
+        self.next_ns = stamp_ns + self.period_ns
+        return self.estimate()
+
+    def estimate(self) -> LoadEstimate:
+        data = np.array(self.samples)
+        t = (data[:, 0] - data[:, 0].mean()) / NS_PER_S
+        V = np.stack([np.ones_like(t), t, t * t], axis=1)
+        coef, *_ = np.linalg.lstsq(V, data[:, 1:], rcond=None)
+        q, qd, qdd = coef[0, :3], coef[1, :3], 2.0 * coef[2, :3]
+        forces = coef[0, 3:]
+        fit = V @ coef[:, 3:]
+        dof = max(1, len(t) - 3)
+        sigma_f = float(np.sqrt(((data[:, 4:] - fit) ** 2).sum() / (3 * dof)))
+        centre_var = float(np.linalg.inv(V.T @ V)[0, 0])  # the variance of the fit's value at t = 0, per σ²
+        M, Q, c, J_L = self.dyn.terms(q, qd, self._known)
+        st = self.dyn.state(q)
+        p = self.cfg.platform
+        A = self.dyn.point_forces(q, (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1])))
+        rhs = M @ qdd + c - J_L.T @ forces - Q
+        x = np.linalg.solve(A, rhs)
+        G = np.linalg.solve(A, J_L.T)  # x changes by -G·δF for a force error δF
+        cov = (sigma_f * sigma_f * centre_var) * (G @ G.T)
+        sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return LoadEstimate(
+            int(data[:, 0].mean()),
+            float(x[0]),
+            (float(x[1]), float(x[2])),
+            float(sd[0]),
+            (float(sd[1]), float(sd[2])),
+            sigma_f,
+        )

@@ -1,0 +1,60 @@
+"""Thrust and lateral-load estimation (tvc.control.load_estimator) against the simulator in virtual time."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tests.support.response import duct_rig
+from tvc.control.load_estimator import LoadEstimator
+from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
+
+
+def circle_estimates(seconds: float = 4.0, **overrides):
+    """The 14° circle with duct loads at 2.5 m/s; the estimator fed each tick with the FK pose and the measured forces."""
+    rig = duct_rig(**overrides).active()
+    est = LoadEstimator(rig.cfg)
+    out = []
+    for _ in range(round(seconds * rig.cfg.control.rate_hz)):
+        a, b = paper_circle(rig.now_ns / 1e9)
+        s = rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.7 * a, 0.7 * b)).status
+        e = s["estimate"]
+        r = est.add(rig.now_ns, math.radians(e["alpha_deg"]), math.radians(e["beta_deg"]), e["p_mm"][2], tuple(s["forces_n"]))
+        if r is not None:
+            out.append(r)
+    return rig, out
+
+
+@pytest.mark.parametrize("thrust_n", [120.0, 200.0])
+def test_thrust_and_lateral_load_while_circling_with_duct_loads(thrust_n, capsys):
+    _, estimates = circle_estimates(platform={"thrust_n": thrust_n})
+    after = [r for r in estimates if r.stamp_ns > 0.3e9 + estimates[0].stamp_ns]
+    assert 1e9 / np.diff([r.stamp_ns for r in after]).mean() == pytest.approx(50.0, rel=0.05)  # 50 Hz
+    thrust = np.array([r.thrust_n for r in after])
+    lateral = np.array([r.lateral_n for r in after])
+    rms = float(np.sqrt(np.mean((thrust - thrust_n) ** 2)))
+    with capsys.disabled():
+        print(
+            f"\n[report] thrust {thrust_n:g} N while circling, duct at 2.5 m/s: error RMS {rms:.2f} N, "
+            f"lateral mean {lateral.mean(axis=0).round(2).tolist()} N, RMS {np.sqrt((lateral**2).mean()):.2f} N"
+        )
+    assert rms <= 5.0  # issue 16.3's goal with the model matched
+    assert np.abs(lateral.mean(axis=0)).max() <= 1.0 and np.sqrt((lateral**2).mean()) <= 5.0  # the duct model explains it
+
+
+def test_the_uncertainty_matches_the_scatter_with_a_noisy_force_sensor():
+    _, estimates = circle_estimates(3.0, sim={"mismatch": {"force_noise_n": 2.0}})
+    after = [r for r in estimates if r.stamp_ns > 0.6e9 + estimates[0].stamp_ns]  # past the circle's first transient
+    thrust = np.array([r.thrust_n for r in after])
+    sigma = np.mean([r.thrust_sigma_n for r in after])
+    assert abs(thrust.mean() - 200.0) <= 2.0
+    assert 0.5 * sigma <= thrust.std() <= 2.0 * sigma  # the reported σ is the scatter's, within a factor of 2
+    assert np.mean([r.force_residual_n for r in after]) == pytest.approx(2.0, rel=0.5)
+
+
+def test_bad_samples_are_skipped():
+    rig = duct_rig().active()
+    est = LoadEstimator(rig.cfg)
+    assert est.add(0, math.nan, 0.0, 330.0, (98.0, 98.0, 98.0)) is None
+    assert est.add(0, 0.0, 0.0, 330.0, (math.inf, 98.0, 98.0)) is None
+    assert not est.samples
