@@ -120,6 +120,12 @@ class Plant:
         self._refresh()
         self._legs_m = self._lengths()
 
+    def set_thrust(self, thrust_n: float) -> None:
+        """The propeller's thrust from now on (the plant's model; the driver's configuration does not change)."""
+        cfg = self.dyn.cfg
+        self.dyn = Dynamics(replace(cfg, platform=replace(cfg.platform, thrust_n=thrust_n)), self.kin)
+        self._refresh()
+
     @property
     def q(self) -> np.ndarray:
         return np.array(self._q)

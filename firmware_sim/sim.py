@@ -47,6 +47,10 @@ class Simulator:
         """Fault injection from the host side (what a SimFault frame does, without the bus)."""
         self.by_node[node].inject(mode, value, self.now_ns)
 
+    def set_thrust(self, thrust_n: float) -> None:
+        """The propeller's thrust, host side (a simulator input; no frame carries it yet)."""
+        self.plant.set_thrust(thrust_n)
+
     def receive(self, frame: Frame) -> None:
         self.inbox.append(frame)
 

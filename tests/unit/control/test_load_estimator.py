@@ -58,3 +58,38 @@ def test_bad_samples_are_skipped():
     assert est.add(0, math.nan, 0.0, 330.0, (98.0, 98.0, 98.0)) is None
     assert est.add(0, 0.0, 0.0, 330.0, (math.inf, 98.0, 98.0)) is None
     assert not est.samples
+
+
+def test_thrust_steps_and_a_ramp_while_circling(capsys):
+    """Issue 16.3's profile: 0 → 100 → 200 N in steps, then a ramp back to 0, while circling with duct loads."""
+    rig = duct_rig().active()
+    est = LoadEstimator(rig.cfg)
+    start = rig.now_ns
+
+    def thrust_at(t_s: float) -> float:
+        if t_s < 3.0:
+            return 100.0 * (t_s // 1.0)  # steps at 1 s and 2 s
+        return max(0.0, 200.0 * (1.0 - (t_s - 3.0) / 1.5))  # then down to 0 in 1.5 s
+
+    errors_after_step, errors_ramp = [], []
+    for _ in range(round(5.0 * rig.cfg.control.rate_hz)):
+        t_s = (rig.now_ns - start) / 1e9
+        rig.sim.set_thrust(thrust_at(t_s))
+        a, b = paper_circle(rig.now_ns / 1e9)
+        s = rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.7 * a, 0.7 * b)).status
+        e = s["estimate"]
+        r = est.add(rig.now_ns, math.radians(e["alpha_deg"]), math.radians(e["beta_deg"]), e["p_mm"][2], tuple(s["forces_n"]))
+        if r is None:
+            continue
+        at = (r.stamp_ns - start) / 1e9  # the estimate is for its window's centre
+        error = r.thrust_n - thrust_at(at)
+        if at < 3.0 and at % 1.0 >= 0.3 and at >= 1.0:
+            errors_after_step.append(error)
+        elif at >= 3.3:
+            errors_ramp.append(error)
+    step_rms = float(np.sqrt(np.mean(np.square(errors_after_step))))
+    ramp_rms = float(np.sqrt(np.mean(np.square(errors_ramp))))
+    with capsys.disabled():
+        print(f"\n[report] thrust steps 0/100/200 N: error RMS {step_rms:.2f} N from 0.3 s after each; ramp {ramp_rms:.2f} N")
+    assert len(errors_after_step) > 40 and len(errors_ramp) > 40
+    assert step_rms <= 5.0 and ramp_rms <= 5.0
