@@ -55,11 +55,14 @@ def edge_excess_deg(rig: Rig, phi_deg: float, rate_deg_s: float = 30.0, seconds:
     return worst
 
 
-def circle_tracking(rig: Rig, seconds: float = 9.0, skip_s: float = 5.0, scale: float = 0.7) -> tuple[float, float]:
-    """The paper's circle scaled to 14°, 1 rad/s: (RMS, max) of the estimate against the limited setpoint after ``skip_s``."""
+def circle_tracking(
+    rig: Rig, seconds: float = 9.0, skip_s: float = 5.0, scale: float = 0.7, stream_hz: float | None = None
+) -> tuple[float, float]:
+    """The paper's circle scaled to 14°, 1 rad/s: (RMS, max) of the estimate against the limited setpoint after
+    ``skip_s``; ``stream_hz``: the setpoint changes at this rate only (an autopilot's stream), else every tick."""
 
     def sp(t: float) -> Setpoint:
-        a, b = paper_circle(t)
+        a, b = paper_circle(t if stream_hz is None else math.floor(t * stream_hz) / stream_hz)
         return Setpoint(SetpointMode.ANGLE, 0, "test", a * scale, b * scale)
 
     outs = rig.run(seconds, sp)

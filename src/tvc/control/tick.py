@@ -448,13 +448,17 @@ class ControlCore:
                 wanted = (0.0, 0.0)
         requested = self._requested or wanted
         self._requested = requested
-        rho = math.hypot(*wanted)
-        if rho > self.tilt_max_rad:  # the field's tilt limit: the limiter then approaches it at its rates
-            wanted = (wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho)
-        lim = self.limiter.update(wanted[0], wanted[1], dt)
+        wanted = self._within_tilt_max(wanted)
+        target = wanted
+        if self._feedforward_on():
+            # a stream slower than the tick, held between its samples, makes the limiter's path (and so the
+            # model's forces) jerk at the stream's rate: it is extrapolated to now from its last change instead
+            self._note_wanted(now, wanted)
+            target = self._within_tilt_max(self._extrapolated(now, wanted, 0.0))
+        lim = self.limiter.update(target[0], target[1], dt)
         if requested != wanted and not lim.at_limit:
             lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
-        out = self._control(lim, self._next_wanted(now, wanted, dt), est, dt)
+        out = self._control(lim, self._extrapolated(now, wanted, dt), est, dt)
         self._last_limited = lim
         self._last_control = out
         if lim.at_limit:
@@ -463,26 +467,41 @@ class ControlCore:
             self.counters.leg_step_limited += 1
         return out.legs_mm
 
-    def _next_wanted(self, now: int, wanted: tuple[float, float], dt: float) -> tuple[float, float]:
-        """The wanted tilt at the next tick, extrapolated from its last change while the next change is due (a
-        stream moves on at its own rate; a step, or a stream that stopped, stays)."""
+    def _within_tilt_max(self, wanted: tuple[float, float]) -> tuple[float, float]:
+        """The field's tilt limit: beyond it, scaled back along its direction (the limiter approaches it at its rates)."""
+        rho = math.hypot(*wanted)
+        if rho > self.tilt_max_rad:
+            return wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho
+        return wanted
+
+    def _feedforward_on(self) -> bool:
+        return self.feedforward is not None and self.cfg.control.load_feedforward
+
+    def _note_wanted(self, now: int, wanted: tuple[float, float]) -> None:
+        """Track the wanted tilt's changes: when, how often, how fast (for ``_extrapolated``)."""
         w = self._wanted_change
         if w is None or (w[0], w[1]) != wanted:
             rate, interval = (0.0, 0.0), 0
             if w is not None and 0 < now - w[2] <= _EXTRAPOLATE_NS:
                 interval = now - w[2]
                 rate = ((wanted[0] - w[0]) * NS_PER_S / interval, (wanted[1] - w[1]) * NS_PER_S / interval)
-            w = self._wanted_change = (wanted[0], wanted[1], now, interval, rate[0], rate[1])
-        if now - w[2] >= w[3]:
+            self._wanted_change = (wanted[0], wanted[1], now, interval, rate[0], rate[1])
+
+    def _extrapolated(self, now: int, wanted: tuple[float, float], ahead_s: float) -> tuple[float, float]:
+        """The wanted tilt ``ahead_s`` after now, extrapolated from its last change by at most the stream's own
+        interval (a late sample is waited for at the predicted point); a step, or a stream quiet for two of its
+        intervals, stays where it is."""
+        w = self._wanted_change
+        if w is None or (w[0], w[1]) != wanted or w[3] == 0 or now - w[2] >= 2 * w[3]:
             return wanted
-        ahead_s = (now - w[2]) / NS_PER_S + dt
-        return wanted[0] + w[4] * ahead_s, wanted[1] + w[5] * ahead_s
+        span_s = min((now - w[2]) / NS_PER_S + ahead_s, w[3] / NS_PER_S)
+        return wanted[0] + w[4] * span_s, wanted[1] + w[5] * span_s
 
     def _control(self, lim: Limited, wanted: tuple[float, float], est: Estimate, dt: float) -> ControlOutput:
         """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on
         (``wanted``: what the limiter approaches next, for its peek at the coming period's speed and acceleration)."""
         ff = self.feedforward
-        if ff is None or not self.cfg.control.load_feedforward:
+        if ff is None or not self._feedforward_on():
             self._last_ff = None
             out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
         else:

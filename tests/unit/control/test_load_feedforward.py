@@ -77,6 +77,15 @@ def test_paper_circle_tracks_to_0_08_deg_rms_and_worse_without_the_feedforward(c
     assert off[0] > CIRCLE_RMS_DEG and off[0] > 4 * on[0]
 
 
+def test_a_50_hz_setpoint_stream_is_extrapolated_between_its_samples(capsys):
+    """Held between its samples, a stream slower than the tick makes the limiter's path jerk at the stream's rate
+    (0.061° RMS on this circle); extrapolated from its last change, it tracks nearly as a per-tick stream."""
+    on = circle_tracking(duct_rig().active(), stream_hz=50.0)
+    off = circle_tracking(duct_rig(control={"load_feedforward": False}).active(), stream_hz=50.0)
+    report(capsys, f"14° circle as a 50 Hz stream: RMS {on[0]:.4f}° max {on[1]:.4f}° (feedforward off: {off[0]:.3f}°)")
+    assert on[0] <= 0.03 and off[0] > 4 * on[0]
+
+
 def test_steps_and_the_edge_are_worse_without_the_feedforward(capsys):
     off = {"control": {"load_feedforward": False}}
     step = step_response(Rig(**off).active(), 10.0, 0.0)
