@@ -33,7 +33,7 @@ _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT
 _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
 GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
-_EXTRAPOLATE_NS = 50_000_000  # the wanted tilt is extrapolated for the feedforward at most this long after it changed
+_EXTRAPOLATE_NS = 50_000_000  # with the feedforward, setpoint streams changing at least this often are extrapolated
 _NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
 
@@ -137,6 +137,7 @@ class ControlCore:
         self.gains: list[ActuatorGains] = [configured, configured, configured]
         self._gain_reads_ns = -(10**18)
         self._gain_reads = 0
+        self._gains_fallback_reported = False
         self.feedforward = (
             LoadFeedforward(
                 load_table(cfg),
@@ -271,14 +272,17 @@ class ControlCore:
             for i, (g, hb) in enumerate(zip(inp.gains, inp.heartbeat))
             if g is None and hb is not None and hb.state != FirmwareState.BOOT
         ]
-        if not missing or self._gain_reads >= _GAIN_READS or now - self._gain_reads_ns < _GAIN_READ_NS:
+        if not missing or now - self._gain_reads_ns < _GAIN_READ_NS:
+            return ()
+        if self._gain_reads >= _GAIN_READS:
+            if not self._gains_fallback_reported:
+                self._gains_fallback_reported = True
+                events.append(
+                    {"event": "actuator_gains", "leg": None, "source": "configured", "detail": f"legs {missing} did not answer"}
+                )
             return ()
         self._gain_reads += 1
         self._gain_reads_ns = now
-        if self._gain_reads == _GAIN_READS:
-            events.append(
-                {"event": "actuator_gains", "leg": None, "source": "configured", "detail": f"legs {missing} did not answer"}
-            )
         return tuple((self.nodes[i], p) for i in missing for p in GAIN_PARAMS)
 
     def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:

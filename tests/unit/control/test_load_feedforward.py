@@ -130,8 +130,8 @@ def test_unanswered_gain_reads_are_retried_then_the_configured_gains_stay():
     for fw in rig.sim.nodes:  # an older firmware: it does not know the gains
         fw._param_read = lambda pid, fw=fw: fw.pending.append(ParamAnswer(fw.node, pid, ParamStatus.UNKNOWN_PARAM, 0.0))
     rig.active()
-    rig.run(2.5, rig.angle(5.0, 0.0))
-    assert sum(1 for o in rig.outputs if o.param_reads) == 3
+    rig.run(3.5, rig.angle(5.0, 0.0))
+    assert sum(1 for o in rig.outputs if o.param_reads) == 3  # 1 s apart; the fallback is reported 1 s after the last
     events = [e for o in rig.outputs for e in o.events if e["event"] == "actuator_gains"]
     assert [(e["leg"], e["source"]) for e in events] == [(None, "configured")]
     assert rig.core.feedforward.gains == (ActuatorGains.configured(rig.cfg.actuator),) * 3
