@@ -95,17 +95,18 @@ class LoadTable:
         a, b = self.rows[i][j], self.rows[i][j + 1]
         c, d = self.rows[i + 1][j], self.rows[i + 1][j + 1]
         w00, w01, w10, w11 = (1 - fx) * (1 - fy), (1 - fx) * fy, fx * (1 - fy), fx * fy
-        return [w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k] for k in range(_N)]
+        return [w00 * p + w01 * q + w10 * r + w11 * t for p, q, r, t in zip(a, b, c, d)]
 
     def loads(
         self, alpha_rad: float, beta_rad: float, rates_rads: tuple[float, float], accel_rads2: tuple[float, float]
     ) -> LegLoads:
-        v = self.node(alpha_rad, beta_rad)
+        f0, f1, f2, m0a, m0b, m1a, m1b, m2a, m2b, j0a, j0b, j1a, j1b, j2a, j2b = self.node(alpha_rad, beta_rad)
         da, db = accel_rads2
         ra, rb = rates_rads
-        force = tuple(v[k] + v[3 + 2 * k] * da + v[4 + 2 * k] * db for k in range(3))
-        speed = tuple(v[9 + 2 * k] * ra + v[10 + 2 * k] * rb for k in range(3))
-        return LegLoads(force, speed)  # type: ignore[arg-type]
+        return LegLoads(
+            (f0 + m0a * da + m0b * db, f1 + m1a * da + m1b * db, f2 + m2a * da + m2b * db),
+            (j0a * ra + j0b * rb, j1a * ra + j1b * rb, j2a * ra + j2b * rb),
+        )
 
 
 _TABLES: dict[tuple[object, ...], LoadTable] = {}
