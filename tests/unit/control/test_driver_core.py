@@ -101,7 +101,7 @@ def test_step_response_does_not_overshoot_much():
     rig.run(1.0, rig.angle(0, 0))
     outs = rig.run(4.0, rig.angle(10.0, 0.0))
     alpha = np.array([o.status["estimate"]["alpha_deg"] for o in outs])
-    assert alpha.max() < 11.5  # the actuators' own loop (the paper's gains) overshoots about 1.3°, feedforward alone too
+    assert alpha.max() < 11.5  # without the load feedforward: about 1.3° over (the goals: test_load_feedforward)
     assert abs(alpha[-1] - 10.0) < 0.1
     t_90 = np.argmax(alpha > 9.0) * rig.period_ns / 1e9
     assert t_90 < 0.8  # 60°/s rate limit: 10° takes about 0.2 s plus the acceleration
