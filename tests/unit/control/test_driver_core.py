@@ -230,7 +230,8 @@ def test_silent_actuator_holds_then_recovers_from_the_measured_position():
     k = first(outs, lambda o: o.status["state"] == "active")
     assert k is not None
     measured = outs[k].status["legs_measured_mm"]
-    offsets = outs[k].status["feedforward"]["offsets_mm"]  # the load feedforward's (the force of the first acceleration)
+    ff = outs[k].status["feedforward"]  # the load feedforward's offsets, when it is on (the force of the first acceleration)
+    offsets = ff["offsets_mm"] if ff else (0.0, 0.0, 0.0)
     kinematic = [t - d for t, d in zip(outs[k].group_target_mm, offsets)]
     assert max(abs(a - b) for a, b in zip(kinematic, measured)) < 1.0  # from measured, not stale
     assert_targets_safe(rig, outs)
@@ -305,7 +306,8 @@ def test_fk_failure_is_a_fault_not_a_crash():
     assert "fk_failure" in kinds and out.status["estimate"] is None
     assert out.status["state"] == "hold" and rig.core.counters.fk_failures == 1
     last = rig.outputs[-1]
-    sent = [t - d for t, d in zip(last.group_target_mm, last.status["feedforward"]["offsets_mm"])]
+    offsets = last.status["feedforward"]["offsets_mm"] if last.status["feedforward"] else (0.0, 0.0, 0.0)
+    sent = [t - d for t, d in zip(last.group_target_mm, offsets)]
     assert out.group_target_mm == pytest.approx(sent, abs=1e-9)  # held where it was (the legs, not the load offsets)
 
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.plant import plant_config
-from tests.support.response import circle_tracking, duct_rig, edge_excess_deg, step_response
+from tests.support import response
+from tests.support.response import circle_tracking, edge_excess_deg, step_response
 from tests.support.rig import Rig
 from tvc.config import load_config
 from tvc.control.feedforward import ActuatorGains, LoadFeedforward, load_table
@@ -23,6 +24,17 @@ STEPS = [(5.0, 0.0), (10.0, 0.0), (15.0, 0.0), (20.0, 0.0), (0.0, 10.0), (-12.0,
 EDGES = [0.0, 45.0, 90.0, 180.0, 225.0]
 OVERSHOOT_DEG, SETTLE_DEG, EDGE_DEG, CIRCLE_RMS_DEG = 0.3, 0.2, 0.3, 0.08
 PAPER = ActuatorGains(60000.0, 40000.0, 15000.0, "configured")
+
+
+def rig_on(**overrides):
+    """The rig with the load feedforward on (``control.load_feedforward`` is off by default) unless turned off."""
+    overrides.setdefault("control", {}).setdefault("load_feedforward", True)
+    return Rig(**overrides)
+
+
+def duct_rig(**overrides):
+    overrides.setdefault("control", {}).setdefault("load_feedforward", True)
+    return response.duct_rig(**overrides)
 
 
 def mismatch(sign: float) -> dict:
@@ -47,7 +59,7 @@ def report(capsys, text):
 
 
 def test_steps_overshoot_at_most_0_3_deg_and_settle_within_0_2_deg_by_0_25_s(capsys):
-    figures = {step: step_response(Rig().active(), *step) for step in STEPS}
+    figures = {step: step_response(rig_on().active(), *step) for step in STEPS}
     report(
         capsys,
         "steps with the load feedforward (overshoot°, error° from 0.25 s, settling s): "
@@ -62,7 +74,7 @@ def test_steps_overshoot_at_most_0_3_deg_and_settle_within_0_2_deg_by_0_25_s(cap
 
 
 def test_driving_into_the_reach_edge_passes_it_by_at_most_0_3_deg(capsys):
-    excess = {phi: edge_excess_deg(Rig().active(), phi) for phi in EDGES}
+    excess = {phi: edge_excess_deg(rig_on().active(), phi) for phi in EDGES}
     report(capsys, "30°/s into the reach's edge, past it by (°): " + ", ".join(f"φ {p:g}: {x:.3f}" for p, x in excess.items()))
     assert max(excess.values()) <= EDGE_DEG
 
@@ -88,8 +100,8 @@ def test_a_50_hz_setpoint_stream_is_extrapolated_between_its_samples(capsys):
 
 def test_steps_and_the_edge_are_worse_without_the_feedforward(capsys):
     off = {"control": {"load_feedforward": False}}
-    step = step_response(Rig(**off).active(), 10.0, 0.0)
-    edge = edge_excess_deg(Rig(**off).active(), 225.0)
+    step = step_response(rig_on(**off).active(), 10.0, 0.0)
+    edge = edge_excess_deg(rig_on(**off).active(), 225.0)
     report(capsys, f"feedforward off: 10° step overshoot {step.overshoot_deg:.3f}°, edge at φ 225° {edge:.3f}°")
     assert step.overshoot_deg > OVERSHOOT_DEG and edge > EDGE_DEG
 
@@ -97,8 +109,8 @@ def test_steps_and_the_edge_are_worse_without_the_feedforward(capsys):
 @pytest.mark.parametrize("sign", [1.0, -1.0], ids=["heavier", "lighter"])
 def test_goals_hold_within_twice_their_bounds_with_the_plant_off_the_model(sign, capsys):
     sim = mismatch(sign)
-    steps = {step: step_response(Rig(sim=sim).active(), *step) for step in [(10.0, 0.0), (-12.0, 0.0), (8.0, 8.0)]}
-    edge = max(edge_excess_deg(Rig(sim=sim).active(), phi) for phi in (0.0, 225.0))
+    steps = {step: step_response(rig_on(sim=sim).active(), *step) for step in [(10.0, 0.0), (-12.0, 0.0), (8.0, 8.0)]}
+    edge = max(edge_excess_deg(rig_on(sim=sim).active(), phi) for phi in (0.0, 225.0))
     rms, _ = circle_tracking(duct_rig(sim=sim).active())
     report(
         capsys,
@@ -112,7 +124,7 @@ def test_goals_hold_within_twice_their_bounds_with_the_plant_off_the_model(sign,
 
 
 def test_the_gains_are_read_from_the_actuators_at_start():
-    rig = Rig()
+    rig = rig_on()
     for fw in rig.sim.nodes:
         fw.params[ParamId.KP] = 75000.0
     rig.active()
@@ -126,7 +138,7 @@ def test_the_gains_are_read_from_the_actuators_at_start():
 
 
 def test_unanswered_gain_reads_are_retried_then_the_configured_gains_stay():
-    rig = Rig()
+    rig = rig_on()
     for fw in rig.sim.nodes:  # an older firmware: it does not know the gains
         fw._param_read = lambda pid, fw=fw: fw.pending.append(ParamAnswer(fw.node, pid, ParamStatus.UNKNOWN_PARAM, 0.0))
     rig.active()
@@ -198,7 +210,7 @@ def test_the_mismatched_plant_and_its_force_sensor():
     assert p.platform.inertia_kgm2[0] == pytest.approx(3.84) and p.actuator.moving_mass_kg == pytest.approx(0.12)
     assert p.duct.lift_coefficient[2][4] == pytest.approx(1.3 * cfg.duct.lift_coefficient[2][4])
     assert plant_config(load_config()) == load_config()
-    rig = Rig(sim=mismatch(1.0)).active()
+    rig = rig_on(sim=mismatch(1.0)).active()
     rig.run(0.5, rig.angle(0.0, 0.0))
     error = []
     for _ in range(300):
