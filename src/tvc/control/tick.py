@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 from tvc.config import Config, ControlConfig
 from tvc.control.controller import ControlOutput, TiltController
+from tvc.control.feedforward import ActuatorGains, FeedforwardOutput, LoadFeedforward, load_table
 from tvc.control.limiter import Limited, TiltLimiter
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import (
@@ -24,6 +25,9 @@ from tvc.control.status import (
     Fault,
     FaultCleared,
     FaultRaised,
+    FeedforwardView,
+    GainsEvent,
+    GainsSource,
     HeartbeatView,
     LimitedView,
     ServiceState,
@@ -39,13 +43,18 @@ from tvc.errors import ForwardKinematicsError, InputError
 from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
-from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState
+from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState, ParamId
 from tvc.units import NS_PER_S
 
 _REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
 _NEUTRAL_DONE_RAD = math.radians(0.2)
 _IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
 _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
+_GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
+_GAIN_READS = 3  # ... this many times, then the configured gains stay
+GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
+_EXTRAPOLATE_NS = 50_000_000  # with the feedforward, setpoint streams changing at least this often are extrapolated
+_NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,7 @@ class TickInput:
     setpoint: Setpoint | None
     requests: Requests = Requests()
     bus_ok: bool = True
+    gains: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = _NO_GAINS  # read from each actuator
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,7 @@ class TickOutput:
     controls: tuple[tuple[int, Action], ...]  # (node or GROUP_NODE, action)
     status: TickStatus
     events: tuple[Event, ...]
+    param_reads: tuple[tuple[int, ParamId], ...] = ()  # (node, parameter) to read
 
 
 @dataclass
@@ -102,6 +113,7 @@ class ControlCore:
         self.faults: list[Fault] = []
         self.hold_mm: tuple[float, float, float] | None = None
         self.targets_mm: tuple[float, float, float] | None = None
+        self.kinematic_targets_mm: tuple[float, float, float] | None = None  # the last targets without the offsets
         self.fk: FKSolution | None = None
         self.timers = _Timers()
         self._counts = dict.fromkeys(TickCounters.__dataclass_fields__, 0)  # counted here, published as TickCounters
@@ -116,6 +128,27 @@ class ControlCore:
         self._actuator_views: list[tuple[LegFeedback | None, ActuatorView]] = [(None, _actuator(i, None)) for i in range(3)]
         self._heartbeat_views: list[tuple[LegHeartbeat | None, HeartbeatView]] = [(None, _heartbeat(i, None)) for i in range(3)]
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
+        configured = ActuatorGains.configured(cfg.actuator)
+        self.gains: list[ActuatorGains] = [configured, configured, configured]
+        self._gain_reads_ns = -(10**18)
+        self._gain_reads = 0
+        self._gains_fallback_reported = False
+        self.feedforward = (
+            LoadFeedforward(
+                load_table(cfg),
+                (configured, configured, configured),
+                c.feedforward_lead_s,
+                math.radians(c.tilt_accel_max_deg_s2),
+                c.feedforward_offset_max_mm,
+                c.feedforward_step_max_mm,
+            )
+            if c.load_feedforward
+            else None
+        )
+        self._last_ff: FeedforwardOutput | None = None
+        self._kinematic_mm: tuple[float, float, float] | None = None  # the targets without the offsets (health)
+        self._last_dt = 1.0 / c.rate_hz
+        self._wanted_change: tuple[float, float, int, int, float, float] | None = None  # α, β, when, interval, α̇, β̇
 
     def _count(self, name: str) -> None:
         self._counts[name] += 1
@@ -138,6 +171,11 @@ class ControlCore:
             pid.kp, pid.ki, pid.kd, pid.limit = control.kp, control.ki, control.kd, limit
         self.controller.leg_speed_max_mm_s = control.leg_speed_max_mm_s
         self.health.control = control
+        if self.feedforward is not None:
+            self.feedforward.lead_s = control.feedforward_lead_s
+            self.feedforward.accel_max = math.radians(control.tilt_accel_max_deg_s2)
+            self.feedforward.offset_max_mm = control.feedforward_offset_max_mm
+            self.feedforward.step_max_mm = control.feedforward_step_max_mm
 
     # ------------------------------------------------------------------ estimate
     def _estimate(self, feedback: tuple[LegFeedback | None, ...]) -> tuple[Estimate | None, str | None]:
@@ -160,11 +198,14 @@ class ControlCore:
         # the measured period, but a late tick integrates at most two nominal periods: a stalled process must
         # not make the PID's integral or the limiter jump (the leg-step limit would then cut it into a step)
         dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / NS_PER_S
+        self._last_dt = dt
         events: list[Event] = []
         controls: list[tuple[int, Action]] = []
         measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
         est, fk_error = self._estimate(inp.feedback)
-        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self.targets_mm)
+        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self._kinematic_mm or self.targets_mm)
+        self._kinematic_mm = None  # set by this tick's control, if it runs
+        param_reads = self._gains(now, inp, events)
         if fk_error is not None:
             faults.append(Fault(FaultKind.FK_FAILURE, None, fk_error))
         if not inp.bus_ok:
@@ -206,10 +247,47 @@ class ControlCore:
         if group is not None:
             group = self._inside_stroke(group)
             self.targets_mm = group
+            kin = self._kinematic_mm
+            lo, hi = self.cfg.limits.stroke_min_mm, self.cfg.limits.stroke_max_mm
+            self.kinematic_targets_mm = (
+                group if kin is None else (min(hi, max(lo, kin[0])), min(hi, max(lo, kin[1])), min(hi, max(lo, kin[2])))
+            )
         if self.state != previous:
             events.append(StateChanged(self.state, previous, tuple(f.kind for f in faults)))
         status = self._status(inp, est, measured, group)
-        return TickOutput(group, tuple(controls), status, tuple(events))
+        return TickOutput(group, tuple(controls), status, tuple(events), param_reads)
+
+    def _gains(self, now: int, inp: TickInput, events: list[Event]) -> tuple[tuple[int, ParamId], ...]:
+        """Adopt the gains the actuators reported; ask the ones that have not (at start, a bounded number of times)."""
+        changed = False
+        for i, g in enumerate(inp.gains):
+            if g is not None and g != self.gains[i]:
+                self.gains[i] = g
+                changed = True
+                events.append(GainsEvent(g.source, i, g.kp, g.ki, g.kd))
+        if changed and self.feedforward is not None:
+            self.feedforward.set_gains((self.gains[0], self.gains[1], self.gains[2]))
+        missing = [
+            i
+            for i, (g, hb) in enumerate(zip(inp.gains, inp.heartbeat))
+            if g is None and hb is not None and hb.state != FirmwareState.BOOT
+        ]
+        if not missing or now - self._gain_reads_ns < _GAIN_READ_NS:
+            return ()
+        if self._gain_reads >= _GAIN_READS:
+            if not self._gains_fallback_reported:
+                self._gains_fallback_reported = True
+                events.append(
+                    GainsEvent(
+                        GainsSource.CONFIGURED,
+                        unanswered=tuple(missing),
+                        detail=f"legs {', '.join(str(i + 1) for i in missing)} did not answer: the configured gains stay",
+                    )
+                )
+            return ()
+        self._gain_reads += 1
+        self._gain_reads_ns = now
+        return tuple((self.nodes[i], p) for i in missing for p in GAIN_PARAMS)
 
     def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:
         """The last line of defence: no target ever leaves the stroke (a measured overshoot must not leak in)."""
@@ -217,7 +295,14 @@ class ControlCore:
         inside = tuple(min(hi, max(lo, x)) for x in legs)
         if inside != legs:
             self._count("stroke_clamped")
-            self.controller.hold(inside)  # type: ignore[arg-type]
+            kin = self._kinematic_mm
+            if kin is None:
+                self.controller.hold(inside)  # type: ignore[arg-type]
+            else:  # the kinematic part stays the step limit's base; the feedforward's integral follows what is sent
+                self.controller.hold(tuple(min(hi, max(lo, x)) for x in kin))  # type: ignore[arg-type]
+                if self.feedforward is not None and self._last_ff is not None:
+                    sent = tuple(x - k for x, k in zip(inside, kin))
+                    self.feedforward.delivered(sent, tuple(x - k for x, k in zip(legs, kin)), self._last_dt)  # type: ignore[arg-type]
         return inside  # type: ignore[return-value]
 
     def _fault_events(self, faults: list[Fault]) -> list[Event]:
@@ -267,6 +352,9 @@ class ControlCore:
             if all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states) and est is not None:
                 self.limiter.reset(est.alpha_rad, est.beta_rad)
                 self.controller.reset(measured)
+                if self.feedforward is not None:
+                    self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
+                self._wanted_change = None
                 self._rate_target = None
                 self.state = ServiceState.ACTIVE
             else:
@@ -309,8 +397,8 @@ class ControlCore:
 
     def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
         """Where to hold: the last targets (a faulty reading must not move a leg), else plausible measurements."""
-        if self.targets_mm is not None:
-            return self.targets_mm
+        if self.kinematic_targets_mm is not None:  # without the feedforward's offsets: where the legs were sent
+            return self.kinematic_targets_mm
         lim = self.cfg.limits
         if all(lim.stroke_min_mm <= m <= lim.stroke_max_mm for m in measured):
             return measured
@@ -370,13 +458,17 @@ class ControlCore:
                 wanted = (0.0, 0.0)
         requested = self._requested or wanted
         self._requested = requested
-        rho = math.hypot(*wanted)
-        if rho > self.tilt_max_rad:  # the field's tilt limit: the limiter then approaches it at its rates
-            wanted = (wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho)
-        lim = self.limiter.update(wanted[0], wanted[1], dt)
+        wanted = self._within_tilt_max(wanted)
+        target = wanted
+        if self._feedforward_on():
+            # a stream slower than the tick, held between its samples, makes the limiter's path (and so the
+            # model's forces) jerk at the stream's rate: it is extrapolated to now from its last change instead
+            self._note_wanted(now, wanted)
+            target = self._within_tilt_max(self._extrapolated(now, wanted, 0.0))
+        lim = self.limiter.update(target[0], target[1], dt)
         if requested != wanted and not lim.at_limit:
             lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
-        out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        out = self._control(lim, self._extrapolated(now, wanted, dt), est, dt)
         self._last_limited = lim
         self._last_control = out
         if lim.at_limit:
@@ -384,6 +476,54 @@ class ControlCore:
         if out.leg_step_limited:
             self._count("leg_step_limited")
         return out.legs_mm
+
+    def _within_tilt_max(self, wanted: tuple[float, float]) -> tuple[float, float]:
+        """The field's tilt limit: beyond it, scaled back along its direction (the limiter approaches it at its rates)."""
+        rho = math.hypot(*wanted)
+        if rho > self.tilt_max_rad:
+            return wanted[0] * self.tilt_max_rad / rho, wanted[1] * self.tilt_max_rad / rho
+        return wanted
+
+    def _feedforward_on(self) -> bool:
+        return self.feedforward is not None and self.cfg.control.load_feedforward
+
+    def _note_wanted(self, now: int, wanted: tuple[float, float]) -> None:
+        """Track the wanted tilt's changes: when, how often, how fast (for ``_extrapolated``)."""
+        w = self._wanted_change
+        if w is None or (w[0], w[1]) != wanted:
+            rate, interval = (0.0, 0.0), 0
+            if w is not None and 0 < now - w[2] <= _EXTRAPOLATE_NS:
+                interval = now - w[2]
+                rate = ((wanted[0] - w[0]) * NS_PER_S / interval, (wanted[1] - w[1]) * NS_PER_S / interval)
+            self._wanted_change = (wanted[0], wanted[1], now, interval, rate[0], rate[1])
+
+    def _extrapolated(self, now: int, wanted: tuple[float, float], ahead_s: float) -> tuple[float, float]:
+        """The wanted tilt ``ahead_s`` after now, extrapolated from its last change by at most the stream's own
+        interval (a late sample is waited for at the predicted point); a step, or a stream quiet for two of its
+        intervals, stays where it is."""
+        w = self._wanted_change
+        if w is None or (w[0], w[1]) != wanted or w[3] == 0 or now - w[2] >= 2 * w[3]:
+            return wanted
+        span_s = min((now - w[2]) / NS_PER_S + ahead_s, w[3] / NS_PER_S)
+        return wanted[0] + w[4] * span_s, wanted[1] + w[5] * span_s
+
+    def _control(self, lim: Limited, wanted: tuple[float, float], est: Estimate, dt: float) -> ControlOutput:
+        """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on
+        (``wanted``: what the limiter approaches next, for its peek at the coming period's speed and acceleration)."""
+        ff = self.feedforward
+        if ff is None or not self._feedforward_on():
+            self._last_ff = None
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+        else:
+            nxt = self.limiter.peek(wanted[0], wanted[1], dt)
+            rates = (lim.alpha_rate_rads, lim.beta_rate_rads)
+            self._last_ff = f = ff.update(lim.alpha_rad, lim.beta_rad, (nxt.alpha_rate_rads, nxt.beta_rate_rads), dt)
+            # the model carries the motion: the PID's integral learns what it gets wrong while the setpoint rests
+            # (in motion it would integrate the reading's delay and overshoot when the setpoint stops)
+            resting = rates == (0.0, 0.0) and (nxt.alpha_rate_rads, nxt.beta_rate_rads) == (0.0, 0.0)
+            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt, f.offsets_mm, resting)
+        self._kinematic_mm = out.kinematic_mm
+        return out
 
     def _stopping(
         self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list[tuple[int, Action]]
@@ -395,7 +535,7 @@ class ControlCore:
         if neutral_ok and elapsed < 0.6 * limit_ns:
             assert est is not None
             lim = self.limiter.update(0.0, 0.0, dt)
-            out = self.controller.update(lim.alpha_rad, lim.beta_rad, est.alpha_rad, est.beta_rad, dt)
+            out = self._control(lim, (0.0, 0.0), est, dt)
             if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
                 return out.legs_mm
         if all(s in (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None) for s in states) or elapsed >= limit_ns:
@@ -446,6 +586,13 @@ class ControlCore:
                 _deg2(self._requested or (0.0, 0.0)),
             ),
             correction_deg=None if ctl is None or not active else _deg2((ctl.correction_alpha_rad, ctl.correction_beta_rad)),
+            feedforward=None
+            if self._last_ff is None or not active or group is None or self._kinematic_mm is None
+            else FeedforwardView(
+                (group[0] - self._kinematic_mm[0], group[1] - self._kinematic_mm[1], group[2] - self._kinematic_mm[2]),
+                self._last_ff.force_pred_n,
+                (self.gains[0].source, self.gains[1].source, self.gains[2].source),
+            ),
             estimate=None
             if est is None
             else EstimateView(

@@ -32,16 +32,23 @@ def circle(scale=1.0):
 
 
 def assert_targets_safe(rig, outs):
-    lim = rig.cfg.limits
-    step = rig.cfg.control.leg_speed_max_mm_s / rig.cfg.control.rate_hz + 1e-9
-    prev = None
+    """Targets inside the stroke; while tracking, the kinematic targets never step (the leg speed limit) and the
+    load feedforward's offsets (forces in the firmware's units) stay within their bound and step bound."""
+    lim, c = rig.cfg.limits, rig.cfg.control
+    step = c.leg_speed_max_mm_s / c.rate_hz + 1e-9
+    prev = prev_offsets = None
     for o in outs:
         t = o.group_target_mm
+        ff = o.status.feedforward
+        offsets = ff.offsets_mm if ff else (0.0, 0.0, 0.0)
         if t is not None:
             assert all(lim.stroke_min_mm <= x <= lim.stroke_max_mm for x in t), t
+            assert max(abs(x) for x in offsets) <= c.feedforward_offset_max_mm + 1e-9
+            t = tuple(x - d for x, d in zip(t, offsets))
         if t is not None and prev is not None and o.status.state == ServiceState.ACTIVE:
             assert max(abs(a - b) for a, b in zip(t, prev)) <= step  # while tracking, never a step
-        prev = t if o.status.state == ServiceState.ACTIVE else None
+            assert max(abs(a - b) for a, b in zip(offsets, prev_offsets)) <= c.feedforward_step_max_mm + 1e-9
+        prev, prev_offsets = (t, offsets) if o.status.state == ServiceState.ACTIVE else (None, None)
 
 
 def test_starts_waits_enables_and_tracks_the_circle_within_limits():
@@ -64,9 +71,11 @@ def test_holds_higher_rates(rate_hz):
     assert np.sqrt(np.mean(errs**2)) < 0.5
 
 
-def tracking_rms(kp, ki):
+def tracking_rms(kp, ki, load_feedforward=False):
     rig = Rig(
-        control={"kp": kp, "ki": ki}, environment={"flow_speed_ms": 2.5}, actuator={"buoyancy_mode": "displacement"}
+        control={"kp": kp, "ki": ki, "load_feedforward": load_feedforward},
+        environment={"flow_speed_ms": 2.5},
+        actuator={"buoyancy_mode": "displacement"},
     ).active()
     outs = rig.run(9.0, circle(0.7))
     errs = tilt_errors_deg(outs[1000:])
@@ -90,7 +99,7 @@ def test_step_response_does_not_overshoot_much():
     rig.run(1.0, rig.angle(0, 0))
     outs = rig.run(4.0, rig.angle(10.0, 0.0))
     alpha = np.array([o.status.estimate.alpha_deg for o in outs])
-    assert alpha.max() < 11.5  # the actuators' own loop (the paper's gains) overshoots about 1.3°, feedforward alone too
+    assert alpha.max() < 11.5  # without the load feedforward: about 1.3° over (the goals: test_load_feedforward)
     assert abs(alpha[-1] - 10.0) < 0.1
     t_90 = np.argmax(alpha > 9.0) * rig.period_ns / 1e9
     assert t_90 < 0.8  # 60°/s rate limit: 10° takes about 0.2 s plus the acceleration
@@ -219,12 +228,19 @@ def test_silent_actuator_holds_then_recovers_from_the_measured_position():
     k = first(outs, lambda o: o.status.state == ServiceState.ACTIVE)
     assert k is not None
     measured = outs[k].status.legs_measured_mm
-    assert max(abs(a - b) for a, b in zip(outs[k].group_target_mm, measured)) < 1.0  # from measured, not stale
+    ff = outs[k].status.feedforward  # the load feedforward's offsets, when it is on (the force of the first acceleration)
+    if ff is None:
+        assert max(abs(a - b) for a, b in zip(outs[k].group_target_mm, measured)) < 1.0  # from measured, not stale
+    else:
+        kinematic = [t - d for t, d in zip(outs[k].group_target_mm, ff.offsets_mm)]
+        assert max(abs(a - b) for a, b in zip(kinematic, measured)) < 1.0  # from measured, not stale
     assert_targets_safe(rig, outs)
 
 
 def test_jammed_actuator_disables_and_clear_fault_is_retried_a_bounded_number_of_times():
-    rig = fault_rig(control={"fault_retry_s": 0.5, "fault_retries": 2})
+    # the subject is the retry budget; the scenario relies on the firmware's jam detection (its force limit) within
+    # each 0.5 s retry, which the load feedforward's offsets delay in this sine (docs/model-in-the-loop.md, limits)
+    rig = fault_rig(control={"fault_retry_s": 0.5, "fault_retries": 2, "load_feedforward": False})
     rig.sim.inject(1, FaultMode.JAM)
     outs = rig.run(12.0, lambda t: rig.angle(14.0 * math.sin(t), 0.0))
     k = first(outs, lambda o: o.status.state == ServiceState.DISABLED)
@@ -289,7 +305,12 @@ def test_fk_failure_is_a_fault_not_a_crash():
     kinds = {f.kind for f in out.status.faults}
     assert FaultKind.FK_FAILURE in kinds and out.status.estimate is None
     assert out.status.state == ServiceState.HOLD and rig.core.counters.fk_failures == 1
-    assert out.group_target_mm == rig.outputs[-1].group_target_mm  # held where it was
+    last = rig.outputs[-1]
+    if last.status.feedforward is None:
+        assert out.group_target_mm == last.group_target_mm  # held where it was
+    else:
+        sent = [t - d for t, d in zip(last.group_target_mm, last.status.feedforward.offsets_mm)]
+        assert out.group_target_mm == pytest.approx(sent, abs=1e-9)  # held where it was (the legs, not the load offsets)
 
 
 def test_estop_latches_until_cleared_then_restarts():
