@@ -19,6 +19,8 @@ from tests.support.rig import Rig
 from tvc.control.status import (
     CanBusCounts,
     Counts,
+    GainsEvent,
+    GainsSource,
     IoCounts,
     LoopView,
     RecorderCounts,
@@ -31,7 +33,7 @@ from tvc.control.tick import Requests
 from tvc.io.foxglove_views import BASE_FRAME, SceneBuilder
 from tvc.io.records import to_json
 from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, TelemetryHub, channel_topic
-from tvc.protocol.codec import FaultMode
+from tvc.protocol.codec import FaultMode, ParamAnswer, ParamStatus
 
 _STUDIO_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
 
@@ -321,3 +323,39 @@ def test_review_reads_version_2_and_version_1_states_alike():
     v1_rejected = {"setpoints": {"accepted": 5, "rejected_mavlink_bad": 2}, "can": {"bad_length": 1}}
     v2_rejected = {"setpoints": {"accepted": 5, "superseded": 0, "rejected": {"mavlink_bad": 2}}, "can": {"bad_length": 1}}
     assert _flat(v1_rejected)["setpoints.rejected_mavlink_bad"] == 2 and _flat(v2_rejected)["setpoints.rejected.mavlink_bad"] == 2
+
+
+def test_the_feedforward_status_and_the_gains_events_validate_and_are_logged_with_their_level():
+    """With control.load_feedforward on: legs 1 and 2 answer the gain reads, leg 3 does not (an older firmware)."""
+    rig = Rig(control={"load_feedforward": True})
+    quiet = rig.sim.nodes[2]
+    quiet._param_read = lambda pid, fw=quiet: fw.pending.append(ParamAnswer(fw.node, pid, ParamStatus.UNKNOWN_PARAM, 0.0))
+    hub = TelemetryHub(rig.cfg.telemetry.state_rate_hz, (rig.cfg.limits.stroke_min_mm, rig.cfg.limits.stroke_max_mm))
+    q = hub.queue("test")
+    items = []
+    rig.active()  # the reads are answered while it enables: those events are handed on together
+    hub(rig.now_ns, rig.outputs[-1].status, tuple(e for o in rig.outputs for e in o.events))
+    end = rig.now_ns + int(3.5e9)
+    while rig.now_ns < end:
+        o = rig.tick(rig.angle(8.0 * math.sin(rig.now_ns / 1e9), 0.0))
+        hub(rig.now_ns, o.status, o.events)
+        items.extend(q.get_all(0.0))
+    gains = [e for o in rig.outputs for e in o.events if isinstance(e, GainsEvent)]
+    assert [(e.leg, e.source, e.unanswered) for e in gains] == [
+        (0, GainsSource.READ, ()),
+        (1, GainsSource.READ, ()),
+        (None, GainsSource.CONFIGURED, (2,)),
+    ]
+    validators = {topic: jsonschema.Draft7Validator(schema) for topic, (_, schema) in TOPICS.items()}
+    for item in items:
+        validators[item.topic].validate(item.payload)
+    ff = [i.payload["feedforward"] for i in items if i.topic == "state" and "feedforward" in i.payload]
+    assert ff and ff[-1]["gains_source"] == ["read", "read", "configured"]
+    events = [i.payload for i in items if i.topic == "events"]
+    logs = [i.payload for i in items if i.topic == "log"]
+    info, warning = 2, 3  # foxglove.LogLevel
+    levels = [(e["source"], entry["level"]) for e, entry in zip(events, logs) if e["event"] == "actuator_gains"]
+    assert levels == [("read", info), ("read", info), ("configured", warning)]
+    configured = next(e for e in events if e.get("source") == "configured")
+    assert configured["unanswered"] == [2] and "leg" not in configured and "kp" not in configured
+    assert all(entry["name"] == "tvc.actuator_gains" for e, entry in zip(events, logs) if e["event"] == "actuator_gains")
