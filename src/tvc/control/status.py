@@ -52,6 +52,14 @@ class EventKind(enum.Enum):
     FAULT = "fault"
     FAULT_CLEARED = "fault_cleared"
     SETPOINT = "setpoint"
+    ACTUATOR_GAINS = "actuator_gains"
+
+
+class GainsSource(enum.Enum):
+    """Where an actuator's loop gains (for the load feedforward) came from."""
+
+    READ = "read"  # ParamRead at start (or a ParamWrite's answer)
+    CONFIGURED = "configured"  # the configured actuator.pid_*, the fallback
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +129,16 @@ class LimitedView:
     at_limit: Annotated[bool, "the request was outside the reachable set or the field's tilt limit"]
     rate_limited: bool
     requested_deg: Annotated[tuple[float, float], "the tilt asked for (integrated rate in rate mode), before any limit"]
+
+
+@dataclass(frozen=True, slots=True)
+class FeedforwardView:
+    offsets_mm: Annotated[
+        tuple[float, float, float],
+        "the load feedforward's offsets to the kinematic length targets, as sent (after the stroke clamp)",
+    ]
+    force_pred_n: Annotated[tuple[float, float, float], "the model's force for each leg (statics + inertia)"]
+    gains_source: Annotated[tuple[GainsSource, GainsSource, GainsSource], "where each actuator's loop gains came from"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -258,6 +276,7 @@ class TickStatus:
     setpoint: Annotated[SetpointView | None, "the newest setpoint (fresh or not)"] = None
     limited: Annotated[LimitedView | None, "while active"] = None
     correction_deg: Annotated[tuple[float, float] | None, "PID correction (alpha, beta), while active"] = None
+    feedforward: Annotated[FeedforwardView | None, "the load feedforward, while active with control.load_feedforward on"] = None
     estimate: Annotated[EstimateView | None, "FK estimate, when all three lengths are known and FK converged"] = None
     legs_target_mm: Annotated[tuple[float, float, float] | None, "targets sent this tick"] = None
     legs_measured_mm: Annotated[tuple[float, float, float] | None, "when all three were heard"] = None
@@ -301,15 +320,32 @@ class SetpointEvent:
     detail: Annotated[str, "in words"] = ""
 
 
-Event = StateChanged | FaultRaised | FaultCleared | SetpointEvent
-EVENT_TYPES: tuple[type, ...] = (StateChanged, FaultRaised, FaultCleared, SetpointEvent)
+@dataclass(frozen=True, slots=True)
+class GainsEvent:
+    """An actuator's loop gains adopted (read), or the configured ones kept for the actuators that did not answer."""
+
+    event: ClassVar[EventKind] = EventKind.ACTUATOR_GAINS
+    source: Annotated[GainsSource, "read from the actuator, or the configured ones kept"]
+    leg: Annotated[int | None, "0-based leg; left out when the configured gains are kept"] = None
+    kp: Annotated[float | None, "N/m (read)"] = None
+    ki: Annotated[float | None, "N/(m·s) (read)"] = None
+    kd: Annotated[float | None, "N·s/m (read)"] = None
+    unanswered: Annotated[tuple[int, ...], "configured: the 0-based legs whose reads went unanswered"] = ()
+    detail: Annotated[str, "in words"] = ""
+
+
+Event = StateChanged | FaultRaised | FaultCleared | SetpointEvent | GainsEvent
+EVENT_TYPES: tuple[type, ...] = (StateChanged, FaultRaised, FaultCleared, SetpointEvent, GainsEvent)
 
 
 def severity(ev: Event) -> Severity:
     """How loud an event is, in the log and in Foxglove's Log panel: a fault that disables is an error, one
-    that holds and a lost setpoint stream are warnings, the rest (state changes, faults cleared) information."""
+    that holds, a lost setpoint stream and the configured gains kept are warnings, the rest (state changes,
+    faults cleared, gains read) information."""
     if isinstance(ev, FaultRaised):
         return Severity.ERROR if ev.action == FaultAction.DISABLE else Severity.WARNING
     if isinstance(ev, SetpointEvent) and ev.kind == SetpointChange.LOST:
         return Severity.WARNING
+    if isinstance(ev, GainsEvent) and ev.source == GainsSource.CONFIGURED:
+        return Severity.WARNING  # the actuators did not answer: the feedforward runs on the configured gains
     return Severity.INFO

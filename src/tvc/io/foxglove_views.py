@@ -28,6 +28,8 @@ from tvc.control.status import (
     Event,
     FaultCleared,
     FaultRaised,
+    GainsEvent,
+    GainsSource,
     SetpointEvent,
     Severity,
     StateChanged,
@@ -90,6 +92,15 @@ def describe(ev: Event) -> str:
         return f"fault {ev.kind.value}{where}: {ev.detail} ({ev.action.value})"
     if isinstance(ev, FaultCleared):
         return f"fault cleared: {ev.kind.value}" + ("" if ev.leg is None else f" on leg {ev.leg + 1}")
+    if isinstance(ev, GainsEvent):
+        if ev.source == GainsSource.CONFIGURED:
+            return (
+                f"actuator gains: the configured ones stay ({ev.detail})"
+                if ev.detail
+                else "actuator gains: the configured ones stay"
+            )
+        where = "" if ev.leg is None else f" of leg {ev.leg + 1}"
+        return f"actuator gains{where} {ev.source.value}: kp {ev.kp:g} N/m, ki {ev.ki:g} N/(m·s), kd {ev.kd:g} N·s/m"
     assert isinstance(ev, SetpointEvent)
     return f"setpoint {ev.kind.value}: {ev.detail}" if ev.detail else f"setpoint {ev.kind.value}"
 

@@ -82,7 +82,8 @@ STATE_SCHEMA = _tvc(TickStatus, "tvc.State", "The service's state, sampled from 
 EVENT_SCHEMA = union_schema(
     EVENT_TYPES,
     "tvc.Event",
-    "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed",
+    "A state change, a fault or a fault cleared, the setpoint stream received, lost or resumed, "
+    "the actuators' gains read (or the configured ones kept)",
     "event",
     prefix=_STAMP,
     comment=_VERSION_NOTE,
