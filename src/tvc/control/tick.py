@@ -38,7 +38,7 @@ from tvc.control.status import (
     TickCounters,
     TickStatus,
 )
-from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat
+from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat, Legs
 from tvc.errors import ForwardKinematicsError, InputError
 from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.mechanism.kinematics import FKSolution, Kinematics
@@ -49,6 +49,9 @@ from tvc.units import NS_PER_S
 _REPEAT_NS = 100_000_000  # control frames that must get through are repeated this often
 _NEUTRAL_DONE_RAD = math.radians(0.2)
 _IN_FLIGHT_NS = 20_000_000  # frames sent before a command took effect may still arrive this long after it
+# after a clear, an actuator may report ESTOP until the CLEAR_FAULT reaches it (a busy bus or firmware): that is
+# a new e-stop only once it has left ESTOP since the clear, or when it still reports ESTOP this long after (held)
+_CLEAR_GRACE_NS = 500_000_000
 _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT budget is restored
 _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
@@ -116,6 +119,7 @@ class ControlCore:
         self.kinematic_targets_mm: tuple[float, float, float] | None = None  # the last targets without the offsets
         self.fk: FKSolution | None = None
         self.timers = _Timers()
+        self._left_estop: set[int] = set()  # legs seen out of ESTOP since the last clear
         self._counts = dict.fromkeys(TickCounters.__dataclass_fields__, 0)  # counted here, published as TickCounters
         self.setpoint_fresh = False
         self._setpoint_seen = False
@@ -210,10 +214,7 @@ class ControlCore:
             faults.append(Fault(FaultKind.FK_FAILURE, None, fk_error))
         if not inp.bus_ok:
             faults.append(Fault(FaultKind.BUS_ERROR, None, "sending to the bus fails"))
-        if self.state != ServiceState.STOPPING and any(
-            hb is not None and hb.state == FirmwareState.ESTOP and hb.stamp_ns > self.timers.clear_sent_ns + _IN_FLIGHT_NS
-            for hb in inp.heartbeat
-        ):
+        if self.state != ServiceState.STOPPING and self._estopped_on_the_bus(inp.heartbeat):
             self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
         self.faults = faults
@@ -229,7 +230,7 @@ class ControlCore:
             if inp.requests.clear:
                 self.estop_latched = False
                 controls.append((GROUP_NODE, Action.CLEAR_FAULT))
-                self.timers.clear_sent_ns = now
+                self._clear_sent(now)
                 self.state = ServiceState.WAITING
             else:
                 self.state = ServiceState.ESTOP
@@ -288,6 +289,22 @@ class ControlCore:
         self._gain_reads += 1
         self._gain_reads_ns = now
         return tuple((self.nodes[i], p) for i in missing for p in GAIN_PARAMS)
+
+    def _clear_sent(self, now: int) -> None:
+        self.timers.clear_sent_ns = now
+        self._left_estop = set()
+
+    def _estopped_on_the_bus(self, heartbeats: Legs[LegHeartbeat]) -> bool:
+        """An actuator reports ESTOP that no clear of ours can explain (see ``_CLEAR_GRACE_NS``)."""
+        since_ns = self.timers.clear_sent_ns
+        for leg, hb in enumerate(heartbeats):
+            if hb is None or hb.stamp_ns <= since_ns + _IN_FLIGHT_NS:
+                continue
+            if hb.state != FirmwareState.ESTOP:
+                self._left_estop.add(leg)
+            elif leg in self._left_estop or hb.stamp_ns > since_ns + _CLEAR_GRACE_NS:
+                return True
+        return False
 
     def _inside_stroke(self, legs: tuple[float, float, float]) -> tuple[float, float, float]:
         """The last line of defence: no target ever leaves the stroke (a measured overshoot must not leak in)."""
@@ -384,7 +401,7 @@ class ControlCore:
                 for f in faults:
                     if f.kind == FaultKind.ACTUATOR_FAULT and f.leg is not None:
                         controls.append((self.nodes[f.leg], Action.CLEAR_FAULT))
-                self.timers.clear_sent_ns = now
+                self._clear_sent(now)
                 self.timers.clears += 1
             return None
         if self.state != ServiceState.HOLD or self.hold_mm is None:

@@ -336,3 +336,38 @@ def test_stop_goes_to_neutral_then_disables():
     assert any((0, Action.DISABLE) in o.controls for o in outs)
     assert all(fw.state == FirmwareState.IDLE for fw in rig.sim.nodes)
     assert len(outs) * rig.period_ns / 1e9 < rig.cfg.control.stop_timeout_s
+
+
+def test_a_clear_that_reaches_the_actuators_late_is_not_taken_for_a_new_estop():
+    """A starved simulator (or a busy bus) takes the CLEAR_FAULT 150 ms late; its ESTOP heartbeats meanwhile
+    are stamped after the clear. They must not latch the e-stop again (they did with a 20 ms window)."""
+    rig = fault_rig()
+    rig.tick(rig.angle(6.0, 3.0), Requests(estop=True))
+    rig.run(0.5, rig.angle(6.0, 3.0))
+    held, deliver = [], rig.sim.receive
+    rig.sim.receive = held.append
+    rig.tick(rig.angle(6.0, 3.0), Requests(clear=True))
+    cleared_ns = rig.now_ns
+    rig.run(0.15, rig.angle(6.0, 3.0))
+    _, heartbeats = rig.bus.snapshot()
+    late = [hb for hb in heartbeats if hb is not None and hb.state == FirmwareState.ESTOP and hb.stamp_ns > cleared_ns + 20e6]
+    assert late, "no ESTOP heartbeat came after the clear: the test shows nothing"
+    assert rig.core.state != ServiceState.ESTOP
+    rig.sim.receive = deliver
+    for frame in held:
+        deliver(frame)
+    outs = rig.run(2.0, rig.angle(6.0, 3.0))
+    assert outs[-1].status.state == ServiceState.ACTIVE
+
+
+def test_an_actuator_still_in_estop_after_the_grace_latches_the_estop_again():
+    """The CLEAR_FAULT never takes (a held hardware e-stop): the service is e-stopped again within 0.6 s."""
+    rig = fault_rig()
+    rig.tick(rig.angle(6.0, 3.0), Requests(estop=True))
+    rig.run(0.5, rig.angle(6.0, 3.0))
+    rig.drop_tx = True
+    rig.tick(rig.angle(6.0, 3.0), Requests(clear=True))
+    assert rig.core.state != ServiceState.ESTOP  # the clear is taken ...
+    outs = rig.run(0.8, rig.angle(6.0, 3.0), until=lambda o: o.status.state == ServiceState.ESTOP)
+    assert outs[-1].status.state == ServiceState.ESTOP  # ... and the actuators' ESTOP latches it again
+    assert 0.4 <= len(outs) * rig.period_ns / 1e9 <= 0.7
