@@ -26,7 +26,7 @@ from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.script_player import ScriptPlayer
 from tvc.protocol.codec import Codec
-from tvc.service.loop import Service
+from tvc.service.loop import RequestBox, Service
 
 
 def notify_socket(tmp_path):
@@ -270,3 +270,37 @@ def test_a_receiver_that_does_not_read_never_blocks_the_notifier(tmp_path):
     assert sent < 2000 and n.errors == 2000 - sent
     n.close()
     sock.close()
+
+
+def test_a_signal_handler_that_interrupts_take_neither_deadlocks_nor_loses_its_request():
+    """SIGTERM/SIGUSR1 run their handlers in the loop's thread, possibly in the middle of ``take``: the
+    handler's request must neither block (a lock held by ``take`` deadlocked the service) nor be lost."""
+    box = RequestBox()
+    real = box._q
+
+    class SignalInsideTake:
+        """The queue as take() sees it, with a signal landing in its first get_nowait."""
+
+        interrupted = False
+
+        def put(self, item):
+            real.put(item)
+
+        def get_nowait(self):
+            if not self.interrupted:
+                self.interrupted = True
+                box.estop()
+                box.stop()
+            return real.get_nowait()
+
+    box._q = SignalInsideTake()  # type: ignore[assignment]
+    done = threading.Event()
+    taken = []
+    worker = threading.Thread(target=lambda: (taken.append(box.take()), done.set()), daemon=True)
+    worker.start()
+    assert done.wait(2.0), "take() deadlocked on a request made while it ran"
+    box._q = real
+    first, second = taken[0], box.take()
+    assert first.stop and second.stop  # stop persists
+    assert first.estop or second.estop  # the e-stop is taken by this tick or the next, never lost
+    assert not box.take().estop  # and only once

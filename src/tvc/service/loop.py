@@ -12,7 +12,7 @@ delay the schedule restarts from now instead of trying to catch up.
 
 from __future__ import annotations
 
-import threading
+import queue
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -45,33 +45,38 @@ _COUNTERS_HZ = 20.0
 
 
 class RequestBox:
-    """E-stop, clear and stop requests from any thread or interface, taken by the loop once per tick."""
+    """E-stop, clear and stop requests from any thread or interface, taken by the loop once per tick.
+
+    The requests go through a ``queue.SimpleQueue``, whose ``put`` is reentrant: the signal handlers
+    (SIGTERM, SIGUSR1, SIGUSR2) run in the loop's own thread and may interrupt ``take`` itself. With a lock
+    a signal that arrived while the loop held it deadlocked the service.
+    """
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._estop = self._clear = self._stop = False
+        self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._stop = False
 
     def estop(self) -> None:
-        with self._lock:
-            self._estop = True
+        self._q.put("estop")
 
     def clear(self) -> None:
-        with self._lock:
-            self._clear = True
+        self._q.put("clear")
 
     def stop(self) -> None:
-        with self._lock:
-            self._stop = True
+        self._stop = True  # a plain assignment: safe from a signal handler
 
     @property
     def stopping(self) -> bool:
         return self._stop
 
     def take(self) -> Requests:
-        with self._lock:
-            r = Requests(self._estop, self._clear, self._stop)
-            self._estop = self._clear = False
-            return r
+        asked: set[str] = set()
+        while True:
+            try:
+                asked.add(self._q.get_nowait())
+            except queue.Empty:
+                break
+        return Requests("estop" in asked, "clear" in asked, self._stop)
 
 
 @dataclass
