@@ -169,9 +169,9 @@ def test_a_monitor_can_neither_publish_telemetry_nor_answer_for_the_driver(vehic
         time.sleep(0.01)
     time.sleep(0.5)
     sub.undeclare()
-    states = [json.loads(r.ok.payload.to_string())["state"] for r in op.get("auv/tvc/query/state", timeout=1.0) if r.ok]
+    replies = [json.loads(r.ok.payload.to_string()) for r in op.get("auv/tvc/query/state", timeout=1.0) if r.ok]
     for q in fake:
         q.undeclare()
     op.close()
     assert got and all("loop" in s for s in got), got[-1]  # only the driver's samples
-    assert states == ["active"]  # one reply, the driver's
+    assert [r["state"] != "fake" and "loop" in r for r in replies] == [True]  # one reply, the driver's

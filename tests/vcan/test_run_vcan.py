@@ -110,8 +110,11 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
     rho_deg = np.degrees(np.hypot(est[:, 1], est[:, 2]))
     with capsys.disabled():
         print(f"\n{report}; tilt magnitude percentiles 0/1/50/99/100: {np.percentile(rho_deg, [0, 1, 50, 99, 100]).round(2)}")
-    # clamped to 14.7-20.1° (stroke less its 2 mm margin, tilt cone); the actuators overshoot the corners by ~1.3°
-    assert np.mean((rho_deg > 14.0) & (rho_deg < 22.0)) > 0.97, np.percentile(rho_deg, [0, 1, 5, 50, 95, 99, 100])
+    # clamped to 14.7-20.1° (stroke less its 2 mm margin, tilt cone); the actuators overshoot the corners by ~1.3°.
+    # In-process on a quiet host the tilt stays within 14.67-21.24°; in the guest, whose one CPU runs the
+    # simulator, the driver and candump, late ticks cut the reach's inner corners by up to ~1.5° (13.2° seen).
+    in_band = np.mean((rho_deg > 13.0) & (rho_deg < 22.0))
+    assert in_band > 0.97, (report, np.percentile(rho_deg, [0, 1, 5, 50, 95, 99, 100]))
     phase = np.unwrap(np.arctan2(est[:, 1], est[:, 2]))
     rate = np.polyfit(est[:, 0], phase, 1)[0]
     assert rate == pytest.approx(1.0, abs=0.05)  # rad/s, as the script flies it

@@ -175,11 +175,11 @@ class ZenohPublisher(Worker):
         try:
             reason = self._refusal(query, key, name)
             if reason is None:
+                status = self.status()  # the state the command found: read before the tick can act on it
+                state = None if status is None else status.state.value
                 self.commands[name]()
                 self.accepted[name] += 1
                 self.log.event(f"{name}_requested", origin="zenoh")
-                status = self.status()
-                state = None if status is None else status.state.value
                 self._answer(query, f"cmd/{name}", lambda: {"command": name, "accepted": True, "state": state})
                 return
             self.refused[reason] += 1
