@@ -11,7 +11,9 @@ on stdout twice a second.
 
 Bounded everywhere: the hub queue drops its oldest item (``dropped``); a full pipe drops the newest
 (``pipe_dropped``); the SDK keeps at most ``backlog`` messages per client and drops the oldest for that
-client only (``outbox_full``: the SDK's reports of that, counted).
+client only (``outbox_full``: the SDK's reports of that, counted). The child runs at a lower CPU priority
+(``CHILD_NICE``): a client that makes it work hard (one that never reads makes the SDK drop and warn for
+every message) takes CPU from the live view, not from the control loop.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from tvc.io.worker import Worker
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 PIPE_BYTES = 1 << 20  # the pipe to the child, and at most this much more waiting in this process
+CHILD_NICE = 10  # the live view is best effort: its process yields the CPU to the control loop's
 _DROPPED_SINCE = re.compile(r"(\d+) dropped since last warning")
 
 
@@ -73,7 +76,7 @@ class FoxgloveServer(Worker):
 
     def _on_start(self) -> None:
         cmd = [sys.executable, "-m", "tvc.io.foxglove_ws", "--host", self.host, "--port", str(self.requested_port)]
-        cmd += ["--backlog", str(self.backlog), "--topics", ",".join(self.topics)]
+        cmd += ["--backlog", str(self.backlog), "--topics", ",".join(self.topics), "--nice", str(CHILD_NICE)]
         self._proc = proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         assert proc.stdin is not None and proc.stdout is not None
         try:
@@ -323,7 +326,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--backlog", type=int, default=256)
     ap.add_argument("--topics", default=",".join(TOPICS))
+    ap.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much first")
     args = ap.parse_args(argv)
+    if args.nice > 0:
+        os.nice(args.nice)
     return serve(args.host, args.port, args.backlog, tuple(t for t in args.topics.split(",") if t))
 
 
