@@ -10,7 +10,9 @@ The service states and their transitions are tabled once, in docs/driver.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Generic, TypeVar
 
 from tvc.config import Config, ControlConfig
 from tvc.control.controller import ControlOutput, TiltController
@@ -57,6 +59,8 @@ _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
 GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
 _EXTRAPOLATE_NS = 50_000_000  # with the feedforward, setpoint streams changing at least this often are extrapolated
+_In = TypeVar("_In")
+_View = TypeVar("_View")
 _NO_GAINS: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = (None, None, None)
 
 
@@ -129,8 +133,8 @@ class ControlCore:
         self._last_limited: Limited | None = None
         self._last_control: ControlOutput | None = None
         # a leg's view is rebuilt only when a new frame replaced the one it shows (feedback 100 Hz, heartbeats 10 Hz)
-        self._actuator_views: list[tuple[LegFeedback | None, ActuatorView]] = [(None, _actuator(i, None)) for i in range(3)]
-        self._heartbeat_views: list[tuple[LegHeartbeat | None, HeartbeatView]] = [(None, _heartbeat(i, None)) for i in range(3)]
+        self._actuator_views = _Views(_actuator)
+        self._heartbeat_views = _Views(_heartbeat)
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
         configured = ActuatorGains.configured(cfg.actuator)
         self.gains: list[ActuatorGains] = [configured, configured, configured]
@@ -577,12 +581,8 @@ class ControlCore:
             setpoint_fresh=self.setpoint_fresh,
             setpoint_timeout_s=self.cfg.control.setpoint_timeout_s,
             tilt_max_deg=math.degrees(self.tilt_max_rad),
-            actuators=(self._actuator_view(0, fb[0]), self._actuator_view(1, fb[1]), self._actuator_view(2, fb[2])),
-            heartbeats=(
-                self._heartbeat_view(0, inp.heartbeat[0]),
-                self._heartbeat_view(1, inp.heartbeat[1]),
-                self._heartbeat_view(2, inp.heartbeat[2]),
-            ),
+            actuators=self._actuator_views.of(fb),
+            heartbeats=self._heartbeat_views.of(inp.heartbeat),
             counters=self.counters,
             setpoint=None
             if sp is None
@@ -620,19 +620,21 @@ class ControlCore:
             forces_n=None if fb[0] is None or fb[1] is None or fb[2] is None else (fb[0].force_n, fb[1].force_n, fb[2].force_n),
         )
 
-    def _actuator_view(self, leg: int, f: LegFeedback | None) -> ActuatorView:
-        seen, view = self._actuator_views[leg]
-        if f is not seen:
-            view = _actuator(leg, f)
-            self._actuator_views[leg] = (f, view)
-        return view
 
-    def _heartbeat_view(self, leg: int, h: LegHeartbeat | None) -> HeartbeatView:
-        seen, view = self._heartbeat_views[leg]
-        if h is not seen:
-            view = _heartbeat(leg, h)
-            self._heartbeat_views[leg] = (h, view)
-        return view
+class _Views(Generic[_In, _View]):
+    """Each leg's status view of its newest record, built again only when that record changes."""
+
+    def __init__(self, build: Callable[[int, _In | None], _View]) -> None:
+        self.build = build
+        self.seen: list[_In | None] = [None, None, None]
+        self.views = [build(0, None), build(1, None), build(2, None)]
+
+    def of(self, records: Legs[_In]) -> tuple[_View, _View, _View]:
+        for leg, r in enumerate(records):
+            if r is not self.seen[leg]:
+                self.seen[leg] = r
+                self.views[leg] = self.build(leg, r)
+        return (self.views[0], self.views[1], self.views[2])
 
 
 def _deg2(rad: tuple[float, float]) -> tuple[float, float]:

@@ -19,7 +19,10 @@ Quaternion = tuple[float, float, float, float]
 
 def all_finite(*values: object) -> bool:
     """Every value a real number (int or float, not bool-like strings) and finite."""
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+    for v in values:  # noqa: SIM110 (a loop, not all(<generator>): IK calls this every time, the generator costs 0.4 µs)
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            return False
+    return True
 
 
 def rotation_zyx(x_rad: float, y_rad: float, z_rad: float) -> Mat3:

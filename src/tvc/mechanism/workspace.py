@@ -20,6 +20,7 @@ from tvc.mechanism.kinematics import Kinematics, limit_margin, limit_violations
 _RHO_CAP_RAD = math.radians(60.0)
 _TOL_RAD = 1e-10
 _ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
+_RECENT = 4  # clamps remembered (``Workspace.clamp``)
 _BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
 
 
@@ -41,6 +42,7 @@ class Workspace:
         self._n = directions
         self._phi_step = 2.0 * math.pi / directions
         self._rho = [self.max_tilt_exact(k * self._phi_step) for k in range(directions)]
+        self._recent: dict[tuple[float, float], Clamped] = {}  # the last few clamps (see ``clamp``)
 
     def margin(self, alpha_rad: float, beta_rad: float) -> float:
         return limit_margin(self.kin, self.limits, self.kin.inverse(alpha_rad, beta_rad, self.h_mm))
@@ -105,7 +107,21 @@ class Workspace:
         return [(k * self._phi_step, r) for k, r in enumerate(self._rho)]
 
     def clamp(self, alpha_rad: float, beta_rad: float) -> Clamped:
-        """The requested tilt if reachable, else the reachable tilt on its own ray nearest to it."""
+        """The requested tilt if reachable, else the reachable tilt on its own ray nearest to it.
+
+        The last ``_RECENT`` answers are kept: a tick clamps the setpoint, which changes at the autopilot's
+        rate (at most 50 Hz) and not at the tick's, and the limited tilt, which rests on it once it is reached."""
+        key = (alpha_rad, beta_rad)
+        hit = self._recent.get(key)
+        if hit is not None:
+            return hit
+        out = self._clamp(alpha_rad, beta_rad)
+        if len(self._recent) >= _RECENT:
+            del self._recent[next(iter(self._recent))]
+        self._recent[key] = out
+        return out
+
+    def _clamp(self, alpha_rad: float, beta_rad: float) -> Clamped:
         rho = math.hypot(alpha_rad, beta_rad)
         if rho == 0.0:
             return Clamped(0.0, 0.0, False, 1.0)
