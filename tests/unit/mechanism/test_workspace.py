@@ -95,3 +95,19 @@ def test_clamp_finds_the_boundary_in_a_few_evaluations(ws):
 def test_origin_is_inside(ws):
     c = ws.clamp(0.0, 0.0)
     assert (c.alpha_rad, c.beta_rad, c.clamped) == (0.0, 0.0, False)
+
+
+def test_a_repeated_clamp_is_answered_from_the_last_four_and_equals_a_fresh_one(ws):
+    """A tick clamps the same setpoint until the autopilot sends a new one: no second root search."""
+    points = [(math.radians(20) * math.cos(p), math.radians(20) * math.sin(p)) for p in (0.3, 1.0, 2.2, 4.0, 5.5)]
+    first = [ws.clamp(a, b) for a, b in points]
+    calls = []
+    margin = ws.margin
+    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    try:
+        again = [ws.clamp(a, b) for a, b in points[1:]]  # the last four: no margin evaluated
+        assert calls == [] and again == first[1:]
+        assert ws.clamp(*points[0]) == first[0] and calls  # the fifth was forgotten: computed again
+        assert len(ws._recent) == 4
+    finally:
+        del ws.margin
