@@ -222,10 +222,11 @@ def test_router_killed_and_restarted_under_a_running_service(tmp_path):
         sub.undeclare()
         session.close()
         late = svc.service.stats.late_ticks - late_before
+        ticks = svc.service.stats.ticks - ticks_before
     router.kill()
     router.wait()
     router.stdout.close()
-    assert late <= 5
+    assert late < 0.02 * ticks  # as with the router up (test below); a stalled loop fails the tick count above
     print(f"[report] zenoh router restart: state flowing again {reconnect_s:.1f} s after the router returned")
 
 
