@@ -8,6 +8,13 @@ actuator's speed limit. The constraint
 impulses are the forces the brake, the jam or the end stop carry. M, Q_ext, c and J_L are recomputed at
 ``sim.model_refresh_hz`` and held in between (they change little in a few milliseconds); the leg
 lengths come from the exact inverse kinematics every step.
+
+Extra loads (``ExtraLoads``, issue 16.3/16.4: what a fouled or worn thruster feels and the driver's model does
+not know): a lateral force at the duct's centre of pressure, part of Q_ext; per-leg viscous friction, added to
+the implicit damping D; per-leg Coulomb friction, a bounded impulse per step (|f| ≤ F_c) solved by projected
+Gauss-Seidel with the legs' coupling: a leg the friction can stop sticks (no chatter at zero velocity), one it
+cannot slides against ∓F_c. Friction acts inside the actuator: the reported force is the motor's, the load on
+the mechanism plus the friction (a leg sliding outward reports F_c + c·L̇ more than a clean one).
 """
 
 from __future__ import annotations
@@ -23,6 +30,32 @@ from tvc.mechanism.dynamics import Dynamics
 from tvc.mechanism.spatial import Mat3, inverse3, mat_mul, mat_vec, transpose
 
 _MM = 1e-3
+_FRICTION_SWEEPS = 6  # Gauss-Seidel sweeps for the Coulomb impulses (3 legs: converged to < 1e-3 N)
+
+
+class ExtraLoadsError(ValueError):
+    """An extra load that is not finite, or a negative friction."""
+
+
+@dataclass(frozen=True)
+class ExtraLoads:
+    """Loads the driver's model does not know, set on the simulated plant."""
+
+    lateral_n: tuple[float, float] = (0.0, 0.0)  # force at the duct's centre of pressure, platform i/j axes
+    coulomb_n: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added Coulomb friction per leg (opposes L̇)
+    viscous_nsm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added viscous friction per leg (N·s/m)
+
+    def __post_init__(self) -> None:
+        for name, values, n in (("lateral_n", self.lateral_n, 2), ("coulomb_n", self.coulomb_n, 3), ("viscous_nsm", self.viscous_nsm, 3)):
+            if len(values) != n or not all(math.isfinite(v) for v in values):
+                raise ExtraLoadsError(f"{name}: expected {n} finite numbers, got {values!r}")
+        for name, values in (("coulomb_n", self.coulomb_n), ("viscous_nsm", self.viscous_nsm)):
+            if any(v < 0.0 for v in values):
+                raise ExtraLoadsError(f"{name}: friction must be >= 0, got {values!r}")
+
+    @property
+    def has_friction(self) -> bool:
+        return any(self.coulomb_n) or any(self.viscous_nsm)
 
 
 @dataclass
@@ -117,6 +150,7 @@ class Plant:
         self._locked_at_m: list[float | None] = [None, None, None]
         self._steps = 0
         self._c = np.zeros(3)
+        self.extra = ExtraLoads()
         self._refresh()
         self._legs_m = self._lengths()
 
@@ -124,6 +158,11 @@ class Plant:
         """The propeller's thrust from now on (the plant's model; the driver's configuration does not change)."""
         cfg = self.dyn.cfg
         self.dyn = Dynamics(replace(cfg, platform=replace(cfg.platform, thrust_n=thrust_n)), self.kin)
+        self._refresh()
+
+    def set_extra_loads(self, extra: ExtraLoads) -> None:
+        """Lateral duct load and leg friction from now on (``ExtraLoads()``: none)."""
+        self.extra = extra
         self._refresh()
 
     @property
@@ -145,6 +184,10 @@ class Plant:
         self.Jinv = inverse3(self.J)
         self._J_np = J
         self.JT = transpose(self.J)
+        fi, fj = self.extra.lateral_n
+        if fi or fj:
+            R = self.dyn.state(np.array(self._q)).R
+            Q = Q + self.dyn.point_forces(np.array(self._q), (("duct_cp", fi * R[:, 0] + fj * R[:, 1]),))[:, 0]
         self.Qc = [float(Q[k] - c[k]) for k in range(3)]
         self.Q = Q
         self._holding: np.ndarray | None = None
@@ -196,13 +239,37 @@ class Plant:
             self._holding = -np.linalg.solve(self._J_np.T, self.Q)
         return self._holding
 
+    def _coulomb(self, legs: list[LegCommand], v_free: Sequence[float], A: Mat3) -> list[float]:
+        """The Coulomb friction forces of this step (on the mechanism, N): each |f_i| ≤ F_c,i, as much as
+        stops leg i (v_i = 0) if that is enough, else ∓F_c,i against its motion. A = J·K⁻¹·Jᵀ couples the legs."""
+        dt = self.dt_s
+        fc = self.extra.coulomb_n
+        active = [i for i in range(3) if fc[i] > 0.0 and not legs[i].locked]
+        f = [0.0, 0.0, 0.0]
+        for _ in range(_FRICTION_SWEEPS if len(active) > 1 else 1):
+            for i in active:
+                v_i = v_free[i] + dt * sum(A[i][j] * f[j] for j in range(3) if j != i)
+                f[i] = min(fc[i], max(-fc[i], -v_i / (dt * A[i][i])))
+        return f
+
     def step(self, legs: list[LegCommand]) -> None:
         dt = self.dt_s
-        D = (
+        Dm = (
             0.0 if legs[0].locked else legs[0].damping_ns_m,
             0.0 if legs[1].locked else legs[1].damping_ns_m,
             0.0 if legs[2].locked else legs[2].damping_ns_m,
         )
+        extra = self.extra
+        friction = extra.has_friction
+        if friction:
+            cv = extra.viscous_nsm
+            D = (
+                0.0 if legs[0].locked else Dm[0] + cv[0],
+                0.0 if legs[1].locked else Dm[1] + cv[1],
+                0.0 if legs[2].locked else Dm[2] + cv[2],
+            )
+        else:
+            D = Dm
         Fe = [0.0 if c.locked else c.force_n for c in legs]
         Kinv, A_full, KinvJT = self._implicit(D)
         JtF = mat_vec(self.JT, Fe)
@@ -210,6 +277,12 @@ class Plant:
         r = [Mqd[k] + dt * (JtF[k] + self.Qc[k]) for k in range(3)]
         qd: Sequence[float] = mat_vec(Kinv, r)
         v_free = mat_vec(self.J, qd)
+        coulomb = [0.0, 0.0, 0.0]
+        if friction and any(extra.coulomb_n):
+            coulomb = self._coulomb(legs, v_free, A_full)
+            dq = mat_vec(KinvJT, coulomb)
+            qd = [qd[k] + dt * dq[k] for k in range(3)]
+            v_free = mat_vec(self.J, qd)
         L = self._legs_m
         lo, hi = self.stroke_m
         targets: dict[int, float] = {}
@@ -233,7 +306,8 @@ class Plant:
         self._qd = qd
         self._leg_v_mms = None
         v = mat_vec(self.J, qd)
-        self._forces = [Fe[i] - D[i] * v[i] + lam[i] for i in range(3)]
+        # the motor's force: what reaches the mechanism plus what the friction inside the actuator takes
+        self._forces = [Fe[i] - Dm[i] * v[i] + lam[i] - coulomb[i] for i in range(3)]
         for i, c in enumerate(legs):
             if not c.locked:
                 self._locked_at_m[i] = None

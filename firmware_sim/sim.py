@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
-from firmware_sim.plant import Plant
+from firmware_sim.plant import ExtraLoads, Plant
 from tvc.config import Config
 from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, FaultMode, Feedback, split_id
 from tvc.units import NS_PER_S
@@ -50,6 +50,10 @@ class Simulator:
     def set_thrust(self, thrust_n: float) -> None:
         """The propeller's thrust, host side (a simulator input; no frame carries it yet)."""
         self.plant.set_thrust(thrust_n)
+
+    def set_extra_loads(self, extra: ExtraLoads) -> None:
+        """A lateral load at the duct and friction on the legs, host side (``ExtraLoads()``: none)."""
+        self.plant.set_extra_loads(extra)
 
     def receive(self, frame: Frame) -> None:
         self.inbox.append(frame)
