@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 from pathlib import Path
 
+from firmware_sim.inputs import SimInputs, ThrustProfile, ThrustProfileError, parse_extra_load
+from firmware_sim.plant import ExtraLoads, ExtraLoadsError
 from tvc.config import load_config
 from tvc.errors import ConfigError
 from tvc.io.log import EventLog
@@ -23,7 +26,54 @@ def _fault(text: str) -> tuple[int, FaultMode, float]:
     except (IndexError, KeyError, ValueError):
         modes = ", ".join(m.name.lower() for m in FaultMode)
         raise argparse.ArgumentTypeError(f"{text!r}: expected NODE:MODE[:VALUE], MODE one of {modes}") from None
+    if mode in (FaultMode.COULOMB_FRICTION, FaultMode.VISCOUS_FRICTION) and not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: friction must be >= 0 (N or N·s/m)")
     return node, mode, value
+
+
+def _thrust(text: str) -> ThrustProfile:
+    try:
+        return ThrustProfile.parse(text)
+    except ThrustProfileError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _extra_load(text: str) -> str:
+    """One item, checked alone; ``sim_inputs`` lays the items over each other (which cannot fail then)."""
+    try:
+        parse_extra_load(text)
+    except ExtraLoadsError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def add_input_arguments(p: argparse.ArgumentParser) -> None:
+    """``--thrust`` and ``--extra-load``: shared by ``tvc sim`` / ``python -m firmware_sim`` and ``tvc run --with-sim``."""
+    p.add_argument(
+        "--thrust",
+        type=_thrust,
+        default=None,
+        metavar="PROFILE",
+        help="the propeller thrust over time (s from the start : N), steps or ramps, e.g. 0:0,2:100,4:200 or "
+        "0:200,3:200,4.5:0:ramp (default: [platform].thrust_n, constant)",
+    )
+    p.add_argument(
+        "--extra-load",
+        type=_extra_load,
+        action="append",
+        default=[],
+        metavar="KIND:...",
+        help="a load the driver's model does not know: lateral:FI:FJ (N at the duct, platform i/j axes), "
+        "coulomb:LEG:N or viscous:LEG:NSM (friction on leg 1..3) (repeatable)",
+    )
+
+
+def sim_inputs(args: argparse.Namespace) -> SimInputs:
+    """The parsed ``--thrust`` and ``--extra-load`` items as one SimInputs."""
+    extra: ExtraLoads | None = None
+    for item in args.extra_load:
+        extra = parse_extra_load(item, extra)
+    return SimInputs(args.thrust, extra)
 
 
 def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:
@@ -39,6 +89,7 @@ def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:
         metavar="NODE:MODE[:VALUE]",
         help="inject a fault at start, e.g. 2:jam or 1:sensor_drift:0.5 (repeatable)",
     )
+    add_input_arguments(p)
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until SIGTERM)")
     p.add_argument(
         "--offline",
@@ -50,6 +101,7 @@ def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     args = build_parser(prog).parse_args(argv)
+    inputs = sim_inputs(args)
     log = EventLog("firmware_sim")
     try:
         cfg = load_config(args.config)
@@ -59,7 +111,7 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     if args.offline:
         from firmware_sim.offline import run_offline
 
-        print(json.dumps(run_offline(cfg, args.duration_s or 10.0).as_dict()))
+        print(json.dumps(run_offline(cfg, args.duration_s or 10.0, inputs=inputs).as_dict()))
         return 0
 
     import can
@@ -86,6 +138,11 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
             return 2
         sim.inject(node, mode, value)
         log.event("fault_injected", node=node, mode=mode.name, value=value)
+    inputs.apply(sim)
+    if inputs.thrust is not None or inputs.extra is not None:
+        e = inputs.extra or ExtraLoads()
+        thrust = inputs.thrust.text() if inputs.thrust else None
+        log.event("sim_inputs", thrust=thrust, lateral_n=e.lateral_n, coulomb_n=e.coulomb_n, viscous_nsm=e.viscous_nsm)
     runner = SimRunner(sim, bus, log)
     signal.signal(signal.SIGTERM, lambda *_: runner._stop.set())
     signal.signal(signal.SIGINT, lambda *_: runner._stop.set())
@@ -102,5 +159,6 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
             recv_errors=runner.recv_errors,
             backlog_dropped=runner.backlog_dropped,
             foreign_frames=sim.foreign_frames,
+            bad_sim_inputs=sim.bad_sim_inputs,
         )
     return 0

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_sim.inputs import SimInputs
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import Config
 from tvc.mechanism.kinematics import Kinematics
@@ -36,9 +37,13 @@ def paper_trajectory(t_s: float) -> tuple[float, float]:
     return math.pi / 9 * math.sin(t_s), math.pi / 9 * math.cos(t_s)
 
 
-def run_offline(cfg: Config, duration_s: float, command_rate_hz: float = 200.0, settle_s: float = 0.5) -> OfflineResult:
+def run_offline(
+    cfg: Config, duration_s: float, command_rate_hz: float = 200.0, settle_s: float = 0.5, inputs: SimInputs | None = None
+) -> OfflineResult:
     """Enable the actuators, fly the paper's trajectory clamped to the reachable set, measure the tracking."""
     sim = Simulator(cfg)
+    if inputs is not None:
+        inputs.apply(sim)
     kin = Kinematics(cfg.geometry)
     ws = Workspace(kin, cfg.limits)
     codec = sim.codec

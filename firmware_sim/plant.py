@@ -26,10 +26,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from tvc.config import Config
-from tvc.mechanism.dynamics import Dynamics
+from tvc.mechanism.dynamics import Dynamics, Loads
 from tvc.mechanism.spatial import Mat3, inverse3, mat_mul, mat_vec, transpose
 
 _MM = 1e-3
+_NO_THRUST = Loads(thrust=False)  # the plant adds the thrust itself: it changes at run time
 _FRICTION_SWEEPS = 6  # Gauss-Seidel sweeps for the Coulomb impulses (3 legs: converged to < 1e-3 N)
 
 
@@ -46,7 +47,11 @@ class ExtraLoads:
     viscous_nsm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added viscous friction per leg (N·s/m)
 
     def __post_init__(self) -> None:
-        for name, values, n in (("lateral_n", self.lateral_n, 2), ("coulomb_n", self.coulomb_n, 3), ("viscous_nsm", self.viscous_nsm, 3)):
+        for name, values, n in (
+            ("lateral_n", self.lateral_n, 2),
+            ("coulomb_n", self.coulomb_n, 3),
+            ("viscous_nsm", self.viscous_nsm, 3),
+        ):
             if len(values) != n or not all(math.isfinite(v) for v in values):
                 raise ExtraLoadsError(f"{name}: expected {n} finite numbers, got {values!r}")
         for name, values in (("coulomb_n", self.coulomb_n), ("viscous_nsm", self.viscous_nsm)):
@@ -151,19 +156,21 @@ class Plant:
         self._steps = 0
         self._c = np.zeros(3)
         self.extra = ExtraLoads()
+        self.thrust_n = self.dyn.cfg.platform.thrust_n
+        self._thrust_sign = float(self.dyn.cfg.platform.thrust_sign)
         self._refresh()
         self._legs_m = self._lengths()
 
     def set_thrust(self, thrust_n: float) -> None:
-        """The propeller's thrust from now on (the plant's model; the driver's configuration does not change)."""
-        cfg = self.dyn.cfg
-        self.dyn = Dynamics(replace(cfg, platform=replace(cfg.platform, thrust_n=thrust_n)), self.kin)
-        self._refresh()
+        """The propeller's thrust from now on (the plant's model; the driver's configuration does not change).
+        Cheap (a linear term of Q_ext, its column recomputed at each model refresh): a profile may set it every step."""
+        self.thrust_n = thrust_n
+        self._apply_loads()
 
     def set_extra_loads(self, extra: ExtraLoads) -> None:
         """Lateral duct load and leg friction from now on (``ExtraLoads()``: none)."""
         self.extra = extra
-        self._refresh()
+        self._apply_loads()
 
     @property
     def q(self) -> np.ndarray:
@@ -176,7 +183,8 @@ class Plant:
     def _refresh(self) -> None:
         # the velocity terms are small next to the loads (|c| ~ 1 % of |Q| at 1 rad/s): every 4th refresh
         with_c = self._steps % (4 * self.refresh_every) == 0
-        M, Q, c, J = self.dyn.terms(np.array(self._q), np.array(self._qd) if with_c else np.zeros(3))
+        q = np.array(self._q)
+        M, Q, c, J = self.dyn.terms(q, np.array(self._qd) if with_c else np.zeros(3), _NO_THRUST)
         if with_c:
             self._c = c
         c = self._c
@@ -184,15 +192,23 @@ class Plant:
         self.Jinv = inverse3(self.J)
         self._J_np = J
         self.JT = transpose(self.J)
-        fi, fj = self.extra.lateral_n
-        if fi or fj:
-            R = self.dyn.state(np.array(self._q)).R
-            Q = Q + self.dyn.point_forces(np.array(self._q), (("duct_cp", fi * R[:, 0] + fj * R[:, 1]),))[:, 0]
-        self.Qc = [float(Q[k] - c[k]) for k in range(3)]
-        self.Q = Q
-        self._holding: np.ndarray | None = None
+        st = self.dyn.state(q)
+        # unit thrust along the axis at P, unit lateral forces at the duct: Q_ext is linear in (T, f_i, f_j)
+        self._A_loads = self.dyn.point_forces(
+            q, (("P", self._thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1]))
+        )
+        self._Q_base = Q
+        self._apply_loads()
         self._leg_v_mms: list[float] | None = None
         self._K_cache: dict[tuple[float, float, float], tuple[Mat3, Mat3, Mat3]] = {}
+
+    def _apply_loads(self) -> None:
+        """Q_ext and Q_ext - c from the model's loads, the thrust and the lateral load (at the last refresh's pose)."""
+        fi, fj = self.extra.lateral_n
+        Q = self._Q_base + self._A_loads @ np.array((self.thrust_n, fi, fj))
+        self.Q = Q
+        self.Qc = [float(Q[k] - self._c[k]) for k in range(3)]
+        self._holding: np.ndarray | None = None
 
     def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat3, Mat3, Mat3]:
         """(K⁻¹, J·K⁻¹·Jᵀ, K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation): cached per refresh."""
@@ -306,8 +322,8 @@ class Plant:
         self._qd = qd
         self._leg_v_mms = None
         v = mat_vec(self.J, qd)
-        # the motor's force: what reaches the mechanism plus what the friction inside the actuator takes
-        self._forces = [Fe[i] - Dm[i] * v[i] + lam[i] - coulomb[i] for i in range(3)]
+        # the motor's force (what the actuator reports): the mechanism gets it less the friction inside the actuator
+        self._forces = [Fe[i] - Dm[i] * v[i] + lam[i] for i in range(3)]
         for i, c in enumerate(legs):
             if not c.locked:
                 self._locked_at_m[i] = None

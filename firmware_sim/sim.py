@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
-from firmware_sim.plant import ExtraLoads, Plant
+from firmware_sim.inputs import ThrustProfile
+from firmware_sim.plant import ExtraLoads, ExtraLoadsError, Plant
 from tvc.config import Config
-from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, FaultMode, Feedback, split_id
+from tvc.protocol.codec import (
+    GROUP_NODE,
+    Codec,
+    CodecError,
+    FaultMode,
+    Feedback,
+    SimFault,
+    SimLoad,
+    SimLoadQuantity,
+    split_id,
+)
 from tvc.units import NS_PER_S
+
+_FRICTION_MODES = (FaultMode.COULOMB_FRICTION, FaultMode.VISCOUS_FRICTION)
 
 
 @dataclass(frozen=True)
@@ -40,20 +53,59 @@ class Simulator:
         self.inbox: list[Frame] = []
         self.foreign_frames = 0
         self.error_frames = 0
+        self.bad_sim_inputs = 0  # SimLoad / friction SimFault values the plant refused (negative friction)
+        self._profile: ThrustProfile | None = None
+        self._profile_start_ns = 0
         for fw, L in zip(self.nodes, self.plant.legs_mm):
             fw.sense(start_ns, float(L), 0.0)
 
     def inject(self, node: int, mode: FaultMode, value: float = 0.0) -> None:
-        """Fault injection from the host side (what a SimFault frame does, without the bus)."""
-        self.by_node[node].inject(mode, value, self.now_ns)
+        """Fault injection from the host side (what a SimFault frame does, without the bus). The friction modes
+        act on the plant (this node's leg); NONE also removes them. A negative or non-finite friction raises
+        ExtraLoadsError."""
+        fw = self.by_node[node]
+        if mode in _FRICTION_MODES or mode == FaultMode.NONE:
+            e = self.plant.extra
+            coulomb, viscous = list(e.coulomb_n), list(e.viscous_nsm)
+            if mode != FaultMode.VISCOUS_FRICTION:
+                coulomb[fw.leg] = value if mode == FaultMode.COULOMB_FRICTION else 0.0
+            if mode != FaultMode.COULOMB_FRICTION:
+                viscous[fw.leg] = value if mode == FaultMode.VISCOUS_FRICTION else 0.0
+            self.set_extra_loads(
+                replace(e, coulomb_n=(coulomb[0], coulomb[1], coulomb[2]), viscous_nsm=(viscous[0], viscous[1], viscous[2]))
+            )
+        if mode not in _FRICTION_MODES:
+            fw.inject(mode, value, self.now_ns)
 
     def set_thrust(self, thrust_n: float) -> None:
-        """The propeller's thrust, host side (a simulator input; no frame carries it yet)."""
+        """The propeller's thrust, host side (what a SimLoad THRUST frame does); ends a running thrust profile."""
+        self._profile = None
         self.plant.set_thrust(thrust_n)
+
+    def set_thrust_profile(self, profile: ThrustProfile) -> None:
+        """Thrust over time from now on (times relative to this call); a later set_thrust or SimLoad ends it."""
+        self._profile = profile
+        self._profile_start_ns = self.now_ns
+        self._apply_profile()
 
     def set_extra_loads(self, extra: ExtraLoads) -> None:
         """A lateral load at the duct and friction on the legs, host side (``ExtraLoads()``: none)."""
         self.plant.set_extra_loads(extra)
+
+    def set_load(self, load: SimLoad) -> None:
+        """What a SimLoad frame does: the thrust, or one component of the lateral load at the duct."""
+        if load.quantity == SimLoadQuantity.THRUST:
+            self.set_thrust(load.value_n)
+            return
+        fi, fj = self.plant.extra.lateral_n
+        lateral = (load.value_n, fj) if load.quantity == SimLoadQuantity.LATERAL_I else (fi, load.value_n)
+        self.set_extra_loads(replace(self.plant.extra, lateral_n=lateral))
+
+    def _apply_profile(self) -> None:
+        assert self._profile is not None
+        thrust_n = self._profile.thrust_at((self.now_ns - self._profile_start_ns) / NS_PER_S)
+        if thrust_n is not None and thrust_n != self.plant.thrust_n:
+            self.plant.set_thrust(thrust_n)
 
     def receive(self, frame: Frame) -> None:
         self.inbox.append(frame)
@@ -73,6 +125,15 @@ class Simulator:
             for fw in targets:
                 fw.bad_frame(exc.reason)
             return
+        if isinstance(msg, (SimLoad, SimFault)):  # out of band: heard even by a "silent" node
+            try:
+                if isinstance(msg, SimLoad):
+                    self.set_load(msg)
+                else:
+                    self.inject(msg.node, msg.mode, msg.value)
+            except ExtraLoadsError:
+                self.bad_sim_inputs += 1
+            return
         holding = self.plant.holding_forces_n()
         for fw in targets:
             fw.handle(msg, self.now_ns, float(holding[fw.leg]))
@@ -88,6 +149,8 @@ class Simulator:
         inbox, self.inbox = self.inbox, []
         for frame in inbox:
             self._dispatch(frame)
+        if self._profile is not None:
+            self._apply_profile()
         dt_s = self.step_ns / NS_PER_S
         plant = self.plant
         velocities = plant.leg_velocities_list_mms()

@@ -15,6 +15,7 @@ layout, so the codec serves any node id from 1 to 63 from the DBC's node-1 templ
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,7 @@ class Command(enum.IntEnum):
     PARAM_READ = 0x05
     PARAM_WRITE = 0x06
     PARAM_ANSWER = 0x07
+    SIM_LOAD = 0x1E  # group only (node 0): the simulated plant's loads
     SIM_FAULT = 0x1F
 
 
@@ -93,6 +95,16 @@ class FaultMode(enum.IntEnum):
     CORRUPT_FRAMES = 7
     DELAY_FEEDBACK = 8
     REBOOT = 9
+    COULOMB_FRICTION = 10  # added friction on this leg (N), opposing its motion; 0 removes it
+    VISCOUS_FRICTION = 11  # added viscous friction on this leg (N·s/m); 0 removes it
+
+
+class SimLoadQuantity(enum.IntEnum):
+    """What a SimLoad frame sets on the simulated plant (N)."""
+
+    THRUST = 1
+    LATERAL_I = 2
+    LATERAL_J = 3
 
 
 class ErrorFlag(enum.IntFlag):
@@ -209,7 +221,15 @@ class SimFault:
     value: float = 0.0
 
 
-Message = Heartbeat | Control | Target | GroupTarget | Feedback | ParamRead | ParamWrite | ParamAnswer | SimFault
+@dataclass(frozen=True)
+class SimLoad:
+    """Simulator only, to all nodes: a load on the plant (a finite value; the codec refuses NaN and infinities)."""
+
+    quantity: SimLoadQuantity
+    value_n: float
+
+
+Message = Heartbeat | Control | Target | GroupTarget | Feedback | ParamRead | ParamWrite | ParamAnswer | SimFault | SimLoad
 
 _PER_NODE = {
     Command.HEARTBEAT: "Heartbeat",
@@ -221,7 +241,7 @@ _PER_NODE = {
     Command.PARAM_ANSWER: "ParamAnswer",
     Command.SIM_FAULT: "SimFault",
 }
-_GROUP = {Command.CONTROL: "GroupControl", Command.TARGET: "GroupTarget"}
+_GROUP = {Command.CONTROL: "GroupControl", Command.TARGET: "GroupTarget", Command.SIM_LOAD: "SimLoad"}
 
 
 class Codec:
@@ -268,6 +288,10 @@ class Codec:
         if node == GROUP_NODE:
             if cmd == Command.TARGET:
                 return GroupTarget((s["TargetLength1"], s["TargetLength2"], s["TargetLength3"]), int(s["Counter"]))
+            if cmd == Command.SIM_LOAD:
+                if not math.isfinite(s["Value"]):
+                    raise ValueError(f"SimLoad value {s['Value']} is not finite")
+                return SimLoad(SimLoadQuantity(int(s["Quantity"])), s["Value"])
             return Control(GROUP_NODE, Action(int(s["Action"])), int(s["Argument"]))
         if cmd == Command.FEEDBACK:
             return Feedback(
@@ -345,6 +369,11 @@ class Codec:
         elif isinstance(m, ParamAnswer):
             node, cmd = m.node, Command.PARAM_ANSWER
             values = {"ParamId": m.param, "Status": int(m.status), "Value": m.value}
+        elif isinstance(m, SimLoad):
+            if not math.isfinite(m.value_n):
+                raise CodecError("bad_value", frame_id(GROUP_NODE, Command.SIM_LOAD), f"SimLoad value {m.value_n} is not finite")
+            node, cmd = GROUP_NODE, Command.SIM_LOAD
+            values = {"Quantity": int(m.quantity), "Value": m.value_n}
         else:
             node, cmd = m.node, Command.SIM_FAULT
             values = {"Mode": int(m.mode), "Value": m.value}

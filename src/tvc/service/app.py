@@ -27,6 +27,7 @@ from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
 
 if TYPE_CHECKING:
+    from firmware_sim.inputs import SimInputs
     from tvc.io.foxglove_ws import FoxgloveServer
     from tvc.io.mavlink_device import GimbalDevice
     from tvc.io.zenoh_pub import ZenohPublisher
@@ -54,6 +55,7 @@ def build(
     cfg: Config,
     *,
     with_sim: bool = False,
+    sim_inputs: SimInputs | None = None,
     interface: str | None = None,
     channel: str | None = None,
     script_name: str | None = None,
@@ -71,9 +73,10 @@ def build(
 
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
         sim_bus = open_bus(interface, channel)
-        runner = SimRunner(
-            Simulator(cfg, codec, start_ns=time.monotonic_ns()), sim_bus, EventLog("firmware_sim", log.stream)
-        ).start()
+        sim = Simulator(cfg, codec, start_ns=time.monotonic_ns())
+        if sim_inputs is not None:
+            sim_inputs.apply(sim)
+        runner = SimRunner(sim, sim_bus, EventLog("firmware_sim", log.stream)).start()
         cleanups += [sim_bus.shutdown, runner.stop]
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
     if bus_interface == "udp_multicast":

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +19,7 @@ from tvc.errors import ForwardKinematicsError
 from tvc.mechanism.dynamics import Dynamics, Loads, actuator_buoyancy
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
+from tvc.tools.closed_loop import ClosedLoopSummary, paper_alpha, run_closed_loop, summarize
 from tvc.tools.plotting import pyplot
 
 if TYPE_CHECKING:
@@ -155,7 +157,118 @@ def _leg_lines(
     return _save(fig, path)
 
 
-def run_analyses(cfg: Config, out: Path) -> list[Path]:
+@dataclass(frozen=True)
+class Analysis:
+    files: list[Path]
+    closed_loop: tuple[ClosedLoopSummary, ...]  # Fig. 24/25 through the simulator: without, with the feedforward
+
+
+CLOSED_LOOP_FLOW_MS = 2.5  # Fig. 25's "all loads": the duct at the paper's CFD flow speed
+
+
+def _closed_loop(cfg: Config, out: Path, written: list[Path], notes: list[tuple[str, str, str]]) -> tuple[ClosedLoopSummary, ...]:
+    """Fig. 24 and 25 in closed loop: the driver and the simulated actuators along α = (π/9)·sin t, β = 0, with
+    all loads (the duct at 2.5 m/s), without and with the load feedforward, beside the inverse dynamics."""
+    duration_s = 4.0 * math.pi
+    base = replace(cfg, environment=replace(cfg.environment, flow_speed_ms=CLOSED_LOOP_FLOW_MS))
+    dyn = Dynamics(base)
+    runs, summaries = [], []
+    for ff in (False, True):
+        c = replace(base, control=replace(base.control, load_feedforward=ff))
+        run = run_closed_loop(c, paper_alpha, duration_s)
+        qdd = np.gradient(run.qd, run.t_s, axis=0)
+        model = np.array([dyn.actuator_forces(q, qd, a) for q, qd, a in zip(run.q, run.qd, qdd)])
+        h_m = run.q[0, 2]
+        nominal = np.array(
+            [
+                dyn.actuator_forces(
+                    np.array([a, 0.0, h_m]), np.array([math.pi / 9 * math.cos(t), 0.0, 0.0]), np.array([-a, 0.0, 0.0])
+                )
+                for t, a in zip(run.t_s, run.setpoint_rad[:, 0])
+            ]
+        )
+        runs.append((run, model, nominal))
+        summaries.append(summarize(run, model, nominal, ff))
+    (r0, _, n0), (r1, _, _) = runs
+    t = r0.t_s
+    written.append(
+        _write_csv(
+            out / "fig24_25_closed_loop.csv",
+            ["t_s", "alpha_set_deg", "alpha_reach_deg"]
+            + [f"{k}{i}_{u}" for k, u in (("Lref", "mm"), ("L", "mm"), ("Lff", "mm")) for i in (1, 2, 3)]
+            + [f"{k}{i}_n" for k in ("F", "Fff", "Fid") for i in (1, 2, 3)],
+            [
+                [
+                    float(t[j]),
+                    math.degrees(r0.setpoint_rad[j, 0]),
+                    math.degrees(r0.reachable_rad[j, 0]),
+                    *r0.reference_mm[j],
+                    *r0.legs_mm[j],
+                    *r1.legs_mm[j],
+                    *r0.forces_n[j],
+                    *r1.forces_n[j],
+                    *n0[j],
+                ]
+                for j in range(len(t))
+            ],
+        )
+    )
+    fig, axes = plt.subplots(4, 1, figsize=(7, 10), sharex=True)
+    for i in range(3):
+        ax = axes[i]
+        ax.plot(t, r0.reference_mm[:, i], "k:", lw=1, label="inverse kinematics at the reachable tilt (Fig. 14)")
+        ax.plot(t, r0.legs_mm[:, i], "-", lw=1, label="closed loop, paper's PID")
+        ax.plot(t, r1.legs_mm[:, i], "--", lw=1, label="closed loop, with the load feedforward")
+        ax.set_ylabel(f"L{i + 1} (mm)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    for run, style, label in ((r0, "-", "paper's PID"), (r1, "--", "with the feedforward")):
+        axes[3].plot(t, np.abs(run.legs_mm - run.reference_mm).max(axis=1), style, lw=1, label=label)
+    axes[3].set_ylabel("max |L - L_ref| (mm)")
+    axes[3].set_yscale("log")
+    axes[3].grid(alpha=0.3)
+    axes[3].legend(fontsize=7)
+    axes[3].set_xlabel("t (s)")
+    axes[0].set_title(
+        "Fig. 24: leg length response, α = (π/9)·sin t, β = 0, through the simulator (all loads, duct at 2.5 m/s)", fontsize=8
+    )
+    written.append(_save(fig, out / "fig24_length_response.png"))
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for i in range(3):
+        ax = axes[i]
+        ax.plot(t, n0[:, i], "k:", lw=1, label="inverse dynamics along α_s (today's Fig. 25)")
+        ax.plot(t, r0.forces_n[:, i], "-", lw=1, label="closed loop, paper's PID")
+        ax.plot(t, r1.forces_n[:, i], "--", lw=1, label="closed loop, with the load feedforward")
+        ax.set_ylabel(f"F{i + 1} (N)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[2].set_xlabel("t (s)")
+    axes[0].set_title("Fig. 25: driving forces with all loads (duct at 2.5 m/s), closed loop through the simulator", fontsize=8)
+    written.append(_save(fig, out / "fig25_forces_closed_loop.png"))
+    s0, s1 = summaries
+    notes.append(
+        (
+            "fig24_length_response.png",
+            "Fig. 24 (length response with the PID)",
+            f"The driver and the simulated actuators in virtual time; the tilt is clamped to the reach "
+            f"(|α| ≤ {math.degrees(float(np.abs(r0.reachable_rad[:, 0]).max())):.2f}°), the reference is its inverse kinematics. "
+            f"From 1 s: max error {s0.length_error_max_mm:.3f} mm (PID), {s1.length_error_max_mm:.3f} mm (feedforward).",
+        )
+    )
+    notes.append(
+        (
+            "fig25_forces_closed_loop.png",
+            "Fig. 25 (driving forces in closed loop)",
+            f"Against inverse dynamics at the plant's own motion: RMS {s0.force_vs_model_rms_n:.2f} N (PID), "
+            f"{s1.force_vs_model_rms_n:.2f} N (feedforward); against today's inverse-dynamics curve where reachable: "
+            f"{s0.force_vs_nominal_rms_n:.1f} N, {s1.force_vs_nominal_rms_n:.1f} N.",
+        )
+    )
+    return tuple(summaries)
+
+
+def run_analyses(cfg: Config, out: Path, closed_loop: bool = True) -> Analysis:
+    """Every figure; ``closed_loop``: also Fig. 24/25 through the simulator (some seconds)."""
     out.mkdir(parents=True, exist_ok=True)
     kin = Kinematics(cfg.geometry)
     dyn = Dynamics(cfg, kin)
@@ -494,6 +607,8 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
         )
     )
 
+    summaries = _closed_loop(cfg, out, written, notes) if closed_loop else ()
+
     index = out / "index.md"
     lines = [
         "# tvc analyze: the paper's analyses",
@@ -511,10 +626,8 @@ def run_analyses(cfg: Config, out: Path) -> list[Path]:
     ]
     index.write_text("\n".join(lines) + "\n")
     written.append(index)
-    return written
+    return Analysis(written, summaries)
 
 
 def _displacement(cfg: Config) -> Config:
-    from dataclasses import replace
-
     return replace(cfg, actuator=replace(cfg.actuator, buoyancy_mode="displacement"))

@@ -204,11 +204,22 @@ def cmd_workspace(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_analyze(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.analysis import run_analyses
 
-    written = run_analyses(cfg, Path(args.out))
+    result = run_analyses(cfg, Path(args.out), closed_loop=not args.no_closed_loop)
+    lines = [f"wrote {len(result.files)} files to {args.out}; see {Path(args.out) / 'index.md'}"]
+    for s in result.closed_loop:
+        lines.append(
+            f"Fig. 24/25 closed loop {'with' if s.feedforward else 'without'} the feedforward: "
+            f"legs ±{s.length_error_max_mm:.3f} mm (RMS {s.length_error_rms_mm:.3f}), tilt RMS {s.tilt_error_rms_deg:.3f}°, "
+            f"past the reach {s.reach_overshoot_deg:.3f}°, forces vs inverse dynamics RMS {s.force_vs_model_rms_n:.2f} N"
+        )
     _emit(
         args,
-        {"out": str(args.out), "files": [str(p) for p in written]},
-        [f"wrote {len(written)} files to {args.out}; see {Path(args.out) / 'index.md'}"],
+        {
+            "out": str(args.out),
+            "files": [str(p) for p in result.files],
+            "closed_loop": [s.as_dict() for s in result.closed_loop],
+        },
+        lines,
     )
     return 0
 
@@ -229,7 +240,12 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 
 
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
+    from firmware_sim.cli import sim_inputs
     from tvc.service.app import build, install_signal_handlers
+
+    if (args.thrust is not None or args.extra_load) and not args.with_sim:
+        print("tvc run: --thrust and --extra-load set the simulator's loads: they need --with-sim", file=sys.stderr)
+        return 2
 
     overrides: dict[str, dict[str, Any]] = {}
     if args.no_mavlink:
@@ -241,6 +257,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     built = build(
         cfg,
         with_sim=args.with_sim,
+        sim_inputs=sim_inputs(args) if args.with_sim else None,
         interface=args.interface,
         channel=args.channel,
         script_name=args.script,
@@ -393,6 +410,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("analyze", "reproduce the paper's analyses as PNG plots and CSV files")
     p.add_argument("--out", type=Path, default=Path("analysis"))
+    p.add_argument(
+        "--no-closed-loop",
+        action="store_true",
+        help="skip Fig. 24/25 through the simulator (the driver in the loop, some seconds)",
+    )
     p.set_defaults(func=cmd_analyze)
 
     p = add("protocol-doc", "print the actuator CAN protocol document generated from config/actuators.dbc")
@@ -403,6 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("run", "the driver service: control loop, supervisor, setpoints, telemetry")
     p.add_argument("--with-sim", action="store_true", help="simulated actuators in this process on a virtual bus")
+    from firmware_sim.cli import add_input_arguments
+
+    add_input_arguments(p)  # --thrust, --extra-load: the simulator's, so only with --with-sim
     p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
     p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
     p.add_argument("--script", default=None, choices=("circle", "demo"), help="play a local setpoint script")

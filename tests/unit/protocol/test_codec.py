@@ -26,6 +26,8 @@ from tvc.protocol.codec import (
     ParamStatus,
     ParamWrite,
     SimFault,
+    SimLoad,
+    SimLoadQuantity,
     Target,
 )
 from tvc.protocol.document import render
@@ -43,6 +45,9 @@ GOLDEN = [
     (ParamWrite(2, ParamId.KP, 60000.0), 0x046, "0100606a47"),
     (ParamAnswer(3, ParamId.FORCE_LIMIT_N, ParamStatus.OUT_OF_RANGE, 1500.0), 0x067, "04020080bb44"),
     (SimFault(1, FaultMode.SENSOR_DRIFT, 0.5), 0x03F, "030000003f"),
+    (SimFault(2, FaultMode.COULOMB_FRICTION, 30.0), 0x05F, "0a0000f041"),
+    (SimLoad(SimLoadQuantity.THRUST, 100.0), 0x01E, "010000c842"),
+    (SimLoad(SimLoadQuantity.LATERAL_J, -20.0), 0x01E, "030000a0c1"),
 ]
 
 
@@ -132,6 +137,18 @@ def test_sim_fault_round_trip(n, mode, value):
     assert codec.decode(*codec.encode(SimFault(n, mode, value))) == SimFault(n, mode, value)
 
 
+@given(st.sampled_from(list(SimLoadQuantity)), st.floats(width=32, allow_nan=False, allow_infinity=False))
+def test_sim_load_round_trip(quantity, value):
+    assert codec.decode(*codec.encode(SimLoad(quantity, value))) == SimLoad(quantity, value)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e39])
+def test_a_sim_load_that_is_not_a_finite_float32_does_not_encode(value):
+    with pytest.raises(CodecError) as info:
+        codec.encode(SimLoad(SimLoadQuantity.THRUST, value))
+    assert info.value.reason == "bad_value"
+
+
 @given(node, st.sampled_from(list(ParamId)), st.floats(width=32, allow_nan=False, allow_infinity=False))
 def test_param_round_trip(n, pid, value):
     assert codec.decode(*codec.encode(ParamWrite(n, pid, value))) == ParamWrite(n, pid, value)
@@ -150,6 +167,13 @@ def test_param_round_trip(n, pid, value):
         (0x7E8, b"\x00" * 8, "unknown_id"),
         (0x022, b"\x63\x00\x00\x00", "bad_value"),  # action 99
         (0x021, bytes([0x0F, 0, 0, 0, 0, 0, 0, 0]), "bad_value"),  # state 15
+        (0x01E, bytes.fromhex("010000c8"), "bad_length"),  # SimLoad, 4 bytes
+        (0x01E, bytes.fromhex("040000c842"), "bad_value"),  # SimLoad quantity 4
+        (0x01E, bytes.fromhex("000000c842"), "bad_value"),  # SimLoad quantity 0
+        (0x01E, bytes.fromhex("010000c07f"), "bad_value"),  # SimLoad value NaN
+        (0x01E, bytes.fromhex("01000080ff"), "bad_value"),  # SimLoad value -inf
+        (0x03E, bytes.fromhex("010000c842"), "unknown_id"),  # SimLoad is group-only: node 1 has no 0x1E
+        (0x03F, bytes.fromhex("0c00000000"), "bad_value"),  # SimFault mode 12
     ],
 )
 def test_malformed_frames_are_rejected_with_a_reason(aid, data, reason):
@@ -226,6 +250,7 @@ def test_codec_enums_match_the_dbc_value_tables():
         ("ParamRead_1", "ParamId", ParamId),
         ("ParamAnswer_1", "Status", ParamStatus),
         ("SimFault_1", "Mode", FaultMode),
+        ("SimLoad", "Quantity", SimLoadQuantity),
     ]
     for message, signal, enum in pairs:
         choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices

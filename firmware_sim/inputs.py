@@ -1,0 +1,124 @@
+"""The simulator's inputs beside the bus: a thrust profile and extra loads, parsed from their text forms. Pure.
+
+Thrust profile, text form (``--thrust``): comma-separated points ``TIME:THRUST`` (seconds from the simulator's start, newtons);
+a point is a step to THRUST at TIME, or, written ``TIME:THRUST:ramp``, the end of a linear ramp from the
+previous point. Before the first point the plant keeps its configured thrust (``platform.thrust_n``), after
+the last it holds the last value. ``0:0,2:100,4:200`` steps 0 → 100 → 200 N; ``0:200,3:200,4.5:0:ramp`` holds
+200 N for 3 s, then ramps to 0 in 1.5 s.
+
+Extra loads, text form (``--extra-load``, repeatable, combined into one ``ExtraLoads``, a later item replacing
+the same component): ``lateral:FI:FJ`` (N at the duct's centre of pressure along the platform's i and j axes),
+``coulomb:LEG:N`` and ``viscous:LEG:NSM`` (friction on leg 1, 2 or 3, in N and N·s/m).
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+from dataclasses import dataclass, replace
+from functools import cached_property
+from typing import TYPE_CHECKING
+
+from firmware_sim.plant import ExtraLoads, ExtraLoadsError
+
+if TYPE_CHECKING:
+    from firmware_sim.sim import Simulator
+
+EXTRA_LOAD_FORM = "lateral:FI:FJ, coulomb:LEG:N or viscous:LEG:NSM (LEG 1..3, newtons, N·s/m >= 0)"
+THRUST_FORM = "TIME:THRUST[:ramp],... (seconds, newtons; times increasing), e.g. 0:0,2:100,4:200 or 0:200,3:200,4.5:0:ramp"
+
+
+class ThrustProfileError(ValueError):
+    """A thrust profile that does not parse; the message names the expected form."""
+
+
+@dataclass(frozen=True)
+class ProfilePoint:
+    time_s: float
+    thrust_n: float
+    ramp: bool = False  # reached by a linear ramp from the previous point (else a step at time_s)
+
+
+@dataclass(frozen=True)
+class ThrustProfile:
+    points: tuple[ProfilePoint, ...]
+
+    def __post_init__(self) -> None:
+        if not self.points:
+            raise ThrustProfileError(f"empty thrust profile: expected {THRUST_FORM}")
+        if self.points[0].ramp:
+            raise ThrustProfileError(f"the first point {self.points[0].time_s:g} s cannot be a ramp: expected {THRUST_FORM}")
+        for p in self.points:
+            if not (math.isfinite(p.time_s) and math.isfinite(p.thrust_n) and p.time_s >= 0.0):
+                raise ThrustProfileError(f"point {p.time_s}:{p.thrust_n}: times >= 0 and finite numbers expected: {THRUST_FORM}")
+        times = [p.time_s for p in self.points]
+        if any(b <= a for a, b in itertools.pairwise(times)):
+            raise ThrustProfileError(f"times must increase, got {times}: expected {THRUST_FORM}")
+
+    @classmethod
+    def parse(cls, text: str) -> ThrustProfile:
+        points = []
+        for item in text.split(","):
+            parts = [p.strip() for p in item.split(":")]
+            if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2].lower() != "ramp"):
+                raise ThrustProfileError(f"{item.strip()!r}: expected {THRUST_FORM}")
+            try:
+                points.append(ProfilePoint(float(parts[0]), float(parts[1]), len(parts) == 3))
+            except ValueError:
+                raise ThrustProfileError(f"{item.strip()!r}: not numbers; expected {THRUST_FORM}") from None
+        return cls(tuple(points))
+
+    def text(self) -> str:
+        """The profile in its text form (what ``parse`` reads)."""
+        return ",".join(f"{p.time_s:g}:{p.thrust_n:g}" + (":ramp" if p.ramp else "") for p in self.points)
+
+    @cached_property
+    def _times(self) -> list[float]:
+        return [p.time_s for p in self.points]
+
+    def thrust_at(self, t_s: float) -> float | None:
+        """The thrust at ``t_s`` (N), None before the first point."""
+        pts = self.points
+        k = bisect.bisect_right(self._times, t_s)
+        if k == 0:
+            return None
+        if k < len(pts) and pts[k].ramp:
+            a, b = pts[k - 1], pts[k]
+            return a.thrust_n + (b.thrust_n - a.thrust_n) * (t_s - a.time_s) / (b.time_s - a.time_s)
+        return pts[k - 1].thrust_n
+
+
+def parse_extra_load(text: str, into: ExtraLoads | None = None) -> ExtraLoads:
+    """One ``--extra-load`` item laid over ``into``; ExtraLoadsError names the expected form."""
+    base = into or ExtraLoads()
+    parts = [p.strip() for p in text.split(":")]
+    try:
+        kind = parts[0].lower()
+        if kind == "lateral" and len(parts) == 3:
+            return replace(base, lateral_n=(float(parts[1]), float(parts[2])))
+        if kind in ("coulomb", "viscous") and len(parts) == 3:
+            leg = int(parts[1]) - 1
+            if not 0 <= leg <= 2:
+                raise ValueError(f"leg {parts[1]}")
+            values = list(base.coulomb_n if kind == "coulomb" else base.viscous_nsm)
+            values[leg] = float(parts[2])
+            three = (values[0], values[1], values[2])
+            return replace(base, coulomb_n=three) if kind == "coulomb" else replace(base, viscous_nsm=three)
+    except (ValueError, ExtraLoadsError) as exc:
+        raise ExtraLoadsError(f"{text!r}: {exc}; expected {EXTRA_LOAD_FORM}") from None
+    raise ExtraLoadsError(f"{text!r}: expected {EXTRA_LOAD_FORM}")
+
+
+@dataclass(frozen=True)
+class SimInputs:
+    """What ``--thrust`` and ``--extra-load`` give a simulator at its start (``tvc sim``, ``tvc run --with-sim``)."""
+
+    thrust: ThrustProfile | None = None
+    extra: ExtraLoads | None = None
+
+    def apply(self, sim: Simulator) -> None:
+        if self.thrust is not None:
+            sim.set_thrust_profile(self.thrust)
+        if self.extra is not None:
+            sim.set_extra_loads(self.extra)
