@@ -91,7 +91,7 @@ def test_check_config_prints_the_effective_configuration():
 
 
 def test_analyze_writes_every_figure_with_numbers(tmp_path):
-    tvc("analyze", "--out", str(tmp_path))
+    r = tvc("analyze", "--out", str(tmp_path), "--json")
     index = (tmp_path / "index.md").read_text()
     for fig in (
         "fig05",
@@ -106,6 +106,8 @@ def test_analyze_writes_every_figure_with_numbers(tmp_path):
         "fig17",
         "fig18",
         "fig20",
+        "fig24",
+        "fig25",
         "workspace",
     ):
         pngs = list(tmp_path.glob(f"{fig}*.png"))
@@ -119,6 +121,11 @@ def test_analyze_writes_every_figure_with_numbers(tmp_path):
         first = next(csv.DictReader(f))
     assert float(first["F1_n"]) == pytest.approx(98.41, abs=1.0)  # t = 0 is home, inertia adds little
     assert not math.isnan(float(first["F2_n"]))
+    pid, ff = json.loads(r.stdout)[
+        "closed_loop"
+    ]  # Fig. 24/25 through the simulator (tests/integration/test_closed_loop_figures.py)
+    assert (pid["feedforward"], ff["feedforward"]) == (False, True)
+    assert ff["reach_overshoot_deg"] < pid["reach_overshoot_deg"] and pid["length_error_max_mm"] < 1.5
 
 
 @pytest.mark.parametrize("command", [[sys.executable, "-m", "tvc", "sim"], [sys.executable, "-m", "firmware_sim"]])

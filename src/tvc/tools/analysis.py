@@ -19,7 +19,7 @@ from tvc.errors import ForwardKinematicsError
 from tvc.mechanism.dynamics import Dynamics, Loads, actuator_buoyancy
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
-from tvc.tools.closed_loop import ClosedLoopSummary, paper_alpha, run_closed_loop, summarize
+from tvc.tools.closed_loop import ClosedLoopSummary, paper_runs
 from tvc.tools.plotting import pyplot
 
 if TYPE_CHECKING:
@@ -163,33 +163,12 @@ class Analysis:
     closed_loop: tuple[ClosedLoopSummary, ...]  # Fig. 24/25 through the simulator: without, with the feedforward
 
 
-CLOSED_LOOP_FLOW_MS = 2.5  # Fig. 25's "all loads": the duct at the paper's CFD flow speed
-
-
 def _closed_loop(cfg: Config, out: Path, written: list[Path], notes: list[tuple[str, str, str]]) -> tuple[ClosedLoopSummary, ...]:
     """Fig. 24 and 25 in closed loop: the driver and the simulated actuators along α = (π/9)·sin t, β = 0, with
     all loads (the duct at 2.5 m/s), without and with the load feedforward, beside the inverse dynamics."""
-    duration_s = 4.0 * math.pi
-    base = replace(cfg, environment=replace(cfg.environment, flow_speed_ms=CLOSED_LOOP_FLOW_MS))
-    dyn = Dynamics(base)
-    runs, summaries = [], []
-    for ff in (False, True):
-        c = replace(base, control=replace(base.control, load_feedforward=ff))
-        run = run_closed_loop(c, paper_alpha, duration_s)
-        qdd = np.gradient(run.qd, run.t_s, axis=0)
-        model = np.array([dyn.actuator_forces(q, qd, a) for q, qd, a in zip(run.q, run.qd, qdd)])
-        h_m = run.q[0, 2]
-        nominal = np.array(
-            [
-                dyn.actuator_forces(
-                    np.array([a, 0.0, h_m]), np.array([math.pi / 9 * math.cos(t), 0.0, 0.0]), np.array([-a, 0.0, 0.0])
-                )
-                for t, a in zip(run.t_s, run.setpoint_rad[:, 0])
-            ]
-        )
-        runs.append((run, model, nominal))
-        summaries.append(summarize(run, model, nominal, ff))
-    (r0, _, n0), (r1, _, _) = runs
+    runs = paper_runs(cfg)
+    summaries = [r.summary for r in runs]
+    r0, r1, n0 = runs[0].run, runs[1].run, runs[0].nominal_n
     t = r0.t_s
     written.append(
         _write_csv(
@@ -246,13 +225,16 @@ def _closed_loop(cfg: Config, out: Path, written: list[Path], notes: list[tuple[
     axes[0].set_title("Fig. 25: driving forces with all loads (duct at 2.5 m/s), closed loop through the simulator", fontsize=8)
     written.append(_save(fig, out / "fig25_forces_closed_loop.png"))
     s0, s1 = summaries
+    lo_deg, hi_deg = (math.degrees(float(f(r0.reachable_rad[:, 0]))) for f in (np.min, np.max))
     notes.append(
         (
             "fig24_length_response.png",
             "Fig. 24 (length response with the PID)",
-            f"The driver and the simulated actuators in virtual time; the tilt is clamped to the reach "
-            f"(|α| ≤ {math.degrees(float(np.abs(r0.reachable_rad[:, 0]).max())):.2f}°), the reference is its inverse kinematics. "
-            f"From 1 s: max error {s0.length_error_max_mm:.3f} mm (PID), {s1.length_error_max_mm:.3f} mm (feedforward).",
+            "The driver and the simulated actuators in virtual time; the tilt is clamped to the reach (α in "
+            f"[{lo_deg:.2f}°, {hi_deg:.2f}°]), "
+            f"the reference is its inverse kinematics. From 1 s: max error {s0.length_error_max_mm:.3f} mm (PID), "
+            f"{s1.length_error_max_mm:.3f} mm (feedforward); past the reach's edge {s0.reach_overshoot_deg:.2f}° and "
+            f"{s1.reach_overshoot_deg:.2f}°.",
         )
     )
     notes.append(
@@ -260,8 +242,9 @@ def _closed_loop(cfg: Config, out: Path, written: list[Path], notes: list[tuple[
             "fig25_forces_closed_loop.png",
             "Fig. 25 (driving forces in closed loop)",
             f"Against inverse dynamics at the plant's own motion: RMS {s0.force_vs_model_rms_n:.2f} N (PID), "
-            f"{s1.force_vs_model_rms_n:.2f} N (feedforward); against today's inverse-dynamics curve where reachable: "
-            f"{s0.force_vs_nominal_rms_n:.1f} N, {s1.force_vs_nominal_rms_n:.1f} N.",
+            f"{s1.force_vs_model_rms_n:.2f} N (feedforward); against today's inverse-dynamics curve (fig25_forces_all) "
+            f"0.5 s and more from the reach's edge: {s0.force_vs_nominal_rms_n:.1f} N, {s1.force_vs_nominal_rms_n:.1f} N. "
+            "The feedforward's spikes are where the limiter brakes into the edge (300°/s²): the model's inertia.",
         )
     )
     return tuple(summaries)
@@ -523,7 +506,8 @@ def run_analyses(cfg: Config, out: Path, closed_loop: bool = True) -> Analysis:
         (
             "fig25_forces_all.png",
             "Fig. 25 (all loads, with the duct)",
-            "The paper's Fig. 25 comes from its closed-loop Simscape model; this is the inverse-dynamics counterpart.",
+            "The paper's Fig. 25 comes from its closed-loop Simscape model; this is the inverse-dynamics counterpart "
+            "(the closed loop: fig25_forces_closed_loop.png).",
         )
     )
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -20,6 +20,7 @@ from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import ServiceState
 from tvc.control.tick import ControlCore, TickInput
 from tvc.errors import TvcError
+from tvc.mechanism.dynamics import Dynamics
 from tvc.units import NS_PER_S
 
 
@@ -113,7 +114,7 @@ class ClosedLoopSummary:
     reach_overshoot_deg: float  # how far |α| passes the largest reachable |α| (0: not at all)
     force_vs_model_rms_n: float  # the actuators' forces against inverse dynamics at the plant's own q, q̇, q̈
     force_vs_model_max_n: float
-    force_vs_nominal_rms_n: float  # ... against inverse dynamics along the nominal trajectory, where it is reachable
+    force_vs_nominal_rms_n: float  # ... along the asked trajectory, where it is reachable and 0.5 s from the edge
 
     def as_dict(self) -> dict[str, float | bool]:
         return dict(self.__dict__)
@@ -127,8 +128,10 @@ def summarize(
     dl = (run.legs_mm - run.reference_mm)[k]
     dt = np.degrees(run.q[:, :2] - run.reachable_rad)[k]
     df = (run.forces_n - inverse_dynamics)[k]
-    inside = k & np.all(np.isclose(run.setpoint_rad, run.reachable_rad, atol=1e-9), axis=1)
-    dn = (run.forces_n - nominal)[inside]
+    clamped = ~np.all(np.isclose(run.setpoint_rad, run.reachable_rad, atol=1e-9), axis=1)
+    near = max(1, round(0.5 / float(run.t_s[1] - run.t_s[0])))
+    near_edge = np.convolve(clamped.astype(float), np.ones(2 * near + 1), mode="same") > 0.0
+    dn = (run.forces_n - nominal)[k & ~near_edge]
     edge = float(np.abs(run.reachable_rad[k, 0]).max())
     return ClosedLoopSummary(
         feedforward,
@@ -142,3 +145,42 @@ def summarize(
         float(np.abs(df).max()),
         float(np.sqrt(np.mean(dn**2))) if len(dn) else math.nan,
     )
+
+
+PAPER_FLOW_MS = 2.5  # Fig. 25's "all loads": the duct at the paper's CFD flow speed
+PAPER_DURATION_S = 4.0 * math.pi  # two periods, as the inverse-dynamics figures
+
+
+@dataclass(frozen=True)
+class PaperRun:
+    """One closed-loop run of Fig. 24/25 with the model's forces beside it."""
+
+    run: ClosedLoopRun
+    model_n: np.ndarray  # (n, 3) inverse dynamics at the plant's own q, q̇, q̈ (q̈ by differences)
+    nominal_n: np.ndarray  # (n, 3) inverse dynamics along the asked α = (π/9)·sin t (today's Fig. 25)
+    summary: ClosedLoopSummary
+
+
+def paper_runs(cfg: Config, duration_s: float = PAPER_DURATION_S) -> tuple[PaperRun, PaperRun]:
+    """Fig. 24/25 through the simulator: α = (π/9)·sin t, β = 0, all loads (the duct at 2.5 m/s), the plant
+    as configured (``sim.mismatch``), without and with the load feedforward."""
+    base = replace(cfg, environment=replace(cfg.environment, flow_speed_ms=PAPER_FLOW_MS))
+    dyn = Dynamics(base)
+    out = []
+    for ff in (False, True):
+        run = run_closed_loop(replace(base, control=replace(base.control, load_feedforward=ff)), paper_alpha, duration_s)
+        qdd = np.gradient(run.qd, run.t_s, axis=0)
+        model = np.array([dyn.actuator_forces(q, qd, a) for q, qd, a in zip(run.q, run.qd, qdd)])
+        amp, h_m = math.pi / 9.0, float(run.q[0, 2])
+        nominal = np.array(
+            [
+                dyn.actuator_forces(
+                    np.array([amp * math.sin(t), 0.0, h_m]),
+                    np.array([amp * math.cos(t), 0.0, 0.0]),
+                    np.array([-amp * math.sin(t), 0.0, 0.0]),
+                )
+                for t in run.t_s
+            ]
+        )
+        out.append(PaperRun(run, model, nominal, summarize(run, model, nominal, ff)))
+    return out[0], out[1]
