@@ -139,10 +139,8 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
         sim.inject(node, mode, value)
         log.event("fault_injected", node=node, mode=mode.name, value=value)
     inputs.apply(sim)
-    if inputs.thrust is not None or inputs.extra is not None:
-        e = inputs.extra or ExtraLoads()
-        thrust = inputs.thrust.text() if inputs.thrust else None
-        log.event("sim_inputs", thrust=thrust, lateral_n=e.lateral_n, coulomb_n=e.coulomb_n, viscous_nsm=e.viscous_nsm)
+    if inputs.text():
+        log.event("sim_inputs", options=inputs.text())
     runner = SimRunner(sim, bus, log)
     signal.signal(signal.SIGTERM, lambda *_: runner._stop.set())
     signal.signal(signal.SIGINT, lambda *_: runner._stop.set())

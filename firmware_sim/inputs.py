@@ -117,6 +117,16 @@ class SimInputs:
     thrust: ThrustProfile | None = None
     extra: ExtraLoads | None = None
 
+    def text(self) -> str:
+        """The inputs as the command-line options that give them (for the event log)."""
+        items = [f"--thrust {self.thrust.text()}"] if self.thrust else []
+        e = self.extra or ExtraLoads()
+        if any(e.lateral_n):
+            items.append(f"--extra-load lateral:{e.lateral_n[0]:g}:{e.lateral_n[1]:g}")
+        for kind, values in (("coulomb", e.coulomb_n), ("viscous", e.viscous_nsm)):
+            items += [f"--extra-load {kind}:{leg + 1}:{v:g}" for leg, v in enumerate(values) if v]
+        return " ".join(items)
+
     def apply(self, sim: Simulator) -> None:
         if self.thrust is not None:
             sim.set_thrust_profile(self.thrust)

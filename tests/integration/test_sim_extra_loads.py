@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.inputs import ThrustProfile, ThrustProfileError, parse_extra_load
+from firmware_sim.inputs import SimInputs, ThrustProfile, ThrustProfileError, parse_extra_load
 from firmware_sim.plant import ExtraLoads, ExtraLoadsError
 from firmware_sim.runner import SimRunner
 from firmware_sim.sim import Frame, Simulator
@@ -192,6 +192,8 @@ def test_a_bad_thrust_profile_names_the_expected_form(text, why):
 def test_extra_load_items_combine_and_bad_ones_name_the_form():
     e = parse_extra_load("viscous:2:200", parse_extra_load("coulomb:1:30", parse_extra_load("lateral:20:-5")))
     assert e == ExtraLoads(lateral_n=(20.0, -5.0), coulomb_n=(30.0, 0.0, 0.0), viscous_nsm=(0.0, 200.0, 0.0))
+    options = SimInputs(ThrustProfile.parse("0:100,2:0:ramp"), e).text()
+    assert options == "--thrust 0:100,2:0:ramp --extra-load lateral:20:-5 --extra-load coulomb:1:30 --extra-load viscous:2:200"
     for bad in ("lateral:20", "coulomb:4:30", "viscous:0:10", "coulomb:1:-3", "drag:1:2", "lateral:a:b"):
         with pytest.raises(ExtraLoadsError, match="lateral:FI:FJ"):
             parse_extra_load(bad)
@@ -319,3 +321,14 @@ def test_the_offline_simulator_flies_with_a_thrust_profile_and_extra_loads():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["length_error_rms_mm"] < 5.0
+
+
+def test_tvc_run_with_sim_takes_the_simulator_inputs():
+    r = _cli(
+        "-m", "tvc", "run", "--with-sim", "--no-mavlink", "--duration-s", "1", "--json",
+        "--thrust", "0:200,0.5:100", "--extra-load", "coulomb:2:30",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
+    assert [e["options"] for e in events if e["event"] == "sim_inputs"] == ["--thrust 0:200,0.5:100 --extra-load coulomb:2:30"]
+    assert json.loads(r.stdout.strip().splitlines()[-1])["faults"] == []

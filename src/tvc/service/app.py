@@ -74,8 +74,9 @@ def build(
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
         sim_bus = open_bus(interface, channel)
         sim = Simulator(cfg, codec, start_ns=time.monotonic_ns())
-        if sim_inputs is not None:
+        if sim_inputs is not None and sim_inputs.text():
             sim_inputs.apply(sim)
+            log.event("sim_inputs", options=sim_inputs.text())
         runner = SimRunner(sim, sim_bus, EventLog("firmware_sim", log.stream)).start()
         cleanups += [sim_bus.shutdown, runner.stop]
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
