@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import TYPE_CHECKING
 
-from firmware_sim.plant import ExtraLoads, ExtraLoadsError
+from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError
 
 if TYPE_CHECKING:
     from firmware_sim.sim import Simulator
@@ -52,6 +52,8 @@ class ThrustProfile:
         for p in self.points:
             if not (math.isfinite(p.time_s) and math.isfinite(p.thrust_n) and p.time_s >= 0.0):
                 raise ThrustProfileError(f"point {p.time_s}:{p.thrust_n}: times >= 0 and finite numbers expected: {THRUST_FORM}")
+            if abs(p.thrust_n) > MAX_LOAD_N:
+                raise ThrustProfileError(f"point {p.time_s:g}:{p.thrust_n:g}: thrust beyond ±{MAX_LOAD_N:g} N: {THRUST_FORM}")
         times = [p.time_s for p in self.points]
         if any(b <= a for a, b in itertools.pairwise(times)):
             raise ThrustProfileError(f"times must increase, got {times}: expected {THRUST_FORM}")

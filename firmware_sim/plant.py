@@ -34,8 +34,12 @@ _NO_THRUST = Loads(thrust=False)  # the plant adds the thrust itself: it changes
 _FRICTION_SWEEPS = 6  # Gauss-Seidel sweeps for the Coulomb impulses (3 legs: converged to < 1e-3 N)
 
 
+MAX_LOAD_N = 10_000.0  # an input beyond this (6.7x the force limit) is a mistake, not a test: refused
+MAX_VISCOUS_NSM = 1e6  # 66x the firmware's own damping
+
+
 class ExtraLoadsError(ValueError):
-    """An extra load that is not finite, or a negative friction."""
+    """An extra load that is not finite, a negative friction, or one beyond MAX_LOAD_N / MAX_VISCOUS_NSM."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,13 @@ class ExtraLoads:
         for name, values in (("coulomb_n", self.coulomb_n), ("viscous_nsm", self.viscous_nsm)):
             if any(v < 0.0 for v in values):
                 raise ExtraLoadsError(f"{name}: friction must be >= 0, got {values!r}")
+        for name, values, bound in (
+            ("lateral_n", self.lateral_n, MAX_LOAD_N),
+            ("coulomb_n", self.coulomb_n, MAX_LOAD_N),
+            ("viscous_nsm", self.viscous_nsm, MAX_VISCOUS_NSM),
+        ):
+            if any(abs(v) > bound for v in values):
+                raise ExtraLoadsError(f"{name}: at most {bound:g} in magnitude, got {values!r}")
 
     @property
     def has_friction(self) -> bool:

@@ -8,7 +8,7 @@ import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
 from firmware_sim.inputs import ThrustProfile
-from firmware_sim.plant import ExtraLoads, ExtraLoadsError, Plant
+from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError, Plant
 from tvc.config import Config
 from tvc.protocol.codec import (
     GROUP_NODE,
@@ -53,7 +53,7 @@ class Simulator:
         self.inbox: list[Frame] = []
         self.foreign_frames = 0
         self.error_frames = 0
-        self.bad_sim_inputs = 0  # SimLoad / friction SimFault values the plant refused (negative friction)
+        self.bad_sim_inputs = 0  # SimLoad / friction SimFault values the plant refused (negative friction, too large)
         self._profile: ThrustProfile | None = None
         self._profile_start_ns = 0
         for fw, L in zip(self.nodes, self.plant.legs_mm):
@@ -93,8 +93,11 @@ class Simulator:
         self.plant.set_extra_loads(extra)
 
     def set_load(self, load: SimLoad) -> None:
-        """What a SimLoad frame does: the thrust, or one component of the lateral load at the duct."""
+        """What a SimLoad frame does: the thrust, or one component of the lateral load at the duct. ExtraLoadsError
+        for a value beyond MAX_LOAD_N."""
         if load.quantity == SimLoadQuantity.THRUST:
+            if abs(load.value_n) > MAX_LOAD_N:
+                raise ExtraLoadsError(f"thrust: at most {MAX_LOAD_N:g} N in magnitude, got {load.value_n:g}")
             self.set_thrust(load.value_n)
             return
         fi, fj = self.plant.extra.lateral_n

@@ -90,6 +90,10 @@ def test_extra_loads_are_validated():
         ExtraLoads(lateral_n=(float("nan"), 0.0))
     with pytest.raises(ExtraLoadsError, match="viscous_nsm"):
         ExtraLoads(viscous_nsm=(1.0, 2.0))  # type: ignore[arg-type]
+    with pytest.raises(ExtraLoadsError, match="at most 10000"):
+        ExtraLoads(lateral_n=(0.0, -2e4))
+    with pytest.raises(ExtraLoadsError, match="at most 1e"):
+        ExtraLoads(viscous_nsm=(0.0, 0.0, 3.4e38))
     assert not ExtraLoads().has_friction and ExtraLoads(viscous_nsm=(0.0, 200.0, 0.0)).has_friction
 
 
@@ -181,6 +185,7 @@ def test_thrust_profile_steps_and_ramps():
         ("0:0:ramp", "cannot be a ramp"),
         ("-1:0", "times >= 0"),
         ("0:nan", "finite"),
+        ("0:0,1:2e4", "beyond ±10000 N"),
     ],
 )
 def test_a_bad_thrust_profile_names_the_expected_form(text, why):
@@ -248,9 +253,13 @@ def test_sim_fault_friction_modes_act_on_the_plant_and_none_removes_them():
     legs._send(SimFault(2, FaultMode.NONE))
     legs._send(SimFault(3, FaultMode.COULOMB_FRICTION, -5.0))  # refused and counted; nothing else changes
     legs.sim.receive(Frame(0x07F, bytes([FaultMode.VISCOUS_FRICTION]) + struct.pack("<f", math.nan)))  # NaN on node 3
+    legs._send(SimFault(3, FaultMode.COULOMB_FRICTION, 3.4e38))
+    legs._send(SimLoad(SimLoadQuantity.THRUST, -3.4e38))
+    legs._send(SimLoad(SimLoadQuantity.LATERAL_I, 1e5))
     legs.sim.step()
     assert legs.sim.plant.extra == ExtraLoads(viscous_nsm=(50.0, 0.0, 200.0))
-    assert legs.sim.bad_sim_inputs == 2
+    assert legs.sim.plant.thrust_n == legs.cfg.platform.thrust_n
+    assert legs.sim.bad_sim_inputs == 5
 
 
 def test_a_malformed_sim_load_frame_is_counted_by_no_one_and_changes_nothing():
