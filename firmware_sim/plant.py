@@ -8,6 +8,13 @@ actuator's speed limit. The constraint
 impulses are the forces the brake, the jam or the end stop carry. M, Q_ext, c and J_L are recomputed at
 ``sim.model_refresh_hz`` and held in between (they change little in a few milliseconds); the leg
 lengths come from the exact inverse kinematics every step.
+
+Extra loads (``ExtraLoads``, issue 16.3/16.4: what a fouled or worn thruster feels and the driver's model does
+not know): a lateral force at the duct's centre of pressure, part of Q_ext; per-leg viscous friction, added to
+the implicit damping D; per-leg Coulomb friction, a bounded impulse per step (|f| ≤ F_c) solved by projected
+Gauss-Seidel with the legs' coupling: a leg the friction can stop sticks (no chatter at zero velocity), one it
+cannot slides against ∓F_c. Friction acts inside the actuator: the reported force is the motor's, the load on
+the mechanism plus the friction (a leg sliding outward reports F_c + c·L̇ more than a clean one).
 """
 
 from __future__ import annotations
@@ -19,10 +26,52 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from tvc.config import Config
-from tvc.mechanism.dynamics import Dynamics
+from tvc.mechanism.dynamics import Dynamics, Loads
 from tvc.mechanism.spatial import Mat3, inverse3, mat_mul, mat_vec, transpose
 
 _MM = 1e-3
+_NO_THRUST = Loads(thrust=False)  # the plant adds the thrust itself: it changes at run time
+_FRICTION_SWEEPS = 6  # Gauss-Seidel sweeps for the Coulomb impulses (3 legs: converged to < 1e-3 N)
+
+
+MAX_LOAD_N = 10_000.0  # an input beyond this (6.7x the force limit) is a mistake, not a test: refused
+MAX_VISCOUS_NSM = 1e6  # 66x the firmware's own damping
+
+
+class ExtraLoadsError(ValueError):
+    """An extra load that is not finite, a negative friction, or one beyond MAX_LOAD_N / MAX_VISCOUS_NSM."""
+
+
+@dataclass(frozen=True)
+class ExtraLoads:
+    """Loads the driver's model does not know, set on the simulated plant."""
+
+    lateral_n: tuple[float, float] = (0.0, 0.0)  # force at the duct's centre of pressure, platform i/j axes
+    coulomb_n: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added Coulomb friction per leg (opposes L̇)
+    viscous_nsm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # added viscous friction per leg (N·s/m)
+
+    def __post_init__(self) -> None:
+        for name, values, n in (
+            ("lateral_n", self.lateral_n, 2),
+            ("coulomb_n", self.coulomb_n, 3),
+            ("viscous_nsm", self.viscous_nsm, 3),
+        ):
+            if len(values) != n or not all(math.isfinite(v) for v in values):
+                raise ExtraLoadsError(f"{name}: expected {n} finite numbers, got {values!r}")
+        for name, values in (("coulomb_n", self.coulomb_n), ("viscous_nsm", self.viscous_nsm)):
+            if any(v < 0.0 for v in values):
+                raise ExtraLoadsError(f"{name}: friction must be >= 0, got {values!r}")
+        for name, values, bound in (
+            ("lateral_n", self.lateral_n, MAX_LOAD_N),
+            ("coulomb_n", self.coulomb_n, MAX_LOAD_N),
+            ("viscous_nsm", self.viscous_nsm, MAX_VISCOUS_NSM),
+        ):
+            if any(abs(v) > bound for v in values):
+                raise ExtraLoadsError(f"{name}: at most {bound:g} in magnitude, got {values!r}")
+
+    @property
+    def has_friction(self) -> bool:
+        return any(self.coulomb_n) or any(self.viscous_nsm)
 
 
 @dataclass
@@ -117,14 +166,22 @@ class Plant:
         self._locked_at_m: list[float | None] = [None, None, None]
         self._steps = 0
         self._c = np.zeros(3)
+        self.extra = ExtraLoads()
+        self.thrust_n = self.dyn.cfg.platform.thrust_n
+        self._thrust_sign = float(self.dyn.cfg.platform.thrust_sign)
         self._refresh()
         self._legs_m = self._lengths()
 
     def set_thrust(self, thrust_n: float) -> None:
-        """The propeller's thrust from now on (the plant's model; the driver's configuration does not change)."""
-        cfg = self.dyn.cfg
-        self.dyn = Dynamics(replace(cfg, platform=replace(cfg.platform, thrust_n=thrust_n)), self.kin)
-        self._refresh()
+        """The propeller's thrust from now on (the plant's model; the driver's configuration does not change).
+        Cheap (a linear term of Q_ext, its column recomputed at each model refresh): a profile may set it every step."""
+        self.thrust_n = thrust_n
+        self._apply_loads()
+
+    def set_extra_loads(self, extra: ExtraLoads) -> None:
+        """Lateral duct load and leg friction from now on (``ExtraLoads()``: none)."""
+        self.extra = extra
+        self._apply_loads()
 
     @property
     def q(self) -> np.ndarray:
@@ -137,7 +194,8 @@ class Plant:
     def _refresh(self) -> None:
         # the velocity terms are small next to the loads (|c| ~ 1 % of |Q| at 1 rad/s): every 4th refresh
         with_c = self._steps % (4 * self.refresh_every) == 0
-        M, Q, c, J = self.dyn.terms(np.array(self._q), np.array(self._qd) if with_c else np.zeros(3))
+        q = np.array(self._q)
+        M, Q, c, J = self.dyn.terms(q, np.array(self._qd) if with_c else np.zeros(3), _NO_THRUST)
         if with_c:
             self._c = c
         c = self._c
@@ -145,11 +203,23 @@ class Plant:
         self.Jinv = inverse3(self.J)
         self._J_np = J
         self.JT = transpose(self.J)
-        self.Qc = [float(Q[k] - c[k]) for k in range(3)]
-        self.Q = Q
-        self._holding: np.ndarray | None = None
+        st = self.dyn.state(q)
+        # unit thrust along the axis at P, unit lateral forces at the duct: Q_ext is linear in (T, f_i, f_j)
+        self._A_loads = self.dyn.point_forces(
+            q, (("P", self._thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1]))
+        )
+        self._Q_base = Q
+        self._apply_loads()
         self._leg_v_mms: list[float] | None = None
         self._K_cache: dict[tuple[float, float, float], tuple[Mat3, Mat3, Mat3]] = {}
+
+    def _apply_loads(self) -> None:
+        """Q_ext and Q_ext - c from the model's loads, the thrust and the lateral load (at the last refresh's pose)."""
+        fi, fj = self.extra.lateral_n
+        Q = self._Q_base + self._A_loads @ np.array((self.thrust_n, fi, fj))
+        self.Q = Q
+        self.Qc = [float(Q[k] - self._c[k]) for k in range(3)]
+        self._holding: np.ndarray | None = None
 
     def _implicit(self, D: tuple[float, float, float]) -> tuple[Mat3, Mat3, Mat3]:
         """(K⁻¹, J·K⁻¹·Jᵀ, K⁻¹·Jᵀ) for the damping D; D changes rarely (brake, saturation): cached per refresh."""
@@ -196,13 +266,37 @@ class Plant:
             self._holding = -np.linalg.solve(self._J_np.T, self.Q)
         return self._holding
 
+    def _coulomb(self, legs: list[LegCommand], v_free: Sequence[float], A: Mat3) -> list[float]:
+        """The Coulomb friction forces of this step (on the mechanism, N): each |f_i| ≤ F_c,i, as much as
+        stops leg i (v_i = 0) if that is enough, else ∓F_c,i against its motion. A = J·K⁻¹·Jᵀ couples the legs."""
+        dt = self.dt_s
+        fc = self.extra.coulomb_n
+        active = [i for i in range(3) if fc[i] > 0.0 and not legs[i].locked]
+        f = [0.0, 0.0, 0.0]
+        for _ in range(_FRICTION_SWEEPS if len(active) > 1 else 1):
+            for i in active:
+                v_i = v_free[i] + dt * sum(A[i][j] * f[j] for j in range(3) if j != i)
+                f[i] = min(fc[i], max(-fc[i], -v_i / (dt * A[i][i])))
+        return f
+
     def step(self, legs: list[LegCommand]) -> None:
         dt = self.dt_s
-        D = (
+        Dm = (
             0.0 if legs[0].locked else legs[0].damping_ns_m,
             0.0 if legs[1].locked else legs[1].damping_ns_m,
             0.0 if legs[2].locked else legs[2].damping_ns_m,
         )
+        extra = self.extra
+        friction = extra.has_friction
+        if friction:
+            cv = extra.viscous_nsm
+            D = (
+                0.0 if legs[0].locked else Dm[0] + cv[0],
+                0.0 if legs[1].locked else Dm[1] + cv[1],
+                0.0 if legs[2].locked else Dm[2] + cv[2],
+            )
+        else:
+            D = Dm
         Fe = [0.0 if c.locked else c.force_n for c in legs]
         Kinv, A_full, KinvJT = self._implicit(D)
         JtF = mat_vec(self.JT, Fe)
@@ -210,6 +304,12 @@ class Plant:
         r = [Mqd[k] + dt * (JtF[k] + self.Qc[k]) for k in range(3)]
         qd: Sequence[float] = mat_vec(Kinv, r)
         v_free = mat_vec(self.J, qd)
+        coulomb = [0.0, 0.0, 0.0]
+        if friction and any(extra.coulomb_n):
+            coulomb = self._coulomb(legs, v_free, A_full)
+            dq = mat_vec(KinvJT, coulomb)
+            qd = [qd[k] + dt * dq[k] for k in range(3)]
+            v_free = mat_vec(self.J, qd)
         L = self._legs_m
         lo, hi = self.stroke_m
         targets: dict[int, float] = {}
@@ -233,7 +333,8 @@ class Plant:
         self._qd = qd
         self._leg_v_mms = None
         v = mat_vec(self.J, qd)
-        self._forces = [Fe[i] - D[i] * v[i] + lam[i] for i in range(3)]
+        # the motor's force (what the actuator reports): the mechanism gets it less the friction inside the actuator
+        self._forces = [Fe[i] - Dm[i] * v[i] + lam[i] for i in range(3)]
         for i, c in enumerate(legs):
             if not c.locked:
                 self._locked_at_m[i] = None
