@@ -54,6 +54,19 @@ def timed(fn, n: int) -> list[int]:
     return out
 
 
+def kernel_stats(fn, n: int) -> dict:
+    """Wall-clock figures of ``fn`` and, beside them, its thread's CPU time per call (median and p99): on a
+    shared machine the wall clock counts the time other processes held the core, the CPU time does not."""
+    wall = stats_us(timed(fn, n))
+    cpu = []
+    for _ in range(n):
+        t = time.thread_time_ns()
+        fn()
+        cpu.append(time.thread_time_ns() - t)
+    c = stats_us(cpu)
+    return {**wall, "cpu_median_us": c["median_us"], "cpu_p99_us": c["p99_us"]}
+
+
 def kernels(quick: bool) -> dict:
     from tests.support.rig import Rig
     from tvc.config import load_config
@@ -97,13 +110,13 @@ def kernels(quick: bool) -> dict:
     for f in (inside, outside, inside_ff, outside_ff):
         assert f.core.state.value == "active", (f.core.state, f.core.faults)  # the tick measured is the tracking one
     return {
-        "ik": stats_us(timed(lambda: kin.inverse(0.1, 0.2), n)),
-        "fk_warm": stats_us(timed(lambda: kin.forward(legs, guess), n)),
-        "fk_cold": stats_us(timed(lambda: kin.forward(legs), n // 4)),
-        "controller_tick_no_io": stats_us(timed(inside, n // 4)),
-        "controller_tick_no_io_clamped": stats_us(timed(outside, n // 4)),
-        "controller_tick_no_io_feedforward": stats_us(timed(inside_ff, n // 4)),
-        "controller_tick_no_io_feedforward_clamped": stats_us(timed(outside_ff, n // 4)),
+        "ik": kernel_stats(lambda: kin.inverse(0.1, 0.2), n),
+        "fk_warm": kernel_stats(lambda: kin.forward(legs, guess), n),
+        "fk_cold": kernel_stats(lambda: kin.forward(legs), n // 4),
+        "controller_tick_no_io": kernel_stats(inside, n // 4),
+        "controller_tick_no_io_clamped": kernel_stats(outside, n // 4),
+        "controller_tick_no_io_feedforward": kernel_stats(inside_ff, n // 4),
+        "controller_tick_no_io_feedforward_clamped": kernel_stats(outside_ff, n // 4),
         "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
         "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad); "
         "without (control.load_feedforward = false) and with the load feedforward (its table lookup and the limiter's peek)",
