@@ -70,7 +70,10 @@ class GuestSuite(pytest.Item):
 
     def runtest(self) -> None:
         venv_bin = Path(sys.executable).parent
-        env = {k: v for k, v in os.environ.items() if k.startswith(("TVC_", "HYPOTHESIS")) or k in ("CI", "HOME", "LANG")}
+        # PYTHONPATH too: run from a worktree (PYTHONPATH=$PWD/src:$PWD), the guest must import this checkout's
+        # code, not the one the venv's editable install points at
+        keep = ("CI", "HOME", "LANG", "PYTHONPATH")
+        env = {k: v for k, v in os.environ.items() if k.startswith(("TVC_", "HYPOTHESIS")) or k in keep}
         env.update(
             {
                 "PATH": f"{venv_bin}:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
