@@ -38,11 +38,11 @@ NAN = math.nan
 STEPS = [(5.0, 0.0), (10.0, 0.0), (15.0, 0.0), (20.0, 0.0), (0.0, 12.0), (-8.0, -8.0)]
 EDGES = [(30.0, 0.0), (0.0, -30.0), (-21.2, 21.2)]  # rate streams, °/s
 REST_S, STEP_S, EDGE_S = 0.6, 1.2, 1.6
-STATE_RATE_HZ = 200.0  # every tick's status in the recording
+STATE_RATE_HZ = 100.0  # every other tick's status in the recording (a peak, at zero speed, is sampled to < 0.01°)
 ON_TIME_LATE_TICKS = 2  # a manoeuvre with at most this many late ticks flew with the loop on time
 GOAL_OVERSHOOT_DEG, GOAL_SETTLE_DEG, GOAL_EDGE_DEG = 0.3, 0.2, 0.3  # issue 16.1
 # every manoeuvre, late ticks or not (the worst measured in the guest, with up to 45 % of the ticks late: 1.03°
-# overshoot, 0.32° error, 0.98° past the edge; without the feedforward every flight passed 1.4° on some step)
+# overshoot, 0.27° error, 0.98° past the edge; without the feedforward every flight passed 1.4° on some step)
 ANY_OVERSHOOT_DEG, ANY_SETTLE_DEG, ANY_EDGE_DEG = 1.2, 0.5, 1.2
 
 
@@ -131,7 +131,7 @@ def _step_figures(states: list[dict]) -> tuple[float, float]:
     final = lim[-1]
     arrive = next(k for k in range(len(lim)) if np.hypot(*(lim[k] - final)) < 1e-6)
     err = np.hypot(*(est - final).T)
-    after = stamp_s >= stamp_s[arrive] + SETTLE_AFTER_S
+    after = stamp_s >= stamp_s[max(arrive - 1, 0)] + SETTLE_AFTER_S  # from the sample before: never later than the arrival
     if after.sum() < 20:  # a starved loop: the limited setpoint arrived too late to judge the settling
         return float(np.max((est - final) @ (final / np.linalg.norm(final)))), math.nan
     return float(np.max((est - final) @ (final / np.linalg.norm(final)))), float(err[after].max())
