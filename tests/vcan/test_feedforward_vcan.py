@@ -67,6 +67,7 @@ class Flight:
     tick_work_us: tuple[float, float, float]  # median, p99, max of the recorded ticks
     cpu_s: dict[str, float]  # CPU time of each process during the flight
     seconds: float
+    legs_mm: tuple[float, float]  # the lowest and highest measured leg length
 
 
 class Autopilot:
@@ -212,6 +213,7 @@ def fly(tmp: Path, vcan: str, feedforward: bool, repeat: int = 2) -> Flight:
         (float(np.median(work)), float(np.percentile(work, 99)), float(work.max())),
         cpu,
         (t_end - t_start) / 1e9,
+        (min(x for s in flown for x in s["legs_measured_mm"]), max(x for s in flown for x in s["legs_measured_mm"])),
     )
 
 
@@ -225,7 +227,8 @@ def describe(f: Flight) -> str:
     return (
         f"overshoot°/error° from {SETTLE_AFTER_S} s, or past the edge° (late ticks): {moves}. "
         f"Late ticks {f.late_ticks} of {f.ticks} in {f.seconds:.1f} s, tick work µs median/p99/max "
-        f"{f.tick_work_us[0]:.0f}/{f.tick_work_us[1]:.0f}/{f.tick_work_us[2]:.0f}, CPU s {f.cpu_s}"
+        f"{f.tick_work_us[0]:.0f}/{f.tick_work_us[1]:.0f}/{f.tick_work_us[2]:.0f}, CPU s {f.cpu_s}, "
+        f"legs measured {f.legs_mm[0]:.2f}-{f.legs_mm[1]:.2f} mm"
     )
 
 
@@ -237,6 +240,8 @@ def test_steps_and_the_reach_edge_with_the_feedforward_over_vcan(vcan, tmp_path,
     on_time = [m for m in f.manoeuvres if m.on_time]
     with capsys.disabled():
         print(f"\n[report] feedforward over vcan: {describe(f)}; on time: {len(on_time)} of {len(f.manoeuvres)}")
+    limits = load_config().limits
+    assert limits.stroke_min_mm <= f.legs_mm[0] and f.legs_mm[1] <= limits.stroke_max_mm
     for m in f.manoeuvres:
         assert m.overshoot_deg <= (ANY_OVERSHOOT_DEG if m.kind == "step" else ANY_EDGE_DEG), m
         assert m.kind == "edge" or math.isnan(m.settle_error_deg) or m.settle_error_deg <= ANY_SETTLE_DEG, m
