@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tvc.errors import ConfigError
-from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
+from tvc.faults import LOAD_FAULTS, FaultAction, FaultKind, SetpointTimeoutAction
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -262,6 +262,8 @@ class FaultActions:
     fk_failure: FaultAction
     bus_error: FaultAction
     setpoint_timeout: SetpointTimeoutAction
+    duct_fouling: FaultAction = FaultAction.REPORT
+    leg_friction: FaultAction = FaultAction.REPORT
 
     def for_kind(self, kind: FaultKind) -> FaultAction:
         action: FaultAction = getattr(self, kind.value)
@@ -296,6 +298,8 @@ class ControlConfig:
     feedforward_offset_max_mm: float
     feedforward_step_max_mm: float
     fault_actions: FaultActions
+    load_monitor: bool = True
+    fouling_tolerance_n: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -525,9 +529,18 @@ def _sim(t: _Table) -> SimConfig:
 
 
 def _fault_actions(t: _Table) -> FaultActions:
-    actions = tuple(a.value for a in FaultAction)
+    """``report`` only for the load faults: the actuators' and sensors' faults must act (hold or disable)."""
+    acting = tuple(a.value for a in FaultAction if a != FaultAction.REPORT)
+    every = tuple(a.value for a in FaultAction)
     fa = FaultActions(
-        **{kind.value: FaultAction(t.string(kind.value, choices=actions)) for kind in FaultKind},
+        **{
+            kind.value: FaultAction(
+                t.string(kind.value, FaultAction.REPORT.value, every)
+                if kind in LOAD_FAULTS
+                else t.string(kind.value, choices=acting)
+            )
+            for kind in FaultKind
+        },
         setpoint_timeout=SetpointTimeoutAction(
             t.string("setpoint_timeout", choices=tuple(a.value for a in SetpointTimeoutAction))
         ),
@@ -564,6 +577,8 @@ def _control(t: _Table) -> ControlConfig:
         feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
         feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
+        load_monitor=t.boolean("load_monitor", True),
+        fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
     )
     t.finish()
     return c

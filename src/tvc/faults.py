@@ -20,13 +20,21 @@ class FaultKind(enum.Enum):
     SENSOR_STUCK = "sensor_stuck"
     FK_FAILURE = "fk_failure"
     BUS_ERROR = "bus_error"
+    DUCT_FOULING = "duct_fouling"  # a lateral load at the duct the model does not explain (a rope, weed)
+    LEG_FRICTION = "leg_friction"  # a leg's force follows its speed beyond the model (friction, wear)
+
+
+# what the load monitor finds (tvc.control.fouling), not the actuators' health: these alone may be only reported
+LOAD_FAULTS = frozenset({FaultKind.DUCT_FOULING, FaultKind.LEG_FRICTION})
 
 
 class FaultAction(enum.Enum):
-    """What the service does while a fault is active: hold the lengths, or disable the actuators (brakes)."""
+    """What the service does while a fault is active: hold the lengths, disable the actuators (brakes), or only
+    report it (events, log, MAVLink) and go on; ``report`` is offered for the load faults (``LOAD_FAULTS``) only."""
 
     HOLD = "hold"
     DISABLE = "disable"
+    REPORT = "report"
 
 
 class SetpointTimeoutAction(enum.Enum):

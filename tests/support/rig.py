@@ -7,15 +7,17 @@ import math
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import load_config
 from tvc.control.bus_state import BusState
+from tvc.control.fouling import LoadMonitor
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
-from tvc.control.status import ServiceState
+from tvc.control.status import LoadsRecord, ServiceState
 from tvc.control.tick import ControlCore, Requests, TickInput
 
 MS = 1_000_000
 
 
 class Rig:
-    def __init__(self, rate_hz: float = 200.0, **overrides):
+    def __init__(self, rate_hz: float = 200.0, monitor: bool = False, **overrides):
+        """``monitor``: the service's load monitor runs after each tick, its findings go into the next (``loads``)."""
         overrides.setdefault("control", {})["rate_hz"] = rate_hz
         self.cfg = load_config(overrides=overrides)
         self.sim = Simulator(self.cfg)
@@ -28,6 +30,8 @@ class Rig:
         self.requests = Requests()
         self.bus_ok = True
         self.drop_tx = False
+        self.monitor = LoadMonitor(self.cfg) if monitor else None
+        self.loads: list[LoadsRecord] = []
 
     def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None):
         self.now_ns += self.period_ns
@@ -36,11 +40,24 @@ class Rig:
         if setpoint is not None:
             self.mailbox.put(setpoint)
         fb, hb = self.bus.snapshot()
+        findings = self.monitor.findings if self.monitor is not None else ()
         out = self.core.tick(
             TickInput(
-                self.now_ns, self.period_ns, fb, hb, self.mailbox.latest(), requests or Requests(), self.bus_ok, self.bus.gains()
+                self.now_ns,
+                self.period_ns,
+                fb,
+                hb,
+                self.mailbox.latest(),
+                requests or Requests(),
+                self.bus_ok,
+                self.bus.gains(),
+                findings,
             )
         )
+        if self.monitor is not None and self.monitor.push(self.now_ns, out.status):
+            record = self.monitor.step()
+            if record is not None:
+                self.loads.append(record)
         for aid, data in self.bus.frames_for(out):
             if not self.drop_tx:
                 self.sim.receive(Frame(aid, data))

@@ -125,7 +125,7 @@ def _service_parts(k):
 def published_messages():
     """Boot with a silent actuator, track, a sensor spike (hold), a jam (disable), e-stop and clear, the setpoint
     stream lost and resumed: everything the hub publishes, as JSON data by topic."""
-    rig = Rig()
+    rig = Rig(monitor=True)
     hub = TelemetryHub(rig.cfg.telemetry.state_rate_hz, (rig.cfg.limits.stroke_min_mm, rig.cfg.limits.stroke_max_mm))
     hub.scene = SceneBuilder(rig.cfg)
     q = hub.queue("test")
@@ -135,9 +135,12 @@ def published_messages():
     def run(seconds, sp=None, requests=None):
         end = rig.now_ns + int(seconds * 1e9)
         while rig.now_ns < end:
+            seen = len(rig.loads)
             o = rig.tick(sp(rig.now_ns / 1e9) if callable(sp) else sp, requests)
             requests = None
             hub(rig.now_ns, replace(o.status, **_service_parts(len(rig.outputs))), o.events)
+            for record in rig.loads[seen:]:
+                hub.loads_sink(record, rig.now_ns)
             out.extend(q.get_all(0.0))
 
     rig.sim.inject(3, FaultMode.SILENT)

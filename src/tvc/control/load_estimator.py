@@ -39,6 +39,15 @@ class LoadEstimate:
     thrust_sigma_n: float
     lateral_sigma_n: tuple[float, float]
     force_residual_n: float  # RMS of the measured forces about their fit in the window
+    measured_n: tuple[float, float, float]  # the legs' forces, the fit's value at the window's centre
+    predicted_n: tuple[float, float, float]  # what the model predicts with the estimated thrust and no lateral load
+    leg_rate_mm_s: tuple[float, float, float]  # L̇ at the window's centre
+    # how the lateral estimate moves per N of force on each leg that the model does not explain (friction,
+    # a bias): column i is (∂f_i, ∂f_j)/∂F_i, so measured - predicted = the lateral estimate through these
+    lateral_per_leg: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    thrust_per_leg: tuple[float, float, float]  # the same for the thrust estimate
+    tilt_rad: tuple[float, float]  # (α, β) at the window's centre
+    accel_rad_s2: float  # |(α̈, β̈)| there: inertia forces, which a wrong inertia model gets wrong
 
 
 class LoadEstimator:
@@ -55,17 +64,26 @@ class LoadEstimator:
         self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]
     ) -> LoadEstimate | None:
         """One sample (the FK pose and the three measured forces); an estimate every 1/``rate_hz``."""
+        return self.estimate() if self.push(stamp_ns, alpha_rad, beta_rad, h_mm, forces_n) else None
+
+    def push(self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]) -> bool:
+        """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 1 ms)."""
         if not all(math.isfinite(x) for x in (alpha_rad, beta_rad, h_mm, *forces_n)):
-            return None
+            return False
         self.samples.append((stamp_ns, alpha_rad, beta_rad, h_mm * 1e-3, *forces_n))
         while self.samples and self.samples[0][0] < stamp_ns - self.window_ns:
             self.samples.popleft()
         if self.next_ns is None:
             self.next_ns = stamp_ns + self.window_ns
         if stamp_ns < self.next_ns or len(self.samples) < 8:
-            return None
+            return False
         self.next_ns = stamp_ns + self.period_ns
-        return self.estimate()
+        return True
+
+    def reset(self) -> None:
+        """Forget the window (the pose or the forces are not the platform's: a fault, disabled)."""
+        self.samples.clear()
+        self.next_ns = None
 
     def estimate(self) -> LoadEstimate:
         data = np.array(self.samples)
@@ -87,6 +105,8 @@ class LoadEstimator:
         G = np.linalg.solve(A, J_L.T)  # x changes by -G·δF for a force error δF
         cov = (sigma_f * sigma_f * centre_var) * (G @ G.T)
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        predicted = np.linalg.solve(J_L.T, M @ qdd + c - Q - A[:, 0] * x[0])
+        rate = J_L @ qd * 1e3
         return LoadEstimate(
             int(data[:, 0].mean()),
             float(x[0]),
@@ -94,4 +114,11 @@ class LoadEstimator:
             float(sd[0]),
             (float(sd[1]), float(sd[2])),
             sigma_f,
+            (float(forces[0]), float(forces[1]), float(forces[2])),
+            (float(predicted[0]), float(predicted[1]), float(predicted[2])),
+            (float(rate[0]), float(rate[1]), float(rate[2])),
+            ((float(-G[1, 0]), float(-G[2, 0])), (float(-G[1, 1]), float(-G[2, 1])), (float(-G[1, 2]), float(-G[2, 2]))),
+            (float(-G[0, 0]), float(-G[0, 1]), float(-G[0, 2])),
+            (float(q[0]), float(q[1])),
+            float(math.hypot(qdd[0], qdd[1])),
         )

@@ -287,6 +287,31 @@ class TickStatus:
     telemetry: Annotated[TelemetryCounts | None, "added by the telemetry hub on the published sample"] = None
 
 
+@dataclass(frozen=True, slots=True)
+class LoadsRecord:
+    """The thrust and the lateral load at the duct estimated from the legs' forces, and what the model cannot
+    explain (tvc.control.fouling; issue 16.3-16.5). Published at the estimator's rate (50 Hz) on ``loads``."""
+
+    estimate_ns: Annotated[int, "the time the estimate is for (the centre of its 0.1 s window), monotonic ns"]
+    thrust_n: Annotated[float, "propeller thrust along the axis"]
+    thrust_sigma_n: Annotated[float, "its standard deviation (the force fit's residual)"]
+    lateral_n: Annotated[
+        tuple[float, float], "force at the duct's centre of pressure the duct model does not explain, platform i and j axes"
+    ]
+    lateral_sigma_n: Annotated[tuple[float, float], "their standard deviations"]
+    force_measured_n: Annotated[tuple[float, float, float], "each leg's force, the window's fit"]
+    force_predicted_n: Annotated[
+        tuple[float, float, float], "each leg's force the model predicts with the estimated thrust and no lateral load"
+    ]
+    leg_rate_mm_s: Annotated[tuple[float, float, float], "each leg's speed"]
+    duct_score: Annotated[float, "the duct-fouling test statistic (chi-square, 2 degrees of freedom) over the detector's window"]
+    leg_scores: Annotated[tuple[float, float, float], "each leg's friction test statistic (chi-square, 2 degrees of freedom)"]
+    threshold: Annotated[float, "the statistics' alarm level (from the false-alarm probability)"]
+    friction_n: Annotated[tuple[float, float, float], "each leg's Coulomb friction beyond the model, as fitted over the window"]
+    viscous_nsm: Annotated[tuple[float, float, float], "each leg's viscous friction beyond the model, as fitted over the window"]
+    findings: Annotated[tuple[Fault, ...], "the load faults active (duct_fouling, leg_friction)"] = ()
+
+
 # ---------------------------------------------------------------------- events
 @dataclass(frozen=True, slots=True)
 class StateChanged:

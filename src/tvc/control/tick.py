@@ -77,6 +77,7 @@ class TickInput:
     requests: Requests = Requests()
     bus_ok: bool = True
     gains: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = _NO_GAINS  # read from each actuator
+    findings: tuple[Fault, ...] = ()  # the load monitor's faults (tvc.control.fouling), found between ticks
 
 
 @dataclass(frozen=True)
@@ -214,6 +215,7 @@ class ControlCore:
             faults.append(Fault(FaultKind.FK_FAILURE, None, fk_error))
         if not inp.bus_ok:
             faults.append(Fault(FaultKind.BUS_ERROR, None, "sending to the bus fails"))
+        faults += inp.findings
         if self.state != ServiceState.STOPPING and self._estopped_on_the_bus(inp.heartbeat):
             self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
@@ -333,7 +335,8 @@ class ControlCore:
         return out
 
     def _action_for(self, faults: list[Fault]) -> FaultAction | None:
-        actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults}
+        """Disable wins over hold; a fault that is only reported (``FaultAction.REPORT``) does not act."""
+        actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults} - {FaultAction.REPORT}
         if FaultAction.DISABLE in actions:
             return FaultAction.DISABLE
         return FaultAction.HOLD if actions else None

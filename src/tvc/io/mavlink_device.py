@@ -40,7 +40,7 @@ import tvc
 from tvc.config import Config
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMailbox, SetpointMode
-from tvc.control.status import LimitedView, ServiceState, TickStatus
+from tvc.control.status import Fault, LimitedView, ServiceState, TickStatus
 from tvc.errors import ConfigError
 from tvc.faults import FaultKind
 from tvc.io.log import LIMITED_INTERVAL_S, EventLog
@@ -81,7 +81,11 @@ _FAULT_FLAGS = {
     FaultKind.SENSOR_STUCK: FAIL_ENCODER,
     FaultKind.OUT_OF_STROKE: FAIL_ENCODER,
     FaultKind.FK_FAILURE: FAIL_SOFTWARE,
+    # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction)
+    FaultKind.DUCT_FOULING: FAIL_MOTOR,
+    FaultKind.LEG_FRICTION: FAIL_MOTOR,
 }
+_FAULT_TEXT = {FaultKind.DUCT_FOULING: "TVC duct fouled", FaultKind.LEG_FRICTION: "TVC friction"}  # + detail, 50 chars
 _SYSTEM_STATUS = {
     ServiceState.WAITING: mavlink2.MAV_STATE_BOOT,
     ServiceState.ENABLING: mavlink2.MAV_STATE_BOOT,
@@ -141,6 +145,11 @@ def mavlink2_connection(url: str, system_id: int, component_id: int) -> Any:
     conn.WIRE_PROTOCOL_VERSION = "2.0"
     conn.first_byte = False
     return conn
+
+
+def _load_text(f: Fault) -> str:
+    """A load fault as a STATUSTEXT: its name and the detector's figures, ASCII, within MAVLink's 50 characters."""
+    return f"{_FAULT_TEXT[f.kind]}: {f.detail}".encode("ascii", "replace").decode()[:50]
 
 
 def _finite(*values: float) -> bool:
@@ -250,6 +259,7 @@ class GimbalDevice(Worker):
             self._setup_signing()
         self._was_fresh = False
         self._ever_fresh = False
+        self._texted_faults: frozenset[tuple[FaultKind, int | None]] = frozenset()
         self._attitude: tuple[int, float, float] | None = None  # (monotonic ns, pitch, yaw) of the last estimate
         self._vehicle_yaw_rad = math.nan  # heading from AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
         self._vehicle_yaw_rate_rads = 0.0
@@ -334,6 +344,7 @@ class GimbalDevice(Worker):
                 next_status = now + 1.0 / rate
                 self._send(self._attitude_status, status)
             self._link_text(status)
+            self._fault_text(status)
             if now >= next_persist:
                 next_persist = now + 10.0
                 self._persist_signing()
@@ -519,6 +530,18 @@ class GimbalDevice(Worker):
             text = f"TVC no setpoint for {timeout_s:g}s: {self.cfg.control.fault_actions.setpoint_timeout.value}"
         self.log.event("setpoint_link", fresh=fresh, origin=origin)
         self._statustext(mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text)
+
+    def _fault_text(self, status: TickStatus | None) -> None:
+        """A STATUSTEXT (warning) for each load fault as it is raised (``_FAULT_TEXT``); one that clears is not texted."""
+        if status is None:
+            return
+        found = [f for f in status.faults if f.kind in _FAULT_TEXT]
+        active = frozenset((f.kind, f.leg) for f in found)
+        for f in found:
+            if (f.kind, f.leg) not in self._texted_faults:
+                self.log.event("load_fault_text", kind=f.kind.value, leg=f.leg, detail=f.detail)
+                self._statustext(mavlink2.MAV_SEVERITY_WARNING, _load_text(f))
+        self._texted_faults = active
 
     # ------------------------------------------------------------------ incoming
     def _for_me(self, msg: Any) -> bool:

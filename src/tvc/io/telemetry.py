@@ -30,6 +30,7 @@ from tvc.control.status import (
     EVENT_TYPES,
     Counts,
     Event,
+    LoadsRecord,
     Rejected,
     TelemetryCounts,
     TickStatus,
@@ -91,6 +92,11 @@ EVENT_SCHEMA = union_schema(
 SETPOINT_SCHEMA = _tvc(SetpointSample, "tvc.Setpoint")
 LEGS_SCHEMA = _tvc(LegsSample, "tvc.Legs")
 CAN_SCHEMA = _tvc(CanFrameSample, "tvc.CanFrame")
+LOADS_SCHEMA = _tvc(
+    LoadsRecord,
+    "tvc.Loads",
+    "Thrust and lateral load estimated from the legs' forces, and the fouling and friction tests (50 Hz)",
+)
 COUNTERS_SCHEMA = record_schema(Rejected, "tvc.Counters", comment=_VERSION_NOTE)  # Zenoh ``counters`` only, 1 Hz
 
 # topic → (schema name, schema); keys below the prefix for Zenoh, the same names as MCAP topics (``channel_topic``)
@@ -100,6 +106,7 @@ TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
     "setpoints": ("tvc.Setpoint", SETPOINT_SCHEMA),
     "legs": ("tvc.Legs", LEGS_SCHEMA),
     "can": ("tvc.CanFrame", CAN_SCHEMA),
+    "loads": ("tvc.Loads", LOADS_SCHEMA),
     "tf": ("foxglove.FrameTransform", official_schema("foxglove.FrameTransform")),
     "log": ("foxglove.Log", official_schema("foxglove.Log")),
     "scene": ("foxglove.SceneUpdate", official_schema("foxglove.SceneUpdate")),
@@ -227,6 +234,10 @@ class TelemetryHub:
             ),
             sp.stamp_ns,
         )
+
+    def loads_sink(self, record: LoadsRecord, stamp_ns: int) -> None:
+        """Every load estimate (the service's load monitor, 50 Hz; not sampled)."""
+        self.put_record("loads", record, stamp_ns)
 
     def can_sink(self, msg: Any, sent: bool) -> None:
         self.put_record(

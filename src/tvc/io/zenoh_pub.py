@@ -1,7 +1,8 @@
 """Adapter: telemetry on Eclipse Zenoh, in its own thread behind a bounded queue.
 
 Keys below ``telemetry.key_prefix`` (default ``auv/tvc``): ``state`` (the sampled status, JSON),
-``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``tf``, ``log``,
+``events`` (state changes and faults as they happen), ``setpoints`` (as received), ``legs``, ``loads`` (the load
+monitor's estimates, 50 Hz), ``tf``, ``log``,
 ``scene`` (the same messages and schemas as the recording, ``tvc.io.telemetry.TOPICS``), and ``counters``
 (rejected inputs, 1 Hz, ``tvc.Counters``). A liveliness token ``alive`` while the service runs; the
 queryables ``query/state``, ``query/config`` and ``query/schemas`` (the schema version, and every key's
@@ -38,7 +39,7 @@ from tvc.io.records import to_json
 from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, BoundedQueue
 from tvc.io.worker import Worker
 
-PUBLISHED = ("state", "events", "setpoints", "legs", "tf", "log", "scene")
+PUBLISHED = ("state", "events", "setpoints", "legs", "loads", "tf", "log", "scene")
 
 
 def session_config(tel: TelemetryConfig, connect: tuple[str, ...] | None = None) -> zenoh.Config:

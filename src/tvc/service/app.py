@@ -126,6 +126,7 @@ def _telemetry(
     tel = cfg.telemetry
     hub = TelemetryHub(tel.state_rate_hz, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm), tel.queue_size, SceneBuilder(cfg))
     service.add_sink(hub)
+    service.load_sinks.append(hub.loads_sink)
     mailbox.listeners.append(hub.setpoint_sink)
     topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
     if tel.record_can and (tel.record or tel.foxglove):

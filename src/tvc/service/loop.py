@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from tvc.config import Config
+from tvc.control.fouling import LoadMonitor
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox
 from tvc.control.status import (
@@ -27,6 +28,7 @@ from tvc.control.status import (
     Counts,
     Event,
     IoCounts,
+    LoadsRecord,
     LoopView,
     Rejected,
     ServiceState,
@@ -41,7 +43,11 @@ from tvc.io.notify import Notifier
 from tvc.io.records import to_json
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
+LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
+# the load monitor's estimate (about 1 ms) runs after a tick's work only if this much of the period is left
+# before the next deadline; otherwise it waits for the next tick's slack (its window's samples are kept)
+_LOADS_SLACK_NS = 2_500_000
 
 
 class RequestBox:
@@ -89,6 +95,10 @@ class LoopStats:
     tick_work_ns: int = 0
     max_tick_work_ns: int = 0
     recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
+    loads_estimates: int = 0
+    loads_deferred: int = 0  # estimates put off to the next tick's slack
+    loads_work_ns: int = 0
+    max_loads_work_ns: int = 0
 
     def view(self) -> LoopView:
         return LoopView(
@@ -120,6 +130,10 @@ class Service:
         self.notifier = notifier or Notifier({})
         self.requests = requests or RequestBox()
         self.sinks: list[Sink] = []
+        # thrust and lateral load, fouling and friction (tvc.control.fouling): fed every tick, estimating at
+        # 50 Hz in the slack after the tick's work; its findings are faults of the next tick
+        self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
+        self.load_sinks: list[LoadsSink] = []
         self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
         # adapters' rejected-input counters by ``Rejected`` field (``mavlink``), and the telemetry consumers'
         # counters by ``IoCounts`` field (``recorder``, ``zenoh``): each a function returning that field's value
@@ -179,6 +193,7 @@ class Service:
                 self.requests.take(),
                 self.actuators.bus_ok(now),
                 self.actuators.state.gains(),
+                () if self.loads is None else self.loads.findings,
             )
             out = self.core.tick(inp)
             self.actuators.send(self.actuators.state.frames_for(out), now)
@@ -194,9 +209,36 @@ class Service:
             work_end = time.monotonic_ns()
             self.stats.tick_work_ns = work = work_end - now
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
+            if self.loads is not None:
+                self._loads(now, out.status, deadline + period)
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
+
+    def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> None:
+        """Feed the load monitor; make its estimate in the slack before the next deadline, outside the tick's work."""
+        assert self.loads is not None
+        if not self.loads.push(now, status):
+            return
+        start = time.monotonic_ns()
+        if next_deadline_ns - start < _LOADS_SLACK_NS:
+            self.stats.loads_deferred += 1
+            return
+        try:
+            record = self.loads.step()
+        except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
+            self.log.limited("loads_failed", "loads_failed", level="error", error=repr(exc))
+            return
+        self.stats.loads_work_ns = work = time.monotonic_ns() - start
+        self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
+        self.stats.loads_estimates += 1
+        if record is None:
+            return
+        for sink in self.load_sinks:
+            try:
+                sink(record, now)
+            except Exception as exc:  # as the status sinks
+                self.log.event("sink_failed", level="error", error=repr(exc))
 
     def _counters(self) -> tuple[Rejected, IoCounts | None]:
         rejected = Rejected(

@@ -1,0 +1,326 @@
+"""Fouling and wear detection, pure (issue 16.4): what the dynamic model cannot explain is a finding.
+
+The load estimator (``tvc.control.load_estimator``) solves three equations (the legs' forces) for three
+unknowns: the thrust T and a lateral force f at the duct. A force on leg i that the model does not know (a
+friction) moves the estimate along that leg's column of A⁻¹·J_Lᵀ (``LoadEstimate.thrust_per_leg``, about
+1 N of thrust per N, and ``lateral_per_leg``, about 0.5 N lateral). Over a sliding window (``window_s``: 0.8 s
+of estimates at 50 Hz) the detector fits, by weighted least squares, y_k = (T_k, f_k − m(α_k, β_k)), where m
+is the lateral residual learned over the tilt plane (``ResidualMap``: what a wrong duct table, masses or a
+sensor bias make the model get wrong at each pose; it takes tens of seconds to follow, a rope catches in one):
+
+- the duct: a constant lateral force (a rope, weed);
+- leg i: a force on leg i that follows its speed, c·tanh(L̇/v₀) + b·L̇ (Coulomb and viscous friction, wear),
+  through that leg's column, beside a constant lateral level (only what follows the speed is friction).
+
+The thrust's level is a nuisance of every fit, with a step wherever the thrust estimate jumps between two
+estimates (the autopilot's throttle); there is no ramp: over a window it would look like a leg's speed. Each
+fit's two parameters (N: the lateral force; c and b·``speed_ref_mm_s``) are tested for how far they lie beyond
+a tolerance (``tolerance_n``, ``friction_tolerance_n``), in the metric of their covariance: a chi-square
+statistic with 2 degrees of freedom, against the level that noise alone passes with probability
+``false_alarm`` per test (``scipy.special.chdtri``, the inverse survival function ``scipy.stats.chi2.isf``
+calls, without scipy.stats's 0.9 s import). Each estimate's σ grows with the tilt acceleration (a wrong inertia
+model), and the covariance is scaled by the window's own residual when that is larger than the σ say.
+
+A leg whose test passes is that leg's friction (it is tested only while it moves, ``moving_mm_s``, and a fit
+that would give it energy is not friction); otherwise a lateral load beyond the tolerance is the duct's. A leg
+that slides one way all window long makes a constant lateral load as well: it can be reported as the duct
+until the leg reverses, and the duct finding is then withdrawn for the leg's. A finding is raised after
+``confirm`` agreeing tests and cleared after ``clear_s`` of tests below half the alarm level (a leg's only
+while it reverses: a leg that does not move shows no friction). One leg finding at a time: a leg that sticks
+jerks the platform, and the other legs' forces then follow their speeds too.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import chdtri
+
+from tvc.config import Config
+from tvc.control.load_estimator import LoadEstimate, LoadEstimator
+from tvc.control.status import Fault, LoadsRecord, ServiceState, TickStatus
+from tvc.faults import FaultKind
+from tvc.units import NS_PER_S
+
+DUCT = 3  # the hypotheses: legs 0-2, then the duct
+_NOTHING = ((False, False, False), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (False, False, False))
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    window_s: float = 0.8  # the estimates fitted together
+    min_window_s: float = 0.3  # no test on less
+    tolerance_n: float = 10.0  # the lateral load beyond the learned residual that is not yet a finding
+    friction_tolerance_n: float = 3.0  # a leg's force that follows its speed (c, and b at ``speed_ref_mm_s``)
+    false_alarm: float = 1e-5  # probability per test (50 Hz) that noise alone passes the alarm level (3 in a row: a finding)
+    confirm: int = 3  # agreeing tests (0.06 s) before a finding is raised
+    clear_s: float = 3.0  # tests below half the alarm level this long clear a finding (a leg's: while it reverses)
+    sign_speed_mm_s: float = 3.0  # v₀ of tanh(L̇/v₀): the Coulomb force's sign
+    moving_mm_s: float = 5.0  # a leg's friction is tested only while its RMS speed over the window is at least this
+    thrust_jump_n: float = 12.0  # a thrust estimate this far from the one before: a thrust step (a nuisance of the fit)
+    thrust_jumps_max: int = 8
+    speed_ref_mm_s: float = 50.0  # the viscous term's scale (b·50 mm/s in N)
+    sigma_floor_n: float = 1.0  # the smallest σ an estimate is weighted with
+    accel_sigma_n_s2: float = 8.0  # and its σ grows by this per rad/s² of tilt acceleration (a wrong inertia model)
+    map_step_deg: float = 3.0  # the learned lateral residual's grid over (α, β)
+    map_reach_deg: float = 24.0
+    map_memory: float = 500.0  # samples a node averages over (10 s of dwell at 50 Hz)
+    map_accel_max_rad_s2: float = 1.0  # learned only from estimates with less tilt acceleration than this
+
+
+@dataclass(frozen=True)
+class Scores:
+    duct_score: float
+    leg_scores: tuple[float, float, float]
+    threshold: float
+    lateral_n: tuple[float, float]  # the duct fit (beyond the learned residual)
+    friction_n: tuple[float, float, float]  # each leg's Coulomb fit
+    viscous_nsm: tuple[float, float, float]  # each leg's viscous fit
+    best: int | None  # the explanation the window points at (0-2 a leg, DUCT), None: none
+    reversed: tuple[bool, bool, bool]  # the leg moved both ways in the window: its friction would show
+    friction_force_n: tuple[float, float, float]  # RMS over the window of each leg's fitted friction force
+    speed_mm_s: tuple[float, float, float]  # each leg's RMS speed over the window
+    moving: tuple[bool, bool, bool]  # fast enough for its friction test
+
+
+class ResidualMap:
+    """What the model gets wrong about the lateral load where it is right about everything else: learned over
+    the tilt plane (bilinear on a grid), slowly (``map_memory``), from estimates without much acceleration and
+    while nothing is found. A rope that catches changes the lateral load within a second; the map takes tens of
+    seconds of dwell to follow."""
+
+    def __init__(self, s: DetectorSettings) -> None:
+        self.s = s
+        n = 2 * round(s.map_reach_deg / s.map_step_deg) + 1
+        self.mean = np.zeros((n, n, 2))
+        self.weight = np.zeros((n, n))
+        self._step = math.radians(s.map_step_deg)
+        self._origin = math.radians(s.map_reach_deg)
+        self._n = n
+
+    def _cell(self, tilt: tuple[float, float]) -> tuple[int, int, float, float]:
+        u = min(max((tilt[0] + self._origin) / self._step, 0.0), self._n - 1.000001)
+        v = min(max((tilt[1] + self._origin) / self._step, 0.0), self._n - 1.000001)
+        return int(u), int(v), u - int(u), v - int(v)
+
+    def lookup(self, tilt: tuple[float, float]) -> np.ndarray:
+        """The learned lateral residual at a tilt (0 where nothing was learned)."""
+        i, j, fu, fv = self._cell(tilt)
+        m = self.mean
+        return (
+            (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j] + (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
+        )
+
+    def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
+        i, j, fu, fv = self._cell(tilt)
+        y = np.asarray(lateral_n)
+        for di, dj, b in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+            if b <= 0.0:
+                continue
+            w = self.weight[i + di, j + dj] = min(self.weight[i + di, j + dj] + b, self.s.map_memory)
+            self.mean[i + di, j + dj] += (b / w) * (y - self.mean[i + di, j + dj])
+
+
+class FoulingDetector:
+    def __init__(self, settings: DetectorSettings = DetectorSettings()) -> None:
+        self.s = settings
+        self.window: deque[LoadEstimate] = deque()
+        self.map = ResidualMap(settings)
+        self.threshold = float(chdtri(2, settings.false_alarm))  # chi2.isf without scipy.stats's 0.9 s import
+        self.findings: dict[int, Fault] = {}
+        self._agree = 0
+        self._last_best: int | None = None
+        self._quiet_since: dict[int, int] = {}
+
+    def reset(self) -> None:
+        """Forget the window (not the map, nor the findings: a fouled duct stays fouled while the thruster is held)."""
+        self.window.clear()
+        self._agree = 0
+
+    def update(self, est: LoadEstimate) -> Scores:
+        s = self.s
+        self.window.append(est)
+        while self.window[0].stamp_ns < est.stamp_ns - s.window_s * NS_PER_S:
+            self.window.popleft()
+        window = list(self.window)
+        if est.stamp_ns - window[0].stamp_ns < s.min_window_s * NS_PER_S:
+            return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
+        scores = self._test(window, [self.map.lookup(e.tilt_rad) for e in window])
+        self._decide(est.stamp_ns, scores)
+        if not self.findings and est.accel_rad_s2 < s.map_accel_max_rad_s2:
+            self.map.learn(est.tilt_rad, est.lateral_n)
+        return scores
+
+    def _test(self, window: list[LoadEstimate], residual: list[np.ndarray]) -> Scores:
+        s = self.s
+        K = len(window)
+        # y_k = (thrust, lateral beyond the learned residual); σ grows with the tilt acceleration (inertia)
+        y = np.array([(e.thrust_n, *(np.asarray(e.lateral_n) - r)) for e, r in zip(window, residual)])  # (K, 3)
+        acc = np.array([e.accel_rad_s2 for e in window])
+        sig = np.array([(e.thrust_sigma_n, *e.lateral_sigma_n) for e in window])
+        sig = np.hypot(np.maximum(sig, s.sigma_floor_n), s.accel_sigma_n_s2 * acc[:, None])
+        wt = 1.0 / sig**2
+        G = np.array([[(e.thrust_per_leg[i], *e.lateral_per_leg[i]) for i in range(3)] for e in window])  # (K, leg, 3)
+        v = np.array([e.leg_rate_mm_s for e in window])  # (K, 3)
+        sign = np.tanh(v / s.sign_speed_mm_s)
+        ones, zeros = np.ones(K), np.zeros(K)
+        # nuisance: the thrust's level, and a step wherever it jumps between two estimates (the autopilot's
+        # throttle); the lateral level for the legs (only what follows a leg's speed is friction; a constant lateral
+        # load is the duct's test). No thrust ramp: over a window a ramp looks like a leg's speed.
+        thrust_level = [np.stack([ones, zeros, zeros], 1)]
+        for k in (np.nonzero(np.abs(np.diff(y[:, 0])) > s.thrust_jump_n)[0] + 1)[: s.thrust_jumps_max]:
+            thrust_level.append(np.stack([(np.arange(K) >= k).astype(float), zeros, zeros], 1))
+        lateral_level = [np.stack([zeros, ones, zeros], 1), np.stack([zeros, zeros, ones], 1)]
+
+        def fit(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
+            X = np.stack(columns, axis=2)  # (K, 3 channels, p)
+            XtWX = np.einsum("kcp,kc,kcq->pq", X, wt, X) + 1e-9 * np.eye(X.shape[2])
+            th = np.linalg.solve(XtWX, np.einsum("kcp,kc,kc->p", X, wt, y))
+            r = y - np.einsum("kcp,p->kc", X, th)
+            rss = float((wt * r * r).sum())
+            scale = max(1.0, rss / max(1, 3 * K - X.shape[2]))  # the window's own residual, when larger than the σ say
+            return th, np.linalg.inv(XtWX) * scale, rss
+
+        z, theta = [0.0, 0.0, 0.0, 0.0], [np.zeros(2)] * 4
+        moving, friction_force = [False, False, False], [0.0, 0.0, 0.0]
+        for i in range(3):
+            coulomb = G[:, i, :] * sign[:, i, None]
+            viscous = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
+            n = len(thrust_level) + 2
+            th, cov, _ = fit([*thrust_level, *lateral_level, coulomb, viscous])
+            th, cov = th[n:], cov[n:, n:]
+            moving[i] = float(np.sqrt((v[:, i] ** 2).mean())) >= s.moving_mm_s
+            force = th[0] * sign[:, i] + th[1] * v[:, i] / s.speed_ref_mm_s
+            if moving[i] and float((force * v[:, i]).mean()) > 0.0:  # friction takes energy: a fit that gives it is not friction
+                z[i] = _beyond(th, cov, s.friction_tolerance_n)
+            theta[i] = th
+            friction_force[i] = float(np.sqrt((force**2).mean()))
+        n = len(thrust_level)
+        th, cov, _ = fit([*thrust_level, *lateral_level])
+        z[DUCT] = _beyond(th[n:], cov[n:, n:], s.tolerance_n)
+        theta[DUCT] = th[n:]
+        # a leg whose force follows its speed is that leg's friction; a lateral load beyond the tolerance without
+        # one is the duct's (a leg sliding one way all window long makes a constant lateral load too: ``_decide``)
+        legs = [i for i in range(3) if z[i] > self.threshold]
+        best: int | None = None
+        if legs:
+            best = max(legs, key=lambda i: z[i])
+        elif z[DUCT] > self.threshold:
+            best = DUCT
+        return Scores(
+            z[DUCT],
+            (z[0], z[1], z[2]),
+            self.threshold,
+            (float(theta[DUCT][0]), float(theta[DUCT][1])),
+            (float(theta[0][0]), float(theta[1][0]), float(theta[2][0])),
+            tuple(float(theta[i][1] / (s.speed_ref_mm_s * 1e-3)) for i in range(3)),  # type: ignore[arg-type]
+            best,
+            tuple(bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)),  # type: ignore[arg-type]
+            (friction_force[0], friction_force[1], friction_force[2]),
+            (float(np.sqrt((v[:, 0] ** 2).mean())), float(np.sqrt((v[:, 1] ** 2).mean())), float(np.sqrt((v[:, 2] ** 2).mean()))),
+            (moving[0], moving[1], moving[2]),
+        )
+
+    def _decide(self, now_ns: int, sc: Scores) -> None:
+        s = self.s
+        if sc.best is not None and sc.best == self._last_best:
+            self._agree += 1
+        else:
+            self._agree = 1 if sc.best is not None else 0
+        self._last_best = sc.best
+        confirmed = sc.best is not None and self._agree >= s.confirm
+        legs = [h for h in self.findings if h != DUCT]
+        if confirmed and sc.best != DUCT and not legs:
+            # one leg at a time (a leg that sticks jerks the platform, and the others' forces follow their speeds);
+            # its friction made the lateral load a duct finding may have been raised for: that one is withdrawn
+            self.findings.pop(DUCT, None)
+            self._quiet_since.pop(DUCT, None)
+            self.findings[sc.best] = _finding(sc.best, sc)  # type: ignore[arg-type]
+        elif confirmed and sc.best == DUCT and not self.findings:
+            self.findings[DUCT] = _finding(DUCT, sc)
+        all_z = (*sc.leg_scores, sc.duct_score)
+        for h in list(self.findings):
+            # a leg's friction shows only when it reverses: quiet counts then (a stopped leg proves nothing)
+            if all_z[h] < 0.5 * self.threshold and (h == DUCT or sc.reversed[h]):
+                since = self._quiet_since.setdefault(h, now_ns)
+                if now_ns - since >= s.clear_s * NS_PER_S:
+                    del self.findings[h]
+                    del self._quiet_since[h]
+            else:
+                self._quiet_since.pop(h, None)
+
+    def faults(self) -> tuple[Fault, ...]:
+        return tuple(self.findings[h] for h in sorted(self.findings))
+
+
+def _beyond(theta: np.ndarray, cov: np.ndarray, tolerance: float) -> float:
+    """The chi-square distance of θ from the ball of radius ``tolerance`` (0 inside), in cov's metric: the
+    distance to the ball's nearest point along θ."""
+    norm = float(np.hypot(theta[0], theta[1]))
+    if norm <= tolerance:
+        return 0.0
+    d = theta * (1.0 - tolerance / norm)
+    try:
+        return float(d @ np.linalg.solve(cov, d))
+    except np.linalg.LinAlgError:
+        return 0.0
+
+
+def _finding(h: int, sc: Scores) -> Fault:
+    if h == DUCT:
+        f = sc.lateral_n
+        return Fault(FaultKind.DUCT_FOULING, None, f"lateral {math.hypot(*f):.0f} N at the duct (i {f[0]:.0f}, j {f[1]:.0f})")
+    return Fault(FaultKind.LEG_FRICTION, h, f"leg {h + 1}: {sc.friction_force_n[h]:.0f} N at {sc.speed_mm_s[h]:.0f} mm/s")
+
+
+class LoadMonitor:
+    """The estimator and the detector behind one interface for the service loop: ``push`` every tick (a few µs),
+    ``step`` when it says one is due (about 1 ms, outside the tick); ``findings`` go into the next tick."""
+
+    def __init__(self, cfg: Config, settings: DetectorSettings | None = None) -> None:
+        self.estimator = LoadEstimator(cfg)
+        self.detector = FoulingDetector(settings or DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n))
+        self.due = False
+
+    def push(self, now_ns: int, status: TickStatus) -> bool:
+        """The tick's FK pose and measured forces, while active (else the window starts again); True: ``step``."""
+        e, f = status.estimate, status.forces_n
+        if status.state != ServiceState.ACTIVE or e is None or f is None:
+            if self.estimator.samples:
+                self.estimator.reset()
+                self.detector.reset()
+            self.due = False
+            return False
+        if self.estimator.push(now_ns, math.radians(e.alpha_deg), math.radians(e.beta_deg), e.p_mm[2], f):
+            self.due = True
+        return self.due
+
+    def step(self) -> LoadsRecord | None:
+        if not self.due:
+            return None
+        self.due = False
+        est = self.estimator.estimate()
+        sc = self.detector.update(est)
+        return LoadsRecord(
+            est.stamp_ns,
+            est.thrust_n,
+            est.thrust_sigma_n,
+            est.lateral_n,
+            est.lateral_sigma_n,
+            est.measured_n,
+            est.predicted_n,
+            est.leg_rate_mm_s,
+            sc.duct_score,
+            sc.leg_scores,
+            sc.threshold,
+            sc.friction_n,
+            sc.viscous_nsm,
+            self.findings,
+        )
+
+    @property
+    def findings(self) -> tuple[Fault, ...]:
+        return self.detector.faults()

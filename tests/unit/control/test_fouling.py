@@ -1,0 +1,152 @@
+"""Fouling and wear detection (tvc.control.fouling, issue 16.4) with the load monitor in the loop, in virtual time.
+
+The rig runs the service's load monitor after every tick and hands its findings to the next tick, as the
+service loop does. The simulator adds what the model does not know (``firmware_sim.plant.ExtraLoads``).
+"""
+
+import math
+
+import pytest
+
+from firmware_sim.plant import ExtraLoads
+from tests.support.response import duct_rig
+from tvc.config import load_config
+from tvc.control.setpoint import Setpoint, SetpointMode, demo_script
+from tvc.control.status import FaultRaised, ServiceState
+from tvc.errors import ConfigError
+from tvc.faults import FaultAction, FaultKind
+from tvc.protocol.codec import Action
+
+
+def mismatch(sign: float = 1.0) -> dict:
+    """Issue 16.2's wrong model: masses and inertias ±20 %, buoyancy ±10 %, duct ±30 %, sensor bias, 2 N RMS noise."""
+    return {
+        "mismatch": {
+            "mass_scale": 1 + 0.2 * sign,
+            "inertia_scale": 1 + 0.2 * sign,
+            "buoyancy_scale": 1 + 0.1 * sign,
+            "duct_lift_scale": 1 + 0.3 * sign,
+            "duct_drag_scale": 1 + 0.3 * sign,
+            "duct_moment_scale": 1 + 0.3 * sign,
+            "force_bias_n": [6.0 * sign, -4.0, 3.0],
+            "force_noise_n": 2.0,
+        }
+    }
+
+
+def demo_thrust(t_s: float) -> float:
+    """Thrust steps 0 → 100 → 200 → 150 N, 5 s each, over and over."""
+    return (0.0, 100.0, 200.0, 150.0)[int(t_s // 5.0) % 4]
+
+
+def fly(rig, seconds, setpoint, thrust=None, t0_ns=None):
+    """Tick for ``seconds``: ``setpoint(t_s)`` a Setpoint (or None), ``thrust(t_s)`` the propeller's, t from ``t0_ns``."""
+    t0_ns = rig.now_ns if t0_ns is None else t0_ns
+    end = rig.now_ns + int(seconds * 1e9)
+    outs = []
+    while rig.now_ns < end:
+        t_s = (rig.now_ns - t0_ns) / 1e9
+        if thrust is not None:
+            rig.sim.set_thrust(thrust(t_s))
+        outs.append(rig.tick(setpoint(t_s)))
+    return outs
+
+
+def demo(rig, t0_ns):
+    src = demo_script()
+    return lambda t_s: src.at(t_s % src.duration_s, rig.now_ns)
+
+
+def sweep(rig, axis: str = "alpha"):
+    """A 12° sweep at 0.75 Hz (57°/s, 266°/s², within the default limits) about one axis: α moves leg 1 at up to
+    55 mm/s (legs 2 and 3 at half that), β legs 2 and 3 (leg 1 hardly); a moving leg reverses every 0.67 s."""
+    w = 2 * math.pi * 0.75
+
+    def at(t_s: float) -> Setpoint:
+        x = math.radians(12.0) * math.sin(w * t_s)
+        return Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", x if axis == "alpha" else 0.0, x if axis == "beta" else 0.0)
+
+    return at
+
+
+def raised(outs, kind):
+    return [(o.status, e) for o in outs for e in o.events if isinstance(e, FaultRaised) and e.kind == kind]
+
+
+def load_kinds(outs):
+    return {
+        (e.kind, e.leg)
+        for o in outs
+        for e in o.events
+        if isinstance(e, FaultRaised) and e.kind in (FaultKind.DUCT_FOULING, FaultKind.LEG_FRICTION)
+    }
+
+
+def test_report_is_offered_for_the_load_faults_only():
+    cfg = load_config()
+    assert cfg.control.fault_actions.duct_fouling == FaultAction.REPORT  # the defaults: report only
+    assert cfg.control.fault_actions.leg_friction == FaultAction.REPORT
+    held = load_config(overrides={"control": {"fault_actions": {"leg_friction": "hold", "duct_fouling": "disable"}}})
+    assert held.control.fault_actions.for_kind(FaultKind.LEG_FRICTION) == FaultAction.HOLD
+    assert held.control.fault_actions.for_kind(FaultKind.DUCT_FOULING) == FaultAction.DISABLE
+    with pytest.raises(ConfigError, match=r"control\.fault_actions\.silent: 'report' is not one of 'hold', 'disable'"):
+        load_config(overrides={"control": {"fault_actions": {"silent": "report"}}})
+    with pytest.raises(ConfigError, match=r"control\.fouling_tolerance_n"):
+        load_config(overrides={"control": {"fouling_tolerance_n": 0.0}})
+
+
+ANOMALIES = [
+    ("rope in the duct, 20 N", ExtraLoads(lateral_n=(0.0, 20.0)), "alpha", FaultKind.DUCT_FOULING, None),
+    ("leg 1 Coulomb 30 N", ExtraLoads(coulomb_n=(30.0, 0.0, 0.0)), "alpha", FaultKind.LEG_FRICTION, 0),
+    ("leg 1 viscous 200 N·s/m", ExtraLoads(viscous_nsm=(200.0, 0.0, 0.0)), "alpha", FaultKind.LEG_FRICTION, 0),
+    ("leg 2 viscous 200 N·s/m", ExtraLoads(viscous_nsm=(0.0, 200.0, 0.0)), "beta", FaultKind.LEG_FRICTION, 1),
+    ("leg 3 Coulomb 30 N", ExtraLoads(coulomb_n=(0.0, 0.0, 30.0)), "beta", FaultKind.LEG_FRICTION, 2),
+]
+
+
+@pytest.mark.parametrize("plant", ["matched", "mismatched"])
+@pytest.mark.parametrize("name, extra, axis, kind, leg", ANOMALIES, ids=[a[0] for a in ANOMALIES])
+def test_each_anomaly_is_found_within_1_s_and_attributed(plant, name, extra, axis, kind, leg, capsys):
+    """A sweep that moves the leg concerned at up to 55 mm/s (friction shows only in motion), duct loads at 2.5 m/s
+    and 2 N RMS force noise, the model matched or issue 16.2's mismatch; 8 s to learn, then the anomaly."""
+    sim = {"mismatch": {"force_noise_n": 2.0}} if plant == "matched" else mismatch(1.0)
+    rig = duct_rig(monitor=True, sim=sim).active()
+    t0 = rig.now_ns
+    quiet = fly(rig, 8.0, sweep(rig, axis), t0_ns=t0)
+    assert not load_kinds(quiet)  # nothing before
+    rig.sim.set_extra_loads(extra)
+    outs = fly(rig, 2.0, sweep(rig, axis), t0_ns=t0)
+    found = raised(outs, kind)
+    assert found, f"{name}: not found in 2 s"
+    status, event = found[0]
+    delay_s = (rig.outputs.index(next(o for o in outs if event in o.events)) - rig.outputs.index(outs[0]) + 1) / 200.0
+    with capsys.disabled():
+        print(f"\n[report] {name}, model {plant}: {kind.value} leg {event.leg} after {delay_s:.2f} s ({event.detail})")
+    assert delay_s <= 1.0
+    assert event.leg == leg and event.action == FaultAction.REPORT
+    assert load_kinds(outs) == {(kind, leg)}  # attributed to the one it is, and nothing else
+    assert status.state == ServiceState.ACTIVE  # reported only
+
+
+def test_a_reported_fault_never_holds_or_disables_the_thruster():
+    rig = duct_rig(monitor=True, sim={"mismatch": {"force_noise_n": 2.0}}).active()
+    fly(rig, 4.0, sweep(rig))
+    rig.sim.set_extra_loads(ExtraLoads(lateral_n=(25.0, 0.0)))
+    outs = fly(rig, 4.0, sweep(rig))
+    assert raised(outs, FaultKind.DUCT_FOULING)
+    on = [o for o in outs if any(f.kind == FaultKind.DUCT_FOULING for f in o.status.faults)]
+    assert len(on) > 200  # active for seconds, in the status (MAVLink's failure flags come from there)
+    assert all(o.status.state == ServiceState.ACTIVE and o.group_target_mm is not None for o in on)
+    assert not any(a in (Action.DISABLE, Action.ESTOP) for o in on for _, a in o.controls)
+    est = [o.status.estimate.alpha_deg for o in on]
+    assert max(est) > 10.0 and min(est) < -10.0  # still following the sweep
+
+
+def test_a_load_fault_configured_to_hold_holds():
+    rig = duct_rig(monitor=True, control={"fault_actions": {"duct_fouling": "hold"}}).active()
+    fly(rig, 4.0, sweep(rig))
+    rig.sim.set_extra_loads(ExtraLoads(lateral_n=(25.0, 0.0)))
+    outs = fly(rig, 2.0, sweep(rig))
+    found = raised(outs, FaultKind.DUCT_FOULING)
+    assert found and found[0][1].action == FaultAction.HOLD
+    assert rig.state == ServiceState.HOLD
