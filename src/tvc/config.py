@@ -261,9 +261,9 @@ class FaultActions:
     sensor_stuck: FaultAction
     fk_failure: FaultAction
     bus_error: FaultAction
+    duct_fouling: FaultAction  # the load faults: also ``report`` (the default)
+    leg_friction: FaultAction
     setpoint_timeout: SetpointTimeoutAction
-    duct_fouling: FaultAction = FaultAction.REPORT
-    leg_friction: FaultAction = FaultAction.REPORT
 
     def for_kind(self, kind: FaultKind) -> FaultAction:
         action: FaultAction = getattr(self, kind.value)

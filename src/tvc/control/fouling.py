@@ -272,7 +272,7 @@ def _beyond(theta: np.ndarray, cov: np.ndarray, tolerance: float) -> float:
 def _finding(h: int, sc: Scores) -> Fault:
     if h == DUCT:
         f = sc.lateral_n
-        return Fault(FaultKind.DUCT_FOULING, None, f"lateral {math.hypot(*f):.0f} N at the duct (i {f[0]:.0f}, j {f[1]:.0f})")
+        return Fault(FaultKind.DUCT_FOULING, None, f"lateral {math.hypot(*f):.0f} N (i {f[0]:.0f}, j {f[1]:.0f})")
     return Fault(FaultKind.LEG_FRICTION, h, f"leg {h + 1}: {sc.friction_force_n[h]:.0f} N at {sc.speed_mm_s[h]:.0f} mm/s")
 
 

@@ -6,6 +6,8 @@ service loop does. The simulator adds what the model does not know (``firmware_s
 
 import math
 
+import numpy as np
+
 import pytest
 
 from firmware_sim.plant import ExtraLoads
@@ -150,3 +152,25 @@ def test_a_load_fault_configured_to_hold_holds():
     found = raised(outs, FaultKind.DUCT_FOULING)
     assert found and found[0][1].action == FaultAction.HOLD
     assert rig.state == ServiceState.HOLD
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0], ids=["plus", "minus"])
+def test_no_false_alarm_over_the_demo_with_thrust_steps_noise_and_a_wrong_model(sign, capsys):
+    """Issue 16.4's no-false-alarm case: the demo script (circle, steps, link loss, return) over and over, duct loads at
+    2.5 m/s, thrust steps every 5 s, issue 16.2's mismatch (both corners) with 2 N RMS noise; 130 s of virtual time
+    (10 minutes take about 3 minutes here: over the ~2 minutes a test file may take)."""
+    rig = duct_rig(monitor=True, sim=mismatch(sign)).active()
+    t0 = rig.now_ns
+    outs = fly(rig, 130.0, demo(rig, t0), demo_thrust, t0_ns=t0)
+    assert not load_kinds(outs)
+    scores = np.array([(*r.leg_scores, r.duct_score) for r in rig.loads])
+    threshold = rig.loads[-1].threshold
+    thrust = np.array([r.thrust_n for r in rig.loads])
+    with capsys.disabled():
+        print(
+            f"\n[report] demo 130 s, mismatch {sign:+.0f}: no finding; largest statistics legs "
+            f"{scores[:, :3].max(axis=0).round(1).tolist()}, duct {scores[:, 3].max():.1f}, alarm level {threshold:.1f}; "
+            f"{len(rig.loads)} estimates, thrust {thrust.min():.0f}-{thrust.max():.0f} N"
+        )
+    assert len(rig.loads) >= 0.95 * 50 * 120  # 50 Hz while active (not during the link loss's neutral: it stays active)
+    assert scores.max() < 0.75 * threshold  # with a margin
