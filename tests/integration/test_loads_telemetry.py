@@ -61,3 +61,26 @@ def test_loads_and_a_fouling_event_read_back_from_an_mcap_file(tmp_path):
         f"\n[report] /tvc/loads read back: {len(loads)} messages at {rate_hz:.1f} Hz, lateral j {lateral_j:.1f} N "
         f"for a 25 N rope; the fouling event: {fouled[0]['detail']}"
     )
+
+
+def test_the_service_estimates_at_50_hz_after_the_ticks_work_and_keeps_its_period(tmp_path, capsys):
+    """`tvc run --with-sim --script demo` in this process: the load monitor runs in the loop's thread after each
+    tick's measured work, in the slack before the next deadline; the loop keeps its 5 ms period."""
+    import time
+
+    from tests.support.rig import RunningService
+
+    overrides = {"mavlink": {"enabled": False}, "telemetry": {"zenoh_enabled": False, "record": False}}
+    with RunningService(tmp_path, overrides, script_name="demo") as run:
+        time.sleep(6.0)
+        stats = run.service.stats
+        ticks, late, estimates = stats.ticks, stats.late_ticks, stats.loads_records
+        deferred, work_us, loads_ms = stats.loads_deferred, stats.max_tick_work_ns / 1e3, stats.max_loads_work_ns / 1e6
+    with capsys.disabled():
+        print(
+            f"\n[report] service 6 s: {ticks} ticks, {late} late, {estimates} load estimates "
+            f"({deferred} put off to the next tick's slack), longest estimate {loads_ms:.2f} ms, longest tick work {work_us:.0f} µs"
+        )
+    assert ticks >= 0.95 * 6.0 * 200
+    assert estimates >= 0.9 * 50 * 4.5  # active after about a second; 50 Hz from then on
+    assert late <= 0.03 * ticks  # the in-process simulator shares the interpreter: without the monitor 0-1 of 1600

@@ -106,13 +106,14 @@ class ResidualMap:
         v = min(max((tilt[1] + self._origin) / self._step, 0.0), self._n - 1.000001)
         return int(u), int(v), u - int(u), v - int(v)
 
-    def lookup(self, tilt: tuple[float, float]) -> np.ndarray:
-        """The learned lateral residual at a tilt (0 where nothing was learned)."""
-        i, j, fu, fv = self._cell(tilt)
+    def lookup(self, tilts: np.ndarray) -> np.ndarray:
+        """The learned lateral residual at each tilt (K, 2) → (K, 2); 0 where nothing was learned."""
+        u = np.clip((tilts + self._origin) / self._step, 0.0, self._n - 1.000001)
+        ij = u.astype(int)
+        f = u - ij
+        i, j, fu, fv = ij[:, 0], ij[:, 1], f[:, 0, None], f[:, 1, None]
         m = self.mean
-        return (
-            (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j] + (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
-        )
+        return (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j] + (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
 
     def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
         i, j, fu, fv = self._cell(tilt)
@@ -128,6 +129,7 @@ class FoulingDetector:
     def __init__(self, settings: DetectorSettings = DetectorSettings()) -> None:
         self.s = settings
         self.window: deque[LoadEstimate] = deque()
+        self._rows: deque[tuple[float, ...]] = deque()  # the window's estimates as numbers (``_row``)
         self.map = ResidualMap(settings)
         self.threshold = float(chdtri(2, settings.false_alarm))  # chi2.isf without scipy.stats's 0.9 s import
         self.findings: dict[int, Fault] = {}
@@ -138,33 +140,36 @@ class FoulingDetector:
     def reset(self) -> None:
         """Forget the window (not the map, nor the findings: a fouled duct stays fouled while the thruster is held)."""
         self.window.clear()
+        self._rows.clear()
         self._agree = 0
 
     def update(self, est: LoadEstimate) -> Scores:
         s = self.s
         self.window.append(est)
+        self._rows.append(_row(est))
         while self.window[0].stamp_ns < est.stamp_ns - s.window_s * NS_PER_S:
             self.window.popleft()
+            self._rows.popleft()
         window = list(self.window)
         if est.stamp_ns - window[0].stamp_ns < s.min_window_s * NS_PER_S:
             return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
-        scores = self._test(window, [self.map.lookup(e.tilt_rad) for e in window])
+        scores = self._test(window)
         self._decide(est.stamp_ns, scores)
         if not self.findings and est.accel_rad_s2 < s.map_accel_max_rad_s2:
             self.map.learn(est.tilt_rad, est.lateral_n)
         return scores
 
-    def _test(self, window: list[LoadEstimate], residual: list[np.ndarray]) -> Scores:
+    def _test(self, window: list[LoadEstimate]) -> Scores:
         s = self.s
         K = len(window)
+        rows = np.array(self._rows)  # (K, 21), packed once per estimate (``_row``)
         # y_k = (thrust, lateral beyond the learned residual); σ grows with the tilt acceleration (inertia)
-        y = np.array([(e.thrust_n, *(np.asarray(e.lateral_n) - r)) for e, r in zip(window, residual)])  # (K, 3)
-        acc = np.array([e.accel_rad_s2 for e in window])
-        sig = np.array([(e.thrust_sigma_n, *e.lateral_sigma_n) for e in window])
-        sig = np.hypot(np.maximum(sig, s.sigma_floor_n), s.accel_sigma_n_s2 * acc[:, None])
+        y = rows[:, 0:3].copy()
+        y[:, 1:] -= self.map.lookup(rows[:, 19:21])
+        sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
         wt = 1.0 / sig**2
-        G = np.array([[(e.thrust_per_leg[i], *e.lateral_per_leg[i]) for i in range(3)] for e in window])  # (K, leg, 3)
-        v = np.array([e.leg_rate_mm_s for e in window])  # (K, 3)
+        v = rows[:, 7:10]  # (K, 3)
+        G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j))
         sign = np.tanh(v / s.sign_speed_mm_s)
         ones, zeros = np.ones(K), np.zeros(K)
         # nuisance: the thrust's level, and a step wherever it jumps between two estimates (the autopilot's
@@ -256,6 +261,20 @@ class FoulingDetector:
         return tuple(self.findings[h] for h in sorted(self.findings))
 
 
+def _row(e: LoadEstimate) -> tuple[float, ...]:
+    """(T, f_i, f_j, their σ, |tilt accel|, L̇ ×3, per leg (thrust, lateral i, lateral j) per N ×3, α, β)."""
+    return (
+        e.thrust_n,
+        *e.lateral_n,
+        e.thrust_sigma_n,
+        *e.lateral_sigma_n,
+        e.accel_rad_s2,
+        *e.leg_rate_mm_s,
+        *(x for i in range(3) for x in (e.thrust_per_leg[i], *e.lateral_per_leg[i])),
+        *e.tilt_rad,
+    )
+
+
 def _beyond(theta: np.ndarray, cov: np.ndarray, tolerance: float) -> float:
     """The chi-square distance of θ from the ball of radius ``tolerance`` (0 inside), in cov's metric: the
     distance to the ball's nearest point along θ."""
@@ -277,13 +296,16 @@ def _finding(h: int, sc: Scores) -> Fault:
 
 
 class LoadMonitor:
-    """The estimator and the detector behind one interface for the service loop: ``push`` every tick (a few µs),
-    ``step`` when it says one is due (about 1 ms, outside the tick); ``findings`` go into the next tick."""
+    """The estimator and the detector behind one interface for the service loop: ``push`` every tick (a few µs);
+    while it says there is work, ``step`` does one half of it per tick (outside the tick's work): the estimate
+    (about 1 ms, the model), then the detector's test (about 0.6 ms) and the record. ``findings`` go into the
+    next tick."""
 
     def __init__(self, cfg: Config, settings: DetectorSettings | None = None) -> None:
         self.estimator = LoadEstimator(cfg)
         self.detector = FoulingDetector(settings or DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n))
         self.due = False
+        self._estimate: LoadEstimate | None = None  # made, not tested yet
 
     def push(self, now_ns: int, status: TickStatus) -> bool:
         """The tick's FK pose and measured forces, while active (else the window starts again); True: ``step``."""
@@ -292,17 +314,21 @@ class LoadMonitor:
             if self.estimator.samples:
                 self.estimator.reset()
                 self.detector.reset()
-            self.due = False
+            self.due, self._estimate = False, None
             return False
         if self.estimator.push(now_ns, math.radians(e.alpha_deg), math.radians(e.beta_deg), e.p_mm[2], f):
             self.due = True
-        return self.due
+        return self.due or self._estimate is not None
 
     def step(self) -> LoadsRecord | None:
-        if not self.due:
+        """One half of the work: the estimate if one is due, else the test of the one made; the record after the test."""
+        if self.due:
+            self.due = False
+            self._estimate = self.estimator.estimate()
             return None
-        self.due = False
-        est = self.estimator.estimate()
+        est, self._estimate = self._estimate, None
+        if est is None:
+            return None
         sc = self.detector.update(est)
         return LoadsRecord(
             est.stamp_ns,

@@ -45,9 +45,9 @@ from tvc.io.records import to_json
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
-# the load monitor's estimate (about 1 ms) runs after a tick's work only if this much of the period is left
-# before the next deadline; otherwise it waits for the next tick's slack (its window's samples are kept)
-_LOADS_SLACK_NS = 2_500_000
+# the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), runs after a tick's
+# work only if this much of the period is left before the next deadline; otherwise it waits for the next tick's slack
+_LOADS_SLACK_NS = 2_000_000
 
 
 class RequestBox:
@@ -95,9 +95,9 @@ class LoopStats:
     tick_work_ns: int = 0
     max_tick_work_ns: int = 0
     recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
-    loads_estimates: int = 0
-    loads_deferred: int = 0  # estimates put off to the next tick's slack
-    loads_work_ns: int = 0
+    loads_records: int = 0  # load estimates made and tested (50 Hz)
+    loads_deferred: int = 0  # halves of that work put off to the next tick's slack
+    loads_work_ns: int = 0  # the last half's time
     max_loads_work_ns: int = 0
 
     def view(self) -> LoopView:
@@ -216,7 +216,7 @@ class Service:
                 return 0
 
     def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> None:
-        """Feed the load monitor; make its estimate in the slack before the next deadline, outside the tick's work."""
+        """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's work."""
         assert self.loads is not None
         if not self.loads.push(now, status):
             return
@@ -231,9 +231,9 @@ class Service:
             return
         self.stats.loads_work_ns = work = time.monotonic_ns() - start
         self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
-        self.stats.loads_estimates += 1
         if record is None:
             return
+        self.stats.loads_records += 1
         for sink in self.load_sinks:
             try:
                 sink(record, now)
