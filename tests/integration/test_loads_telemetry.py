@@ -78,8 +78,9 @@ def test_the_service_estimates_at_50_hz_after_the_ticks_work_and_keeps_its_perio
         deferred, work_us, loads_ms = stats.loads_deferred, stats.max_tick_work_ns / 1e3, stats.max_loads_work_ns / 1e6
     with capsys.disabled():
         print(
-            f"\n[report] service 6 s: {ticks} ticks, {late} late, {estimates} load estimates "
-            f"({deferred} put off to the next tick's slack), longest estimate {loads_ms:.2f} ms, longest tick work {work_us:.0f} µs"
+            f"\n[report] service 6 s: {ticks} ticks, {late} late, {estimates} load records "
+            f"({deferred} halves put off to the next tick's slack), longest half {loads_ms:.2f} ms, "
+            f"longest tick work {work_us:.0f} µs"
         )
     assert ticks >= 0.95 * 6.0 * 200
     assert estimates >= 0.9 * 50 * 4.5  # active after about a second; 50 Hz from then on

@@ -397,7 +397,9 @@ def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_o
     texts = [m.text for m in of(msgs, "STATUSTEXT")]
     assert texts == ["TVC duct fouled: lateral 21 N (i 0, j 21)"]
     assert of(msgs, "STATUSTEXT")[0].severity == mav.MAV_SEVERITY_WARNING
-    flagged = [m for m in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS") if m.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR]
+    flagged = [
+        m for m in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS") if m.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    ]
     assert flagged
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.5) and yaw == pytest.approx(4.0, abs=0.5)  # reported only: still tracking

@@ -113,7 +113,9 @@ class ResidualMap:
         f = u - ij
         i, j, fu, fv = ij[:, 0], ij[:, 1], f[:, 0, None], f[:, 1, None]
         m = self.mean
-        return (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j] + (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
+        out: np.ndarray = (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j]
+        out += (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
+        return out
 
     def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
         i, j, fu, fv = self._cell(tilt)
@@ -238,12 +240,12 @@ class FoulingDetector:
         self._last_best = sc.best
         confirmed = sc.best is not None and self._agree >= s.confirm
         legs = [h for h in self.findings if h != DUCT]
-        if confirmed and sc.best != DUCT and not legs:
+        if confirmed and sc.best is not None and sc.best != DUCT and not legs:
             # one leg at a time (a leg that sticks jerks the platform, and the others' forces follow their speeds);
             # its friction made the lateral load a duct finding may have been raised for: that one is withdrawn
             self.findings.pop(DUCT, None)
             self._quiet_since.pop(DUCT, None)
-            self.findings[sc.best] = _finding(sc.best, sc)  # type: ignore[arg-type]
+            self.findings[sc.best] = _finding(sc.best, sc)
         elif confirmed and sc.best == DUCT and not self.findings:
             self.findings[DUCT] = _finding(DUCT, sc)
         all_z = (*sc.leg_scores, sc.duct_score)

@@ -7,7 +7,6 @@ service loop does. The simulator adds what the model does not know (``firmware_s
 import math
 
 import numpy as np
-
 import pytest
 
 from firmware_sim.plant import ExtraLoads
