@@ -108,6 +108,7 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     assert rates["auv/tvc/state"] == pytest.approx(20.0, abs=3.0)
     assert rates["auv/tvc/legs"] == pytest.approx(20.0, abs=3.0) and rates["auv/tvc/tf"] == pytest.approx(20.0, abs=3.0)
     assert rates["auv/tvc/setpoints"] == pytest.approx(50.0, abs=8.0)  # the local script plays at 50 Hz
+    assert rates["auv/tvc/loads"] == pytest.approx(50.0, abs=8.0)  # every load estimate (tvc.Loads)
     assert 2 <= rates["auv/tvc/counters"] * 3 <= 4
     state = json.loads(snapshot["auv/tvc/state"][-1][1])
     assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state
