@@ -298,7 +298,7 @@ class ControlConfig:
     feedforward_offset_max_mm: float
     feedforward_step_max_mm: float
     fault_actions: FaultActions
-    load_monitor: bool = True
+    load_monitor: bool = False
     fouling_tolerance_n: float = 10.0
 
 
@@ -577,7 +577,7 @@ def _control(t: _Table) -> ControlConfig:
         feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
         feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
-        load_monitor=t.boolean("load_monitor", True),
+        load_monitor=t.boolean("load_monitor", False),
         fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
     )
     t.finish()

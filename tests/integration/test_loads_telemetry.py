@@ -70,7 +70,11 @@ def test_the_service_estimates_at_50_hz_after_the_ticks_work_and_keeps_its_perio
 
     from tests.support.rig import RunningService
 
-    overrides = {"mavlink": {"enabled": False}, "telemetry": {"zenoh_enabled": False, "record": False}}
+    overrides = {
+        "mavlink": {"enabled": False},
+        "telemetry": {"zenoh_enabled": False, "record": False},
+        "control": {"load_monitor": True},
+    }
     with RunningService(tmp_path, overrides, script_name="demo") as run:
         time.sleep(6.0)
         stats = run.service.stats

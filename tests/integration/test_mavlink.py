@@ -382,17 +382,26 @@ def test_tvc_run_process_with_mavlink_override(tmp_path):
         ap.close()
 
 
-def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(device):
+@pytest.fixture
+def monitored(tmp_path):
+    """The device with the load monitor on (``control.load_monitor`` is off by default)."""
+    d = Device(tmp_path)
+    d.overrides["control"] = {"load_monitor": True}
+    with d:
+        yield d
+
+
+def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored):
     """The load monitor's finding (here put into its detector, as it would find a rope: tests/unit/control/test_fouling.py
     finds them in virtual time) reaches MAVLink: a STATUSTEXT and MOTOR_ERROR while it lasts; the thruster stays active."""
     from tvc.control.status import Fault
     from tvc.faults import FaultKind
 
-    ap = Autopilot(device.port)
+    ap = Autopilot(monitored.port)
     discover(ap)
     ap.collect(1.5, every=lambda: ap.set_attitude(6.0, 4.0))
-    assert device.service.loads is not None
-    device.service.loads.detector.findings[3] = Fault(FaultKind.DUCT_FOULING, None, "lateral 21 N (i 0, j 21)")
+    assert monitored.service.loads is not None
+    monitored.service.loads.detector.findings[3] = Fault(FaultKind.DUCT_FOULING, None, "lateral 21 N (i 0, j 21)")
     msgs = ap.collect(1.0, every=lambda: ap.set_attitude(6.0, 4.0))
     texts = [m.text for m in of(msgs, "STATUSTEXT")]
     assert texts == ["TVC duct fouled: lateral 21 N (i 0, j 21)"]
@@ -403,7 +412,7 @@ def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_o
     assert flagged
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.5) and yaw == pytest.approx(4.0, abs=0.5)  # reported only: still tracking
-    assert device.service.status().state.value == "active"
+    assert monitored.service.status().state.value == "active"
     # nothing in the duct really: the detector's test stays quiet, and after its clear time the finding is withdrawn
     msgs = ap.collect(4.0, every=lambda: ap.set_attitude(6.0, 4.0))
     last = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]

@@ -64,7 +64,8 @@ class Service(RunningService):
             "record_dir": str(tmp_path / "rec"),
             **telemetry,
         }
-        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}}, script_name="circle")
+        overrides = {"telemetry": tel, "mavlink": {"enabled": False}, "control": {"load_monitor": True}}
+        super().__init__(tmp_path, overrides, script_name="circle")
 
 
 @pytest.fixture

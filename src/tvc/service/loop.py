@@ -7,12 +7,15 @@ the end of the work (which is also where the next wait starts); the counters of 
 at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record built once
 per tick from the core's (``dataclasses.replace`` with the loop's parts); nothing changes it afterwards.
 A tick that starts more than one period after its deadline is late and counted; after five periods of
-delay the schedule restarts from now instead of trying to catch up.
+delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``, the load
+monitor (``tvc.control.fouling``) is fed every tick and does half of its 50 Hz work after the tick's measured
+work, in the slack before the next deadline (docs/model-in-the-loop.md, "In the service").
 """
 
 from __future__ import annotations
 
 import queue
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -48,6 +51,10 @@ _COUNTERS_HZ = 20.0
 # the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), runs after a tick's
 # work only if this much of the period is left before the next deadline; otherwise it waits for the next tick's slack
 _LOADS_SLACK_NS = 2_000_000
+# numpy's linear algebra releases the GIL for each LAPACK call; getting it back waits for the thread that took it
+# (MAVLink, Zenoh, Foxglove, an in-process simulator) for up to the interpreter's switch interval (5 ms) each
+# time, so the monitor's half could take tens of ms and make the next tick late: the interval is cut to this
+_SWITCH_INTERVAL_S = 0.0001
 
 
 class RequestBox:
@@ -153,6 +160,8 @@ class Service:
         return None if out is None else out.status
 
     def run(self, duration_s: float | None = None) -> int:
+        if self.loads is not None:
+            sys.setswitchinterval(_SWITCH_INTERVAL_S)
         period = self.stats.period_ns
         start = time.monotonic_ns()
         end = None if duration_s is None else start + int(duration_s * 1e9)
