@@ -1,5 +1,6 @@
 """The gimbal device over real UDP on loopback, with a pymavlink "autopilot" (and MAVProxy as a ground station)."""
 
+import json
 import math
 import os
 import shutil
@@ -391,7 +392,7 @@ def monitored(tmp_path):
         yield d
 
 
-def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored):
+def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored, tmp_path):
     """The load monitor's finding (here put into its detector, as it would find a rope: tests/unit/control/test_fouling.py
     finds them in virtual time) reaches MAVLink: a STATUSTEXT and MOTOR_ERROR while it lasts; the thruster stays active."""
     from tvc.control.status import Fault
@@ -413,6 +414,9 @@ def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_o
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.5) and yaw == pytest.approx(4.0, abs=0.5)  # reported only: still tracking
     assert monitored.service.status().state.value == "active"
+    logged = [json.loads(line) for line in (tmp_path / "tvc.log").read_text().splitlines() if "duct_fouling" in line]
+    fault = next(e for e in logged if e.get("event") == "fault")
+    assert fault["kind"] == "duct_fouling" and fault["action"] == "report" and fault["level"] == "warning"
     # nothing in the duct really: the detector's test stays quiet, and after its clear time the finding is withdrawn
     msgs = ap.collect(4.0, every=lambda: ap.set_attitude(6.0, 4.0))
     last = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
