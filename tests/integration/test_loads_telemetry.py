@@ -88,4 +88,4 @@ def test_the_service_estimates_at_50_hz_after_the_ticks_work_and_keeps_its_perio
         )
     assert ticks >= 0.95 * 6.0 * 200
     assert estimates >= 0.9 * 50 * 4.5  # active after about a second; 50 Hz from then on
-    assert late <= 0.03 * ticks  # the in-process simulator shares the interpreter: without the monitor 0-1 of 1600
+    assert late <= 0.01 * ticks  # the in-process simulator shares the interpreter: without the monitor 0-4 of 1600

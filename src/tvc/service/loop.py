@@ -15,7 +15,6 @@ work, in the slack before the next deadline (docs/model-in-the-loop.md, "In the 
 from __future__ import annotations
 
 import queue
-import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -51,10 +50,6 @@ _COUNTERS_HZ = 20.0
 # the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), runs after a tick's
 # work only if this much of the period is left before the next deadline; otherwise it waits for the next tick's slack
 _LOADS_SLACK_NS = 2_000_000
-# numpy's linear algebra releases the GIL for each LAPACK call; getting it back waits for the thread that took it
-# (MAVLink, Zenoh, Foxglove, an in-process simulator) for up to the interpreter's switch interval (5 ms) each
-# time, so the monitor's half could take tens of ms and make the next tick late: the interval is cut to this
-_SWITCH_INTERVAL_S = 0.0001
 
 
 class RequestBox:
@@ -160,8 +155,6 @@ class Service:
         return None if out is None else out.status
 
     def run(self, duration_s: float | None = None) -> int:
-        if self.loads is not None:
-            sys.setswitchinterval(_SWITCH_INTERVAL_S)
         period = self.stats.period_ns
         start = time.monotonic_ns()
         end = None if duration_s is None else start + int(duration_s * 1e9)
@@ -218,36 +211,38 @@ class Service:
             work_end = time.monotonic_ns()
             self.stats.tick_work_ns = work = work_end - now
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
-            if self.loads is not None:
-                self._loads(now, out.status, deadline + period)
+            if self.loads is not None and self._loads(now, out.status, deadline + period):
+                work_end = time.monotonic_ns()  # the next wait starts after the monitor's half, outside the tick's work
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
 
-    def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> None:
-        """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's work."""
+    def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> bool:
+        """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's
+        work. True when it worked (and read the clock): the wait for the next deadline starts later."""
         assert self.loads is not None
         if not self.loads.push(now, status):
-            return
+            return False
         start = time.monotonic_ns()
         if next_deadline_ns - start < _LOADS_SLACK_NS:
             self.stats.loads_deferred += 1
-            return
+            return True
         try:
             record = self.loads.step()
         except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
             self.log.limited("loads_failed", "loads_failed", level="error", error=repr(exc))
-            return
+            return True
         self.stats.loads_work_ns = work = time.monotonic_ns() - start
         self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
         if record is None:
-            return
+            return True
         self.stats.loads_records += 1
         for sink in self.load_sinks:
             try:
                 sink(record, now)
             except Exception as exc:  # as the status sinks
                 self.log.event("sink_failed", level="error", error=repr(exc))
+        return True
 
     def _counters(self) -> tuple[Rejected, IoCounts | None]:
         rejected = Rejected(
