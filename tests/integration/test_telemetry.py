@@ -64,7 +64,8 @@ class Service(RunningService):
             "record_dir": str(tmp_path / "rec"),
             **telemetry,
         }
-        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}}, script_name="circle")
+        overrides = {"telemetry": tel, "mavlink": {"enabled": False}, "control": {"load_monitor": True}}
+        super().__init__(tmp_path, overrides, script_name="circle")
 
 
 @pytest.fixture
@@ -108,6 +109,7 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     assert rates["auv/tvc/state"] == pytest.approx(20.0, abs=3.0)
     assert rates["auv/tvc/legs"] == pytest.approx(20.0, abs=3.0) and rates["auv/tvc/tf"] == pytest.approx(20.0, abs=3.0)
     assert rates["auv/tvc/setpoints"] == pytest.approx(50.0, abs=8.0)  # the local script plays at 50 Hz
+    assert rates["auv/tvc/loads"] == pytest.approx(50.0, abs=8.0)  # every load estimate (tvc.Loads)
     assert 2 <= rates["auv/tvc/counters"] * 3 <= 4
     state = json.loads(snapshot["auv/tvc/state"][-1][1])
     assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state

@@ -7,7 +7,9 @@ the end of the work (which is also where the next wait starts); the counters of 
 at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record built once
 per tick from the core's (``dataclasses.replace`` with the loop's parts); nothing changes it afterwards.
 A tick that starts more than one period after its deadline is late and counted; after five periods of
-delay the schedule restarts from now instead of trying to catch up.
+delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``, the load
+monitor (``tvc.control.fouling``) is fed every tick and does half of its 50 Hz work after the tick's measured
+work, in the slack before the next deadline (docs/model-in-the-loop.md, "In the service").
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from tvc.config import Config
+from tvc.control.fouling import LoadMonitor
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox
 from tvc.control.status import (
@@ -27,6 +30,7 @@ from tvc.control.status import (
     Counts,
     Event,
     IoCounts,
+    LoadsRecord,
     LoopView,
     Rejected,
     ServiceState,
@@ -41,7 +45,11 @@ from tvc.io.notify import Notifier
 from tvc.io.records import to_json
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
+LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
+# the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), runs after a tick's
+# work only if this much of the period is left before the next deadline; otherwise it waits for the next tick's slack
+_LOADS_SLACK_NS = 2_000_000
 
 
 class RequestBox:
@@ -89,6 +97,10 @@ class LoopStats:
     tick_work_ns: int = 0
     max_tick_work_ns: int = 0
     recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
+    loads_records: int = 0  # load estimates made and tested (50 Hz)
+    loads_deferred: int = 0  # halves of that work put off to the next tick's slack
+    loads_work_ns: int = 0  # the last half's time
+    max_loads_work_ns: int = 0
 
     def view(self) -> LoopView:
         return LoopView(
@@ -120,6 +132,10 @@ class Service:
         self.notifier = notifier or Notifier({})
         self.requests = requests or RequestBox()
         self.sinks: list[Sink] = []
+        # thrust and lateral load, fouling and friction (tvc.control.fouling): fed every tick, estimating at
+        # 50 Hz in the slack after the tick's work; its findings are faults of the next tick
+        self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
+        self.load_sinks: list[LoadsSink] = []
         self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
         # adapters' rejected-input counters by ``Rejected`` field (``mavlink``), and the telemetry consumers'
         # counters by ``IoCounts`` field (``recorder``, ``zenoh``): each a function returning that field's value
@@ -179,6 +195,7 @@ class Service:
                 self.requests.take(),
                 self.actuators.bus_ok(now),
                 self.actuators.state.gains(),
+                () if self.loads is None else self.loads.findings,
             )
             out = self.core.tick(inp)
             self.actuators.send(self.actuators.state.frames_for(out), now)
@@ -194,9 +211,38 @@ class Service:
             work_end = time.monotonic_ns()
             self.stats.tick_work_ns = work = work_end - now
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
+            if self.loads is not None and self._loads(now, out.status, deadline + period):
+                work_end = time.monotonic_ns()  # the next wait starts after the monitor's half, outside the tick's work
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
+
+    def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> bool:
+        """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's
+        work. True when it worked (and read the clock): the wait for the next deadline starts later."""
+        assert self.loads is not None
+        if not self.loads.push(now, status):
+            return False
+        start = time.monotonic_ns()
+        if next_deadline_ns - start < _LOADS_SLACK_NS:
+            self.stats.loads_deferred += 1
+            return True
+        try:
+            record = self.loads.step()
+        except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
+            self.log.limited("loads_failed", "loads_failed", level="error", error=repr(exc))
+            return True
+        self.stats.loads_work_ns = work = time.monotonic_ns() - start
+        self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
+        if record is None:
+            return True
+        self.stats.loads_records += 1
+        for sink in self.load_sinks:
+            try:
+                sink(record, now)
+            except Exception as exc:  # as the status sinks
+                self.log.event("sink_failed", level="error", error=repr(exc))
+        return True
 
     def _counters(self) -> tuple[Rejected, IoCounts | None]:
         rejected = Rejected(
