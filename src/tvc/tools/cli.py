@@ -276,7 +276,7 @@ def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.io.recorder import ReviewError, read
-    from tvc.tools.review import plot, render_text, summarize, write_csv
+    from tvc.tools.review import plots, render_text, summarize, write_csv
 
     try:
         rec = read(list(args.files))
@@ -285,8 +285,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
         return EXIT_USAGE
     summary = summarize(rec)
     if args.plot:
-        plot(rec, args.plot, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
-        summary["plot"] = str(args.plot)
+        written = plots(rec, args.plot, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
+        summary.update({k: str(v) for k, v in written.items()})
     if args.csv:
         summary["csv"] = [str(p) for p in write_csv(rec, args.csv)]
     if args.layout_png:
@@ -301,6 +301,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
         print(render_text(summary))
         if args.plot:
             print(f"plot: {args.plot}")
+        if "plot_steps" in summary:
+            print(f"step responses plot: {summary['plot_steps']}")
     return 0
 
 

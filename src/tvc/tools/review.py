@@ -10,7 +10,9 @@ recordings (nulls, per-leg lists with null entries, flat setpoint counters) alik
 from __future__ import annotations
 
 import csv
+import itertools
 import math
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +20,7 @@ from tvc.control.status import ServiceState
 from tvc.io.recorder import Recording
 from tvc.protocol.codec import FirmwareState
 from tvc.tools.plotting import pyplot
+from tvc.tools.step_response import StepResponse, StepRule, TiltSeries, find_steps
 
 _LEG_COLORS = ("tab:blue", "tab:orange", "tab:green")
 
@@ -58,6 +61,8 @@ def summarize(rec: Recording) -> dict[str, Any]:
         for t, e in rec.messages.get("/tvc/events", [])
     ]
     last = states[-1][1] if states else {}
+    steps, source = step_responses(rec)
+    periods = sorted(b[0] - a[0] for a, b in itertools.pairwise(states))
     return {
         "files": [str(p) for p in rec.paths],
         "closed": rec.closed,
@@ -71,7 +76,60 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "rejected": last.get("rejected", {}),
         "loop": last.get("loop", {}),
         "final_state": last.get("state"),
+        "step_response": {
+            "rule": asdict(STEP_RULE),
+            "setpoint_source": source,
+            "state_period_s": periods[len(periods) // 2] / 1e9 if periods else None,
+            "steps": [{k: v for k, v in asdict(step).items() if k != "trace"} for step in steps],
+        },
     }
+
+
+STEP_RULE = StepRule()
+_NAN2 = (math.nan, math.nan)
+
+
+def _tilt(d: dict[str, Any] | None) -> tuple[float, float]:
+    return (d.get("alpha_deg", math.nan), d.get("beta_deg", math.nan)) if d else _NAN2
+
+
+def _series_of(samples: list[tuple[float, tuple[float, float]]]) -> TiltSeries:
+    return TiltSeries(tuple(t for t, _ in samples), tuple(v[0] for _, v in samples), tuple(v[1] for _, v in samples))
+
+
+def step_series(rec: Recording) -> tuple[TiltSeries, TiltSeries, TiltSeries, str]:
+    """The raw setpoint, the limited setpoint and the estimate, in seconds since the first state message.
+
+    The raw setpoint is every angle setpoint as received (/tvc/setpoints, with a gap wherever none came for
+    the setpoint timeout) when the recording has them, else the state's setpoint while fresh. The name of
+    the source comes last."""
+    states = rec.messages.get("/tvc/state", [])
+    t0 = states[0][0] if states else 0
+    timeout_s = states[0][1].get("setpoint_timeout_s", 0.5) if states else 0.5
+    limited = _series_of([((t - t0) / 1e9, _tilt(s.get("limited"))) for t, s in states])
+    estimate = _series_of([((t - t0) / 1e9, _tilt(s.get("estimate"))) for t, s in states])
+    received = rec.messages.get("/tvc/setpoints", [])
+    raw: list[tuple[float, tuple[float, float]]] = []
+    if received:
+        for t, sp in received:
+            t_s = (t - t0) / 1e9
+            if raw and t_s - raw[-1][0] > timeout_s:
+                raw.append((raw[-1][0] + timeout_s, _NAN2))  # the setpoint went stale here
+            mode = sp.get("mode")
+            raw.append((t_s, _tilt(sp) if mode == "angle" else (0.0, 0.0) if mode == "neutral" else _NAN2))
+        return _series_of(raw), limited, estimate, "/tvc/setpoints"
+    for t, s in states:
+        sp = s.get("setpoint") or {}
+        fresh = s.get("setpoint_fresh") and sp.get("mode", "angle") in ("angle", "neutral")
+        value = (0.0, 0.0) if sp.get("mode") == "neutral" else _tilt(sp)
+        raw.append(((t - t0) / 1e9, value if fresh else _NAN2))
+    return _series_of(raw), limited, estimate, "/tvc/state"
+
+
+def step_responses(rec: Recording) -> tuple[list[StepResponse], str]:
+    """The recording's tilt steps and their figures (tvc.tools.step_response), and the setpoints' source."""
+    raw, limited, estimate, source = step_series(rec)
+    return find_steps(raw, limited, estimate, STEP_RULE), source
 
 
 def render_text(summary: dict[str, Any]) -> str:
@@ -104,6 +162,7 @@ def render_text(summary: dict[str, Any]) -> str:
             lines.append(f"  {e['t_s']:8.3f} s  {e['event']} {e.get('kind')}{where} {e.get('detail', '')}".rstrip())
     flat = {k: v for k, v in _flat(summary["rejected"]).items() if v and not k.split(".")[-1].startswith(_NOT_REJECTED)}
     lines.append("rejected inputs: " + (", ".join(f"{k} {v}" for k, v in sorted(flat.items())) or "none"))
+    lines.extend(_render_steps(summary["step_response"]))
     loop = summary["loop"]
     if loop:
         lines.append(
@@ -114,6 +173,34 @@ def render_text(summary: dict[str, Any]) -> str:
 
 
 _NOT_REJECTED = ("accepted", "superseded", "signed_ok")
+
+
+def _s(value: float | None) -> str:
+    return "—" if value is None else f"{value:.2f} s"
+
+
+def _render_steps(sr: dict[str, Any]) -> list[str]:
+    rule, steps = sr["rule"], sr["steps"]
+    period = sr["state_period_s"]
+    lines = [
+        f"step responses: {len(steps)} (a setpoint jump > {rule['jump_min_deg']:g}° held ≥ {rule['hold_min_s']:g} s, "
+        f"from {sr['setpoint_source']}; estimate sampled every {1e3 * period:.0f} ms)"
+        if period
+        else f"step responses: {len(steps)}"
+    ]
+    for st in steps:
+        to = st["final_deg"]
+        settle = "  ".join(
+            f"within {x['band_deg']:g}°: {_s(x['from_setpoint_s'])} / {_s(x['from_limited_s'])}" for x in st["settling"]
+        )
+        err = st["error_after_deg"]
+        lines.append(
+            f"  {st['t_s']:8.3f} s  {st['size_deg']:5.1f}° to ({to[0]:.1f}°, {to[1]:.1f}°): "
+            f"overshoot {st['overshoot_deg']:.2f}° ({st['overshoot_pct']:.1f} %), rise {_s(st['rise_s'])}, "
+            f"limited arrives {_s(st['limited_arrival_s'])}; settled (from the setpoint / from the limited) {settle}; "
+            f"largest error from {rule['error_after_s']:g} s after the arrival " + ("—" if err is None else f"{err:.2f}°")
+        )
+    return lines
 
 
 def _flat(counts: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -222,6 +309,130 @@ def write_csv(rec: Recording, directory: Path) -> list[Path]:
             )
     out.append(events)
     return out
+
+
+def plot_steps(steps: list[StepResponse], path: Path, title: str = "") -> Path:
+    """Each step's error overlaid: along the step against the time since the setpoint jumped, and the
+    tilt error against the time since the limited setpoint arrived, with the settling bands."""
+    plt = pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(10, 8))
+    for st in steps:
+        tr = st.trace
+        label = (
+            f"{st.t_s:.1f} s: {st.size_deg:.1f}° to ({st.final_deg[0]:.0f}°, {st.final_deg[1]:.0f}°), "
+            f"overshoot {st.overshoot_deg:.2f}°"
+        )
+        (line,) = axes[0].plot(tr.t_s, tr.along_deg, lw=1, label=label)
+        axes[0].axvline(st.limited_arrival_s, color=line.get_color(), lw=0.6, ls=":")
+        axes[1].plot([t - st.limited_arrival_s for t in tr.t_s], tr.error_deg, lw=1, color=line.get_color())
+    axes[0].axhline(0.0, color="0.4", lw=0.8)
+    axes[0].set_ylim(-3.0, 2.5)
+    axes[0].set_xlabel("time since the setpoint jumped (s); dotted: the limited setpoint arrives")
+    axes[0].set_ylabel("estimate − final, along the step (deg)")
+    axes[0].legend(fontsize=7, loc="lower right")
+    for band in STEP_RULE.bands_deg:
+        axes[1].axhline(band, color="tab:red", lw=0.8, ls="-.")
+    axes[1].axvline(0.0, color="0.4", lw=0.8)
+    axes[1].axvline(STEP_RULE.error_after_s, color="0.4", lw=0.8, ls=":")
+    axes[1].set_ylim(0.0, 2.5)
+    axes[1].set_xlabel("time since the limited setpoint arrived (s)")
+    axes[1].set_ylabel("|estimate − final| (deg)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title or "step responses", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plots(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = None) -> dict[str, Path]:
+    """``--plot OUT.png``: the overview at OUT.png and, when the recording has tilt steps, their responses
+    at OUT-steps.png; the paths by the summary's keys (``plot``, ``plot_steps``)."""
+    out = {"plot": plot(rec, path, stroke_mm)}
+    title = ", ".join(p.name for p in rec.paths)
+    steps, _ = step_responses(rec)
+    if steps:
+        out["plot_steps"] = plot_steps(steps, path.with_name(f"{path.stem}-steps{path.suffix}"), title)
+    if rec.messages.get(LOADS_TOPIC):
+        out["plot_loads"] = plot_loads(rec, path.with_name(f"{path.stem}-loads{path.suffix}"), title)
+    return out
+
+
+LOADS_TOPIC = "/tvc/loads"
+
+
+def _loads_series(rec: Recording) -> dict[str, list[float]]:
+    """/tvc/loads (tvc.control.status.LoadsRecord) over time, on the state's time axis. Each estimate is
+    placed at the instant it is for (``estimate_ns``, the centre of its window), not when it was published."""
+    states = rec.messages.get("/tvc/state", [])
+    loads = rec.messages.get(LOADS_TOPIC, [])
+    t0 = states[0][0] if states else (loads[0][0] if loads else 0)
+    nan = math.nan
+    out: dict[str, list[float]] = {
+        k: [] for k in ("t", "thrust", "thrust_sigma", "lat_i", "lat_j", "lat_i_sigma", "lat_j_sigma", "duct", "threshold")
+    }
+    for k in range(3):
+        for name in ("meas", "pred", "leg_score"):
+            out[f"{name}{k}"] = []
+    for t, m in loads:
+        age_ns = m.get("stamp_ns", 0) - m.get("estimate_ns", m.get("stamp_ns", 0))
+        out["t"].append((t - age_ns - t0) / 1e9)
+        out["thrust"].append(m.get("thrust_n", nan))
+        out["thrust_sigma"].append(m.get("thrust_sigma_n", nan))
+        lat, lat_sigma = m.get("lateral_n") or (nan, nan), m.get("lateral_sigma_n") or (nan, nan)
+        out["lat_i"].append(lat[0])
+        out["lat_j"].append(lat[1])
+        out["lat_i_sigma"].append(lat_sigma[0])
+        out["lat_j_sigma"].append(lat_sigma[1])
+        out["duct"].append(m.get("duct_score", nan))
+        out["threshold"].append(m.get("threshold", nan))
+        measured, predicted = m.get("force_measured_n") or [nan] * 3, m.get("force_predicted_n") or [nan] * 3
+        scores = m.get("leg_scores") or [nan] * 3
+        for k in range(3):
+            out[f"meas{k}"].append(measured[k])
+            out[f"pred{k}"].append(predicted[k])
+            out[f"leg_score{k}"].append(scores[k])
+    return out
+
+
+def plot_loads(rec: Recording, path: Path, title: str = "") -> Path:
+    """The estimated thrust and lateral load at the duct (with ±1σ), each leg's measured against predicted
+    force, and the fouling statistics against their alarm level, from /tvc/loads."""
+    plt = pyplot()
+    s = _loads_series(rec)
+    t = s["t"]
+    fig, axes = plt.subplots(4, 1, figsize=(10, 12), sharex=True)
+    lo = [a - b for a, b in zip(s["thrust"], s["thrust_sigma"], strict=True)]
+    hi = [a + b for a, b in zip(s["thrust"], s["thrust_sigma"], strict=True)]
+    axes[0].fill_between(t, lo, hi, color="tab:blue", alpha=0.2, lw=0)
+    axes[0].plot(t, s["thrust"], color="tab:blue", lw=1, label="thrust (±1σ)")
+    axes[0].set_ylabel("thrust (N)")
+    for axis, color in (("i", "tab:orange"), ("j", "tab:green")):
+        v, sigma = s[f"lat_{axis}"], s[f"lat_{axis}_sigma"]
+        lo = [a - b for a, b in zip(v, sigma, strict=True)]
+        hi = [a + b for a, b in zip(v, sigma, strict=True)]
+        axes[1].fill_between(t, lo, hi, color=color, alpha=0.2, lw=0)
+        axes[1].plot(t, v, color=color, lw=1, label=f"lateral, platform {axis} (±1σ)")
+    axes[1].set_ylabel("lateral load at the duct (N)")
+    for k, color in enumerate(_LEG_COLORS):
+        axes[2].plot(t, s[f"meas{k}"], color=color, lw=1, label=f"leg {k + 1} measured")
+        axes[2].plot(t, s[f"pred{k}"], "--", color=color, lw=0.8, label=f"leg {k + 1} predicted")
+        axes[3].plot(t, s[f"leg_score{k}"], color=color, lw=1, label=f"leg {k + 1} friction")
+    axes[2].set_ylabel("force (N)")
+    axes[3].plot(t, s["duct"], color="tab:purple", lw=1, label="duct fouling")
+    axes[3].plot(t, s["threshold"], color="tab:red", lw=0.8, ls="-.", label="alarm level")
+    axes[3].set_yscale("symlog", linthresh=10.0)
+    axes[3].set_ylabel("test statistic (χ², 2 dof)")
+    axes[3].set_xlabel("t (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2, loc="upper right")
+    axes[0].set_title(title or "loads", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def plot(rec: Recording, path: Path, stroke_mm: tuple[float, float] | None = None) -> Path:

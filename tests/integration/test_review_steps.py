@@ -1,0 +1,67 @@
+"""`tvc review` finds the tilt steps of a real recording (`tvc run --with-sim --script demo`, real time) and
+reports their step-response figures in its text, its JSON and a plot."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+# the demo script's steps that are held ≥ 0.8 s (tvc.control.setpoint.demo_script), by their final value:
+# from the circle's end (0°, 20°) to β +10°, to α -12°, to (8°, -8°), and after the link loss (the driver at
+# neutral) to (6°, 6°)
+DEMO_STEPS_DEG = [(0.0, 10.0), (-12.0, 0.0), (8.0, -8.0), (6.0, 6.0)]
+DURATION_S = 29.5  # to 2 s after the last of them (the script: 31.6 s)
+
+
+def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
+    rec = tmp_path / "rec"
+    run = subprocess.run(
+        [sys.executable, "-m", "tvc", "run", "--with-sim", "--script", "demo", "--no-mavlink"]
+        + ["--record-dir", str(rec), "--duration-s", str(DURATION_S)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=DURATION_S + 30,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    files = sorted(rec.glob("*.mcap"))
+    png = tmp_path / "review.png"
+    r = subprocess.run(
+        [sys.executable, "-m", "tvc", "review", *map(str, files), "--json", "--plot", str(png)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    sr = summary["step_response"]
+    assert sr["setpoint_source"] == "/tvc/setpoints"
+    assert sr["state_period_s"] == pytest.approx(0.05, rel=0.05)
+    steps = sr["steps"]
+    for s in steps:
+        settle = {x["band_deg"]: (x["from_setpoint_s"], x["from_limited_s"]) for x in s["settling"]}
+        print(
+            f"[report] step at {s['t_s']:.2f} s, {s['size_deg']:.1f}° to ({s['final_deg'][0]:.1f}, {s['final_deg'][1]:.1f}): "
+            f"overshoot {s['overshoot_deg']:.2f}° ({s['overshoot_pct']:.1f} %), rise {s['rise_s']}, limited arrives "
+            f"{s['limited_arrival_s']:.2f} s; settled within 0.5° {settle[0.5]} s, within 0.2° {settle[0.2]} s "
+            f"(from the setpoint, from the limited); error from 0.25 s after {s['error_after_deg']}"
+        )
+    finals = [tuple(s["final_deg"]) for s in steps]
+    assert [f == pytest.approx(d, abs=0.2) for f, d in zip(finals, DEMO_STEPS_DEG, strict=True)] == [True] * 4, finals
+    gaps = [b["t_s"] - a["t_s"] for a, b in zip(steps, steps[1:])]
+    assert gaps == pytest.approx([3.0, 3.0, 6.0], abs=0.1)  # the script's 3 s steps and the 3 s link loss
+    for s in steps:
+        assert 0.8 <= s["overshoot_deg"] <= 1.8, s  # docs/model-in-the-loop.md: 0.94-1.66° with the feedforward off
+        assert s["overshoot_pct"] == pytest.approx(100 * s["overshoot_deg"] / s["size_deg"])
+        assert 0.1 < s["rise_s"] < s["limited_arrival_s"] + 0.2
+        s05, s02 = s["settling"]
+        assert s05["from_setpoint_s"] is not None and s02["from_setpoint_s"] is not None
+        assert s05["from_setpoint_s"] <= s02["from_setpoint_s"] < 2.0
+        assert s02["from_setpoint_s"] - s02["from_limited_s"] == pytest.approx(s["limited_arrival_s"])
+    text = subprocess.run(
+        [sys.executable, "-m", "tvc", "review", *map(str, files)], capture_output=True, text=True, timeout=60
+    ).stdout
+    assert "step responses: 4 " in text and text.count("overshoot ") == 4
+    assert summary["plot_steps"] == str(tmp_path / "review-steps.png")
+    assert (tmp_path / "review-steps.png").stat().st_size > 30_000
