@@ -1,6 +1,7 @@
 """`tvc review` finds the tilt steps of a real recording (`tvc run --with-sim --script demo`, real time) and
 reports their step-response figures in its text, its JSON and a plot."""
 
+import itertools
 import json
 import subprocess
 import sys
@@ -11,14 +12,25 @@ import pytest
 # from the circle's end (0°, 20°) to β +10°, to α -12°, to (8°, -8°), and after the link loss (the driver at
 # neutral) to (6°, 6°)
 DEMO_STEPS_DEG = [(0.0, 10.0), (-12.0, 0.0), (8.0, -8.0), (6.0, 6.0)]
+TVC = [sys.executable, "-m", "tvc"]
 DURATION_S = 29.5  # to 2 s after the last of them (the script: 31.6 s)
 
 
 def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     rec = tmp_path / "rec"
     run = subprocess.run(
-        [sys.executable, "-m", "tvc", "run", "--with-sim", "--script", "demo", "--no-mavlink"]
-        + ["--record-dir", str(rec), "--duration-s", str(DURATION_S)],
+        [
+            *TVC,
+            "run",
+            "--with-sim",
+            "--script",
+            "demo",
+            "--no-mavlink",
+            "--record-dir",
+            str(rec),
+            "--duration-s",
+            str(DURATION_S),
+        ],
         capture_output=True,
         text=True,
         cwd=tmp_path,
@@ -49,10 +61,15 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
         )
     finals = [tuple(s["final_deg"]) for s in steps]
     assert [f == pytest.approx(d, abs=0.2) for f, d in zip(finals, DEMO_STEPS_DEG, strict=True)] == [True] * 4, finals
-    gaps = [b["t_s"] - a["t_s"] for a, b in zip(steps, steps[1:])]
+    gaps = [b["t_s"] - a["t_s"] for a, b in itertools.pairwise(steps)]
     assert gaps == pytest.approx([3.0, 3.0, 6.0], abs=0.1)  # the script's 3 s steps and the 3 s link loss
+    # docs/model-in-the-loop.md: steps from rest overshoot by 0.94-1.66° with the feedforward off (virtual time,
+    # 200 Hz; a 20 Hz recording samples the peak up to 25 ms off it). The first step starts from the circle's
+    # motion (the limited setpoint at (-0.9°, 17.5°), moving), a smaller step with less to overshoot.
+    assert 0.4 <= steps[0]["overshoot_deg"] <= 1.7, steps[0]
+    for s in steps[1:]:
+        assert 0.9 <= s["overshoot_deg"] <= 1.7, s
     for s in steps:
-        assert 0.8 <= s["overshoot_deg"] <= 1.8, s  # docs/model-in-the-loop.md: 0.94-1.66° with the feedforward off
         assert s["overshoot_pct"] == pytest.approx(100 * s["overshoot_deg"] / s["size_deg"])
         assert 0.1 < s["rise_s"] < s["limited_arrival_s"] + 0.2
         s05, s02 = s["settling"]

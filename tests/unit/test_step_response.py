@@ -3,12 +3,15 @@ figures are known exactly (piecewise-linear responses, which the interpolation r
 driver against the simulator in virtual time (the figures of tests/support/response.py)."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.support.response import step_response
 from tests.support.rig import Rig
+from tvc.io.recorder import Recording
+from tvc.tools.review import _loads_series, plots, render_text, step_series, summarize
 from tvc.tools.step_response import StepRule, TiltSeries, find_steps
 
 DT_S = 0.01  # the state series' period
@@ -227,3 +230,104 @@ def test_the_driver_s_steps_in_virtual_time_match_the_feedforward_tests_figures(
     assert coarse.rise_s == pytest.approx(step.rise_s, abs=0.05)
     assert coarse.limited_arrival_s == pytest.approx(step.limited_arrival_s, abs=0.05 + 1e-9)
     assert coarse.settling[1].from_setpoint_s == pytest.approx(step.settling[1].from_setpoint_s, abs=0.05)
+
+
+# ---------------------------------------------------------------------- from a recording (tvc.tools.review)
+T0_NS = 1_765_000_000_000_000_000  # wall-clock log times, as recorded
+
+
+def recording(raw, lim, est, setpoints_topic=True, loads=0):
+    """The series as a recording's messages: /tvc/state at the state times, /tvc/setpoints at the raw ones."""
+
+    def ns(t):
+        return T0_NS + round(t * 1e9)
+
+    states = []
+    for t, la, lb, ea, eb in zip(lim.t_s, lim.alpha_deg, lim.beta_deg, est.alpha_deg, est.beta_deg, strict=True):
+        sp = np.interp(t, raw.t_s, raw.alpha_deg), np.interp(t, raw.t_s, raw.beta_deg)
+        states.append(
+            (
+                ns(t),
+                {
+                    "stamp_ns": round(t * 1e9),
+                    "state": "active",
+                    "setpoint_fresh": True,
+                    "setpoint_timeout_s": 0.5,
+                    "setpoint": {"mode": "angle", "alpha_deg": sp[0], "beta_deg": sp[1]},
+                    "limited": {"alpha_deg": la, "beta_deg": lb},
+                    "estimate": {"alpha_deg": ea, "beta_deg": eb},
+                },
+            )
+        )
+    messages = {"/tvc/state": states}
+    if setpoints_topic:
+        messages["/tvc/setpoints"] = [
+            (ns(t), {"mode": "angle", "alpha_deg": a, "beta_deg": b}) for t, a, b in zip(raw.t_s, raw.alpha_deg, raw.beta_deg)
+        ]
+    if loads:
+        messages["/tvc/loads"] = [
+            (
+                ns(t + 0.05),
+                {
+                    "stamp_ns": round((t + 0.05) * 1e9),
+                    "estimate_ns": round(t * 1e9),
+                    "thrust_n": 100.0 + t,
+                    "thrust_sigma_n": 2.0,
+                    "lateral_n": [1.0, -1.0],
+                    "lateral_sigma_n": [0.5, 0.5],
+                    "force_measured_n": [10.0, 20.0, 30.0],
+                    "force_predicted_n": [11.0, 19.0, 30.0],
+                    "duct_score": 1.0,
+                    "leg_scores": [0.5, 2.0, 1.0],
+                    "threshold": 13.8,
+                },
+            )
+            for t in np.arange(loads) * 0.02
+        ]
+    return Recording([Path("synthetic.mcap")], messages=messages)
+
+
+def test_the_review_reads_the_setpoints_with_their_gaps_or_else_the_state_s():
+    rt = np.array([0.0, 0.02, 0.04, 1.5, 1.52])
+    raw = series(rt, [1.0, 1.0, 1.0, 5.0, 5.0], [2.0, 2.0, 2.0, 0.0, 0.0])
+    st = np.array([0.01, 0.03])
+    lim = series(st, [0.0, 0.0], [0.0, 0.0])
+    rec = recording(raw, lim, lim)
+    rec.messages["/tvc/setpoints"][-1][1]["mode"] = "rate"  # a rate setpoint is no angle
+    got, limited, _, source = step_series(rec)
+    assert source == "/tvc/setpoints"
+    assert got.t_s == pytest.approx([-0.01, 0.01, 0.03, 0.53, 1.49, 1.51])  # the gap: stale 0.5 s after the last
+    assert got.alpha_deg[:3] == (1.0, 1.0, 1.0) and math.isnan(got.alpha_deg[3]) and got.alpha_deg[4] == 5.0
+    assert math.isnan(got.alpha_deg[5])
+    assert limited.t_s == pytest.approx([0.0, 0.02])  # seconds since the first state message
+    rec = recording(raw, lim, lim, setpoints_topic=False)
+    rec.messages["/tvc/state"][1][1]["setpoint_fresh"] = False
+    got, _, _, source = step_series(rec)
+    assert source == "/tvc/state" and got.alpha_deg[0] == 1.0 and math.isnan(got.alpha_deg[1])
+
+
+def test_the_review_reports_a_recorded_step_in_text_json_and_plots(tmp_path):
+    rec = recording(*one_step(), loads=200)
+    summary = summarize(rec)
+    sr = summary["step_response"]
+    assert sr["setpoint_source"] == "/tvc/setpoints" and sr["state_period_s"] == pytest.approx(DT_S)
+    first, back = sr["steps"]
+    assert first["overshoot_deg"] == pytest.approx(1.5, abs=1e-6) and first["overshoot_pct"] == pytest.approx(15.0, abs=1e-5)
+    assert first["rise_s"] == pytest.approx(8 / 23, abs=1e-6) and "trace" not in first
+    assert [x["from_limited_s"] for x in first["settling"]] == pytest.approx([0.5, 0.65], abs=1e-6)
+    assert back["final_deg"] == pytest.approx([0.0, 0.0], abs=1e-9)
+    text = render_text(summary)
+    assert "step responses: 2 (a setpoint jump > 2° held ≥ 0.8 s, from /tvc/setpoints; estimate sampled every 10 ms)" in text
+    assert "10.0° to (10.0°, 0.0°): overshoot 1.50° (15.0 %), rise 0.35 s, limited setpoint arrives 0.25 s" in text
+    assert "settled within 0.5° 0.75 s (0.50 s), 0.2° 0.90 s (0.65 s); error from 0.25 s after the arrival ≤ 1.50°" in text
+    written = plots(rec, tmp_path / "r.png", (300.0, 340.0))
+    assert written == {k: tmp_path / f"r{s}.png" for k, s in (("plot", ""), ("plot_steps", "-steps"), ("plot_loads", "-loads"))}
+    assert all(p.stat().st_size > 20_000 for p in written.values())
+    assert set(plots(recording(*one_step()), tmp_path / "q.png")) == {"plot", "plot_steps"}  # no /tvc/loads: no plot
+
+
+def test_the_loads_series_places_each_estimate_at_its_window_s_centre():
+    s = _loads_series(recording(*one_step(), loads=3))
+    assert s["t"] == pytest.approx([0.0, 0.02, 0.04])  # published 50 ms later
+    assert s["thrust"] == pytest.approx([100.0, 100.02, 100.04]) and s["lat_j"] == [-1.0] * 3
+    assert s["pred1"] == [19.0] * 3 and s["leg_score1"] == [2.0] * 3 and s["threshold"] == [13.8] * 3

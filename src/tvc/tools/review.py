@@ -188,17 +188,20 @@ def _render_steps(sr: dict[str, Any]) -> list[str]:
         if period
         else f"step responses: {len(steps)}"
     ]
+    if steps:
+        lines.append("  (settling: from the setpoint's jump, in brackets from the limited setpoint's arrival)")
     for st in steps:
         to = st["final_deg"]
-        settle = "  ".join(
-            f"within {x['band_deg']:g}°: {_s(x['from_setpoint_s'])} / {_s(x['from_limited_s'])}" for x in st["settling"]
-        )
+        settle = ", ".join(f"{x['band_deg']:g}° {_s(x['from_setpoint_s'])} ({_s(x['from_limited_s'])})" for x in st["settling"])
         err = st["error_after_deg"]
         lines.append(
             f"  {st['t_s']:8.3f} s  {st['size_deg']:5.1f}° to ({to[0]:.1f}°, {to[1]:.1f}°): "
             f"overshoot {st['overshoot_deg']:.2f}° ({st['overshoot_pct']:.1f} %), rise {_s(st['rise_s'])}, "
-            f"limited arrives {_s(st['limited_arrival_s'])}; settled (from the setpoint / from the limited) {settle}; "
-            f"largest error from {rule['error_after_s']:g} s after the arrival " + ("—" if err is None else f"{err:.2f}°")
+            f"limited setpoint arrives {_s(st['limited_arrival_s'])}"
+        )
+        lines.append(
+            f"              settled within {settle}; "
+            f"error from {rule['error_after_s']:g} s after the arrival ≤ " + ("—" if err is None else f"{err:.2f}°")
         )
     return lines
 
@@ -322,12 +325,13 @@ def plot_steps(steps: list[StepResponse], path: Path, title: str = "") -> Path:
             f"{st.t_s:.1f} s: {st.size_deg:.1f}° to ({st.final_deg[0]:.0f}°, {st.final_deg[1]:.0f}°), "
             f"overshoot {st.overshoot_deg:.2f}°"
         )
-        (line,) = axes[0].plot(tr.t_s, tr.along_deg, lw=1, label=label)
+        (line,) = axes[0].plot(tr.t_s, tr.along_deg, ".-", lw=1, ms=3, label=label)
         axes[0].axvline(st.limited_arrival_s, color=line.get_color(), lw=0.6, ls=":")
-        axes[1].plot([t - st.limited_arrival_s for t in tr.t_s], tr.error_deg, lw=1, color=line.get_color())
+        axes[1].plot([t - st.limited_arrival_s for t in tr.t_s], tr.error_deg, ".-", lw=1, ms=3, color=line.get_color())
     axes[0].axhline(0.0, color="0.4", lw=0.8)
-    axes[0].set_ylim(-3.0, 2.5)
-    axes[0].set_xlabel("time since the setpoint jumped (s); dotted: the limited setpoint arrives")
+    axes[0].set_ylim(-3.0, max(2.5, 0.5 + max(st.overshoot_deg for st in steps)))
+    axes[0].set_xlim(-0.1, 2.0)
+    axes[0].set_xlabel("time since the setpoint jumped (s); dotted: the limited setpoint arrives; dots: the samples")
     axes[0].set_ylabel("estimate − final, along the step (deg)")
     axes[0].legend(fontsize=7, loc="lower right")
     for band in STEP_RULE.bands_deg:
@@ -335,6 +339,7 @@ def plot_steps(steps: list[StepResponse], path: Path, title: str = "") -> Path:
     axes[1].axvline(0.0, color="0.4", lw=0.8)
     axes[1].axvline(STEP_RULE.error_after_s, color="0.4", lw=0.8, ls=":")
     axes[1].set_ylim(0.0, 2.5)
+    axes[1].set_xlim(-0.6, 1.5)
     axes[1].set_xlabel("time since the limited setpoint arrived (s)")
     axes[1].set_ylabel("|estimate − final| (deg)")
     for ax in axes:
