@@ -25,6 +25,8 @@ def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True):
     assert "TVC setpoints received; TVC no setpoint for 1s: neutral; TVC setpoints resumed" in out
     assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
     assert (tmp_path / "demo.png").stat().st_size > 50_000
+    assert (tmp_path / "demo-steps.png").stat().st_size > 30_000  # the script's steps, held ≥ 0.8 s even at 16 s
+    assert len(summary["step_response"]["steps"]) >= 3
     states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
     assert states[0] == "enabling" and "active" in states and states[-1] == "stopped"
     if straight_to_active:

@@ -55,7 +55,7 @@ def run_demo(
     out: Path, duration_s: float | None = None, config: Path | None = None, as_json: bool = False, foxglove: str | None = None
 ) -> int:
     from tvc.io.recorder import read
-    from tvc.tools.review import plot, render_text, summarize
+    from tvc.tools.review import plots, render_text, summarize
 
     def say(*parts: object, file: TextIO | None = None, flush: bool = False) -> None:
         """Progress and the text summary; with as_json they go to stderr and stdout carries only the JSON."""
@@ -161,7 +161,7 @@ def run_demo(
     files = sorted(rec_dir.glob("*.mcap"))
     rec = read(files)
     summary = summarize(rec)
-    png = plot(rec, out / "demo.png", (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
+    written = plots(rec, out / "demo.png", (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     say()
     say(render_text(summary))
@@ -175,9 +175,11 @@ def run_demo(
     say("Zenoh: " + ", ".join(f"{k} {v}" for k, v in sorted(router_counts.items())))
     if live_counters is not None:
         say("Foxglove live view: " + ", ".join(f"{k} {v}" for k, v in asdict(live_counters).items()))
-    say(f"plot: {png}\nsummary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
+    say("\n".join(f"{k.replace('_', ' ')}: {v}" for k, v in written.items()))
+    say(f"summary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
     if as_json:
-        print(json.dumps({"summary": summary, "plot": str(png), "log": str(out / "tvc.log")}, default=str))
+        paths = {k: str(v) for k, v in written.items()}
+        print(json.dumps({"summary": summary, **paths, "log": str(out / "tvc.log")}, default=str))
     return 0
 
 
