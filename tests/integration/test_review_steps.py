@@ -18,25 +18,17 @@ DURATION_S = 29.5  # to 2 s after the last of them (the script: 31.6 s)
 
 def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     rec = tmp_path / "rec"
-    run = subprocess.run(
-        [
-            *TVC,
-            "run",
-            "--with-sim",
-            "--script",
-            "demo",
-            "--no-mavlink",
-            "--record-dir",
-            str(rec),
-            "--duration-s",
-            str(DURATION_S),
-        ],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=DURATION_S + 30,
-    )
+    # the conditions of the docs' figures: the feedforward off (the default) and the loop on time. The load
+    # monitor (on by default) makes many ticks late in real time here (20 s of the demo: 287 late ticks with
+    # it, 3 without), which is its own finding, not the review's.
+    config = tmp_path / "tvc.toml"
+    config.write_text("[control]\nload_feedforward = false\nload_monitor = false\n")
+    args = ["run", "--config", str(config), "--with-sim", "--script", "demo", "--no-mavlink", "--json"]
+    args += ["--record-dir", str(rec), "--duration-s", str(DURATION_S)]
+    run = subprocess.run([*TVC, *args], capture_output=True, text=True, cwd=tmp_path, timeout=DURATION_S + 30)
     assert run.returncode == 0, run.stderr[-2000:]
+    loop = json.loads(run.stdout.splitlines()[-1])
+    print(f"[report] tvc run: {loop['ticks']} ticks, {loop['late_ticks']} late, longest {loop['max_tick_work_us']:.0f} µs")
     files = sorted(rec.glob("*.mcap"))
     png = tmp_path / "review.png"
     r = subprocess.run(
@@ -82,3 +74,27 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     assert "step responses: 4 " in text and text.count("overshoot ") == 4
     assert summary["plot_steps"] == str(tmp_path / "review-steps.png")
     assert (tmp_path / "review-steps.png").stat().st_size > 30_000
+
+
+def test_review_plots_and_summarizes_the_recorded_loads(tmp_path):
+    """The load monitor on (the default): /tvc/loads recorded, summarized and drawn into OUT-loads.png."""
+    rec = tmp_path / "rec"
+    args = ["run", "--with-sim", "--script", "circle", "--no-mavlink", "--record-dir", str(rec), "--duration-s", "6"]
+    run = subprocess.run([*TVC, *args], capture_output=True, text=True, cwd=tmp_path, timeout=40)
+    assert run.returncode == 0, run.stderr[-2000:]
+    png = tmp_path / "review.png"
+    r = subprocess.run(
+        [*TVC, "review", *map(str, sorted(rec.glob("*.mcap"))), "--json", "--plot", str(png)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    loads = summary["loads"]
+    print(f"[report] recorded loads: {loads}")
+    assert loads["estimates"] > 150 and 20.0 <= loads["rate_hz"] <= 52.0  # 50 Hz when the loop has the time
+    assert loads["thrust_n"]["mean"] == pytest.approx(200.0, abs=10.0)  # platform.thrust_n, the simulator's too
+    assert loads["findings"] == []  # nothing fouled
+    assert summary["plot_loads"] == str(tmp_path / "review-loads.png")
+    assert (tmp_path / "review-loads.png").stat().st_size > 50_000

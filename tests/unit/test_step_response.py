@@ -331,3 +331,21 @@ def test_the_loads_series_places_each_estimate_at_its_window_s_centre():
     assert s["t"] == pytest.approx([0.0, 0.02, 0.04])  # published 50 ms later
     assert s["thrust"] == pytest.approx([100.0, 100.02, 100.04]) and s["lat_j"] == [-1.0] * 3
     assert s["pred1"] == [19.0] * 3 and s["leg_score1"] == [2.0] * 3 and s["threshold"] == [13.8] * 3
+
+
+def test_the_review_summarizes_the_loads_and_names_the_load_findings():
+    rec = recording(*one_step(), loads=101)
+    assert "loads" not in summarize(recording(*one_step()))  # no /tvc/loads: no loads summary
+    rec.messages["/tvc/events"] = [
+        (T0_NS + 10**9, {"event": "fault", "kind": "duct_fouling", "action": "report"}),
+        (T0_NS + 2 * 10**9, {"event": "fault", "kind": "silent", "leg": 1, "action": "hold"}),  # not a load fault
+    ]
+    loads = summarize(rec)["loads"]
+    assert loads["estimates"] == 101 and loads["rate_hz"] == pytest.approx(50.0)
+    assert loads["thrust_n"] == pytest.approx({"mean": 101.0, "min": 100.0, "max": 102.0})
+    assert loads["lateral_n"] == pytest.approx({"rms": math.sqrt(2), "max": math.sqrt(2)})
+    assert loads["score_max"] == {"duct": 1.0, "legs": [0.5, 2.0, 1.0]} and loads["threshold"] == 13.8
+    assert loads["findings"] == ["duct_fouling"]
+    text = render_text(summarize(rec))
+    assert "loads (/tvc/loads): 101 estimates at 50.0 Hz; thrust mean 101.0 N (100..102 N); lateral load RMS 1.4 N" in text
+    assert "largest test statistics: duct 1.0, legs 0.5/2.0/1.0 (alarm level 13.8); load findings: duct_fouling" in text

@@ -303,6 +303,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
             print(f"plot: {args.plot}")
         if "plot_steps" in summary:
             print(f"step responses plot: {summary['plot_steps']}")
+        if "plot_loads" in summary:
+            print(f"loads plot: {summary['plot_loads']}")
     return 0
 
 

@@ -63,6 +63,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
     last = states[-1][1] if states else {}
     steps, source = step_responses(rec)
     periods = sorted(b[0] - a[0] for a, b in itertools.pairwise(states))
+    loads = {"loads": _loads_summary(rec)} if rec.messages.get(LOADS_TOPIC) else {}
     return {
         "files": [str(p) for p in rec.paths],
         "closed": rec.closed,
@@ -82,7 +83,47 @@ def summarize(rec: Recording) -> dict[str, Any]:
             "state_period_s": periods[len(periods) // 2] / 1e9 if periods else None,
             "steps": [{k: v for k, v in asdict(step).items() if k != "trace"} for step in steps],
         },
+        **loads,
     }
+
+
+LOAD_FAULTS = ("duct_fouling", "leg_friction")
+
+
+def _loads_summary(rec: Recording) -> dict[str, Any]:
+    """The loads at a glance: the thrust's range, the lateral load's size, the largest test statistics."""
+    s = _loads_series(rec)
+    t = s["t"]
+    finite = [v for v in s["thrust"] if math.isfinite(v)]
+    lateral = [math.hypot(a, b) for a, b in zip(s["lat_i"], s["lat_j"], strict=True) if math.isfinite(a + b)]
+    leg_max = [max((v for v in s[f"leg_score{k}"] if math.isfinite(v)), default=None) for k in range(3)]
+    kinds = {e.get("kind") for _, e in rec.messages.get("/tvc/events", []) if e.get("event") == "fault"}
+    return {
+        "estimates": len(t),
+        "rate_hz": (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0,
+        "thrust_n": {"mean": sum(finite) / len(finite), "min": min(finite), "max": max(finite)} if finite else None,
+        "lateral_n": {"rms": _rms(lateral), "max": max(lateral)} if lateral else None,
+        "score_max": {"duct": max((v for v in s["duct"] if math.isfinite(v)), default=None), "legs": leg_max},
+        "threshold": next((v for v in s["threshold"] if math.isfinite(v)), None),
+        "findings": sorted(k for k in kinds if k in LOAD_FAULTS),
+    }
+
+
+def _render_loads(loads: dict[str, Any]) -> list[str]:
+    thrust, lateral, score = loads["thrust_n"], loads["lateral_n"], loads["score_max"]
+    line = f"loads ({LOADS_TOPIC}): {loads['estimates']} estimates at {loads['rate_hz']:.1f} Hz"
+    if thrust:
+        line += f"; thrust mean {thrust['mean']:.1f} N ({thrust['min']:.0f}..{thrust['max']:.0f} N)"
+    if lateral:
+        line += f"; lateral load RMS {lateral['rms']:.1f} N, max {lateral['max']:.0f} N"
+    legs = "/".join("—" if v is None else f"{v:.1f}" for v in score["legs"])
+    duct = "—" if score["duct"] is None else f"{score['duct']:.1f}"
+    level = "—" if loads["threshold"] is None else f"{loads['threshold']:.1f}"
+    return [
+        line,
+        f"  largest test statistics: duct {duct}, legs {legs} (alarm level {level}); "
+        f"load findings: {', '.join(loads['findings']) or 'none'}",
+    ]
 
 
 STEP_RULE = StepRule()
@@ -163,6 +204,8 @@ def render_text(summary: dict[str, Any]) -> str:
     flat = {k: v for k, v in _flat(summary["rejected"]).items() if v and not k.split(".")[-1].startswith(_NOT_REJECTED)}
     lines.append("rejected inputs: " + (", ".join(f"{k} {v}" for k, v in sorted(flat.items())) or "none"))
     lines.extend(_render_steps(summary["step_response"]))
+    if "loads" in summary:
+        lines.extend(_render_loads(summary["loads"]))
     loop = summary["loop"]
     if loop:
         lines.append(
@@ -430,10 +473,15 @@ def plot_loads(rec: Recording, path: Path, title: str = "") -> Path:
     axes[3].set_yscale("symlog", linthresh=10.0)
     axes[3].set_ylabel("test statistic (χ², 2 dof)")
     axes[3].set_xlabel("t (s)")
+    t0 = rec.messages["/tvc/state"][0][0] if rec.messages.get("/tvc/state") else 0
+    for when, e in rec.messages.get("/tvc/events", []):
+        if e.get("event") in ("fault", "fault_cleared") and e.get("kind") in LOAD_FAULTS:
+            for ax in axes:
+                ax.axvline((when - t0) / 1e9, color="tab:red", alpha=0.5, lw=0.8, ls="-" if e["event"] == "fault" else ":")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2, loc="upper right")
-    axes[0].set_title(title or "loads", fontsize=9)
+    axes[0].set_title((title or "loads") + " (red: a load fault raised, dotted: cleared)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
