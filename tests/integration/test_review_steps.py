@@ -95,6 +95,8 @@ def test_review_plots_and_summarizes_the_recorded_loads(tmp_path):
     print(f"[report] recorded loads: {loads}")
     assert loads["estimates"] > 150 and 20.0 <= loads["rate_hz"] <= 52.0  # 50 Hz when the loop has the time
     assert loads["thrust_n"]["mean"] == pytest.approx(200.0, abs=10.0)  # platform.thrust_n, the simulator's too
-    assert loads["findings"] == []  # nothing fouled
+    # the load faults that the recording's events raised, by kind (false alarms are for the detector's own tests)
+    raised = {e["kind"] for e in summary["timeline"] if e["event"] == "fault"} & {"duct_fouling", "leg_friction"}
+    assert loads["findings"] == sorted(raised)
     assert summary["plot_loads"] == str(tmp_path / "review-loads.png")
     assert (tmp_path / "review-loads.png").stat().st_size > 50_000
