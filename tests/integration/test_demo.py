@@ -1,10 +1,13 @@
 """`tvc demo`, the README's main job: in one process here, as separate processes on vcan."""
 
 import json
+import statistics
 import subprocess
 import sys
 
 import pytest
+
+from tvc.io.recorder import read
 
 
 def run_demo(tmp_path, seconds):
@@ -31,15 +34,27 @@ def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True):
     assert states[0] == "enabling" and "active" in states and states[-1] == "stopped"
     if straight_to_active:
         assert states[:2] == ["enabling", "active"]
-    # a starved loop (the guest's one CPU) may see an actuator silent for a moment; nothing else is a fault
-    assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
+    # a starved loop (the guest's one CPU) may see an actuator silent for a moment; nothing else is a fault but the
+    # rope the demo hangs in the duct in its last neutral hold: found, attributed to the duct, reported, not acted on
+    faults = [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] != "silent"]
+    assert {(e["kind"], e["action"]) for e in faults} == {("duct_fouling", "report")}, faults
+    assert "simulator: a rope catches the duct" in out and "STATUSTEXT:" in out and "TVC duct fouled" in out
+    assert summary["loads"]["findings"] == ["duct_fouling"]
+    # the propeller slows from 200 to 120 N as the steps begin: the load monitor's thrust follows it
+    rec = read(sorted((tmp_path / "recordings").glob("*.mcap")))
+    loads = [(t, m["thrust_n"]) for t, m in rec.messages["/tvc/loads"]]
+    t0, t1 = loads[0][0], loads[-1][0]
+    before = [v for t, v in loads if t < t0 + 0.3 * (t1 - t0)]
+    after = [v for t, v in loads if t > t1 - 0.4 * (t1 - t0)]
+    assert statistics.median(before) == pytest.approx(200.0, abs=15.0)
+    assert statistics.median(after) == pytest.approx(120.0, abs=15.0)
 
 
 def test_demo_in_one_process(tmp_path):
     out, summary = run_demo(tmp_path, 16)
     assert "virtual bus" in out
     check(out, summary, tmp_path, 3.0)
-    assert not [e for e in summary["timeline"] if e["event"] == "fault"]  # booting actuators are not faults
+    assert not [e for e in summary["timeline"] if e["event"] == "fault" and e["kind"] == "silent"]  # booting is no fault
 
 
 @pytest.mark.vcan

@@ -30,7 +30,10 @@ OLD_SCHEMAS = ROOT / "tests" / "js" / "fixtures" / "schemas-e76c776.json"
 
 def _tvc_run(tmp: Path, duration_s: float | None) -> subprocess.Popen:
     override = tmp / "record.toml"
-    override.write_text("[telemetry]\nrecord_can = true\nzenoh_enabled = false\n[mavlink]\nenabled = false\n")
+    # every topic carries messages: the CAN frames recorded, the load monitor on (/tvc/loads)
+    override.write_text(
+        "[telemetry]\nrecord_can = true\nzenoh_enabled = false\n[mavlink]\nenabled = false\n[control]\nload_monitor = true\n"
+    )
     cmd = [sys.executable, "-m", "tvc", "run", "--config", str(override), "--with-sim", "--script", "circle"]
     cmd += ["--record-dir", str(tmp / "rec")]
     if duration_s is not None:

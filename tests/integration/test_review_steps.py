@@ -18,9 +18,8 @@ DURATION_S = 29.5  # to 2 s after the last of them (the script: 31.6 s)
 
 def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     rec = tmp_path / "rec"
-    # the conditions of the docs' figures: the feedforward off (the default) and the loop on time. The load
-    # monitor (on by default) makes many ticks late in real time here (20 s of the demo: 287 late ticks with
-    # it, 3 without), which is its own finding, not the review's.
+    # the conditions of the docs' figures: the feedforward and the load monitor off (the defaults), said here so
+    # that a change of default does not change what this test measures
     config = tmp_path / "tvc.toml"
     config.write_text("[control]\nload_feedforward = false\nload_monitor = false\n")
     args = ["run", "--config", str(config), "--with-sim", "--script", "demo", "--no-mavlink", "--json"]
@@ -77,9 +76,12 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
 
 
 def test_review_plots_and_summarizes_the_recorded_loads(tmp_path):
-    """The load monitor on (the default): /tvc/loads recorded, summarized and drawn into OUT-loads.png."""
+    """The load monitor on: /tvc/loads recorded, summarized and drawn into OUT-loads.png."""
     rec = tmp_path / "rec"
-    args = ["run", "--with-sim", "--script", "circle", "--no-mavlink", "--record-dir", str(rec), "--duration-s", "6"]
+    config = tmp_path / "tvc.toml"
+    config.write_text("[control]\nload_monitor = true\n")
+    args = ["run", "--config", str(config), "--with-sim", "--script", "circle", "--no-mavlink", "--record-dir", str(rec)]
+    args += ["--duration-s", "6"]
     run = subprocess.run([*TVC, *args], capture_output=True, text=True, cwd=tmp_path, timeout=40)
     assert run.returncode == 0, run.stderr[-2000:]
     png = tmp_path / "review.png"

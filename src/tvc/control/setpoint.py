@@ -157,7 +157,7 @@ def demo_script() -> ScriptedSource:
         (3.0, "hold", 8.0, -8.0, "step: α +8°, β -8°"),
         (3.0, "silence", 0.0, 0.0, "link loss: the autopilot goes quiet"),
         (3.0, "hold", 6.0, 6.0, "link back: α +6°, β +6°"),
-        (2.0, "hold", 0.0, 0.0, "neutral"),
+        (4.0, "hold", 0.0, 0.0, "neutral"),
     ]
     out, until_s = [], 0.0
     for seconds, kind, alpha_deg, beta_deg, label in steps:

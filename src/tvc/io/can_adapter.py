@@ -32,6 +32,17 @@ def open_bus(interface: str, channel: str) -> can.BusABC:
     return can.Bus(interface=interface, channel=channel)
 
 
+def send_once(interface: str, channel: str, frames: list[tuple[int, bytes]]) -> None:
+    """Open the bus, send these (arbitration id, data) frames, close it: a tool's one-off frames, such as the
+    demo's simulator loads."""
+    bus = open_bus(interface, channel)
+    try:
+        for arbitration_id, data in frames:
+            bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+    finally:
+        bus.shutdown()
+
+
 class ActuatorBus:
     def __init__(
         self,

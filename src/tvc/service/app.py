@@ -42,6 +42,7 @@ class Built:
     zenoh: ZenohPublisher | None = None
     foxglove: FoxgloveServer | None = None
     mavlink: GimbalDevice | None = None
+    sim_bus: tuple[str, str] | None = None  # (interface, channel) of the simulator built in, for its SimLoad frames
 
     def close(self) -> None:
         for fn in reversed(self.cleanups):
@@ -113,7 +114,7 @@ def build(
     if script_name:
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
-    return Built(service, cleanups, zenoh, foxglove, device)
+    return Built(service, cleanups, zenoh, foxglove, device, (bus_interface, bus_channel) if with_sim else None)
 
 
 def _telemetry(

@@ -18,15 +18,44 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TextIO
 
-from tvc.config import load_config
-from tvc.control.setpoint import demo_script
+from tvc.config import Config, load_config
+from tvc.control.setpoint import ScriptedSource, demo_script
+from tvc.io.can_adapter import send_once
 from tvc.io.log import EventLog
 from tvc.io.mavlink_autopilot import ScriptedAutopilot
 from tvc.io.zenoh_pub import LoopbackRouter
+from tvc.protocol.codec import Codec, SimLoad, SimLoadQuantity
+
+
+@dataclass(frozen=True)
+class LoadEvent:
+    """A load the demo changes on the simulated plant (a SimLoad frame) at a time of the script."""
+
+    at_s: float
+    quantity: SimLoadQuantity
+    value_n: float
+    label: str
+
+
+def demo_load_events(flight: ScriptedSource, cfg: Config) -> tuple[LoadEvent, ...]:
+    """The propeller slows as the steps begin (the load monitor's thrust estimate follows it), and a rope
+    catches the duct 1 s into the last neutral hold, a pose the detector has seen before: a duct-fouling
+    finding, reported (its default action) and not acted on."""
+    steps = flight.steps
+    thrust_n = 0.6 * cfg.platform.thrust_n
+    return (
+        LoadEvent(
+            steps[1].until_s,
+            SimLoadQuantity.THRUST,
+            thrust_n,
+            f"the propeller slows: thrust {cfg.platform.thrust_n:g} → {thrust_n:g} N",
+        ),
+        LoadEvent(steps[-2].until_s + 1.0, SimLoadQuantity.LATERAL_I, 30.0, "a rope catches the duct: 30 N lateral"),
+    )
 
 
 def _free_port(kind: int) -> int:
@@ -86,8 +115,12 @@ def run_demo(
             **({"foxglove": foxglove} if foxglove is not None else {}),
         },
         "mavlink": {"connection": f"udpin:127.0.0.1:{mav_port}", "state_dir": str(out / "state")},
+        "control": {"load_monitor": True},
     }
     cfg = load_config(config, overrides=overrides)
+    events = list(demo_load_events(flight, cfg))
+    codec = Codec.from_file()
+    sim_bus = ("socketcan", "vcan0") if vcan else None
     procs: list[subprocess.Popen] = []
     built = None
     thread = None
@@ -123,6 +156,7 @@ def run_demo(
             from tvc.service.app import build
 
             built = build(cfg, with_sim=True, log=EventLog("tvc", logs))
+            sim_bus = built.sim_bus
             thread = threading.Thread(target=built.service.run, daemon=True)
             thread.start()
         if cfg.telemetry.foxglove:
@@ -145,6 +179,11 @@ def run_demo(
                 else:
                     t = now - ap.started_s if ap.started_s else 0.0
                     say(f"  [{t:5.1f} / {ap.duration_s:4.1f} s] {ap.phase}", flush=True)
+            script_s = (now - ap.started_s) / scale if ap.started_s else -1.0
+            while events and sim_bus is not None and script_s >= events[0].at_s:
+                ev = events.pop(0)
+                send_once(*sim_bus, [codec.encode(SimLoad(ev.quantity, ev.value_n))])
+                say(f"  [{now - ap.started_s:5.1f} s] simulator: {ev.label}", flush=True)
         ap.stop()
     finally:
         if built is not None and thread is not None:
