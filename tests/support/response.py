@@ -79,3 +79,20 @@ def duct_rig(**overrides) -> Rig:
     overrides.setdefault("environment", {})["flow_speed_ms"] = 2.5
     overrides.setdefault("actuator", {})["buoyancy_mode"] = "displacement"
     return Rig(**overrides)
+
+
+def mismatch(sign: float) -> dict:
+    """Issue 16.2's wrong model, as ``[sim]`` overrides: masses and inertias ±20 %, buoyancy ±10 %, duct
+    coefficients ±30 %, a force-sensor bias and 2 N RMS noise."""
+    return {
+        "mismatch": {
+            "mass_scale": 1 + 0.2 * sign,
+            "inertia_scale": 1 + 0.2 * sign,
+            "buoyancy_scale": 1 + 0.1 * sign,
+            "duct_lift_scale": 1 + 0.3 * sign,
+            "duct_drag_scale": 1 + 0.3 * sign,
+            "duct_moment_scale": 1 + 0.3 * sign,
+            "force_bias_n": [6.0 * sign, -4.0, 3.0],
+            "force_noise_n": 2.0,
+        }
+    }

@@ -10,29 +10,13 @@ import numpy as np
 import pytest
 
 from firmware_sim.plant import ExtraLoads
-from tests.support.response import duct_rig
+from tests.support.response import duct_rig, mismatch
 from tvc.config import load_config
 from tvc.control.setpoint import Setpoint, SetpointMode, demo_script
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind
 from tvc.protocol.codec import Action
-
-
-def mismatch(sign: float = 1.0) -> dict:
-    """Issue 16.2's wrong model: masses and inertias ±20 %, buoyancy ±10 %, duct ±30 %, sensor bias, 2 N RMS noise."""
-    return {
-        "mismatch": {
-            "mass_scale": 1 + 0.2 * sign,
-            "inertia_scale": 1 + 0.2 * sign,
-            "buoyancy_scale": 1 + 0.1 * sign,
-            "duct_lift_scale": 1 + 0.3 * sign,
-            "duct_drag_scale": 1 + 0.3 * sign,
-            "duct_moment_scale": 1 + 0.3 * sign,
-            "force_bias_n": [6.0 * sign, -4.0, 3.0],
-            "force_noise_n": 2.0,
-        }
-    }
 
 
 def demo_thrust(t_s: float) -> float:

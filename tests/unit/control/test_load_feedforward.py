@@ -12,7 +12,7 @@ import pytest
 
 from firmware_sim.plant import plant_config
 from tests.support import response
-from tests.support.response import circle_tracking, edge_excess_deg, step_response
+from tests.support.response import circle_tracking, edge_excess_deg, mismatch, step_response
 from tests.support.rig import Rig
 from tvc.config import load_config
 from tvc.control.feedforward import ActuatorGains, LoadFeedforward, load_table
@@ -36,22 +36,6 @@ def rig_on(**overrides):
 def duct_rig(**overrides):
     overrides.setdefault("control", {}).setdefault("load_feedforward", True)
     return response.duct_rig(**overrides)
-
-
-def mismatch(sign: float) -> dict:
-    """Masses and inertias ±20 %, buoyancy ±10 %, duct coefficients ±30 %, force-sensor bias and 2 N RMS noise."""
-    return {
-        "mismatch": {
-            "mass_scale": 1 + 0.2 * sign,
-            "inertia_scale": 1 + 0.2 * sign,
-            "buoyancy_scale": 1 + 0.1 * sign,
-            "duct_lift_scale": 1 + 0.3 * sign,
-            "duct_drag_scale": 1 + 0.3 * sign,
-            "duct_moment_scale": 1 + 0.3 * sign,
-            "force_bias_n": [6.0 * sign, -4.0, 3.0],
-            "force_noise_n": 2.0,
-        }
-    }
 
 
 def report(capsys, text):
