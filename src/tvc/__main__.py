@@ -1,5 +1,3 @@
-import sys
+from tvc.tools.cli import entry
 
-from tvc.tools.cli import main
-
-sys.exit(main())
+entry()

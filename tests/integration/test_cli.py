@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -202,3 +203,26 @@ def test_the_service_does_not_need_the_plot_extra(tmp_path):
     )
     assert plot.returncode == 1
     assert "pip install 'tvc[plot]'" in plot.stderr and "Traceback" not in plot.stderr
+
+
+STUCK_THREAD = (
+    "import threading, time, sys; threading.Thread(target=time.sleep, args=(60,), name='stuck').start(); "
+    "from tvc.tools.cli import entry; entry(sys.argv[1:])"
+)
+
+
+def test_the_process_exits_with_mains_status_and_names_a_thread_left_alive():
+    """The entry skips interpreter finalisation: a thread that outlives the command is logged, does not hold the exit."""
+    t0 = time.monotonic()
+    ok = subprocess.run(
+        [sys.executable, "-c", STUCK_THREAD, "ik", "--alpha-deg", "5", "--beta-deg", "0", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=50,
+    )
+    assert time.monotonic() - t0 < 30  # not the thread's 60 s, which a normal exit would wait for
+    assert ok.returncode == 0 and json.loads(ok.stdout)["legs_mm"][0] == pytest.approx(317.345, abs=1e-3)
+    left = [json.loads(ln) for ln in ok.stderr.splitlines() if '"threads_left"' in ln]
+    assert [(e["threads"], e["exit"]) for e in left] == [(["stuck"], 0)]
+    usage = subprocess.run([sys.executable, "-c", STUCK_THREAD, "ik"], capture_output=True, text=True, timeout=50)
+    assert usage.returncode == 2 and "required: --alpha-deg" in usage.stderr

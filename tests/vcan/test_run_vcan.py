@@ -33,6 +33,10 @@ def wait_for_line(path, word, timeout_s=60):
     raise AssertionError(f"{word!r} not in {path}")
 
 
+def tail(path, lines=40):
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+
 def read_candump(path, codec):
     """(timestamp, decoded) for every frame of a `candump -L` log that fits the protocol."""
     out = []
@@ -69,7 +73,8 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
             notes.append(sock.recv(1000).decode())
         time.sleep(10.0)
         run.send_signal(signal.SIGTERM)
-        assert run.wait(cfg.control.stop_timeout_s + 15) == 0  # the guest's one CPU makes the teardown slow
+        rc = run.wait(cfg.control.stop_timeout_s + 15)  # the guest's one CPU makes the teardown slow
+        assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
         sock.settimeout(0.5)
         try:
             while True:

@@ -7,12 +7,14 @@ Exit status: 0 success, 1 the request cannot be met (outside the workspace, no F
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import os
 import sys
+import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -513,6 +515,36 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_OK
+
+
+def entry(argv: list[str] | None = None) -> NoReturn:
+    """The process entry (``tvc``, ``python -m tvc``): ``main``, then an exit that skips interpreter finalisation.
+
+    By the time ``main`` returns every adapter is closed (the recording finalised, the CAN bus shut down, the
+    Zenoh session closed), so finalisation has nothing left to do but race: a thread that is not Python's
+    (Zenoh's runtime) or a daemon thread whose stop timed out can wake into a finalising interpreter, and
+    CPython then aborts the process. A clean stop would end in SIGABRT, a failed unit for systemd (CI saw
+    ``tvc run`` exit -6 after SIGTERM once). A thread still alive is a defect: it is named in the log.
+    A native crash before that prints every thread's Python stack to stderr (faulthandler), for the journal.
+    """
+    faulthandler.enable()
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse: --help and usage errors
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive()]
+    if left:
+        from tvc.io.log import EventLog
+
+        EventLog("tvc").event("threads_left", level="warning", threads=left, exit=rc)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach the reader
+            pass
+    os._exit(rc)
 
 
 def _dispatch(args: argparse.Namespace) -> int:
