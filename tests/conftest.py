@@ -72,7 +72,7 @@ class GuestSuite(pytest.Item):
         venv_bin = Path(sys.executable).parent
         # PYTHONPATH too: run from a worktree (PYTHONPATH=$PWD/src:$PWD), the guest must import this checkout's
         # code, not the one the venv's editable install points at
-        keep = ("CI", "HOME", "LANG", "PYTHONPATH")
+        keep = ("CI", "HOME", "LANG", "PYTHONPATH", "PYTEST_ADDOPTS")
         env = {k: v for k, v in os.environ.items() if k.startswith(("TVC_", "HYPOTHESIS")) or k in keep}
         env.update(
             {
@@ -107,6 +107,13 @@ class GuestSuite(pytest.Item):
         return self.path, None, f"vcan tests in the user-mode Linux guest ({len(self.nodeids)} tests)"
 
 
+def pytest_itemcollected(item):
+    """The pure unit tests run beside other tests (``./test``'s first phase), as the modules marked ``parallel`` do."""
+    if (ROOT / "tests" / "unit") in item.path.parents:
+        item.add_marker(pytest.mark.parallel)
+
+
+@pytest.hookimpl(trylast=True)  # after ``-m`` has deselected: a run without vcan tests never chooses a route
 def pytest_collection_modifyitems(session, config, items):
     vcan_items = [i for i in items if i.get_closest_marker("vcan")]
     if not vcan_items:

@@ -10,6 +10,8 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.parallel  # offline or virtual time: ./test runs it beside others
+
 
 def tvc(*args, check=True):
     r = subprocess.run([sys.executable, "-m", "tvc", *args], capture_output=True, text=True, timeout=300)

@@ -9,6 +9,8 @@ from tvc.config import load_config
 from tvc.mechanism.dynamics import Dynamics
 from tvc.tools.closed_loop import PAPER_FLOW_MS, paper_runs
 
+pytestmark = pytest.mark.parallel  # offline or virtual time: ./test runs it beside others
+
 
 @pytest.fixture(scope="module")
 def runs():

@@ -30,6 +30,8 @@ from tvc.protocol.codec import (
     Target,
 )
 
+pytestmark = pytest.mark.parallel  # offline or virtual time: ./test runs it beside others
+
 MS = 1_000_000
 
 

@@ -31,6 +31,8 @@ from tvc.protocol.codec import (
     SimLoadQuantity,
 )
 
+pytestmark = pytest.mark.parallel  # offline or virtual time: ./test runs it beside others
+
 MS = 1_000_000
 RAMP_MM_S = 5.0  # 15 mm in the 3 s ramp: inside the stroke both ways from home (322.5 mm, stroke 300-340)
 

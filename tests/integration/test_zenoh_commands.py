@@ -1,11 +1,16 @@
 """Zenoh commands act only on their exact key with their name as payload (issue 15.1): real sessions on loopback."""
 
+import contextlib
 import json
+import subprocess
+import sys
 import time
 
+import numpy as np
 import pytest
 import zenoh
 
+from tests.support.response import mismatch
 from tests.support.rig import RunningService
 from tests.support.zenoh_tls import client_config, free_tcp_port
 
@@ -13,9 +18,10 @@ from tests.support.zenoh_tls import client_config, free_tcp_port
 class Service(RunningService):
     """The service with simulated actuators, a Zenoh peer listening on ``port`` (no router needed)."""
 
-    def __init__(self, tmp_path, port):
+    def __init__(self, tmp_path, port, **overrides):
+        self.port = port
         tel = {"zenoh_mode": "peer", "zenoh_listen": [f"tcp/127.0.0.1:{port}"], "record": False}
-        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}})
+        super().__init__(tmp_path, {"telemetry": tel, "mavlink": {"enabled": False}, **overrides})
 
 
 def wait_state(svc, state, timeout_s):
@@ -35,10 +41,10 @@ def replies(session, key, payload=None):
     return sorted(out, key=lambda r: (r[0], r[1] or "", json.dumps(r[2], sort_keys=True)))
 
 
-@pytest.fixture
-def running(tmp_path):
+@contextlib.contextmanager
+def service_and_session(tmp_path, **overrides):
     port = free_tcp_port()
-    with Service(tmp_path, port) as svc:
+    with Service(tmp_path, port, **overrides) as svc:
         assert wait_state(svc, "active", 10.0) == "active"
         session = None
         deadline = time.monotonic() + 5.0
@@ -49,8 +55,16 @@ def running(tmp_path):
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.2)
-        yield svc, session
-        session.close()
+        try:
+            yield svc, session
+        finally:
+            session.close()
+
+
+@pytest.fixture
+def running(tmp_path):
+    with service_and_session(tmp_path) as both:
+        yield both
 
 
 def test_a_wildcard_get_never_releases_a_latched_estop(running):
@@ -63,18 +77,18 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"  # e76c776: cmd/estop and cmd/clear both acted, estop -> active
     assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/schemas", "auv/tvc/query/state"]
-    assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop"]
+    assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop", "tare"]
     assert {r[2]["reason"] for r in browsed if r[0] == "err"} == {"wildcard"}
     # the right payload on a wildcard key acts neither
-    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard", "wildcard"]
-    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard", "wildcard"]
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard"] * 3
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard"] * 3
     assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/cl$*", b"clear")] == ["wildcard"]
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"
-    assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 7}
+    assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 10}
     status = svc.service.status()
     assert status is not None and status.rejected is not None
-    assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 7}
+    assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 10}
     assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
     assert wait_state(svc, "active", 3.0) == "active"
     assert zen.accepted == {"estop": 1, "clear": 1} and zen.handler_errors == 0
@@ -102,3 +116,32 @@ def test_a_command_acts_only_with_its_name_as_payload(running):
     time.sleep(0.3)
     assert svc.service.core.state.value == "estop" and zen.accepted == {"estop": 1}
     assert sum(zen.refused.values()) == 2 * len(NEAR_MISSES) and zen.handler_errors == 0
+
+
+def test_tvc_tare_zeros_the_load_readings_of_a_plant_off_the_model(tmp_path):
+    """`tvc tare` at rest with the propeller stopped (the plant 20 % heavier, a sensor bias): the thrust read goes
+    from about 25 N to within 3 N of 0, and the log says what was zeroed."""
+    overrides = {"control": {"load_monitor": True}, "platform": {"thrust_n": 0.0}, "sim": mismatch(1.0)}
+    with service_and_session(tmp_path, **overrides) as (svc, _session):
+        records = []
+        svc.service.load_sinks.append(lambda record, now_ns: records.append(record))
+        time.sleep(1.5)
+        before = [r.thrust_n for r in records[-20:]]
+        assert len(before) == 20
+        cli = [sys.executable, "-m", "tvc", "tare", "--zenoh-connect", f"tcp/127.0.0.1:{svc.port}", "--json"]
+        r = subprocess.run(cli, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["replies"] == [{"command": "tare", "accepted": True, "state": "active"}]
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and "tare_done" not in (tmp_path / "tvc.log").read_text():
+            time.sleep(0.05)
+        n = len(records)
+        time.sleep(1.0)
+        after = [r.thrust_n for r in records[n:]]
+    events = [json.loads(ln) for ln in (tmp_path / "tvc.log").read_text().splitlines()]
+    done = [e for e in events if e["event"] == "tare_done"]
+    assert [e["event"] for e in events if e["event"].startswith("tare_")] == ["tare_requested", "tare_started", "tare_done"]
+    assert len(after) >= 20
+    assert abs(np.mean(before)) > 10.0 and abs(np.mean(after)) < 3.0, (np.mean(before), np.mean(after))
+    assert done[0]["thrust_before_n"] == pytest.approx(np.mean(before), abs=3.0)
+    assert svc.built.zenoh is not None and svc.built.zenoh.accepted == {"tare": 1}

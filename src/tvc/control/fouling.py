@@ -297,6 +297,18 @@ def _finding(h: int, sc: Scores) -> Fault:
     return Fault(FaultKind.LEG_FRICTION, h, f"leg {h + 1}: {sc.friction_force_n[h]:.0f} N at {sc.speed_mm_s[h]:.0f} mm/s")
 
 
+TARE_ESTIMATES = 25  # 0.5 s at 50 Hz
+TARE_MAX_RATE_MM_S = 5.0
+
+
+@dataclass(frozen=True)
+class TareResult:
+    done: bool
+    reason: str  # why it failed ("moving"), "" when done
+    force_zero_n: tuple[float, float, float]  # the offsets now subtracted from the legs' measured forces
+    thrust_before_n: float  # the thrust read over the tare before it (what the model got wrong at rest)
+
+
 class LoadMonitor:
     """The estimator and the detector behind one interface for the service loop: ``push`` every tick (a few µs);
     while it says there is work, ``step`` does one half of it per tick (outside the tick's work): the estimate
@@ -308,6 +320,33 @@ class LoadMonitor:
         self.detector = FoulingDetector(settings or DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n))
         self.due = False
         self._estimate: LoadEstimate | None = None  # made, not tested yet
+        self._tare: list[LoadEstimate] | None = None  # a tare in progress: its estimates so far
+        self.tare_result: TareResult | None = None  # the last tare's outcome, until ``take_tare_result``
+
+    def tare(self) -> None:
+        """Zero the force readings over the next ``TARE_ESTIMATES`` estimates (at rest in the water, the propeller
+        stopped: thrust 0, the duct free); a leg moving faster than ``TARE_MAX_RATE_MM_S`` fails it."""
+        self._tare = []
+
+    def take_tare_result(self) -> TareResult | None:
+        result, self.tare_result = self.tare_result, None
+        return result
+
+    def _tare_with(self, est: LoadEstimate) -> None:
+        assert self._tare is not None
+        if max(abs(v) for v in est.leg_rate_mm_s) > TARE_MAX_RATE_MM_S:
+            self._tare = None
+            z = self.estimator.force_zero_n
+            self.tare_result = TareResult(False, "moving", (float(z[0]), float(z[1]), float(z[2])), est.thrust_n)
+            return
+        self._tare.append(est)
+        if len(self._tare) < TARE_ESTIMATES:
+            return
+        before = float(np.mean([e.thrust_n for e in self._tare]))
+        offsets = self.estimator.zero_from(self._tare)
+        self._tare = None
+        self.detector.map = ResidualMap(self.detector.s)  # what it learned was read with the old zero
+        self.tare_result = TareResult(True, "", offsets, before)
 
     def push(self, now_ns: int, status: TickStatus) -> bool:
         """The tick's FK pose and measured forces, while active (else the window starts again); True: ``step``."""
@@ -331,6 +370,8 @@ class LoadMonitor:
         est, self._estimate = self._estimate, None
         if est is None:
             return None
+        if self._tare is not None:
+            self._tare_with(est)
         sc = self.detector.update(est)
         return LoadsRecord(
             est.stamp_ns,

@@ -16,6 +16,11 @@ forces), evaluated at the window's centre (Savitzky-Golay): the estimate is ``wi
 uncertainty is the force fit's residual, through the centre value's variance and A⁻¹·J_Lᵀ (the pose's
 noise, 0.002 mm, is left out). The model costs about 1 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
 in the tick.
+
+A tare (``zero_from``) takes what the model cannot explain while the loads are known (at rest in the water,
+the propeller stopped: thrust 0, no lateral load) as a zero of the force readings: from then on each
+measured force is read less its offset. It removes the sensors' bias and, at the tare's pose, the weight and
+buoyancy the configuration gets wrong, which along the thrust axis cannot be told from thrust.
 """
 
 from __future__ import annotations
@@ -59,6 +64,7 @@ class LoadEstimator:
         self.samples: deque[tuple[int, float, float, float, float, float, float]] = deque()
         self.next_ns: int | None = None
         self._known = Loads(thrust=False)
+        self.force_zero_n = np.zeros(3)  # subtracted from every measured force: the tare (``zero_from``)
 
     def add(
         self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]
@@ -91,7 +97,7 @@ class LoadEstimator:
         V = np.stack([np.ones_like(t), t, t * t], axis=1)
         coef, *_ = np.linalg.lstsq(V, data[:, 1:], rcond=None)
         q, qd, qdd = coef[0, :3], coef[1, :3], 2.0 * coef[2, :3]
-        forces = coef[0, 3:]
+        forces = coef[0, 3:] - self.force_zero_n
         fit = V @ coef[:, 3:]
         dof = max(1, len(t) - 3)
         sigma_f = float(np.sqrt(((data[:, 4:] - fit) ** 2).sum() / (3 * dof)))
@@ -122,3 +128,17 @@ class LoadEstimator:
             (float(q[0]), float(q[1])),
             float(math.hypot(qdd[0], qdd[1])),
         )
+
+    def zero_from(self, estimates: list[LoadEstimate], thrust_n: float = 0.0) -> tuple[float, float, float]:
+        """The tare: estimates made while the thrust was ``thrust_n`` and no lateral load acted. The force offset
+        that makes each of them read exactly that is averaged and added to ``force_zero_n``; returns the new
+        offsets. Reading each force δF higher moves an estimate x by H·δF (H: the estimate's per-leg columns)."""
+        if not estimates:
+            raise ValueError("a tare needs at least one estimate")
+        deltas = []
+        for e in estimates:
+            H = np.array([e.thrust_per_leg, [c[0] for c in e.lateral_per_leg], [c[1] for c in e.lateral_per_leg]])
+            x = np.array([e.thrust_n, *e.lateral_n])
+            deltas.append(np.linalg.solve(H, np.array([thrust_n, 0.0, 0.0]) - x))
+        self.force_zero_n = self.force_zero_n - np.mean(deltas, axis=0)
+        return (float(self.force_zero_n[0]), float(self.force_zero_n[1]), float(self.force_zero_n[2]))

@@ -156,7 +156,11 @@ def _telemetry(
             status = service.status()
             return None if status is None else status.rejected
 
-        commands = {"estop": service.requests.estop, "clear": service.requests.clear} if tel.zenoh_commands else None
+        commands = (
+            {"estop": service.requests.estop, "clear": service.requests.clear, "tare": service.requests.tare}
+            if tel.zenoh_commands
+            else None
+        )
         publisher = ZenohPublisher(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
         ).start()

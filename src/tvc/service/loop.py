@@ -53,7 +53,7 @@ _LOADS_SLACK_NS = 2_000_000
 
 
 class RequestBox:
-    """E-stop, clear and stop requests from any thread or interface, taken by the loop once per tick.
+    """E-stop, clear, tare and stop requests from any thread or interface, taken by the loop once per tick.
 
     The requests go through a ``queue.SimpleQueue``, whose ``put`` is reentrant: the signal handlers
     (SIGTERM, SIGUSR1, SIGUSR2) run in the loop's own thread and may interrupt ``take`` itself. With a lock
@@ -63,6 +63,16 @@ class RequestBox:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._stop = False
+        self._tare = False
+
+    def tare(self) -> None:
+        """Zero the load monitor's force readings (the propeller stopped, at rest): ``LoadMonitor.tare``."""
+        self._q.put("tare")
+
+    def take_tare(self) -> bool:
+        """Whether a tare was asked since the last ``take_tare`` (``take`` collects it)."""
+        asked, self._tare = self._tare, False
+        return asked
 
     def estop(self) -> None:
         self._q.put("estop")
@@ -84,6 +94,7 @@ class RequestBox:
                 asked.add(self._q.get_nowait())
             except queue.Empty:
                 break
+        self._tare = self._tare or "tare" in asked
         return Requests("estop" in asked, "clear" in asked, self._stop)
 
 
@@ -198,6 +209,8 @@ class Service:
                 () if self.loads is None else self.loads.findings,
             )
             out = self.core.tick(inp)
+            if self.requests.take_tare():
+                self._start_tare()
             self.actuators.send(self.actuators.state.frames_for(out), now)
             last = now
             self.stats.ticks += 1
@@ -217,6 +230,13 @@ class Service:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
                 return 0
 
+    def _start_tare(self) -> None:
+        if self.loads is None:
+            self.log.event("tare_refused", level="warning", reason="control.load_monitor is off")
+            return
+        self.loads.tare()
+        self.log.event("tare_started", state=self.core.state.value)
+
     def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> bool:
         """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's
         work. True when it worked (and read the clock): the wait for the next deadline starts later."""
@@ -234,6 +254,14 @@ class Service:
             return True
         self.stats.loads_work_ns = work = time.monotonic_ns() - start
         self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
+        if (tare := self.loads.take_tare_result()) is not None:
+            self.log.event(
+                "tare_done" if tare.done else "tare_failed",
+                level="info" if tare.done else "warning",
+                reason=tare.reason or None,
+                force_zero_n=[round(f, 2) for f in tare.force_zero_n],
+                thrust_before_n=round(tare.thrust_before_n, 2),
+            )
         if record is None:
             return True
         self.stats.loads_records += 1

@@ -337,16 +337,19 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
             "no Zenoh endpoint to reach the service: give --zenoh-connect ENDPOINT "
             "(a router, or the service's telemetry.zenoh_listen) or set telemetry.zenoh_connect"
         )
-    command = "clear" if args.clear else "estop"
+    command = "tare" if args.command == "tare" else "clear" if args.clear else "estop"
     key = f"{cfg.telemetry.key_prefix}/cmd/{command}"
     try:
         # the payload names the command: the service acts on nothing else (no wildcard, no empty get)
         replies = query(cfg.telemetry, connect, key, args.timeout_s, payload=command.encode())
     except ZenohUnreachable as exc:
-        print(f"tvc estop: {exc}", file=sys.stderr)
+        print(f"tvc {args.command}: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     if not replies:
-        print(f"tvc estop: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s", file=sys.stderr)
+        print(
+            f"tvc {args.command}: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s",
+            file=sys.stderr,
+        )
         return EXIT_UNREACHABLE
     answers = [json.loads(r) for r in replies]
     _emit(
@@ -475,15 +478,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")
     p.add_argument("--clear", action="store_true", help="clear a latched e-stop")
-    p.add_argument(
-        "--zenoh-connect",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="where the service is reachable, e.g. tcp/127.0.0.1:7447 (default: telemetry.zenoh_connect)",
-    )
-    p.add_argument("--timeout-s", type=_finite_float, default=2.0)
-    p.set_defaults(func=cmd_estop)
+    tare = add("tare", "zero a running service's load readings over Zenoh: at rest in the water, the propeller stopped")
+    for q in (p, tare):
+        q.add_argument(
+            "--zenoh-connect",
+            action="append",
+            default=None,
+            metavar="ENDPOINT",
+            help="where the service is reachable, e.g. tcp/127.0.0.1:7447 (default: telemetry.zenoh_connect)",
+        )
+        q.add_argument("--timeout-s", type=_finite_float, default=2.0)
+        q.set_defaults(func=cmd_estop)
 
     p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
     p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")

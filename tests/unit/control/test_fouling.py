@@ -5,6 +5,7 @@ service loop does. The simulator adds what the model does not know (``firmware_s
 """
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import pytest
 from firmware_sim.plant import ExtraLoads
 from tests.support.response import duct_rig, mismatch
 from tvc.config import load_config
-from tvc.control.setpoint import Setpoint, SetpointMode, demo_script
+from tvc.control.setpoint import Setpoint, SetpointMode, demo_script, paper_circle
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind
@@ -158,3 +159,30 @@ def test_no_false_alarm_over_the_demo_with_thrust_steps_noise_and_a_wrong_model(
         )
     assert len(rig.loads) >= 0.95 * 50 * 120  # 50 Hz while active (not during the link loss's neutral: it stays active)
     assert scores.max() < 0.75 * threshold  # with a margin
+
+
+def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_the_zero():
+    """The monitor's tare (`tvc tare`): 25 estimates at rest make the thrust read 0; a leg moving fails it."""
+    rig = duct_rig(monitor=True, sim=mismatch(1.0), platform={"thrust_n": 0.0}).active()
+    monitor = rig.monitor
+    assert monitor is not None
+    rig.sim.set_thrust(0.0)
+    hold = Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.0, 0.0)
+    for _ in range(200):
+        rig.tick(replace(hold, stamp_ns=rig.now_ns))
+    before = np.mean([r.thrust_n for r in rig.loads[-20:]])
+    monitor.tare()
+    for _ in range(200):
+        rig.tick(replace(hold, stamp_ns=rig.now_ns))
+    done = monitor.take_tare_result()
+    assert done is not None and done.done and done.thrust_before_n == pytest.approx(before, abs=2.0)
+    assert abs(before) > 10.0 and abs(np.mean([r.thrust_n for r in rig.loads[-20:]])) < 2.0
+    assert np.allclose(monitor.estimator.force_zero_n, done.force_zero_n)
+    monitor.tare()
+    t0 = rig.now_ns
+    for _ in range(200):
+        a, b = paper_circle((rig.now_ns - t0) / 1e9)
+        rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.7 * a, 0.7 * b))
+    failed = monitor.take_tare_result()
+    assert failed is not None and not failed.done and failed.reason == "moving"
+    assert failed.force_zero_n == done.force_zero_n  # the zero stays as it was

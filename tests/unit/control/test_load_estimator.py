@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.support.response import duct_rig
+from tests.support.response import duct_rig, mismatch
 from tvc.control.load_estimator import LoadEstimator
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
 
@@ -60,10 +60,9 @@ def test_bad_samples_are_skipped():
     assert not est.samples
 
 
-def test_thrust_steps_and_a_ramp_while_circling(capsys):
-    """Issue 16.3's profile: 0 → 100 → 200 N in steps, then a ramp back to 0, while circling with duct loads."""
-    rig = duct_rig().active()
-    est = LoadEstimator(rig.cfg)
+def thrust_profile_errors(rig, est: LoadEstimator) -> tuple[float, float]:
+    """Issue 16.3's profile: 0 → 100 → 200 N in steps, then a ramp back to 0, while circling with duct loads;
+    the thrust error RMS from 0.3 s after each step, and over the ramp."""
     start = rig.now_ns
 
     def thrust_at(t_s: float) -> float:
@@ -87,9 +86,41 @@ def test_thrust_steps_and_a_ramp_while_circling(capsys):
             errors_after_step.append(error)
         elif at >= 3.3:
             errors_ramp.append(error)
-    step_rms = float(np.sqrt(np.mean(np.square(errors_after_step))))
-    ramp_rms = float(np.sqrt(np.mean(np.square(errors_ramp))))
+    assert len(errors_after_step) > 40 and len(errors_ramp) > 40
+    return float(np.sqrt(np.mean(np.square(errors_after_step)))), float(np.sqrt(np.mean(np.square(errors_ramp))))
+
+
+def test_thrust_steps_and_a_ramp_while_circling(capsys):
+    rig = duct_rig().active()
+    step_rms, ramp_rms = thrust_profile_errors(rig, LoadEstimator(rig.cfg))
     with capsys.disabled():
         print(f"\n[report] thrust steps 0/100/200 N: error RMS {step_rms:.2f} N from 0.3 s after each; ramp {ramp_rms:.2f} N")
-    assert len(errors_after_step) > 40 and len(errors_ramp) > 40
     assert step_rms <= 5.0 and ramp_rms <= 5.0
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0], ids=["heavier", "lighter"])
+def test_after_a_tare_the_thrust_is_within_10_n_with_the_plant_off_the_model(sign, capsys):
+    """Issue 16.2's wrong model (weights ±20 % lie along the thrust axis, a sensor bias): a tare at rest with the
+    propeller stopped (thrust 0) zeros what the model gets wrong there, and the profile stays within ≤ 10 N."""
+    rig = duct_rig(sim=mismatch(sign)).active()
+    rig.sim.set_thrust(0.0)
+    est = LoadEstimator(rig.cfg)
+    at_rest = []
+    for _ in range(round(1.0 * rig.cfg.control.rate_hz)):
+        s = rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.0, 0.0)).status
+        e = s.estimate
+        r = est.add(rig.now_ns, math.radians(e.alpha_deg), math.radians(e.beta_deg), e.p_mm[2], tuple(s.forces_n))
+        if r is not None:
+            at_rest.append(r)
+    untared = float(np.mean([r.thrust_n for r in at_rest[-20:]]))
+    zero = est.zero_from(at_rest[-20:])
+    untared_rms = thrust_profile_errors(rig, LoadEstimator(rig.cfg)) if sign > 0 else None
+    step_rms, ramp_rms = thrust_profile_errors(rig, est)
+    with capsys.disabled():
+        print(
+            f"\n[report] thrust with the plant off the model ({sign:+g}): {untared:.1f} N read at rest with thrust 0, "
+            f"tare {np.round(zero, 1)} N; then steps {step_rms:.2f} N RMS, ramp {ramp_rms:.2f} N"
+            + ("" if untared_rms is None else f" (untared: {untared_rms[0]:.1f}, {untared_rms[1]:.1f} N)")
+        )
+    assert abs(untared) > 10.0  # without it the goal is missed
+    assert step_rms <= 10.0 and ramp_rms <= 10.0
