@@ -103,7 +103,7 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=7)
     args = ap.parse_args()
     if not in_project_venv():
-        reexec_in_project_venv()
+        reexec_in_project_venv("tests.bench.against")
     with tempfile.TemporaryDirectory(prefix="tvc-against-") as tmp:
         other = Path(tmp) / "tree"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(other), args.ref], check=True)

@@ -34,9 +34,10 @@ def in_project_venv() -> bool:
     return Path(sys.prefix).resolve() == (ROOT / ".venv").resolve()
 
 
-def reexec_in_project_venv() -> None:
-    script = 'source "$0/bootstrap.sh" && debian_tools && cd "$0" && exec python -m tests.bench.run "$@"'
-    os.execvp("bash", ["bash", "-c", script, str(ROOT), *sys.argv[1:]])
+def reexec_in_project_venv(module: str = "tests.bench.run") -> None:
+    """Re-run ``python -m module`` with this process's arguments in the project's environment, set up as ./test does."""
+    script = 'source "$0/bootstrap.sh" && debian_tools && cd "$0" && m=$1 && shift && exec python -m "$m" "$@"'
+    os.execvp("bash", ["bash", "-c", script, str(ROOT), module, *sys.argv[1:]])
 
 
 def stats_us(samples_ns: list[int]) -> dict:

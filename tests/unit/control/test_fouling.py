@@ -11,36 +11,14 @@ import numpy as np
 import pytest
 
 from firmware_sim.plant import ExtraLoads
+from tests.support.loads import demo, demo_thrust, fly, load_kinds
 from tests.support.response import duct_rig, mismatch
 from tvc.config import load_config
-from tvc.control.setpoint import Setpoint, SetpointMode, demo_script, paper_circle
+from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind
 from tvc.protocol.codec import Action
-
-
-def demo_thrust(t_s: float) -> float:
-    """Thrust steps 0 → 100 → 200 → 150 N, 5 s each, over and over."""
-    return (0.0, 100.0, 200.0, 150.0)[int(t_s // 5.0) % 4]
-
-
-def fly(rig, seconds, setpoint, thrust=None, t0_ns=None):
-    """Tick for ``seconds``: ``setpoint(t_s)`` a Setpoint (or None), ``thrust(t_s)`` the propeller's, t from ``t0_ns``."""
-    t0_ns = rig.now_ns if t0_ns is None else t0_ns
-    end = rig.now_ns + int(seconds * 1e9)
-    outs = []
-    while rig.now_ns < end:
-        t_s = (rig.now_ns - t0_ns) / 1e9
-        if thrust is not None:
-            rig.sim.set_thrust(thrust(t_s))
-        outs.append(rig.tick(setpoint(t_s)))
-    return outs
-
-
-def demo(rig, t0_ns):
-    src = demo_script()
-    return lambda t_s: src.at(t_s % src.duration_s, rig.now_ns)
 
 
 def sweep(rig, axis: str = "alpha"):
@@ -57,15 +35,6 @@ def sweep(rig, axis: str = "alpha"):
 
 def raised(outs, kind):
     return [(o.status, e) for o in outs for e in o.events if isinstance(e, FaultRaised) and e.kind == kind]
-
-
-def load_kinds(outs):
-    return {
-        (e.kind, e.leg)
-        for o in outs
-        for e in o.events
-        if isinstance(e, FaultRaised) and e.kind in (FaultKind.DUCT_FOULING, FaultKind.LEG_FRICTION)
-    }
 
 
 def test_report_is_offered_for_the_load_faults_only():
@@ -143,7 +112,7 @@ def test_a_load_fault_configured_to_hold_holds():
 def test_no_false_alarm_over_the_demo_with_thrust_steps_noise_and_a_wrong_model(sign, capsys):
     """Issue 16.4's no-false-alarm case: the demo script (circle, steps, link loss, return) over and over, duct loads at
     2.5 m/s, thrust steps every 5 s, issue 16.2's mismatch (both corners) with 2 N RMS noise; 130 s of virtual time
-    (10 minutes take about 3 minutes here: over the ~2 minutes a test file may take)."""
+    (the 10 minutes of the goal: `python3 -m tests.bench.soak`, outside the default run)."""
     rig = duct_rig(monitor=True, sim=mismatch(sign)).active()
     t0 = rig.now_ns
     outs = fly(rig, 130.0, demo(rig, t0), demo_thrust, t0_ns=t0)
