@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-pytestmark = pytest.mark.parallel  # offline or virtual time: ./test runs it beside others
+pytestmark = pytest.mark.parallel  # offline, no timing assertions: ./test runs it beside others (`tvc run`: test_service.py)
 
 
 def tvc(*args, check=True):
@@ -174,13 +174,6 @@ def test_a_closed_pipe_ends_quietly():
         os.close(write_end)
     assert r.returncode == 0, r.stderr
     assert r.stderr == ""
-
-
-def test_run_with_json_prints_a_final_summary():
-    r = tvc("run", "--with-sim", "--no-mavlink", "--script", "circle", "--duration-s", "1.5", "--json")
-    out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
-    assert 300 <= out["ticks"] <= 600  # 1.5 s at 200 Hz, then the stop (neutral, disable)
 
 
 BLOCK_MATPLOTLIB = "import sys; sys.modules['matplotlib'] = None; from tvc.tools.cli import main; sys.exit(main(sys.argv[1:]))"

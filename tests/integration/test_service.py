@@ -304,3 +304,25 @@ def test_a_signal_handler_that_interrupts_take_neither_deadlocks_nor_loses_its_r
     assert first.stop and second.stop  # stop persists
     assert first.estop or second.estop  # the e-stop is taken by this tick or the next, never lost
     assert not box.take().estop  # and only once
+
+
+def test_tvc_run_with_json_prints_a_final_summary():
+    """The CLI's `tvc run --json` in real time (a serial test: tests/integration/test_cli.py runs beside others)."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "tvc",
+        "run",
+        "--with-sim",
+        "--no-mavlink",
+        "--script",
+        "circle",
+        "--duration-s",
+        "1.5",
+        "--json",
+    ]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
+    assert 300 <= out["ticks"] <= 600  # 1.5 s at 200 Hz, then the stop (neutral, disable)

@@ -77,18 +77,18 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"  # e76c776: cmd/estop and cmd/clear both acted, estop -> active
     assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/schemas", "auv/tvc/query/state"]
-    assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop", "tare"]
+    assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop"]  # no tare: no load monitor
     assert {r[2]["reason"] for r in browsed if r[0] == "err"} == {"wildcard"}
     # the right payload on a wildcard key acts neither
-    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard"] * 3
-    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard"] * 3
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard", "wildcard"]
+    assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard", "wildcard"]
     assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/cl$*", b"clear")] == ["wildcard"]
     time.sleep(0.5)  # a clear would release within a tick or two
     assert svc.service.core.state.value == "estop"
-    assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 10}
+    assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 7}
     status = svc.service.status()
     assert status is not None and status.rejected is not None
-    assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 10}
+    assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 7}
     assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
     assert wait_state(svc, "active", 3.0) == "active"
     assert zen.accepted == {"estop": 1, "clear": 1} and zen.handler_errors == 0
@@ -122,7 +122,15 @@ def test_tvc_tare_zeros_the_load_readings_of_a_plant_off_the_model(tmp_path):
     """`tvc tare` at rest with the propeller stopped (the plant 20 % heavier, a sensor bias): the thrust read goes
     from about 25 N to within 3 N of 0, and the log says what was zeroed."""
     overrides = {"control": {"load_monitor": True}, "platform": {"thrust_n": 0.0}, "sim": mismatch(1.0)}
-    with service_and_session(tmp_path, **overrides) as (svc, _session):
+    with service_and_session(tmp_path, **overrides) as (svc, session):
+        assert [r[0] for r in replies(session, "auv/tvc/cmd/estop", b"estop")] == ["ok"]
+        assert wait_state(svc, "estop", 2.0) == "estop"
+        assert [r[0] for r in replies(session, "auv/tvc/cmd/tare", b"tare")] == ["ok"]  # asked while e-stopped: refused
+        deadline = time.monotonic() + 5.0  # the loop takes the request at its next tick
+        while time.monotonic() < deadline and "tare_refused" not in (tmp_path / "tvc.log").read_text():
+            time.sleep(0.02)
+        assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
+        assert wait_state(svc, "active", 5.0) == "active"
         records = []
         svc.service.load_sinks.append(lambda record, now_ns: records.append(record))
         time.sleep(1.5)
@@ -140,8 +148,17 @@ def test_tvc_tare_zeros_the_load_readings_of_a_plant_off_the_model(tmp_path):
         after = [r.thrust_n for r in records[n:]]
     events = [json.loads(ln) for ln in (tmp_path / "tvc.log").read_text().splitlines()]
     done = [e for e in events if e["event"] == "tare_done"]
-    assert [e["event"] for e in events if e["event"].startswith("tare_")] == ["tare_requested", "tare_started", "tare_done"]
+    tare_events = [e["event"] for e in events if e["event"].startswith("tare_")]
+    assert tare_events == ["tare_requested", "tare_refused", "tare_requested", "tare_started", "tare_done"]
+    assert [e["reason"] for e in events if e["event"] == "tare_refused"] == ["the service is estop, not active"]
     assert len(after) >= 20
     assert abs(np.mean(before)) > 10.0 and abs(np.mean(after)) < 3.0, (np.mean(before), np.mean(after))
     assert done[0]["thrust_before_n"] == pytest.approx(np.mean(before), abs=3.0)
-    assert svc.built.zenoh is not None and svc.built.zenoh.accepted == {"tare": 1}
+    assert svc.built.zenoh is not None and svc.built.zenoh.accepted == {"estop": 1, "tare": 2, "clear": 1}
+
+
+def test_tvc_tare_without_the_load_monitor_finds_no_service_and_says_why(running):
+    svc, _ = running
+    cli = [sys.executable, "-m", "tvc", "tare", "--zenoh-connect", f"tcp/127.0.0.1:{svc.port}", "--timeout-s", "1"]
+    r = subprocess.run(cli, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "only with control.load_monitor on" in r.stderr, r.stderr

@@ -13,7 +13,6 @@ and answering at the end, and a clean exit.
 import json
 import math
 import subprocess
-import sys
 import threading
 import time
 
@@ -21,16 +20,12 @@ import can
 import pytest
 
 from tests.support.can_fuzz import CanFuzzer, frames_per_s
+from tests.support.processes import start_tvc as start
 from tvc.config import load_config
 from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, Command, GroupTarget, Heartbeat, frame_id, split_id
 
 pytestmark = pytest.mark.vcan
 SEED = 1508
-
-
-def start(cmd, log):
-    with log.open("w") as f:
-        return subprocess.Popen([sys.executable, "-m", "tvc", *cmd], stderr=f)
 
 
 def events(log, name):

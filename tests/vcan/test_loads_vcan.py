@@ -3,13 +3,13 @@ loads changed by SimLoad frames on the bus as the demo changes them (issue 16.3-
 
 import json
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
+from tests.support.processes import start_tvc as start
+from tests.support.processes import wait_for_line
 from tvc.io.can_adapter import send_once
 from tvc.io.recorder import read
 from tvc.protocol.codec import Codec, SimLoad, SimLoadQuantity
@@ -18,20 +18,6 @@ pytestmark = pytest.mark.vcan
 ROPE_N = 30.0  # the demo's rope
 FOUND_GOAL_S = 1.0  # issue 16.4: found within 1 s
 FOUND_ANY_S = 3.0  # in a guest whose one CPU starves the loop, and the monitor's work waits for slack (counted)
-
-
-def start(cmd, log):
-    with log.open("w") as f:
-        return subprocess.Popen([sys.executable, "-m", "tvc", *cmd], stderr=f, stdout=subprocess.DEVNULL)
-
-
-def wait_for(path, word, timeout_s=60.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if path.exists() and word in path.read_text():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"{word!r} not in {path}:\n{path.read_text()[-3000:] if path.exists() else ''}")
 
 
 def events(path):
@@ -45,7 +31,7 @@ def test_the_monitor_follows_the_thrust_and_finds_a_rope_over_vcan(vcan, tmp_pat
     sim = start(["sim", "--interface", "socketcan", "--channel", vcan], tmp_path / "sim.log")
     run = None
     try:
-        wait_for(tmp_path / "sim.log", '"started"')
+        wait_for_line(tmp_path / "sim.log", '"started"')
         run = start(
             [
                 "run",
@@ -61,7 +47,7 @@ def test_the_monitor_follows_the_thrust_and_finds_a_rope_over_vcan(vcan, tmp_pat
             ],
             tmp_path / "run.log",
         )
-        wait_for(tmp_path / "run.log", '"active"')
+        wait_for_line(tmp_path / "run.log", '"active"')
         time.sleep(3.0)  # at neutral (no setpoint): the detector learns what the model gets wrong there
         slowed_ns = time.monotonic_ns()
         send_once("socketcan", vcan, [codec.encode(SimLoad(SimLoadQuantity.THRUST, 120.0))])  # the propeller slows

@@ -5,32 +5,18 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
+from tests.support.processes import start_tvc as start
+from tests.support.processes import wait_for_line
 from tvc.config import load_config
 from tvc.mechanism.kinematics import Kinematics
 from tvc.protocol.codec import Codec, CodecError, Feedback, FirmwareState, GroupTarget
 
 pytestmark = pytest.mark.vcan
-
-
-def start(cmd, log, env=None):
-    """A tvc process whose log goes to a file (a pipe nobody reads would fill up and block it)."""
-    with log.open("w") as f:
-        return subprocess.Popen([sys.executable, "-m", "tvc", *cmd], stderr=f, env=env)
-
-
-def wait_for_line(path, word, timeout_s=60):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if path.exists() and word in path.read_text():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"{word!r} not in {path}")
 
 
 def tail(path, lines=40):

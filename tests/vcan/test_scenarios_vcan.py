@@ -307,6 +307,7 @@ def test_tracking_through_the_whole_stack(hil):
     # makes late ticks, and the legs fall behind the circle: CI saw 5.04° and 6.27° at most, with an RMS of 1.17°.
     # The bound on the largest error applies to samples with no late tick in the 0.5 s before them.
     on_time = [e for i, e in enumerate(err) if i >= 10 and late[i] == late[i - 10]]
+    RESULTS[-1]["max_judged_on"] = f"{len(on_time)} on-time samples" + ("" if len(on_time) >= 30 else " (too few: not judged)")
     detail = f"RMS {rms:.2f}°, max {max(err):.2f}°; {late[-1] - late[0]} late ticks, {len(on_time)} of {len(err)} on time"
     assert rms < 2.0, detail
     assert len(on_time) < 30 or max(on_time) < 5.0, detail

@@ -304,7 +304,7 @@ TARE_MAX_RATE_MM_S = 5.0
 @dataclass(frozen=True)
 class TareResult:
     done: bool
-    reason: str  # why it failed ("moving"), "" when done
+    reason: str  # why it failed ("moving", "not_active"), "" when done
     force_zero_n: tuple[float, float, float]  # the offsets now subtracted from the legs' measured forces
     thrust_before_n: float  # the thrust read over the tare before it (what the model got wrong at rest)
 
@@ -332,21 +332,28 @@ class LoadMonitor:
         result, self.tare_result = self.tare_result, None
         return result
 
-    def _tare_with(self, est: LoadEstimate) -> None:
+    def _fail_tare(self, reason: str, thrust_n: float) -> None:
+        self._tare = None
+        z = self.estimator.force_zero_n
+        self.tare_result = TareResult(False, reason, (float(z[0]), float(z[1]), float(z[2])), thrust_n)
+
+    def _tare_with(self, est: LoadEstimate) -> bool:
+        """One estimate of a tare in progress; True when it completed the tare (the detector must not test it)."""
         assert self._tare is not None
         if max(abs(v) for v in est.leg_rate_mm_s) > TARE_MAX_RATE_MM_S:
-            self._tare = None
-            z = self.estimator.force_zero_n
-            self.tare_result = TareResult(False, "moving", (float(z[0]), float(z[1]), float(z[2])), est.thrust_n)
-            return
+            self._fail_tare("moving", est.thrust_n)
+            return False
         self._tare.append(est)
         if len(self._tare) < TARE_ESTIMATES:
-            return
+            return False
         before = float(np.mean([e.thrust_n for e in self._tare]))
         offsets = self.estimator.zero_from(self._tare)
         self._tare = None
-        self.detector.map = ResidualMap(self.detector.s)  # what it learned was read with the old zero
+        # what the detector holds was read with the old zero: its window and its learned map start again
+        self.detector.reset()
+        self.detector.map = ResidualMap(self.detector.s)
         self.tare_result = TareResult(True, "", offsets, before)
+        return True
 
     def push(self, now_ns: int, status: TickStatus) -> bool:
         """The tick's FK pose and measured forces, while active (else the window starts again); True: ``step``."""
@@ -356,6 +363,8 @@ class LoadMonitor:
                 self.estimator.reset()
                 self.detector.reset()
             self.due, self._estimate = False, None
+            if self._tare is not None:  # a tare is made while active, at rest: never later, when it may not be
+                self._fail_tare("not_active", math.nan)
             return False
         if self.estimator.push(now_ns, math.radians(e.alpha_deg), math.radians(e.beta_deg), e.p_mm[2], f):
             self.due = True
@@ -370,8 +379,8 @@ class LoadMonitor:
         est, self._estimate = self._estimate, None
         if est is None:
             return None
-        if self._tare is not None:
-            self._tare_with(est)
+        if self._tare is not None and self._tare_with(est):
+            return None
         sc = self.detector.update(est)
         return LoadsRecord(
             est.stamp_ns,

@@ -130,9 +130,10 @@ class LoadEstimator:
         )
 
     def zero_from(self, estimates: list[LoadEstimate], thrust_n: float = 0.0) -> tuple[float, float, float]:
-        """The tare: estimates made while the thrust was ``thrust_n`` and no lateral load acted. The force offset
-        that makes each of them read exactly that is averaged and added to ``force_zero_n``; returns the new
-        offsets. Reading each force δF higher moves an estimate x by H·δF (H: the estimate's per-leg columns)."""
+        """The tare: estimates made while the thrust was ``thrust_n`` and no lateral load acted. The force change
+        δF that makes each of them read exactly that is averaged, and the readings are read that much higher from
+        now on (``force_zero_n`` lowered by it); returns the new offsets. Reading each force δF higher moves an
+        estimate x by H·δF (H: the estimate's per-leg columns)."""
         if not estimates:
             raise ValueError("a tare needs at least one estimate")
         deltas = []

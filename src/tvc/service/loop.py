@@ -234,6 +234,9 @@ class Service:
         if self.loads is None:
             self.log.event("tare_refused", level="warning", reason="control.load_monitor is off")
             return
+        if self.core.state != ServiceState.ACTIVE:  # at rest in the water, now: not whenever it becomes active
+            self.log.event("tare_refused", level="warning", reason=f"the service is {self.core.state.value}, not active")
+            return
         self.loads.tare()
         self.log.event("tare_started", state=self.core.state.value)
 

@@ -13,6 +13,7 @@ import math
 import os
 import sys
 import threading
+import traceback
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -346,8 +347,9 @@ def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
         print(f"tvc {args.command}: {exc}", file=sys.stderr)
         return EXIT_UNREACHABLE
     if not replies:
+        hint = " (a service answers cmd/tare only with control.load_monitor on)" if command == "tare" else ""
         print(
-            f"tvc {args.command}: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s",
+            f"tvc {args.command}: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s{hint}",
             file=sys.stderr,
         )
         return EXIT_UNREACHABLE
@@ -539,6 +541,11 @@ def entry(argv: list[str] | None = None) -> NoReturn:
         if isinstance(exc.code, str):
             print(exc.code, file=sys.stderr)
         rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except KeyboardInterrupt:  # Ctrl-C in a command other than `tvc run` (which stops on SIGINT by itself)
+        rc = 130
+    except BaseException:  # a defect: the traceback, as Python would print it, and the same status
+        traceback.print_exc()
+        rc = 1
     left = [t.name for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive()]
     if left:
         from tvc.io.log import EventLog

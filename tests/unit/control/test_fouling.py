@@ -147,6 +147,7 @@ def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_
     assert done is not None and done.done and done.thrust_before_n == pytest.approx(before, abs=2.0)
     assert abs(before) > 10.0 and abs(np.mean([r.thrust_n for r in rig.loads[-20:]])) < 2.0
     assert np.allclose(monitor.estimator.force_zero_n, done.force_zero_n)
+    assert not load_kinds(rig.outputs)  # the detector started again with the new zero: nothing found
     monitor.tare()
     t0 = rig.now_ns
     for _ in range(200):
@@ -155,3 +156,8 @@ def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_
     failed = monitor.take_tare_result()
     assert failed is not None and not failed.done and failed.reason == "moving"
     assert failed.force_zero_n == done.force_zero_n  # the zero stays as it was
+    monitor.tare()  # asked, then the service leaves active before the tare is made: it fails, never made later
+    status = rig.outputs[-1].status
+    monitor.push(rig.now_ns, replace(status, state=ServiceState.DISABLED))
+    late = monitor.take_tare_result()
+    assert late is not None and not late.done and late.reason == "not_active"
