@@ -25,7 +25,11 @@ def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True, monito
     assert "tvc demo:" in out and "link loss" in out and "paper circle" in out  # progress is shown
     assert all(summary["closed"].values()) and summary["topics"]["/tvc/state"]["messages"] > 100
     assert summary["tracking_error_deg"]["alpha_deg"]["rms"] < rms_bound_deg  # steps and a sped-up circle included
-    assert "TVC setpoints received; TVC no setpoint for 1s: neutral; TVC setpoints resumed" in out
+    # the link loss in the autopilot's STATUSTEXTs, in order; a load finding's text may come between them (a CI
+    # guest's starved loop once gave a false leg_friction during the link loss: report-only, accepted below)
+    texts = next(ln for ln in out.splitlines() if "STATUSTEXT: " in ln).split("STATUSTEXT: ", 1)[1].split("; ")
+    link = [t for t in texts if t in ("TVC setpoints received", "TVC no setpoint for 1s: neutral", "TVC setpoints resumed")]
+    assert link == ["TVC setpoints received", "TVC no setpoint for 1s: neutral", "TVC setpoints resumed"], texts
     assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
     assert (tmp_path / "demo.png").stat().st_size > 50_000
     assert (tmp_path / "demo-steps.png").stat().st_size > 30_000  # the script's steps, held ≥ 0.8 s even at 16 s
