@@ -306,7 +306,7 @@ class TareResult:
     done: bool
     reason: str  # why it failed ("moving", "not_active"), "" when done
     force_zero_n: tuple[float, float, float]  # the offsets now subtracted from the legs' measured forces
-    thrust_before_n: float  # the thrust read over the tare before it (what the model got wrong at rest)
+    thrust_before_n: float | None  # the thrust read before the zero (what the model got wrong at rest); None: no estimate
 
 
 class LoadMonitor:
@@ -332,7 +332,7 @@ class LoadMonitor:
         result, self.tare_result = self.tare_result, None
         return result
 
-    def _fail_tare(self, reason: str, thrust_n: float) -> None:
+    def _fail_tare(self, reason: str, thrust_n: float | None) -> None:
         self._tare = None
         z = self.estimator.force_zero_n
         self.tare_result = TareResult(False, reason, (float(z[0]), float(z[1]), float(z[2])), thrust_n)
@@ -364,7 +364,7 @@ class LoadMonitor:
                 self.detector.reset()
             self.due, self._estimate = False, None
             if self._tare is not None:  # a tare is made while active, at rest: never later, when it may not be
-                self._fail_tare("not_active", math.nan)
+                self._fail_tare("not_active", None)
             return False
         if self.estimator.push(now_ns, math.radians(e.alpha_deg), math.radians(e.beta_deg), e.p_mm[2], f):
             self.due = True

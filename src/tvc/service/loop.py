@@ -238,7 +238,7 @@ class Service:
             self.log.event("tare_refused", level="warning", reason=f"the service is {self.core.state.value}, not active")
             return
         self.loads.tare()
-        self.log.event("tare_started", state=self.core.state.value)
+        self.log.event("tare_started")
 
     def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> bool:
         """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's
@@ -263,7 +263,7 @@ class Service:
                 level="info" if tare.done else "warning",
                 reason=tare.reason or None,
                 force_zero_n=[round(f, 2) for f in tare.force_zero_n],
-                thrust_before_n=round(tare.thrust_before_n, 2),
+                thrust_before_n=None if tare.thrust_before_n is None else round(tare.thrust_before_n, 2),
             )
         if record is None:
             return True

@@ -328,7 +328,8 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_estop(cfg: Config, args: argparse.Namespace) -> int:
+def cmd_zenoh_command(cfg: Config, args: argparse.Namespace) -> int:
+    """`tvc estop [--clear]` and `tvc tare`: one command query to a running service over Zenoh."""
     from tvc.errors import ZenohUnreachable
     from tvc.io.zenoh_pub import query
 
@@ -490,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="where the service is reachable, e.g. tcp/127.0.0.1:7447 (default: telemetry.zenoh_connect)",
         )
         q.add_argument("--timeout-s", type=_finite_float, default=2.0)
-        q.set_defaults(func=cmd_estop)
+        q.set_defaults(func=cmd_zenoh_command)
 
     p = add("review", "summarize MCAP recordings; plot, CSV, JSON")
     p.add_argument("files", type=Path, nargs="+", metavar="FILE.mcap")
