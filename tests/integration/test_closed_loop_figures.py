@@ -49,7 +49,12 @@ def test_the_forces_agree_with_the_inverse_dynamics(runs):
     dyn = Dynamics(replace(cfg, environment=replace(cfg.environment, flow_speed_ms=PAPER_FLOW_MS)))
     for r in runs:
         run = r.run
-        plateau = (run.t_s > 4.8) & (run.t_s < 5.4)  # held at the reach's edge, 0.7 s after arriving
+        # held at the reach's edge (the setpoint beyond it), from 0.8 s after arriving to 50 ms before leaving, found
+        # in the run (the reach depends on the stroke margin), not at fixed times
+        edge = np.flatnonzero(run.setpoint_rad[:, 0] < run.reachable_rad[:, 0] - 1e-6)
+        first = edge[: int(np.argmax(np.diff(edge) > 1))] if np.any(np.diff(edge) > 1) else edge  # the first visit
+        plateau = (run.t_s > run.t_s[first[0]] + 0.8) & (run.t_s < run.t_s[first[-1]] - 0.05)
+        assert plateau.sum() > 50
         statics = np.array([dyn.statics(q) for q in run.q[plateau]])
         steady = float(np.abs(run.forces_n[plateau] - statics).max())
         moving = (run.t_s > 0.5) & (run.t_s < 3.5)  # inside the reach, the asked trajectory itself

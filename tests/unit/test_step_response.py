@@ -189,7 +189,7 @@ def test_an_underdamped_second_order_step_has_its_analytic_overshoot_and_settlin
 
 
 def test_the_driver_s_steps_in_virtual_time_match_the_feedforward_tests_figures():
-    """The figures of a recorded-like 200 Hz series of the rig (feedforward off, as by default) are those of
+    """The figures of a recorded-like 200 Hz series of the rig (the load feedforward on, the default) are those of
     tests/support/response.py; decimated to the recordings' 20 Hz they stay within one period."""
     rig = Rig()
     rig.active()
@@ -211,13 +211,14 @@ def test_the_driver_s_steps_in_virtual_time_match_the_feedforward_tests_figures(
         f"response.py: {figures}"
     )
     assert step.overshoot_deg == pytest.approx(figures.overshoot_deg, abs=1e-9)
-    assert 0.94 <= step.overshoot_deg <= 1.66  # docs/model-in-the-loop.md, the feedforward off
+    assert 0.0 < step.overshoot_deg <= 0.3  # issue 16.1's goal with the feedforward (without it: 0.94-1.66°)
     # response.py's arrival is the limited setpoint exactly at its final value: 10 ms after it is within 0.001°
     # (the limiter passes it by 0.00013° and comes back)
     (exact,) = find_steps(raw, lim, est, StepRule(arrive_tol_deg=1e-9))
     assert exact.limited_arrival_s == pytest.approx(step.limited_arrival_s + 0.010, abs=1e-9)
     # response.py counts to the sample after the last one outside, this interpolates: up to a period earlier
-    assert 0.0 <= figures.settling_time_s - exact.settling[1].from_limited_s <= 1 / rig.cfg.control.rate_hz
+    # (with the feedforward the tilt can be within 0.2° before the limited setpoint arrives: response.py says 0)
+    assert 0.0 <= figures.settling_time_s - max(0.0, exact.settling[1].from_limited_s) <= 1 / rig.cfg.control.rate_hz
     assert exact.error_after_deg == pytest.approx(figures.settle_error_deg, abs=1e-9)
     every = 10  # 20 Hz
     decimated = [series(s.t_s[::every], s.alpha_deg[::every], s.beta_deg[::every]) for s in (raw, lim, est)]

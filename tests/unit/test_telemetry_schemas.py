@@ -157,7 +157,7 @@ def published_messages():
     run(0.5, rig.angle(-5.0, 0.0), Requests(clear=True))
     run(1.5, rig.angle(-5.0, 0.0))
     rig.sim.inject(1, FaultMode.JAM)
-    run(4.0, lambda t: rig.angle(14 * math.sin(t), 0.0))
+    run(4.0, lambda t: rig.angle(12.0, 0.0))  # 15 mm from where leg 1 sticks: its force saturates, the firmware faults
     for sent in (True, False):
         hub.can_sink(can.Message(arbitration_id=0x21, data=b"\x01\x02\x03", is_extended_id=False), sent)
     out.extend(q.get_all(0.0))

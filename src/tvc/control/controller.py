@@ -93,11 +93,13 @@ class TiltController:
         cmd = self.ws.clamp(sp_alpha + ca, sp_beta + cb)
         legs = self.kin.legs(cmd.alpha_rad, cmd.beta_rad)
         limited = False
-        if self.last_legs_mm is not None:
+        last = self.last_legs_mm
+        if last is not None:
             step = self.leg_speed_max_mm_s * dt_s
-            moved = tuple(max(-step, min(step, new - old)) for new, old in zip(legs, self.last_legs_mm))
-            limited = any(abs(m - (new - old)) > 1e-9 for m, new, old in zip(moved, legs, self.last_legs_mm))
-            legs = tuple(old + m for old, m in zip(self.last_legs_mm, moved))  # type: ignore[assignment]
+            d0, d1, d2 = legs[0] - last[0], legs[1] - last[1], legs[2] - last[2]
+            m0, m1, m2 = max(-step, min(step, d0)), max(-step, min(step, d1)), max(-step, min(step, d2))
+            limited = abs(m0 - d0) > 1e-9 or abs(m1 - d1) > 1e-9 or abs(m2 - d2) > 1e-9
+            legs = (last[0] + m0, last[1] + m1, last[2] + m2)
         self.last_legs_mm = kinematic = legs
         if offsets_mm is not None:
             legs = (legs[0] + offsets_mm[0], legs[1] + offsets_mm[1], legs[2] + offsets_mm[2])

@@ -21,8 +21,9 @@ statistic with 2 degrees of freedom, against the level that noise alone passes w
 calls, without scipy.stats's 0.9 s import). Each estimate's σ grows with the tilt acceleration (a wrong inertia
 model), and the covariance is scaled by the window's own residual when that is larger than the σ say.
 
-A leg whose test passes is that leg's friction (it is tested only while it moves, ``moving_mm_s``, and a fit
-that would give it energy is not friction); otherwise a lateral load beyond the tolerance is the duct's. A leg
+A leg whose test passes is that leg's friction (it is tested only while it moves, ``moving_mm_s``, a fit
+that would give it energy is not friction, and it must fit better than a lateral load that steps somewhere in
+the window: a rope catching mid-window); otherwise a lateral load beyond the tolerance is the duct's. A leg
 that slides one way all window long makes a constant lateral load as well: it can be reported as the duct
 until the leg reverses, and the duct finding is then withdrawn for the leg's. A finding is raised after
 ``confirm`` agreeing tests and cleared after ``clear_s`` of tests below half the alarm level (a leg's only
@@ -64,7 +65,8 @@ class DetectorSettings:
     thrust_jumps_max: int = 8
     speed_ref_mm_s: float = 50.0  # the viscous term's scale (b·50 mm/s in N)
     sigma_floor_n: float = 1.0  # the smallest σ an estimate is weighted with
-    accel_sigma_n_s2: float = 8.0  # and its σ grows by this per rad/s² of tilt acceleration (a wrong inertia model)
+    accel_sigma_n_s2: float = 24.0  # and its σ grows by this per rad/s² of tilt acceleration (a wrong inertia model;
+    # the feedforward makes the legs follow the limiter's acceleration steps crisply, and a wrong inertia shows in full)
     map_step_deg: float = 3.0  # the learned lateral residual's grid over (α, β)
     map_reach_deg: float = 24.0
     map_memory: float = 500.0  # samples a node averages over (10 s of dwell at 50 Hz)
@@ -192,12 +194,12 @@ class FoulingDetector:
             return th, np.linalg.inv(XtWX) * scale, rss
 
         z, theta = [0.0, 0.0, 0.0, 0.0], [np.zeros(2)] * 4
-        moving, friction_force = [False, False, False], [0.0, 0.0, 0.0]
+        moving, friction_force, rss = [False, False, False], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         for i in range(3):
             coulomb = G[:, i, :] * sign[:, i, None]
             viscous = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
             n = len(thrust_level) + 2
-            th, cov, _ = fit([*thrust_level, *lateral_level, coulomb, viscous])
+            th, cov, rss[i] = fit([*thrust_level, *lateral_level, coulomb, viscous])
             th, cov = th[n:], cov[n:, n:]
             moving[i] = float(np.sqrt((v[:, i] ** 2).mean())) >= s.moving_mm_s
             force = th[0] * sign[:, i] + th[1] * v[:, i] / s.speed_ref_mm_s
@@ -212,6 +214,13 @@ class FoulingDetector:
         # a leg whose force follows its speed is that leg's friction; a lateral load beyond the tolerance without
         # one is the duct's (a leg sliding one way all window long makes a constant lateral load too: ``_decide``)
         legs = [i for i in range(3) if z[i] > self.threshold]
+        if legs:
+            # a rope that catches inside the window is a step of the lateral load, which a leg's friction fit takes
+            # in part: a leg is the explanation only if it fits better than a lateral load that steps at some time
+            # in the window (the thrust then without its steps: a friction's onset also moves the thrust)
+            caught = [np.stack([zeros, (np.arange(K) >= k).astype(float), zeros], 1) for k in range(2, K - 1, 2)]
+            rope = min(fit([thrust_level[0], *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught)
+            legs = [i for i in legs if rss[i] < rope]
         best: int | None = None
         if legs:
             best = max(legs, key=lambda i: z[i])

@@ -166,29 +166,29 @@ class Kinematics:
         return sol
 
     def _constraints(self, legs: Vec3, theta: Vec3) -> tuple[Vec3, tuple[Vec3, Vec3, Vec3]]:
-        """f_ij = |C_i - C_j|² - 3 r2² for (1,2), (2,3), (3,1) and its Jacobian in θ."""
+        """f_ij = |C_i - C_j|² - 3 r2² for (1,2), (2,3), (3,1) and its Jacobian in θ (unrolled: it runs twice a tick)."""
         r1, hr = self.r1_mm, self.hr_mm
-        rho = [0.0, 0.0, 0.0]
-        z = [0.0, 0.0, 0.0]
-        drho = [0.0, 0.0, 0.0]
-        dz = [0.0, 0.0, 0.0]
-        for i in range(3):
-            c, s = math.cos(theta[i]), math.sin(theta[i])
-            rho[i] = r1 + legs[i] * c
-            z[i] = hr + legs[i] * s
-            drho[i] = -legs[i] * s
-            dz[i] = legs[i] * c
+        L0, L1, L2 = legs
+        c0, s0 = math.cos(theta[0]), math.sin(theta[0])
+        c1, s1 = math.cos(theta[1]), math.sin(theta[1])
+        c2, s2 = math.cos(theta[2]), math.sin(theta[2])
+        p0, p1, p2 = r1 + L0 * c0, r1 + L1 * c1, r1 + L2 * c2  # ρ_i
+        z0, z1, z2 = hr + L0 * s0, hr + L1 * s1, hr + L2 * s2
+        dp0, dp1, dp2 = -L0 * s0, -L1 * s1, -L2 * s2  # dρ_i/dθ_i
+        dz0, dz1, dz2 = L0 * c0, L1 * c1, L2 * c2  # dz_i/dθ_i
         target = 3.0 * self.r2_mm * self.r2_mm
-        f = []
-        jac = []
-        for i, j in ((0, 1), (1, 2), (2, 0)):
-            dzij = z[i] - z[j]
-            f.append(rho[i] * rho[i] + rho[j] * rho[j] + rho[i] * rho[j] + dzij * dzij - target)
-            row = [0.0, 0.0, 0.0]
-            row[i] = (2.0 * rho[i] + rho[j]) * drho[i] + 2.0 * dzij * dz[i]
-            row[j] = (2.0 * rho[j] + rho[i]) * drho[j] - 2.0 * dzij * dz[j]
-            jac.append((row[0], row[1], row[2]))
-        return (f[0], f[1], f[2]), (jac[0], jac[1], jac[2])
+        d01, d12, d20 = z0 - z1, z1 - z2, z2 - z0
+        f = (
+            p0 * p0 + p1 * p1 + p0 * p1 + d01 * d01 - target,
+            p1 * p1 + p2 * p2 + p1 * p2 + d12 * d12 - target,
+            p2 * p2 + p0 * p0 + p2 * p0 + d20 * d20 - target,
+        )
+        jac = (
+            ((2.0 * p0 + p1) * dp0 + 2.0 * d01 * dz0, (2.0 * p1 + p0) * dp1 - 2.0 * d01 * dz1, 0.0),
+            (0.0, (2.0 * p1 + p2) * dp1 + 2.0 * d12 * dz1, (2.0 * p2 + p1) * dp2 - 2.0 * d12 * dz2),
+            ((2.0 * p0 + p2) * dp0 - 2.0 * d20 * dz0, 0.0, (2.0 * p2 + p0) * dp2 + 2.0 * d20 * dz2),
+        )
+        return f, jac
 
     def _residual_mm(self, f: Vec3) -> float:
         # |C_i - C_j| - √3 r2 ≈ f / (2 √3 r2)

@@ -7,6 +7,10 @@ circle. ``Workspace`` tabulates its boundary ρ_max(φ) once; ``clamp`` scales a
 along its own direction and checks the result exactly, so it never leaves the set. Where the table
 overshoots (it interpolates across the corners of the set) the boundary on the ray is the root of the
 continuous ``limit_margin``, found by the Illinois method in a few evaluations.
+
+Most requests lie well inside. Each sector between two tabulated directions also keeps an inner radius,
+``_INNER`` of the smaller of its two ends, checked exactly on the sector's middle ray when the table is
+built; a tilt closer to neutral than its sector's inner radius is reachable without evaluating the limits.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ _TOL_RAD = 1e-10
 _ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
 _RECENT = 4  # clamps remembered (``Workspace.clamp``)
 _BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
+_INNER = 0.99  # a sector's inner radius, as a fraction of the smaller of its ends' (see the module's docstring)
 
 
 @dataclass(frozen=True)
@@ -42,7 +47,18 @@ class Workspace:
         self._n = directions
         self._phi_step = 2.0 * math.pi / directions
         self._rho = [self.max_tilt_exact(k * self._phi_step) for k in range(directions)]
+        self._inner = [self._inner_radius(k) for k in range(directions)]
         self._recent: dict[tuple[float, float], Clamped] = {}  # the last few clamps (see ``clamp``)
+
+    def _inner_radius(self, k: int) -> float:
+        """Sector k's inner radius; 0 (no shortcut) when the middle ray's exact check refutes it."""
+        r = _INNER * min(self._rho[k], self._rho[(k + 1) % self._n])
+        phi = (k + 0.5) * self._phi_step
+        return r if self.margin(r * math.cos(phi), r * math.sin(phi)) >= 0.0 else 0.0
+
+    def inner_tilt(self, phi_rad: float) -> float:
+        """The inner radius of φ's sector: every tilt closer to neutral on that sector is reachable."""
+        return self._inner[int((phi_rad % (2.0 * math.pi)) / self._phi_step) % self._n]
 
     def margin(self, alpha_rad: float, beta_rad: float) -> float:
         return limit_margin(self.kin, self.limits, self.kin.inverse(alpha_rad, beta_rad, self.h_mm))
@@ -126,6 +142,8 @@ class Workspace:
         if rho == 0.0:
             return Clamped(0.0, 0.0, False, 1.0)
         phi = math.atan2(beta_rad, alpha_rad)
+        if rho < self.inner_tilt(phi):
+            return Clamped(alpha_rad, beta_rad, False, 1.0)
         rmax = self.max_tilt(phi)
         c, s = alpha_rad / rho, beta_rad / rho
         if rho <= rmax:

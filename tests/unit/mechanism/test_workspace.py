@@ -1,4 +1,5 @@
 import math
+import random
 
 import pytest
 from hypothesis import given, settings
@@ -109,5 +110,33 @@ def test_a_repeated_clamp_is_answered_from_the_last_four_and_equals_a_fresh_one(
         assert calls == [] and again == first[1:]
         assert ws.clamp(*points[0]) == first[0] and calls  # the fifth was forgotten: computed again
         assert len(ws._recent) == 4
+    finally:
+        del ws.margin
+
+
+@pytest.mark.parametrize("limits", [{}, {"spherical_max_deg": 20.0}, {"revolute_min_deg": 82.5}, {"tilt_max_deg": 12.0}])
+def test_a_tilt_inside_its_sectors_inner_radius_is_reachable_and_skips_the_limits(limits):
+    """The shortcut of ``clamp``: every tilt within its sector's inner radius is reachable (checked on 20,000
+    random tilts just inside it, for the default limits and three that bind elsewhere), the radius is within
+    3 % of the boundary, and a clamp there evaluates no limit."""
+    cfg = load_config(overrides={"limits": limits})
+    kin = Kinematics(cfg.geometry)
+    ws = Workspace(kin, cfg.limits)
+    rnd = random.Random(7)
+    for _ in range(20000):
+        phi = rnd.uniform(-math.pi, math.pi)
+        r = ws.inner_tilt(phi) * rnd.uniform(0.97, 1.0)
+        assert ws.feasible(r * math.cos(phi), r * math.sin(phi)), (phi, r)
+    for k in range(0, 3600, 7):
+        phi = math.radians(k / 10)
+        assert ws.max_tilt_exact(phi) * 0.97 <= ws.inner_tilt(phi) <= ws.max_tilt_exact(phi)
+    calls = []
+    margin = ws.margin
+    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    try:
+        c = ws.clamp(0.9 * ws.inner_tilt(1.0) * math.cos(1.0), 0.9 * ws.inner_tilt(1.0) * math.sin(1.0))
+        assert not c.clamped and calls == []
+        ws.clamp(1.001 * ws.inner_tilt(1.0) * math.cos(1.0), 1.001 * ws.inner_tilt(1.0) * math.sin(1.0))
+        assert calls  # beyond it: the limits are evaluated
     finally:
         del ws.margin
