@@ -259,6 +259,7 @@ class FaultActions:
     out_of_stroke: FaultAction
     sensor_jump: FaultAction
     sensor_stuck: FaultAction
+    leg_tracking: FaultAction
     fk_failure: FaultAction
     bus_error: FaultAction
     duct_fouling: FaultAction  # the load faults: also ``report`` (the default)
@@ -290,6 +291,8 @@ class ControlConfig:
     max_leg_jump_mm: float
     stuck_time_s: float
     stuck_error_mm: float
+    tracking_error_mm: float
+    tracking_time_s: float
     fault_retry_s: float
     fault_retries: int
     stop_timeout_s: float
@@ -569,6 +572,8 @@ def _control(t: _Table) -> ControlConfig:
         max_leg_jump_mm=t.number("max_leg_jump_mm", 0.01, 100.0, unit="mm"),
         stuck_time_s=t.number("stuck_time_s", 0.01, 60.0, unit="s"),
         stuck_error_mm=t.number("stuck_error_mm", 0.01, 100.0, unit="mm"),
+        tracking_error_mm=t.number("tracking_error_mm", 0.5, 100.0, unit="mm"),
+        tracking_time_s=t.number("tracking_time_s", 0.05, 60.0, unit="s"),
         fault_retry_s=t.number("fault_retry_s", 0.1, 600.0, unit="s"),
         fault_retries=t.integer("fault_retries", 0, 1000),
         stop_timeout_s=t.number("stop_timeout_s", 0.1, 60.0, unit="s"),

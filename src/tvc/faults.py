@@ -18,6 +18,7 @@ class FaultKind(enum.Enum):
     OUT_OF_STROKE = "out_of_stroke"
     SENSOR_JUMP = "sensor_jump"
     SENSOR_STUCK = "sensor_stuck"
+    LEG_TRACKING = "leg_tracking"  # a leg that does not follow its target (jammed, or too weak for its load)
     FK_FAILURE = "fk_failure"
     BUS_ERROR = "bus_error"
     DUCT_FOULING = "duct_fouling"  # a lateral load at the duct the model does not explain (a rope, weed)

@@ -52,8 +52,8 @@ def timed_us(fn, n, batch=50):
     return best / 1e3
 
 def make_tick(alpha_deg, beta_deg):
-    rig = Rig().active()
-    rig.run(1.0, rig.angle(8.0, 4.0))
+    rig = Rig(**({} if flat else {"control": {"load_feedforward": False}})).active()  # like for like: no feedforward
+    rig.run(1.0, rig.angle(alpha_deg, beta_deg))  # at rest where the tick is asked to hold: the legs follow
     fb, hb = rig.bus.snapshot()
     t = [rig.now_ns]
     last = rig.mailbox.latest()

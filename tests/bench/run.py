@@ -82,7 +82,7 @@ def kernels(quick: bool) -> dict:
 
     def make_tick(load_feedforward: bool, alpha_deg: float, beta_deg: float):
         rig = Rig(control={"load_feedforward": load_feedforward}).active()
-        rig.run(1.0, rig.angle(8.0, 4.0))
+        rig.run(1.0, rig.angle(alpha_deg, beta_deg))  # at rest where the tick is asked to hold: the legs follow
         fb, hb = rig.bus.snapshot()
         core, bus = rig.core, rig.bus
         t = [rig.now_ns]

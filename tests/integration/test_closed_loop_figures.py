@@ -52,7 +52,7 @@ def test_the_forces_agree_with_the_inverse_dynamics(runs):
         # held at the reach's edge (the setpoint beyond it), from 0.8 s after arriving to 50 ms before leaving, found
         # in the run (the reach depends on the stroke margin), not at fixed times
         edge = np.flatnonzero(run.setpoint_rad[:, 0] < run.reachable_rad[:, 0] - 1e-6)
-        first = edge[: int(np.argmax(np.diff(edge) > 1))] if np.any(np.diff(edge) > 1) else edge  # the first visit
+        first = edge[: int(np.argmax(np.diff(edge) > 1)) + 1] if np.any(np.diff(edge) > 1) else edge  # the first visit
         plateau = (run.t_s > run.t_s[first[0]] + 0.8) & (run.t_s < run.t_s[first[-1]] - 0.05)
         assert plateau.sum() > 50
         statics = np.array([dyn.statics(q) for q in run.q[plateau]])

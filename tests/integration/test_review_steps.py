@@ -18,8 +18,8 @@ DURATION_S = 29.5  # to 2 s after the last of them (the script: 31.6 s)
 
 def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     rec = tmp_path / "rec"
-    # the conditions of the docs' figures: the feedforward and the load monitor off (the defaults), said here so
-    # that a change of default does not change what this test measures
+    # the conditions of the docs' figures: the feedforward and the load monitor off (the defaults when they were
+    # measured), said here so that a change of default does not change what this test measures
     config = tmp_path / "tvc.toml"
     config.write_text("[control]\nload_feedforward = false\nload_monitor = false\n")
     args = ["run", "--config", str(config), "--with-sim", "--script", "demo", "--no-mavlink", "--json"]

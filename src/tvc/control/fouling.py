@@ -217,9 +217,14 @@ class FoulingDetector:
         if legs:
             # a rope that catches inside the window is a step of the lateral load, which a leg's friction fit takes
             # in part: a leg is the explanation only if it fits better than a lateral load that steps at some time
-            # in the window (the thrust then without its steps: a friction's onset also moves the thrust)
+            # in the window. That fit has the thrust's level but not its steps: with them, a friction's onset (a
+            # force step on one leg) is a thrust step plus a lateral step (tried: 30 N Coulomb on leg 1 then came
+            # 0.83 s late, first as the duct's). So a window with a throttle step keeps its leg findings.
             caught = [np.stack([zeros, (np.arange(K) >= k).astype(float), zeros], 1) for k in range(2, K - 1, 2)]
-            rope = min(fit([thrust_level[0], *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught)
+            rope = min(
+                (fit([thrust_level[0], *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught),
+                default=math.inf,
+            )
             legs = [i for i in legs if rss[i] < rope]
         best: int | None = None
         if legs:

@@ -18,6 +18,7 @@ from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
 STROKE_TOLERANCE_MM = 0.5
+TRACKING_PROGRESS_MM = 1.0  # a leg far from its target that moved less than this in ``tracking_time_s`` is stuck
 
 _T = TypeVar("_T")
 Legs: TypeAlias = tuple[_T | None, _T | None, _T | None]  # one per leg; None: not heard yet
@@ -45,6 +46,9 @@ class _LegWatch:
     last_length_mm: float | None = None
     frozen_since_ns: int | None = None
     jump_until_ns: int = 0
+    behind_since_ns: int | None = None  # the leg far from its target since (``leg_tracking``) ...
+    behind_from_mm: float = 0.0  # ... and where it was then
+    not_following: bool = False  # ``leg_tracking`` raised: it stays while the leg is far from its target
 
 
 @dataclass
@@ -60,7 +64,10 @@ class Health:
         feedback: tuple[LegFeedback | None, ...],
         heartbeat: tuple[LegHeartbeat | None, ...],
         targets_mm: tuple[float, float, float] | None,
+        tracked_mm: tuple[float, float, float] | None = None,
     ) -> list[Fault]:
+        """``targets_mm``: the last targets (the sensor-stuck check); ``tracked_mm``: the kinematic targets sent the
+        tick before, None when none were (the leg-tracking check)."""
         c = self.control
         faults: list[Fault] = []
         if self.started_ns is None:
@@ -127,4 +134,29 @@ class Health:
                 and abs(targets_mm[i] - L) > c.stuck_error_mm
             ):
                 faults.append(Fault(FaultKind.SENSOR_STUCK, i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
+            self._tracking(now_ns, i, fb, tracked_mm, faults)
         return faults
+
+    def _tracking(
+        self, now_ns: int, i: int, fb: LegFeedback, tracked_mm: tuple[float, float, float] | None, faults: list[Fault]
+    ) -> None:
+        """An enabled leg, heard, more than ``tracking_error_mm`` from its kinematic target all ``tracking_time_s``
+        long, and it moved less than ``TRACKING_PROGRESS_MM`` meanwhile: it does not follow; the fault then stays
+        while the leg is that far. A leg that lags a fast target is far from it too, but moves. The firmware's own
+        jam check needs its force saturated, which a moving target can keep it from (the error changes sign
+        before the integral gets there). Only the net travel counts: a leg swinging back to where it was in a
+        window has not moved."""
+        c, w = self.control, self.legs[i]
+        fresh = now_ns - fb.stamp_ns <= c.feedback_timeout_s * NS_PER_S
+        error = math.nan if tracked_mm is None else tracked_mm[i] - fb.length_mm
+        if not (fresh and fb.state == FirmwareState.ENABLED and abs(error) > c.tracking_error_mm):
+            w.behind_since_ns, w.not_following = None, False
+            return
+        if not w.not_following:
+            if w.behind_since_ns is not None and now_ns - w.behind_since_ns < c.tracking_time_s * NS_PER_S:
+                return  # far from its target, for less than a window yet
+            if w.behind_since_ns is None or abs(fb.length_mm - w.behind_from_mm) >= TRACKING_PROGRESS_MM:
+                w.behind_since_ns, w.behind_from_mm = now_ns, fb.length_mm  # far, but it moves: a new window
+                return
+            w.not_following = True
+        faults.append(Fault(FaultKind.LEG_TRACKING, i, f"leg {i + 1} is {abs(error):.1f} mm off its target"))

@@ -212,7 +212,8 @@ class ControlCore:
         controls: list[tuple[int, Action]] = []
         measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
         est, fk_error = self._estimate(inp.feedback)
-        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self._kinematic_mm or self.targets_mm)
+        tracked = self._kinematic_mm or (self.hold_mm if self.state == ServiceState.HOLD else None)  # sent last tick
+        faults = self.health.assess(now, inp.feedback, inp.heartbeat, self._kinematic_mm or self.targets_mm, tracked)
         self._kinematic_mm = None  # set by this tick's control, if it runs
         param_reads = self._gains(now, inp, events)
         if fk_error is not None:

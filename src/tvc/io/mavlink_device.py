@@ -79,13 +79,18 @@ _FAULT_FLAGS = {
     FaultKind.ACTUATOR_FAULT: FAIL_MOTOR,
     FaultKind.SENSOR_JUMP: FAIL_ENCODER,
     FaultKind.SENSOR_STUCK: FAIL_ENCODER,
+    FaultKind.LEG_TRACKING: FAIL_MOTOR,
     FaultKind.OUT_OF_STROKE: FAIL_ENCODER,
     FaultKind.FK_FAILURE: FAIL_SOFTWARE,
     # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction)
     FaultKind.DUCT_FOULING: FAIL_MOTOR,
     FaultKind.LEG_FRICTION: FAIL_MOTOR,
 }
-_FAULT_TEXT = {FaultKind.DUCT_FOULING: "TVC duct fouled", FaultKind.LEG_FRICTION: "TVC friction"}  # + detail, 50 chars
+_FAULT_TEXT = {  # + the detail, within 50 chars: the faults about the thruster's condition, which a pilot should read
+    FaultKind.DUCT_FOULING: "TVC duct fouled",
+    FaultKind.LEG_FRICTION: "TVC friction",
+    FaultKind.LEG_TRACKING: "TVC not following",
+}
 _SYSTEM_STATUS = {
     ServiceState.WAITING: mavlink2.MAV_STATE_BOOT,
     ServiceState.ENABLING: mavlink2.MAV_STATE_BOOT,
@@ -147,8 +152,8 @@ def mavlink2_connection(url: str, system_id: int, component_id: int) -> Any:
     return conn
 
 
-def _load_text(f: Fault) -> str:
-    """A load fault as a STATUSTEXT: its name and the detector's figures, ASCII, within MAVLink's 50 characters."""
+def _text_for(f: Fault) -> str:
+    """A fault as a STATUSTEXT: its name and its detail, ASCII, within MAVLink's 50 characters."""
     return f"{_FAULT_TEXT[f.kind]}: {f.detail}".encode("ascii", "replace").decode()[:50]
 
 
@@ -532,15 +537,15 @@ class GimbalDevice(Worker):
         self._statustext(mavlink2.MAV_SEVERITY_INFO if fresh else mavlink2.MAV_SEVERITY_WARNING, text)
 
     def _fault_text(self, status: TickStatus | None) -> None:
-        """A STATUSTEXT (warning) for each load fault as it is raised (``_FAULT_TEXT``); one that clears is not texted."""
+        """A STATUSTEXT (warning) for each fault of ``_FAULT_TEXT`` as it is raised; one that clears is not texted."""
         if status is None:
             return
         found = [f for f in status.faults if f.kind in _FAULT_TEXT]
         active = frozenset((f.kind, f.leg) for f in found)
         for f in found:
             if (f.kind, f.leg) not in self._texted_faults:
-                self.log.event("load_fault_text", kind=f.kind.value, leg=f.leg, detail=f.detail)
-                self._statustext(mavlink2.MAV_SEVERITY_WARNING, _load_text(f))
+                self.log.event("fault_text", kind=f.kind.value, leg=f.leg, detail=f.detail)
+                self._statustext(mavlink2.MAV_SEVERITY_WARNING, _text_for(f))
         self._texted_faults = active
 
     # ------------------------------------------------------------------ incoming

@@ -28,7 +28,7 @@ PAPER = ActuatorGains(60000.0, 40000.0, 15000.0, GainsSource.CONFIGURED)
 
 
 def rig_on(**overrides):
-    """The rig with the load feedforward on (``control.load_feedforward`` is off by default) unless turned off."""
+    """The rig with the load feedforward on (the default, said here so that the tests do not depend on it)."""
     overrides.setdefault("control", {}).setdefault("load_feedforward", True)
     return Rig(**overrides)
 
