@@ -95,6 +95,8 @@ class Watch:
             if kind != "silence":
                 if kind == "circle":
                     pitch, yaw = math.pi / 9 * math.cos(now), math.pi / 9 * math.sin(now)
+                elif kind == "yaw_sine":  # (kind, amplitude deg): yaw alone, 1 rad/s
+                    pitch, yaw = 0.0, math.radians(self.mode[1]) * math.sin(now)
                 else:
                     pitch, yaw = math.radians(self.mode[1]), math.radians(self.mode[2])
                 q = list(quaternion_from_euler(0.0, pitch, yaw))
@@ -565,6 +567,25 @@ def test_actuator_jammed(hil):
         MOTOR,
         10.0,
         after=("hold", 0.0, 14.0),
+        recover_s=30.0,
+    )
+
+
+def test_actuator_jammed_in_a_sine(hil):
+    """Leg 2 jammed at neutral, then a 14° yaw sine: it moves half as far as leg 1, so its force does not saturate
+    and its firmware does not fault; the driver's leg_tracking finds it and holds (docs/faults.md)."""
+    fault_case(
+        hil,
+        "actuator 2 jammed in a sine",
+        2,
+        "jam",
+        0.0,
+        "leg_tracking",
+        "hold",
+        MOTOR,
+        3.0,
+        motion=("hold", 0.0, 0.0),
+        after=("yaw_sine", 14.0),
         recover_s=30.0,
     )
 
