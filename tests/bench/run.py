@@ -115,6 +115,7 @@ def kernels(quick: bool) -> dict:
     for f in (inside, outside, inside_ff, outside_ff):
         assert f.core.state.value == "active", (f.core.state, f.core.faults)  # the tick measured is the tracking one
     return {
+        "load_monitor": load_monitor(quick),
         "ik": kernel_stats(lambda: kin.inverse(0.1, 0.2), n),
         "fk_warm": kernel_stats(lambda: kin.forward(legs, guess), n),
         "fk_cold": kernel_stats(lambda: kin.forward(legs), n // 4),
@@ -126,6 +127,34 @@ def kernels(quick: bool) -> dict:
         "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad); "
         "without (control.load_feedforward = false) and with the load feedforward (its table lookup and the limiter's peek); "
         "the input records are built, untimed, before each call (the CAN reader builds them as frames arrive)",
+    }
+
+
+def load_monitor(quick: bool) -> dict:
+    """The load monitor's two halves (``LoadMonitor.step``), which the service runs after the tick, in its slack, one
+    a tick at 50 Hz: the estimate (the model's terms) and the detector's test (and the record). The rig flies the
+    paper circle with duct loads and thrust 200 N, the monitor on."""
+    from tests.support.response import duct_rig
+    from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
+
+    rig = duct_rig(monitor=True).active()
+    monitor = rig.monitor
+    halves: dict[str, list[int]] = {"estimate": [], "test": []}
+    step = monitor.step
+
+    def timed_step():
+        kind = "estimate" if monitor.due else "test"
+        t = time.perf_counter_ns()
+        out = step()
+        halves[kind].append(time.perf_counter_ns() - t)
+        return out
+
+    monitor.step = timed_step
+    rig.run(4.0 if quick else 20.0, lambda t: Setpoint(SetpointMode.ANGLE, 0, "bench", *paper_circle(t)))
+    return {
+        **{k: stats_us(v) for k, v in halves.items()},
+        "conditions": "in-process, the paper circle with duct loads at 2.5 m/s; each half runs after a tick, in the loop's "
+        "slack, when at least 2 ms are left before the next deadline (not in the tick's figures)",
     }
 
 
