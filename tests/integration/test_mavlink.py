@@ -207,6 +207,7 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     for _ in range(20):
         raw.sendto(os.urandom(40), ("127.0.0.1", device.port))
         raw.sendto(bytes(frame), ("127.0.0.1", device.port))
+    raw.close()
     bad = [
         dict(q=[1.0, 0.2, 0.0, 0.0]),  # not a unit quaternion
         dict(q=[NAN] * 4, rates_dps=(NAN, NAN, NAN)),  # neither angle nor rate
@@ -222,6 +223,7 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
         ap.set_attitude(6.0, 4.0)  # the autopilot's real setpoint keeps coming, 50 Hz
 
     msgs = ap.collect(2.0, every=flood_bad)
+    ap.close()  # before the assertions: a failed one must not leave the sockets to the next test's warnings
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.3) and yaw == pytest.approx(4.0, abs=0.3)
     c = device.counters()
@@ -230,8 +232,6 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     assert sp["mavlink_earth_frame_no_vehicle_attitude"] >= 50  # no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
     assert c.mavlink["not_for_me"] >= 100 and c.mavlink["bad_data"] >= 20
     assert device.service.stats.late_ticks < 0.05 * device.service.stats.ticks  # the flood does not slow the loop
-    raw.close()
-    ap.close()
 
 
 def test_parameters_list_set_refuse_and_persist(tmp_path):

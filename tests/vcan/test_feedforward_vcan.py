@@ -14,7 +14,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from tests.support.processes import tvc_argv
 from tests.support.response import SETTLE_AFTER_S
 from tvc.config import load_config
 from tvc.control.tick import ControlCore
@@ -168,10 +168,9 @@ def fly(tmp: Path, vcan: str, feedforward: bool, repeat: int = 2) -> Flight:
     phases: list[tuple[str, tuple[float, float], int, int]] = []  # (kind, asked, start ns, end ns)
     try:
         with (tmp / "sim.log").open("w") as sim_log, (tmp / "run.log").open("w") as run_log:
-            cmd = ["-m", "tvc", "sim", "--interface", "socketcan", "--channel", vcan]
-            procs["sim"] = subprocess.Popen([sys.executable, *cmd], stderr=sim_log)
-            cmd = ["-m", "tvc", "run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan]
-            procs["run"] = subprocess.Popen([sys.executable, *cmd], stderr=run_log)
+            procs["sim"] = subprocess.Popen(tvc_argv(["sim", "--interface", "socketcan", "--channel", vcan]), stderr=sim_log)
+            cmd = ["run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan]
+            procs["run"] = subprocess.Popen(tvc_argv(cmd), stderr=run_log)
         autopilot = Autopilot(mport)
         _wait_active(tmp / "run.log", 60)
         time.sleep(1.0)

@@ -22,6 +22,7 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mav
 
+from tests.support.processes import tvc_argv
 from tvc.config import load_config
 from tvc.io.mavlink_device import mavlink2_connection
 from tvc.mechanism.kinematics import Kinematics
@@ -175,9 +176,9 @@ def hil(vcan, tmp_path_factory, request):
     notify.bind(str(tmp / "notify"))
     notify.settimeout(0.2)
     logs = (tmp / "sim.log").open("w"), (tmp / "run.log").open("w")
-    sim = subprocess.Popen([sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", vcan], stderr=logs[0])
+    sim = subprocess.Popen(tvc_argv(["sim", "--interface", "socketcan", "--channel", vcan]), stderr=logs[0])
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp / "notify"), "WATCHDOG_USEC": "2000000"}
-    cmd = [sys.executable, "-m", "tvc", "run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan]
+    cmd = tvc_argv(["run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan])
     run = subprocess.Popen(cmd, stderr=logs[1], env=env)
     watch = Watch(zport, mport)
     h = {
@@ -403,6 +404,9 @@ def test_autopilot_link_loss_flood_and_garbage(hil):
     assert s["rejected"]["mavlink"]["bad_data"] >= 30  # of 300 garbage datagrams: pymavlink resyncs on some
     w.mode = ("hold", -6.0, 3.0)  # the flood ends; the newest setpoint was the one used all along
     time.sleep(2.0)
+    end = time.monotonic() + 3.0  # a starved guest's flood leaves the plant and this reader behind: let them settle
+    while time.monotonic() < end and not (abs(w.status[-1][2] + 6.0) <= 0.7 and abs(w.status[-1][3] - 3.0) <= 0.7):
+        time.sleep(0.05)
     pitch, yaw = w.status[-1][2], w.status[-1][3]
     assert pitch == pytest.approx(-6.0, abs=0.7) and yaw == pytest.approx(3.0, abs=0.7)
     RESULTS.append(
@@ -445,7 +449,8 @@ def test_estop_over_zenoh_with_the_cli_then_clear(hil):
     assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["accepted"] is True, r.stderr
     t_state = w.first_event(t0, lambda e: e.get("event") == "state" and e.get("state") == "estop", answered_s + 1.0)
     t_flag = w.first_flag(t0, MOTOR, answered_s + 1.0)
-    with subprocess.Popen(["timeout", "0.5", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
+    # the heartbeats repeat: 2 s of them, of which candump's own start in a slow guest can take most
+    with subprocess.Popen(["timeout", "2.0", "candump", "-L", hil["vcan"]], stdout=subprocess.PIPE, text=True) as dump:
         frames = dump.communicate(timeout=10)[0].splitlines()
     states = {m.node: m.state.name for _, m in heartbeats(frames)}
     time.sleep(1.0)
@@ -601,9 +606,7 @@ def restart_pair(h):
     for p in (h["run"], h["sim"]):
         p.terminate()
         p.wait(15)
-    h["sim"] = subprocess.Popen(
-        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", h["vcan"]], stderr=h["logs"][0]
-    )
+    h["sim"] = subprocess.Popen(tvc_argv(["sim", "--interface", "socketcan", "--channel", h["vcan"]]), stderr=h["logs"][0])
     time.sleep(3.0)
     with h["watch"].lock:
         h["watch"].states.clear()

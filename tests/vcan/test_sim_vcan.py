@@ -8,6 +8,7 @@ import time
 import can
 import pytest
 
+from tests.support.processes import tvc_argv
 from tvc.config import load_config
 from tvc.mechanism.kinematics import Kinematics
 from tvc.protocol.codec import (
@@ -36,9 +37,7 @@ pytestmark = pytest.mark.vcan
 
 @pytest.fixture
 def sim_process(vcan):
-    p = subprocess.Popen(
-        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", vcan], stderr=subprocess.PIPE, text=True
-    )
+    p = subprocess.Popen(tvc_argv(["sim", "--interface", "socketcan", "--channel", vcan]), stderr=subprocess.PIPE, text=True)
     line = p.stderr.readline()
     assert json.loads(line)["event"] == "started", line
     yield p
