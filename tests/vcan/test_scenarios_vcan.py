@@ -247,6 +247,20 @@ MODES = {"none": 0, "silent": 1, "stuck": 2, "drift": 3, "spike": 4, "jam": 5, "
 COMMS, ENCODER, MOTOR, PITCH_LIMIT = 128, 8, 32, 2
 
 
+@pytest.fixture(autouse=True)
+def isolated(hil, request):
+    """Each case starts from an active service: where an earlier one left it latched (a starved guest's loop
+    drove a leg past the stroke, so `out_of_stroke` disabled it, or its e-stop's clear came too late), a fresh
+    simulator and driver, so that a case fails for what it does and not for what the case before it did. The
+    cases that start with a fresh pair of their own (after the drift, which leaves it disabled) need none."""
+    if request.node.originalname in ("test_sensor_drift", "test_sigterm_neutral_disable_exit_0"):
+        return
+    if not hil["watch"].wait_state("active", 20):
+        left = hil["watch"].state().get("state")
+        RESULTS.append({"fault": "(a fresh pair)", "behaviour": f"the case before left the service {left}"})
+        restart_pair(hil)
+
+
 def fault_case(
     h, name, node, mode, value, kind, state, flag, bound_s, motion=("hold", 5.0, 5.0), recover_s=20.0, recovers=True, after=None
 ):
