@@ -190,12 +190,19 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
         report["frames_sent"] = fuzzer.sent  # by this process; the flood's come on top
         report["enobufs"] = fuzzer.enobufs
         report["faults"] = sorted({e["kind"] for e in events(run_log, "fault")})
-    finally:
+    finally:  # the processes end here even when an assertion failed: left running, they would warn in the next test
         fuzzer.close()
         for p in (run, sim):
             if p.poll() is None:
                 p.terminate()
-    assert run.wait(20) == 0 and sim.wait(20) == 0
+        codes = []
+        for p in (run, sim):
+            try:
+                codes.append(p.wait(20))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes.append(p.wait())
+    assert codes == [0, 0], codes
     for log in (run_log, sim_log):
         assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
     with capsys.disabled():
