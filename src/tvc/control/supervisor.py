@@ -75,11 +75,12 @@ class Health:
         booting = now_ns - self.started_ns < c.startup_timeout_s * NS_PER_S
         for i in range(3):
             fb, hb, w = feedback[i], heartbeat[i], self.legs[i]
+            fresh = fb is not None and now_ns - fb.stamp_ns <= c.feedback_timeout_s * NS_PER_S
             if (fb is None or hb is None) and booting:
                 pass
             elif fb is None and hb is None:
                 faults.append(Fault(FaultKind.SILENT, i, f"not heard within {c.startup_timeout_s:g} s of start"))
-            elif fb is None or now_ns - fb.stamp_ns > c.feedback_timeout_s * NS_PER_S:
+            elif not fresh:
                 faults.append(
                     Fault(
                         FaultKind.SILENT,
@@ -134,11 +135,17 @@ class Health:
                 and abs(targets_mm[i] - L) > c.stuck_error_mm
             ):
                 faults.append(Fault(FaultKind.SENSOR_STUCK, i, f"reading frozen at {L:.3f} mm, target {targets_mm[i]:.3f} mm"))
-            self._tracking(now_ns, i, fb, tracked_mm, faults)
+            self._tracking(now_ns, i, fb, fresh, tracked_mm, faults)
         return faults
 
     def _tracking(
-        self, now_ns: int, i: int, fb: LegFeedback, tracked_mm: tuple[float, float, float] | None, faults: list[Fault]
+        self,
+        now_ns: int,
+        i: int,
+        fb: LegFeedback,
+        fresh: bool,
+        tracked_mm: tuple[float, float, float] | None,
+        faults: list[Fault],
     ) -> None:
         """An enabled leg, heard, more than ``tracking_error_mm`` from its kinematic target all ``tracking_time_s``
         long, and it moved less than ``TRACKING_PROGRESS_MM`` meanwhile: it does not follow; the fault then stays
@@ -147,7 +154,6 @@ class Health:
         before the integral gets there). Only the net travel counts: a leg swinging back to where it was in a
         window has not moved."""
         c, w = self.control, self.legs[i]
-        fresh = now_ns - fb.stamp_ns <= c.feedback_timeout_s * NS_PER_S
         error = math.nan if tracked_mm is None else tracked_mm[i] - fb.length_mm
         if not (fresh and fb.state == FirmwareState.ENABLED and abs(error) > c.tracking_error_mm):
             w.behind_since_ns, w.not_following = None, False
