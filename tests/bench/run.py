@@ -7,7 +7,8 @@ Kernel costs in-process; the simulator's real-time factor; the loop over vcan ag
 process at 200 Hz, 500 Hz and 1 kHz (period error, late ticks, driver CPU, bus load), the setpoint → bus
 latency, and the loop with telemetry on and off. Where the kernel has no CAN the vcan part runs inside
 the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON says so.
-`--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
+`--service` runs only the in-process service's section (tests/bench/service.py: late ticks and topic rates with
+the Zenoh router up and killed). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
 against the same run without them.
 """
 
@@ -439,11 +440,19 @@ def main() -> int:
     ap.add_argument("--vcan-only", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--live", action="store_true", help="only the live view's section (loop with two Foxglove clients)")
     ap.add_argument("--kernels", action="store_true", help="only the kernels' section (IK, FK, the tick)")
+    ap.add_argument("--service", action="store_true", help="only the in-process service's section (late ticks, rates)")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
-    if args.live or args.kernels:
-        section = {"live_view": live_view(args.quick)} if args.live else {"kernels": kernels(args.quick)}
+    from tests.bench.service import service
+
+    if args.live or args.kernels or args.service:
+        if args.live:
+            section = {"live_view": live_view(args.quick)}
+        elif args.kernels:
+            section = {"kernels": kernels(args.quick)}
+        else:
+            section = {"service": service(3.0 if args.quick else 10.0)}
         text = json.dumps({"date": time.strftime("%Y-%m-%d"), "quick": args.quick, **section}, indent=1)
         print(text)
         if args.json:
@@ -463,6 +472,7 @@ def main() -> int:
     }
     result["kernels"] = kernels(args.quick)
     result["simulator"] = simulator(args.quick)
+    result["service"] = service(3.0 if args.quick else 10.0)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description
     if route.kind == "native":

@@ -102,6 +102,10 @@ def _events(logged, event):
     return [e for e in (json.loads(line) for line in logged.getvalue().splitlines()) if e.get("event") == event]
 
 
+def _faults(logged):
+    return [(e["kind"], e.get("leg"), e.get("detail")) for e in _events(logged, "fault")][-6:]
+
+
 def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     cfg, service, runner, bus, listener, logged, loop = rig
     fuzz = CanFuzzer(SEED, Codec.from_file(), cfg.can.node_ids)
@@ -121,7 +125,7 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     rejected = _can_rejected(service)
     assert sum(rejected.values()) - before == expected  # every one, each under its reason
     assert rejected["bad_length"] > 100 and rejected["unknown_id"] > 300 and rejected["foreign"] > 1000
-    assert _state(service) == "active" and not _events(logged, "fault")  # nothing of it is a fault
+    assert _state(service) == "active" and not _events(logged, "fault"), _faults(logged)  # nothing of it is a fault
 
     # 2. forged feedback with wild lengths for leg 2, and answers with non-finite values: the faults the table names
     # (the driver uses the newest feedback at each tick: the forger outpaces the real leg, 1 kHz for 0.3 s)
@@ -135,6 +139,11 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     )
     assert any(e["state"] == "disabled" for e in _events(logged, "state"))  # out_of_stroke = "disable" (config)
     assert _wait(lambda: _state(service) == "active", 10.0)  # the real readings return: re-enabled
+    # the forged answers' NaN, ±inf, ±3.4e38, 1e-45 and -0.0 are no actuator's gains: rejected, counted, not adopted
+    # (a Kp of 1e-45 N/m once made the feedforward's offset G/Kp drive leg 2 to the stroke's end in the flood below)
+    assert _can_rejected(service)["implausible_gain"] > 0
+    configured = (cfg.actuator.pid_p, cfg.actuator.pid_i, cfg.actuator.pid_d)
+    assert all((g.kp, g.ki, g.kd) == configured for g in service.core.gains), service.core.gains
 
     # 3. a flood at 50 % of a 1 Mbit/s bus for 1 s (junk and unknown nodes' heartbeats)
     rate = frames_per_s(0.5)
@@ -147,7 +156,7 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         time.sleep(0.002)
     assert sent >= 0.9 * rate
     time.sleep(0.3)
-    assert _state(service) == "active"
+    assert _state(service) == "active", _faults(logged)
 
     # 4. well-formed frames in the driver's direction with random fields, for the simulator
     _send(bus, [fuzz.to_actuators() for _ in range(2000)])

@@ -74,6 +74,23 @@ class Watcher(threading.Thread):
         return worst(self.heartbeats), worst(self.statuses)
 
 
+class Commanded(threading.Thread):
+    """The driver's own side, every 10 ms: the tilt it commands (the limited setpoint) and its late ticks."""
+
+    def __init__(self, service):
+        super().__init__(daemon=True)
+        self.service = service
+        self.tilts_deg: list[float] = []
+        self.stop = threading.Event()
+
+    def run(self):
+        while not self.stop.wait(0.01):
+            st = self.service.status()
+            if st is not None and st.limited is not None:
+                a, b = math.radians(st.limited.alpha_deg), math.radians(st.limited.beta_deg)
+                self.tilts_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, math.cos(a) * math.cos(b))))))
+
+
 def frame(msg_id, payload, crc_extra, seq=0, system=1, component=1, incompat=0):
     """A MAVLink 2 frame with the right CRC for ``crc_extra`` (any length: the CRC does not check it)."""
     head = bytes([len(payload) & 0xFF, incompat, 0, seq & 0xFF, system, component]) + msg_id.to_bytes(3, "little")
@@ -200,6 +217,8 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     closing(watcher.ap)
     discover(watcher.ap)
     watcher.start()
+    commanded = Commanded(d.service)
+    commanded.start()
     socks = [closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(CLIENTS)]
     for s in socks:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the device's output to the fuzz is not read
@@ -210,6 +229,7 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     send_paced(d, socks, (fuzz.datagram()[1] for _ in range(2_000)))  # warm-up (allocator, first counters)
     rss_start_kb = rss_kb()
     t0 = time.monotonic()
+    ticks0, late0 = d.service.stats.ticks, d.service.stats.late_ticks
     first = dev.counters["datagrams"]
     every_type = [fuzz.packed(fuzz.random_message(t)) for t in fuzz.types]  # every dialect message at least once
     send_paced(d, socks, every_type)
@@ -233,6 +253,9 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     worst_hb_s, worst_status_s = watcher.worst_gaps(t0, t1)
     watcher.stop.set()
     watcher.join(2)
+    commanded.stop.set()
+    commanded.join(2)
+    late_fraction = (d.service.stats.late_ticks - late0) / max(1, d.service.stats.ticks - ticks0)
     ap = watcher.ap
     msgs = ap.collect(2.0, every=lambda: ap.set_attitude(6.0, -4.0))  # a normal setpoint afterwards
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
@@ -240,12 +263,19 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     print(
         f"seed {SEED}: {sent} datagrams in {t1 - t0:.1f} s ({categories}), {handled} handled; worst gaps: heartbeat "
         f"{worst_hb_s:.2f} s, status {worst_status_s:.2f} s; max tilt {max(watcher.tilts_deg):.2f}° (limit "
-        f"{tilt_max_deg}°); RSS growth {rss_growth_kb} kB; counters {counters}"
+        f"{tilt_max_deg}°, commanded {max(commanded.tilts_deg):.2f}°, {late_fraction:.0%} of the ticks late); "
+        f"RSS growth {rss_growth_kb} kB; counters {counters}"
     )
     assert sent >= 50_000 and handled >= 48_000  # only some of the unpaced floods may be lost
     assert counters["internal_errors"] == 0  # no handler raised
     assert worst_hb_s <= 1.5 and worst_status_s <= 0.5
-    assert max(watcher.tilts_deg) <= tilt_max_deg + 0.5 and len(watcher.tilts_deg) >= 10 * (t1 - t0) * 0.8
+    # the driver never commands past the tilt limit, whatever the host; the motion passes it by at most 0.5° when
+    # the loop runs on time. On a CI host that made 40-70 % of the ticks late the measured tilt reached 20.8-21.6°;
+    # late ticks alone pass it by 0.16° at most (virtual time, tests/unit/control/test_late_ticks.py): the rest is
+    # the simulated firmware's, starved in the same interpreter (its PID runs in chunks), which no vehicle has
+    assert len(commanded.tilts_deg) > 100 and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
+    excess_deg = 0.5 if late_fraction <= 0.05 else 2.0
+    assert max(watcher.tilts_deg) <= tilt_max_deg + excess_deg and len(watcher.tilts_deg) >= 10 * (t1 - t0) * 0.8
     assert params_of(d) == params_before
     assert rss_growth_kb < 8 * 1024
     assert counters["peers"] <= CLIENTS + 1

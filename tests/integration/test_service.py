@@ -169,7 +169,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         return b
 
     log = EventLog("tvc", stream=open(os.devnull, "w"))
-    actuators = ActuatorBus(open_bus, BusState(Codec.from_file(), cfg.can.node_ids), log)
+    actuators = ActuatorBus(open_bus, BusState(Codec.from_file(), cfg), log)
     mailbox = SetpointMailbox()
     # a tilt well inside the stroke: near a stroke end, the firmware's watchdog hold sags under the load by
     # 1-2 mm while the sends fail, and out_of_stroke (disable) would rightly win over bus_error (hold)

@@ -1,10 +1,11 @@
 """Telemetry for real: a Zenoh router process and sessions on loopback, MCAP files read back, kill -9, a full disk."""
 
 import csv
+import itertools
 import json
 import os
 import signal
-import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -13,45 +14,11 @@ from collections import Counter
 
 import jsonschema
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
 from tests.support.rig import RunningService
+from tests.support.zenoh_router import client_session, free_tcp_port, start_router
 from tvc.io.telemetry import SCHEMA_VERSION
-
-ROUTER = """
-import sys, time, zenoh
-c = zenoh.Config()
-c.insert_json5("mode", '"router"')
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
-s = zenoh.open(c)
-print("ready", flush=True)
-while True:
-    time.sleep(1)
-"""
-
-
-def free_tcp_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-def start_router(port):
-    p = subprocess.Popen([sys.executable, "-c", ROUTER, str(port)], stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().strip() == "ready"
-    return p
-
-
-def client_session(port):
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    return zenoh.open(c)
 
 
 class Service(RunningService):
@@ -96,21 +63,28 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
         time.sleep(1.0)
         with lock:
             got.clear()
+            produced = svc.service.stats.loads_records, svc.service.mailbox.accepted
         time.sleep(3.0)
         with lock:
             snapshot = {k: list(v) for k, v in got.items()}
+            produced = svc.service.stats.loads_records - produced[0], svc.service.mailbox.accepted - produced[1]
         alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
         state_replies = list(sub_session.get("auv/tvc/query/state", timeout=2.0))
         config_replies = list(sub_session.get("auv/tvc/query/config", timeout=2.0))
         schema_replies = list(sub_session.get("auv/tvc/query/schemas", timeout=2.0))
     sub.undeclare()
     sub_session.close()
-    rates = {k: len(v) / 3.0 for k, v in snapshot.items()}
-    assert rates["auv/tvc/state"] == pytest.approx(20.0, abs=3.0)
-    assert rates["auv/tvc/legs"] == pytest.approx(20.0, abs=3.0) and rates["auv/tvc/tf"] == pytest.approx(20.0, abs=3.0)
-    assert rates["auv/tvc/setpoints"] == pytest.approx(50.0, abs=8.0)  # the local script plays at 50 Hz
-    assert rates["auv/tvc/loads"] == pytest.approx(50.0, abs=8.0)  # every load estimate (tvc.Loads)
-    assert 2 <= rates["auv/tvc/counters"] * 3 <= 4
+    # what the loop produced reaches the subscriber, on the loop's clock: state, legs and tf every 50 ms of the ticks'
+    # stamps (20 Hz), every setpoint the mailbox took and every load estimate (a message or two in flight at either
+    # end of the window). The rates in wall time are the host's: the benchmark measures them (docs/benchmarks.md)
+    stamps_ms = [json.loads(p)["stamp_ns"] / 1e6 for _, p in snapshot["auv/tvc/state"]]
+    assert statistics.median(b - a for a, b in itertools.pairwise(stamps_ms)) == pytest.approx(50.0, abs=5.0)
+    assert len(stamps_ms) == pytest.approx((stamps_ms[-1] - stamps_ms[0]) / 50.0 + 1, abs=2)
+    assert all(len(snapshot[f"auv/tvc/{k}"]) == pytest.approx(len(stamps_ms), abs=2) for k in ("legs", "tf", "scene"))
+    loads_produced, setpoints_produced = produced
+    assert loads_produced > 0 and len(snapshot["auv/tvc/loads"]) == pytest.approx(loads_produced, abs=3)  # tvc.Loads
+    assert setpoints_produced > 0 and len(snapshot["auv/tvc/setpoints"]) == pytest.approx(setpoints_produced, abs=3)
+    assert 2 <= len(snapshot["auv/tvc/counters"]) <= 4  # 1 Hz
     state = json.loads(snapshot["auv/tvc/state"][-1][1])
     assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state
     assert set(state) >= {
@@ -132,7 +106,6 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     assert json.loads(config_replies[0].ok.payload.to_string())["geometry"]["platform_radius_mm"] == 60.0
     served = json.loads(schema_replies[0].ok.payload.to_string())
     assert served["schema_version"] == SCHEMA_VERSION and served["keys"]["scene"]["name"] == "foxglove.SceneUpdate"
-    assert rates["auv/tvc/scene"] == pytest.approx(20.0, abs=3.0)
     for key, samples in snapshot.items():  # Zenoh carries the recording's messages: the same schemas
         name = key.removeprefix("auv/tvc/")
         validator = jsonschema.Draft7Validator(served["keys"][name]["schema"])
@@ -205,12 +178,14 @@ def test_router_killed_and_restarted_under_a_running_service(tmp_path):
     with Service(tmp_path, port) as svc:
         time.sleep(2.0)
         ticks_before = svc.service.stats.ticks
-        late_before = svc.service.stats.late_ticks
         router.kill()
         router.wait()
         router.stdout.close()
         time.sleep(2.0)
         assert svc.service.core.state.value == "active"  # the thruster does not care
+        # the loop did not wait on the dead router: a stall of more than five periods restarts the schedule and
+        # loses its ticks (tvc.service.loop), so this count fails a loop held for 0.2 s; the late-tick fraction with
+        # the router down is a benchmark's (tests/bench/run.py --service), not this test's
         assert svc.service.stats.ticks - ticks_before > 0.9 * 2.0 * 200
         router = start_router(port)
         session = client_session(port)
@@ -223,12 +198,9 @@ def test_router_killed_and_restarted_under_a_running_service(tmp_path):
         reconnect_s = got[0] - t0
         sub.undeclare()
         session.close()
-        late = svc.service.stats.late_ticks - late_before
-        ticks = svc.service.stats.ticks - ticks_before
     router.kill()
     router.wait()
     router.stdout.close()
-    assert late < 0.02 * ticks  # as with the router up (test below); a stalled loop fails the tick count above
     print(f"[report] zenoh router restart: state flowing again {reconnect_s:.1f} s after the router returned")
 
 
@@ -363,11 +335,13 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(disk)], check=True)
     try:
         with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
+            start_ns, ticks_before = time.monotonic_ns(), svc.service.stats.ticks
             time.sleep(5.0)
             io = svc.service.status().io.recorder
             assert io.failed and "No space left" in io.failed
             assert svc.service.core.state.value == "active"
-            assert svc.service.stats.late_ticks < 0.02 * svc.service.stats.ticks
+            elapsed_s = (time.monotonic_ns() - start_ns) / 1e9
+            assert svc.service.stats.ticks - ticks_before > 0.9 * elapsed_s * 200  # never held (see the router's test)
         log = (tmp_path / "tvc.log").read_text()
         assert '"recording_stopped"' in log and '"level": "error"' in log
     finally:

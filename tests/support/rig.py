@@ -22,7 +22,7 @@ class Rig:
         self.cfg = load_config(overrides=overrides)
         self.sim = Simulator(self.cfg)
         self.core = ControlCore(self.cfg)
-        self.bus = BusState(self.sim.codec, self.cfg.can.node_ids)
+        self.bus = BusState(self.sim.codec, self.cfg)
         self.mailbox = SetpointMailbox()
         self.period_ns = round(1e9 / rate_hz)
         self.now_ns = 0
@@ -33,8 +33,9 @@ class Rig:
         self.monitor = LoadMonitor(self.cfg) if monitor else None
         self.loads: list[LoadsRecord] = []
 
-    def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None):
-        self.now_ns += self.period_ns
+    def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None, periods: int = 1):
+        """One tick, ``periods`` periods after the last (more than one: a late tick, the plant ran on meanwhile)."""
+        self.now_ns += periods * self.period_ns
         for f in self.sim.advance(self.now_ns):
             self.bus.ingest(f.arbitration_id, f.data, f.timestamp_ns, f.is_extended_id)
         if setpoint is not None:
@@ -44,7 +45,7 @@ class Rig:
         out = self.core.tick(
             TickInput(
                 self.now_ns,
-                self.period_ns,
+                periods * self.period_ns,
                 fb,
                 hb,
                 self.mailbox.latest(),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+from tvc.config import Config
 from tvc.control.feedforward import ActuatorGains
 from tvc.control.status import GainsSource
 from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
@@ -29,9 +30,12 @@ from tvc.protocol.codec import (
 
 
 class BusState:
-    def __init__(self, codec: Codec, node_ids: tuple[int, int, int]) -> None:
+    def __init__(self, codec: Codec, cfg: Config) -> None:
+        """An answered gain far from the configured ones is rejected (``implausible_gain``,
+        ``ActuatorGains.plausible``): the leg keeps the gains it had."""
         self.codec = codec
-        self.node_ids = node_ids
+        self.configured = ActuatorGains.configured(cfg.actuator)
+        self.node_ids = node_ids = cfg.can.node_ids
         self.leg_of = {n: i for i, n in enumerate(node_ids)}
         self.feedback: list[LegFeedback | None] = [None, None, None]
         self.heartbeat: list[LegHeartbeat | None] = [None, None, None]
@@ -81,7 +85,10 @@ class BusState:
             self.param_answers.append(msg)
             del self.param_answers[:-32]
             if msg.status == ParamStatus.OK and msg.param in GAIN_PARAMS:
-                self._gain_values[leg][msg.param] = msg.value
+                if self.configured.plausible(GAIN_PARAMS.index(msg.param), msg.value):
+                    self._gain_values[leg][msg.param] = msg.value
+                else:
+                    self.rejected["implausible_gain"] += 1
         else:
             self.rejected["unexpected_command"] += 1  # another driver on the bus, or an echo
 

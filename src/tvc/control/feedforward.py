@@ -39,6 +39,7 @@ from tvc.mechanism.dynamics import Dynamics
 _MM = 1e-3
 _SPAN_DEG = 22.0  # the table covers |α|, |β| ≤ this (the reachable set ends near 20°); clamped beyond
 _STEP_DEG = 1.0
+GAIN_BAND = 10.0  # a gain read from an actuator is adopted within this factor of the configured one
 _N = 15  # per node: statics (3), inertia map J_L⁻ᵀ·M[:, :2] (3x2), leg Jacobian J_L[:, :2] (3x2)
 
 
@@ -54,6 +55,17 @@ class ActuatorGains:
     @staticmethod
     def configured(a: ActuatorConfig) -> ActuatorGains:
         return ActuatorGains(a.pid_p, a.pid_i, a.pid_d, GainsSource.CONFIGURED)
+
+    def plausible(self, index: int, value: float) -> bool:
+        """Whether ``value`` can be gain ``index`` (0 Kp, 1 Ki, 2 Kd) of an actuator configured with these gains:
+        finite and within ``GAIN_BAND`` of the configured one (Kd from 0 when it is configured 0). A forged or
+        corrupt answer (NaN, 1e-45 N/m) would otherwise make the offsets G/Kp fill the stroke."""
+        configured = (self.kp, self.ki, self.kd)[index]
+        if not math.isfinite(value):
+            return False
+        if configured == 0.0:
+            return index == 2 and 0.0 <= value <= GAIN_BAND
+        return configured / GAIN_BAND <= value <= configured * GAIN_BAND
 
 
 @dataclass(frozen=True)

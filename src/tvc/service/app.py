@@ -83,7 +83,7 @@ def build(
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
     if bus_interface == "udp_multicast":
         open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
-    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), BusState(codec, cfg.can.node_ids), log)
+    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), BusState(codec, cfg), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())

@@ -52,7 +52,7 @@ def run_closed_loop(
     """Bring the driver to ACTIVE at neutral, hold ``settle_s``, then fly ``tilt_rad(t)`` for ``duration_s``."""
     sim = Simulator(cfg)
     core = ControlCore(cfg)
-    bus = BusState(sim.codec, cfg.can.node_ids)
+    bus = BusState(sim.codec, cfg)
     period_ns = round(NS_PER_S / cfg.control.rate_hz)
     now_ns = 0
 

@@ -124,6 +124,58 @@ def test_the_gains_are_read_from_the_actuators_at_start():
     assert out.status.feedforward.gains_source == (GainsSource.READ,) * 3
 
 
+@pytest.mark.parametrize(
+    ("kp", "adopted"),
+    [
+        (1e-45, False),
+        (3.4e38, False),
+        (-3.4e38, False),
+        (-0.0, False),
+        (5999.0, False),
+        (6000.0, True),
+        (6e5, True),
+        (6.1e5, False),
+    ],
+)
+def test_a_gain_answer_outside_ten_times_the_configured_one_is_rejected_and_counted(kp, adopted):
+    """A forged or corrupt ParamAnswer (the fuzzer's 1e-45 N/m once made the offsets G/Kp fill the stroke)."""
+    rig = rig_on()
+    for fw in rig.sim.nodes:  # the answer lies; the firmware's own Kp stays the paper's
+        answer = fw._param_read
+
+        def lying(pid, fw=fw, answer=answer):
+            if pid != ParamId.KP:
+                return answer(pid)
+            return fw.pending.append(ParamAnswer(fw.node, pid, ParamStatus.OK, kp))
+
+        fw._param_read = lying
+    rig.active()
+    expected = kp if adopted else PAPER.kp
+    assert [g.kp for g in rig.core.gains] == [expected] * 3
+    assert rig.bus.rejected["implausible_gain"] == (0 if adopted else 3)
+    assert rig.core.feedforward.gains[0].source == (GainsSource.READ if adopted else GainsSource.CONFIGURED)
+    if not adopted:  # the reads are retried, unanswered as far as the driver knows, and the fallback reported
+        rig.run(3.5, rig.angle(5.0, 0.0))
+        assert rig.bus.rejected["implausible_gain"] == 9 and [g.kp for g in rig.core.gains] == [PAPER.kp] * 3
+        assert max(abs(x) for x in rig.run(0.3, rig.angle(5.0, 0.0))[-1].status.feedforward.offsets_mm) < 3.0
+
+
+def test_gains_that_are_not_finite_or_ten_times_off_are_not_plausible():
+    values = {0: PAPER.kp, 1: PAPER.ki, 2: PAPER.kd}
+    for index, configured in values.items():
+        assert (
+            PAPER.plausible(index, configured)
+            and PAPER.plausible(index, configured / 10)
+            and PAPER.plausible(index, configured * 10)
+        )
+        assert not any(
+            PAPER.plausible(index, v) for v in (math.nan, math.inf, -math.inf, configured / 10.01, configured * 10.01, 0.0)
+        )
+    no_kd = ActuatorGains(PAPER.kp, PAPER.ki, 0.0, GainsSource.CONFIGURED)
+    assert no_kd.plausible(2, 0.0) and no_kd.plausible(2, 10.0) and not no_kd.plausible(2, 10.1) and not no_kd.plausible(2, -1.0)
+    assert not ActuatorGains(0.0, 0.0, 0.0, GainsSource.CONFIGURED).plausible(0, 0.0)  # Kp 0 is never a gain to divide by
+
+
 def test_unanswered_gain_reads_are_retried_then_the_configured_gains_stay():
     rig = rig_on()
     for fw in rig.sim.nodes:  # an older firmware: it does not know the gains
