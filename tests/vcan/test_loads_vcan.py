@@ -18,6 +18,9 @@ pytestmark = pytest.mark.vcan
 ROPE_N = 30.0  # the demo's rope
 FOUND_GOAL_S = 1.0  # issue 16.4: found within 1 s
 FOUND_ANY_S = 3.0  # in a guest whose one CPU starves the loop, and the monitor's work waits for slack (counted)
+# long enough for five estimates on each side where the guest leaves the monitor 4 Hz of slack (a CI run: 41
+# estimates in all, 12 before the slow-down and 4 in the 1.7 s after it, with 42 % of the ticks late)
+NEUTRAL_S, SLOWED_S = 4.0, 4.0
 
 
 def events(path):
@@ -48,10 +51,10 @@ def test_the_monitor_follows_the_thrust_and_finds_a_rope_over_vcan(vcan, tmp_pat
             tmp_path / "run.log",
         )
         wait_for_line(tmp_path / "run.log", '"active"')
-        time.sleep(3.0)  # at neutral (no setpoint): the detector learns what the model gets wrong there
+        time.sleep(NEUTRAL_S)  # at neutral (no setpoint): the detector learns what the model gets wrong there
         slowed_ns = time.monotonic_ns()
         send_once("socketcan", vcan, [codec.encode(SimLoad(SimLoadQuantity.THRUST, 120.0))])  # the propeller slows
-        time.sleep(2.0)
+        time.sleep(SLOWED_S)
         caught = time.monotonic()
         send_once("socketcan", vcan, [codec.encode(SimLoad(SimLoadQuantity.LATERAL_I, ROPE_N))])  # a rope catches
         time.sleep(FOUND_ANY_S + 1.0)
@@ -71,7 +74,7 @@ def test_the_monitor_follows_the_thrust_and_finds_a_rope_over_vcan(vcan, tmp_pat
     states = [m for _, m in rec.messages["/tvc/state"]]
     late, ticks = (states[-1]["loop"]["late_ticks"], states[-1]["loop"]["ticks"]) if states else (0, 0)
     thrust_before = [m["thrust_n"] for m in loads if m["estimate_ns"] < slowed_ns]
-    thrust_after = [m["thrust_n"] for m in loads if slowed_ns + 0.3e9 < m["estimate_ns"] < slowed_ns + 2e9]
+    thrust_after = [m["thrust_n"] for m in loads if slowed_ns + 0.3e9 < m["estimate_ns"] < slowed_ns + SLOWED_S * 1e9]
     delay_s = found[0]["t_mono_s"] - caught if found else None
     report = (
         f"[report] load monitor over vcan: {len(loads)} estimates, thrust {np.median(thrust_before):.1f} N, then "
@@ -82,7 +85,7 @@ def test_the_monitor_follows_the_thrust_and_finds_a_rope_over_vcan(vcan, tmp_pat
     with capsys.disabled():
         print("\n" + report)
     # enough estimates for the medians. The monitor yields to the loop: where the guest leaves the loop no 2 ms of
-    # slack it puts its halves off (a contended host gave 8 before the slow-down); its 50 Hz rate is the host test's
+    # slack it puts its halves off (a contended host gave 8 before the slow-down); its rate is the benchmark's
     assert len(thrust_before) >= 5 and len(thrust_after) >= 5, report
     assert np.median(thrust_before) == pytest.approx(200.0, abs=10.0), report
     assert np.median(thrust_after) == pytest.approx(120.0, abs=10.0), report
