@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import load_config
@@ -31,6 +32,7 @@ class Rig:
         self.bus_ok = True
         self.drop_tx = False
         self.monitor = LoadMonitor(self.cfg) if monitor else None
+        self.monitor_slack: Callable[[], bool] | None = None  # False: no slack after this tick, the half waits
         self.loads: list[LoadsRecord] = []
 
     def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None, periods: int = 1):
@@ -55,7 +57,7 @@ class Rig:
                 findings,
             )
         )
-        if self.monitor is not None and self.monitor.push(self.now_ns, out.status):
+        if self.monitor is not None and self.monitor.push(self.now_ns, out.status) and self._slack():
             record = self.monitor.step()
             if record is not None:
                 self.loads.append(record)
@@ -64,6 +66,9 @@ class Rig:
                 self.sim.receive(Frame(aid, data))
         self.outputs.append(out)
         return out
+
+    def _slack(self) -> bool:
+        return self.monitor_slack is None or self.monitor_slack()
 
     def angle(self, alpha_deg: float, beta_deg: float) -> Setpoint:
         return Setpoint(SetpointMode.ANGLE, self.now_ns, "test", math.radians(alpha_deg), math.radians(beta_deg))

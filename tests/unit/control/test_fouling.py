@@ -5,6 +5,7 @@ service loop does. The simulator adds what the model does not know (``firmware_s
 """
 
 import math
+import random
 from dataclasses import replace
 
 import numpy as np
@@ -128,6 +129,37 @@ def test_no_false_alarm_over_the_demo_with_thrust_steps_noise_and_a_wrong_model(
         )
     assert len(rig.loads) >= 0.95 * 50 * 120  # 50 Hz while active (not during the link loss's neutral: it stays active)
     assert scores.max() < 0.75 * threshold  # with a margin
+
+
+def test_a_monitor_left_half_its_slack_raises_no_false_alarm_and_still_finds_a_rope(capsys):
+    """The service runs a half of the monitor's work only where a tick leaves 2 ms of slack (tvc.service.loop); a
+    loaded computer leaves it less. Half of its chances refused at random: the demo with the wrong model for 60 s,
+    then a 20 N rope in a sweep, as in the tests above."""
+    rig = duct_rig(monitor=True, sim=mismatch(1.0)).active()
+    rng = random.Random(16)
+    rig.monitor_slack = lambda: rng.random() < 0.5
+    t0 = rig.now_ns
+    outs = fly(rig, 60.0, demo(rig, t0), demo_thrust, t0_ns=t0)
+    quiet = len(rig.loads)
+    scores = np.array([(*r.leg_scores, r.duct_score) for r in rig.loads])
+    threshold = rig.loads[-1].threshold
+    sweeping = fly(rig, 8.0, sweep(rig), t0_ns=t0)
+    rig.sim.set_extra_loads(ExtraLoads(lateral_n=(0.0, 20.0)))
+    fouled = fly(rig, 2.0, sweep(rig), t0_ns=t0)
+    found = raised(fouled, FaultKind.DUCT_FOULING)
+    delay_s = None
+    if found:
+        delay_s = (
+            rig.outputs.index(next(o for o in fouled if found[0][1] in o.events)) - rig.outputs.index(fouled[0]) + 1
+        ) / 200.0
+    with capsys.disabled():
+        print(
+            f"\n[report] monitor with half its slack: {quiet / 60.0:.1f} estimates/s, no-false-alarm statistics up to "
+            f"{scores.max():.1f} (level {threshold:.1f}); the rope found after {delay_s} s"
+        )
+    assert 30.0 <= quiet / 60.0 <= 40.0  # the rate the test means (50 Hz when every half has slack)
+    assert not load_kinds(outs) and not load_kinds(sweeping) and scores.max() < 0.75 * threshold
+    assert delay_s is not None and delay_s <= 1.0 and load_kinds(fouled) == {(FaultKind.DUCT_FOULING, None)}
 
 
 def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_the_zero():

@@ -3,8 +3,8 @@
 A seeded autopilot asks for tilts on and beyond the limit (0-25°, a new one every 0.2-1 s) at 200 Hz for 20 s. On
 time the driver's estimate of the tilt passed the 20° limit by 0.12° at most; with 20-60 % of the ticks late by
 0.16° at most, the legs 0.73 mm or more inside the stroke. The commanded tilt (the limited setpoint) never passes
-the limit. So late ticks alone do not explain the 20.8-21.6° a starved CI host showed in the MAVLink fuzz
-(tests/integration/test_fuzz_mavlink.py): there the simulated firmware shares the starved interpreter as well.
+the limit. Late ticks of a few periods do not explain the 20.8-22.6° a starved CI host showed in the MAVLink fuzz
+(tests/integration/test_fuzz_mavlink.py); stalls of 50-100 ms do (the last test).
 """
 
 import math
@@ -19,7 +19,7 @@ def tilt_deg(alpha_deg: float, beta_deg: float) -> float:
     return math.degrees(math.acos(math.cos(math.radians(alpha_deg)) * math.cos(math.radians(beta_deg))))
 
 
-def fly(late_fraction: float, seed: int, seconds: float = 20.0):
+def fly(late_fraction: float, seed: int, seconds: float = 20.0, periods_late=(2, 2, 3, 4)):
     rig = Rig().active()
     rng = random.Random(seed)
     lim = rig.cfg.limits
@@ -33,7 +33,7 @@ def fly(late_fraction: float, seed: int, seconds: float = 20.0):
             next_s = t + rng.uniform(0.2, 1.0)
             phi, r = rng.uniform(0.0, 2.0 * math.pi), rng.choice([0.0, 15.0, 20.0, 25.0])
             target = (r * math.cos(phi), r * math.sin(phi))
-        periods = 1 if rng.random() >= late_fraction else rng.choice([2, 2, 3, 4])
+        periods = 1 if rng.random() >= late_fraction else rng.choice(periods_late)
         late += periods > 1
         ticks += 1
         out = rig.tick(rig.angle(*target), periods=periods)
@@ -62,3 +62,21 @@ def test_late_ticks_keep_the_tilt_near_its_limit_and_the_legs_inside_the_stroke(
     assert commanded <= tilt_max + 1e-6 and worst > tilt_max - 1.0  # the script reaches the limit
     assert worst <= tilt_max + excess_deg and past_stroke_mm < 0.0
     assert rig.state.value == "active" and not rig.outputs[-1].status.faults
+
+
+def test_stalls_of_50_to_100_ms_overshoot_the_limit_a_known_limit_of_the_feedforward(capsys):
+    """A stall: the firmware holds the last target for 10-20 periods, and that target leads the trajectory by the
+    feedforward's offsets (the force to accelerate the platform and to overcome the legs' damping, as length over
+    Kp), so the legs run past the commanded pose while the driver is away. The commanded tilt stays within the
+    limit; the legs stay inside the stroke, with little to spare. This test holds today's figures: a change that
+    worsens them fails it (docs/model-in-the-loop.md, "Stalls")."""
+    rig, worst, commanded, past_stroke_mm, measured = fly(0.2, seed=2, periods_late=(10, 20))
+    tilt_max = rig.cfg.limits.tilt_max_deg
+    with capsys.disabled():
+        print(
+            f"\n[report] stalls of 50-100 ms on {measured:.0%} of the ticks: tilt estimate up to {worst:.2f}° "
+            f"(limit {tilt_max}°), commanded {commanded:.2f}°, legs {past_stroke_mm:+.2f} mm from the stroke's ends"
+        )
+    assert commanded <= tilt_max + 1e-6
+    assert worst <= tilt_max + 2.0 and past_stroke_mm < 0.0
+    assert rig.state.value == "active"
