@@ -94,8 +94,9 @@ class Watch:
             kind = self.mode[0]
             n = 40 if kind == "flood" else 1
             if kind != "silence":
-                if kind == "circle":
-                    pitch, yaw = math.pi / 9 * math.cos(now), math.pi / 9 * math.sin(now)
+                if kind == "circle":  # ("circle",): 20°, to the reach's edge; ("circle", deg): inside it, 1 rad/s
+                    r = math.radians(self.mode[1]) if len(self.mode) > 1 else math.pi / 9
+                    pitch, yaw = r * math.cos(now), r * math.sin(now)
                 elif kind == "yaw_sine":  # (kind, amplitude deg): yaw alone, 1 rad/s
                     pitch, yaw = 0.0, math.radians(self.mode[1]) * math.sin(now)
                 else:
@@ -610,8 +611,11 @@ def test_actuator_jammed_in_a_sine(hil):
 
 
 def test_sensor_stuck(hil):
+    # the paper's 14° circle: leg 1 moves, and its targets stay clear of the stroke's ends. On the 20° circle a CI
+    # guest that stalled the loop drove leg 2 to 340.8 mm (out_of_stroke, disabled) in the second before the
+    # injection, the stalls' overshoot of docs/model-in-the-loop.md ("Stalls"), so the case's own state never came
     fault_case(
-        hil, "sensor 1 stuck", 1, "stuck", 0.0, "sensor_stuck", "disabled", ENCODER, 2.5, motion=("circle",), recovers=False
+        hil, "sensor 1 stuck", 1, "stuck", 0.0, "sensor_stuck", "disabled", ENCODER, 2.5, motion=("circle", 14.0), recovers=False
     )  # the firmware servoed its leg on the frozen reading into the end stop: braked there
 
 
