@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 from tests.integration.test_ardupilot_driver import EARTH_FRAME
 from tests.integration.test_mavlink import Autopilot, Device, attitude, discover, of
 from tests.integration.test_mavlink_transport import rss_kb, wait_for
+from tvc.mechanism.kinematics import tilt_angle_rad
 from tvc.mechanism.spatial import quaternion_from_euler
 
 SEED = int(os.environ.get("TVC_FUZZ_SEED", "20261215"))
@@ -62,7 +63,7 @@ class Watcher(threading.Thread):
                 self.statuses.append(time.monotonic())
                 if all(math.isfinite(v) for v in m.q):
                     pitch, yaw = (math.radians(v) for v in attitude(m))
-                    self.tilts_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, math.cos(pitch) * math.cos(yaw))))))
+                    self.tilts_deg.append(math.degrees(tilt_angle_rad(pitch, yaw)))
                 else:
                     self.non_finite_statuses += 1
 
@@ -101,7 +102,7 @@ class Commanded(threading.Thread):
             st = self.service.status()
             if st is not None and st.limited is not None:
                 a, b = math.radians(st.limited.alpha_deg), math.radians(st.limited.beta_deg)
-                self.tilts_deg.append(math.degrees(math.acos(max(-1.0, min(1.0, math.cos(a) * math.cos(b))))))
+                self.tilts_deg.append(math.degrees(tilt_angle_rad(a, b)))
 
 
 def frame(msg_id, payload, crc_extra, seq=0, system=1, component=1, incompat=0):
@@ -349,12 +350,12 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
         msgs = ap.collect(0.1, every=lambda p=pitch, y=yaw: ap.set_attitude(p, y))
         for st in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS"):
             p, y = (math.radians(v) for v in attitude(st))
-            worst = max(worst, (math.degrees(math.acos(math.cos(p) * math.cos(y))), (pitch, yaw)), key=lambda w: w[0])
+            worst = max(worst, (math.degrees(tilt_angle_rad(p, y)), (pitch, yaw)), key=lambda w: w[0])
         limited = d.service.status().limited  # what the driver commands: at most the limit, on any host
         if limited is not None:  # None while it is not active (re-enabling after the e-stop cleared above, a hold)
             checked += 1
             a, b = math.radians(limited.alpha_deg), math.radians(limited.beta_deg)
-            assert math.degrees(math.acos(math.cos(a) * math.cos(b))) <= tilt_max_deg + 1e-6, (pitch, yaw, limited)
+            assert math.degrees(tilt_angle_rad(a, b)) <= tilt_max_deg + 1e-6, (pitch, yaw, limited)
     assert checked >= len(off_axis) // 2
     assert worst[0] <= tilt_max_deg + 5.0, worst  # never diverged (the defect's pitch 45°/yaw 89° case), any host
     if on_time(d.service.stats, loop0):  # and at the limit, as the loop runs on time

@@ -13,10 +13,11 @@ import random
 import pytest
 
 from tests.support.rig import Rig
+from tvc.mechanism.kinematics import tilt_angle_rad
 
 
 def tilt_deg(alpha_deg: float, beta_deg: float) -> float:
-    return math.degrees(math.acos(math.cos(math.radians(alpha_deg)) * math.cos(math.radians(beta_deg))))
+    return math.degrees(tilt_angle_rad(math.radians(alpha_deg), math.radians(beta_deg)))
 
 
 def fly(late_fraction: float, seed: int, seconds: float = 20.0, periods_late=(2, 2, 3, 4)):
