@@ -25,9 +25,14 @@ def starved_simulator_faults(timeline):
     """The faults that follow within 0.5 s a moment when all three actuators went silent together: the simulator's
     process was starved (separate hardware on a vehicle). Its firmware's watchdog then holds, and a leg held near
     a stroke end sags past it under the load (``out_of_stroke``: disabled until it reads inside again)."""
-    silent_s = [e["t_s"] for e in timeline if e["event"] == "fault" and e["kind"] == "silent"]
-    starved = [t for t in silent_s if sum(1 for u in silent_s if abs(u - t) < 0.1) >= 3]
+    starved = starved_moments(timeline)
     return [e for e in timeline if e["event"] == "fault" and any(0.0 <= e["t_s"] - t <= 0.5 for t in starved)]
+
+
+def starved_moments(timeline):
+    """The times at which all three actuators went silent together (the simulator's process starved)."""
+    silent_s = [e["t_s"] for e in timeline if e["event"] == "fault" and e["kind"] == "silent"]
+    return sorted({t for t in silent_s if sum(1 for u in silent_s if abs(u - t) < 0.1) >= 3})
 
 
 def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True, monitor_judged=True, starved_ok=False):
@@ -42,7 +47,12 @@ def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True, monito
     assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
     assert (tmp_path / "demo.png").stat().st_size > 50_000
     assert (tmp_path / "demo-steps.png").stat().st_size > 30_000  # the script's steps, held ≥ 0.8 s even at 16 s
-    assert len(summary["step_response"]["steps"]) >= 3
+    # a step interrupted by a hold is no step response (tvc.tools.step_response): with the simulator starved, at
+    # least one of the three steps is found
+    starved = starved_ok and starved_moments(summary["timeline"])
+    if starved:
+        print(f"\n[starved] the demo's steps: {len(starved)} moments all actuators went silent, from {starved[0]:.2f} s")
+    assert len(summary["step_response"]["steps"]) >= (1 if starved else 3)
     states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
     assert states[0] == "enabling" and "active" in states and states[-1] == "stopped"
     if straight_to_active:

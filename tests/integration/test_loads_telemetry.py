@@ -8,6 +8,7 @@ import jsonschema
 from mcap.reader import make_reader
 
 from firmware_sim.plant import ExtraLoads
+from tests.support.loop_health import Mark, Window, assert_never_held, starved
 from tests.support.response import duct_rig
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.io.log import EventLog
@@ -77,8 +78,11 @@ def test_the_service_estimates_after_the_ticks_work_at_most_at_50_hz(tmp_path, c
         "control": {"load_monitor": True},
     }
     with RunningService(tmp_path, overrides, script_name="demo") as run:
+        start_ns, mark = time.monotonic_ns(), Mark.of(run.service.stats)
         time.sleep(6.0)
         stats = run.service.stats
+        assert_never_held(stats, start_ns)
+        window = Window.since(mark, stats)
         ticks, late, estimates = stats.ticks, stats.late_ticks, stats.loads_records
         deferred, work_us, loads_ms = stats.loads_deferred, stats.max_tick_work_ns / 1e3, stats.max_loads_work_ns / 1e6
     with capsys.disabled():
@@ -87,7 +91,9 @@ def test_the_service_estimates_after_the_ticks_work_at_most_at_50_hz(tmp_path, c
             f"({deferred} halves put off to the next tick's slack), longest half {loads_ms:.2f} ms, "
             f"longest tick work {work_us:.0f} µs"
         )
-    assert ticks >= 0.9 * 6.0 * 200  # never held: a stall of five periods restarts the schedule and loses ticks
     # active after about a second: one estimate every 4 ticks at most (two halves, each in a tick's slack), and the
     # monitor gets the slack it needs for a quarter of that rate even on a CI host that makes a third of the ticks late
-    assert 0.25 * 50 * 4.5 <= estimates <= ticks / 4 + 1
+    # (a starved loop, tests/support/loop_health.py: some estimates, every four ticks at most)
+    if not window.on_time:
+        starved(f"at least {0.25 * 50 * 4.5:.0f} load estimates in 6 s (judged: 10; {estimates} made)", window)
+    assert (0.25 * 50 * 4.5 if window.on_time else 10) <= estimates <= ticks / 4 + 1

@@ -12,6 +12,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from tests.support.loop_health import HELD_S, longest_gap_s
 from tests.support.rig import RunningService
 from tvc.io.mavlink_device import mavlink2_connection
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
@@ -222,9 +223,9 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
             ap.set_attitude(**b)
         ap.set_attitude(6.0, 4.0)  # the autopilot's real setpoint keeps coming, 50 Hz
 
-    ticks0, t0 = device.service.stats.ticks, time.monotonic()
+    start_ns = time.monotonic_ns()
     msgs = ap.collect(2.0, every=flood_bad)
-    ticks, elapsed_s = device.service.stats.ticks - ticks0, time.monotonic() - t0
+    longest_s = longest_gap_s(device.service.stats, start_ns)
     ap.close()  # before the assertions: a failed one must not leave the sockets to the next test's warnings
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(6.0, abs=0.3) and yaw == pytest.approx(4.0, abs=0.3)
@@ -233,9 +234,8 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     assert sp["mavlink_not_unit_quaternion"] >= 50 and sp["mavlink_no_valid_attitude"] >= 100
     assert sp["mavlink_earth_frame_no_vehicle_attitude"] >= 50  # no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
     assert c.mavlink["not_for_me"] >= 100 and c.mavlink["bad_data"] >= 20
-    # the flood does not hold the loop: a stall of five periods restarts its schedule and loses ticks (its late
-    # ticks in wall time are the host's, docs/testing.md "Timing is the benchmarks' job")
-    assert ticks > 0.9 * elapsed_s * 200
+    # the flood does not hold the loop (its late ticks in wall time are the host's, docs/testing.md "A starved host")
+    assert longest_s < HELD_S, longest_s
 
 
 def test_parameters_list_set_refuse_and_persist(tmp_path):

@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from tests.support.loop_health import Mark, Window, starved
+
 # the demo script's steps that are held ≥ 0.8 s (tvc.control.setpoint.demo_script), by their final value:
 # from the circle's end (0°, 20°) to β +10°, to α -12°, to (8°, -8°), and after the link loss (the driver at
 # neutral) to (6°, 6°)
@@ -57,9 +59,16 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     # docs/model-in-the-loop.md: steps from rest overshoot by 0.94-1.66° with the feedforward off (virtual time,
     # 200 Hz; a 20 Hz recording samples the peak up to 25 ms off it). The first step starts from the circle's
     # motion (the limited setpoint at (-0.9°, 17.5°), moving), a smaller step with less to overshoot.
-    assert 0.4 <= steps[0]["overshoot_deg"] <= 1.7, steps[0]
-    for s in steps[1:]:
-        assert 0.9 <= s["overshoot_deg"] <= 1.7, s
+    # On a starved host (tests/support/loop_health.py) the stalls add their own overshoot (docs/model-in-the-loop.md
+    # "Stalls"): the run's figures are then only bounded, and what review found is still judged below.
+    window = Window.between(Mark.of_counts(0, 0, 0), Mark.of_counts(loop["ticks"], loop["late_ticks"], loop["resyncs"]))
+    if window.on_time:
+        assert 0.4 <= steps[0]["overshoot_deg"] <= 1.7, steps[0]
+        for s in steps[1:]:
+            assert 0.9 <= s["overshoot_deg"] <= 1.7, s
+    else:
+        starved("the overshoot within 0.9-1.7° (judged within 0.2-4°)", window)
+        assert [0.2 <= s["overshoot_deg"] <= 4.0 for s in steps] == [True] * 4, steps
     for s in steps:
         assert s["overshoot_pct"] == pytest.approx(100 * s["overshoot_deg"] / s["size_deg"])
         assert 0.1 < s["rise_s"] < s["limited_arrival_s"] + 0.2

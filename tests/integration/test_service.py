@@ -18,6 +18,7 @@ import pytest
 from firmware_sim.runner import SimRunner
 from firmware_sim.sim import Simulator
 from tests.support import ROOT
+from tests.support.loop_health import assert_never_held
 from tvc.config import load_config
 from tvc.control.bus_state import BusState
 from tvc.control.setpoint import ScriptedSource, ScriptStep, SetpointMailbox
@@ -181,6 +182,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
     service.add_sink(lambda now, status, events: states.append(status.state.value))
     duration_s = 8.0
     t = threading.Thread(target=service.run, kwargs={"duration_s": duration_s})
+    start_ns = time.monotonic_ns()
     t.start()
     try:
         time.sleep(1.5)
@@ -218,7 +220,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         notifier.close()
         sock.close()
     assert not t.is_alive()
-    assert service.stats.ticks > 0.9 * duration_s * cfg.control.rate_hz
+    assert_never_held(service.stats, start_ns, service.stats.last_tick_ns)
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed (Debian package systemd)")

@@ -16,6 +16,7 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
+from tests.support.loop_health import assert_never_held
 from tests.support.rig import RunningService
 from tests.support.zenoh_router import client_session, free_tcp_port, start_router
 from tvc.io.telemetry import SCHEMA_VERSION
@@ -177,16 +178,15 @@ def test_router_killed_and_restarted_under_a_running_service(tmp_path):
     router = start_router(port)
     with Service(tmp_path, port) as svc:
         time.sleep(2.0)
-        ticks_before = svc.service.stats.ticks
+        killed_ns = time.monotonic_ns()
         router.kill()
         router.wait()
         router.stdout.close()
         time.sleep(2.0)
         assert svc.service.core.state.value == "active"  # the thruster does not care
-        # the loop did not wait on the dead router: a stall of more than five periods restarts the schedule and
-        # loses its ticks (tvc.service.loop), so this count fails a loop held for 0.2 s; the late-tick fraction with
-        # the router down is a benchmark's (tests/bench/run.py --service), not this test's
-        assert svc.service.stats.ticks - ticks_before > 0.9 * 2.0 * 200
+        # the loop did not wait on the dead router (the late-tick fraction with the router down is a benchmark's,
+        # tests/bench/run.py --service, not this test's)
+        assert_never_held(svc.service.stats, killed_ns)
         router = start_router(port)
         session = client_session(port)
         got = []
@@ -335,13 +335,12 @@ def test_a_full_disk_stops_the_recording_not_the_loop(tmp_path, router):
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(disk)], check=True)
     try:
         with Service(tmp_path, port, record_dir=str(disk), record_can=True) as svc:
-            start_ns, ticks_before = time.monotonic_ns(), svc.service.stats.ticks
+            start_ns = time.monotonic_ns()
             time.sleep(5.0)
             io = svc.service.status().io.recorder
             assert io.failed and "No space left" in io.failed
             assert svc.service.core.state.value == "active"
-            elapsed_s = (time.monotonic_ns() - start_ns) / 1e9
-            assert svc.service.stats.ticks - ticks_before > 0.9 * elapsed_s * 200  # never held (see the router's test)
+            assert_never_held(svc.service.stats, start_ns)
         log = (tmp_path / "tvc.log").read_text()
         assert '"recording_stopped"' in log and '"level": "error"' in log
     finally:

@@ -98,6 +98,9 @@ class RequestBox:
         return Requests("estop" in asked, "clear" in asked, self._stop)
 
 
+STALLS_KEPT = 256
+
+
 @dataclass
 class LoopStats:
     period_ns: int
@@ -108,6 +111,10 @@ class LoopStats:
     tick_work_ns: int = 0
     max_tick_work_ns: int = 0
     recent_late: deque = field(default_factory=lambda: deque(maxlen=200))
+    # (the tick's start, the time since the tick before) of every gap of more than five periods, the latest
+    # STALLS_KEPT; with last_tick_ns, what a test needs to tell a starved loop from a held one
+    stalls: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=STALLS_KEPT))
+    last_tick_ns: int = 0
     loads_records: int = 0  # load estimates made and tested (50 Hz)
     loads_deferred: int = 0  # halves of that work put off to the next tick's slack
     loads_work_ns: int = 0  # the last half's time
@@ -186,6 +193,8 @@ class Service:
             if now - deadline > 5 * period:
                 deadline = now
                 self.stats.resyncs += 1
+            if now - last > 5 * period:
+                self.stats.stalls.append((now, now - last))
             if end is not None and now >= end:
                 self.requests.stop()
             if self.requests.stopping and not stop_logged:
@@ -212,7 +221,7 @@ class Service:
             if self.requests.take_tare():
                 self._start_tare()
             self.actuators.send(self.actuators.state.frames_for(out), now)
-            last = now
+            last = self.stats.last_tick_ns = now
             self.stats.ticks += 1
             self.stats.last_period_ns = inp.period_ns
             if now >= next_counters or out.events:
@@ -227,7 +236,7 @@ class Service:
             if self.loads is not None and self._loads(now, out.status, deadline + period):
                 work_end = time.monotonic_ns()  # the next wait starts after the monitor's half, outside the tick's work
             if self.core.state == ServiceState.STOPPED:
-                self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks)
+                self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks, resyncs=self.stats.resyncs)
                 return 0
 
     def _start_tare(self) -> None:
