@@ -10,13 +10,14 @@ from firmware_sim.sim import Frame, Simulator
 from tvc.io.can_io import FrameIO
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
-from tvc.protocol.codec import Command, split_id
+from tvc.protocol.codec import Command, FirmwareState, split_id
 
 _IDLE_WAKE_S = 0.005
 # A starved process catches its physics up in one go. Real firmware would have sent each feedback at its
 # time; sent now, the backlog would reach the driver as a burst of readings spread over the stall but
 # stamped together, which looks like a jumping sensor. Feedback computed more than this long ago is dropped.
 _BACKLOG_NS = 10_000_000
+_WATCHDOG_TRIP = {FirmwareState.ENABLED, FirmwareState.HOLDING}  # the command watchdog's trip and its resumption
 
 
 class SimRunner(Worker):
@@ -76,9 +77,19 @@ class SimRunner(Worker):
     def _report_states(self) -> None:
         for i, fw in enumerate(self.sim.nodes):
             if fw.state != self._states[i]:
-                self.log.event(
-                    "actuator_state", node=fw.node, state=fw.state.name, previous=self._states[i].name, error_flags=int(fw.errors)
-                )
+                node, state, previous, errors = fw.node, fw.state.name, self._states[i].name, int(fw.errors)
+                if {fw.state, self._states[i]} == _WATCHDOG_TRIP:  # a starved driver trips it often: limited
+                    self.log.limited(
+                        f"watchdog_{node}",
+                        "actuator_state",
+                        "info",
+                        node=node,
+                        state=state,
+                        previous=previous,
+                        error_flags=errors,
+                    )
+                else:
+                    self.log.event("actuator_state", node=node, state=state, previous=previous, error_flags=errors)
                 self._states[i] = fw.state
 
     def _run(self) -> None:

@@ -86,7 +86,7 @@ class GuestSuite(pytest.Item):
         )
         reruns = os.environ.get("TVC_GUEST_PYTEST_ARGS", "").split()  # ./test's reruns, for the guest's pytest too
         cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--color=no", "-q", "-rfEsR", *reruns, *self.nodeids]
-        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "900"))
+        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "1500"))  # reruns included
         res = vcan_harness.run_in_guest(self.route.uml, cmd, ROOT, env, timeout)  # type: ignore[arg-type]
         inner = re.findall(r"in ([0-9.]+)s", res.output)
         inner_s = float(inner[-1]) if inner else float("nan")

@@ -303,6 +303,9 @@ class ControlConfig:
     fault_actions: FaultActions
     load_monitor: bool = False
     fouling_tolerance_n: float = 10.0
+    # the actuators' command watchdog, set before each ENABLE (0: the firmware's own): a stalled driver's
+    # actuators hold their lengths after this, instead of running on to a target that led the trajectory
+    actuator_watchdog_ms: int = 25
 
 
 @dataclass(frozen=True)
@@ -584,7 +587,15 @@ def _control(t: _Table) -> ControlConfig:
         fault_actions=_fault_actions(t.table("fault_actions")),
         load_monitor=t.boolean("load_monitor", False),
         fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
+        actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 25),
     )
+    period_ms = 1000.0 / c.rate_hz
+    if 0 < c.actuator_watchdog_ms < max(10.0, 3 * period_ms):
+        raise ConfigError(
+            t.key("actuator_watchdog_ms"),
+            f"{c.actuator_watchdog_ms} ms trips on late ticks: 0 (the firmware's own) or at least "
+            f"{max(10.0, 3 * period_ms):g} ms (three periods at rate_hz {c.rate_hz:g}, the firmware's 10 ms at least)",
+        )
     t.finish()
     return c
 

@@ -151,8 +151,9 @@ def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live,
     rss_before = rss[int(BASELINE_S / 0.5) - 1]  # just before the slow client connected
     first, last = base[-1], during[-1]
     span_s = last["t_s"] - first["t_s"]
-    # the loop was never held: a stall of five periods restarts its schedule and loses ticks (a slow CI host: 3 %)
-    assert last["ticks"] - first["ticks"] >= 0.9 * 200 * span_s
+    # the loop was never held by the client: held, it would tick not at all for the client's seconds; a starved
+    # CI host makes 50-80 % of the ticks (docs/testing.md, "A starved host")
+    assert last["ticks"] - first["ticks"] >= 0.25 * 200 * span_s
     late_base = (base[-1]["late_ticks"] - base[0]["late_ticks"]) / (base[-1]["t_s"] - base[0]["t_s"]) * span_s
     late_slow = last["late_ticks"] - first["late_ticks"]
     fox = last["foxglove"]

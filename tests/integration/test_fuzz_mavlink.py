@@ -273,6 +273,7 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     late_fraction = (d.service.stats.late_ticks - late0) / max(1, d.service.stats.ticks - ticks0)
     ap = watcher.ap
     msgs = ap.collect(2.0, every=lambda: ap.set_attitude(6.0, -4.0))  # a normal setpoint afterwards
+    msgs = ap.settle(msgs, lambda: ap.set_attitude(6.0, -4.0), 6.0, -4.0, 0.5)
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     counters = dev.snapshot_counters()
     print(
@@ -361,6 +362,8 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
     if on_time(d.service.stats, loop0):  # and at the limit, as the loop runs on time
         assert worst[0] <= tilt_max_deg + 0.5, worst
     assert dev.counters["internal_errors"] == 0
-    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-6.0, 5.0))
+    msgs = ap.settle(
+        ap.collect(1.5, every=lambda: ap.set_attitude(-6.0, 5.0)), lambda: ap.set_attitude(-6.0, 5.0), -6.0, 5.0, 0.5
+    )
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-6.0, abs=0.5) and yaw == pytest.approx(5.0, abs=0.5)

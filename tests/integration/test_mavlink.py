@@ -41,6 +41,9 @@ class Device(RunningService):
         return self.service.status().rejected
 
 
+SETTLE_EXTRA_S = 4.0
+
+
 class Autopilot:
     def __init__(self, port, key=None, system=1, component=1):
         self.c = mavlink2_connection(f"udpout:127.0.0.1:{port}", system, component)
@@ -73,6 +76,20 @@ class Autopilot:
             if m is not None:
                 out.append(m)
         return out
+
+    def settle(self, msgs, every, pitch_deg, yaw_deg=None, tol_deg=0.3, extra_s=SETTLE_EXTRA_S):
+        """``msgs`` (a collect's), extended with the same stream until the last reported attitude is within
+        ``tol_deg`` of the target or ``extra_s`` has passed. The attitude is judged at steady state, which a
+        starved host reaches later (docs/testing.md, "A starved host"); the time to it is not these tests' goal."""
+        end = time.monotonic() + extra_s
+        while time.monotonic() < end:
+            st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
+            if st:
+                pitch, yaw = attitude(st[-1])
+                if abs(pitch - pitch_deg) <= tol_deg and (yaw_deg is None or abs(yaw - yaw_deg) <= tol_deg):
+                    break
+            msgs = msgs + self.collect(0.2, every=every)
+        return msgs
 
     def close(self):
         self.c.close()
@@ -155,8 +172,8 @@ def test_angle_rate_neutral_setpoints_and_status(device):
     ap = Autopilot(device.port)
     discover(ap)
     msgs = ap.collect(2.5, every=lambda: ap.set_attitude(10.0, -5.0))
-    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
-    assert 20 <= len(st) <= 30  # 10 Hz
+    assert 20 <= len(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")) <= 30  # 10 Hz
+    st = of(ap.settle(msgs, lambda: ap.set_attitude(10.0, -5.0), 10.0, -5.0), "GIMBAL_DEVICE_ATTITUDE_STATUS")
     pitch, yaw = attitude(st[-1])
     assert pitch == pytest.approx(10.0, abs=0.3) and yaw == pytest.approx(-5.0, abs=0.3)
     assert st[-1].failure_flags == 0
@@ -170,6 +187,7 @@ def test_angle_rate_neutral_setpoints_and_status(device):
     assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT  # only the axis that was cut
     assert attitude(st)[0] == pytest.approx(pitch, abs=0.5)
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL))
+    msgs = ap.settle(msgs, lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL), 0.0, 0.0)
     pitch3, yaw3 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert abs(pitch3) < 0.3 and abs(yaw3) < 0.3
     ap.close()
@@ -190,6 +208,7 @@ def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert abs(pitch) < 0.5 and abs(yaw) < 0.5
     msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-8.0, 6.0))
+    msgs = ap.settle(msgs, lambda: ap.set_attitude(-8.0, 6.0), -8.0, 6.0, 0.5)
     assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints resumed"]
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-8.0, abs=0.5) and yaw == pytest.approx(6.0, abs=0.5)
@@ -224,7 +243,7 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
         ap.set_attitude(6.0, 4.0)  # the autopilot's real setpoint keeps coming, 50 Hz
 
     start_ns = time.monotonic_ns()
-    msgs = ap.collect(2.0, every=flood_bad)
+    msgs = ap.settle(ap.collect(2.0, every=flood_bad), flood_bad, 6.0, 4.0)
     longest_s = longest_gap_s(device.service.stats, start_ns)
     ap.close()  # before the assertions: a failed one must not leave the sockets to the next test's warnings
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
@@ -273,7 +292,7 @@ def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_neve
         answers = [m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE") if m.param_id == "TVC_TILT_MAX"]
         assert answers == [20.0, 10.0]  # the refused one answers the value in force
         msgs = ap.collect(2.0, every=lambda: ap.set_attitude(15.0, 0.0))
-        st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+        st = of(ap.settle(msgs, lambda: ap.set_attitude(15.0, 0.0), 10.0, tol_deg=0.5), "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
         assert attitude(st)[0] == pytest.approx(10.0, abs=0.5)
         assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
         _, info = discover(ap)
@@ -296,6 +315,7 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
         signed = Autopilot(d.port, key=key)
         discover(signed)
         msgs = signed.collect(2.0, every=lambda: signed.set_attitude(8.0, 0.0))
+        msgs = signed.settle(msgs, lambda: signed.set_attitude(8.0, 0.0), 8.0)
         assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.3)
         assert all(m.get_signed() for m in msgs)
         unsigned = Autopilot(d.port)
@@ -307,7 +327,7 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
             signed.set_attitude(8.0, 0.0)
             unsigned.c.mav.param_set_send(1, 154, b"TVC_KP", 1.0, mav.MAV_PARAM_TYPE_REAL32)
 
-        msgs = signed.collect(1.5, every=both)
+        msgs = signed.settle(signed.collect(1.5, every=both), both, 8.0, tol_deg=0.5)
         assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.5)
         assert d.service.params.get("TVC_KP") == 3.0
         m = d.counters().mavlink
@@ -328,7 +348,8 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
 )
 def test_mavproxy_lists_and_sets_parameters(tmp_path):
     with Device(tmp_path) as d:
-        script = "sleep 3; echo 'param show TVC*'; echo 'param set TVC_KI 12'; sleep 2; echo 'param show TVC_KI'; sleep 1"
+        # MAVProxy's start (its imports) took more than the 3 s it was once given on a starved CI host: 8 s
+        script = "sleep 8; echo 'param show TVC*'; echo 'param set TVC_KI 12'; sleep 3; echo 'param show TVC_KI'; sleep 2"
         cmd = (
             f"({script}) | {os.path.dirname(sys.executable)}/mavproxy.py --master=udpout:127.0.0.1:{d.port} "
             "--source-system=255 --source-component=190 --target-system=1 --target-component=154 --no-state "
@@ -375,7 +396,9 @@ def test_tvc_run_process_with_mavlink_override(tmp_path):
     try:
         _, info = discover(ap)
         assert info.get_srcComponent() == 154
-        msgs = ap.collect(2.5, every=lambda: ap.set_attitude(-6.0, 9.0))
+        msgs = ap.settle(
+            ap.collect(2.5, every=lambda: ap.set_attitude(-6.0, 9.0)), lambda: ap.set_attitude(-6.0, 9.0), -6.0, 9.0, 0.4
+        )
         pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
         assert pitch == pytest.approx(-6.0, abs=0.4) and yaw == pytest.approx(9.0, abs=0.4)
         p.terminate()

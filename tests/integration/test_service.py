@@ -18,7 +18,7 @@ import pytest
 from firmware_sim.runner import SimRunner
 from firmware_sim.sim import Simulator
 from tests.support import ROOT
-from tests.support.loop_health import assert_never_held
+from tests.support.loop_health import HELD_S, assert_never_held, longest_gap_s
 from tvc.config import load_config
 from tvc.control.bus_state import BusState
 from tvc.control.setpoint import ScriptedSource, ScriptStep, SetpointMailbox
@@ -91,7 +91,8 @@ def test_run_with_sim_speaks_the_notify_protocol_and_stops_cleanly_on_sigterm(tm
     finally:
         if p.poll() is None:
             p.kill()
-        err = p.stderr.read()
+        err = p.stderr.read()  # to its end: the process has exited
+        p.wait()
         p.stderr.close()
         sock.close()
     events = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
@@ -139,6 +140,7 @@ class FlakyBus(can.BusABC):
         self.inner = can.Bus(interface="virtual", channel=channel)
         self.failing = False
         self.recv_failing = False
+        self.stall_s = 0.0  # the next receive blocks this long
         super().__init__(channel=channel)
 
     def send(self, msg, timeout=None):
@@ -147,6 +149,9 @@ class FlakyBus(can.BusABC):
         self.inner.send(msg, timeout)
 
     def _recv_internal(self, timeout):
+        if self.stall_s:
+            stall_s, self.stall_s = self.stall_s, 0.0
+            time.sleep(stall_s)
         if self.recv_failing:
             self.recv_failing = False
             raise can.CanOperationError("Network is down", error_code=100)
@@ -211,6 +216,10 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         bus_counters = service.last_output.status.rejected.can_bus
         assert bus_counters.error_frames == 1 and bus_counters.reopens == 1 and bus_counters.receive_errors == 1
         assert service.last_output.status.rejected.can_send_errors == actuators.send_errors > 0
+        stall_ns = time.monotonic_ns()
+        buses[-1].stall_s = 0.3  # a receive that blocks the loop: its own record of its gaps has it
+        time.sleep(0.8)
+        assert 0.3 <= longest_gap_s(service.stats, stall_ns) < HELD_S, list(service.stats.stalls)[-3:]
     finally:
         t.join(10)
         player.stop()

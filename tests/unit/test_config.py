@@ -53,6 +53,9 @@ def test_fault_actions_are_one_enum_per_fault_kind(cfg):
         ({"gometry": {}}, "gometry", "unknown key"),
         ({"control": {"rate_hz": 5000.0}}, "control.rate_hz", "[10.0, 2000.0]"),
         ({"control": {"fault_retries": 2.5}}, "control.fault_retries", "must be an integer"),
+        ({"control": {"actuator_watchdog_ms": 12}}, "control.actuator_watchdog_ms", "at least 15 ms (three periods"),
+        ({"control": {"actuator_watchdog_ms": 70000}}, "control.actuator_watchdog_ms", "[0, 60000]"),
+        ({"control": {"rate_hz": 50.0, "actuator_watchdog_ms": 25}}, "control.actuator_watchdog_ms", "at least 60 ms"),
         ({"control": {"startup_timeout_s": 0.0}}, "control.startup_timeout_s", "[0.1, 600.0]"),
         ({"control": {"fault_actions": {"silent": "neutral"}}}, "control.fault_actions.silent", "'hold', 'disable'"),
         (

@@ -16,6 +16,7 @@ from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
 from tvc.control.tick import GAIN_PARAMS, TickOutput
 from tvc.protocol.codec import (
     GROUP_NODE,
+    Action,
     Codec,
     CodecError,
     Control,
@@ -34,6 +35,7 @@ class BusState:
         """An answered gain far from the configured ones is rejected (``implausible_gain``,
         ``ActuatorGains.plausible``): the leg keeps the gains it had."""
         self.codec = codec
+        self.watchdog_ms = cfg.control.actuator_watchdog_ms
         self.configured = ActuatorGains.configured(cfg.actuator)
         self.node_ids = node_ids = cfg.can.node_ids
         self.leg_of = {n: i for i, n in enumerate(node_ids)}
@@ -109,7 +111,13 @@ class BusState:
         return g1, g2, g3
 
     def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
-        frames = [self.codec.encode(Control(node, action)) for node, action in out.controls]
+        """The tick's frames. Each ENABLE comes after a SET_WATCHDOG of ``control.actuator_watchdog_ms``: an
+        actuator that misses a few ticks' targets then holds its length, and the next target resumes it."""
+        frames = []
+        for node, action in out.controls:
+            if action == Action.ENABLE and self.watchdog_ms:
+                frames.append(self.codec.encode(Control(node, Action.SET_WATCHDOG, self.watchdog_ms)))
+            frames.append(self.codec.encode(Control(node, action)))
         frames += [self.codec.encode(ParamRead(node, param)) for node, param in out.param_reads]
         if out.group_target_mm is not None:
             frames.append(self.codec.encode(GroupTarget(out.group_target_mm, self.counter)))

@@ -27,7 +27,9 @@ The firmware runs a command watchdog: in ENABLED, a gap of more than WATCHDOG_TI
 settable with Control SET_WATCHDOG or the parameter) between accepted targets trips it. The actuator stops
 following, holds its length (or brakes), sets ErrorFlags.WATCHDOG and Feedback.Flags bit 1, and reports
 HOLDING in its heartbeat. The next accepted target resumes ENABLED; the driver must then send targets that
-start from the measured length.
+start from the measured length. `tvc` sets the timeout to `control.actuator_watchdog_ms` (default {driver_watchdog_ms} ms)
+before each ENABLE: a stalled driver's actuators then hold their lengths after a few periods instead of running
+on to a target that led the trajectory.
 
 ## What the firmware rejects
 
@@ -55,7 +57,8 @@ four 8-byte frames per tick: about 520 bit times, 52 % of a 1 Mbit/s bus at 1 kH
 def render(codec: Codec | None = None, cfg: Config | None = None) -> str:
     """The protocol document; the firmware's defaults (boot time, watchdog, rates) come from the configuration."""
     codec = codec or Codec.from_file()
-    sim = (cfg or load_config()).sim
+    cfg = cfg or load_config()
+    sim = cfg.sim
     db = codec.db
     lines = [
         "# Actuator CAN protocol",
@@ -111,6 +114,7 @@ def render(codec: Codec | None = None, cfg: Config | None = None) -> str:
         + _BEHAVIOUR.format(
             boot_s=sim.boot_time_s,
             watchdog_ms=sim.watchdog_timeout_ms,
+            driver_watchdog_ms=cfg.control.actuator_watchdog_ms,
             feedback_hz=sim.feedback_rate_hz,
             heartbeat_hz=sim.heartbeat_rate_hz,
         )

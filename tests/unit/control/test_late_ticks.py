@@ -4,7 +4,8 @@ A seeded autopilot asks for tilts on and beyond the limit (0-25°, a new one eve
 time the driver's estimate of the tilt passed the 20° limit by 0.12° at most; with 20-60 % of the ticks late by
 0.16° at most, the legs 0.73 mm or more inside the stroke. The commanded tilt (the limited setpoint) never passes
 the limit. Late ticks of a few periods do not explain the 20.8-22.6° a starved CI host showed in the MAVLink fuzz
-(tests/integration/test_fuzz_mavlink.py); stalls of 50-100 ms do (the last test).
+(tests/integration/test_fuzz_mavlink.py); stalls of 50-100 ms did, until the driver set the actuators' command
+watchdog short (``control.actuator_watchdog_ms``, the last tests).
 """
 
 import math
@@ -20,8 +21,8 @@ def tilt_deg(alpha_deg: float, beta_deg: float) -> float:
     return math.degrees(tilt_angle_rad(math.radians(alpha_deg), math.radians(beta_deg)))
 
 
-def fly(late_fraction: float, seed: int, seconds: float = 20.0, periods_late=(2, 2, 3, 4)):
-    rig = Rig().active()
+def fly(late_fraction: float, seed: int, seconds: float = 20.0, periods_late=(2, 2, 3, 4), watchdog_ms=None):
+    rig = Rig(**({} if watchdog_ms is None else {"control": {"actuator_watchdog_ms": watchdog_ms}})).active()
     rng = random.Random(seed)
     lim = rig.cfg.limits
     worst = commanded = 0.0
@@ -65,19 +66,28 @@ def test_late_ticks_keep_the_tilt_near_its_limit_and_the_legs_inside_the_stroke(
     assert rig.state.value == "active" and not rig.outputs[-1].status.faults
 
 
-def test_stalls_of_50_to_100_ms_overshoot_the_limit_a_known_limit_of_the_feedforward(capsys):
-    """A stall: the firmware holds the last target for 10-20 periods, and that target leads the trajectory by the
-    feedforward's offsets (the force to accelerate the platform and to overcome the legs' damping, as length over
-    Kp), so the legs run past the commanded pose while the driver is away. The commanded tilt stays within the
-    limit; the legs stay inside the stroke, with little to spare. This test holds today's figures: a change that
-    worsens them fails it (docs/model-in-the-loop.md, "Stalls")."""
-    rig, worst, commanded, past_stroke_mm, measured = fly(0.2, seed=2, periods_late=(10, 20))
+@pytest.mark.parametrize(
+    ("watchdog_ms", "says"),
+    [(None, "the driver's 25 ms (the default)"), (0, "the firmware's own 200 ms")],
+)
+def test_stalls_of_50_to_100_ms_hold_the_legs_with_the_actuator_watchdog_set_short(watchdog_ms, says, capsys):
+    """A stall of 10-20 periods: the last target leads the trajectory by the feedforward's offsets (the force to
+    accelerate the platform and to overcome the legs' damping, as length over Kp). With the firmware's own 200 ms
+    watchdog the actuators follow it for the whole stall and the legs run past the commanded pose (21.58° for
+    18.03° commanded, a leg 0.04 mm from its stroke's end); with the driver's 25 ms (``actuator_watchdog_ms``, set
+    before each ENABLE) they hold their lengths after five periods, and the next target resumes them
+    (docs/model-in-the-loop.md, "Stalls")."""
+    rig, worst, commanded, past_stroke_mm, measured = fly(0.2, seed=2, periods_late=(10, 20), watchdog_ms=watchdog_ms)
     tilt_max = rig.cfg.limits.tilt_max_deg
     with capsys.disabled():
         print(
-            f"\n[report] stalls of 50-100 ms on {measured:.0%} of the ticks: tilt estimate up to {worst:.2f}° "
-            f"(limit {tilt_max}°), commanded {commanded:.2f}°, legs {past_stroke_mm:+.2f} mm from the stroke's ends"
+            f"\n[report] stalls of 50-100 ms on {measured:.0%} of the ticks, actuator watchdog {says}: tilt estimate "
+            f"up to {worst:.2f}° (limit {tilt_max}°), commanded {commanded:.2f}°, legs {past_stroke_mm:+.2f} mm from "
+            "the stroke's ends"
         )
-    assert commanded <= tilt_max + 1e-6
-    assert worst <= tilt_max + 2.0 and past_stroke_mm < 0.0
+    assert commanded <= tilt_max + 1e-6 and past_stroke_mm < 0.0
     assert rig.state.value == "active"
+    if watchdog_ms == 0:
+        assert worst > tilt_max + 1.0  # what the short watchdog removes: this test fails if it stops mattering
+    else:
+        assert worst <= tilt_max + 0.3 and past_stroke_mm < -0.2  # the bound of a loop on time
