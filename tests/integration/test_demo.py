@@ -46,13 +46,16 @@ def check(out, summary, tmp_path, rms_bound_deg, straight_to_active=True, monito
     assert link == ["TVC setpoints received", "TVC no setpoint for 1s: neutral", "TVC setpoints resumed"], texts
     assert "MAVLink: gimbal found" in out and "auv/tvc/state" in out
     assert (tmp_path / "demo.png").stat().st_size > 50_000
-    assert (tmp_path / "demo-steps.png").stat().st_size > 30_000  # the script's steps, held ≥ 0.8 s even at 16 s
-    # a step interrupted by a hold is no step response (tvc.tools.step_response): with the simulator starved, at
-    # least one of the three steps is found
+    # a step interrupted by a hold is no step response (tvc.tools.step_response): with the simulator starved (a CI
+    # guest: 36 moments in 26 s when all three actuators went silent together) none may be left, and no steps plot
+    steps = summary["step_response"]["steps"]
     starved = starved_ok and starved_moments(summary["timeline"])
     if starved:
         print(f"\n[starved] the demo's steps: {len(starved)} moments all actuators went silent, from {starved[0]:.2f} s")
-    assert len(summary["step_response"]["steps"]) >= (1 if starved else 3)
+    else:
+        assert len(steps) >= 3
+    if steps:
+        assert (tmp_path / "demo-steps.png").stat().st_size > 30_000  # the script's steps, held ≥ 0.8 s even at 16 s
     states = [e["state"] for e in summary["timeline"] if e["event"] == "state"]
     assert states[0] == "enabling" and "active" in states and states[-1] == "stopped"
     if straight_to_active:

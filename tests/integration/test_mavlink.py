@@ -121,8 +121,8 @@ def discover(ap):
     raise AssertionError("no GIMBAL_DEVICE_INFORMATION")
 
 
-def test_discovery_heartbeat_and_information(device):
-    ap = Autopilot(device.port)
+def test_discovery_heartbeat_and_information(device, closing):
+    ap = closing(Autopilot(device.port))
     msgs, info = discover(ap)
     acks = [m for m in of(msgs, "COMMAND_ACK") if m.command == mav.MAV_CMD_REQUEST_MESSAGE]
     assert acks and acks[0].result == mav.MAV_RESULT_ACCEPTED
@@ -144,8 +144,8 @@ def test_discovery_heartbeat_and_information(device):
     ap.close()
 
 
-def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device):
-    ap = Autopilot(device.port)
+def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
 
@@ -168,8 +168,8 @@ def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device):
     ap.close()
 
 
-def test_angle_rate_neutral_setpoints_and_status(device):
-    ap = Autopilot(device.port)
+def test_angle_rate_neutral_setpoints_and_status(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     msgs = ap.collect(2.5, every=lambda: ap.set_attitude(10.0, -5.0))
     assert 20 <= len(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")) <= 30  # 10 Hz
@@ -193,8 +193,8 @@ def test_angle_rate_neutral_setpoints_and_status(device):
     ap.close()
 
 
-def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
-    ap = Autopilot(device.port)
+def test_limits_are_flagged_and_link_loss_goes_to_neutral(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     msgs = ap.collect(2.0, every=lambda: ap.set_attitude(35.0, 0.0))
     assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints received"]  # the first ever: not "resumed"
@@ -216,8 +216,8 @@ def test_limits_are_flagged_and_link_loss_goes_to_neutral(device):
     ap.close()
 
 
-def test_bad_input_is_counted_and_never_moves_the_thruster(device):
-    ap = Autopilot(device.port)
+def test_bad_input_is_counted_and_never_moves_the_thruster(device, closing):
+    ap = closing(Autopilot(device.port))
     discover(ap)
     ap.collect(2.0, every=lambda: ap.set_attitude(6.0, 4.0))
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -257,9 +257,9 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device):
     assert longest_s < HELD_S, longest_s
 
 
-def test_parameters_list_set_refuse_and_persist(tmp_path):
+def test_parameters_list_set_refuse_and_persist(tmp_path, closing):
     with Device(tmp_path) as d:
-        ap = Autopilot(d.port)
+        ap = closing(Autopilot(d.port))
         discover(ap)
         ap.c.mav.param_request_list_send(1, 154)
         values = {m.param_id: m for m in of(ap.collect(1.0), "PARAM_VALUE")}
@@ -274,7 +274,7 @@ def test_parameters_list_set_refuse_and_persist(tmp_path):
         assert d.service.core.limiter.rate_max == pytest.approx(math.radians(30.0))  # applied to the loop
         ap.close()
     with Device(tmp_path) as d:  # a restart keeps the tuned value
-        ap = Autopilot(d.port)
+        ap = closing(Autopilot(d.port))
         ap.c.mav.param_request_read_send(1, 154, b"TVC_RATE_MAX", -1)
         got = of(ap.collect(1.0, every=ap.heartbeat, period=0.3), "PARAM_VALUE")
         assert got and got[0].param_value == 30.0
@@ -282,9 +282,9 @@ def test_parameters_list_set_refuse_and_persist(tmp_path):
         ap.close()
 
 
-def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_never_widens_them(tmp_path):
+def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_never_widens_them(tmp_path, closing):
     with Device(tmp_path) as d:
-        ap = Autopilot(d.port)
+        ap = closing(Autopilot(d.port))
         _, info = discover(ap)
         assert math.degrees(info.pitch_max) > 15.0
         ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 25.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond the configured 20°
@@ -307,19 +307,19 @@ def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_neve
         assert d.service.status().tilt_max_deg == pytest.approx(10.0)
 
 
-def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_timestamp(tmp_path):
+def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_timestamp(tmp_path, closing):
     key = bytes(range(32))
     (tmp_path / "key.hex").write_text(key.hex())
     opts = {"signing_key_file": str(tmp_path / "key.hex"), "signing_required": True}
     with Device(tmp_path, **opts) as d:
-        signed = Autopilot(d.port, key=key)
+        signed = closing(Autopilot(d.port, key=key))
         discover(signed)
         msgs = signed.collect(2.0, every=lambda: signed.set_attitude(8.0, 0.0))
         msgs = signed.settle(msgs, lambda: signed.set_attitude(8.0, 0.0), 8.0)
         assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.3)
         assert all(m.get_signed() for m in msgs)
-        unsigned = Autopilot(d.port)
-        wrong = Autopilot(d.port, key=bytes(32))
+        unsigned = closing(Autopilot(d.port))
+        wrong = closing(Autopilot(d.port, key=bytes(32)))
 
         def both() -> None:
             unsigned.set_attitude(-10.0, 0.0)
@@ -336,7 +336,7 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
             a.close()
     first = int((tmp_path / "state" / "signing_timestamp").read_text())
     with Device(tmp_path, **opts) as d:
-        signed = Autopilot(d.port, key=key)
+        signed = closing(Autopilot(d.port, key=key))
         discover(signed)
         signed.close()
     assert int((tmp_path / "state" / "signing_timestamp").read_text()) > first
@@ -385,14 +385,14 @@ def test_a_bad_signing_key_file_is_a_configuration_error_naming_the_key(tmp_path
     assert "tvc: configuration error: mavlink.signing_key_file:" in r.stderr and says in r.stderr
 
 
-def test_tvc_run_process_with_mavlink_override(tmp_path):
+def test_tvc_run_process_with_mavlink_override(tmp_path, closing):
     """The autopilot and `tvc run --with-sim --mavlink ...` as separate processes, as on the vehicle."""
     port = free_udp_port()
     with (tmp_path / "run.log").open("w") as log:
         p = subprocess.Popen(
             [sys.executable, "-m", "tvc", "run", "--with-sim", "--mavlink", f"udpin:127.0.0.1:{port}"], stderr=log, cwd=tmp_path
         )
-    ap = Autopilot(port)
+    ap = closing(Autopilot(port))
     try:
         _, info = discover(ap)
         assert info.get_srcComponent() == 154
@@ -419,13 +419,13 @@ def monitored(tmp_path):
         yield d
 
 
-def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored, tmp_path):
+def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored, tmp_path, closing):
     """The load monitor's finding (here put into its detector, as it would find a rope: tests/unit/control/test_fouling.py
     finds them in virtual time) reaches MAVLink: a STATUSTEXT and MOTOR_ERROR while it lasts; the thruster stays active."""
     from tvc.control.status import Fault
     from tvc.faults import FaultKind
 
-    ap = Autopilot(monitored.port)
+    ap = closing(Autopilot(monitored.port))
     discover(ap)
     ap.collect(1.5, every=lambda: ap.set_attitude(6.0, 4.0))
     assert monitored.service.loads is not None

@@ -67,14 +67,14 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
         for s in steps[1:]:
             assert 0.9 <= s["overshoot_deg"] <= 1.7, s
     else:
-        starved("the overshoot within 0.9-1.7° (judged within 0.2-4°)", window)
+        starved("the overshoot within 0.9-1.7° (judged within 0.2-4°), settled within 2 s (judged: 4 s)", window)
         assert [0.2 <= s["overshoot_deg"] <= 4.0 for s in steps] == [True] * 4, steps
     for s in steps:
         assert s["overshoot_pct"] == pytest.approx(100 * s["overshoot_deg"] / s["size_deg"])
         assert 0.1 < s["rise_s"] < s["limited_arrival_s"] + 0.2
         s05, s02 = s["settling"]
         assert s05["from_setpoint_s"] is not None and s02["from_setpoint_s"] is not None
-        assert s05["from_setpoint_s"] <= s02["from_setpoint_s"] < 2.0
+        assert s05["from_setpoint_s"] <= s02["from_setpoint_s"] < (2.0 if window.on_time else 4.0)
         assert s02["from_setpoint_s"] - s02["from_limited_s"] == pytest.approx(s["limited_arrival_s"])
     text = subprocess.run(
         [sys.executable, "-m", "tvc", "review", *map(str, files)], capture_output=True, text=True, timeout=60

@@ -39,15 +39,37 @@ class Vehicle:
         )
         for role in ("operator", "monitor"):
             write_toml(d / f"{role}.toml", port, configured(f"zenoh-client-{role}.json5", certs, port, d))
-        with (d / "tvc.log").open("w") as log:
-            self.driver = subprocess.Popen(
-                [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(driver), "--script", "circle"],
-                stdout=log,
-                stderr=log,
-                cwd=d,
-            )
+        self.driver_config = driver
+        self.driver = self._start_driver()
         self.monitor = role_session(certs, port, "monitor")
         assert self.wait(lambda s: s.get("state") == "active", 20.0)["state"] == "active", (d / "tvc.log").read_text()[-2000:]
+
+    def _start_driver(self):
+        with (self.dir / "tvc.log").open("a") as log:
+            return subprocess.Popen(
+                [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(self.driver_config), "--script", "circle"],
+                stdout=log,
+                stderr=log,
+                cwd=self.dir,
+            )
+
+    def ensure_active(self):
+        """Each test starts from an active driver: a fault whose action is disable latches it (a CI host starved
+        its in-process simulator into one), and would fail every test after it. Then the driver starts again."""
+        s = self.wait(lambda s: s.get("state") == "active", 3.0)
+        if s.get("state") == "active":
+            return
+        log = (self.dir / "tvc.log").read_text().splitlines()
+        faults = [ln for ln in log if '"event": "fault"' in ln][-3:]
+        print(f"\n[report] the driver was {s.get('state')!r} at a test's start; restarted. Its last faults: {faults}")
+        self.driver.terminate()
+        try:
+            self.driver.wait(10)
+        except subprocess.TimeoutExpired:
+            self.driver.kill()
+            self.driver.wait()
+        self.driver = self._start_driver()
+        assert self.wait(lambda s: s.get("state") == "active", 20.0)["state"] == "active", log[-20:]
 
     def state(self):
         """The driver's status, as the monitor may query it."""
@@ -84,10 +106,16 @@ class Vehicle:
 
 
 @pytest.fixture(scope="module")
-def vehicle(certs, tmp_path_factory):
+def vehicle_process(certs, tmp_path_factory):
     v = Vehicle(certs, tmp_path_factory.mktemp("vehicle"))
     yield v
     v.close()
+
+
+@pytest.fixture
+def vehicle(vehicle_process):
+    vehicle_process.ensure_active()
+    return vehicle_process
 
 
 def zenoh_io(state):
