@@ -18,6 +18,9 @@ from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
 STROKE_TOLERANCE_MM = 0.5
+# the firmware drives the motor in both: HOLDING is its command watchdog's trip, which a stalled driver's gaps of
+# more than control.actuator_watchdog_ms cause and its next target ends; a jammed leg stays jammed through them
+_DRIVING = (FirmwareState.ENABLED, FirmwareState.HOLDING)
 TRACKING_PROGRESS_MM = 1.0  # a leg far from its target that moved less than this in ``tracking_time_s`` is stuck
 
 _T = TypeVar("_T")
@@ -147,15 +150,15 @@ class Health:
         tracked_mm: tuple[float, float, float] | None,
         faults: list[Fault],
     ) -> None:
-        """An enabled leg, heard, more than ``tracking_error_mm`` from its kinematic target all ``tracking_time_s``
-        long, and it moved less than ``TRACKING_PROGRESS_MM`` meanwhile: it does not follow; the fault then stays
-        while the leg is that far. A leg that lags a fast target is far from it too, but moves. The firmware's own
-        jam check needs its force saturated, which a moving target can keep it from (the error changes sign
-        before the integral gets there). Only the net travel counts: a leg swinging back to where it was in a
-        window has not moved."""
+        """An enabled leg (ENABLED or HOLDING), heard, more than ``tracking_error_mm`` from its kinematic target
+        all ``tracking_time_s`` long, and it moved less than ``TRACKING_PROGRESS_MM`` meanwhile: it does not
+        follow; the fault then stays while the leg is that far. A leg that lags a fast target is far from it too,
+        but moves. The firmware's own jam check needs its force saturated, which a moving target can keep it from
+        (the error changes sign before the integral gets there). Only the net travel counts: a leg swinging back
+        to where it was in a window has not moved."""
         c, w = self.control, self.legs[i]
         error = math.nan if tracked_mm is None else tracked_mm[i] - fb.length_mm
-        if not (fresh and fb.state == FirmwareState.ENABLED and abs(error) > c.tracking_error_mm):
+        if not (fresh and fb.state in _DRIVING and abs(error) > c.tracking_error_mm):
             w.behind_since_ns, w.not_following = None, False
             return
         if not w.not_following:

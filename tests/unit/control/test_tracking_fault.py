@@ -143,3 +143,20 @@ def test_the_tracking_limits_are_checked():
     with pytest.raises(ConfigError, match=r"control\.fault_actions\.leg_tracking: 'report' is not one of"):
         load_config(overrides={"control": {"fault_actions": {"leg_tracking": "report"}}})
     assert load_config().control.fault_actions.leg_tracking == FaultAction.HOLD
+
+
+def test_a_jam_is_found_through_the_actuator_watchdog_s_trips_of_a_stalling_driver():
+    """A driver that stalls for 40 ms every 0.1 s trips the actuator's 25 ms command watchdog each time: the jammed
+    leg reports HOLDING between the stalls' ends and the next target. It is still driven and still jammed, and
+    found (a check that took only ENABLED restarted its window at every trip: a starved CI guest never found it)."""
+    rig = Rig().active()
+    rig.run(1.0, rig.angle(0.0, 0.0))
+    rig.sim.inject(2, FaultMode.JAM)
+    go, outs, holding = sine(rig), [], 0
+    start_ns = rig.now_ns
+    while (t := (rig.now_ns - start_ns) / 1e9) < 4.0 and not raised(outs, FaultKind.LEG_TRACKING):
+        outs.append(out := rig.tick(go(t), periods=8 if len(outs) % 12 == 11 else 1))
+        holding += any(h is not None and h.state == FirmwareState.HOLDING for h in out.status.heartbeats)
+    assert holding > 0  # the watchdog did trip
+    found = raised(outs, FaultKind.LEG_TRACKING)
+    assert found and found[0][1].leg == 1, "not found in 4 s"
