@@ -303,9 +303,9 @@ class ControlConfig:
     fault_actions: FaultActions
     load_monitor: bool = False
     fouling_tolerance_n: float = 10.0
-    # the actuators' command watchdog, set before each ENABLE (0: the firmware's own): a stalled driver's
-    # actuators hold their lengths after this, instead of running on to a target that led the trajectory
-    actuator_watchdog_ms: int = 25
+    # the actuators' command watchdog, set before each ENABLE (0, the default: the firmware's own): a stalled
+    # driver's actuators hold their lengths after this, instead of running on to a target that led the trajectory
+    actuator_watchdog_ms: int = 0
 
 
 @dataclass(frozen=True)
@@ -587,7 +587,7 @@ def _control(t: _Table) -> ControlConfig:
         fault_actions=_fault_actions(t.table("fault_actions")),
         load_monitor=t.boolean("load_monitor", False),
         fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
-        actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 25),
+        actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 0),
     )
     period_ms = 1000.0 / c.rate_hz
     if 0 < c.actuator_watchdog_ms < max(10.0, 3 * period_ms):

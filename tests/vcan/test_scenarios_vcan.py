@@ -578,7 +578,7 @@ def test_sigkill_then_restart_from_the_measured_position(hil):
         }
     )
     assert set(hb.values()) == {"HOLDING"}
-    assert sorted(holding_s) == [1, 2, 3] and max(holding_s.values()) <= 0.5  # 25 ms watchdog (the driver's) + a 10 Hz heartbeat
+    assert sorted(holding_s) == [1, 2, 3] and max(holding_s.values()) <= 0.5  # 200 ms watchdog + a 10 Hz heartbeat
     files = sorted(hil["disk"].glob("*.mcap"))
     r = subprocess.run([sys.executable, "-m", "tvc", "review", "--json", *map(str, files)], capture_output=True, text=True)
     review = json.loads(r.stdout)

@@ -27,9 +27,9 @@ The firmware runs a command watchdog: in ENABLED, a gap of more than WATCHDOG_TI
 settable with Control SET_WATCHDOG or the parameter) between accepted targets trips it. The actuator stops
 following, holds its length (or brakes), sets ErrorFlags.WATCHDOG and Feedback.Flags bit 1, and reports
 HOLDING in its heartbeat. The next accepted target resumes ENABLED; the driver must then send targets that
-start from the measured length. `tvc` sets the timeout to `control.actuator_watchdog_ms` (default {driver_watchdog_ms} ms)
-before each ENABLE: a stalled driver's actuators then hold their lengths after a few periods instead of running
-on to a target that led the trajectory.
+start from the measured length. With `control.actuator_watchdog_ms` above 0 (default {driver_watchdog_ms}: the
+firmware's own) `tvc` sets the timeout before each ENABLE: a stalled driver's actuators then hold their lengths
+after a few periods instead of running on to a target that led the trajectory.
 
 ## What the firmware rejects
 

@@ -68,7 +68,7 @@ def test_late_ticks_keep_the_tilt_near_its_limit_and_the_legs_inside_the_stroke(
 
 @pytest.mark.parametrize(
     ("watchdog_ms", "says"),
-    [(None, "the driver's 25 ms (the default)"), (0, "the firmware's own 200 ms")],
+    [(25, "the driver's 25 ms"), (None, "the firmware's own 200 ms (the default)")],
 )
 def test_stalls_of_50_to_100_ms_hold_the_legs_with_the_actuator_watchdog_set_short(watchdog_ms, says, capsys):
     """A stall of 10-20 periods: the last target leads the trajectory by the feedforward's offsets (the force to
@@ -87,7 +87,7 @@ def test_stalls_of_50_to_100_ms_hold_the_legs_with_the_actuator_watchdog_set_sho
         )
     assert commanded <= tilt_max + 1e-6 and past_stroke_mm < 0.0
     assert rig.state.value == "active"
-    if watchdog_ms == 0:
+    if watchdog_ms is None:
         assert worst > tilt_max + 1.0  # what the short watchdog removes: this test fails if it stops mattering
     else:
         assert worst <= tilt_max + 0.3 and past_stroke_mm < -0.2  # the bound of a loop on time

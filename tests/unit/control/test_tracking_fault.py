@@ -149,7 +149,7 @@ def test_a_jam_is_found_through_the_actuator_watchdog_s_trips_of_a_stalling_driv
     """A driver that stalls for 40 ms every 0.1 s trips the actuator's 25 ms command watchdog each time: the jammed
     leg reports HOLDING between the stalls' ends and the next target. It is still driven and still jammed, and
     found (a check that took only ENABLED restarted its window at every trip: a starved CI guest never found it)."""
-    rig = Rig().active()
+    rig = Rig(control={"actuator_watchdog_ms": 25}).active()
     rig.run(1.0, rig.angle(0.0, 0.0))
     rig.sim.inject(2, FaultMode.JAM)
     go, outs, holding = sine(rig), [], 0
