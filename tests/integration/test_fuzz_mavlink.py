@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 from tests.integration.test_ardupilot_driver import EARTH_FRAME
 from tests.integration.test_mavlink import Autopilot, Device, attitude, discover, of
 from tests.integration.test_mavlink_transport import rss_kb, wait_for
+from tests.support.loop_health import Mark, Window
 from tvc.mechanism.kinematics import tilt_angle_rad
 from tvc.mechanism.spatial import quaternion_from_euler
 
@@ -73,19 +74,6 @@ class Watcher(threading.Thread):
             return max(b - a for a, b in itertools.pairwise(ts))
 
         return worst(self.heartbeats), worst(self.statuses)
-
-
-def on_time(stats, before):
-    """Whether the loop ran on time since ``before`` (``(ticks, late_ticks, resyncs)``): at most 5 % of the ticks
-    late and no stall of five periods. The 0.5° bound on the measured tilt is for such a loop; after a stall the
-    firmware holds a target that leads the trajectory by the feedforward's offsets for the whole stall (measured
-    in virtual time: tests/unit/control/test_late_ticks.py, docs/model-in-the-loop.md "Stalls")."""
-    ticks, late, resyncs = stats.ticks - before[0], stats.late_ticks - before[1], stats.resyncs - before[2]
-    return late <= 0.05 * max(ticks, 1) and resyncs == 0
-
-
-def loop_counts(stats):
-    return stats.ticks, stats.late_ticks, stats.resyncs
 
 
 class Commanded(threading.Thread):
@@ -243,8 +231,7 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     send_paced(d, socks, (fuzz.datagram()[1] for _ in range(2_000)))  # warm-up (allocator, first counters)
     rss_start_kb = rss_kb()
     t0 = time.monotonic()
-    ticks0, late0 = d.service.stats.ticks, d.service.stats.late_ticks
-    loop0 = loop_counts(d.service.stats)
+    loop0 = Mark.of(d.service.stats)
     first = dev.counters["datagrams"]
     every_type = [fuzz.packed(fuzz.random_message(t)) for t in fuzz.types]  # every dialect message at least once
     send_paced(d, socks, every_type)
@@ -270,7 +257,8 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     watcher.join(2)
     commanded.stop.set()
     commanded.join(2)
-    late_fraction = (d.service.stats.late_ticks - late0) / max(1, d.service.stats.ticks - ticks0)
+    window = Window.since(loop0, d.service.stats)
+    late_fraction = window.late_fraction
     ap = watcher.ap
     msgs = ap.collect(2.0, every=lambda: ap.set_attitude(6.0, -4.0))  # a normal setpoint afterwards
     msgs = ap.settle(msgs, lambda: ap.set_attitude(6.0, -4.0), 6.0, -4.0, 0.5)
@@ -287,12 +275,13 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     assert worst_hb_s <= 1.5 and worst_status_s <= 0.5
     # the driver never commands past the tilt limit, whatever the host; the motion passes it by at most 0.5° when
     # the loop runs on time. A CI host that stalled the loop (30-70 % of the ticks late, resyncs) measured
-    # 20.8-22.6°: the stalls' overshoot, a known limit of the feedforward (see ``on_time``), reported here
+    # 20.8-22.6°: the stalls' overshoot, a known limit of the feedforward, reported here
+    # (tests/support/loop_health.py; docs/model-in-the-loop.md, "Stalls")
     assert len(commanded.tilts_deg) > 100 and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
     # the statuses kept coming (their worst gap is bounded above; their 10 Hz in wall time is the host's: a slow CI
     # host gave 318 of 399)
     assert len(watcher.tilts_deg) >= 10 * (t1 - t0) * 0.5 and max(watcher.tilts_deg) <= tilt_max_deg + 5.0
-    if on_time(d.service.stats, loop0):
+    if window.on_time:
         assert max(watcher.tilts_deg) <= tilt_max_deg + 0.5
     assert params_of(d) == params_before
     assert rss_growth_kb < 8 * 1024
@@ -346,7 +335,7 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
     # InputError, near-lateral: ZeroDivisionError) or diverged (pitch 45°/yaw 89°) instead of being clamped
     off_axis = [(0.0, 180.0), (45.0, 89.0), (0.0, 90.0), (89.9, 0.0), (-89.0, 30.0), (10.0, -120.0)]
     off_axis += [(rng.uniform(-90, 90), rng.choice((-1, 1)) * rng.uniform(60, 180)) for _ in range(30)]
-    loop0, worst, checked = loop_counts(d.service.stats), (0.0, None), 0
+    loop0, worst, checked = Mark.of(d.service.stats), (0.0, None), 0
     for pitch, yaw in off_axis:
         msgs = ap.collect(0.1, every=lambda p=pitch, y=yaw: ap.set_attitude(p, y))
         for st in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS"):
@@ -359,7 +348,7 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
             assert math.degrees(tilt_angle_rad(a, b)) <= tilt_max_deg + 1e-6, (pitch, yaw, limited)
     assert checked >= len(off_axis) // 2
     assert worst[0] <= tilt_max_deg + 5.0, worst  # never diverged (the defect's pitch 45°/yaw 89° case), any host
-    if on_time(d.service.stats, loop0):  # and at the limit, as the loop runs on time
+    if Window.since(loop0, d.service.stats).on_time:  # and at the limit, as the loop runs on time
         assert worst[0] <= tilt_max_deg + 0.5, worst
     assert dev.counters["internal_errors"] == 0
     msgs = ap.settle(

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.support.loop_health import Mark, Window, starved
+from tests.support.loop_health import Window, starved
 
 # the demo script's steps that are held ≥ 0.8 s (tvc.control.setpoint.demo_script), by their final value:
 # from the circle's end (0°, 20°) to β +10°, to α -12°, to (8°, -8°), and after the link loss (the driver at
@@ -61,7 +61,7 @@ def test_review_finds_the_demo_s_steps_and_their_overshoot(tmp_path):
     # motion (the limited setpoint at (-0.9°, 17.5°), moving), a smaller step with less to overshoot.
     # On a starved host (tests/support/loop_health.py) the stalls add their own overshoot (docs/model-in-the-loop.md
     # "Stalls"): the run's figures are then only bounded, and what review found is still judged below.
-    window = Window.between(Mark.of_counts(0, 0, 0), Mark.of_counts(loop["ticks"], loop["late_ticks"], loop["resyncs"]))
+    window = Window.of_run(loop)
     if window.on_time:
         assert 0.4 <= steps[0]["overshoot_deg"] <= 1.7, steps[0]
         for s in steps[1:]:

@@ -41,11 +41,6 @@ class Mark:
     def of(cls, stats: _Stats) -> Mark:
         return cls(time.monotonic_ns(), stats.ticks, stats.late_ticks, stats.resyncs)
 
-    @classmethod
-    def of_counts(cls, ticks: int, late_ticks: int, resyncs: int) -> Mark:
-        """From the counters a process printed (``tvc run --json``), for a window from its start."""
-        return cls(0, ticks, late_ticks, resyncs)
-
 
 @dataclass(frozen=True)
 class Window:
@@ -64,6 +59,11 @@ class Window:
             after.resyncs - before.resyncs,
             (after.t_ns - before.t_ns) / 1e9,
         )
+
+    @classmethod
+    def of_run(cls, counts) -> Window:
+        """A whole run, from the counters a process printed (``tvc run --json``, its ``stopped`` event)."""
+        return cls(counts["ticks"], counts["late_ticks"], counts["resyncs"], 0.0)
 
     @classmethod
     def since(cls, before: Mark, stats: _Stats) -> Window:

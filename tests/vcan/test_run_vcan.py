@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.support.loop_health import HELD_S, Mark, Window, starved
+from tests.support.loop_health import HELD_S, Window, starved
 from tests.support.processes import start_tvc as start
 from tests.support.processes import wait_for_line
 from tvc.config import load_config
@@ -86,7 +86,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
     t = np.array([ts for ts, _ in targets])
     legs = np.array([L for _, L in targets])
     stopped = next(e for e in events if e["event"] == "stopped")
-    window = Window.between(Mark.of_counts(0, 0, 0), Mark.of_counts(stopped["ticks"], stopped["late_ticks"], stopped["resyncs"]))
+    window = Window.of_run(stopped)
     assert len(targets) > 9 * cfg.control.rate_hz * 0.25 and np.diff(t).max() < HELD_S  # the loop ran, never held
     assert legs.min() >= cfg.limits.stroke_min_mm and legs.max() <= cfg.limits.stroke_max_mm
     # the tilt estimated by FK from the measured lengths traces the paper's circle (clamped) at 1 rad/s
