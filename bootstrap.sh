@@ -1,15 +1,16 @@
 # Sourced by ./demo, ./test and tests/bench/run.py: a virtual environment in .venv with the project
-# installed (re-installed only when pyproject.toml changed since the last install), and debian_tools.
+# installed (re-installed only when pyproject.toml or constraints.txt changed since the last install; every package pinned by constraints.txt), and debian_tools.
 set -euo pipefail
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 venv="$here/.venv"
-stamp="$venv/.installed-$(sha256sum "$here/pyproject.toml" | cut -c1-16)"
+stamp="$venv/.installed-$(cat "$here/pyproject.toml" "$here/constraints.txt" | sha256sum | cut -c1-16)"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 if [ ! -e "$stamp" ]; then
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e "$here[test]"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -c "$here/constraints.txt" pip
+  # the build backend too: PIP_CONSTRAINT reaches the isolated build environment
+  PIP_CONSTRAINT="$here/constraints.txt" "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -c "$here/constraints.txt" -e "$here[test]"
   rm -f "$venv"/.installed-*
   touch "$stamp"
 fi

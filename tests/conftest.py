@@ -16,7 +16,6 @@ from tvc.mechanism.workspace import Workspace
 
 _GUEST_SUMMARY: list[str] = []
 _STARVED: list[str] = []
-_RERUNS: list[str] = []
 
 
 def in_ci() -> bool:
@@ -84,9 +83,8 @@ class GuestSuite(pytest.Item):
                 "PYTHONUNBUFFERED": "1",
             }
         )
-        reruns = os.environ.get("TVC_GUEST_PYTEST_ARGS", "").split()  # ./test's reruns, for the guest's pytest too
-        cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--color=no", "-q", "-rfEsR", *reruns, *self.nodeids]
-        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "1500"))  # reruns included
+        cmd = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--color=no", "-q", "-rfEs", *self.nodeids]
+        timeout = float(os.environ.get(vcan_harness.TIMEOUT_ENV, "900"))
         res = vcan_harness.run_in_guest(self.route.uml, cmd, ROOT, env, timeout)  # type: ignore[arg-type]
         inner = re.findall(r"in ([0-9.]+)s", res.output)
         inner_s = float(inner[-1]) if inner else float("nan")
@@ -98,7 +96,6 @@ class GuestSuite(pytest.Item):
         _GUEST_SUMMARY.extend(ln.strip() for ln in res.output.splitlines() if ln.startswith("[report]"))
         lines = [ln.strip() for ln in res.output.splitlines() if ln.strip().startswith("tests/")]
         _STARVED.extend(f"(guest) {ln}" for ln in lines if "[starved]" in ln)
-        _RERUNS.extend(f"(guest) {ln}" for ln in lines if " (call): " in ln or " (setup): " in ln or " (teardown): " in ln)
         log = Path("/tmp/tvc-vcan-guest.log")
         log.write_text(res.output)
         # pytrace=False: the guest's own report, not this item's frames, which say nothing
@@ -156,22 +153,14 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 def pytest_runtest_logreport(report):
-    """Collect the ``[starved]`` lines (tests/support/loop_health.py) of passed tests too, and what made a
-    real-time test run again (``./test``'s reruns), for the summary."""
+    """Collect the ``[starved]`` lines (tests/support/loop_health.py) of passed tests too, for the summary."""
     if report.when == "call":
         _STARVED.extend(f"{report.nodeid}: {ln.strip()}" for ln in report.capstdout.splitlines() if ln.startswith("[starved]"))
-    if report.outcome == "rerun":
-        why = [ln for ln in report.longreprtext.splitlines() if ln.startswith("E ")][:3]
-        _RERUNS.append(f"{report.nodeid} ({report.when}): " + " / ".join(ln[1:].strip() for ln in why)[:600])
 
 
 def pytest_terminal_summary(terminalreporter):
     for line in _GUEST_SUMMARY:
         terminalreporter.write_line(line)
-    if _RERUNS:
-        terminalreporter.write_line(f"real-time tests run again after a failure ({len(_RERUNS)}), and why:")
-        for line in _RERUNS:
-            terminalreporter.write_line(f"  {line}")
     if _STARVED:
         terminalreporter.write_line(f"bounds not judged on a loop that did not run on time ({len(_STARVED)}):")
         for line in _STARVED:

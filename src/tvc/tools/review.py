@@ -278,7 +278,7 @@ def _series(rec: Recording) -> dict[str, list]:
         out["lim_b"].append(lim.get("beta_deg", nan))
         out["est_a"].append(est.get("alpha_deg", nan))
         out["est_b"].append(est.get("beta_deg", nan))
-        actuators = [a if a and a.get("heard", True) else {} for a in s.get("actuators") or [None] * 3]
+        actuators: list[dict[str, Any]] = [a if a and a.get("heard", True) else {} for a in s.get("actuators") or [None] * 3]
         legs = s.get("legs_measured_mm") or [a.get("length_mm") for a in actuators]  # v2 leaves out the list
         targets = s.get("legs_target_mm") or [None] * 3
         forces = s.get("forces_n") or [a.get("force_n") for a in actuators]
