@@ -69,11 +69,14 @@ def kernel_stats(fn, n: int) -> dict:
 
 
 def kernels(quick: bool) -> dict:
+    from firmware_sim.sim import Frame
     from tests.support.rig import Rig
     from tvc.config import load_config
+    from tvc.control.driver import StepInput
     from tvc.control.setpoint import Setpoint
     from tvc.control.tick import TickInput
     from tvc.mechanism.kinematics import Kinematics
+    from tvc.tools.virtual_time import rx_frames
 
     cfg = load_config()
     kin = Kinematics(cfg.geometry)
@@ -108,12 +111,38 @@ def kernels(quick: bool) -> dict:
         tick.core = core  # type: ignore[attr-defined]
         return tick
 
+    def make_step(load_feedforward: bool, alpha_deg: float, beta_deg: float):
+        """``Driver.step`` as the service calls it, the simulator closing the loop untimed: the frames received since
+        the last step (decoded and ingested in the step), the tick, the frames to send."""
+        rig = Rig(control={"load_feedforward": load_feedforward}).active()
+        rig.run(1.0, rig.angle(alpha_deg, beta_deg))
+        loop, driver = rig.loop, rig.driver
+        mode = rig.mailbox.latest().mode
+        inp: list[StepInput] = []
+        sent: list[tuple[tuple[int, bytes], ...]] = [()]
+
+        def prepare():
+            for aid, data in sent[0]:
+                loop.sim.receive(Frame(aid, data))
+            loop.now_ns += loop.period_ns
+            t = loop.now_ns
+            sp = Setpoint(mode, t, "bench", math.radians(alpha_deg), math.radians(beta_deg))
+            inp[:] = [StepInput(t, loop.period_ns, rx_frames(loop.sim.advance(t), t), sp)]
+
+        def step():
+            sent[0] = driver.step(inp[0]).frames
+
+        step.prepare = prepare  # type: ignore[attr-defined]
+        step.core = driver.core  # type: ignore[attr-defined]
+        return step
+
     edge = (20.0 * math.cos(1.0), 20.0 * math.sin(1.0))
     inside, outside = make_tick(False, 8.0, 4.0), make_tick(False, *edge)
     inside_ff, outside_ff = make_tick(True, 8.0, 4.0), make_tick(True, *edge)
-    for f in (lambda: kin.inverse(0.1, 0.2), inside, outside, inside_ff, outside_ff):
+    step, step_ff = make_step(False, 8.0, 4.0), make_step(True, 8.0, 4.0)
+    for f in (lambda: kin.inverse(0.1, 0.2), inside, outside, inside_ff, outside_ff, step, step_ff):
         timed(f, 200)
-    for f in (inside, outside, inside_ff, outside_ff):
+    for f in (inside, outside, inside_ff, outside_ff, step, step_ff):
         assert f.core.state.value == "active", (f.core.state, f.core.faults)  # the tick measured is the tracking one
     return {
         "load_monitor": load_monitor(quick),
@@ -124,10 +153,14 @@ def kernels(quick: bool) -> dict:
         "controller_tick_no_io_clamped": kernel_stats(outside, n // 4),
         "controller_tick_no_io_feedforward": kernel_stats(inside_ff, n // 4),
         "controller_tick_no_io_feedforward_clamped": kernel_stats(outside_ff, n // 4),
+        "driver_step": kernel_stats(step, n // 4),
+        "driver_step_feedforward": kernel_stats(step_ff, n // 4),
         "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
         "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad); "
         "without (control.load_feedforward = false) and with the load feedforward (its table lookup and the limiter's peek); "
-        "the input records are built, untimed, before each call (the CAN reader builds them as frames arrive)",
+        "the input records are built, untimed, before each call (the CAN reader builds them as frames arrive); "
+        "driver_step is the whole step the service calls (Driver.step: the received frames decoded and ingested, the "
+        "tick, the frames to send) at (8°, 4°), the simulator closing the loop untimed",
     }
 
 

@@ -20,13 +20,11 @@ from firmware_sim.sim import Simulator
 from tests.support import ROOT
 from tests.support.loop_health import HELD_S, assert_never_held, longest_gap_s
 from tvc.config import load_config
-from tvc.control.bus_state import BusState
 from tvc.control.setpoint import ScriptedSource, ScriptStep, SetpointMailbox
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.script_player import ScriptPlayer
-from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
 
 
@@ -175,7 +173,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         return b
 
     log = EventLog("tvc", stream=open(os.devnull, "w"))
-    actuators = ActuatorBus(open_bus, BusState(Codec.from_file(), cfg), log)
+    actuators = ActuatorBus(open_bus, log)
     mailbox = SetpointMailbox()
     # a tilt well inside the stroke: near a stroke end, the firmware's watchdog hold sags under the load by
     # 1-2 mm while the sends fail, and out_of_stroke (disable) would rightly win over bus_error (hold)

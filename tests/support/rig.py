@@ -1,69 +1,58 @@
-"""The driver's pure core and the simulator wired together in virtual time (no threads, no clock)."""
+"""The driver's one step and the simulator in virtual time (``tvc.tools.virtual_time``), with a setpoint
+mailbox and the outputs kept, for the tests."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
 
-from firmware_sim.sim import Frame, Simulator
 from tvc.config import load_config
-from tvc.control.bus_state import BusState
-from tvc.control.fouling import LoadMonitor
+from tvc.control.driver import Retune, StepOutput
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
 from tvc.control.status import LoadsRecord, ServiceState
-from tvc.control.tick import ControlCore, Requests, TickInput
+from tvc.control.tick import Requests
+from tvc.tools.virtual_time import VirtualLoop
 
 MS = 1_000_000
 
 
 class Rig:
     def __init__(self, rate_hz: float = 200.0, monitor: bool = False, **overrides):
-        """``monitor``: the service's load monitor runs after each tick, its findings go into the next (``loads``)."""
-        overrides.setdefault("control", {})["rate_hz"] = rate_hz
+        """``monitor``: the load monitor runs in the step (``control.load_monitor``), its findings go into the next."""
+        control = overrides.setdefault("control", {})
+        control["rate_hz"] = rate_hz
+        control["load_monitor"] = monitor
         self.cfg = load_config(overrides=overrides)
-        self.sim = Simulator(self.cfg)
-        self.core = ControlCore(self.cfg)
-        self.bus = BusState(self.sim.codec, self.cfg)
+        self.loop = VirtualLoop(self.cfg)
+        self.sim = self.loop.sim
+        self.driver = self.loop.driver
+        self.core = self.driver.core
+        self.bus = self.driver.bus
+        self.monitor = self.driver.loads
         self.mailbox = SetpointMailbox()
-        self.period_ns = round(1e9 / rate_hz)
-        self.now_ns = 0
-        self.outputs = []
-        self.requests = Requests()
+        self.outputs: list[StepOutput] = []
         self.bus_ok = True
         self.drop_tx = False
-        self.monitor = LoadMonitor(self.cfg) if monitor else None
-        self.monitor_slack: Callable[[], bool] | None = None  # False: no slack after this tick, the half waits
+        self.retune: Retune | None = None  # applied by the next tick
+        self.monitor_slack: Callable[[], bool] | None = None  # False: no share for the monitor in this step, the half waits
         self.loads: list[LoadsRecord] = []
 
-    def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None, periods: int = 1):
+    def tick(self, setpoint: Setpoint | None = None, requests: Requests | None = None, periods: int = 1) -> StepOutput:
         """One tick, ``periods`` periods after the last (more than one: a late tick, the plant ran on meanwhile)."""
-        self.now_ns += periods * self.period_ns
-        for f in self.sim.advance(self.now_ns):
-            self.bus.ingest(f.arbitration_id, f.data, f.timestamp_ns, f.is_extended_id)
         if setpoint is not None:
             self.mailbox.put(setpoint)
-        fb, hb = self.bus.snapshot()
-        findings = self.monitor.findings if self.monitor is not None else ()
-        out = self.core.tick(
-            TickInput(
-                self.now_ns,
-                periods * self.period_ns,
-                fb,
-                hb,
-                self.mailbox.latest(),
-                requests or Requests(),
-                self.bus_ok,
-                self.bus.gains(),
-                findings,
-            )
+        retune, self.retune = self.retune, None
+        out = self.loop.tick(
+            self.mailbox.latest(),
+            requests or Requests(),
+            periods=periods,
+            retune=retune,
+            bus_ok=self.bus_ok,
+            loads_share=self._slack(),
+            deliver=not self.drop_tx,
         )
-        if self.monitor is not None and self.monitor.push(self.now_ns, out.status) and self._slack():
-            record = self.monitor.step()
-            if record is not None:
-                self.loads.append(record)
-        for aid, data in self.bus.frames_for(out):
-            if not self.drop_tx:
-                self.sim.receive(Frame(aid, data))
+        if out.loads is not None:
+            self.loads.append(out.loads)
         self.outputs.append(out)
         return out
 
@@ -90,6 +79,23 @@ class Rig:
         self.run(max_s, until=lambda o: self.core.state == ServiceState.ACTIVE)
         assert self.core.state == ServiceState.ACTIVE, self.core.state
         return self
+
+    @property
+    def now_ns(self) -> int:
+        return self.loop.now_ns
+
+    @now_ns.setter
+    def now_ns(self, value: int) -> None:
+        self.loop.now_ns = value
+
+    @property
+    def period_ns(self) -> int:
+        """The time from one tick to the next (a test sets it longer for late ticks)."""
+        return self.loop.period_ns
+
+    @period_ns.setter
+    def period_ns(self, value: int) -> None:
+        self.loop.period_ns = value
 
     @property
     def state(self) -> ServiceState:

@@ -69,6 +69,10 @@ class Requests:
     estop: bool = False
     clear: bool = False
     stop: bool = False
+    tare: bool = False  # for the load monitor (``Driver.step``); the core does not act on it
+
+
+NO_REQUESTS = Requests()
 
 
 @dataclass(frozen=True)

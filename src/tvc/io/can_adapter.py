@@ -1,4 +1,4 @@
-"""Adapter: the actuators' CAN bus. Receives into ``BusState``, sends a tick's frames, never raises into the loop.
+"""Adapter: the actuators' CAN bus. Hands the frames received to the loop, sends a step's frames, never raises into it.
 
 Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN).
 
@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import can
 
-from tvc.control.bus_state import BusState
+from tvc.control.driver import RxFrame
 from tvc.errors import InputError
 from tvc.io.can_io import FrameIO
 from tvc.io.log import EventLog
@@ -47,12 +47,10 @@ class ActuatorBus:
     def __init__(
         self,
         open_bus: Callable[[], can.BusABC],
-        state: BusState,
         log: EventLog,
         raw_sink: Callable[[can.Message, bool], None] | None = None,
     ) -> None:
         self._open = open_bus
-        self.state = state
         self.log = log
         self.raw_sink = raw_sink  # (message, sent) for the recorder; must not block
         self.bus: can.BusABC | None = None
@@ -82,9 +80,9 @@ class ActuatorBus:
             return False
 
     def counters(self) -> dict[str, int]:
-        """What went wrong on the bus itself besides failed sends (``can_send_errors``): error frames heard,
-        failed receives, reopens."""
-        return {"error_frames": self.state.error_frames, "receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
+        """What went wrong on the bus itself besides failed sends (``can_send_errors``) and the error frames the
+        driver counts: failed receives, reopens."""
+        return {"receive_errors": self.recv_errors, "reopens": max(0, self.reopens - 1)}
 
     def _drop_bus(self, exc: Exception) -> None:
         self.recv_errors += 1
@@ -97,8 +95,9 @@ class ActuatorBus:
         self.bus = None
         self.io = None
 
-    def receive_until(self, deadline_ns: int, now_ns: int) -> int:
-        """Sleep until the deadline, then take every frame that came meanwhile; return the clock at the wake.
+    def receive_until(self, deadline_ns: int, now_ns: int) -> tuple[int, list[RxFrame]]:
+        """Sleep until the deadline, then take every frame that came meanwhile; return the clock at the wake
+        and the frames.
 
         ``now_ns`` is the caller's latest clock reading. One wake and one clock read per tick, however many
         frames arrive: a frame is only used at the tick, and on some kernels (user-mode Linux) every wake and
@@ -110,32 +109,35 @@ class ActuatorBus:
         if deadline_ns > now:
             time.sleep((deadline_ns - now) / 1e9)
             now = time.monotonic_ns()
+        frames: list[RxFrame] = []
         if not self._ensure_open(now):
-            return now
+            return now, frames
         assert self.io is not None
-        ingest, raw_sink, recv = self.state.ingest, self.raw_sink, self.io.recv_nowait
+        raw_sink, recv = self.raw_sink, self.io.recv_nowait
         for _ in range(_DRAIN_MAX):
             try:
                 msg = recv()
             except (can.CanError, OSError) as exc:
                 self._drop_bus(exc)
-                return now
+                break
             if msg is None:
                 break
-            ingest(
-                msg.arbitration_id,
-                bytes(msg.data),
-                now,
-                msg.is_extended_id,
-                msg.is_error_frame,
-                msg.is_remote_frame,
-                frame_time_s=msg.timestamp,
+            frames.append(
+                RxFrame(
+                    msg.arbitration_id,
+                    bytes(msg.data),
+                    now,
+                    msg.is_extended_id,
+                    msg.is_error_frame,
+                    msg.is_remote_frame,
+                    int(msg.timestamp * 1e9) if msg.timestamp else None,
+                )
             )
             if raw_sink is not None:
                 raw_sink(msg, False)
-        return now
+        return now, frames
 
-    def send(self, frames: list[tuple[int, bytes]], now_ns: int) -> None:
+    def send(self, frames: tuple[tuple[int, bytes], ...] | list[tuple[int, bytes]], now_ns: int) -> None:
         for arbitration_id, data in frames:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
             if not self._ensure_open(now_ns):

@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from tvc.config import Config
-from tvc.control.bus_state import BusState
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox, script
 from tvc.control.status import Rejected
@@ -83,10 +82,10 @@ def build(
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
     if bus_interface == "udp_multicast":
         open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
-    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), BusState(codec, cfg), log)
+    actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
-    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox())
+    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox(), codec)
     params = ParamStore(
         cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json", cfg.limits.tilt_max_deg
     )

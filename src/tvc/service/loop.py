@@ -1,15 +1,15 @@
-"""The driver service: the fixed-rate loop around ``ControlCore``, with systemd notify and structured logs.
+"""The driver service: the fixed-rate loop around ``Driver.step``, with systemd notify and structured logs.
 
 Each tick: sleep until the deadline and take the frames that came meanwhile (``ActuatorBus.receive_until``,
-which returns the wake time), tick the pure core with the measured period, send its frames, hand the
-status to the telemetry sinks (which must not block), log events. Two clock reads per tick: the wake and
-the end of the work (which is also where the next wait starts); the counters of the adapters are gathered
-at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record built once
-per tick from the core's (``dataclasses.replace`` with the loop's parts); nothing changes it afterwards.
-A tick that starts more than one period after its deadline is late and counted; after five periods of
-delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``, the load
-monitor (``tvc.control.fouling``) is fed every tick and does half of its 50 Hz work after the tick's measured
-work, in the slack before the next deadline (docs/model-in-the-loop.md, "In the service").
+which returns the wake time), step the pure driver with them, the setpoint, the requests, the retuned
+parameters and the measured period, send its frames, hand the status to the telemetry sinks (which must not
+block), log events. Two clock reads per tick: the wake and the end of the work (which is also where the next
+wait starts); the counters of the adapters are gathered at ``_COUNTERS_HZ`` (and on events), not every tick.
+The status handed on is a new frozen record built once per tick from the driver's (``dataclasses.replace``
+with the loop's parts); nothing changes it afterwards. A tick that starts more than one period after its
+deadline is late and counted; after five periods of delay the schedule restarts from now instead of trying
+to catch up. With ``control.load_monitor``, the step does half of the monitor's 50 Hz work when at least
+``_LOADS_SLACK_NS`` of the period is left at the wake (docs/model-in-the-loop.md, "In the service").
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from tvc.config import Config
+from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
 from tvc.control.fouling import LoadMonitor
 from tvc.control.params import ParamStore
 from tvc.control.setpoint import SetpointMailbox
@@ -38,18 +39,20 @@ from tvc.control.status import (
     TickStatus,
     severity,
 )
-from tvc.control.tick import ControlCore, Requests, TickInput, TickOutput
+from tvc.control.tick import ControlCore, Requests
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.records import to_json
+from tvc.protocol.codec import Codec
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
-# the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), runs after a tick's
-# work only if this much of the period is left before the next deadline; otherwise it waits for the next tick's slack
-_LOADS_SLACK_NS = 2_000_000
+# the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), is done in a step
+# only if this much of the period is left at the wake (the tick's own work, about 1 ms, and 2 ms for the half);
+# otherwise it waits for the next tick
+_LOADS_SLACK_NS = 3_000_000
 
 
 class RequestBox:
@@ -63,16 +66,10 @@ class RequestBox:
     def __init__(self) -> None:
         self._q: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._stop = False
-        self._tare = False
 
     def tare(self) -> None:
         """Zero the load monitor's force readings (the propeller stopped, at rest): ``LoadMonitor.tare``."""
         self._q.put("tare")
-
-    def take_tare(self) -> bool:
-        """Whether a tare was asked since the last ``take_tare`` (``take`` collects it)."""
-        asked, self._tare = self._tare, False
-        return asked
 
     def estop(self) -> None:
         self._q.put("estop")
@@ -94,8 +91,7 @@ class RequestBox:
                 asked.add(self._q.get_nowait())
             except queue.Empty:
                 break
-        self._tare = self._tare or "tare" in asked
-        return Requests("estop" in asked, "clear" in asked, self._stop)
+        return Requests("estop" in asked, "clear" in asked, self._stop, "tare" in asked)
 
 
 STALLS_KEPT = 256
@@ -117,7 +113,7 @@ class LoopStats:
     last_tick_ns: int = 0
     loads_records: int = 0  # load estimates made and tested (50 Hz)
     loads_deferred: int = 0  # halves of that work put off to the next tick's slack
-    loads_work_ns: int = 0  # the last half's time
+    loads_work_ns: int = 0  # the last step's work that did a half (the tick's work included)
     max_loads_work_ns: int = 0
 
     def view(self) -> LoopView:
@@ -141,18 +137,16 @@ class Service:
         log: EventLog,
         notifier: Notifier | None = None,
         requests: RequestBox | None = None,
+        codec: Codec | None = None,
     ) -> None:
         self.cfg = cfg
-        self.core = ControlCore(cfg)
+        self.driver = Driver(cfg, codec)
         self.actuators = actuators
         self.mailbox = mailbox
         self.log = log
         self.notifier = notifier or Notifier({})
         self.requests = requests or RequestBox()
         self.sinks: list[Sink] = []
-        # thrust and lateral load, fouling and friction (tvc.control.fouling): fed every tick, estimating at
-        # 50 Hz in the slack after the tick's work; its findings are faults of the next tick
-        self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
         self.load_sinks: list[LoadsSink] = []
         self.params: ParamStore | None = None  # tuned values arrive here (MAVLink parameter protocol)
         # adapters' rejected-input counters by ``Rejected`` field (``mavlink``), and the telemetry consumers'
@@ -160,9 +154,18 @@ class Service:
         self.counter_sources: dict[str, Callable[[], Mapping[str, int]]] = {}
         self.io_sources: dict[str, Callable[[], Any]] = {}
         self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
-        self.last_output: TickOutput | None = None
+        self.last_output: StepOutput | None = None
         self.ready_sent = False
         self._last_watchdog_ns = 0
+
+    @property
+    def core(self) -> ControlCore:
+        return self.driver.core
+
+    @property
+    def loads(self) -> LoadMonitor | None:
+        """Thrust and lateral load, fouling and friction (tvc.control.fouling), with ``control.load_monitor``."""
+        return self.driver.loads
 
     def add_sink(self, sink: Sink) -> None:
         self.sinks.append(sink)
@@ -185,7 +188,7 @@ class Service:
         next_counters = start
         while True:
             deadline += period
-            now = self.actuators.receive_until(deadline, work_end)
+            now, frames = self.actuators.receive_until(deadline, work_end)
             late = now - deadline > period
             if late:
                 self.stats.late_ticks += 1
@@ -201,26 +204,18 @@ class Service:
                 stop_logged = True
                 self.notifier.notify(STOPPING="1", STATUS="stopping: neutral, then disable")
                 self.log.event("stopping")
-            if self.params is not None and (tuned := self.params.take_control()) is not None:
-                self.core.reconfigure(tuned)
-            if self.params is not None and (tilt_max_deg := self.params.take_tilt_max()) is not None:
-                self.core.set_tilt_max(tilt_max_deg)
-            feedback, heartbeat = self.actuators.state.snapshot()
-            inp = TickInput(
+            inp = StepInput(
                 now,
                 now - last,
-                feedback,
-                heartbeat,
+                tuple(frames),
                 self.mailbox.latest(),
                 self.requests.take(),
+                self._retune(),
                 self.actuators.bus_ok(now),
-                self.actuators.state.gains(),
-                () if self.loads is None else self.loads.findings,
+                deadline + period - now >= _LOADS_SLACK_NS,
             )
-            out = self.core.tick(inp)
-            if self.requests.take_tare():
-                self._start_tare()
-            self.actuators.send(self.actuators.state.frames_for(out), now)
+            out = self.driver.step(inp)
+            self.actuators.send(out.frames, now)
             last = self.stats.last_tick_ns = now
             self.stats.ticks += 1
             self.stats.last_period_ns = inp.period_ns
@@ -233,69 +228,65 @@ class Service:
             work_end = time.monotonic_ns()
             self.stats.tick_work_ns = work = work_end - now
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
-            if self.loads is not None and self._loads(now, out.status, deadline + period):
-                work_end = time.monotonic_ns()  # the next wait starts after the monitor's half, outside the tick's work
+            if out.loads_worked:
+                self.stats.loads_work_ns = work
+                self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks, resyncs=self.stats.resyncs)
                 return 0
 
-    def _start_tare(self) -> None:
-        if self.loads is None:
-            self.log.event("tare_refused", level="warning", reason="control.load_monitor is off")
-            return
-        if self.core.state != ServiceState.ACTIVE:  # at rest in the water, now: not whenever it becomes active
-            self.log.event("tare_refused", level="warning", reason=f"the service is {self.core.state.value}, not active")
-            return
-        self.loads.tare()
-        self.log.event("tare_started")
+    def _retune(self) -> Retune | None:
+        """What the parameter protocol tuned since the last tick, if anything."""
+        if self.params is None:
+            return None
+        control, tilt_max_deg = self.params.take_control(), self.params.take_tilt_max()
+        return None if control is None and tilt_max_deg is None else Retune(control, tilt_max_deg)
 
-    def _loads(self, now: int, status: TickStatus, next_deadline_ns: int) -> bool:
-        """Feed the load monitor; do half of its work in the slack before the next deadline, outside the tick's
-        work. True when it worked (and read the clock): the wait for the next deadline starts later."""
-        assert self.loads is not None
-        if not self.loads.push(now, status):
-            return False
-        start = time.monotonic_ns()
-        if next_deadline_ns - start < _LOADS_SLACK_NS:
-            self.stats.loads_deferred += 1
-            return True
-        try:
-            record = self.loads.step()
-        except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
-            self.log.limited("loads_failed", "loads_failed", level="error", error=repr(exc))
-            return True
-        self.stats.loads_work_ns = work = time.monotonic_ns() - start
-        self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
-        if (tare := self.loads.take_tare_result()) is not None:
-            self.log.event(
-                "tare_done" if tare.done else "tare_failed",
-                level="info" if tare.done else "warning",
-                reason=tare.reason or None,
-                force_zero_n=[round(f, 2) for f in tare.force_zero_n],
-                thrust_before_n=None if tare.thrust_before_n is None else round(tare.thrust_before_n, 2),
-            )
+    def _loads(self, now: int, out: StepOutput) -> None:
+        """The load monitor's part of the step: the counts, its notes in the log, its record to the sinks."""
+        self.stats.loads_deferred += out.loads_deferred
+        for note in out.notes:
+            if isinstance(note, LoadsFailed):
+                self.log.limited("loads_failed", "loads_failed", level="error", error=note.error)
+            elif isinstance(note, TareNote):
+                self._log_tare(note)
+        record = out.loads
         if record is None:
-            return True
+            return
         self.stats.loads_records += 1
         for sink in self.load_sinks:
             try:
                 sink(record, now)
             except Exception as exc:  # as the status sinks
                 self.log.event("sink_failed", level="error", error=repr(exc))
-        return True
+
+    def _log_tare(self, note: TareNote) -> None:
+        if note.outcome == TareOutcome.STARTED:
+            self.log.event("tare_started")
+        elif note.outcome == TareOutcome.REFUSED:
+            self.log.event("tare_refused", level="warning", reason=note.reason)
+        elif (tare := note.result) is not None:
+            self.log.event(
+                note.outcome.value,
+                level="info" if tare.done else "warning",
+                reason=tare.reason or None,
+                force_zero_n=[round(f, 2) for f in tare.force_zero_n],
+                thrust_before_n=None if tare.thrust_before_n is None else round(tare.thrust_before_n, 2),
+            )
 
     def _counters(self) -> tuple[Rejected, IoCounts | None]:
+        bus = self.driver.bus
         rejected = Rejected(
-            can=Counts.of(self.actuators.state.rejected),
+            can=Counts.of(bus.rejected),
             can_send_errors=self.actuators.send_errors,
-            can_bus=CanBusCounts(**self.actuators.counters()),
+            can_bus=CanBusCounts(error_frames=bus.error_frames, **self.actuators.counters()),
             setpoints=self.mailbox.counts(),
             **{name: Counts.of(fn()) for name, fn in self.counter_sources.items()},
         )
         io = IoCounts(**{name: fn() for name, fn in self.io_sources.items()}) if self.io_sources else None
         return rejected, io
 
-    def _after_tick(self, now: int, out: TickOutput) -> None:
+    def _after_tick(self, now: int, out: StepOutput) -> None:
         for ev in out.events:
             self.log.event(ev.event.value, level=severity(ev).value, **to_json(ev))
             if isinstance(ev, StateChanged):
@@ -313,6 +304,7 @@ class Service:
                 sink(now, out.status, out.events)
             except Exception as exc:  # a telemetry bug must never stop the thruster's loop
                 self.log.event("sink_failed", level="error", error=repr(exc))
+        self._loads(now, out)
 
     def healthy(self, now_ns: int) -> bool:
         recent = self.stats.recent_late

@@ -1,8 +1,7 @@
 """The driver's control core and the simulated actuators in one process, in virtual time (``tvc analyze``, 16.7).
 
-No threads, no clock, no bus: each control period the simulator advances to the tick's time, its frames go
-into a BusState, the ControlCore ticks on what the bus knows, and its frames go back into the simulator, as
-``tvc run --with-sim`` does in real time. What the plant does is recorded at every tick.
+No threads, no clock, no bus: ``Driver.step`` and the simulator in virtual time (``tvc.tools.virtual_time``),
+as ``tvc run --with-sim`` does in real time. What the plant does is recorded at every tick.
 """
 
 from __future__ import annotations
@@ -13,14 +12,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from firmware_sim.sim import Frame, Simulator
 from tvc.config import Config
-from tvc.control.bus_state import BusState
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import ServiceState
-from tvc.control.tick import ControlCore, TickInput
 from tvc.errors import TvcError
 from tvc.mechanism.dynamics import Dynamics
+from tvc.tools.virtual_time import VirtualLoop
 from tvc.units import NS_PER_S
 
 
@@ -50,39 +47,26 @@ def run_closed_loop(
     active_timeout_s: float = 3.0,
 ) -> ClosedLoopRun:
     """Bring the driver to ACTIVE at neutral, hold ``settle_s``, then fly ``tilt_rad(t)`` for ``duration_s``."""
-    sim = Simulator(cfg)
-    core = ControlCore(cfg)
-    bus = BusState(sim.codec, cfg)
-    period_ns = round(NS_PER_S / cfg.control.rate_hz)
-    now_ns = 0
-
-    def tick(setpoint: Setpoint | None) -> None:
-        nonlocal now_ns
-        now_ns += period_ns
-        for f in sim.advance(now_ns):
-            bus.ingest(f.arbitration_id, f.data, f.timestamp_ns, f.is_extended_id)
-        fb, hb = bus.snapshot()
-        out = core.tick(TickInput(now_ns, period_ns, fb, hb, setpoint, gains=bus.gains()))
-        for aid, data in bus.frames_for(out):
-            sim.receive(Frame(aid, data))
+    loop = VirtualLoop(cfg)
+    sim, core, period_ns = loop.sim, loop.driver.core, loop.period_ns
 
     def neutral() -> Setpoint:
-        return Setpoint(SetpointMode.ANGLE, now_ns, "analyze", 0.0, 0.0)
+        return Setpoint(SetpointMode.ANGLE, loop.now_ns, "analyze", 0.0, 0.0)
 
     for _ in range(round(active_timeout_s * cfg.control.rate_hz)):
-        tick(None)
+        loop.tick(None)
         if core.state == ServiceState.ACTIVE:
             break
     else:
         raise ClosedLoopError(f"the driver did not become ACTIVE within {active_timeout_s:g} s: {core.state.value}")
     for _ in range(round(settle_s * cfg.control.rate_hz)):
-        tick(neutral())
-    start_ns = now_ns
+        loop.tick(neutral())
+    start_ns = loop.now_ns
     rows: list[tuple[float, ...]] = []
     for _ in range(round(duration_s * cfg.control.rate_hz)):
-        t_s = (now_ns + period_ns - start_ns) / NS_PER_S
+        t_s = (loop.now_ns + period_ns - start_ns) / NS_PER_S
         a, b = tilt_rad(t_s)
-        tick(Setpoint(SetpointMode.ANGLE, now_ns, "analyze", a, b))
+        loop.tick(Setpoint(SetpointMode.ANGLE, loop.now_ns, "analyze", a, b))
         if core.state != ServiceState.ACTIVE:
             raise ClosedLoopError(f"the driver left ACTIVE at t = {t_s:.3f} s: {core.state.value}")
         c = core.ws.clamp(a, b)

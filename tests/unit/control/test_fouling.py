@@ -15,8 +15,10 @@ from firmware_sim.plant import ExtraLoads
 from tests.support.loads import demo, demo_thrust, fly, load_kinds
 from tests.support.response import duct_rig, mismatch
 from tvc.config import load_config
+from tvc.control.driver import TareNote, TareOutcome
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
 from tvc.control.status import FaultRaised, ServiceState
+from tvc.control.tick import Requests
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind
 from tvc.protocol.codec import Action
@@ -163,33 +165,44 @@ def test_a_monitor_left_half_its_slack_raises_no_false_alarm_and_still_finds_a_r
 
 
 def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_the_zero():
-    """The monitor's tare (`tvc tare`): 25 estimates at rest make the thrust read 0; a leg moving fails it."""
+    """The monitor's tare (`tvc tare`, a request to the step): 25 estimates at rest make the thrust read 0; a leg
+    moving fails it; one asked while not active is refused."""
     rig = duct_rig(monitor=True, sim=mismatch(1.0), platform={"thrust_n": 0.0}).active()
     monitor = rig.monitor
     assert monitor is not None
     rig.sim.set_thrust(0.0)
     hold = Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.0, 0.0)
+    tare = Requests(tare=True)
+
+    def outcome(outs) -> list[TareNote]:
+        return [n for o in outs for n in o.notes if isinstance(n, TareNote)]
+
     for _ in range(200):
         rig.tick(replace(hold, stamp_ns=rig.now_ns))
     before = np.mean([r.thrust_n for r in rig.loads[-20:]])
-    monitor.tare()
-    for _ in range(200):
-        rig.tick(replace(hold, stamp_ns=rig.now_ns))
-    done = monitor.take_tare_result()
+    outs = [rig.tick(replace(hold, stamp_ns=rig.now_ns), tare)]
+    outs += [rig.tick(replace(hold, stamp_ns=rig.now_ns)) for _ in range(200)]
+    started, made = outcome(outs)
+    assert started.outcome == TareOutcome.STARTED and made.outcome == TareOutcome.DONE
+    done = made.result
     assert done is not None and done.done and done.thrust_before_n == pytest.approx(before, abs=2.0)
     assert abs(before) > 10.0 and abs(np.mean([r.thrust_n for r in rig.loads[-20:]])) < 2.0
     assert np.allclose(monitor.estimator.force_zero_n, done.force_zero_n)
     assert not load_kinds(rig.outputs)  # the detector started again with the new zero: nothing found
-    monitor.tare()
     t0 = rig.now_ns
+    outs = [rig.tick(replace(hold, stamp_ns=rig.now_ns), tare)]
     for _ in range(200):
         a, b = paper_circle((rig.now_ns - t0) / 1e9)
-        rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.7 * a, 0.7 * b))
-    failed = monitor.take_tare_result()
-    assert failed is not None and not failed.done and failed.reason == "moving"
+        outs.append(rig.tick(Setpoint(SetpointMode.ANGLE, rig.now_ns, "test", 0.7 * a, 0.7 * b)))
+    started, moving = outcome(outs)
+    failed = moving.result
+    assert moving.outcome == TareOutcome.FAILED and failed is not None and not failed.done and failed.reason == "moving"
     assert failed.force_zero_n == done.force_zero_n  # the zero stays as it was
-    monitor.tare()  # asked, then the service leaves active before the tare is made: it fails, never made later
-    status = rig.outputs[-1].status
-    monitor.push(rig.now_ns, replace(status, state=ServiceState.DISABLED))
-    late = monitor.take_tare_result()
+    # asked, then the service leaves active before the tare is made: it fails, never made later
+    outs = [rig.tick(replace(hold, stamp_ns=rig.now_ns), tare), rig.tick(None, Requests(estop=True))]
+    started, left = outcome(outs)
+    late = left.result
+    assert rig.state == ServiceState.ESTOP and left.outcome == TareOutcome.FAILED
+    refused = outcome([rig.tick(None, tare)])
+    assert [(n.outcome, n.reason) for n in refused] == [(TareOutcome.REFUSED, "the service is estop, not active")]
     assert late is not None and not late.done and late.reason == "not_active"

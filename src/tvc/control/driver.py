@@ -1,0 +1,180 @@
+"""The driver's one step, pure: everything that happens in a control tick, from frames in to frames out.
+
+``Driver.step(StepInput) -> StepOutput`` ingests the frames received since the last step (with their bus
+timestamps), applies retuned parameters and the requests (e-stop, clear, stop, tare), ticks the control
+core on what the bus knows, turns its output into frames, and does the load monitor's share (one half of its
+50 Hz work, when the caller says the step may). It never reads a clock or touches a socket: the service loop,
+the virtual-time rig, ``tvc analyze``'s closed loop and the benchmarks all call this same step, and differ
+only in where the frames, the setpoints and the time come from (ros2_control's read → update → write).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+from tvc.config import Config, ControlConfig
+from tvc.control.bus_state import BusState
+from tvc.control.fouling import LoadMonitor, TareResult
+from tvc.control.setpoint import Setpoint
+from tvc.control.status import Event, LoadsRecord, ServiceState, TickStatus
+from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
+from tvc.protocol.codec import Action, Codec, ParamId
+
+
+@dataclass(frozen=True)
+class RxFrame:
+    """One received CAN frame: ``stamp_ns`` is when the driver took it (monotonic, for staleness);
+    ``bus_time_ns`` the bus's own receive time (SocketCAN's kernel stamp), None where there is none."""
+
+    arbitration_id: int
+    data: bytes
+    stamp_ns: int
+    is_extended_id: bool = False
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
+    bus_time_ns: int | None = None
+
+
+@dataclass(frozen=True)
+class Retune:
+    """Parameters tuned since the last step (the MAVLink parameter protocol): applied before the tick."""
+
+    control: ControlConfig | None = None
+    tilt_max_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """``loads_share``: the step may do a half of the load monitor's work (the caller has the slack for it)."""
+
+    now_ns: int
+    period_ns: int
+    frames: tuple[RxFrame, ...] = ()
+    setpoint: Setpoint | None = None
+    requests: Requests = NO_REQUESTS
+    retune: Retune | None = None
+    bus_ok: bool = True
+    loads_share: bool = True
+
+
+class TareOutcome(Enum):
+    STARTED = "tare_started"
+    REFUSED = "tare_refused"
+    DONE = "tare_done"
+    FAILED = "tare_failed"
+
+
+@dataclass(frozen=True)
+class TareNote:
+    """What became of a tare request (``reason``: why it was refused or failed, "" otherwise)."""
+
+    outcome: TareOutcome
+    reason: str = ""
+    result: TareResult | None = None
+
+
+@dataclass(frozen=True)
+class LoadsFailed:
+    """The load monitor's half raised (a singular pose): the step went on without it."""
+
+    error: str
+
+
+Note = TareNote | LoadsFailed
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """The tick's targets and controls (as ``TickOutput``), the frames that carry them, the status and events,
+    the load monitor's record when its half made one, and what the caller should log (``notes``)."""
+
+    group_target_mm: tuple[float, float, float] | None
+    controls: tuple[tuple[int, Action], ...]
+    param_reads: tuple[tuple[int, ParamId], ...]
+    frames: tuple[tuple[int, bytes], ...]
+    status: TickStatus
+    events: tuple[Event, ...]
+    loads: LoadsRecord | None = None
+    loads_worked: bool = False  # the load monitor did a half of its work in this step
+    loads_deferred: bool = False  # a half was due but the step had no share for it
+    notes: tuple[Note, ...] = ()
+
+
+class Driver:
+    """The control core, what it knows of the bus, and the load monitor (with ``control.load_monitor``)."""
+
+    def __init__(self, cfg: Config, codec: Codec | None = None) -> None:
+        self.cfg = cfg
+        self.core = ControlCore(cfg)
+        self.bus = BusState(codec or Codec.from_file(), cfg)
+        self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
+
+    @property
+    def state(self) -> ServiceState:
+        return self.core.state
+
+    def step(self, inp: StepInput) -> StepOutput:
+        ingest = self.bus.ingest
+        for f in inp.frames:
+            frame_s = None if f.bus_time_ns is None else f.bus_time_ns / 1e9
+            ingest(f.arbitration_id, f.data, f.stamp_ns, f.is_extended_id, f.is_error_frame, f.is_remote_frame, frame_s)
+        if inp.retune is not None:
+            if inp.retune.control is not None:
+                self.core.reconfigure(inp.retune.control)
+            if inp.retune.tilt_max_deg is not None:
+                self.core.set_tilt_max(inp.retune.tilt_max_deg)
+        bus = self.bus
+        feedback, heartbeat = bus.snapshot()
+        monitor = self.loads
+        out = self.core.tick(
+            TickInput(
+                inp.now_ns,
+                inp.period_ns,
+                feedback,
+                heartbeat,
+                inp.setpoint,
+                inp.requests,
+                inp.bus_ok,
+                bus.gains(),
+                () if monitor is None else monitor.findings,
+            )
+        )
+        notes: list[Note] = []
+        if inp.requests.tare:
+            notes.append(self._tare())
+        frames = tuple(bus.frames_for(out))
+        record, worked, deferred = None, False, False
+        if monitor is not None:
+            if monitor.push(inp.now_ns, out.status):
+                if inp.loads_share:
+                    worked = True
+                    try:
+                        record = monitor.step()
+                    except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
+                        notes.append(LoadsFailed(repr(exc)))
+                else:
+                    deferred = True
+            if (tare := monitor.take_tare_result()) is not None:  # made, or failed (moving, or no longer active)
+                notes.append(TareNote(TareOutcome.DONE if tare.done else TareOutcome.FAILED, tare.reason, tare))
+        return StepOutput(
+            out.group_target_mm,
+            out.controls,
+            out.param_reads,
+            frames,
+            out.status,
+            out.events,
+            record,
+            worked,
+            deferred,
+            tuple(notes),
+        )
+
+    def _tare(self) -> TareNote:
+        """Zero the load monitor's force readings, at rest in the water now: refused when it is off or not active."""
+        if self.loads is None:
+            return TareNote(TareOutcome.REFUSED, "control.load_monitor is off")
+        if self.core.state != ServiceState.ACTIVE:
+            return TareNote(TareOutcome.REFUSED, f"the service is {self.core.state.value}, not active")
+        self.loads.tare()
+        return TareNote(TareOutcome.STARTED)
