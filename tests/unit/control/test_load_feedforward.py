@@ -71,7 +71,7 @@ def test_paper_circle_tracks_to_0_08_deg_rms_and_worse_without_the_feedforward(c
         capsys, f"14° circle, duct at 2.5 m/s: RMS {on[0]:.4f}° max {on[1]:.4f}° (feedforward off: {off[0]:.3f}° {off[1]:.3f}°)"
     )
     assert on[0] <= CIRCLE_RMS_DEG
-    assert off[0] > CIRCLE_RMS_DEG and off[0] > 4 * on[0]
+    assert off[0] > 4 * on[0] and 0.12 <= off[0] <= 0.19  # without it: 0.153° RMS, measured
 
 
 def test_a_50_hz_setpoint_stream_is_extrapolated_between_its_samples(capsys):
@@ -87,8 +87,14 @@ def test_steps_and_the_edge_are_worse_without_the_feedforward(capsys):
     off = {"control": {"load_feedforward": False}}
     step = step_response(rig_on(**off).active(), 10.0, 0.0)
     edge = edge_excess_deg(rig_on(**off).active(), 225.0)
-    report(capsys, f"feedforward off: 10° step overshoot {step.overshoot_deg:.3f}°, edge at φ 225° {edge:.3f}°")
-    assert step.overshoot_deg > OVERSHOOT_DEG and edge > EDGE_DEG
+    report(
+        capsys,
+        f"feedforward off: 10° step overshoot {step.overshoot_deg:.3f}°, error from 0.25 s {step.settle_error_deg:.3f}°, "
+        f"edge at φ 225° {edge:.3f}°",
+    )
+    # the band measured without the feedforward (1.246°, 1.768°): worse than the goals, and no worse than it was
+    assert OVERSHOOT_DEG < 1.0 <= step.overshoot_deg <= 1.5 and EDGE_DEG < 1.5 <= edge <= 2.0
+    assert SETTLE_DEG < step.settle_error_deg <= 0.45  # 0.320°
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0], ids=["heavier", "lighter"])
