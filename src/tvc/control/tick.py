@@ -4,7 +4,8 @@
 and the measured period) and returns what to put on the bus plus a status record for telemetry. It never
 reads a clock or touches a socket, so the tests run it in virtual time.
 
-The service states and their transitions are tabled once, in docs/driver.md.
+The service states and their transitions are the table in ``tvc.control.modes``; the tick evaluates it with a
+``_Tick`` (the tick's facts) and does its actions (``ControlCore._do_*``). docs/driver.md renders the table.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from tvc.config import Config, ControlConfig
 from tvc.control.controller import ControlOutput, TiltController
 from tvc.control.feedforward import ActuatorGains, FeedforwardOutput, LoadFeedforward, load_table
 from tvc.control.limiter import Limited, TiltLimiter
+from tvc.control.modes import Do, Modes, Row
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import (
     ActuatorView,
@@ -95,12 +97,31 @@ class TickOutput:
 
 @dataclass
 class _Timers:
-    enable_sent_ns: int = -(10**18)
-    disable_sent_ns: int = -(10**18)
-    estop_sent_ns: int = -(10**18)
-    clear_sent_ns: int = -(10**18)
+    """When each repeated control was last sent (None: never), the clears spent, the stop's start."""
+
+    enable_sent_ns: int | None = None
+    disable_sent_ns: int | None = None
+    estop_sent_ns: int | None = None
+    clear_sent_ns: int | None = None
     clears: int = 0
     stop_since_ns: int | None = None
+
+
+def _due(sent_ns: int | None, now: int, period_ns: float) -> bool:
+    """A repeated control is due: never sent, or sent at least ``period_ns`` ago."""
+    return sent_ns is None or now - sent_ns >= period_ns
+
+
+@dataclass(frozen=True, slots=True)
+class _WantedChange:
+    """The wanted tilt's last change: to what, when, after how long and how fast (for ``_extrapolated``)."""
+
+    alpha_rad: float
+    beta_rad: float
+    at_ns: int
+    interval_ns: int  # 0: a step, or a stream slower than _EXTRAPOLATE_NS
+    alpha_rate_rads: float
+    beta_rate_rads: float
 
 
 class ControlCore:
@@ -139,7 +160,7 @@ class ControlCore:
         self.tilt_max_rad = math.radians(cfg.limits.tilt_max_deg)
         configured = ActuatorGains.configured(cfg.actuator)
         self.gains: list[ActuatorGains] = [configured, configured, configured]
-        self._gain_reads_ns = -(10**18)
+        self._gain_reads_ns: int | None = None
         self._gain_reads = 0
         self._gains_fallback_reported = False
         self.feedforward = (
@@ -157,7 +178,9 @@ class ControlCore:
         self._last_ff: FeedforwardOutput | None = None
         self._kinematic_mm: tuple[float, float, float] | None = None  # the targets without the offsets (health)
         self._last_dt = 1.0 / c.rate_hz
-        self._wanted_change: tuple[float, float, int, int, float, float] | None = None  # α, β, when, interval, α̇, β̇
+        self._wanted_change: _WantedChange | None = None
+        self.modes: Modes[_Tick] = Modes(self._actions())
+        self.rows_taken: tuple[Row, ...] = ()  # the table's rows the last tick took, in order
 
     def _count(self, name: str) -> None:
         self._counts[name] += 1
@@ -209,8 +232,12 @@ class ControlCore:
         dt = min(max(inp.period_ns, 1), 2 * self.nominal_period_ns) / NS_PER_S
         self._last_dt = dt
         events: list[Event] = []
-        controls: list[tuple[int, Action]] = []
-        measured = tuple(f.length_mm if f else math.nan for f in inp.feedback)
+        fb = inp.feedback
+        measured = (
+            fb[0].length_mm if fb[0] else math.nan,
+            fb[1].length_mm if fb[1] else math.nan,
+            fb[2].length_mm if fb[2] else math.nan,
+        )
         est, fk_error = self._estimate(inp.feedback)
         tracked = self._kinematic_mm or (self.hold_mm if self.state == ServiceState.HOLD else None)  # sent last tick
         faults = self.health.assess(now, inp.feedback, inp.heartbeat, self._kinematic_mm or self.targets_mm, tracked)
@@ -230,28 +257,9 @@ class ControlCore:
         if inp.requests.estop:
             self.estop_latched = True
         previous = self.state
-        if inp.requests.stop and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
-            self.state = ServiceState.STOPPING
-            self.timers.stop_since_ns = now
-        elif self.estop_latched and self.state not in (ServiceState.STOPPING, ServiceState.STOPPED):
-            if inp.requests.clear:
-                self.estop_latched = False
-                controls.append((GROUP_NODE, Action.CLEAR_FAULT))
-                self._clear_sent(now)
-                self.state = ServiceState.WAITING
-            else:
-                self.state = ServiceState.ESTOP
-
-        group: tuple[float, float, float] | None = None
-        if self.state == ServiceState.ESTOP:
-            if now - self.timers.estop_sent_ns >= _REPEAT_NS:
-                controls.append((GROUP_NODE, Action.ESTOP))
-                self.timers.estop_sent_ns = now
-        elif self.state == ServiceState.STOPPING:
-            group = self._stopping(now, dt, est, inp, controls)
-        elif self.state != ServiceState.STOPPED:
-            group = self._run(now, dt, est, measured, faults, inp, controls)  # type: ignore[arg-type]
-
+        t = _Tick(self, now, dt, est, measured, faults, inp)
+        self.state, self.rows_taken = self.modes.step(self.state, t)
+        group = t.target
         if group is not None:
             group = self._inside_stroke(group)
             self.targets_mm = group
@@ -263,7 +271,7 @@ class ControlCore:
         if self.state != previous:
             events.append(StateChanged(self.state, previous, tuple(f.kind for f in faults)))
         status = self._status(inp, est, measured, group)
-        return TickOutput(group, tuple(controls), status, tuple(events), param_reads)
+        return TickOutput(group, tuple(t.controls), status, tuple(events), param_reads)
 
     def _gains(self, now: int, inp: TickInput, events: list[Event]) -> tuple[tuple[int, ParamId], ...]:
         """Adopt the gains the actuators reported; ask the ones that have not (at start, a bounded number of times)."""
@@ -280,7 +288,7 @@ class ControlCore:
             for i, (g, hb) in enumerate(zip(inp.gains, inp.heartbeat))
             if g is None and hb is not None and hb.state != FirmwareState.BOOT
         ]
-        if not missing or now - self._gain_reads_ns < _GAIN_READ_NS:
+        if not missing or (self._gain_reads_ns is not None and now - self._gain_reads_ns < _GAIN_READ_NS):
             return ()
         if self._gain_reads >= _GAIN_READS:
             if not self._gains_fallback_reported:
@@ -305,11 +313,11 @@ class ControlCore:
         """An actuator reports ESTOP that no clear of ours can explain (see ``_CLEAR_GRACE_NS``)."""
         since_ns = self.timers.clear_sent_ns
         for leg, hb in enumerate(heartbeats):
-            if hb is None or hb.stamp_ns <= since_ns + _IN_FLIGHT_NS:
+            if hb is None or (since_ns is not None and hb.stamp_ns <= since_ns + _IN_FLIGHT_NS):
                 continue
             if hb.state != FirmwareState.ESTOP:
                 self._left_estop.add(leg)
-            elif leg in self._left_estop or hb.stamp_ns > since_ns + _CLEAR_GRACE_NS:
+            elif leg in self._left_estop or since_ns is None or hb.stamp_ns > since_ns + _CLEAR_GRACE_NS:
                 return True
         return False
 
@@ -345,80 +353,6 @@ class ControlCore:
         if FaultAction.DISABLE in actions:
             return FaultAction.DISABLE
         return FaultAction.HOLD if actions else None
-
-    def _run(
-        self,
-        now: int,
-        dt: float,
-        est: Estimate | None,
-        measured: tuple[float, float, float],
-        faults: list[Fault],
-        inp: TickInput,
-        controls: list[tuple[int, Action]],
-    ) -> tuple[float, float, float] | None:
-        action = self._action_for(faults)
-        heard = all(f is not None for f in inp.feedback) and all(h is not None for h in inp.heartbeat)
-        if self.state == ServiceState.WAITING and (not heard or any(f.kind == FaultKind.SILENT for f in faults)):
-            return None  # still waiting for the actuators to be heard: reported, not acted on
-        if action is not None:
-            return self._faulted(now, action, measured, faults, inp, controls)
-        if self.state in (ServiceState.WAITING, ServiceState.HOLD, ServiceState.DISABLED):
-            self.state = ServiceState.ENABLING
-        if now - self.timers.clear_sent_ns > _RETRY_RESET_FACTOR * self.cfg.control.fault_retry_s * NS_PER_S:
-            self.timers.clears = 0
-        if self.state == ServiceState.ENABLING:
-            states = [f.state for f in inp.feedback]  # type: ignore[union-attr]
-            idle = [i for i, s in enumerate(states) if s == FirmwareState.IDLE]
-            if idle:
-                if now - self.timers.enable_sent_ns >= self.cfg.control.enable_timeout_s * NS_PER_S:
-                    controls.extend((self.nodes[i], Action.ENABLE) for i in idle)
-                    self.timers.enable_sent_ns = now
-                return None
-            if all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states) and est is not None:
-                self.limiter.reset(est.alpha_rad, est.beta_rad)
-                self.controller.reset(measured)
-                if self.feedforward is not None:
-                    self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
-                self._wanted_change = None
-                self._rate_target = None
-                self.state = ServiceState.ACTIVE
-            else:
-                return None
-        return self._track(now, dt, est, inp)
-
-    def _faulted(
-        self,
-        now: int,
-        action: FaultAction,
-        measured: tuple[float, float, float],
-        faults: list[Fault],
-        inp: TickInput,
-        controls: list[tuple[int, Action]],
-    ) -> tuple[float, float, float] | None:
-        if action == FaultAction.DISABLE:
-            if self.state != ServiceState.DISABLED or now - self.timers.disable_sent_ns >= _REPEAT_NS * 5:
-                controls.append((GROUP_NODE, Action.DISABLE))
-                self.timers.disable_sent_ns = now
-            self.state = ServiceState.DISABLED
-            self.hold_mm = None
-            if (
-                any(f.kind == FaultKind.ACTUATOR_FAULT for f in faults)
-                and self.timers.clears < self.cfg.control.fault_retries
-                and now - self.timers.clear_sent_ns >= self.cfg.control.fault_retry_s * NS_PER_S
-            ):
-                for f in faults:
-                    if f.kind == FaultKind.ACTUATOR_FAULT and f.leg is not None:
-                        controls.append((self.nodes[f.leg], Action.CLEAR_FAULT))
-                self._clear_sent(now)
-                self.timers.clears += 1
-            return None
-        if self.state != ServiceState.HOLD or self.hold_mm is None:
-            self.hold_mm = self._hold_lengths(measured)
-        self.state = ServiceState.HOLD
-        if self.hold_mm is None:
-            return None
-        self.controller.hold(self.hold_mm)
-        return self.hold_mm
 
     def _hold_lengths(self, measured: tuple[float, float, float]) -> tuple[float, float, float] | None:
         """Where to hold: the last targets (a faulty reading must not move a leg), else plausible measurements."""
@@ -515,22 +449,22 @@ class ControlCore:
     def _note_wanted(self, now: int, wanted: tuple[float, float]) -> None:
         """Track the wanted tilt's changes: when, how often, how fast (for ``_extrapolated``)."""
         w = self._wanted_change
-        if w is None or (w[0], w[1]) != wanted:
+        if w is None or (w.alpha_rad, w.beta_rad) != wanted:
             rate, interval = (0.0, 0.0), 0
-            if w is not None and 0 < now - w[2] <= _EXTRAPOLATE_NS:
-                interval = now - w[2]
-                rate = ((wanted[0] - w[0]) * NS_PER_S / interval, (wanted[1] - w[1]) * NS_PER_S / interval)
-            self._wanted_change = (wanted[0], wanted[1], now, interval, rate[0], rate[1])
+            if w is not None and 0 < now - w.at_ns <= _EXTRAPOLATE_NS:
+                interval = now - w.at_ns
+                rate = ((wanted[0] - w.alpha_rad) * NS_PER_S / interval, (wanted[1] - w.beta_rad) * NS_PER_S / interval)
+            self._wanted_change = _WantedChange(wanted[0], wanted[1], now, interval, rate[0], rate[1])
 
     def _extrapolated(self, now: int, wanted: tuple[float, float], ahead_s: float) -> tuple[float, float]:
         """The wanted tilt ``ahead_s`` after now, extrapolated from its last change by at most the stream's own
         interval (a late sample is waited for at the predicted point); a step, or a stream quiet for two of its
         intervals, stays where it is."""
         w = self._wanted_change
-        if w is None or (w[0], w[1]) != wanted or w[3] == 0 or now - w[2] >= 2 * w[3]:
+        if w is None or (w.alpha_rad, w.beta_rad) != wanted or w.interval_ns == 0 or now - w.at_ns >= 2 * w.interval_ns:
             return wanted
-        span_s = min((now - w[2]) / NS_PER_S + ahead_s, w[3] / NS_PER_S)
-        return wanted[0] + w[4] * span_s, wanted[1] + w[5] * span_s
+        span_s = min((now - w.at_ns) / NS_PER_S + ahead_s, w.interval_ns / NS_PER_S)
+        return wanted[0] + w.alpha_rate_rads * span_s, wanted[1] + w.beta_rate_rads * span_s
 
     def _control(self, lim: Limited, wanted: tuple[float, float], est: Estimate, dt: float) -> ControlOutput:
         """The tilt controller on the limited setpoint, with the load feedforward's offsets when it is on
@@ -550,25 +484,109 @@ class ControlCore:
         self._kinematic_mm = out.kinematic_mm
         return out
 
-    def _stopping(
-        self, now: int, dt: float, est: Estimate | None, inp: TickInput, controls: list[tuple[int, Action]]
-    ) -> tuple[float, float, float] | None:
-        elapsed = now - (self.timers.stop_since_ns or now)
-        limit_ns = self.cfg.control.stop_timeout_s * NS_PER_S
-        states = [f.state if f else None for f in inp.feedback]
-        neutral_ok = est is not None and all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in states)
-        if neutral_ok and elapsed < 0.6 * limit_ns:
-            assert est is not None
-            lim = self.limiter.update(0.0, 0.0, dt)
-            out = self._control(lim, (0.0, 0.0), est, dt)
-            if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
-                return out.legs_mm
-        if all(s in (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None) for s in states) or elapsed >= limit_ns:
-            self.state = ServiceState.STOPPED
+    # ------------------------------------------------------------------ the table's actions (tvc.control.modes.Do)
+    def _actions(self) -> dict[Do, Callable[[_Tick], None]]:
+        return {
+            Do.START_STOP: self._do_start_stop,
+            Do.CLEAR: self._do_clear,
+            Do.REPEAT_ESTOP: self._do_repeat_estop,
+            Do.DISABLE: self._do_disable,
+            Do.REPEAT_DISABLE: self._do_repeat_disable,
+            Do.FORGET_HOLD: self._do_forget_hold,
+            Do.RETRY_CLEAR: self._do_retry_clear,
+            Do.PICK_HOLD: self._do_pick_hold,
+            Do.HOLD: self._do_hold,
+            Do.ENABLE: self._do_enable,
+            Do.RESTORE_CLEARS: self._do_restore_clears,
+            Do.RESTART: self._do_restart,
+            Do.TRACK: self._do_track,
+            Do.NEUTRAL: self._do_neutral,
+            Do.REPEAT_DISABLE_STOP: self._do_repeat_disable_stop,
+        }
+
+    def _do_start_stop(self, t: _Tick) -> None:
+        self.timers.stop_since_ns = t.now
+
+    def _do_clear(self, t: _Tick) -> None:
+        self.estop_latched = False
+        t.controls.append((GROUP_NODE, Action.CLEAR_FAULT))
+        self._clear_sent(t.now)
+
+    def _do_repeat_estop(self, t: _Tick) -> None:
+        if _due(self.timers.estop_sent_ns, t.now, _REPEAT_NS):
+            t.controls.append((GROUP_NODE, Action.ESTOP))
+            self.timers.estop_sent_ns = t.now
+
+    def _do_disable(self, t: _Tick) -> None:
+        t.controls.append((GROUP_NODE, Action.DISABLE))
+        self.timers.disable_sent_ns = t.now
+
+    def _do_repeat_disable(self, t: _Tick) -> None:
+        if _due(self.timers.disable_sent_ns, t.now, 5 * _REPEAT_NS):
+            self._do_disable(t)
+
+    def _do_repeat_disable_stop(self, t: _Tick) -> None:
+        if _due(self.timers.disable_sent_ns, t.now, _REPEAT_NS):
+            self._do_disable(t)
+
+    def _do_forget_hold(self, t: _Tick) -> None:
+        self.hold_mm = None
+
+    def _do_retry_clear(self, t: _Tick) -> None:
+        c = self.cfg.control
+        jammed = [f.leg for f in t.faults if f.kind == FaultKind.ACTUATOR_FAULT]
+        if jammed and self.timers.clears < c.fault_retries and _due(self.timers.clear_sent_ns, t.now, c.fault_retry_s * NS_PER_S):
+            t.controls.extend((self.nodes[leg], Action.CLEAR_FAULT) for leg in jammed if leg is not None)
+            self._clear_sent(t.now)
+            self.timers.clears += 1
+
+    def _do_restore_clears(self, t: _Tick) -> None:
+        since_ns = self.timers.clear_sent_ns
+        if since_ns is None or t.now - since_ns > _RETRY_RESET_FACTOR * self.cfg.control.fault_retry_s * NS_PER_S:
+            self.timers.clears = 0
+
+    def _do_pick_hold(self, t: _Tick) -> None:
+        self.hold_mm = self._hold_lengths(t.measured)
+
+    def _do_hold(self, t: _Tick) -> None:
+        if self.hold_mm is None:
+            self.hold_mm = self._hold_lengths(t.measured)
+        if self.hold_mm is not None:
+            self.controller.hold(self.hold_mm)
+            t.target = self.hold_mm
+
+    def _do_enable(self, t: _Tick) -> None:
+        if _due(self.timers.enable_sent_ns, t.now, self.cfg.control.enable_timeout_s * NS_PER_S):
+            t.controls.extend((self.nodes[i], Action.ENABLE) for i, s in enumerate(t.legs) if s == FirmwareState.IDLE)
+            self.timers.enable_sent_ns = t.now
+
+    def _do_restart(self, t: _Tick) -> None:
+        assert t.est is not None  # the row's condition: the pose is known
+        self.limiter.reset(t.est.alpha_rad, t.est.beta_rad)
+        self.controller.reset(t.measured)
+        if self.feedforward is not None:
+            self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
+        self._wanted_change = None
+        self._rate_target = None
+
+    def _do_track(self, t: _Tick) -> None:
+        t.target = self._track(t.now, t.dt, t.est, t.inp)
+
+    def _do_neutral(self, t: _Tick) -> None:
+        t.target = t.neutral_legs_mm
+
+    def _toward_neutral(self, t: _Tick) -> tuple[float, float, float] | None:
+        """The stop's step toward neutral, taken while all actuators are ENABLED or HOLDING, the pose is known and
+        less than 0.6 ``stop_timeout_s`` has passed: its targets, or None once neutral is reached (or no step)."""
+        est = t.est
+        if est is None or t.stop_elapsed_ns >= 0.6 * self.cfg.control.stop_timeout_s * NS_PER_S:
             return None
-        if now - self.timers.disable_sent_ns >= _REPEAT_NS:
-            controls.append((GROUP_NODE, Action.DISABLE))
-            self.timers.disable_sent_ns = now
+        if not all(s in (FirmwareState.ENABLED, FirmwareState.HOLDING) for s in t.legs):
+            return None
+        lim = self.limiter.update(0.0, 0.0, t.dt)
+        out = self._control(lim, (0.0, 0.0), est, t.dt)
+        if math.hypot(est.alpha_rad, est.beta_rad) > _NEUTRAL_DONE_RAD or math.hypot(lim.alpha_rad, lim.beta_rad) > 1e-6:
+            return out.legs_mm
         return None
 
     # ------------------------------------------------------------------ status
@@ -623,6 +641,80 @@ class ControlCore:
             legs_measured_mm=None if fb[0] is None or fb[1] is None or fb[2] is None else (measured[0], measured[1], measured[2]),
             forces_n=None if fb[0] is None or fb[1] is None or fb[2] is None else (fb[0].force_n, fb[1].force_n, fb[2].force_n),
         )
+
+
+class _Tick:
+    """One tick's facts for the table's conditions (``tvc.control.modes.Facts``) and what its actions send."""
+
+    __slots__ = (
+        "_neutral_mm", "_neutral_taken", "clear_requested", "controls", "core", "dt", "est", "fault_action", "faults",
+        "inp", "measured", "now", "pose_known", "stop_requested", "target",
+    )  # fmt: skip
+
+    def __init__(
+        self,
+        core: ControlCore,
+        now: int,
+        dt: float,
+        est: Estimate | None,
+        measured: tuple[float, float, float],
+        faults: list[Fault],
+        inp: TickInput,
+    ) -> None:
+        self.core = core
+        self.now = now
+        self.dt = dt
+        self.est = est
+        self.measured = measured
+        self.faults = faults
+        self.inp = inp
+        self.stop_requested = inp.requests.stop
+        self.clear_requested = inp.requests.clear
+        self.fault_action = core._action_for(faults) if faults else None
+        self.pose_known = est is not None
+        self.controls: list[tuple[int, Action]] = []
+        self.target: tuple[float, float, float] | None = None
+        self._neutral_taken = False
+        self._neutral_mm: tuple[float, float, float] | None = None
+
+    @property
+    def estop_latched(self) -> bool:
+        return self.core.estop_latched  # live: a clear unlatches it within the tick
+
+    @property
+    def heard(self) -> bool:
+        fb, hb = self.inp.feedback, self.inp.heartbeat
+        return all(f is not None for f in fb) and all(h is not None for h in hb)
+
+    @property
+    def silent(self) -> bool:
+        return any(f.kind == FaultKind.SILENT for f in self.faults)
+
+    @property
+    def legs(self) -> tuple[FirmwareState | None, FirmwareState | None, FirmwareState | None]:
+        fb = self.inp.feedback
+        return (fb[0].state if fb[0] else None, fb[1].state if fb[1] else None, fb[2].state if fb[2] else None)
+
+    @property
+    def stop_elapsed_ns(self) -> int:
+        since_ns = self.core.timers.stop_since_ns
+        return 0 if since_ns is None else self.now - since_ns
+
+    @property
+    def stop_timed_out(self) -> bool:
+        return self.stop_elapsed_ns >= self.core.cfg.control.stop_timeout_s * NS_PER_S
+
+    @property
+    def neutral_pending(self) -> bool:
+        return self.neutral_legs_mm is not None
+
+    @property
+    def neutral_legs_mm(self) -> tuple[float, float, float] | None:
+        """The stop's step toward neutral (``ControlCore._toward_neutral``), taken once in a tick."""
+        if not self._neutral_taken:
+            self._neutral_taken = True
+            self._neutral_mm = self.core._toward_neutral(self)
+        return self._neutral_mm
 
 
 class _Views(Generic[_In, _View]):
