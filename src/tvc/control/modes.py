@@ -89,7 +89,8 @@ IDLE = When("idle", "an actuator IDLE", lambda f: FirmwareState.IDLE in f.legs)
 READY = When("ready", "all ENABLED or HOLDING, the pose known", lambda f: f.pose_known and all(s in _ON for s in f.legs))
 NEUTRAL_PENDING = When(
     "neutral_pending",
-    "all ENABLED or HOLDING, the pose known, less than 0.6 `stop_timeout_s`: a step toward neutral, not reaching it",
+    "all ENABLED or HOLDING, the pose known, less than 0.6 `stop_timeout_s` passed: this tick's step toward neutral "
+    "(taken) does not reach it (0.2°)",
     lambda f: f.neutral_pending,
 )
 LEGS_OFF = When(
@@ -227,7 +228,7 @@ def markdown(table: tuple[Row, ...] = TABLE) -> str:
     for r in table:
         state = r.state.value if r.state is not last else ""
         nxt = f"{r.next.value}" + (" (stays)" if r.next is r.state else "")
-        does = "; ".join(d.value for d in r.does) or "nothing"
+        does = "; ".join(d.value for d in r.does) or "—"
         lines.append(f"| {state} | {r.when.text} | {nxt} | {does} |")
         last = r.state
     return "\n".join([*lines, "", END])

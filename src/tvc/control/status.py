@@ -23,7 +23,7 @@ from tvc.protocol.codec import FirmwareState
 
 
 class ServiceState(enum.Enum):
-    """The driver's state machine; its table is in docs/driver.md."""
+    """The driver's state machine; its table is ``tvc.control.modes.TABLE`` (rendered in docs/driver.md)."""
 
     WAITING = "waiting"
     ENABLING = "enabling"
