@@ -68,6 +68,8 @@ class When:
     holds: Callable[[Facts], bool]
 
 
+# an enum member's lookup through its class costs a third of a microsecond: the predicates read these
+_DISABLE, _HOLD, _IDLE = FaultAction.DISABLE, FaultAction.HOLD, FirmwareState.IDLE
 _ON = (FirmwareState.ENABLED, FirmwareState.HOLDING)
 _OFF = (FirmwareState.IDLE, FirmwareState.FAULT, FirmwareState.ESTOP, None)
 
@@ -85,7 +87,7 @@ FAULT_DISABLES = When(
 FAULT_HOLDS = When(
     "fault_holds", "an active fault whose action is hold, none disable", lambda f: f.fault_action is FaultAction.HOLD
 )
-IDLE = When("idle", "an actuator IDLE", lambda f: FirmwareState.IDLE in f.legs)
+IDLE = When("idle", "an actuator IDLE", lambda f: _IDLE in f.legs)
 READY = When("ready", "all ENABLED or HOLDING, the pose known", lambda f: f.pose_known and all(s in _ON for s in f.legs))
 NEUTRAL_PENDING = When(
     "neutral_pending",
@@ -123,6 +125,8 @@ class Do(enum.Enum):
 
 @dataclass(frozen=True)
 class Row:
+    """In ``state``, when the condition holds: do the actions, in order, and go to ``next``."""
+
     state: ServiceState
     when: When
     next: ServiceState
@@ -178,6 +182,7 @@ TABLE: tuple[Row, ...] = (
 # fmt: on
 
 _C = TypeVar("_C", bound=Facts)
+_STATES = len(ServiceState)  # a tick passes through each state at most once
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,18 +200,20 @@ class Modes(Generic[_C]):
         missing = [d.name for d in Do if d not in actions]
         if missing:
             raise ValueError(f"actions without an implementation: {', '.join(missing)}")
-        self.rows: dict[ServiceState, tuple[_Bound[_C], ...]] = {}
+        # keyed by the state's name: an enum member hashes in Python (Enum.__hash__), its name's hash is cached
+        self.rows: dict[str, tuple[_Bound[_C], ...]] = {}
         for r in table:
             bound = _Bound(r, r.when.holds, r.next, tuple(actions[d] for d in r.does))
-            self.rows[r.state] = (*self.rows.get(r.state, ()), bound)
+            self.rows[r.state._name_] = (*self.rows.get(r.state._name_, ()), bound)
 
     def step(self, state: ServiceState, facts: _C) -> tuple[ServiceState, tuple[Row, ...]]:
         """The state this tick ends in and the rows taken on the way (their actions done, in order)."""
         taken: list[Row] = []
-        for _ in range(len(ServiceState)):
-            rows = self.rows.get(state)
-            if rows is None:
-                raise LookupError(f"the service state {state!r} has no rows")
+        for _ in range(_STATES):
+            try:
+                rows = self.rows[state._name_]
+            except (AttributeError, KeyError):  # not a ServiceState, or one the table lacks
+                raise LookupError(f"the service state {state!r} has no rows") from None
             for b in rows:
                 if b.holds(facts):
                     break

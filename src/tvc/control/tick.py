@@ -508,7 +508,7 @@ class ControlCore:
         self.timers.stop_since_ns = t.now
 
     def _do_clear(self, t: _Tick) -> None:
-        self.estop_latched = False
+        self.estop_latched = t.estop_latched = False
         t.controls.append((GROUP_NODE, Action.CLEAR_FAULT))
         self._clear_sent(t.now)
 
@@ -647,8 +647,8 @@ class _Tick:
     """One tick's facts for the table's conditions (``tvc.control.modes.Facts``) and what its actions send."""
 
     __slots__ = (
-        "_neutral_mm", "_neutral_taken", "clear_requested", "controls", "core", "dt", "est", "fault_action", "faults",
-        "inp", "measured", "now", "pose_known", "stop_requested", "target",
+        "_neutral_mm", "_neutral_taken", "clear_requested", "controls", "core", "dt", "est", "estop_latched",
+        "fault_action", "faults", "inp", "measured", "now", "pose_known", "stop_requested", "target",
     )  # fmt: skip
 
     def __init__(
@@ -670,16 +670,13 @@ class _Tick:
         self.inp = inp
         self.stop_requested = inp.requests.stop
         self.clear_requested = inp.requests.clear
+        self.estop_latched = core.estop_latched  # a clear (ControlCore._do_clear) unlatches both
         self.fault_action = core._action_for(faults) if faults else None
         self.pose_known = est is not None
         self.controls: list[tuple[int, Action]] = []
         self.target: tuple[float, float, float] | None = None
         self._neutral_taken = False
         self._neutral_mm: tuple[float, float, float] | None = None
-
-    @property
-    def estop_latched(self) -> bool:
-        return self.core.estop_latched  # live: a clear unlatches it within the tick
 
     @property
     def heard(self) -> bool:
