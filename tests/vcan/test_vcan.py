@@ -54,15 +54,19 @@ def test_kernel_side_filters(vcan):
 
 
 def test_candump_sees_the_traffic(vcan):
-    dump = subprocess.Popen(["candump", "-L", vcan], stdout=subprocess.PIPE, text=True)
+    """Two frames, one from cansend and one from python-can, sent again until candump (listening for those two
+    ids, through kernel filters) has heard two frames and exits."""
+    dump = subprocess.Popen(["candump", "-L", "-n", "2", f"{vcan},123:7FF,456:7FF"], stdout=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.5)
-        subprocess.run(["cansend", vcan, "123#DEADBEEF"], check=True)
         with can.Bus(interface="socketcan", channel=vcan) as tx:
-            tx.send(can.Message(arbitration_id=0x456, data=b"\x01\x02", is_extended_id=False))
-        time.sleep(0.5)
+            end = time.monotonic() + 30
+            while dump.poll() is None and time.monotonic() < end:
+                subprocess.run(["cansend", vcan, "123#DEADBEEF"], check=True)
+                tx.send(can.Message(arbitration_id=0x456, data=b"\x01\x02", is_extended_id=False))
+                time.sleep(0.1)
     finally:
-        dump.terminate()
+        if dump.poll() is None:
+            dump.terminate()
     out = dump.communicate(timeout=5)[0]
     assert f"{vcan} 123#DEADBEEF" in out
     assert f"{vcan} 456#0102" in out
