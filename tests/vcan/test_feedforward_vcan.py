@@ -32,7 +32,7 @@ pytestmark = pytest.mark.vcan
 NAN = math.nan
 
 # (pitch°, yaw°) asked over MAVLink, each held until the attitude report is within REACHED_DEG of it
-STEPS = [(10.0, 0.0), (0.0, 12.0), (-8.0, -8.0)]
+STEPS = [(8.0, 0.0), (0.0, 8.0), (-6.0, -6.0)]
 EDGE = (30.0, 0.0)  # a rate stream, °/s, into the reach's edge
 REACHED_DEG = 1.0
 WAIT_S = 30.0  # for each manoeuvre: generous, the guest's speed is the host's

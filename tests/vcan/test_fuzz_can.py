@@ -114,7 +114,10 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
     report = {}
     try:
         assert wait_state(run_log, "active", 0, 60), run_log.read_text()[-2000:]
-        time.sleep(0.5)
+        end = time.monotonic() + 10.0  # real feedback to replay
+        while len(fuzzer.feedback) < 6 and time.monotonic() < end:
+            time.sleep(0.02)
+        assert len(fuzzer.feedback) >= 6
         n_states = len(events(run_log, "state"))
 
         # 1. junk, unknown nodes' heartbeats, replayed frames and stale counters: rejected, nothing moves
@@ -124,7 +127,7 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
             real = fuzzer.feedback[-6:]
             fuzzer.send(real + [fuzz.stale(f) for f in real])
             time.sleep(0.05)
-        time.sleep(0.5)
+        time.sleep(0.5)  # more than the feedback timeout: a fault the junk caused would show by now
         report["junk_s"] = round(time.monotonic() - t0, 2)
         faults = [(e["kind"], e.get("leg"), e["detail"]) for e in events(run_log, "fault")]
         # none of it is a fault; only "silent" can show: the guest's one CPU runs the fuzzer, the simulator and the

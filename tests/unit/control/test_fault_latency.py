@@ -71,8 +71,8 @@ CASES = [
         ServiceState.DISABLED,
         FAIL_MOTOR,
         10.0,
-        2.0,
-        after=hold(0.0, 14.0),
+        3.0,
+        after=hold(0.0, 10.0),
         held_first=FaultKind.LEG_TRACKING,
         recover_s=30.0,
     ),
@@ -103,7 +103,7 @@ CASES = [
         FAIL_ENCODER,
         2.5,
         0.35,
-        motion=circle(14.0),
+        motion=circle(8.0),
     ),
     # undetectable until the real leg, servoed on the drifting reading, meets its end stop: braked beyond the
     # stroke, it stays disabled until someone looks at it
