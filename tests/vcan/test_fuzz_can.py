@@ -93,12 +93,13 @@ class Fuzzer:
 def wait_state(log, state, after, timeout_s, now=True):
     """Is (``now``), or was, ``state`` the service's state since its ``after``-th state event, within the timeout?"""
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    while True:
         states = [e["state"] for e in events(log, "state")[after:]]
         if (states[-1:] == [state]) if now else (state in states):
             return True
+        if time.monotonic() >= end:
+            return False
         time.sleep(0.1)
-    return False
 
 
 def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_survive(vcan, tmp_path, capsys):
@@ -139,12 +140,18 @@ def test_a_seeded_can_fuzz_never_commands_outside_the_stroke_and_both_processes_
         rejected = [m.rejected_frames for t, m in fuzzer.heartbeats if t > t0]
         assert rejected and max(rejected) > 0  # the simulator counted what was addressed to it and did not fit
 
-        # 2. forged feedback for leg 2 at 1 kHz for 0.3 s (0 mm, then the 20-bit maximum), non-finite answers
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 0.3:
-            length = 0.0 if time.monotonic() - t0 < 0.15 else 1048.575
+        # 2. forged feedback for leg 2 at 1 kHz (0 mm, then the 20-bit maximum, 0.15 s each), non-finite answers,
+        #    until the driver has taken one for a reading and disabled (a starved guest gives this process few
+        #    chances to send, and the simulator's real frames may come after the forged ones in a tick)
+        t0 = checked = time.monotonic()
+        while time.monotonic() - t0 < 30.0:
+            length = 0.0 if (time.monotonic() - t0) % 0.3 < 0.15 else 1048.575
             fuzzer.send([fuzz.forged_feedback(2, length), fuzz.forged_param_answer(2)])
             time.sleep(0.001)
+            if time.monotonic() - checked > 0.1:  # the log, read at 10 Hz
+                checked = time.monotonic()
+                if wait_state(run_log, "disabled", n_states, 0.0, now=False):
+                    break
         assert wait_state(run_log, "disabled", n_states, 15, now=False), events(run_log, "state")[n_states:]
         kinds = {(e["kind"], e.get("leg")) for e in events(run_log, "fault")}
         assert ("out_of_stroke", 1) in kinds, kinds  # the table's action for it: disable

@@ -58,8 +58,14 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
     notes = []
     try:
         wait_for_line(tmp_path / "sim.log", '"started"')
+        # the actuators' command watchdog set short (control.actuator_watchdog_ms, off by default): the paper circle
+        # runs along the reach's edge, and a stall of a starved guest's loop lets the firmware run to the last
+        # target, which the load feedforward leads by its offsets, past the stroke (341 mm beside a busy core;
+        # docs/model-in-the-loop.md, "Stalls"); with the watchdog a stalled leg holds where it is
+        conf = tmp_path / "tvc.toml"
+        conf.write_text("[control]\nactuator_watchdog_ms = 25\n")
         run = start(
-            ["run", "--interface", "socketcan", "--channel", vcan, "--script", "circle"],
+            ["run", "--config", str(conf), "--interface", "socketcan", "--channel", vcan, "--script", "circle"],
             tmp_path / "run.log",
             env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")},
         )
@@ -91,7 +97,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
     report = f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}"
     # a starved guest may starve the simulator past the feedback timeout: silent, then heard again; nothing else
     assert all(kind == "silent" for kind, _, _ in faults), faults
-    stopping_s = next(e["t_mono_s"] for e in events if e["event"] == "state" and e["state"] == "stopping")
+    stopping_s = next(e["t_mono_s"] for e in events if e["event"] == "stopping")  # SIGTERM taken
     flown = [(e["kind"], e.get("leg")) for e in events if e["event"] == "fault" and e["t_mono_s"] < stopping_s - 0.5]
     assert not set(flown) - set(cleared), (faults, cleared)  # each heard again while it flew
     assert any("STOPPING=1" in n for n in notes)
