@@ -24,7 +24,7 @@ from tvc.protocol.codec import Codec, SimLoad, SimLoadQuantity
 
 pytestmark = pytest.mark.vcan
 ROPE_N = 30.0  # the demo's rope
-WAIT_S = 60.0  # for each step: generous, the monitor's rate is what the guest's slack leaves it
+WAIT_S = 90.0  # for each step: generous, the monitor's rate is what the guest's slack leaves it (39 s seen)
 
 
 def events(path):

@@ -68,6 +68,7 @@ FOUND_S = {
     "drift": 10.0,  # 1.07 s, 2.5 s
     "interface_down": 5.0,  # 0.11 s, 1 s
 }
+FLAG_AFTER_S = 10.0  # the MAVLink flag after the bound: its report read by this process, which a busy host starves
 RECOVER_S = 30.0  # back to active: a jam's CLEAR_FAULT comes every 2 s; a starved guest's process start takes seconds
 
 
@@ -413,7 +414,8 @@ def fault_case(h, name, node, mode, value, kind, state, flag, found_s, motion=("
         w.mode = after  # e.g. a jammed leg must be asked to move before anything shows
     t_fault = log.first(t0, lambda e: e.get("event") == "fault" and e.get("kind") == kind and e.get("leg") == node - 1, found_s)
     t_state = first_state(h, t0, state, kind, found_s)
-    t_flag = w.first_flag(t0, flag, found_s) if flag else None
+    # the flag comes in the next 10 Hz attitude report, read by this process's autopilot thread: as late as it is
+    t_flag = w.first_flag(t0, flag, found_s + FLAG_AFTER_S) if flag else None
     cansend(h, simfault(node, 0))
     w.mode = ("hold", 5.0, 5.0)
     row = {"fault": name, "behaviour": state, "log_event": t_fault, "state": t_state, "mavlink_flag": t_flag, "found": found_s}
@@ -703,7 +705,7 @@ def test_the_interface_goes_down_and_comes_back(hil):
     try:
         t_fault = log.first(t0, lambda e: e.get("event") == "fault" and e.get("kind") == "bus_error", found_s)
         t_state = first_state(hil, t0, "hold", "bus_error", found_s)
-        t_flag = w.first_flag(t0, COMMS, found_s)
+        t_flag = w.first_flag(t0, COMMS, found_s + FLAG_AFTER_S)
         holding = w.wait_state("hold", found_s)  # while it is down
     finally:
         subprocess.run(["ip", "link", "set", hil["vcan"], "up"], check=True)
@@ -790,7 +792,7 @@ def test_sigkill_then_restart_from_the_measured_position(hil):
     with w.lock:
         w.states.clear()  # only what the restarted service says counts
     start_run(hil)
-    assert w.wait_state("active", 60), hil["log"].tail()
+    assert w.wait_state("active", 120), hil["log"].tail()  # a process start in a starved guest: 30 s seen
     with w.lock:
         first = next(s for t, s in w.states if s.get("state") == "active" and s.get("legs_target_mm"))
     jump = max(abs(a - b - d) for a, b, d in zip(first["legs_target_mm"], first["legs_measured_mm"], offsets(first)))

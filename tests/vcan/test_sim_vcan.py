@@ -127,9 +127,17 @@ def test_two_processes_exchange_the_whole_protocol(vcan, sim_process):
     def refused(msgs):
         return [(m.status, m.value) for m in msgs if isinstance(m, ParamAnswer) and m.param == ParamId.KP]
 
-    def tripped(msgs):  # no targets: the watchdogs trip, and the refusals are answered
+    def holding_feedback(msgs):
+        return {m.node for m in msgs if isinstance(m, Feedback) and m.state == FirmwareState.HOLDING}
+
+    def tripped(msgs):  # no targets: the watchdogs trip (heartbeats and feedback say so), the refusals are answered
         hb = heartbeats(msgs)
-        return all_in(FirmwareState.HOLDING)(msgs) and ErrorFlag.TARGET_OUT_OF_STROKE in hb[1].error_flags and refused(msgs)
+        return (
+            all_in(FirmwareState.HOLDING)(msgs)
+            and {1, 3} <= holding_feedback(msgs)
+            and ErrorFlag.TARGET_OUT_OF_STROKE in hb[1].error_flags
+            and refused(msgs)
+        )
 
     msgs = c.collect(10, tripped)
     assert tripped(msgs), states(msgs)
