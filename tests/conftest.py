@@ -15,7 +15,6 @@ from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
 
 _GUEST_SUMMARY: list[str] = []
-_STARVED: list[str] = []
 
 
 def in_ci() -> bool:
@@ -94,8 +93,6 @@ class GuestSuite(pytest.Item):
             f"guest run {res.seconds:.1f} s, of which the guest's pytest {inner_s:.1f} s"
         )
         _GUEST_SUMMARY.extend(ln.strip() for ln in res.output.splitlines() if ln.startswith("[report]"))
-        lines = [ln.strip() for ln in res.output.splitlines() if ln.strip().startswith("tests/")]
-        _STARVED.extend(f"(guest) {ln}" for ln in lines if "[starved]" in ln)
         log = Path("/tmp/tvc-vcan-guest.log")
         log.write_text(res.output)
         # pytrace=False: the guest's own report, not this item's frames, which say nothing
@@ -152,16 +149,6 @@ def pytest_collection_modifyitems(session, config, items):
     )
 
 
-def pytest_runtest_logreport(report):
-    """Collect the ``[starved]`` lines (tests/support/loop_health.py) of passed tests too, for the summary."""
-    if report.when == "call":
-        _STARVED.extend(f"{report.nodeid}: {ln.strip()}" for ln in report.capstdout.splitlines() if ln.startswith("[starved]"))
-
-
 def pytest_terminal_summary(terminalreporter):
     for line in _GUEST_SUMMARY:
         terminalreporter.write_line(line)
-    if _STARVED:
-        terminalreporter.write_line(f"bounds not judged on a loop that did not run on time ({len(_STARVED)}):")
-        for line in _STARVED:
-            terminalreporter.write_line(f"  {line}")

@@ -100,6 +100,10 @@ class RunningService:
     """`tvc run --with-sim` built in this process from config overrides, its loop in a thread (a context manager)."""
 
     def __init__(self, tmp_path, overrides: dict, script_name: str | None = None):
+        """The recording and the MAVLink state go below ``tmp_path`` unless ``overrides`` say where (the
+        defaults, ``recordings`` and ``state``, are relative: the checkout, were they left)."""
+        overrides.setdefault("telemetry", {}).setdefault("record_dir", str(tmp_path / "rec"))
+        overrides.setdefault("mavlink", {}).setdefault("state_dir", str(tmp_path / "state"))
         self.overrides = overrides
         self.script_name = script_name
         self.log_file = open(tmp_path / "tvc.log", "a")
