@@ -8,8 +8,9 @@ import jsonschema
 from mcap.reader import make_reader
 
 from firmware_sim.plant import ExtraLoads
-from tests.support.loop_health import Mark, Window, assert_never_held, starved
+from tests.support.loop_health import Mark, assert_never_held
 from tests.support.response import duct_rig
+from tests.support.waits import until
 from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.io.log import EventLog
 from tvc.io.recorder import McapRecorder
@@ -66,10 +67,9 @@ def test_loads_and_a_fouling_event_read_back_from_an_mcap_file(tmp_path):
 
 def test_the_service_estimates_after_the_ticks_work_at_most_at_50_hz(tmp_path, capsys):
     """`tvc run --with-sim --script demo` in this process: the load monitor runs in the loop's thread after each
-    tick's measured work, in the slack before the next deadline, at 50 Hz at most. Its rate and the loop's late
-    ticks in wall time are the host's: `tests/bench/run.py --service` measures them (docs/benchmarks.md)."""
-    import time
-
+    tick's measured work, in the slack before the next deadline, one estimate every four ticks at most. Its rate
+    (50 Hz) is the virtual-time test's (above); its rate and the loop's late ticks in wall time are the host's:
+    `tests/bench/run.py --service` measures them (docs/benchmarks.md)."""
     from tests.support.rig import RunningService
 
     overrides = {
@@ -78,22 +78,18 @@ def test_the_service_estimates_after_the_ticks_work_at_most_at_50_hz(tmp_path, c
         "control": {"load_monitor": True},
     }
     with RunningService(tmp_path, overrides, script_name="demo") as run:
-        start_ns, mark = time.monotonic_ns(), Mark.of(run.service.stats)
-        time.sleep(6.0)
         stats = run.service.stats
-        assert_never_held(stats, start_ns)
-        window = Window.since(mark, stats)
+        start = Mark.of(stats)
+        assert until(lambda: stats.loads_records >= 25, 60.0), stats.loads_records  # made, whatever the host's speed
+        assert_never_held(stats, start)
         ticks, late, estimates = stats.ticks, stats.late_ticks, stats.loads_records
         deferred, work_us, loads_ms = stats.loads_deferred, stats.max_tick_work_ns / 1e3, stats.max_loads_work_ns / 1e6
     with capsys.disabled():
         print(
-            f"\n[report] service 6 s: {ticks} ticks, {late} late, {estimates} load records "
+            f"\n[report] service: {ticks} ticks, {late} late, {estimates} load records "
             f"({deferred} halves put off to the next tick's slack), longest half {loads_ms:.2f} ms, "
             f"longest tick work {work_us:.0f} µs"
         )
-    # active after about a second: one estimate every 4 ticks at most (two halves, each in a tick's slack), and the
-    # monitor gets the slack it needs for a quarter of that rate even on a CI host that makes a third of the ticks late
-    # (a starved loop, tests/support/loop_health.py: some estimates, every four ticks at most)
-    if not window.on_time:
-        starved(f"at least {0.25 * 50 * 4.5:.0f} load estimates in 6 s (judged: 10; {estimates} made)", window)
-    assert (0.25 * 50 * 4.5 if window.on_time else 10) <= estimates <= ticks / 4 + 1
+    # two halves, each in a tick's slack after the tick's work: one estimate every four ticks at most (the monitor
+    # is fed from the first tick; it estimates once active)
+    assert estimates <= ticks / 4 + 1

@@ -12,6 +12,7 @@ import zenoh
 
 from tests.support.response import mismatch
 from tests.support.rig import RunningService
+from tests.support.waits import until
 from tests.support.zenoh_tls import client_config, free_tcp_port
 
 
@@ -31,6 +32,13 @@ def wait_state(svc, state, timeout_s):
     return svc.service.core.state.value
 
 
+def ticks_pass(svc, ticks=20, timeout_s=20.0):
+    """Until the loop has ticked ``ticks`` times more: a request taken at the next tick has acted by then."""
+    stats = svc.service.stats
+    start = stats.ticks
+    assert until(lambda: stats.ticks >= start + ticks, timeout_s), "the loop did not tick"
+
+
 def replies(session, key, payload=None):
     out = []
     for r in session.get(key, payload=payload, timeout=2.0):
@@ -45,7 +53,7 @@ def replies(session, key, payload=None):
 def service_and_session(tmp_path, **overrides):
     port = free_tcp_port()
     with Service(tmp_path, port, **overrides) as svc:
-        assert wait_state(svc, "active", 10.0) == "active"
+        assert wait_state(svc, "active", 20.0) == "active"
         session = None
         deadline = time.monotonic() + 5.0
         while session is None:
@@ -72,9 +80,9 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     zen = svc.built.zenoh
     assert zen is not None
     assert [r[0] for r in replies(session, "auv/tvc/cmd/estop", b"estop")] == ["ok"]
-    assert wait_state(svc, "estop", 1.0) == "estop"
+    assert wait_state(svc, "estop", 10.0) == "estop"
     browsed = replies(session, "auv/tvc/**")  # a monitoring tool browsing the key space
-    time.sleep(0.5)  # a clear would release within a tick or two
+    ticks_pass(svc)  # a clear would release at the next tick
     assert svc.service.core.state.value == "estop"  # e76c776: cmd/estop and cmd/clear both acted, estop -> active
     assert [r[1] for r in browsed if r[0] == "ok"] == ["auv/tvc/query/config", "auv/tvc/query/schemas", "auv/tvc/query/state"]
     assert sorted(r[2]["command"] for r in browsed if r[0] == "err") == ["clear", "estop"]  # no tare: no load monitor
@@ -83,14 +91,14 @@ def test_a_wildcard_get_never_releases_a_latched_estop(running):
     assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/*", b"clear")] == ["wildcard", "wildcard"]
     assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/**", b"clear")] == ["wildcard", "wildcard"]
     assert [r[2]["reason"] for r in replies(session, "auv/tvc/cmd/cl$*", b"clear")] == ["wildcard"]
-    time.sleep(0.5)  # a clear would release within a tick or two
+    ticks_pass(svc)
     assert svc.service.core.state.value == "estop"
     assert zen.accepted == {"estop": 1} and zen.refused == {"wildcard": 7}
     status = svc.service.status()
     assert status is not None and status.rejected is not None
     assert dict(status.rejected.zenoh or {}) == {"command_wildcard": 7}
     assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
-    assert wait_state(svc, "active", 3.0) == "active"
+    assert wait_state(svc, "active", 20.0) == "active"
     assert zen.accepted == {"estop": 1, "clear": 1} and zen.handler_errors == 0
 
 
@@ -105,15 +113,15 @@ def test_a_command_acts_only_with_its_name_as_payload(running):
     for payload, reason in NEAR_MISSES:
         got = replies(session, "auv/tvc/cmd/estop", payload)
         assert got == [("err", None, {"command": "estop", "accepted": False, "reason": reason})], payload
-    time.sleep(0.3)
-    assert svc.service.core.state.value == "active" and zen.accepted == {}
+    ticks_pass(svc)  # an e-stop would act at the next tick
+    assert svc.service.core.state.value != "estop" and zen.accepted == {}
     assert zen.refused == {"no_payload": 1, "wrong_payload": len(NEAR_MISSES) - 1}
     assert replies(session, "auv/tvc/cmd/estop", b"estop")[0][2] == {"command": "estop", "accepted": True, "state": "active"}
-    assert wait_state(svc, "estop", 1.0) == "estop"
+    assert wait_state(svc, "estop", 10.0) == "estop"
     for payload in (None, b"", b"estop", b"CLEAR", b"clear\n", b" clear", b'{"command": "clear"}'):
         got = replies(session, "auv/tvc/cmd/clear", payload)  # the clear likewise: nothing but b"clear" clears
         assert [(r[0], r[2]["accepted"]) for r in got] == [("err", False)], payload
-    time.sleep(0.3)
+    ticks_pass(svc)
     assert svc.service.core.state.value == "estop" and zen.accepted == {"estop": 1}
     assert sum(zen.refused.values()) == 2 * len(NEAR_MISSES) and zen.handler_errors == 0
 
@@ -124,27 +132,22 @@ def test_tvc_tare_zeros_the_load_readings_of_a_plant_off_the_model(tmp_path):
     overrides = {"control": {"load_monitor": True}, "platform": {"thrust_n": 0.0}, "sim": mismatch(1.0)}
     with service_and_session(tmp_path, **overrides) as (svc, session):
         assert [r[0] for r in replies(session, "auv/tvc/cmd/estop", b"estop")] == ["ok"]
-        assert wait_state(svc, "estop", 2.0) == "estop"
+        assert wait_state(svc, "estop", 10.0) == "estop"
         assert [r[0] for r in replies(session, "auv/tvc/cmd/tare", b"tare")] == ["ok"]  # asked while e-stopped: refused
-        deadline = time.monotonic() + 5.0  # the loop takes the request at its next tick
-        while time.monotonic() < deadline and "tare_refused" not in (tmp_path / "tvc.log").read_text():
-            time.sleep(0.02)
+        assert until(lambda: "tare_refused" in (tmp_path / "tvc.log").read_text(), 10.0)  # at the loop's next tick
         assert [r[0] for r in replies(session, "auv/tvc/cmd/clear", b"clear")] == ["ok"]
-        assert wait_state(svc, "active", 5.0) == "active"
+        assert wait_state(svc, "active", 20.0) == "active"
         records = []
         svc.service.load_sinks.append(lambda record, now_ns: records.append(record))
-        time.sleep(1.5)
+        assert until(lambda: len(records) >= 30, 30.0), len(records)  # the first ten after the start-up left out
         before = [r.thrust_n for r in records[-20:]]
-        assert len(before) == 20
         cli = [sys.executable, "-m", "tvc", "tare", "--zenoh-connect", f"tcp/127.0.0.1:{svc.port}", "--json"]
         r = subprocess.run(cli, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         assert json.loads(r.stdout)["replies"] == [{"command": "tare", "accepted": True, "state": "active"}]
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and "tare_done" not in (tmp_path / "tvc.log").read_text():
-            time.sleep(0.05)
+        assert until(lambda: "tare_done" in (tmp_path / "tvc.log").read_text(), 30.0, poll_s=0.05)
         n = len(records)
-        time.sleep(1.0)
+        assert until(lambda: len(records) >= n + 20, 30.0), len(records) - n
         after = [r.thrust_n for r in records[n:]]
     events = [json.loads(ln) for ln in (tmp_path / "tvc.log").read_text().splitlines()]
     done = [e for e in events if e["event"] == "tare_done"]

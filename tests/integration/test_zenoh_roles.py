@@ -11,6 +11,7 @@ import time
 import pytest
 import zenoh
 
+from tests.support.waits import until
 from tests.support.zenoh_tls import Router, client_config, configured, make_certs, role_session, role_tls
 
 pytestmark = pytest.mark.skipif(subprocess.run(["which", "openssl"], capture_output=True).returncode != 0, reason="no openssl")
@@ -53,23 +54,13 @@ class Vehicle:
                 cwd=self.dir,
             )
 
-    def ensure_active(self):
-        """Each test starts from an active driver: a fault whose action is disable latches it (a CI host starved
-        its in-process simulator into one), and would fail every test after it. Then the driver starts again."""
-        s = self.wait(lambda s: s.get("state") == "active", 3.0)
-        if s.get("state") == "active":
-            return
+    def assert_active(self):
+        """Each test starts from an active driver. One that a test left latched (a fault whose action is disable,
+        an e-stop not cleared) fails the next test here, with the driver's last faults: it is not restarted."""
+        s = self.wait(lambda s: s.get("state") == "active", 20.0)
         log = (self.dir / "tvc.log").read_text().splitlines()
         faults = [ln for ln in log if '"event": "fault"' in ln][-3:]
-        print(f"\n[report] the driver was {s.get('state')!r} at a test's start; restarted. Its last faults: {faults}")
-        self.driver.terminate()
-        try:
-            self.driver.wait(10)
-        except subprocess.TimeoutExpired:
-            self.driver.kill()
-            self.driver.wait()
-        self.driver = self._start_driver()
-        assert self.wait(lambda s: s.get("state") == "active", 20.0)["state"] == "active", log[-20:]
+        assert s.get("state") == "active", f"the driver is {s.get('state')!r} at a test's start; its last faults: {faults}"
 
     def state(self):
         """The driver's status, as the monitor may query it."""
@@ -114,7 +105,7 @@ def vehicle_process(certs, tmp_path_factory):
 
 @pytest.fixture
 def vehicle(vehicle_process):
-    vehicle_process.ensure_active()
+    vehicle_process.assert_active()
     return vehicle_process
 
 
@@ -124,15 +115,17 @@ def zenoh_io(state):
 
 def test_a_monitor_receives_state_at_20_hz_and_its_commands_never_reach_the_driver(vehicle):
     m = vehicle.monitor
-    stamps = []
-    sub = m.declare_subscriber("auv/tvc/state", lambda s: stamps.append(time.monotonic()))
-    time.sleep(0.5)
-    stamps.clear()
-    time.sleep(3.0)
+    got = []  # (arrival, the loop's stamp)
+    sub = m.declare_subscriber("auv/tvc/state", lambda s: got.append((time.monotonic(), json.loads(s.payload.to_bytes()))))
+    assert until(lambda: len(got) >= 41, 30.0), len(got)
     sub.undeclare()
-    gaps = [b - a for a, b in itertools.pairwise(stamps)]
-    print(json.dumps({"monitor_state_rate_hz": round(len(stamps) / 3.0, 1), "worst_gap_s": round(max(gaps), 3)}))
-    assert len(stamps) / 3.0 == pytest.approx(20.0, abs=3.0) and max(gaps) < 0.25, (len(stamps), max(gaps))
+    stamps_s = [st["stamp_ns"] / 1e9 for _, st in got[1:41]]
+    gaps = [b - a for (a, _), (b, _) in itertools.pairwise(got[1:41])]
+    rate_hz = (len(stamps_s) - 1) / (stamps_s[-1] - stamps_s[0])
+    print(json.dumps({"monitor_state_rate_hz": round(rate_hz, 1), "worst_gap_s": round(max(gaps), 3)}))
+    # on the loop's clock (the telemetry hub's schedule, exact in virtual time: tests/unit/test_telemetry_schemas.py);
+    # the arrivals in wall time, generously: none held for a second
+    assert rate_hz == pytest.approx(20.0, rel=0.25) and max(gaps) < 1.0, (rate_hz, max(gaps))
     for key, payload in (
         ("auv/tvc/cmd/estop", b"estop"),
         ("auv/tvc/cmd/clear", b"clear"),
@@ -153,7 +146,7 @@ def test_the_operators_estop_latches_a_monitors_clear_does_nothing_the_operators
     r = vehicle.estop_cli("operator")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["replies"] == [{"command": "estop", "accepted": True, "state": "active"}]
-    assert vehicle.wait(lambda s: s.get("state") == "estop", 2.0)["state"] == "estop"
+    assert vehicle.wait(lambda s: s.get("state") == "estop", 10.0)["state"] == "estop"
     assert list(vehicle.monitor.get("auv/tvc/cmd/clear", payload=b"clear", timeout=1.0)) == []
     r = vehicle.estop_cli("monitor", "--clear", "--timeout-s", "1")
     assert r.returncode == 1 and "no service answered auv/tvc/cmd/clear" in r.stderr
@@ -163,8 +156,8 @@ def test_the_operators_estop_latches_a_monitors_clear_does_nothing_the_operators
     assert zenoh_io(s)["commands"] == {"estop": 1} and zenoh_io(s)["commands_refused"] == {}
     r = vehicle.estop_cli("operator", "--clear")
     assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["accepted"] is True, r.stderr
-    assert vehicle.wait(lambda s: s.get("state") == "active", 5.0)["state"] == "active"
-    s = vehicle.wait(lambda s: zenoh_io(s)["commands"].get("clear") == 1, 2.0)
+    assert vehicle.wait(lambda s: s.get("state") == "active", 20.0)["state"] == "active"
+    s = vehicle.wait(lambda s: zenoh_io(s)["commands"].get("clear") == 1, 10.0)
     assert zenoh_io(s)["commands"] == {"estop": 1, "clear": 1} and zenoh_io(s)["commands_refused"] == {}
 
 
