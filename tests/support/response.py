@@ -11,6 +11,10 @@ from tests.support.rig import Rig
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
 
 SETTLE_AFTER_S = 0.25
+# the demo script's steps held ≥ 0.8 s, by their final value: from the circle's end (0°, 20°) to β +10°, to α -12°,
+# to (8°, -8°), and after the link loss (the driver at neutral) to (6°, 6°)
+DEMO_STEPS_DEG = [(0.0, 10.0), (-12.0, 0.0), (8.0, -8.0), (6.0, 6.0)]
+FINAL_NEUTRAL_DEG = (0.0, 0.0)  # and back to neutral at the end
 
 
 @dataclass(frozen=True)
