@@ -69,9 +69,9 @@ def test_demo_in_one_process(demo_in_one_process):
     assert "/tvc/loads" in summary["topics"] and summary["loads"]["estimates"] > 0  # the load monitor ran
 
 
-def test_review_finds_the_demo_s_steps_in_its_recording(demo_in_one_process):
+def test_review_finds_the_demo_s_steps_and_loads_in_its_recording(demo_in_one_process):
     """`tvc review` of the demo's recording (real time) finds the script's steps where they were flown and reports
-    their figures in its text, its JSON and a plot; the figures' values are the virtual-time flight's
+    their figures in its text, its JSON and a plot, and the loads likewise; the figures' values are the virtual-time flight's
     (tests/unit/control/test_demo_flight.py: overshoot and settling with the feedforward on and off)."""
     tmp_path, _, _ = demo_in_one_process
     files = sorted((tmp_path / "recordings").glob("*.mcap"))
@@ -80,7 +80,8 @@ def test_review_finds_the_demo_s_steps_in_its_recording(demo_in_one_process):
         [*TVC, "review", *map(str, files), "--json", "--plot", str(png)], capture_output=True, text=True, timeout=120
     )
     assert r.returncode == 0, r.stderr
-    sr = json.loads(r.stdout)["step_response"]
+    summary = json.loads(r.stdout)
+    sr = summary["step_response"]
     assert sr["setpoint_source"] == "/tvc/setpoints"
     assert sr["state_period_s"] == pytest.approx(0.05, rel=0.05)  # the recording's 20 Hz, on the loop's clock
     steps = sr["steps"]
@@ -99,6 +100,16 @@ def test_review_finds_the_demo_s_steps_in_its_recording(demo_in_one_process):
     text = subprocess.run([*TVC, "review", *map(str, files)], capture_output=True, text=True, timeout=120).stdout
     assert f"step responses: {len(steps)} " in text and text.count("overshoot ") == len(steps)
     assert (tmp_path / "review-steps.png").stat().st_size > 30_000
+    # the recorded loads (the load monitor on): summarized as the recording holds them and drawn into OUT-loads.png
+    loads = summary["loads"]
+    print(f"[report] recorded loads: {loads}")
+    assert loads["estimates"] == summary["topics"]["/tvc/loads"]["messages"] > 0
+    assert 0.0 < loads["rate_hz"] <= 52.0  # 50 Hz at most; below it where the host left the loop no slack
+    assert 100.0 < loads["thrust_n"]["mean"] < 210.0  # the propeller's 200 N, then 120 N
+    raised = {e["kind"] for e in summary["timeline"] if e["event"] == "fault"} & {"duct_fouling", "leg_friction"}
+    assert loads["findings"] == sorted(raised)
+    assert summary["plot_loads"] == str(tmp_path / "review-loads.png")
+    assert (tmp_path / "review-loads.png").stat().st_size > 50_000
 
 
 @pytest.mark.vcan
