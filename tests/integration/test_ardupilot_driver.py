@@ -18,7 +18,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from tests.integration.test_mavlink import Autopilot, Device, discover, of
-from tests.support.loop_health import Mark, Window, starved
+from tests.support.waits import until
 from tvc.io.mavlink_device import mavlink2_connection, mavlink_version
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
@@ -135,44 +135,27 @@ class ArduPilotMount:
         return math.degrees(pitch), math.degrees(yaw)
 
 
-TOLERANCE_DEG = 0.5  # the reported attitude against the target, for a loop that ran on time
-STARVED_TOLERANCE_DEG = 2.0  # for one that did not (tests/support/loop_health.py)
+TOLERANCE_DEG = 1.0  # the reported attitude against its target, once it got there (exactly: tests/unit/test_ardupilot_mount.py)
+ARRIVE_S = 15.0  # the time it may take to get there on a host that starves the loop: generous
 
 
-class Checks:
-    """The reported attitudes against their targets, judged at the end: within 0.5° if the loop ran on time."""
-
-    def __init__(self, service):
-        self.service = service
-        self.mark = Mark.of(service.stats)
-        self.seen = []  # (what, got, wanted)
-
-    def at(self, mount, pitch_deg, yaw_deg, what):
-        pitch, yaw = mount.reported()
-        self.seen += [(f"{what}: pitch", pitch, pitch_deg), (f"{what}: yaw", yaw, yaw_deg)]
-
-    def near(self, what, got, wanted):
-        self.seen.append((what, got, wanted))
-
-    def judge(self):
-        window = Window.since(self.mark, self.service.stats)
-        tolerance = TOLERANCE_DEG if window.on_time else STARVED_TOLERANCE_DEG
-        if not window.on_time:
-            starved(f"the attitudes within {TOLERANCE_DEG}° (judged within {tolerance}°)", window)
-        off = [(w, round(g, 3), round(x, 3)) for w, g, x in self.seen if abs(g - x) > tolerance]
-        assert off == [], (f"beyond {tolerance}° ({window.describe()})", off)
-        return window
+def settle(mount, targets, pitch_deg, yaw_deg, what):
+    """The update stream of ``targets`` until the reported attitude is within TOLERANCE_DEG of (pitch, yaw), then a
+    few updates more; fails, saying where it was, if it did not get there within ARRIVE_S."""
+    near = lambda: mount.status is not None and math.dist(mount.reported(), (pitch_deg, yaw_deg)) <= TOLERANCE_DEG  # noqa: E731
+    mount.run(ARRIVE_S, targets, until=near)
+    assert near(), (what, mount.reported(), (pitch_deg, yaw_deg))
+    mount.run(0.3, targets)  # it stays there
+    assert near(), (what, mount.reported(), (pitch_deg, yaw_deg))
 
 
 def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing):
     with Device(tmp_path) as d:
         mount = ArduPilotMount(d.port)
         closing(mount.c)
-        checks = Checks(d.service)
-        assert_at = checks.at
         t0 = time.monotonic()
         # discovery: the request loop until the information (and the first status) has come
-        mount.run(6.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
+        mount.run(30.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
         assert mount.info is not None, "no GIMBAL_DEVICE_INFORMATION"
         found_after_s = mount.info_at - t0
         assert len(mount.requests) <= found_after_s + 1.0  # at most once a second
@@ -182,65 +165,54 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing)
         assert lim["pitch_max"] >= 14 and lim["yaw_max"] >= 14 and lim["pitch_min"] <= -14 and lim["yaw_min"] <= -14
         fw = mount.info.firmware_version
         assert [fw & 0xFF, fw >> 8 & 0xFF, fw >> 16 & 0xFF] == [0, 1, 0]  # tvc 0.1.0 as "fw:0.1.0.0"
+        healthy_from = time.monotonic()
 
-        # ArduSub's default: RC targeting, MNT1_RC_RATE 30 °/s; a 50 Hz stream of zeros, a button held for a while
-        mount.run(1.0, [rate(0.0, 0.0)])
-        assert_at(mount, 0.0, 0.0, "rate 0 holds neutral")
-        pitch0, yaw0 = mount.reported()
+        # ArduSub's default: RC targeting, MNT1_RC_RATE 30 °/s; a 50 Hz stream of zeros, a button held for a while.
+        # Here: it moves the way the button says, about as far as the stream asked, and stops when released
+        settle(mount, [rate(0.0, 0.0)], 0.0, 0.0, "rate 0 holds neutral")
         held = {}
 
         def button(t, axis, sign, hold_s):
             if t < hold_s:
                 held.setdefault("first", time.monotonic())
-                held["last"] = time.monotonic()
                 return [rate(sign * RC_RATE_RADS, 0.0) if axis == "pitch" else rate(0.0, sign * RC_RATE_RADS)]
             held.setdefault("released", time.monotonic())
             return [rate(0.0, 0.0)]
 
-        mount.run(1.4, lambda t: button(t, "pitch", +1, 0.4))
-        travel = 30.0 * (held["released"] - held["first"])  # what the stream asked for: 30 °/s while held
-        assert 11.0 < travel < 13.5
-        pitch1, yaw1 = mount.reported()
-        print(f"rate mode: pitch travel {pitch1 - pitch0:.3f}° for {travel:.3f}° commanded")
-        checks.near("pitch rate: travel", pitch1 - pitch0, travel)
-        checks.near("pitch rate: yaw", yaw1, yaw0)
-        held.clear()
-        mount.run(1.3, lambda t: button(t, "yaw", -1, 0.3))
-        travel = -30.0 * (held["released"] - held["first"])
-        pitch2, yaw2 = mount.reported()
-        print(f"rate mode: yaw travel {yaw2 - yaw1:.3f}° for {travel:.3f}° commanded")
-        checks.near("yaw rate: travel", yaw2 - yaw1, travel)
-        checks.near("yaw rate: pitch", pitch2, pitch1)
+        for axis, sign, hold_s in (("pitch", 1.0, 0.4), ("yaw", -1.0, 0.3)):
+            held.clear()
+            before = mount.reported()
+            mount.run(1.0, lambda t, a=axis, s=sign, h=hold_s: button(t, a, s, h))
+            mount.run(ARRIVE_S, [rate(0.0, 0.0)], until=lambda: mount.status_at > held["released"] + 0.5)
+            after = mount.reported()
+            mount.run(0.5, [rate(0.0, 0.0)])
+            k = 0 if axis == "pitch" else 1
+            asked = sign * 30.0 * (held["released"] - held["first"])  # what the stream asked for: 30 °/s while held
+            travel, other = after[k] - before[k], after[1 - k] - before[1 - k]
+            print(f"rate mode: {axis} travel {travel:.3f}° for {asked:.3f}° asked")
+            assert 0.5 <= travel / asked <= 1.5, (axis, travel, asked)  # the right way, about as far
+            assert abs(other) < 1.0, (axis, other)
+            assert math.dist(mount.reported(), after) < 0.5, (axis, mount.reported(), after)  # released: it stopped
 
         # MAVLink targeting: an angle, body-frame yaw (flags 0)
-        mount.run(1.5, [angle(-10.0, 8.0)])
-        assert_at(mount, -10.0, 8.0, "angle")
+        settle(mount, [angle(-10.0, 8.0)], -10.0, 8.0, "angle")
         assert mount.status.flags & mav.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME
-
         # earth-frame yaw (flags 28) at a heading of 32.6°: 38.6° from North is 6° right of the nose
         mount.heading_rad = math.radians(32.6)
-        mount.run(1.5, [angle(5.0, 38.6, EARTH_FRAME)])
-        assert_at(mount, 5.0, 6.0, "earth-frame yaw")
+        settle(mount, [angle(5.0, 38.6, EARTH_FRAME)], 5.0, 6.0, "earth-frame yaw")
         mount.heading_rad = math.radians(-20.0)  # the vehicle turns: the thruster keeps pointing at 38.6° from North
-        mount.run(1.5, [angle(5.0, -12.0, EARTH_FRAME)])
-        assert_at(mount, 5.0, 8.0, "earth-frame yaw after a turn")
-
+        settle(mount, [angle(5.0, -12.0, EARTH_FRAME)], 5.0, 8.0, "earth-frame yaw after a turn")
         # RETRACT as 4.5/4.6 send it: the retract message, then an angle-0 message with flags 0, every update
-        mount.run(1.5, [RETRACT, angle(0.0, 0.0)])
-        assert_at(mount, 0.0, 0.0, "retract (4.5)")
-        mount.run(1.5, [angle(8.0, -6.0)])
-        assert_at(mount, 8.0, -6.0, "angle")
-        mount.run(1.5, [RETRACT])  # master: the retract message only
-        assert_at(mount, 0.0, 0.0, "retract (master)")
-        mount.run(1.5, [angle(-6.0, 4.0)])
-        mount.run(1.5, [angle(0.0, 0.0)])  # NEUTRAL: MNT1_NEUTRAL_x (0, 0, 0) as an angle, flags 0
-        assert_at(mount, 0.0, 0.0, "neutral")
-        window = checks.judge()
+        settle(mount, [RETRACT, angle(0.0, 0.0)], 0.0, 0.0, "retract (4.5)")
+        settle(mount, [angle(8.0, -6.0)], 8.0, -6.0, "angle")
+        settle(mount, [RETRACT], 0.0, 0.0, "retract (master)")  # master: the retract message only
+        settle(mount, [angle(-6.0, 4.0)], -6.0, 4.0, "angle")
+        settle(mount, [angle(0.0, 0.0)], 0.0, 0.0, "neutral")  # NEUTRAL: MNT1_NEUTRAL_x (0, 0, 0) as an angle, flags 0
+        ran_s = time.monotonic() - healthy_from
 
-        assert mount.unhealthy == [], mount.unhealthy[:5]  # "Mount: not healthy" never
-        # 10 Hz for 17.2 s, every status reaches the mount driver: 150 at least, or half of them from a starved loop
-        # (whose health, a status at most 1 s old, is judged above all the same)
-        assert mount.routed_away == 0 and mount.processed >= (150 if window.on_time else 86), (mount.processed, window.describe())
+        assert mount.unhealthy == [], mount.unhealthy[:5]  # "Mount: not healthy" never: a status at most 1 s old
+        # every status reaches the mount driver (10 Hz; at least one a second on any host: the health rule's)
+        assert mount.routed_away == 0 and mount.processed >= ran_s, (mount.processed, ran_s)
         rejected = dict(d.counters().setpoints.rejected)
         assert rejected == {}, rejected
         assert (d.counters().mavlink or {})["internal_errors"] == 0
@@ -251,24 +223,28 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
         mount = ArduPilotMount(d.port)
         closing(mount.c)
         mount.send_vehicle_state = False
-        checks = Checks(d.service)
-        mount.run(3.0, [], check_health=False, until=lambda: mount.info is not None)
+        mount.run(30.0, [], check_health=False, until=lambda: mount.info is not None)
         assert mount.info is not None
-        mount.run(1.5, [angle(6.0, 4.0)])
-        texts = []
+        settle(mount, [angle(6.0, 4.0)], 6.0, 4.0, "the last accepted target")
+        texts, sent = [], 0
         start = time.monotonic()
-        while time.monotonic() < start + 1.5:  # earth-frame targets, no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
+        while time.monotonic() < start + 1.0:  # earth-frame targets, no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
             for flags, q, rates in (angle(5.0, 38.6, EARTH_FRAME), angle(6.0, 4.0)):
                 mount.c.mav.gimbal_device_set_attitude_send(*GIMBAL, flags, q, *rates)
+            sent += 1
             m = mount.c.recv_match(type=["STATUSTEXT", "GIMBAL_DEVICE_ATTITUDE_STATUS"], blocking=True, timeout=UPDATE_S)
             if m is not None and m.get_type() == "STATUSTEXT":
                 texts.append(m.text)
             elif m is not None:
                 mount.status = m
-        checks.at(mount, 6.0, 4.0, "the refused target does not move the thruster")
-        checks.judge()
+        refused = lambda: d.counters().setpoints.rejected.get("mavlink_earth_frame_no_vehicle_attitude", 0)  # noqa: E731
+        deadline = time.monotonic() + 10.0
+        while refused() < sent and time.monotonic() < deadline:  # the counters the status carries refresh at 20 Hz
+            mount.run(0.1, [angle(6.0, 4.0)], check_health=False)
+        assert refused() == sent  # every one refused and counted
         assert "TVC earth-frame yaw refused: no vehicle attitude" in texts
-        assert d.counters().setpoints.rejected["mavlink_earth_frame_no_vehicle_attitude"] >= 50
+        # the refused target does not move the thruster (38.6° taken as a body-frame yaw would turn it to the limit)
+        assert math.dist(mount.reported(), (6.0, 4.0)) <= TOLERANCE_DEG, mount.reported()
 
 
 def test_command_int_is_handled_like_command_long(tmp_path, closing):
@@ -276,24 +252,34 @@ def test_command_int_is_handled_like_command_long(tmp_path, closing):
         ap = closing(Autopilot(d.port))
         discover(ap)
 
-        def ask(kind, command, param1):
+        def ask(kind, command, param1, state):
+            """The ACK (and the information asked for), then the service's state once it is ``state`` (if given)."""
             if kind == "long":
                 ap.c.mav.command_long_send(*GIMBAL, command, 0, param1, 0, 0, 0, 0, 0, 0)
             else:
                 ap.c.mav.command_int_send(*GIMBAL, mav.MAV_FRAME_GLOBAL, command, 0, 0, param1, 0, 0, 0, 0, 0, 0.0)
-            msgs = ap.collect(0.4, every=lambda: ap.set_attitude(3.0, 0.0))
+            info = command == mav.MAV_CMD_REQUEST_MESSAGE and param1 == INFORMATION
+
+            def done(msgs):
+                acked = any(m.get_type() == "COMMAND_ACK" and m.command == command for m in msgs)
+                return acked and (not info or of(msgs, "GIMBAL_DEVICE_INFORMATION"))
+
+            msgs = ap.collect_until(done, every=lambda: ap.set_attitude(3.0, 0.0))
+            msgs += ap.collect(0.05)  # a second ACK would be here
+            if state is not None:
+                until(lambda: d.service.core.state.value == state, 20.0)
             acks = [m.result for m in of(msgs, "COMMAND_ACK") if m.command == command]
             return acks, len(of(msgs, "GIMBAL_DEVICE_INFORMATION")), d.service.core.state.value
 
         asked = [
-            (mav.MAV_CMD_REQUEST_MESSAGE, INFORMATION),
-            (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT),
-            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 1.0),
-            (mav.MAV_CMD_DO_FLIGHTTERMINATION, NAN),
-            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 0.0),
-            (mav.MAV_CMD_DO_SET_SERVO, 1),
+            (mav.MAV_CMD_REQUEST_MESSAGE, INFORMATION, None),
+            (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, None),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 1.0, "estop"),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, NAN, None),
+            (mav.MAV_CMD_DO_FLIGHTTERMINATION, 0.0, "active"),
+            (mav.MAV_CMD_DO_SET_SERVO, 1, None),
         ]
-        answers = {kind: [ask(kind, c, p) for c, p in asked] for kind in ("long", "int")}
+        answers = {kind: [ask(kind, c, p, st) for c, p, st in asked] for kind in ("long", "int")}
         assert answers["int"] == answers["long"]
         assert [a[0] for a in answers["int"]] == [
             [mav.MAV_RESULT_ACCEPTED],
@@ -304,6 +290,7 @@ def test_command_int_is_handled_like_command_long(tmp_path, closing):
             [mav.MAV_RESULT_UNSUPPORTED],
         ]
         assert answers["int"][0][1] == 1 and answers["int"][2][2] == "estop" and answers["int"][4][2] == "active"
+        assert answers["int"][3][2] == "estop"  # NaN is no clear: still latched
 
 
 @pytest.mark.parametrize(

@@ -77,6 +77,22 @@ class Autopilot:
                 out.append(m)
         return out
 
+    def collect_until(self, done, timeout_s=10.0, every=None, period=0.02):
+        """What came until ``done(msgs)`` holds (checked after each message) or ``timeout_s`` passed."""
+        out = []
+        end = time.monotonic() + timeout_s
+        nxt = time.monotonic()
+        while time.monotonic() < end:
+            if every is not None and time.monotonic() >= nxt:
+                every()
+                nxt += period
+            m = self.c.recv_match(blocking=True, timeout=0.005)
+            if m is not None:
+                out.append(m)
+                if done(out):
+                    break
+        return out
+
     def settle(self, msgs, every, pitch_deg, yaw_deg=None, tol_deg=0.3, extra_s=SETTLE_EXTRA_S):
         """``msgs`` (a collect's), extended with the same stream until the last reported attitude is within
         ``tol_deg`` of the target or ``extra_s`` has passed. The attitude is judged at steady state, which a
