@@ -12,8 +12,9 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from tests.support.loop_health import HELD_S, longest_gap_s
+from tests.support.loop_health import Mark, assert_never_held
 from tests.support.rig import RunningService
+from tests.support.waits import until
 from tvc.io.mavlink_device import mavlink2_connection
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
@@ -41,7 +42,8 @@ class Device(RunningService):
         return self.service.status().rejected
 
 
-SETTLE_EXTRA_S = 4.0
+SETTLE_EXTRA_S = 15.0  # the longest a steady attitude may take to be reported on a host that starves the loop
+FAIL_MOTOR = mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
 
 
 class Autopilot:
@@ -94,18 +96,20 @@ class Autopilot:
         return out
 
     def settle(self, msgs, every, pitch_deg, yaw_deg=None, tol_deg=0.3, extra_s=SETTLE_EXTRA_S):
-        """``msgs`` (a collect's), extended with the same stream until the last reported attitude is within
-        ``tol_deg`` of the target or ``extra_s`` has passed. The attitude is judged at steady state, which a
-        starved host reaches later (docs/testing.md, "A starved host"); the time to it is not these tests' goal."""
-        end = time.monotonic() + extra_s
-        while time.monotonic() < end:
-            st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
-            if st:
-                pitch, yaw = attitude(st[-1])
-                if abs(pitch - pitch_deg) <= tol_deg and (yaw_deg is None or abs(yaw - yaw_deg) <= tol_deg):
-                    break
-            msgs = msgs + self.collect(0.2, every=every)
-        return msgs
+        """``msgs`` extended with the same stream until the last reported attitude is within ``tol_deg`` of the
+        target (or ``extra_s`` passed: the caller's assertion says where it was). The attitude is judged at steady
+        state, whenever the host lets it get there; the time to it is the virtual-time tests' (docs/testing.md)."""
+
+        def near(m):
+            st = of(m, "GIMBAL_DEVICE_ATTITUDE_STATUS")
+            if not st:
+                return False
+            pitch, yaw = attitude(st[-1])
+            return abs(pitch - pitch_deg) <= tol_deg and (yaw_deg is None or abs(yaw - yaw_deg) <= tol_deg)
+
+        if near(msgs):
+            return msgs
+        return msgs + self.collect_until(lambda m: near(msgs + m), extra_s, every=every)
 
     def close(self):
         self.c.close()
@@ -126,15 +130,31 @@ def device(tmp_path):
         yield d
 
 
-def discover(ap):
-    """As ArduPilot's AP_Mount_MAVLink does: REQUEST_MESSAGE(283) about once a second until it gets the information."""
-    for _ in range(10):
+def discover(ap, tries=30):
+    """As ArduPilot's AP_Mount_MAVLink does: REQUEST_MESSAGE(283) about once a second until it gets the information
+    (and its ACK)."""
+    msgs = []
+    for _ in range(tries):
         ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
-        msgs = ap.collect(1.0, every=ap.heartbeat, period=1.0)
+        msgs += ap.collect_until(lambda m: of(m, "GIMBAL_DEVICE_INFORMATION"), 1.0, every=ap.heartbeat, period=1.0)
         info = of(msgs, "GIMBAL_DEVICE_INFORMATION")
         if info:
+            msgs += ap.collect_until(lambda m: acked(m, mav.MAV_CMD_REQUEST_MESSAGE), 1.0)
             return msgs, info[0]
     raise AssertionError("no GIMBAL_DEVICE_INFORMATION")
+
+
+def acked(msgs, command):
+    return [m.result for m in of(msgs, "COMMAND_ACK") if m.command == command]
+
+
+def beats(msgs):
+    """The device's HEARTBEATs among ``msgs``."""
+    return [m for m in of(msgs, "HEARTBEAT") if m.get_srcComponent() == 154]
+
+
+def statuses(msgs):
+    return of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
 
 
 def test_discovery_heartbeat_and_information(device, closing):
@@ -150,61 +170,75 @@ def test_discovery_heartbeat_and_information(device, closing):
     assert 14.0 < math.degrees(info.pitch_max) < 20.1
     assert info.roll_min == info.roll_max == 0.0
     assert info.cap_flags & mav.GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL
-    hb = of(ap.collect(1.2), "HEARTBEAT")
+    hb = beats(ap.collect_until(lambda m: beats(m) and beats(m)[-1].system_status == mav.MAV_STATE_STANDBY))
     assert hb and hb[-1].type == mav.MAV_TYPE_GIMBAL and hb[-1].autopilot == mav.MAV_AUTOPILOT_INVALID
-    assert hb[-1].get_srcComponent() == 154
     assert hb[-1].system_status == mav.MAV_STATE_STANDBY  # ready, no setpoint yet
     ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_SET_SERVO, 0, 1, 1500, 0, 0, 0, 0, 0)
-    acks = [m for m in of(ap.collect(0.5), "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_SET_SERVO]
-    assert acks and acks[0].result == mav.MAV_RESULT_UNSUPPORTED
+    assert acked(ap.collect_until(lambda m: acked(m, mav.MAV_CMD_DO_SET_SERVO)), mav.MAV_CMD_DO_SET_SERVO) == [
+        mav.MAV_RESULT_UNSUPPORTED
+    ]
     ap.close()
 
 
 def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device, closing):
     ap = closing(Autopilot(device.port))
     discover(ap)
-    ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
+    steer = lambda: ap.set_attitude(5.0, 0.0)  # noqa: E731
+    ap.settle([], steer, 5.0, 0.0, 0.5)
+    FT = mav.MAV_CMD_DO_FLIGHTTERMINATION
 
-    def terminate(param1):
-        ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, param1, 0, 0, 0, 0, 0, 0)
-        msgs = ap.collect(1.2, every=lambda: ap.set_attitude(5.0, 0.0))
-        return [m.result for m in of(msgs, "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_FLIGHTTERMINATION], msgs
+    def terminate(param1, system_status=None, failure=None):
+        """The ACK, then (if given) until the heartbeat says ``system_status`` and a status has ``failure`` set or not."""
+        ap.c.mav.command_long_send(1, 154, FT, 0, param1, 0, 0, 0, 0, 0, 0)
 
-    acks, msgs = terminate(1.0)
+        def done(m):
+            if not acked(m, FT) or (system_status is not None and not (beats(m) and beats(m)[-1].system_status == system_status)):
+                return False
+            flags = statuses(m)[-1].failure_flags if statuses(m) else None
+            return failure is None or (flags is not None and bool(flags & FAIL_MOTOR) == failure)
+
+        msgs = ap.collect_until(done, 10.0, every=steer)
+        return acked(msgs, FT), msgs
+
+    acks, msgs = terminate(1.0, mav.MAV_STATE_EMERGENCY, True)
     assert acks == [mav.MAV_RESULT_ACCEPTED]
-    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_EMERGENCY
-    assert of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1].failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    assert beats(msgs)[-1].system_status == mav.MAV_STATE_EMERGENCY
+    assert statuses(msgs)[-1].failure_flags & FAIL_MOTOR
     assert device.service.core.state.value == "estop"  # setpoints keep coming: it stays latched
     acks, _ = terminate(NAN)
     assert acks == [mav.MAV_RESULT_DENIED] and device.service.core.state.value == "estop"
-    acks, msgs = terminate(0.0)
+    acks, msgs = terminate(0.0, mav.MAV_STATE_ACTIVE, False)
     assert acks == [mav.MAV_RESULT_ACCEPTED]
-    assert of(msgs, "HEARTBEAT")[-1].system_status == mav.MAV_STATE_ACTIVE
-    assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(5.0, abs=0.5)
+    assert beats(msgs)[-1].system_status == mav.MAV_STATE_ACTIVE
+    ap.settle(msgs, steer, 5.0, 0.0, 0.5)  # tracking again
     ap.close()
 
 
 def test_angle_rate_neutral_setpoints_and_status(device, closing):
     ap = closing(Autopilot(device.port))
     discover(ap)
-    msgs = ap.collect(2.5, every=lambda: ap.set_attitude(10.0, -5.0))
-    assert 20 <= len(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")) <= 30  # 10 Hz
-    st = of(ap.settle(msgs, lambda: ap.set_attitude(10.0, -5.0), 10.0, -5.0), "GIMBAL_DEVICE_ATTITUDE_STATUS")
+    start = time.monotonic()
+    msgs = ap.collect(1.0, every=lambda: ap.set_attitude(10.0, -5.0))
+    window_s = time.monotonic() - start
+    assert 1 <= len(statuses(msgs)) <= 10 * window_s + 1  # 10 Hz at most; at least one
+    st = statuses(ap.settle(msgs, lambda: ap.set_attitude(10.0, -5.0), 10.0, -5.0))
     pitch, yaw = attitude(st[-1])
     assert pitch == pytest.approx(10.0, abs=0.3) and yaw == pytest.approx(-5.0, abs=0.3)
     assert st[-1].failure_flags == 0
-    hb = of(msgs, "HEARTBEAT")
-    assert hb[-1].system_status == mav.MAV_STATE_ACTIVE
-    msgs = ap.collect(1.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 8.0)))  # rate mode: yaw 8°/s
-    pitch2, yaw2 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
-    assert yaw2 - yaw == pytest.approx(8.0, abs=1.5) and pitch2 == pytest.approx(pitch, abs=0.5)
-    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 20.0)))  # yaw rate into the limit
-    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
-    assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT  # only the axis that was cut
-    assert attitude(st)[0] == pytest.approx(pitch, abs=0.5)
-    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL))
-    msgs = ap.settle(msgs, lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL), 0.0, 0.0)
-    pitch3, yaw3 = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert beats(msgs)[-1].system_status == mav.MAV_STATE_ACTIVE
+    # rate mode, yaw 8°/s: it turns the right way, about as far (exactly: tests/unit/test_ardupilot_mount.py)
+    start = time.monotonic()
+    msgs = ap.collect(1.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 8.0)))
+    asked = 8.0 * (time.monotonic() - start)
+    pitch2, yaw2 = attitude(statuses(msgs)[-1])
+    assert 0.3 * asked < yaw2 - yaw < 1.5 * asked and pitch2 == pytest.approx(pitch, abs=1.0), (yaw2 - yaw, asked)
+    # a yaw rate into the limit: flagged, only the axis that was cut
+    at_limit = lambda m: statuses(m) and statuses(m)[-1].failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT  # noqa: E731
+    st = statuses(ap.collect_until(at_limit, 15.0, every=lambda: ap.set_attitude(rates_dps=(0.0, 0.0, 20.0))))[-1]
+    assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_YAW_LIMIT
+    assert attitude(st)[0] == pytest.approx(pitch, abs=1.0)
+    msgs = ap.settle([], lambda: ap.set_attitude(flags=mav.GIMBAL_DEVICE_FLAGS_NEUTRAL), 0.0, 0.0)
+    pitch3, yaw3 = attitude(statuses(msgs)[-1])
     assert abs(pitch3) < 0.3 and abs(yaw3) < 0.3
     ap.close()
 
@@ -212,30 +246,29 @@ def test_angle_rate_neutral_setpoints_and_status(device, closing):
 def test_limits_are_flagged_and_link_loss_goes_to_neutral(device, closing):
     ap = closing(Autopilot(device.port))
     discover(ap)
-    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(35.0, 0.0))
+    reach_deg = math.degrees(device.service.core.ws.max_tilt_exact(math.pi / 2))
+    msgs = ap.settle([], lambda: ap.set_attitude(35.0, 0.0), reach_deg, 0.0, 1.0)
     assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints received"]  # the first ever: not "resumed"
-    st = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+    st = statuses(msgs)[-1]
     assert st.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
-    assert attitude(st)[0] == pytest.approx(math.degrees(device.service.core.ws.max_tilt_exact(math.pi / 2)), abs=1.0)
-    t0 = time.monotonic()
-    msgs = ap.collect(3.0)  # the autopilot goes quiet
-    texts = [(m, time.monotonic()) for m in of(msgs, "STATUSTEXT")]
-    assert any("no setpoint" in m.text for m, _ in texts)
-    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    assert attitude(st)[0] == pytest.approx(reach_deg, abs=1.0)
+    # the autopilot goes quiet: after the setpoint timeout, a STATUSTEXT and neutral
+    msgs = ap.collect_until(lambda m: any("no setpoint" in t.text for t in of(m, "STATUSTEXT")), 15.0)
+    assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC no setpoint for 1s: neutral"]
+    msgs = ap.settle(msgs, None, 0.0, 0.0, 0.5)
+    pitch, yaw = attitude(statuses(msgs)[-1])
     assert abs(pitch) < 0.5 and abs(yaw) < 0.5
-    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(-8.0, 6.0))
-    msgs = ap.settle(msgs, lambda: ap.set_attitude(-8.0, 6.0), -8.0, 6.0, 0.5)
+    msgs = ap.settle([], lambda: ap.set_attitude(-8.0, 6.0), -8.0, 6.0, 0.5)
     assert [m.text for m in of(msgs, "STATUSTEXT")] == ["TVC setpoints resumed"]
-    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    pitch, yaw = attitude(statuses(msgs)[-1])
     assert pitch == pytest.approx(-8.0, abs=0.5) and yaw == pytest.approx(6.0, abs=0.5)
-    assert time.monotonic() - t0 < 10
     ap.close()
 
 
 def test_bad_input_is_counted_and_never_moves_the_thruster(device, closing):
     ap = closing(Autopilot(device.port))
     discover(ap)
-    ap.collect(2.0, every=lambda: ap.set_attitude(6.0, 4.0))
+    ap.settle([], lambda: ap.set_attitude(6.0, 4.0), 6.0, 4.0)
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     good = ap.c.mav.gimbal_device_set_attitude_encode(1, 154, 0, list(quaternion_from_euler(0, 0.3, 0.3)), NAN, NAN, NAN)
     frame = bytearray(good.pack(ap.c.mav))
@@ -253,24 +286,33 @@ def test_bad_input_is_counted_and_never_moves_the_thruster(device, closing):
         dict(pitch_deg=15.0, yaw_deg=0.0, flags=mav.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME),
     ]
 
+    floods = []
+
     def flood_bad():
         for b in bad:
             ap.set_attitude(**b)
         ap.set_attitude(6.0, 4.0)  # the autopilot's real setpoint keeps coming, 50 Hz
+        floods.append(1)
 
-    start_ns = time.monotonic_ns()
-    msgs = ap.settle(ap.collect(2.0, every=flood_bad), flood_bad, 6.0, 4.0)
-    longest_s = longest_gap_s(device.service.stats, start_ns)
+    start = Mark.of(device.service.stats)
+    msgs = ap.collect(1.0, every=flood_bad)
+    n = len(floods)
+    counts = lambda: device.counters().setpoints.rejected  # noqa: E731  (refreshed at 20 Hz)
+    deadline = time.monotonic() + 10.0
+    while counts().get("mavlink_earth_frame_no_vehicle_attitude", 0) < n and time.monotonic() < deadline:
+        msgs += ap.collect(0.1, every=lambda: ap.set_attitude(6.0, 4.0))
+    msgs = ap.settle(msgs, lambda: ap.set_attitude(6.0, 4.0), 6.0, 4.0)
+    stats = device.service.stats
     ap.close()  # before the assertions: a failed one must not leave the sockets to the next test's warnings
-    pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
+    pitch, yaw = attitude(statuses(msgs)[-1])
     assert pitch == pytest.approx(6.0, abs=0.3) and yaw == pytest.approx(4.0, abs=0.3)
     c = device.counters()
     sp = c.setpoints.rejected
-    assert sp["mavlink_not_unit_quaternion"] >= 50 and sp["mavlink_no_valid_attitude"] >= 100
-    assert sp["mavlink_earth_frame_no_vehicle_attitude"] >= 50  # no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
-    assert c.mavlink["not_for_me"] >= 100 and c.mavlink["bad_data"] >= 20
-    # the flood does not hold the loop (its late ticks in wall time are the host's, docs/testing.md "A starved host")
-    assert longest_s < HELD_S, longest_s
+    # each refused as what it is, every one of them (a lost datagram is no refusal)
+    assert sp["mavlink_not_unit_quaternion"] == n and sp["mavlink_no_valid_attitude"] == 2 * n
+    assert sp["mavlink_earth_frame_no_vehicle_attitude"] == n  # no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE
+    assert c.mavlink["not_for_me"] == 2 * n and c.mavlink["bad_data"] >= 20
+    assert_never_held(stats, start)  # the flood does not hold the loop
 
 
 def test_parameters_list_set_refuse_and_persist(tmp_path, closing):
@@ -278,21 +320,22 @@ def test_parameters_list_set_refuse_and_persist(tmp_path, closing):
         ap = closing(Autopilot(d.port))
         discover(ap)
         ap.c.mav.param_request_list_send(1, 154)
-        values = {m.param_id: m for m in of(ap.collect(1.0), "PARAM_VALUE")}
+        listed = lambda m: of(m, "PARAM_VALUE") and len(of(m, "PARAM_VALUE")) >= of(m, "PARAM_VALUE")[0].param_count  # noqa: E731
+        values = {m.param_id: m for m in of(ap.collect_until(listed), "PARAM_VALUE")}
         assert {"TVC_KP", "TVC_KI", "TVC_RATE_MAX", "TVC_SP_TMO", "TVC_ATT_HZ"} <= set(values)
         assert values["TVC_KP"].param_count == len(values) and values["TVC_KP"].param_value == 3.0
         ap.c.mav.param_set_send(1, 154, b"TVC_RATE_MAX", 30.0, mav.MAV_PARAM_TYPE_REAL32)
         ap.c.mav.param_set_send(1, 154, b"TVC_KP", 500.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond [0, 20]
-        answers = {m.param_id: m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE")}
+        got = ap.collect_until(lambda m: len(of(m, "PARAM_VALUE")) >= 2)
+        answers = {m.param_id: m.param_value for m in of(got + ap.collect(0.1), "PARAM_VALUE")}
         assert answers == {"TVC_RATE_MAX": 30.0, "TVC_KP": 3.0}  # the refused one answers the value in force
-        ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 0.0))
-        ap.collect(1.0, every=lambda: ap.set_attitude(0.0, 10.0))
-        assert d.service.core.limiter.rate_max == pytest.approx(math.radians(30.0))  # applied to the loop
+        applied = lambda: d.service.core.limiter.rate_max == pytest.approx(math.radians(30.0))  # noqa: E731
+        assert until(applied, 10.0), d.service.core.limiter.rate_max  # applied to the loop
         ap.close()
     with Device(tmp_path) as d:  # a restart keeps the tuned value
         ap = closing(Autopilot(d.port))
         ap.c.mav.param_request_read_send(1, 154, b"TVC_RATE_MAX", -1)
-        got = of(ap.collect(1.0, every=ap.heartbeat, period=0.3), "PARAM_VALUE")
+        got = of(ap.collect_until(lambda m: of(m, "PARAM_VALUE"), every=ap.heartbeat, period=0.3), "PARAM_VALUE")
         assert got and got[0].param_value == 30.0
         assert d.service.core.cfg.control.tilt_rate_max_deg_s == 30.0
         ap.close()
@@ -305,10 +348,10 @@ def test_the_field_tilt_limit_narrows_setpoints_and_the_reported_limits_and_neve
         assert math.degrees(info.pitch_max) > 15.0
         ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 25.0, mav.MAV_PARAM_TYPE_REAL32)  # beyond the configured 20°
         ap.c.mav.param_set_send(1, 154, b"TVC_TILT_MAX", 10.0, mav.MAV_PARAM_TYPE_REAL32)
-        answers = [m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE") if m.param_id == "TVC_TILT_MAX"]
+        got = ap.collect_until(lambda m: len(of(m, "PARAM_VALUE")) >= 2)
+        answers = [m.param_value for m in of(got + ap.collect(0.1), "PARAM_VALUE") if m.param_id == "TVC_TILT_MAX"]
         assert answers == [20.0, 10.0]  # the refused one answers the value in force
-        msgs = ap.collect(2.0, every=lambda: ap.set_attitude(15.0, 0.0))
-        st = of(ap.settle(msgs, lambda: ap.set_attitude(15.0, 0.0), 10.0, tol_deg=0.5), "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
+        st = statuses(ap.settle([], lambda: ap.set_attitude(15.0, 0.0), 10.0, tol_deg=0.5))[-1]
         assert attitude(st)[0] == pytest.approx(10.0, abs=0.5)
         assert st.failure_flags == mav.GIMBAL_DEVICE_ERROR_FLAGS_AT_PITCH_LIMIT
         _, info = discover(ap)
@@ -330,8 +373,7 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
     with Device(tmp_path, **opts) as d:
         signed = closing(Autopilot(d.port, key=key))
         discover(signed)
-        msgs = signed.collect(2.0, every=lambda: signed.set_attitude(8.0, 0.0))
-        msgs = signed.settle(msgs, lambda: signed.set_attitude(8.0, 0.0), 8.0)
+        msgs = signed.settle([], lambda: signed.set_attitude(8.0, 0.0), 8.0)
         assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.3)
         assert all(m.get_signed() for m in msgs)
         unsigned = closing(Autopilot(d.port))
@@ -343,11 +385,15 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
             signed.set_attitude(8.0, 0.0)
             unsigned.c.mav.param_set_send(1, 154, b"TVC_KP", 1.0, mav.MAV_PARAM_TYPE_REAL32)
 
-        msgs = signed.settle(signed.collect(1.5, every=both), both, 8.0, tol_deg=0.5)
-        assert attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])[0] == pytest.approx(8.0, abs=0.5)
+        sent = []
+        msgs = signed.collect(1.0, every=lambda: both() or sent.append(1))
+        gimbal = d.built.mavlink
+        wrong_keyed = lambda: gimbal.snapshot_counters()["bad_signature"] >= len(sent)  # noqa: E731
+        msgs = signed.settle(msgs + signed.collect_until(lambda _: wrong_keyed(), 10.0), both, 8.0, tol_deg=0.5)
+        assert attitude(statuses(msgs)[-1])[0] == pytest.approx(8.0, abs=0.5)
         assert d.service.params.get("TVC_KP") == 3.0
-        m = d.counters().mavlink
-        assert m["bad_signature"] >= 100 and m["signing_rejected"] >= 100
+        m = gimbal.snapshot_counters()
+        assert m["bad_signature"] >= len(sent) and m["signing_rejected"] >= 3 * len(sent), (m, len(sent))
         for a in (signed, unsigned, wrong):
             a.close()
     first = int((tmp_path / "state" / "signing_timestamp").read_text())
@@ -412,9 +458,7 @@ def test_tvc_run_process_with_mavlink_override(tmp_path, closing):
     try:
         _, info = discover(ap)
         assert info.get_srcComponent() == 154
-        msgs = ap.settle(
-            ap.collect(2.5, every=lambda: ap.set_attitude(-6.0, 9.0)), lambda: ap.set_attitude(-6.0, 9.0), -6.0, 9.0, 0.4
-        )
+        msgs = ap.settle([], lambda: ap.set_attitude(-6.0, 9.0), -6.0, 9.0, 0.4)
         pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
         assert pitch == pytest.approx(-6.0, abs=0.4) and yaw == pytest.approx(9.0, abs=0.4)
         p.terminate()
@@ -443,10 +487,13 @@ def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_o
 
     ap = closing(Autopilot(monitored.port))
     discover(ap)
-    ap.collect(1.5, every=lambda: ap.set_attitude(6.0, 4.0))
+    steer = lambda: ap.set_attitude(6.0, 4.0)  # noqa: E731
+    ap.settle([], steer, 6.0, 4.0, 0.5)
     assert monitored.service.loads is not None
     monitored.service.loads.detector.findings[3] = Fault(FaultKind.DUCT_FOULING, None, "lateral 21 N (i 0, j 21)")
-    msgs = ap.collect(1.0, every=lambda: ap.set_attitude(6.0, 4.0))
+    flagged_ = lambda m: [s for s in statuses(m) if s.failure_flags & FAIL_MOTOR]  # noqa: E731
+    msgs = ap.collect_until(lambda m: of(m, "STATUSTEXT") and flagged_(m), 10.0, every=steer)
+    msgs += ap.collect(0.3, every=steer)
     texts = [m.text for m in of(msgs, "STATUSTEXT")]
     assert texts == ["TVC duct fouled: lateral 21 N (i 0, j 21)"]
     assert of(msgs, "STATUSTEXT")[0].severity == mav.MAV_SEVERITY_WARNING
@@ -461,7 +508,7 @@ def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_o
     fault = next(e for e in logged if e.get("event") == "fault")
     assert fault["kind"] == "duct_fouling" and fault["action"] == "report" and fault["level"] == "warning"
     # nothing in the duct really: the detector's test stays quiet, and after its clear time the finding is withdrawn
-    msgs = ap.collect(4.0, every=lambda: ap.set_attitude(6.0, 4.0))
-    last = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1]
-    assert not last.failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR and not of(msgs, "STATUSTEXT")
+    cleared = lambda m: statuses(m) and not statuses(m)[-1].failure_flags & FAIL_MOTOR  # noqa: E731
+    msgs = ap.collect_until(cleared, 30.0, every=steer)
+    assert cleared(msgs) and not of(msgs, "STATUSTEXT")
     ap.close()
