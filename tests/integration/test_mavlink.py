@@ -7,6 +7,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -409,25 +410,49 @@ def test_signing_required_rejects_unsigned_and_wrong_keys_and_persists_the_times
     reason="MAVProxy is not installed (pip install mavproxy; ./test installs it)",
 )
 def test_mavproxy_lists_and_sets_parameters(tmp_path):
+    """MAVProxy as a ground station, driven through its console: each command once the answer to the one before came."""
     with Device(tmp_path) as d:
-        # MAVProxy's start (its imports) took more than the 3 s it was once given on a starved CI host: 8 s
-        script = "sleep 8; echo 'param show TVC*'; echo 'param set TVC_KI 12'; sleep 3; echo 'param show TVC_KI'; sleep 2"
-        cmd = (
-            f"({script}) | {os.path.dirname(sys.executable)}/mavproxy.py --master=udpout:127.0.0.1:{d.port} "
-            "--source-system=255 --source-component=190 --target-system=1 --target-component=154 --no-state "
-            "--default-modules=param --cmd='set param_ftp 0'"
+        cmd = [
+            f"{os.path.dirname(sys.executable)}/mavproxy.py",
+            f"--master=udpout:127.0.0.1:{d.port}",
+            "--source-system=255",
+            "--source-component=190",
+            "--target-system=1",
+            "--target-component=154",
+            "--no-state",
+            "--default-modules=param",
+            "--cmd=set param_ftp 0",
+        ]
+        env = {**os.environ, "HOME": str(tmp_path), "PYTHONUNBUFFERED": "1"}
+        p = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path, env=env
         )
-        r = subprocess.run(
-            ["bash", "-c", cmd],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            cwd=tmp_path,
-            env={**os.environ, "HOME": str(tmp_path)},
-        )
-        assert "TVC_KP" in r.stdout and "TVC_SP_TMO" in r.stdout, r.stdout[-3000:]
-        assert d.service.params.get("TVC_KI") == 12.0
-        assert "TVC_KI           12.0" in r.stdout or "TVC_KI 12.0" in " ".join(r.stdout.split())
+        out: list[str] = []
+        reader = threading.Thread(target=lambda: out.extend(iter(p.stdout.readline, "")), daemon=True)
+        reader.start()
+        said = lambda *words: until(lambda: all(w in "".join(out) for w in words), 60.0)  # noqa: E731
+        try:
+            assert said("Detected vehicle 1:154", "parameters"), "".join(out)[-3000:]  # MAVProxy fetched them all
+            p.stdin.write("param show TVC*\n")
+            p.stdin.flush()
+            assert said("TVC_KP", "TVC_SP_TMO"), "".join(out)[-3000:]
+            p.stdin.write("param set TVC_KI 12\n")
+            p.stdin.flush()
+            assert until(lambda: d.service.params.get("TVC_KI") == 12.0, 30.0), "".join(out)[-3000:]
+            shown = len(out)
+            p.stdin.write("param show TVC_KI\n")
+            p.stdin.flush()
+            assert until(lambda: "TVC_KI 12.0" in " ".join("".join(out[shown:]).split()), 30.0), "".join(out)[-3000:]
+        finally:
+            p.stdin.close()
+            p.terminate()
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            reader.join(5)
+            p.stdout.close()
 
 
 @pytest.mark.parametrize("content, says", [(None, "cannot read"), ("not hex", "64 hex digits"), ("00" * 16, "found 16")])
