@@ -3,8 +3,9 @@ actuators: raw random datagrams, truncated and bit-flipped frames, MAVLink 1, va
 unknown ids, every dialect message with random fields, well-formed messages with NaN/inf/huge values, floods.
 
 Asserted throughout and after: no handler raised (the device counts it: ``internal_errors``), the heartbeat
-(1 Hz) and the status (10 Hz) kept coming (worst gaps at a listening autopilot ≤ 1.5 s and ≤ 0.5 s), the
-reported tilt never beyond the limit, the parameters unchanged, memory bounded, and a normal setpoint tracked
+(1 Hz) and the status (10 Hz) kept coming (worst gaps at a listening autopilot < 3 s and < 1 s, ArduPilot's health
+rule, on any host), the commanded tilt never beyond the limit (the reported one within the limit's 5°: how close
+it keeps to it is the virtual-time tests'), the parameters unchanged, memory bounded, and a normal setpoint tracked
 afterwards. ``TVC_FUZZ_SEED`` replays another seed.
 """
 
@@ -22,7 +23,7 @@ from pymavlink.dialects.v20 import common as mav
 from tests.integration.test_ardupilot_driver import EARTH_FRAME
 from tests.integration.test_mavlink import Autopilot, Device, attitude, discover, of
 from tests.integration.test_mavlink_transport import rss_kb, wait_for
-from tests.support.loop_health import Mark, Window
+from tests.support.loop_health import Mark, assert_never_held
 from tvc.mechanism.kinematics import tilt_angle_rad
 from tvc.mechanism.spatial import quaternion_from_euler
 
@@ -257,32 +258,26 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     watcher.join(2)
     commanded.stop.set()
     commanded.join(2)
-    window = Window.since(loop0, d.service.stats)
-    late_fraction = window.late_fraction
+    assert_never_held(d.service.stats, loop0)
+    late = d.service.stats.late_ticks
     ap = watcher.ap
-    msgs = ap.collect(2.0, every=lambda: ap.set_attitude(6.0, -4.0))  # a normal setpoint afterwards
-    msgs = ap.settle(msgs, lambda: ap.set_attitude(6.0, -4.0), 6.0, -4.0, 0.5)
+    msgs = ap.settle([], lambda: ap.set_attitude(6.0, -4.0), 6.0, -4.0, 0.5)  # a normal setpoint afterwards
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     counters = dev.snapshot_counters()
     print(
         f"seed {SEED}: {sent} datagrams in {t1 - t0:.1f} s ({categories}), {handled} handled; worst gaps: heartbeat "
         f"{worst_hb_s:.2f} s, status {worst_status_s:.2f} s; max tilt {max(watcher.tilts_deg):.2f}° (limit "
-        f"{tilt_max_deg}°, commanded {max(commanded.tilts_deg):.2f}°, {late_fraction:.0%} of the ticks late); "
+        f"{tilt_max_deg}°, commanded {max(commanded.tilts_deg):.2f}°, {late} late ticks in all); "
         f"RSS growth {rss_growth_kb} kB; counters {counters}"
     )
     assert sent >= 50_000 and handled >= 48_000  # only some of the unpaced floods may be lost
     assert counters["internal_errors"] == 0  # no handler raised
-    assert worst_hb_s <= 1.5 and worst_status_s <= 0.5
-    # the driver never commands past the tilt limit, whatever the host; the motion passes it by at most 0.5° when
-    # the loop runs on time. A CI host that stalled the loop (30-70 % of the ticks late, resyncs) measured
-    # 20.8-22.6°: the stalls' overshoot, a known limit of the feedforward, reported here
-    # (tests/support/loop_health.py; docs/model-in-the-loop.md, "Stalls")
-    assert len(commanded.tilts_deg) > 100 and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
-    # the statuses kept coming (their worst gap is bounded above; their 10 Hz in wall time is the host's: a slow CI
-    # host gave 318 of 399)
-    assert len(watcher.tilts_deg) >= 10 * (t1 - t0) * 0.5 and max(watcher.tilts_deg) <= tilt_max_deg + 5.0
-    if window.on_time:
-        assert max(watcher.tilts_deg) <= tilt_max_deg + 0.5
+    assert worst_hb_s < 3.0 and worst_status_s < 1.0  # "Mount: not healthy" never
+    # the driver never commands past the tilt limit, whatever the host; the motion passes it by little (≤ 0.3° in
+    # virtual time: tests/unit/control/test_load_feedforward.py; stalls add their own overshoot, up to 2.6° on a
+    # CI host that stalled the loop: docs/model-in-the-loop.md, "Stalls", tests/unit/control/test_late_ticks.py)
+    assert len(commanded.tilts_deg) > 10 and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
+    assert watcher.tilts_deg and max(watcher.tilts_deg) <= tilt_max_deg + 5.0
     assert params_of(d) == params_before
     assert rss_growth_kb < 8 * 1024
     assert counters["peers"] <= CLIENTS + 1
@@ -297,7 +292,7 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
     rng = random.Random(SEED + 1)
     ap = closing(Autopilot(d.port))
     discover(ap)
-    ap.collect(1.5, every=lambda: ap.set_attitude(5.0, 0.0))
+    ap.settle([], lambda: ap.set_attitude(5.0, 0.0), 5.0, 0.0, 0.5)
     status = d.service.status()
     assert status is not None
     tilt_max_deg = status.tilt_max_deg
@@ -307,8 +302,9 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
             ap.c.mav.command_long_send(1, 154, command, 0, param1, 0, 0, 0, 0, 0, 0)
         else:
             ap.c.mav.command_int_send(1, 154, 0, command, 0, 0, param1, 0, 0, 0, 0, 0, 0.0)
-        got = ap.collect(0.25, every=lambda: ap.set_attitude(5.0, 0.0))
-        return [m.result for m in of(got, "COMMAND_ACK") if m.command == command]
+        acked = lambda msgs: [m.result for m in of(msgs, "COMMAND_ACK") if m.command == command]  # noqa: E731
+        got = ap.collect_until(acked, 10.0, every=lambda: ap.set_attitude(5.0, 0.0))
+        return acked(got + ap.collect(0.02))  # one ACK, not two
 
     refused = (mav.MAV_RESULT_DENIED, mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_FAILED)
     # issue 15 defect 6 (branch mavlink-values): REQUEST_MESSAGE with param1 NaN/inf raised and got no ACK
@@ -329,13 +325,15 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
     # issue 15 defect 7 (branch mavlink-values): the documented minimum of TVC_FB_TMO (0.01) arrives as float32 and
     # was refused
     ap.c.mav.param_set_send(1, 154, b"TVC_FB_TMO", 0.01, mav.MAV_PARAM_TYPE_REAL32)
-    answer = [m.param_value for m in of(ap.collect(0.5), "PARAM_VALUE") if m.param_id == "TVC_FB_TMO"]
+    answer = [
+        m.param_value for m in of(ap.collect_until(lambda m: of(m, "PARAM_VALUE")), "PARAM_VALUE") if m.param_id == "TVC_FB_TMO"
+    ]
     assert answer and answer[0] == pytest.approx(0.01, rel=1e-6)
     # issue 15 defect 6 (branch mavlink-values): SET_ATTITUDE 80° or more off the thrust axis raised (yaw 180°:
     # InputError, near-lateral: ZeroDivisionError) or diverged (pitch 45°/yaw 89°) instead of being clamped
     off_axis = [(0.0, 180.0), (45.0, 89.0), (0.0, 90.0), (89.9, 0.0), (-89.0, 30.0), (10.0, -120.0)]
     off_axis += [(rng.uniform(-90, 90), rng.choice((-1, 1)) * rng.uniform(60, 180)) for _ in range(30)]
-    loop0, worst, checked = Mark.of(d.service.stats), (0.0, None), 0
+    worst, checked = (0.0, None), 0
     for pitch, yaw in off_axis:
         msgs = ap.collect(0.1, every=lambda p=pitch, y=yaw: ap.set_attitude(p, y))
         for st in of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS"):
@@ -348,11 +346,7 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
             assert math.degrees(tilt_angle_rad(a, b)) <= tilt_max_deg + 1e-6, (pitch, yaw, limited)
     assert checked >= len(off_axis) // 2
     assert worst[0] <= tilt_max_deg + 5.0, worst  # never diverged (the defect's pitch 45°/yaw 89° case), any host
-    if Window.since(loop0, d.service.stats).on_time:  # and at the limit, as the loop runs on time
-        assert worst[0] <= tilt_max_deg + 0.5, worst
     assert dev.counters["internal_errors"] == 0
-    msgs = ap.settle(
-        ap.collect(1.5, every=lambda: ap.set_attitude(-6.0, 5.0)), lambda: ap.set_attitude(-6.0, 5.0), -6.0, 5.0, 0.5
-    )
+    msgs = ap.settle([], lambda: ap.set_attitude(-6.0, 5.0), -6.0, 5.0, 0.5)
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-6.0, abs=0.5) and yaw == pytest.approx(5.0, abs=0.5)

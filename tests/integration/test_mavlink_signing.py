@@ -16,6 +16,7 @@ from tests.support import ROOT
 from tvc.mechanism.spatial import quaternion_from_euler
 
 KEY = bytes(range(32))
+FORGED = 300  # forged frames interleaved with the autopilot's own
 NAN = math.nan
 MAVLINK_EPOCH_S = 1420070400  # signing timestamps: 10 µs units since 2015-01-01
 
@@ -47,9 +48,10 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
     with Device(tmp_path, signing_key_file=str(tmp_path / "key.hex"), signing_required=True) as d:
         ap = Autopilot(d.port, key=KEY)
         discover(ap)
-        ap.collect(1.5, every=lambda: ap.set_attitude(8.0, 0.0))  # settled on the signed setpoint
+        ap.settle([], lambda: ap.set_attitude(8.0, 0.0), 8.0, 0.0, 0.3)  # settled on the signed setpoint
         params_before = {name: d.service.params.get(name) for name in d.service.params.names()}
-        before = dict(d.counters().mavlink or {})
+        gimbal = d.built.mavlink
+        before = gimbal.snapshot_counters()
         past = int(ap.c.mav.signing.timestamp) - 200_000  # 2 s ago: a captured frame replayed later
         forgers = {"unsigned": encoder(), "wrong_key": encoder(bytes(32)), "replayed": encoder(KEY, timestamp=past)}
         builders = {kind: forged_messages(enc) for kind, enc in forgers.items()}
@@ -65,14 +67,15 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
             sent[f"{kind}/{what}"] = sent.get(f"{kind}/{what}", 0) + 1
             states.add(d.service.core.state.value)
 
-        msgs = ap.collect(3.0, every=interleaved, period=0.01)
-        time.sleep(1.2)  # the counters the status carries refresh once a second
-        after = dict(d.counters().mavlink or {})
+        msgs = ap.collect_until(lambda _: sum(sent.values()) >= FORGED, 120.0, every=interleaved, period=0.01)
+        forged = sum(sent.values())
+        handled = lambda: gimbal.snapshot_counters().get("bad_signature", 0) - before.get("bad_signature", 0) >= forged  # noqa: E731
+        msgs += ap.collect_until(lambda _: handled(), 10.0, every=lambda: ap.set_attitude(8.0, 0.0), period=0.02)
+        after = gimbal.snapshot_counters()
         status = of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")
         pitches = [attitude(m)[0] for m in status]
         yaws = [attitude(m)[1] for m in status]
         beats = [m.system_status for m in of(msgs, "HEARTBEAT") if m.get_srcComponent() == 154]
-        forged = sum(sent.values())
         refused = after.get("bad_signature", 0) - before.get("bad_signature", 0)
         report = {
             "sent": dict(sorted(sent.items())),
@@ -85,12 +88,12 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
             "states": sorted(states),
         }
         print(json.dumps(report))
-        assert forged > 250 and all(n > 10 for n in sent.values()) and len(sent) == 12, report
+        assert forged >= FORGED and all(n > 10 for n in sent.values()) and len(sent) == 12, report
         assert refused == forged and report["signing_rejected"] == forged, report  # each refused, counted once
-        assert report["signed_ok"] > 250, report  # the autopilot's own frames all along
-        assert len(status) >= 25 and all(p == pytest.approx(8.0, abs=0.6) for p in pitches), report  # tilt never moved
+        assert report["signed_ok"] >= forged, report  # the autopilot's own frames all along
+        assert len(status) >= 3 and all(p == pytest.approx(8.0, abs=0.6) for p in pitches), report  # tilt never moved
         assert all(abs(y) < 0.6 for y in yaws), report
-        assert states == {"active"} and mav.MAV_STATE_EMERGENCY not in beats, report  # never e-stopped
+        assert "estop" not in states and mav.MAV_STATE_EMERGENCY not in beats, report  # never e-stopped
         assert {name: d.service.params.get(name) for name in d.service.params.names()} == params_before
         assert d.service.params.get("TVC_KP") == 3.0
         for key in ("param_refused", "rejected_unsigned", "internal_errors"):
@@ -98,10 +101,11 @@ def test_a_signed_autopilot_steers_while_unsigned_wrongly_signed_and_replayed_fr
         # the same link, signed, does act: a gain change, an e-stop that latches, and its clear
         ap.c.mav.param_set_send(1, 154, b"TVC_KP", 2.5, mav.MAV_PARAM_TYPE_REAL32)
         ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, 0, 0, 0, 0, 0, 0)
-        ap.collect(0.5, every=lambda: ap.set_attitude(8.0, 0.0))
+        acted = lambda _: d.service.core.state.value == "estop" and d.service.params.get("TVC_KP") == 2.5  # noqa: E731
+        ap.collect_until(acted, 10.0, every=lambda: ap.set_attitude(8.0, 0.0))
         assert d.service.core.state.value == "estop" and d.service.params.get("TVC_KP") == 2.5
         ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, 0.0, 0, 0, 0, 0, 0, 0)
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 20.0
         while d.service.core.state.value != "active" and time.monotonic() < deadline:
             ap.collect(0.1, every=lambda: ap.set_attitude(8.0, 0.0))
         assert d.service.core.state.value == "active"

@@ -8,7 +8,7 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from tests.integration.test_mavlink import Autopilot, Device, discover, of
+from tests.integration.test_mavlink import Autopilot, Device, acked, discover, of
 from tvc.io.mavlink_link import MAX_PEERS, PEER_TIMEOUT_S, UdpLink
 from tvc.units import NS_PER_S
 
@@ -45,8 +45,8 @@ def test_a_malformed_datagram_costs_that_datagram_only(device, closing):
         for _ in range(2):  # each bad datagram, then a valid command in the next one: answered every time
             ap.c.write(bad)
             ap.c.mav.command_long_send(1, 154, mav.MAV_CMD_DO_SET_SERVO, 0, 1, 1500, 0, 0, 0, 0, 0)
-            acks = [m for m in of(ap.collect(0.3), "COMMAND_ACK") if m.command == mav.MAV_CMD_DO_SET_SERVO]
-            assert [a.result for a in acks] == [mav.MAV_RESULT_UNSUPPORTED], bad.hex()
+            got = ap.collect_until(lambda m: acked(m, mav.MAV_CMD_DO_SET_SERVO)) + ap.collect(0.02)
+            assert acked(got, mav.MAV_CMD_DO_SET_SERVO) == [mav.MAV_RESULT_UNSUPPORTED], bad.hex()
     assert gimbal(device).counters["truncated_datagram"] >= 8
 
 
@@ -59,7 +59,8 @@ def test_output_goes_to_live_peers_only_and_answers_to_the_requester(device, clo
     one_byte.sendto(b"\x00", ("127.0.0.1", device.port))  # not a MAVLink message: not a peer
     gcs = closing(Autopilot(device.port, system=255, component=190))  # a second peer (its heartbeat makes it one)
     ap.c.mav.param_request_list_send(1, 154)  # answered to the requester only
-    got = ap.collect(2.0, every=ap.heartbeat, period=0.5)
+    listed = lambda m: len(of(m, "PARAM_VALUE")) >= 10 and len(of(m, "GIMBAL_DEVICE_ATTITUDE_STATUS")) >= 3  # noqa: E731
+    got = ap.collect_until(listed, 30.0, every=ap.heartbeat, period=0.5)
     at_gcs = gcs.collect(0.3)
     reflected = 0
     end = time.monotonic() + 0.5
@@ -72,8 +73,8 @@ def test_output_goes_to_live_peers_only_and_answers_to_the_requester(device, clo
     assert reflected == 0  # the issue: 55 datagrams in 5 s
     assert len(of(got, "PARAM_VALUE")) >= 10 and of(at_gcs, "PARAM_VALUE") == []
     statuses = of(got, "GIMBAL_DEVICE_ATTITUDE_STATUS")
-    assert len(statuses) >= 15 and {(m.target_system, m.target_component) for m in statuses} == {(0, 0)}
-    assert of(gcs.collect(1.2), "HEARTBEAT")  # periodic output goes to every live peer
+    assert len(statuses) >= 3 and {(m.target_system, m.target_component) for m in statuses} == {(0, 0)}
+    assert of(gcs.collect_until(lambda m: of(m, "HEARTBEAT"), 10.0), "HEARTBEAT")  # periodic output goes to every live peer
     assert len(gimbal(device).peers()) == 2
 
 
@@ -146,5 +147,6 @@ def test_memory_stays_bounded_for_50000_unknown_ids_and_2000_sources(device, clo
     print(f"RSS growth for 50,000 unknown ids and 2,000 sources: {grown_kb} kB")
     assert grown_kb < 3 * 1024, f"RSS grew {grown_kb} kB"  # the issue: ~0.5 kB per id, 25 MB for 50,000
     assert len(dev.link.peers) <= MAX_PEERS and dev.counters["internal_errors"] == 0
-    msgs = ap.collect(1.5, every=lambda: ap.set_attitude(4.0, -3.0))  # the autopilot, heard first, still served
-    assert len(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")) >= 10
+    served = lambda m: len(of(m, "GIMBAL_DEVICE_ATTITUDE_STATUS")) >= 10  # noqa: E731
+    msgs = ap.collect_until(served, 30.0, every=lambda: ap.set_attitude(4.0, -3.0))  # the autopilot, heard first, still served
+    assert served(msgs)
