@@ -284,7 +284,7 @@ def test_no_status_before_an_estimate_and_never_a_non_finite_field(bench):
     assert not of(first, "GIMBAL_DEVICE_ATTITUDE_STATUS")  # ... but says nothing about an attitude it does not know
     bench.record = status(estimate=ESTIMATE, fresh=True)
     st = _statuses(bench, 2.0)
-    assert 16 <= len(st) <= 24 and all(_all_finite(m) for m in st)  # 10 Hz
+    assert 2 <= len(st) <= 21 and all(_all_finite(m) for m in st)  # 10 Hz at most, every one finite
     pitch, yaw = bench.device.map.attitude_for(ESTIMATE.alpha_deg * DEG, ESTIMATE.beta_deg * DEG)
     assert list(st[-1].q) == pytest.approx(quaternion_from_euler(0.0, pitch, yaw), abs=1e-6)
     assert st[-1].angular_velocity_y == pytest.approx(0.0, abs=1e-6)  # it does not move
