@@ -176,30 +176,6 @@ def test_a_closed_pipe_ends_quietly():
     assert r.stderr == ""
 
 
-BLOCK_MATPLOTLIB = "import sys; sys.modules['matplotlib'] = None; from tvc.tools.cli import main; sys.exit(main(sys.argv[1:]))"
-
-
-def test_the_service_does_not_need_the_plot_extra(tmp_path):
-    """`pip install tvc` has no matplotlib: the driver runs, and the plotting commands name the extra."""
-    run = subprocess.run(
-        [sys.executable, "-c", BLOCK_MATPLOTLIB, "run", "--with-sim", "--no-mavlink", "--duration-s", "0.5", "--json"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
-    assert run.returncode == 0, run.stderr
-    assert json.loads(run.stdout.strip().splitlines()[-1])["state"] == "stopped"
-    plot = subprocess.run(
-        [sys.executable, "-c", BLOCK_MATPLOTLIB, "analyze", "--out", str(tmp_path / "a")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert plot.returncode == 1
-    assert "pip install 'tvc[plot]'" in plot.stderr and "Traceback" not in plot.stderr
-
-
 STUCK_THREAD = (
     "import threading, time, sys; threading.Thread(target=time.sleep, args=(60,), name='stuck').start(); "
     "from tvc.tools.cli import entry; entry(sys.argv[1:])"

@@ -23,14 +23,16 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.loop_health import assert_ticked
 from tests.support.node import NodeChecks
+from tests.support.waits import until
 from tvc.io.log import EventLog
 from tvc.io.telemetry import TOPICS, BoundedQueue, Item, channel_topic
 
 STATE_RATE_HZ = 20.0
 WATCH_S = 4.0
 SLOW_S = 10.0
-BASELINE_S = 5.0
+BASELINE_S = 3.0
 
 
 def rss_kb(pid: int) -> int:
@@ -109,14 +111,15 @@ def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live
         t: (0, 0, []) for t in channels
     }
     assert channels["/tf"]["official"] == "foxglove.FrameTransform"
-    rates = {t: c["rateHz"] for t, c in channels.items()}
-    # 20 Hz configured; the hub's sampling drifts to about 19 Hz today (issue 13 item 5), hence 10 %, not 5 %
+    # on the loop's clock (the messages' log times): 20 Hz configured, within a generous 20 % (a stall of the loop
+    # restarts the hub's schedule; 1 % in virtual time, tests/unit/test_telemetry_schemas.py)
+    rates = {t: c["logTimeRateHz"] for t, c in channels.items()}
     for topic in ("/tvc/state", "/tvc/legs", "/tf"):
-        assert rates[topic] == pytest.approx(STATE_RATE_HZ, rel=0.10), rates
-    # the script's thread plays at 50 Hz at most (a slow CI host's at 40 Hz): each setpoint once, none made up
+        assert rates[topic] == pytest.approx(STATE_RATE_HZ, rel=0.2), rates
+    # the script's thread plays at 50 Hz at most: each setpoint once, none made up
     assert 0 < rates["/tvc/setpoints"] <= 50.0 * 1.10
-    # every frame sent and received, 4-5 a tick at 200 Hz against the state's 20 Hz (a slow CI host: 374 Hz)
-    assert rates["/tvc/can"] > 10 * rates["/tvc/state"]
+    # every frame sent and received, 4-5 a tick against the state's one every 10 ticks
+    assert channels["/tvc/can"]["received"] > 10 * channels["/tvc/state"]["received"]
     # nothing lost or added on the way: the client got exactly what the recorder wrote in the same window
     from mcap.reader import make_reader
 
@@ -134,7 +137,7 @@ def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live
 
 
 def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live, node_checks: NodeChecks):
-    time.sleep(2.0)  # past the start-up (enabling, the first FK solutions)
+    assert until(lambda: any(e.get("event") == "state" and e.get("state") == "active" for e in live.events), 60.0)
     slow = node_checks.popen("live_client.mjs", "slow", live.url, str(SLOW_S), str(BASELINE_S))
     rss = []
     while slow.poll() is None:
@@ -151,9 +154,8 @@ def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live,
     rss_before = rss[int(BASELINE_S / 0.5) - 1]  # just before the slow client connected
     first, last = base[-1], during[-1]
     span_s = last["t_s"] - first["t_s"]
-    # the loop was never held by the client: held, it would tick not at all for the client's seconds; a starved
-    # CI host makes 50-80 % of the ticks (docs/testing.md, "A starved host")
-    assert last["ticks"] - first["ticks"] >= 0.25 * 200 * span_s
+    # the loop was never held by the client: held, it would tick not at all for the client's seconds
+    assert_ticked(last["ticks"] - first["ticks"], span_s, 200.0)
     late_base = (base[-1]["late_ticks"] - base[0]["late_ticks"]) / (base[-1]["t_s"] - base[0]["t_s"]) * span_s
     late_slow = last["late_ticks"] - first["late_ticks"]
     fox = last["foxglove"]

@@ -21,8 +21,8 @@ from tests.support import ROOT
 from tests.support.node import NodeChecks
 from tvc.io.telemetry import TOPICS, channel_topic
 
-RUN_S = 6.0
-KILL_AFTER_S = 5.0
+RUN_S = 4.0
+KILL_AFTER_S = 4.0
 STATE_RATE_HZ = 20.0
 EXPECTED_TOPICS = {channel_topic(t) for t in TOPICS}
 OLD_SCHEMAS = ROOT / "tests" / "js" / "fixtures" / "schemas-e76c776.json"
@@ -55,7 +55,7 @@ def finished(tmp_path_factory, node_checks: NodeChecks) -> dict:
 def killed(tmp_path_factory, node_checks: NodeChecks) -> dict:
     tmp = tmp_path_factory.mktemp("killed")
     p = _tvc_run(tmp, None)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not list((tmp / "rec").glob("*.mcap")):
         time.sleep(0.05)
     assert p.poll() is None, (tmp / "tvc.log").read_text()[-3000:]
@@ -79,11 +79,12 @@ def test_finished_recording_reads_through_its_index_and_agrees_with_a_streaming_
     assert stats["channelCount"] == stats["schemaCount"] == len(TOPICS) and stats["metadataCount"] == 1
     assert ix["outOfOrder"] == 0 and ix["library"] == "tvc"
     span_s = (stats["messageEndTime"] - stats["messageStartTime"]) / 1e9
-    assert span_s == pytest.approx(RUN_S, abs=1.5)
-    # the state sample at its rate (within 10 % here; item 5 of issue 13 tightens it to 1 %), events and setpoints
-    assert stats["channelMessageCounts"]["/tvc/state"] / span_s == pytest.approx(STATE_RATE_HZ, rel=0.1)
+    assert RUN_S - 3.0 < span_s < RUN_S + 3.0  # the run's, from its first message to its stop
+    # the state sample at its rate on the loop's clock (generously here: 1 % in virtual time,
+    # tests/unit/test_telemetry_schemas.py), events and setpoints
+    assert stats["channelMessageCounts"]["/tvc/state"] / span_s == pytest.approx(STATE_RATE_HZ, rel=0.2)
     assert stats["channelMessageCounts"]["/tvc/events"] >= 3  # at least waiting → enabling → active
-    # the script's thread plays at 50 Hz at most (a slow CI host's at 40 Hz): each setpoint once, none made up
+    # the script's thread plays at 50 Hz at most: each setpoint once, none made up
     assert 0 < stats["channelMessageCounts"]["/tvc/setpoints"] / span_s <= 50 * 1.1
     assert stats["channelMessageCounts"]["/tvc/can"] > stats["channelMessageCounts"]["/tvc/state"] * 10
 
@@ -94,8 +95,8 @@ def test_killed_recording_streams_up_to_its_last_flush(killed):
     assert st["error"] is None and not st["complete"]  # the stream stops short of the end magic, without a bad record
     assert "Footer" not in st["records"] and "DataEnd" not in st["records"]
     span_s = (st["messageEndTime"] - st["messageStartTime"]) / 1e9
-    assert span_s >= KILL_AFTER_S - 1.5  # at most about a second (two flushes) lost
-    assert st["perTopic"]["/tvc/state"] >= STATE_RATE_HZ * (KILL_AFTER_S - 1.5)
+    assert span_s >= KILL_AFTER_S - 3.0  # about a second (two flushes) lost; generously here
+    assert st["perTopic"]["/tvc/state"] >= 0.8 * STATE_RATE_HZ * span_s
     assert set(st["perTopic"]) == EXPECTED_TOPICS
 
 

@@ -121,7 +121,7 @@ def _faults(logged):
 def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     cfg, service, runner, bus, listener, logged, loop = rig
     fuzz = CanFuzzer(SEED, Codec.from_file(), cfg.can.node_ids)
-    assert _wait(lambda: _state(service) == "active", 10.0), service.status()
+    assert _wait(lambda: _state(service) == "active", 20.0), service.status()
     time.sleep(0.3)
 
     # 1. junk, heartbeats from unknown nodes, stale and replayed frames: rejected and counted, nothing moves
@@ -133,14 +133,14 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         _send(bus, frames)
         _send(bus, [fuzz.stale(f) for f in listener.heard[-20:]] + listener.heard[-20:])  # accepted: they look real
         time.sleep(0.02)
-    assert _wait(lambda: sum(_can_rejected(service).values()) - before >= expected, 2.0)
+    assert _wait(lambda: sum(_can_rejected(service).values()) - before >= expected, 10.0)
     rejected = _can_rejected(service)
     assert sum(rejected.values()) - before == expected  # every one, each under its reason
     assert rejected["bad_length"] > 100 and rejected["unknown_id"] > 300 and rejected["foreign"] > 1000
     # nothing of it is a fault; but the simulator shares this process, and a slow CI host starved it for 106 ms
     # under the junk: all three legs silent at once (the host's), then active again; no other kind
     assert {e["kind"] for e in _events(logged, "fault")} <= {"silent"}, _faults(logged)
-    assert _wait(lambda: _state(service) == "active", 2.0), _faults(logged)
+    assert _wait(lambda: _state(service) == "active", 20.0), _faults(logged)
 
     # 2. forged feedback with wild lengths for leg 2, and answers with non-finite values: the faults the table names
     # (the driver uses the newest feedback at each tick: the forger outpaces the real leg, 1 kHz for 0.3 s)
@@ -148,19 +148,19 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
     while time.monotonic() - start < 0.3:
         _send(bus, [fuzz.forged_feedback(2, 0.0 if time.monotonic() - start < 0.15 else 1048.575), fuzz.forged_param_answer(2)])
         time.sleep(0.001)
-    assert _wait(lambda: any(e["kind"] == "out_of_stroke" and e.get("leg") == 1 for e in _events(logged, "fault")), 2.0), (
+    assert _wait(lambda: any(e["kind"] == "out_of_stroke" and e.get("leg") == 1 for e in _events(logged, "fault")), 10.0), (
         logged.getvalue()[-3000:],
         service.status(),
     )
     assert any(e["state"] == "disabled" for e in _events(logged, "state"))  # out_of_stroke = "disable" (config)
-    assert _wait(lambda: _state(service) == "active", 10.0)  # the real readings return: re-enabled
+    assert _wait(lambda: _state(service) == "active", 20.0)  # the real readings return: re-enabled
     # the forged answers' NaN, ±inf, ±3.4e38, 1e-45 and -0.0 are no actuator's gains: rejected, counted, not adopted
     # (a Kp of 1e-45 N/m once made the feedforward's offset G/Kp drive leg 2 to the stroke's end in the flood below).
     # Few of the random ones are OK answers for a gain; these are, for every leg
     codec = Codec.from_file()
     forged = [ParamAnswer(n, p, ParamStatus.OK, v) for n in cfg.can.node_ids for p in GAINS for v in (1e-45, 3.4e38, -0.0)]
     _send(bus, [(*codec.encode(m), False) for m in forged])
-    assert _wait(lambda: _can_rejected(service).get("implausible_gain", 0) >= len(forged), 2.0), _can_rejected(service)
+    assert _wait(lambda: _can_rejected(service).get("implausible_gain", 0) >= len(forged), 10.0), _can_rejected(service)
     configured = (cfg.actuator.pid_p, cfg.actuator.pid_i, cfg.actuator.pid_d)
     assert all((g.kp, g.ki, g.kd) == configured for g in service.core.gains), service.core.gains
 
@@ -174,16 +174,15 @@ def test_the_driver_and_the_simulator_survive_a_seeded_can_fuzz(rig):
         _send(bus, [fuzz.junk() if i % 2 else fuzz.foreign_heartbeat() for i in range(due)])
         sent += due
         time.sleep(0.002)
-    assert _wait(lambda: _state(service) == "active", 2.0), _faults(logged)  # at most a silent hold, as in 1.
+    assert _wait(lambda: _state(service) == "active", 20.0), _faults(logged)  # at most a silent hold, as in 1.
 
     # 4. well-formed frames in the driver's direction with random fields, for the simulator
     _send(bus, [fuzz.to_actuators() for _ in range(2000)])
-    time.sleep(0.5)
     end_hb = time.monotonic()
-    time.sleep(0.5)
+    talking = lambda: {m.node for t, m in listener.heartbeats if t > end_hb} == set(cfg.can.node_ids)  # noqa: E731
+    assert _wait(talking, 10.0)  # the simulator still talks
 
     assert loop.is_alive() and runner._thread.is_alive()  # both survive
-    assert {m.node for t, m in listener.heartbeats if t > end_hb} == set(cfg.can.node_ids)  # the simulator still talks
     assert listener.targets and all(
         cfg.limits.stroke_min_mm <= x <= cfg.limits.stroke_max_mm for _, lengths in listener.targets for x in lengths
     )

@@ -467,6 +467,7 @@ def test_a_bad_signing_key_file_is_a_configuration_error_naming_the_key(tmp_path
         capture_output=True,
         text=True,
         timeout=60,
+        cwd=tmp_path,
     )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "tvc: configuration error: mavlink.signing_key_file:" in r.stderr and says in r.stderr

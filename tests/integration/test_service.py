@@ -361,3 +361,39 @@ def test_tvc_run_with_json_prints_a_final_summary(tmp_path):
     assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
     assert out["late_ticks"] <= out["ticks"] and out["resyncs"] <= out["late_ticks"]
     assert_ticked(out["ticks"], 1.5, 200.0)  # 1.5 s at 200 Hz, then the stop (neutral, disable)
+
+
+def test_tvc_run_with_sim_takes_the_simulator_inputs(tmp_path):
+    """The simulator's inputs on `tvc run`'s command line reach it (a real-time run: not beside the parallel tests)."""
+    r = subprocess.run([sys.executable,
+        "-m", "tvc", "run", "--with-sim", "--no-mavlink", "--duration-s", "1", "--json",
+        "--thrust", "0:200,0.5:100", "--extra-load", "coulomb:2:30",
+    ], capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
+    assert [e["options"] for e in events if e["event"] == "sim_inputs"] == ["--thrust 0:200,0.5:100 --extra-load coulomb:2:30"]
+    assert json.loads(r.stdout.strip().splitlines()[-1])["faults"] == []
+
+
+BLOCK_MATPLOTLIB = "import sys; sys.modules['matplotlib'] = None; from tvc.tools.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def test_the_service_does_not_need_the_plot_extra(tmp_path):
+    """`pip install tvc` has no matplotlib: the driver runs, and the plotting commands name the extra."""
+    run = subprocess.run(
+        [sys.executable, "-c", BLOCK_MATPLOTLIB, "run", "--with-sim", "--no-mavlink", "--duration-s", "0.5", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.strip().splitlines()[-1])["state"] == "stopped"
+    plot = subprocess.run(
+        [sys.executable, "-c", BLOCK_MATPLOTLIB, "analyze", "--out", str(tmp_path / "a")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert plot.returncode == 1
+    assert "pip install 'tvc[plot]'" in plot.stderr and "Traceback" not in plot.stderr

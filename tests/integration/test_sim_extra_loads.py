@@ -5,16 +5,12 @@ import math
 import struct
 import subprocess
 import sys
-import time
-import uuid
 
-import can
 import numpy as np
 import pytest
 
 from firmware_sim.inputs import SimInputs, ThrustProfile, ThrustProfileError, parse_extra_load
 from firmware_sim.plant import ExtraLoads, ExtraLoadsError
-from firmware_sim.runner import SimRunner
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import load_config
 from tvc.mechanism.dynamics import Dynamics
@@ -273,30 +269,6 @@ def test_a_malformed_sim_load_frame_is_counted_by_no_one_and_changes_nothing():
     assert [fw.rejected for fw in legs.sim.nodes] == [2, 2, 2]  # a group frame that does not fit: every node counts it
 
 
-def test_sim_load_and_friction_frames_over_the_python_can_virtual_bus():
-    channel = f"tvc-test-{uuid.uuid4().hex}"
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    client = can.Bus(interface="virtual", channel=channel)
-    sim = Simulator(load_config(), start_ns=time.monotonic_ns())
-    runner = SimRunner(sim, sim_bus).start()
-    codec = Codec.from_file()
-    try:
-        for msg in (SimLoad(SimLoadQuantity.THRUST, 50.0), SimLoad(SimLoadQuantity.LATERAL_J, 20.0)):
-            aid, data = codec.encode(msg)
-            client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
-        aid, data = codec.encode(SimFault(2, FaultMode.VISCOUS_FRICTION, 200.0))
-        client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and sim.plant.extra.viscous_nsm[1] != 200.0:
-            time.sleep(0.01)
-        assert sim.plant.thrust_n == 50.0
-        assert sim.plant.extra == ExtraLoads(lateral_n=(0.0, 20.0), viscous_nsm=(0.0, 200.0, 0.0))
-    finally:
-        runner.stop()
-        sim_bus.shutdown()
-        client.shutdown()
-
-
 # ---------------------------------------------------------------------- the command line
 
 
@@ -332,14 +304,3 @@ def test_the_offline_simulator_flies_with_a_thrust_profile_and_extra_loads():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["length_error_rms_mm"] < 5.0
-
-
-def test_tvc_run_with_sim_takes_the_simulator_inputs():
-    r = _cli(
-        "-m", "tvc", "run", "--with-sim", "--no-mavlink", "--duration-s", "1", "--json",
-        "--thrust", "0:200,0.5:100", "--extra-load", "coulomb:2:30",
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
-    assert [e["options"] for e in events if e["event"] == "sim_inputs"] == ["--thrust 0:200,0.5:100 --extra-load coulomb:2:30"]
-    assert json.loads(r.stdout.strip().splitlines()[-1])["faults"] == []

@@ -1,4 +1,4 @@
-"""firmware_sim on python-can's virtual bus (one process, real threads and clock)."""
+"""firmware_sim on python-can's virtual bus (one process, real threads and clock): the protocol, a stall, the loads' frames."""
 
 import time
 import uuid
@@ -6,8 +6,10 @@ import uuid
 import can
 import pytest
 
+from firmware_sim.plant import ExtraLoads
 from firmware_sim.runner import SimRunner
 from firmware_sim.sim import Simulator
+from tests.support.waits import until
 from tvc.config import load_config
 from tvc.mechanism.kinematics import Kinematics
 from tvc.protocol.codec import (
@@ -15,6 +17,7 @@ from tvc.protocol.codec import (
     Action,
     Codec,
     Control,
+    FaultMode,
     Feedback,
     FirmwareState,
     GroupTarget,
@@ -22,6 +25,9 @@ from tvc.protocol.codec import (
     ParamAnswer,
     ParamId,
     ParamRead,
+    SimFault,
+    SimLoad,
+    SimLoadQuantity,
 )
 
 
@@ -117,3 +123,25 @@ def test_after_a_stall_the_simulator_sends_its_newest_feedback_not_a_backlog():
     assert arrivals[gap][0] - arrivals[gap - 1][0] > 0.15  # the stall
     assert max(burst.count(n) for n in (1, 2, 3)) <= 2  # not 20 readings per node computed while catching up
     assert runner.backlog_dropped >= 3 * 15  # ~20 per node at 100 Hz over 0.2 s, dropped
+
+
+def test_sim_load_and_friction_frames_over_the_python_can_virtual_bus():
+    channel = f"tvc-test-{uuid.uuid4().hex}"
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    client = can.Bus(interface="virtual", channel=channel)
+    sim = Simulator(load_config(), start_ns=time.monotonic_ns())
+    runner = SimRunner(sim, sim_bus).start()
+    codec = Codec.from_file()
+    try:
+        for msg in (SimLoad(SimLoadQuantity.THRUST, 50.0), SimLoad(SimLoadQuantity.LATERAL_J, 20.0)):
+            aid, data = codec.encode(msg)
+            client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+        aid, data = codec.encode(SimFault(2, FaultMode.VISCOUS_FRICTION, 200.0))
+        client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+        assert until(lambda: sim.plant.extra.viscous_nsm[1] == 200.0, 10.0)  # the frames are taken in order
+        assert sim.plant.thrust_n == 50.0
+        assert sim.plant.extra == ExtraLoads(lateral_n=(0.0, 20.0), viscous_nsm=(0.0, 200.0, 0.0))
+    finally:
+        runner.stop()
+        sim_bus.shutdown()
+        client.shutdown()
