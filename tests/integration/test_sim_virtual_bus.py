@@ -44,13 +44,16 @@ def bus_pair():
     client.shutdown()
 
 
-def collect(client, codec, seconds, send=None):
+def collect(client, codec, seconds, send=None, sent=None):
+    """What came in ``seconds``, sending ``send()``'s messages every 5 ms (each appended to ``sent``)."""
     out = []
     end = time.monotonic() + seconds
     next_send = time.monotonic()
     while time.monotonic() < end:
         if send and time.monotonic() >= next_send:
             for m in send():
+                if sent is not None:
+                    sent.append(m)
                 aid, data = codec.encode(m)
                 client.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
             next_send += 0.005
@@ -70,9 +73,10 @@ def test_client_and_simulator_exchange_the_protocol(bus_pair):
     msgs = collect(client, codec, 0.2, send=lambda: [Control(GROUP_NODE, Action.ENABLE), ParamRead(2, ParamId.KP)])
     assert any(isinstance(m, ParamAnswer) and m.value == 60000.0 for m in msgs)
     target = kin.legs(0.05, 0.0)
-    msgs = collect(client, codec, 1.5, send=lambda: [GroupTarget(target, next(counter))])
+    sent = []
+    msgs = collect(client, codec, 1.5, send=lambda: [GroupTarget(target, next(counter))], sent=sent)
     fbs = [m for m in msgs if isinstance(m, Feedback) and m.node == 1]
-    assert len(fbs) > 200  # one per target at 200 Hz
+    assert 0.5 * len(sent) <= len(fbs) <= len(sent) + 20, (len(fbs), len(sent))  # one per target (the last in flight)
     assert fbs[-1].state == FirmwareState.ENABLED
     assert fbs[-1].length_mm == pytest.approx(target[0], abs=1.0)
     assert fbs[0].length_mm == pytest.approx(322.49, abs=0.5)
