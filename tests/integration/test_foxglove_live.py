@@ -31,7 +31,7 @@ from tvc.io.telemetry import TOPICS, BoundedQueue, Item, channel_topic
 
 STATE_RATE_HZ = 20.0
 WATCH_S = 4.0
-SLOW_S = 10.0
+SLOW_S = 7.0
 BASELINE_S = 3.0
 
 

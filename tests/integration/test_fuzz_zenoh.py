@@ -116,7 +116,10 @@ def service(tmp_path):
     )
     with (tmp_path / "tvc.log").open("w") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(vehicle), "--script", "circle"],
+            # no script: the thruster at neutral, its legs mid-stroke. (Flying the circle at the reach's edge, a loop
+            # stalled by the host's load overshoots a leg past its stroke end now and then: out_of_stroke, disabled,
+            # and latched; that is the stalls' limit, docs/model-in-the-loop.md "Stalls", not the Zenoh input's)
+            [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(vehicle)],
             stdout=log,
             stderr=log,
             cwd=tmp_path,

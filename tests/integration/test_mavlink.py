@@ -338,7 +338,7 @@ def test_parameters_list_set_refuse_and_persist(tmp_path, closing):
         ap.c.mav.param_request_read_send(1, 154, b"TVC_RATE_MAX", -1)
         got = of(ap.collect_until(lambda m: of(m, "PARAM_VALUE"), every=ap.heartbeat, period=0.3), "PARAM_VALUE")
         assert got and got[0].param_value == 30.0
-        assert d.service.core.cfg.control.tilt_rate_max_deg_s == 30.0
+        assert until(lambda: d.service.core.cfg.control.tilt_rate_max_deg_s == 30.0, 10.0)  # at the loop's first ticks
         ap.close()
 
 

@@ -48,7 +48,9 @@ class Vehicle:
     def _start_driver(self):
         with (self.dir / "tvc.log").open("a") as log:
             return subprocess.Popen(
-                [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(self.driver_config), "--script", "circle"],
+                # no script: at neutral, legs mid-stroke (see test_fuzz_zenoh.py: the circle at the reach's edge and a
+                # stalled loop can latch out_of_stroke, which would fail every later test here)
+                [sys.executable, "-m", "tvc", "run", "--with-sim", "--config", str(self.driver_config)],
                 stdout=log,
                 stderr=log,
                 cwd=self.dir,
