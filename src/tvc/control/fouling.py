@@ -414,5 +414,10 @@ class LoadMonitor:
         )
 
     @property
+    def pending(self) -> bool:
+        """An estimate was made and waits for its test (the last ``step`` was the estimate's half)."""
+        return self._estimate is not None
+
+    @property
     def findings(self) -> tuple[Fault, ...]:
         return self.detector.faults()

@@ -175,6 +175,41 @@ class TickCounters:
 
 # ---------------------------------------------------------------------- what the loop adds
 @dataclass(frozen=True, slots=True)
+class CpuStats:
+    """A ring of the loop thread's CPU per tick: its median, p99 and max over the last ``n`` ticks."""
+
+    median_us: float
+    p99_us: float
+    max_us: float
+    n: Annotated[int, "ticks in the ring"]
+
+
+@dataclass(frozen=True, slots=True)
+class ThreadCpu:
+    name: Annotated[str, "the thread's name (loop; the adapters' mavlink, zenoh, mcap, foxglove, script; firmware_sim; other)"]
+    share: Annotated[float, "its CPU over the last window, as a fraction of one core"]
+    cpu_s: Annotated[float, "its CPU since the loop started"]
+
+
+@dataclass(frozen=True, slots=True)
+class CpuView:
+    """The service's own CPU from thread CPU clocks (tvc.service.cpu), refreshed at 20 Hz."""
+
+    tick_us: Annotated[CpuStats, "the loop thread's CPU per tick (its wait included), the last 1000 ticks"]
+    mean_tick_us: Annotated[float, "the loop thread's CPU per tick since it started"]
+    loop_share: Annotated[float, "the loop thread's CPU over the window, as a fraction of one core"]
+    driver_share: Annotated[float, "all the driver's threads (the simulator's left out) over the window, of one core"]
+    window_s: Annotated[float, "the window the shares are over (about 1 s)"]
+    run_s: Annotated[float, "time since the loop started"]
+    threads: Annotated[
+        tuple[ThreadCpu, ...], "each thread's share, by name; other: the process's threads Python does not know (Zenoh's runtime)"
+    ]
+    estimate_us: Annotated[CpuStats | None, "the ticks that did the load monitor's estimate half (the tick included)"] = None
+    test_us: Annotated[CpuStats | None, "the ticks that did the load monitor's test half (the tick included)"] = None
+    simulator_share: Annotated[float | None, "the in-process simulator's thread (tvc run --with-sim), of one core"] = None
+
+
+@dataclass(frozen=True, slots=True)
 class LoopView:
     rate_hz: Annotated[float, "the loop's nominal rate"]
     ticks: int
@@ -183,6 +218,7 @@ class LoopView:
     last_period_ms: float
     tick_work_us: float
     max_tick_work_us: float
+    cpu: Annotated[CpuView | None, "the service's own CPU (refreshed at 20 Hz)"] = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -66,6 +66,7 @@ def build(
 ) -> Built:
     log = log or EventLog("tvc")
     codec = Codec.from_file()
+    sim_threads: frozenset[str] = frozenset()
     cleanups: list[Callable[[], None]] = []
     if with_sim:
         from firmware_sim.runner import SimRunner
@@ -79,6 +80,7 @@ def build(
             log.event("sim_inputs", options=sim_inputs.text())
         runner = SimRunner(sim, sim_bus, EventLog("firmware_sim", log.stream)).start()
         cleanups += [sim_bus.shutdown, runner.stop]
+        sim_threads = frozenset({SimRunner.thread_name})
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
     if bus_interface == "udp_multicast":
         open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
@@ -86,6 +88,7 @@ def build(
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox(), codec)
+    service.cpu.simulator_threads = sim_threads
     params = ParamStore(
         cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json", cfg.limits.tilt_max_deg
     )

@@ -29,6 +29,7 @@ from tvc.control.setpoint import SetpointMailbox
 from tvc.control.status import (
     CanBusCounts,
     Counts,
+    CpuView,
     Event,
     IoCounts,
     LoadsRecord,
@@ -45,6 +46,7 @@ from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
 from tvc.io.records import to_json
 from tvc.protocol.codec import Codec
+from tvc.service.cpu import CpuMeter
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
@@ -115,6 +117,7 @@ class LoopStats:
     loads_deferred: int = 0  # halves of that work put off to the next tick's slack
     loads_work_ns: int = 0  # the last step's work that did a half (the tick's work included)
     max_loads_work_ns: int = 0
+    cpu: CpuView | None = None  # the service's own CPU (``CpuMeter.view``), refreshed with the counters
 
     def view(self) -> LoopView:
         return LoopView(
@@ -125,6 +128,7 @@ class LoopStats:
             last_period_ms=self.last_period_ns / 1e6,
             tick_work_us=self.tick_work_ns / 1e3,
             max_tick_work_us=self.max_tick_work_ns / 1e3,
+            cpu=self.cpu,
         )
 
 
@@ -154,6 +158,7 @@ class Service:
         self.counter_sources: dict[str, Callable[[], Mapping[str, int]]] = {}
         self.io_sources: dict[str, Callable[[], Any]] = {}
         self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
+        self.cpu = CpuMeter()  # ``simulator_threads``: the names of the threads to leave out of the driver's CPU
         self.last_output: StepOutput | None = None
         self.ready_sent = False
         self._last_watchdog_ns = 0
@@ -186,6 +191,7 @@ class Service:
         rejected: Rejected | None = None
         io: IoCounts | None = None
         next_counters = start
+        self.cpu.start(start)
         while True:
             deadline += period
             now, frames = self.actuators.receive_until(deadline, work_end)
@@ -222,6 +228,7 @@ class Service:
             if now >= next_counters or out.events:
                 next_counters = now + int(1e9 / _COUNTERS_HZ)
                 rejected, io = self._counters()
+                self.stats.cpu = self.cpu.view(now)
             out = replace(out, status=replace(out.status, loop=self.stats.view(), rejected=rejected, io=io))
             self.last_output = out
             self._after_tick(now, out)
@@ -231,6 +238,9 @@ class Service:
             if out.loads_worked:
                 self.stats.loads_work_ns = work
                 self.stats.max_loads_work_ns = max(self.stats.max_loads_work_ns, work)
+                self.cpu.tick("estimate" if self.driver.loads is not None and self.driver.loads.pending else "test")
+            else:
+                self.cpu.tick()
             if self.core.state == ServiceState.STOPPED:
                 self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks, resyncs=self.stats.resyncs)
                 return 0

@@ -13,6 +13,7 @@ import math
 import os
 import sys
 import threading
+import time
 import traceback
 from pathlib import Path
 from typing import Any, NoReturn
@@ -244,6 +245,7 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from firmware_sim.cli import sim_inputs
+    from tvc.io.records import to_json
     from tvc.service.app import build, install_signal_handlers
 
     if (args.thrust is not None or args.extra_load) and not args.with_sim:
@@ -269,8 +271,10 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
         record_dir=args.record_dir,
     )
     install_signal_handlers(built.service)
+    cpu = None
     try:
         rc = built.service.run(args.duration_s)
+        cpu = built.service.cpu.view(time.monotonic_ns())  # before the adapters' threads end
     finally:
         built.close()
     if args.json:
@@ -283,6 +287,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
             "late_ticks": svc.stats.late_ticks,
             "resyncs": svc.stats.resyncs,
             "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
+            "cpu": None if cpu is None else to_json(cpu),
         }
         print(json.dumps(summary))
     return rc

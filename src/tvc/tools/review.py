@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import itertools
 import math
+import statistics
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -76,6 +77,7 @@ def summarize(rec: Recording) -> dict[str, Any]:
         "timeline": timeline,
         "rejected": last.get("rejected", {}),
         "loop": last.get("loop", {}),
+        "cpu": _cpu_summary([s.get("loop", {}).get("cpu") for _, s in states]),
         "final_state": last.get("state"),
         "step_response": {
             "rule": asdict(STEP_RULE),
@@ -88,6 +90,34 @@ def summarize(rec: Recording) -> dict[str, Any]:
 
 
 LOAD_FAULTS = ("duct_fouling", "leg_friction")
+
+
+def _cpu_summary(views: list[dict[str, Any] | None]) -> dict[str, Any]:
+    """The service's own CPU over the recording (``loop.cpu`` in the state samples): the median of the samples'
+    figures, and the worst p99 and max of the loop thread's CPU per tick."""
+    got = [v for v in views if v]
+    if not got:
+        return {}
+
+    def med(values: list[float]) -> float:
+        return round(statistics.median(values), 4) if values else 0.0
+
+    names = sorted({t["name"] for v in got for t in v.get("threads", [])})
+    out: dict[str, Any] = {
+        "samples": len(got),
+        "tick_median_us": med([v["tick_us"]["median_us"] for v in got]),
+        "tick_p99_us_max": max(v["tick_us"]["p99_us"] for v in got),
+        "tick_max_us": max(v["tick_us"]["max_us"] for v in got),
+        "loop_share": med([v["loop_share"] for v in got]),
+        "driver_share": med([v["driver_share"] for v in got]),
+        "threads": {n: med([t["share"] for v in got for t in v.get("threads", []) if t["name"] == n]) for n in names},
+    }
+    if any("simulator_share" in v for v in got):
+        out["simulator_share"] = med([v["simulator_share"] for v in got if "simulator_share" in v])
+    for half in ("estimate_us", "test_us"):
+        if any(half in v for v in got):
+            out[half.replace("_us", "_p99_us_max")] = max(v[half]["p99_us"] for v in got if half in v)
+    return out
 
 
 def _loads_summary(rec: Recording) -> dict[str, Any]:
@@ -212,6 +242,18 @@ def render_text(summary: dict[str, Any]) -> str:
             f"loop: {loop.get('rate_hz', 0):.0f} Hz, {loop.get('ticks')} ticks, {loop.get('late_ticks')} late, "
             f"max tick work {loop.get('max_tick_work_us', 0):.0f} µs"
         )
+    cpu = summary.get("cpu")
+    if cpu:
+        threads = ", ".join(f"{k} {100 * v:.1f} %" for k, v in cpu["threads"].items())
+        sim = f", simulator {100 * cpu['simulator_share']:.1f} % (left out)" if "simulator_share" in cpu else ""
+        halves = "".join(
+            f", {k.split('_')[0]} ticks p99 {cpu[k]:.0f} µs" for k in ("estimate_p99_us_max", "test_p99_us_max") if k in cpu
+        )
+        lines.append(
+            f"cpu: loop thread {cpu['tick_median_us']:.0f} µs a tick (median), p99 up to {cpu['tick_p99_us_max']:.0f} µs"
+            f"{halves}; loop {100 * cpu['loop_share']:.1f} %, driver {100 * cpu['driver_share']:.1f} % of a core{sim}"
+        )
+        lines.append(f"  threads (median share of a core): {threads}")
     return "\n".join(lines)
 
 
