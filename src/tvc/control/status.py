@@ -193,7 +193,7 @@ class ThreadCpu:
 
 @dataclass(frozen=True, slots=True)
 class CpuView:
-    """The service's own CPU from thread CPU clocks (tvc.service.cpu), refreshed at 20 Hz."""
+    """The service's own CPU from thread CPU clocks (tvc.service.cpu), refreshed at 2 Hz."""
 
     tick_us: Annotated[CpuStats, "the loop thread's CPU per tick (its wait included), the last 1000 ticks"]
     mean_tick_us: Annotated[float, "the loop thread's CPU per tick since it started"]
@@ -218,7 +218,7 @@ class LoopView:
     last_period_ms: float
     tick_work_us: float
     max_tick_work_us: float
-    cpu: Annotated[CpuView | None, "the service's own CPU (refreshed at 20 Hz)"] = None
+    cpu: Annotated[CpuView | None, "the service's own CPU (refreshed at 2 Hz)"] = None
 
 
 @dataclass(frozen=True, slots=True)

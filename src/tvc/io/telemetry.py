@@ -150,6 +150,15 @@ class BoundedQueue:
             self._q.append(item)
             self._cv.notify()
 
+    def put_many(self, items: list[Item]) -> None:
+        """As ``put`` for each, in order, with one wake-up of the consumer (each wake-up is a switch of threads)."""
+        with self._cv:
+            for item in items:
+                if len(self._q) == self._q.maxlen:
+                    self.dropped += 1
+                self._q.append(item)
+            self._cv.notify()
+
     def get_all(self, timeout_s: float) -> list[Item]:
         with self._cv:
             if not self._q:
@@ -205,20 +214,30 @@ class TelemetryHub:
         if not (events or due):
             return
         wall = time.time_ns()
-        for ev in events:
-            self.put_record("events", ev, now, wall, event=ev.event.value)
-            self.put("log", log_message(ev, wall), now, wall)
+        if events:
+            batch: list[Item] = []
+            for ev in events:
+                batch.append(Item("events", now, wall, to_json(ev, (("stamp_ns", now), ("event", ev.event.value)))))
+                batch.append(Item("log", now, wall, log_message(ev, wall)))
+            self._put_all(batch)
         if not due:
             return
         published = replace(status, telemetry=TelemetryCounts(Counts.of(self.dropped())))
-        self.put_record("state", published, now, wall)
+        items = [Item("state", now, wall, to_json(published, (("stamp_ns", now),)))]
         if status.legs_measured_mm is not None:
-            self.put_record("legs", LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm), now, wall)
+            legs = LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm)
+            items.append(Item("legs", now, wall, to_json(legs, (("stamp_ns", now),))))
         if status.estimate is not None:
-            self.put("tf", frame_transform(status.estimate, wall), now, wall)
+            items.append(Item("tf", now, wall, frame_transform(status.estimate, wall)))
             scene = self.scene.scene(status, wall) if self.scene is not None else None
             if scene is not None:
-                self.put("scene", scene, now, wall)
+                items.append(Item("scene", now, wall, scene))
+        self._put_all(items)
+
+    def _put_all(self, items: list[Item]) -> None:
+        """A tick's messages to every consumer, one wake-up each."""
+        for q in self.queues.values():
+            q.put_many(items)
 
     def setpoint_sink(self, sp: Setpoint) -> None:
         """Every setpoint as received (hooked on the mailbox)."""

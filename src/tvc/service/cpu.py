@@ -3,11 +3,12 @@
 The loop reads its thread's CPU clock once per tick, at the end of the work (``time.thread_time_ns``): the
 difference between two reads is all the loop thread spent on one tick, its wait for the deadline and the frames
 included. It goes into a ring of the last ``TICKS_KEPT`` ticks, and into one per half of the load monitor's work
-for the ticks that did one. At the counters' rate ``CpuMeter.view`` sorts the rings (median, p99, max) and reads
-every Python thread's CPU clock and the process's: each thread's share of a core over the last ``WINDOW_S``, by
-thread name (the adapters' ``Worker.thread_name``: mavlink, zenoh, mcap, foxglove, script, firmware_sim). The
-threads Python does not know (Zenoh's runtime) are the process's CPU less the threads it knows, under
-``other``. The simulator's thread (``tvc run --with-sim``) is reported apart and left out of the driver's total.
+for the ticks that did one. With every tenth gathering of the counters (2 Hz) ``CpuMeter.view`` sorts the rings
+(median, p99, max) and reads every Python thread's CPU clock and the process's: each thread's share of a core over
+the last ``WINDOW_S`` or a little more, by thread name (the adapters' ``Worker.thread_name``: mavlink, zenoh, mcap,
+foxglove, script, firmware_sim). The threads Python does not know (Zenoh's runtime) are the process's CPU less the
+threads it knows, under ``other``. The simulator's thread (``tvc run --with-sim``) is reported apart and left out
+of the driver's total.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def _name(thread_name: str) -> str:
 
 
 class TickRing:
-    """The last ``size`` values (ns), and their median, p99 and max on demand (a sort, at the counters' rate)."""
+    """The last ``size`` values (ns), and their median, p99 and max on demand (a sort, at 2 Hz)."""
 
     def __init__(self, size: int = TICKS_KEPT) -> None:
         self._values = [0] * size

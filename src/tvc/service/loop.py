@@ -51,6 +51,9 @@ from tvc.service.cpu import CpuMeter
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
+# the service's CPU figures (``CpuMeter.view``: the rings sorted, every thread's clock read; about 0.2 ms) are
+# refreshed with every tenth gathering of the counters: 2 Hz, the shares over the last second
+_CPU_EVERY = 10
 # the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), is done in a step
 # only if this much of the period is left at the wake (the tick's own work, about 1 ms, and 2 ms for the half);
 # otherwise it waits for the next tick
@@ -191,6 +194,7 @@ class Service:
         rejected: Rejected | None = None
         io: IoCounts | None = None
         next_counters = start
+        gathered = 0
         self.cpu.start(start)
         while True:
             deadline += period
@@ -228,7 +232,9 @@ class Service:
             if now >= next_counters or out.events:
                 next_counters = now + int(1e9 / _COUNTERS_HZ)
                 rejected, io = self._counters()
-                self.stats.cpu = self.cpu.view(now)
+                if gathered % _CPU_EVERY == 0:
+                    self.stats.cpu = self.cpu.view(now)
+                gathered += 1
             out = replace(out, status=replace(out.status, loop=self.stats.view(), rejected=rejected, io=io))
             self.last_output = out
             self._after_tick(now, out)
