@@ -7,7 +7,10 @@ time (``time.thread_time_ns``) of the fastest batch of 50 calls, so another proc
 cores moves it little. The scenario is the same for both trees: IK, FK warm and cold, the active tick with
 a setpoint inside the reach (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad), each fed live
 (flickering) sensor readings, and the simulator's real-time factor over 10 s of the paper's circle.
-Prints one JSON object.
+Then the running service of each tree (``--service-rounds`` rounds, alternating): `tvc run --with-sim --script
+circle` with the tree's packaged configuration, its loop thread's CPU per tick and the driver's threads' share of a
+core read from /proc from outside (tests/bench/service_cpu.py; the old tree does not report itself), the simulator's
+thread left out. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import tempfile
 from pathlib import Path
 
 from tests.bench.run import in_project_venv, reexec_in_project_venv
+from tests.bench.service_cpu import run_service
 from tests.support import ROOT
 
 MEASURE = r"""
@@ -101,6 +105,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ref", nargs="?", default="02a2903", help="the commit to compare with (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--service-rounds", type=int, default=2, help="rounds of the running service (0: none)")
+    ap.add_argument("--service-s", type=float, default=12.0, help="each service run's window")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv("tests.bench.against")
@@ -113,6 +119,10 @@ def main() -> int:
             for r in range(args.rounds):
                 for name in ("old", "new") if r % 2 == 0 else ("new", "old"):
                     runs[name].append(measure(trees[name]))
+            services: dict[str, list[dict]] = {"old": [], "new": []}
+            for r in range(args.service_rounds):
+                for name in ("old", "new") if r % 2 == 0 else ("new", "old"):
+                    services[name].append(run_service(trees[name], args.service_s, None))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
     figures = {}
@@ -126,8 +136,30 @@ def main() -> int:
             "range_old": [round(min(old), 2), round(max(old), 2)],
             "range_new": [round(min(new), 2), round(max(new), 2)],
         }
+    service = {}
+    for key in ("loop_cpu_per_tick_us", "loop_share", "driver_share", "simulator_share"):
+        if not services["old"]:
+            break
+        old = [x[key] for x in services["old"]]
+        new = [x[key] for x in services["new"]]
+        service[key] = {
+            "old": round(statistics.median(old), 4),
+            "new": round(statistics.median(new), 4),
+            "new_over_old": round(statistics.median(new) / max(statistics.median(old), 1e-9), 3),
+            "range_old": [min(old), max(old)],
+            "range_new": [min(new), max(new)],
+        }
+    if services["old"]:
+        service["late_ticks"] = {k: [x["late_ticks"] for x in v] for k, v in services.items()}
+        service["kernel_tick_over_service_tick"] = {
+            "new": round(figures["tick_clamped_us"]["new"] / service["loop_cpu_per_tick_us"]["new"], 3),
+            "old": round(figures["tick_clamped_us"]["old"] / service["loop_cpu_per_tick_us"]["old"], 3),
+        }
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout
-    print(json.dumps({"old": args.ref, "new": head.strip(), "rounds": args.rounds, "kernels": figures}, indent=1))
+    out = {"old": args.ref, "new": head.strip(), "rounds": args.rounds, "kernels": figures}
+    if service:
+        out["service"] = {"rounds": args.service_rounds, "window_s": args.service_s, **service}
+    print(json.dumps(out, indent=1))
     return 0
 
 

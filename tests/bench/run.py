@@ -8,7 +8,9 @@ process at 200 Hz, 500 Hz and 1 kHz (period error, late ticks, driver CPU, bus l
 latency, and the loop with telemetry on and off. Where the kernel has no CAN the vcan part runs inside
 the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON says so.
 `--service` runs only the in-process service's section (tests/bench/service.py: late ticks and topic rates with
-the Zenoh router up and killed). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
+the Zenoh router up and killed). `--service-cpu` runs only the running service's CPU per thread (tests/bench/service_cpu.py:
+`tvc run --with-sim` in its own process, the load monitor off and on, read from /proc; the loop's CPU per tick beside
+the kernels' figures). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
 against the same run without them.
 """
 
@@ -474,16 +476,21 @@ def main() -> int:
     ap.add_argument("--live", action="store_true", help="only the live view's section (loop with two Foxglove clients)")
     ap.add_argument("--kernels", action="store_true", help="only the kernels' section (IK, FK, the tick)")
     ap.add_argument("--service", action="store_true", help="only the in-process service's section (late ticks, rates)")
+    ap.add_argument("--service-cpu", action="store_true", help="only the running service's CPU per thread")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
     from tests.bench.service import service
+    from tests.bench.service_cpu import service_cpu
 
-    if args.live or args.kernels or args.service:
+    cpu_s = 5.0 if args.quick else 15.0
+    if args.live or args.kernels or args.service or args.service_cpu:
         if args.live:
             section = {"live_view": live_view(args.quick)}
         elif args.kernels:
             section = {"kernels": kernels(args.quick)}
+        elif args.service_cpu:
+            section = {"service_cpu": service_cpu(ROOT, cpu_s)}
         else:
             section = {"service": service(3.0 if args.quick else 10.0)}
         text = json.dumps({"date": time.strftime("%Y-%m-%d"), "quick": args.quick, **section}, indent=1)
@@ -506,6 +513,7 @@ def main() -> int:
     result["kernels"] = kernels(args.quick)
     result["simulator"] = simulator(args.quick)
     result["service"] = service(3.0 if args.quick else 10.0)
+    result["service_cpu"] = service_cpu(ROOT, cpu_s)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description
     if route.kind == "native":

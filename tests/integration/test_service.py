@@ -199,7 +199,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         time.sleep(0.3)
         drain(sock)
         beats_failing = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
-        assert states[-1] == "hold", service.last_output.status.faults
+        assert states[-1] == "hold", service.status().faults
         buses[-1].failing = False
         beats_healthy = [m for _, m in read_datagrams(sock, 0.5) if "WATCHDOG=1" in m]
         assert beats_failing == [] and len(beats_healthy) >= 3  # systemd would restart a service whose bus is gone
@@ -211,9 +211,9 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         sim_bus.send(can.Message(arbitration_id=0x4, is_error_frame=True, is_extended_id=False, dlc=8))  # CAN_ERR_CRTL
         time.sleep(0.3)
         assert states[-1] == "active"
-        bus_counters = service.last_output.status.rejected.can_bus
+        bus_counters = service.status().rejected.can_bus
         assert bus_counters.error_frames == 1 and bus_counters.reopens == 1 and bus_counters.receive_errors == 1
-        assert service.last_output.status.rejected.can_send_errors == actuators.send_errors > 0
+        assert service.status().rejected.can_send_errors == actuators.send_errors > 0
         stall_ns = time.monotonic_ns()
         buses[-1].stall_s = 0.3  # a receive that blocks the loop: its own record of its gaps has it
         time.sleep(0.8)

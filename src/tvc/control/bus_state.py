@@ -77,12 +77,22 @@ class BusState:
             self.rejected[exc.reason] += 1
             return
         leg = self.leg_of[node]
-        if isinstance(msg, Feedback):
+        if isinstance(msg, Feedback):  # the fields by position: no dict of them made and unpacked per frame
             self.feedback[leg] = LegFeedback(
-                **vars(msg), stamp_ns=stamp_ns, frame_ns=int(frame_time_s * 1e9) if frame_time_s else stamp_ns
+                msg.node,
+                msg.length_mm,
+                msg.velocity_mms,
+                msg.force_n,
+                msg.state,
+                msg.flags,
+                msg.counter,
+                stamp_ns=stamp_ns,
+                frame_ns=int(frame_time_s * 1e9) if frame_time_s else stamp_ns,
             )
         elif isinstance(msg, Heartbeat):
-            self.heartbeat[leg] = LegHeartbeat(**vars(msg), stamp_ns=stamp_ns)
+            self.heartbeat[leg] = LegHeartbeat(
+                msg.node, msg.state, msg.error_flags, msg.rejected_frames, msg.uptime_ms, msg.protocol_version, stamp_ns=stamp_ns
+            )
         elif isinstance(msg, ParamAnswer):
             self.param_answers.append(msg)
             del self.param_answers[:-32]

@@ -19,8 +19,10 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cantools
+import cantools.database.conversion
 
 from tvc.config import data_path
 from tvc.errors import ConfigError, TvcError
@@ -294,19 +296,21 @@ class Codec:
                 return SimLoad(SimLoadQuantity(int(s["Quantity"])), s["Value"])
             return Control(GROUP_NODE, Action(int(s["Action"])), int(s["Argument"]))
         if cmd == Command.FEEDBACK:
+            state, flags = int(s["State"]), int(s["Flags"])
             return Feedback(
                 node,
                 s["Length"],
                 s["Velocity"],
                 s["Force"],
-                FirmwareState(int(s["State"])),
-                FeedbackFlag(int(s["Flags"])),
+                _STATES[state] if state in _STATES else FirmwareState(state),
+                _FEEDBACK_FLAGS[flags] if flags in _FEEDBACK_FLAGS else FeedbackFlag(flags),
                 int(s["Counter"]),
             )
         if cmd == Command.HEARTBEAT:
+            state = int(s["State"])
             return Heartbeat(
                 node,
-                FirmwareState(int(s["State"])),
+                _STATES[state] if state in _STATES else FirmwareState(state),
                 ErrorFlag(int(s["ErrorFlags"])),
                 int(s["RejectedFrames"]),
                 int(s["Uptime"]),
@@ -386,6 +390,9 @@ class Codec:
         return arbitration_id, bytes(data)
 
 
+# the members by value, looked up per received frame (an enum's call costs about 1 µs; these, a dict's lookup)
+_STATES = {m.value: m for m in FirmwareState}
+_FEEDBACK_FLAGS = {v: FeedbackFlag(v) for v in range(1 << len(FeedbackFlag))}
 _F32 = struct.Struct("<I")  # a float32 signal's bits as an integer
 
 
@@ -409,6 +416,12 @@ class _Layout:
             )
             for sig in msg.signals
         )
+        # decoding's conversions, resolved once: (name, start, length, mask, signed, float32, scale, offset, conv);
+        # scale None: the identity; conv not None: a conversion other than these, called
+        self.decoders = tuple(
+            (name, start, length, mask, signed, is_float, *_linear(conv))
+            for name, start, length, mask, signed, is_float, conv, _, _ in self.signals
+        )
 
     def pack(self, values: dict[str, float]) -> bytes:
         """Raise ValueError for a value outside its signal's range (or NaN): cantools' strict check."""
@@ -426,14 +439,31 @@ class _Layout:
     def unpack(self, data: bytes) -> dict[str, float]:
         word = int.from_bytes(data, "little")
         out: dict[str, float] = {}
-        for name, start, length, mask, signed, is_float, conv, _, _ in self.signals:
+        for name, start, length, mask, signed, is_float, scale, offset, conv in self.decoders:
             raw = (word >> start) & mask
             if is_float:
                 raw = struct.unpack("<f", _F32.pack(raw))[0]
             elif signed and raw >> (length - 1):
                 raw -= 1 << length
-            out[name] = float(conv.raw_to_scaled(raw, decode_choices=False))  # type: ignore[arg-type]
+            if conv is not None:
+                out[name] = float(conv.raw_to_scaled(raw, decode_choices=False))
+            elif scale is None:
+                out[name] = float(raw)
+            else:
+                out[name] = float(raw * scale + offset)  # as cantools' linear conversions compute it
         return out
+
+
+def _linear(conv: Any) -> tuple[Any, Any, Any]:
+    """(scale, offset, None) of a linear conversion, (None, None, None) of the identity, (None, None, conv) of any
+    other: what decoding without choices does (a signal with choices converts as its underlying conversion)."""
+    if isinstance(conv, cantools.database.conversion.NamedSignalConversion):
+        conv = getattr(conv, "_conversion", conv)
+    if type(conv) in (cantools.database.conversion.LinearConversion, cantools.database.conversion.LinearIntegerConversion):
+        return conv.scale, conv.offset, None
+    if type(conv) is cantools.database.conversion.IdentityConversion:
+        return None, None, None
+    return None, None, conv
 
 
 def _signal_range(sig: cantools.database.can.Signal) -> tuple[float, float]:

@@ -4,12 +4,13 @@ Each tick: sleep until the deadline and take the frames that came meanwhile (``A
 which returns the wake time), step the pure driver with them, the setpoint, the requests, the retuned
 parameters and the measured period, send its frames, hand the status to the telemetry sinks (which must not
 block), log events. Two clock reads per tick: the wake and the end of the work (which is also where the next
-wait starts); the counters of the adapters are gathered at ``_COUNTERS_HZ`` (and on events), not every tick.
-The status handed on is a new frozen record built once per tick from the driver's (``dataclasses.replace``
-with the loop's parts); nothing changes it afterwards. A tick that starts more than one period after its
-deadline is late and counted; after five periods of delay the schedule restarts from now instead of trying
-to catch up. With ``control.load_monitor``, the step does half of the monitor's 50 Hz work when at least
-``_LOADS_SLACK_NS`` of the period is left at the wake (docs/model-in-the-loop.md, "In the service").
+wait starts), and one of the thread's CPU clock after it (``tvc.service.cpu``); the counters of the adapters
+are gathered at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record
+built once per tick from the driver's (its fields by position, with the loop's parts); nothing changes it
+afterwards. A tick that starts more than one period after its deadline is late and counted; after five
+periods of delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``,
+the step does half of the monitor's 50 Hz work when at least ``_LOADS_SLACK_NS`` of the period is left at the
+wake (docs/model-in-the-loop.md, "In the service").
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
+from operator import attrgetter
 from typing import Any
 
 from tvc.config import Config
@@ -40,7 +42,7 @@ from tvc.control.status import (
     TickStatus,
     severity,
 )
-from tvc.control.tick import ControlCore, Requests
+from tvc.control.tick import NO_REQUESTS, ControlCore, Requests
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
 from tvc.io.notify import Notifier
@@ -90,6 +92,8 @@ class RequestBox:
         return self._stop
 
     def take(self) -> Requests:
+        if self._q.empty():  # nearly every tick: no request, no set, no exception
+            return _STOP if self._stop else NO_REQUESTS
         asked: set[str] = set()
         while True:
             try:
@@ -99,7 +103,16 @@ class RequestBox:
         return Requests("estop" in asked, "clear" in asked, self._stop, "tare" in asked)
 
 
+_STOP = Requests(stop=True)
 STALLS_KEPT = 256
+_TICK_FIELDS = tuple(f.name for f in fields(TickStatus))
+assert _TICK_FIELDS[-4:] == ("loop", "rejected", "io", "telemetry")
+_TICK_DRIVER_PART = attrgetter(*_TICK_FIELDS[:-4])
+
+
+def _with_loop(status: TickStatus, loop: LoopView, rejected: Rejected | None, io: IoCounts | None) -> TickStatus:
+    """The driver's status with the loop's parts: ``replace`` by position (half its cost, once a tick)."""
+    return TickStatus(*_TICK_DRIVER_PART(status), loop, rejected, io, status.telemetry)  # type: ignore[call-arg]
 
 
 @dataclass
@@ -162,7 +175,8 @@ class Service:
         self.io_sources: dict[str, Callable[[], Any]] = {}
         self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
         self.cpu = CpuMeter()  # ``simulator_threads``: the names of the threads to leave out of the driver's CPU
-        self.last_output: StepOutput | None = None
+        self.last_output: StepOutput | None = None  # the driver's, as the step made it
+        self.last_status: TickStatus | None = None  # its status with the loop's parts
         self.ready_sent = False
         self._last_watchdog_ns = 0
 
@@ -180,8 +194,7 @@ class Service:
 
     def status(self) -> TickStatus | None:
         """The newest status record (for queries), None before the first tick; never blocks the loop."""
-        out = self.last_output
-        return None if out is None else out.status
+        return self.last_status
 
     def run(self, duration_s: float | None = None) -> int:
         period = self.stats.period_ns
@@ -235,9 +248,9 @@ class Service:
                 if gathered % _CPU_EVERY == 0:
                     self.stats.cpu = self.cpu.view(now)
                 gathered += 1
-            out = replace(out, status=replace(out.status, loop=self.stats.view(), rejected=rejected, io=io))
-            self.last_output = out
-            self._after_tick(now, out)
+            status = _with_loop(out.status, self.stats.view(), rejected, io)
+            self.last_output, self.last_status = out, status
+            self._after_tick(now, out, status)
             work_end = time.monotonic_ns()
             self.stats.tick_work_ns = work = work_end - now
             self.stats.max_tick_work_ns = max(self.stats.max_tick_work_ns, work)
@@ -302,7 +315,7 @@ class Service:
         io = IoCounts(**{name: fn() for name, fn in self.io_sources.items()}) if self.io_sources else None
         return rejected, io
 
-    def _after_tick(self, now: int, out: StepOutput) -> None:
+    def _after_tick(self, now: int, out: StepOutput, status: TickStatus) -> None:
         for ev in out.events:
             self.log.event(ev.event.value, level=severity(ev).value, **to_json(ev))
             if isinstance(ev, StateChanged):
@@ -317,7 +330,7 @@ class Service:
             self.notifier.notify(WATCHDOG="1")
         for sink in self.sinks:
             try:
-                sink(now, out.status, out.events)
+                sink(now, status, out.events)
             except Exception as exc:  # a telemetry bug must never stop the thruster's loop
                 self.log.event("sink_failed", level="error", error=repr(exc))
         self._loads(now, out)
