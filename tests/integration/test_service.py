@@ -288,18 +288,25 @@ def test_a_signal_handler_that_interrupts_take_neither_deadlocks_nor_loses_its_r
     real = box._q
 
     class SignalInsideTake:
-        """The queue as take() sees it, with a signal landing in its first get_nowait."""
+        """The queue as take() sees it, with a signal landing in its first call (``empty``, then ``get_nowait``)."""
 
         interrupted = False
 
         def put(self, item):
             real.put(item)
 
-        def get_nowait(self):
+        def _signal(self):
             if not self.interrupted:
                 self.interrupted = True
                 box.estop()
                 box.stop()
+
+        def empty(self):
+            self._signal()
+            return real.empty()
+
+        def get_nowait(self):
+            self._signal()
             return real.get_nowait()
 
     box._q = SignalInsideTake()  # type: ignore[assignment]
