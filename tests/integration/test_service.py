@@ -205,7 +205,7 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
 
     service.add_sink(sink)
     state = lambda: states[-1] if states else None  # noqa: E731
-    faults = lambda: {f.kind for f in service.last_output.status.faults}  # noqa: E731
+    faults = lambda: {f.kind for f in service.status().faults}  # noqa: E731
     t = threading.Thread(target=service.run)
     start = Mark.of(service.stats)
     t.start()
@@ -225,15 +225,15 @@ def test_send_failures_and_a_failing_bus_never_stop_the_loop(tmp_path):
         assert watchdogs(sock, 1, 0.5) == 0  # systemd would restart a service whose bus is gone
         buses[-1].failing = False
         assert watchdogs(sock, 3, 10.0) == 3
-        assert until(lambda: state() == "active", 10.0), service.last_output.status.faults
+        assert until(lambda: state() == "active", 10.0), service.status().faults
         buses[-1].recv_failing = True  # the interface goes away: reopened
         assert until(lambda: len(buses) == 2 and state() == "active", 10.0), (len(buses), state())
         sim_bus.send(can.Message(arbitration_id=0x4, is_error_frame=True, is_extended_id=False, dlc=8))  # CAN_ERR_CRTL
-        assert until(lambda: service.last_output.status.rejected.can_bus.error_frames == 1, 5.0)
+        assert until(lambda: service.status().rejected.can_bus.error_frames == 1, 5.0)
         assert FaultKind.BUS_ERROR not in raised[raised.index(FaultKind.BUS_ERROR) + 1 :], raised  # only the long failure
-        bus_counters = service.last_output.status.rejected.can_bus
+        bus_counters = service.status().rejected.can_bus
         assert bus_counters.error_frames == 1 and bus_counters.reopens == 1 and bus_counters.receive_errors == 1
-        assert until(lambda: service.last_output.status.rejected.can_send_errors == actuators.send_errors > 0, 5.0)
+        assert until(lambda: service.status().rejected.can_send_errors == actuators.send_errors > 0, 5.0)
         stall_ns = time.monotonic_ns()
         buses[-1].stall_s = 0.3  # a receive that blocks the loop: its own record of its gaps has it
         assert until(lambda: buses[-1].stall_s == 0.0 and service.stats.last_tick_ns > stall_ns + 300_000_000, 10.0)
@@ -311,18 +311,25 @@ def test_a_signal_handler_that_interrupts_take_neither_deadlocks_nor_loses_its_r
     real = box._q
 
     class SignalInsideTake:
-        """The queue as take() sees it, with a signal landing in its first get_nowait."""
+        """The queue as take() sees it, with a signal landing in its first call (``empty``, then ``get_nowait``)."""
 
         interrupted = False
 
         def put(self, item):
             real.put(item)
 
-        def get_nowait(self):
+        def _signal(self):
             if not self.interrupted:
                 self.interrupted = True
                 box.estop()
                 box.stop()
+
+        def empty(self):
+            self._signal()
+            return real.empty()
+
+        def get_nowait(self):
+            self._signal()
             return real.get_nowait()
 
     box._q = SignalInsideTake()  # type: ignore[assignment]
