@@ -33,13 +33,10 @@ class _Stats(Protocol):
 
 @dataclass(frozen=True)
 class Mark:
-    """The loop's tick count at one moment (the start of a test's window). (``late_ticks`` and ``resyncs``: only
-    for tests/vcan's ``Window``, below, until that goes.)"""
+    """The loop's tick count at one moment (the start of a test's window)."""
 
     t_ns: int
     ticks: int
-    late_ticks: int = 0
-    resyncs: int = 0
 
     @classmethod
     def of(cls, stats: _Stats) -> Mark:
@@ -69,46 +66,3 @@ def assert_never_held(stats, since: Mark, until_ns: int | None = None) -> None:
     gap_s = longest_gap_s(stats, since.t_ns, until_ns)
     assert gap_s < HELD_S, f"the loop was held for {gap_s:.3f} s"
     assert_ticked(stats.ticks - since.ticks, (until_ns - since.t_ns) / 1e9, 1e9 / stats.period_ns)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Only for tests/vcan (test_run_vcan.py, test_scenarios_vcan.py) until its own branch, which drops these uses, is
-# merged; no other test uses them, and they go then: Window, starved, LATE_FRACTION_ON_TIME, Mark's late_ticks and
-# resyncs.
-LATE_FRACTION_ON_TIME = 0.05
-
-
-@dataclass(frozen=True)
-class Window:
-    ticks: int
-    late_ticks: int
-    resyncs: int
-    seconds: float
-
-    @classmethod
-    def between(cls, before: Mark, after: Mark) -> Window:
-        return cls(
-            after.ticks - before.ticks,
-            after.late_ticks - before.late_ticks,
-            after.resyncs - before.resyncs,
-            (after.t_ns - before.t_ns) / 1e9,
-        )
-
-    @classmethod
-    def of_run(cls, counts) -> Window:
-        return cls(counts["ticks"], counts["late_ticks"], counts["resyncs"], 0.0)
-
-    @property
-    def late_fraction(self) -> float:
-        return self.late_ticks / max(self.ticks, 1)
-
-    @property
-    def on_time(self) -> bool:
-        return self.late_fraction <= LATE_FRACTION_ON_TIME and self.resyncs == 0
-
-    def describe(self) -> str:
-        return f"{self.ticks} ticks, {100 * self.late_fraction:.1f} % late, {self.resyncs} resyncs"
-
-
-def starved(what: str, window: Window) -> None:
-    print(f"\n[starved] {what}: not judged, the loop ran {window.describe()} (on time: ≤ 5 % late, no resync)")
