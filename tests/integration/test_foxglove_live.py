@@ -90,11 +90,47 @@ class LiveService:
         return rc
 
 
-@pytest.fixture
-def live(tmp_path):
-    svc = LiveService(tmp_path)
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """One live service for the module's two client tests: the one that never reads first, then the watching
+    client's, which stops it (its recording is read closed)."""
+    svc = LiveService(tmp_path_factory.mktemp("live"))
     yield svc
     svc.stop()
+
+
+def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live, node_checks: NodeChecks):
+    assert until(lambda: any(e.get("event") == "state" and e.get("state") == "active" for e in live.events), 60.0)
+    slow = node_checks.popen("live_client.mjs", "slow", live.url, str(SLOW_S), str(BASELINE_S))
+    rss = []
+    while slow.poll() is None:
+        rss.append(tree_rss_kb(live.proc.pid))
+        time.sleep(0.5)
+    stdout, stderr = slow.communicate()
+    assert slow.returncode == 0, stderr
+    out = json.loads(stdout)
+    samples = out["samples"]
+    base = [s for s in samples if not s["slow"]]
+    during = [s for s in samples if s["slow"]]
+    assert out["slowSubscribed"] == len(TOPICS) and len(base) >= BASELINE_S - 1 and len(during) >= SLOW_S - 1
+    rss_before = rss[int(BASELINE_S / 0.5) - 1]  # just before the slow client connected
+    first, last = base[-1], during[-1]
+    span_s = last["t_s"] - first["t_s"]
+    # the loop was never held by the client: held, it would tick not at all for the client's seconds
+    assert_ticked(last["ticks"] - first["ticks"], span_s, 200.0)
+    late_base = (base[-1]["late_ticks"] - base[0]["late_ticks"]) / (base[-1]["t_s"] - base[0]["t_s"]) * span_s
+    late_slow = last["late_ticks"] - first["late_ticks"]
+    fox = last["foxglove"]
+    growth_mb = (max(rss) - rss_before) / 1024
+    print(
+        f"[report] client that never reads, {span_s:.0f} s: {fox['logged'] - first['foxglove']['logged']} messages logged, "
+        f"RSS growth {growth_mb:.1f} MB, late ticks {late_slow} (at the rate without it: {late_base:.1f})"
+    )
+    # the late ticks with and without the client are the host's figures (a CI host made a third of them late
+    # with no client at all): `tests/bench/run.py --live` measures the p99 period with two clients against none
+    assert fox["clients"] == 2 and fox["subscriptions"] == len(TOPICS) + 1
+    assert fox["dropped"] == 0 and fox["errors"] == 0 and last["dropped"]["foxglove"] == 0
+    assert growth_mb < 16
 
 
 def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live, node_checks: NodeChecks):
@@ -134,41 +170,6 @@ def test_live_view_channels_schemas_and_rates_seen_by_an_independent_client(live
     state = out["lastState"]
     assert state["io"]["foxglove"]["clients"] == 1 and state["io"]["foxglove"]["subscriptions"] == len(TOPICS)
     assert state["io"]["foxglove"]["dropped"] == 0 and state["io"]["foxglove"]["errors"] == 0
-
-
-def test_a_client_that_never_reads_neither_grows_memory_nor_slows_the_loop(live, node_checks: NodeChecks):
-    assert until(lambda: any(e.get("event") == "state" and e.get("state") == "active" for e in live.events), 60.0)
-    slow = node_checks.popen("live_client.mjs", "slow", live.url, str(SLOW_S), str(BASELINE_S))
-    rss = []
-    while slow.poll() is None:
-        rss.append(tree_rss_kb(live.proc.pid))
-        time.sleep(0.5)
-    stdout, stderr = slow.communicate()
-    assert slow.returncode == 0, stderr
-    out = json.loads(stdout)
-    assert live.stop() == 0
-    samples = out["samples"]
-    base = [s for s in samples if not s["slow"]]
-    during = [s for s in samples if s["slow"]]
-    assert out["slowSubscribed"] == len(TOPICS) and len(base) >= BASELINE_S - 1 and len(during) >= SLOW_S - 1
-    rss_before = rss[int(BASELINE_S / 0.5) - 1]  # just before the slow client connected
-    first, last = base[-1], during[-1]
-    span_s = last["t_s"] - first["t_s"]
-    # the loop was never held by the client: held, it would tick not at all for the client's seconds
-    assert_ticked(last["ticks"] - first["ticks"], span_s, 200.0)
-    late_base = (base[-1]["late_ticks"] - base[0]["late_ticks"]) / (base[-1]["t_s"] - base[0]["t_s"]) * span_s
-    late_slow = last["late_ticks"] - first["late_ticks"]
-    fox = last["foxglove"]
-    growth_mb = (max(rss) - rss_before) / 1024
-    print(
-        f"[report] client that never reads, {span_s:.0f} s: {fox['logged'] - first['foxglove']['logged']} messages logged, "
-        f"RSS growth {growth_mb:.1f} MB, late ticks {late_slow} (at the rate without it: {late_base:.1f})"
-    )
-    # the late ticks with and without the client are the host's figures (a CI host made a third of them late
-    # with no client at all): `tests/bench/run.py --live` measures the p99 period with two clients against none
-    assert fox["clients"] == 2 and fox["subscriptions"] == len(TOPICS) + 1
-    assert fox["dropped"] == 0 and fox["errors"] == 0 and last["dropped"]["foxglove"] == 0
-    assert growth_mb < 16
 
 
 def _slow_raw_client(port: int) -> socket.socket:
