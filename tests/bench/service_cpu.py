@@ -79,9 +79,9 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
             assert p.stderr is not None
             for line in p.stderr:
                 lines.append(line)
-                if '"started"' in line:
+                if '"event": "started"' in line:
                     started.set()
-                elif '"stopped"' in line and line.startswith("{"):
+                elif '"event": "stopped"' in line:
                     stopped.append(json.loads(line))
 
         reader = threading.Thread(target=read_log, daemon=True)
@@ -94,8 +94,10 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
             after, t1 = task_cpu(p.pid), time.monotonic()
         finally:
             p.send_signal(2)  # SIGINT: a clean stop, then the --json summary
-            out, _ = p.communicate(timeout=60)
-        reader.join(5)
+            assert p.stdout is not None
+            out = p.stdout.read()  # stderr is the reader's
+            p.wait(60)
+        reader.join(10)
     if not stopped:
         raise RuntimeError(f"{root}: no stopped event:\n{''.join(lines)[-3000:]}")
     ticks = int(stopped[-1]["ticks"])

@@ -342,3 +342,9 @@ def test_tvc_run_with_json_prints_a_final_summary():
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
     assert 300 <= out["ticks"] <= 600  # 1.5 s at 200 Hz, then the stop (neutral, disable)
+    # the service's own CPU at the end: the loop's per tick over its ring, the simulator's thread apart
+    cpu = out["cpu"]
+    assert 0 < cpu["tick_us"]["median_us"] <= cpu["tick_us"]["p99_us"] <= cpu["tick_us"]["max_us"]
+    assert cpu["tick_us"]["median_us"] < 5000.0 and 100 <= cpu["tick_us"]["n"] <= 1000
+    names = {t["name"] for t in cpu["threads"]}
+    assert {"loop", "firmware_sim", "script"} <= names and 0.0 < cpu["simulator_share"] < 1.1

@@ -53,7 +53,7 @@ from tvc.service.cpu import CpuMeter
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
-# the service's CPU figures (``CpuMeter.view``: the rings sorted, every thread's clock read; about 0.2 ms) are
+# the service's CPU figures (``CpuMeter.view``: the rings sorted, every thread's clock read; about 0.3 ms) are
 # refreshed with every tenth gathering of the counters: 2 Hz, the shares over the last second
 _CPU_EVERY = 10
 # the load monitor's work, one half a tick (the estimate, about 1 ms; the test, about 0.6 ms), is done in a step
