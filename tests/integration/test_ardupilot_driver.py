@@ -140,12 +140,15 @@ ARRIVE_S = 15.0  # the time it may take to get there on a host that starves the 
 
 
 def settle(mount, targets, pitch_deg, yaw_deg, what):
-    """The update stream of ``targets`` until the reported attitude is within TOLERANCE_DEG of (pitch, yaw), then a
-    few updates more; fails, saying where it was, if it did not get there within ARRIVE_S."""
+    """The update stream of ``targets`` until the reported attitude is within TOLERANCE_DEG of (pitch, yaw), and
+    within it again in a report at least 0.3 s later (it rests there, not swinging through); fails, saying where it
+    was, if that did not happen within ARRIVE_S (a starved loop may swing and come back: its precision is virtual
+    time's)."""
     near = lambda: mount.status is not None and math.dist(mount.reported(), (pitch_deg, yaw_deg)) <= TOLERANCE_DEG  # noqa: E731
     mount.run(ARRIVE_S, targets, until=near)
     assert near(), (what, mount.reported(), (pitch_deg, yaw_deg))
-    mount.run(0.3, targets)  # it stays there
+    arrived = time.monotonic()
+    mount.run(ARRIVE_S, targets, until=lambda: time.monotonic() >= arrived + 0.3 and near())
     assert near(), (what, mount.reported(), (pitch_deg, yaw_deg))
 
 

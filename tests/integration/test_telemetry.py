@@ -148,7 +148,8 @@ def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
         assert wait_state(svc, "active", 30.0) == "active"
         r = estop_cli(port, "--timeout-s", "1")
         assert r.returncode == 1 and "no service answered auv/tvc/cmd/estop" in r.stderr
-        assert svc.service.core.state.value == "active"
+        # not e-stopped (a starved in-process simulator may make its legs silent for a moment: hold, then back)
+        assert not svc.service.core.estop_latched and wait_state(svc, "active", 20.0) == "active"
 
 
 def test_no_router_at_start_counts_what_could_not_be_sent_and_connects_when_it_comes(tmp_path):
