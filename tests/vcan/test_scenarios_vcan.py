@@ -68,6 +68,7 @@ FOUND_S = {
     "drift": 10.0,  # 1.07 s, 2.5 s
     "interface_down": 5.0,  # 0.11 s, 1 s
 }
+RESEND_S = 3.0  # the injection sent again when nothing was found by then
 FLAG_AFTER_S = 10.0  # the MAVLink flag after the bound: its report read by this process, which a busy host starves
 RECOVER_S = 30.0  # back to active: a jam's CLEAR_FAULT comes every 2 s; a starved guest's process start takes seconds
 
@@ -412,7 +413,19 @@ def fault_case(h, name, node, mode, value, kind, state, flag, found_s, motion=("
     t0 = cansend(h, simfault(node, MODES[mode], value))
     if after is not None:
         w.mode = after  # e.g. a jammed leg must be asked to move before anything shows
-    t_fault = log.first(t0, lambda e: e.get("event") == "fault" and e.get("kind") == kind and e.get("leg") == node - 1, found_s)
+
+    def found(e):
+        return e.get("event") == "fault" and e.get("kind") == kind and e.get("leg") == node - 1
+
+    # log.first's timeout counts from t0: the latency is from the first injection
+    t_fault = log.first(t0, found, min(found_s, RESEND_S))
+    while t_fault is None and mode != "reboot" and time.monotonic() < t0 + found_s:
+        # a simulator starved past its socket's receive buffer loses the frame: sent again (all but a reboot's
+        # injection repeat harmlessly)
+        cansend(h, simfault(node, MODES[mode], value))
+        t_fault = log.first(t0, found, min(time.monotonic() + RESEND_S, t0 + found_s) - t0)
+    if t_fault is None:
+        t_fault = log.first(t0, found, found_s)
     t_state = first_state(h, t0, state, kind, found_s)
     # the flag comes in the next 10 Hz attitude report, read by this process's autopilot thread: as late as it is
     t_flag = w.first_flag(t0, flag, found_s + FLAG_AFTER_S) if flag else None
