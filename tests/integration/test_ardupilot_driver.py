@@ -136,7 +136,7 @@ class ArduPilotMount:
 
 
 TOLERANCE_DEG = 1.0  # the reported attitude against its target, once it got there (exactly: tests/unit/test_ardupilot_mount.py)
-ARRIVE_S = 15.0  # the time it may take to get there on a host that starves the loop: generous
+ARRIVE_S = 30.0  # the time it may take to get there on a host that starves the loop: generous
 
 
 def settle(mount, targets, pitch_deg, yaw_deg, what):

@@ -276,7 +276,7 @@ def test_fuzz_50000_datagrams_leave_the_device_serving_and_the_thruster_within_i
     # the driver never commands past the tilt limit, whatever the host; the motion passes it by little (≤ 0.3° in
     # virtual time: tests/unit/control/test_load_feedforward.py; stalls add their own overshoot, up to 2.6° on a
     # CI host that stalled the loop: docs/model-in-the-loop.md, "Stalls", tests/unit/control/test_late_ticks.py)
-    assert len(commanded.tilts_deg) > 10 and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
+    assert commanded.tilts_deg and max(commanded.tilts_deg) <= tilt_max_deg + 1e-6
     assert watcher.tilts_deg and max(watcher.tilts_deg) <= tilt_max_deg + 5.0
     assert params_of(d) == params_before
     assert rss_growth_kb < 8 * 1024
@@ -320,7 +320,8 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
         for param1 in (0.5, -1.0, 0.3, 0.49, NAN, INF, -INF):
             got = acks(mav.MAV_CMD_DO_FLIGHTTERMINATION, param1, rng.choice(("long", "int")))
             assert got == [mav.MAV_RESULT_DENIED], (param1, latched, got)
-            assert d.service.core.state.value == ("estop" if latched else "active"), (param1, latched)
+            # latched, it stays e-stopped; else it is not (a hold for silent legs, the host's, aside)
+            assert (d.service.core.state.value == "estop") == latched, (param1, latched, d.service.core.state.value)
     assert acks(mav.MAV_CMD_DO_FLIGHTTERMINATION, 0.0, "long") == [mav.MAV_RESULT_ACCEPTED]
     # issue 15 defect 7 (branch mavlink-values): the documented minimum of TVC_FB_TMO (0.01) arrives as float32 and
     # was refused

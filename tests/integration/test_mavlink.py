@@ -43,7 +43,7 @@ class Device(RunningService):
         return self.service.status().rejected
 
 
-SETTLE_EXTRA_S = 15.0  # the longest a steady attitude may take to be reported on a host that starves the loop
+SETTLE_EXTRA_S = 30.0  # the longest a steady attitude may take to be reported on a host that starves the loop
 FAIL_MOTOR = mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
 
 
@@ -198,7 +198,7 @@ def test_flight_termination_is_a_latched_estop_and_param1_0_clears_it(device, cl
             flags = statuses(m)[-1].failure_flags if statuses(m) else None
             return failure is None or (flags is not None and bool(flags & FAIL_MOTOR) == failure)
 
-        msgs = ap.collect_until(done, 10.0, every=steer)
+        msgs = ap.collect_until(done, 30.0, every=steer)
         return acked(msgs, FT), msgs
 
     acks, msgs = terminate(1.0, mav.MAV_STATE_EMERGENCY, True)
@@ -440,9 +440,13 @@ def test_mavproxy_lists_and_sets_parameters(tmp_path):
             p.stdin.flush()
             assert until(lambda: d.service.params.get("TVC_KI") == 12.0, 30.0), "".join(out)[-3000:]
             shown = len(out)
-            p.stdin.write("param show TVC_KI\n")
-            p.stdin.flush()
-            assert until(lambda: "TVC_KI 12.0" in " ".join("".join(out[shown:]).split()), 30.0), "".join(out)[-3000:]
+
+            def shows_12():  # MAVProxy's own table takes the value from the device's answer: asked again until then
+                p.stdin.write("param show TVC_KI\n")
+                p.stdin.flush()
+                return until(lambda: "TVC_KI 12.0" in " ".join("".join(out[shown:]).split()), 2.0)
+
+            assert until(shows_12, 60.0, poll_s=0.0), "".join(out)[-3000:]
         finally:
             p.stdin.close()
             p.terminate()

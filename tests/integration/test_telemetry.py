@@ -70,6 +70,8 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
             got.clear()
             produced = svc.service.stats.loads_records, svc.service.mailbox.accepted
         time.sleep(2.5)
+        # and until the load monitor, which works only in the loop's slack, made a few estimates
+        assert until(lambda: svc.service.stats.loads_records >= produced[0] + 5, 60.0)
         with lock:
             snapshot = {k: list(v) for k, v in got.items()}
             produced = svc.service.stats.loads_records - produced[0], svc.service.mailbox.accepted - produced[1]
