@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from tests.support import ROOT, node, vcan_harness
 from tvc.config import Config, load_config
@@ -15,6 +16,9 @@ from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
 
 _GUEST_SUMMARY: list[str] = []
+# hypothesis keeps no example database: nothing is written into the checkout (its default is ./.hypothesis)
+settings.register_profile("tvc", database=None)
+settings.load_profile("tvc")
 
 
 def in_ci() -> bool:
