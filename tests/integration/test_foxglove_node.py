@@ -25,9 +25,6 @@ RUN_S = 4.0
 KILL_AFTER_S = 4.0
 STATE_RATE_HZ = 20.0
 EXPECTED_TOPICS = {channel_topic(t) for t in TOPICS}
-# the load monitor estimates only in the loop's slack: a host that leaves it none makes no /tvc/loads in a short run
-# (its messages are validated in virtual time: tests/integration/test_loads_telemetry.py)
-SLACK_TOPICS = {"/tvc/loads"}
 OLD_SCHEMAS = ROOT / "tests" / "js" / "fixtures" / "schemas-e76c776.json"
 
 
@@ -74,7 +71,7 @@ def test_finished_recording_reads_through_its_index_and_agrees_with_a_streaming_
     assert ix["error"] is None and st["error"] is None
     assert st["complete"] and st["bytesRemaining"] == 0
     stats = ix["statistics"]
-    assert EXPECTED_TOPICS - SLACK_TOPICS <= set(stats["channelMessageCounts"]) == set(st["perTopic"]) <= EXPECTED_TOPICS
+    assert set(stats["channelMessageCounts"]) == EXPECTED_TOPICS == set(st["perTopic"])
     assert stats["messageCount"] == ix["messages"] == st["messages"] > 0
     assert stats["channelMessageCounts"] == ix["perTopic"] == st["perTopic"]
     assert stats["messageStartTime"] == st["messageStartTime"] and stats["messageEndTime"] == st["messageEndTime"]
@@ -100,7 +97,7 @@ def test_killed_recording_streams_up_to_its_last_flush(killed):
     span_s = (st["messageEndTime"] - st["messageStartTime"]) / 1e9
     assert span_s >= KILL_AFTER_S - 3.0  # about a second (two flushes) lost; generously here
     assert st["perTopic"]["/tvc/state"] >= 0.8 * STATE_RATE_HZ * span_s
-    assert EXPECTED_TOPICS - SLACK_TOPICS <= set(st["perTopic"]) <= EXPECTED_TOPICS
+    assert set(st["perTopic"]) == EXPECTED_TOPICS
 
 
 @pytest.mark.parametrize("which", ["finished", "killed"])
@@ -113,7 +110,7 @@ def test_every_message_validates_against_its_channels_embedded_schema(which, req
     }
     assert bad == {}
     counts = {t: c["messages"] for t, c in result["channels"].items()}
-    assert all(n > 0 for t, n in counts.items() if t not in SLACK_TOPICS), counts
+    assert all(n > 0 for n in counts.values()), counts
     assert sum(counts.values()) == result["streamed"]["messages"]
     assert all(c["messageEncoding"] == "json" and c["schemaEncoding"] == "jsonschema" for c in result["channels"].values())
 

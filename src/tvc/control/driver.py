@@ -21,6 +21,10 @@ from tvc.control.status import Event, LoadsRecord, ServiceState, TickStatus
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
 from tvc.protocol.codec import Action, Codec, ParamId
 
+# a half of the load monitor's work put off this many steps in a row (no slack: a starved or slow computer) is done
+# in the next step anyway, so the monitor slows down there instead of stopping
+LOADS_DEFER_MAX = 10
+
 
 @dataclass(frozen=True)
 class RxFrame:
@@ -46,7 +50,8 @@ class Retune:
 
 @dataclass(frozen=True)
 class StepInput:
-    """``loads_share``: the step may do a half of the load monitor's work (the caller has the slack for it)."""
+    """``loads_share``: the step may do a half of the load monitor's work (the caller has the slack for it); one put
+    off ``LOADS_DEFER_MAX`` steps in a row is done anyway."""
 
     now_ns: int
     period_ns: int
@@ -109,6 +114,7 @@ class Driver:
         self.core = ControlCore(cfg)
         self.bus = BusState(codec or Codec.from_file(), cfg)
         self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
+        self._loads_deferred = 0  # halves put off in a row
 
     @property
     def state(self) -> ServiceState:
@@ -147,14 +153,15 @@ class Driver:
         record, worked, deferred = None, False, False
         if monitor is not None:
             if monitor.push(inp.now_ns, out.status):
-                if inp.loads_share:
-                    worked = True
+                if inp.loads_share or self._loads_deferred >= LOADS_DEFER_MAX:
+                    worked, self._loads_deferred = True, 0
                     try:
                         record = monitor.step()
                     except Exception as exc:  # a model failure (a singular pose) must never stop the thruster's loop
                         notes.append(LoadsFailed(repr(exc)))
                 else:
                     deferred = True
+                    self._loads_deferred += 1
             if (tare := monitor.take_tare_result()) is not None:  # made, or failed (moving, or no longer active)
                 notes.append(TareNote(TareOutcome.DONE if tare.done else TareOutcome.FAILED, tare.reason, tare))
         return StepOutput(

@@ -385,13 +385,13 @@ class LoadMonitor:
         return self.due or self._estimate is not None
 
     def step(self) -> LoadsRecord | None:
-        """One half of the work: the estimate if one is due, else the test of the one made; the record after the test."""
-        if self.due:
-            self.due = False
-            self._estimate = self.estimator.estimate()
-            return None
+        """One half of the work: the test of the estimate made, with its record, else the estimate if one is due (an
+        estimate made is tested before the next is made: halves put off for want of slack still make records)."""
         est, self._estimate = self._estimate, None
         if est is None:
+            if self.due:
+                self.due = False
+                self._estimate = self.estimator.estimate()
             return None
         if self._tare is not None and self._tare_with(est):
             return None

@@ -4,6 +4,7 @@ The rig runs the service's load monitor after every tick and hands its findings 
 service loop does. The simulator adds what the model does not know (``firmware_sim.plant.ExtraLoads``).
 """
 
+import itertools
 import math
 import random
 from dataclasses import replace
@@ -15,7 +16,7 @@ from firmware_sim.plant import ExtraLoads
 from tests.support.loads import demo, demo_thrust, fly, load_kinds
 from tests.support.response import duct_rig, mismatch
 from tvc.config import load_config
-from tvc.control.driver import TareNote, TareOutcome
+from tvc.control.driver import LOADS_DEFER_MAX, TareNote, TareOutcome
 from tvc.control.setpoint import Setpoint, SetpointMode, paper_circle
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.control.tick import Requests
@@ -162,6 +163,20 @@ def test_a_monitor_left_half_its_slack_raises_no_false_alarm_and_still_finds_a_r
     assert 30.0 <= quiet / 60.0 <= 40.0  # the rate the test means (50 Hz when every half has slack)
     assert not load_kinds(outs) and not load_kinds(sweeping) and scores.max() < 0.75 * threshold
     assert delay_s is not None and delay_s <= 1.0 and load_kinds(fouled) == {(FaultKind.DUCT_FOULING, None)}
+
+
+def test_a_monitor_never_given_slack_still_does_a_half_every_eleventh_step():
+    """A computer too slow for the slack rule: every half put off ``LOADS_DEFER_MAX`` steps in a row is done in
+    the next one anyway, so the monitor slows down (50 Hz of estimates become 200 / 11 / 2 = 9.1 Hz) instead of
+    stopping."""
+    rig = duct_rig(monitor=True).active()
+    rig.monitor_slack = lambda: False
+    outs = rig.run(4.0, rig.angle(8.0, 4.0))
+    worked = [k for k, o in enumerate(outs) if o.loads_worked]
+    assert worked and all(b - a == LOADS_DEFER_MAX + 1 for a, b in itertools.pairwise(worked))
+    assert all(o.loads_deferred for k, o in enumerate(outs) if k not in worked and k > worked[0])
+    records = sum(o.loads is not None for o in outs)
+    assert records == pytest.approx(len(worked) / 2, abs=1) and records / 4.0 > 8.0
 
 
 def test_a_tare_at_rest_zeros_the_readings_and_one_while_moving_fails_and_keeps_the_zero():
