@@ -129,8 +129,9 @@ def test_steps_and_the_reach_edge_with_the_feedforward_over_vcan(vcan, tmp_path:
         edge_ns = time.monotonic_ns()
         t0 = time.monotonic()
         autopilot.mode = ("rate", *EDGE)
-        # pitch grows at 30°/s until the limiter stops it at the reach's edge (about 15-20° along pitch)
-        at_edge = autopilot.until(lambda p, y: p >= 14.0, WAIT_S)
+        # pitch grows at 30°/s until the limiter stops it at the reach's edge (17.1° along pitch): the report within
+        # 0.6° of it
+        at_edge = autopilot.until(lambda p, y: p >= 16.5, WAIT_S)
         flown["edge"] = round(time.monotonic() - t0, 2) if at_edge else None
         assert at_edge, (flown, autopilot.attitude)
         stop_ns = time.monotonic_ns()

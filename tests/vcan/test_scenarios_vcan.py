@@ -783,7 +783,11 @@ def test_sigkill_then_restart_from_the_measured_position(hil):
         hil["run"].kill()  # SIGKILL
         hil["run"].wait()
         t0 = time.monotonic()
-        holding = listener.until(all_in(FirmwareState.HOLDING), 10)
+
+        def held_after_the_kill(frames):  # heartbeats stamped after it (a stall may have tripped one before)
+            return {m.node for t, m in frames if isinstance(m, Heartbeat) and m.state == FirmwareState.HOLDING and t >= killed_at}
+
+        holding = listener.until(lambda f: held_after_the_kill(f) == set(NODES), 10)
         holding_s = {}
         for stamp, m in listener.frames:
             if isinstance(m, Heartbeat) and m.state == FirmwareState.HOLDING and stamp >= killed_at:
@@ -794,7 +798,7 @@ def test_sigkill_then_restart_from_the_measured_position(hil):
         {"fault": "tvc run killed (SIGKILL)", "behaviour": "firmware watchdogs hold", "holding_after_s": holding_s, "bound": 5.0}
     )
     # the firmware's own 200 ms watchdog (its timing: tests/integration/test_firmware_sim.py, in virtual time)
-    assert holding and max(holding_s.values()) <= 5.0, RESULTS[-1]
+    assert holding and sorted(holding_s) == list(NODES) and max(holding_s.values()) <= 5.0, RESULTS[-1]
     # the recordings that have begun (a driver started on the full disk leaves a file without even the magic)
     files = [f for f in sorted(hil["disk"].glob("*.mcap")) if f.read_bytes()[:5] == b"\x89MCAP"]
     r = subprocess.run([sys.executable, "-m", "tvc", "review", "--json", *map(str, files)], capture_output=True, text=True)
