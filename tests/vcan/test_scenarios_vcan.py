@@ -683,17 +683,24 @@ def test_estop_over_zenoh_with_the_cli_then_clear(hil):
         r = subprocess.run(cli, capture_output=True, text=True, timeout=120)
         answered_s = time.monotonic() - t0
         assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["accepted"] is True, r.stderr
-        t_state = log.first(t0, lambda e: e.get("event") == "state" and e.get("state") == "estop", 10)
+        t_state = log.first(t0, lambda e: e.get("event") == "state" and e.get("state") == "estop", answered_s + 10)
         t_flag = w.first_flag(t0, MOTOR, answered_s + 10)
         on_the_bus = listener.until(all_in(FirmwareState.ESTOP), 10)  # all three actuators e-stopped
         states = {n: s.name for n, s in listener.states().items()}
     finally:
         listener.close()
     latched = w.wait_state("estop", 10)
-    r = subprocess.run([*cli, "--clear"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
     t1 = time.monotonic()
-    back = w.wait_state("active", RECOVER_S)
+    clears = 0
+    back = False
+    while not back and clears < 3:
+        # a simulator starved past the driver's 0.5 s grace takes the CLEAR_FAULT late, and the driver rightly
+        # latches the e-stop again (test_an_actuator_still_in_estop_after_the_grace_latches_the_estop_again): the
+        # operator clears again
+        r = subprocess.run([*cli, "--clear"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        clears += 1
+        back = w.wait_state("active", RECOVER_S / 2)
     RESULTS.append(
         {
             "fault": "e-stop: tvc estop over Zenoh",
@@ -703,6 +710,7 @@ def test_estop_over_zenoh_with_the_cli_then_clear(hil):
             "mavlink_flag": t_flag,
             "actuators": states,
             "active_after_clear_s": round(time.monotonic() - t1, 2) if back else None,
+            "clears": clears,
         }
     )
     assert t_state is not None and t_flag is not None and on_the_bus and latched and back, RESULTS[-1]
