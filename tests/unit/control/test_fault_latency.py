@@ -18,7 +18,6 @@ import can
 import pytest
 
 from tests.support.flight import Flight, Motion, circle, hold, yaw_sine
-from tvc.control.bus_state import BusState
 from tvc.control.status import FaultCleared, FaultRaised, ServiceState
 from tvc.faults import FaultAction, FaultKind
 from tvc.io.can_adapter import ActuatorBus
@@ -237,7 +236,7 @@ def test_the_interface_down_holds_within_1_s_and_the_service_comes_back_when_it_
     f = Flight()
     f.fly(1.0, hold(6.0, 3.0))
     iface = _Interface()
-    adapter = ActuatorBus(lambda: iface, BusState(f.rig.sim.codec, f.rig.cfg), EventLog("test", io.StringIO()))
+    adapter = ActuatorBus(lambda: iface, EventLog("test", io.StringIO()))
     advance = f.rig.sim.advance
     period_ns = f.rig.period_ns
 
