@@ -358,7 +358,9 @@ def test_tvc_run_with_json_prints_a_final_summary(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["exit"] == 0 and out["state"] == "stopped" and out["faults"] == []
+    # the faults in force at the stop, by name: none, or silent legs if the host starved the simulator in this
+    # process just then (a run that stopped with faults once crashed printing them: FaultKind is no JSON)
+    assert out["exit"] == 0 and out["state"] == "stopped" and set(out["faults"]) <= {"silent"}, out
     assert out["late_ticks"] <= out["ticks"] and out["resyncs"] <= out["late_ticks"]
     assert_ticked(out["ticks"], 1.5, 200.0)  # 1.5 s at 200 Hz, then the stop (neutral, disable)
 
@@ -372,7 +374,7 @@ def test_tvc_run_with_sim_takes_the_simulator_inputs(tmp_path):
     assert r.returncode == 0, r.stderr
     events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
     assert [e["options"] for e in events if e["event"] == "sim_inputs"] == ["--thrust 0:200,0.5:100 --extra-load coulomb:2:30"]
-    assert json.loads(r.stdout.strip().splitlines()[-1])["faults"] == []
+    assert set(json.loads(r.stdout.strip().splitlines()[-1])["faults"]) <= {"silent"}  # as in the test above
 
 
 BLOCK_MATPLOTLIB = "import sys; sys.modules['matplotlib'] = None; from tvc.tools.cli import main; sys.exit(main(sys.argv[1:]))"

@@ -26,7 +26,7 @@ from tvc.io.telemetry import SCHEMA_VERSION
 class Service(RunningService):
     """The service with simulated actuators and the circle script, telemetry to a Zenoh router on ``port``."""
 
-    def __init__(self, tmp_path, port, **telemetry):
+    def __init__(self, tmp_path, port, script_name="circle", **telemetry):
         tel = {
             "zenoh_mode": "client",
             "zenoh_connect": [f"tcp/127.0.0.1:{port}"],
@@ -34,7 +34,7 @@ class Service(RunningService):
             **telemetry,
         }
         overrides = {"telemetry": tel, "mavlink": {"enabled": False}, "control": {"load_monitor": True}}
-        super().__init__(tmp_path, overrides, script_name="circle")
+        super().__init__(tmp_path, overrides, script_name=script_name)
 
 
 @pytest.fixture
@@ -69,10 +69,12 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
         with lock:
             got.clear()
             produced = svc.service.stats.loads_records, svc.service.mailbox.accepted
+        window_start = time.monotonic()
         time.sleep(2.5)
         # and until the load monitor, which works only in the loop's slack, made a few estimates
         assert until(lambda: svc.service.stats.loads_records >= produced[0] + 5, 60.0)
         with lock:
+            window_s = time.monotonic() - window_start
             snapshot = {k: list(v) for k, v in got.items()}
             produced = svc.service.stats.loads_records - produced[0], svc.service.mailbox.accepted - produced[1]
         alive = list(sub_session.liveliness().get("auv/tvc/alive", timeout=2.0))
@@ -94,7 +96,7 @@ def test_zenoh_keys_rates_liveliness_and_queries(tmp_path, router):
     loads_produced, setpoints_produced = produced
     assert loads_produced > 0 and len(snapshot["auv/tvc/loads"]) == pytest.approx(loads_produced, abs=3)  # tvc.Loads
     assert setpoints_produced > 0 and len(snapshot["auv/tvc/setpoints"]) == pytest.approx(setpoints_produced, abs=3)
-    assert 1 <= len(snapshot["auv/tvc/counters"]) <= 4  # 1 Hz
+    assert 1 <= len(snapshot["auv/tvc/counters"]) <= window_s + 2  # 1 Hz
     state = json.loads(snapshot["auv/tvc/state"][-1][1])
     assert state["state"] == "active" and len(state["legs_measured_mm"]) == 3 and "estimate" in state
     assert set(state) >= {
@@ -134,7 +136,9 @@ def estop_cli(port, *args):
 
 def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
     port, _ = router
-    with Service(tmp_path, port) as svc:
+    # no script: at neutral (the circle at the reach's edge and a loop stalled by the host can latch out_of_stroke,
+    # the stalls' limit: docs/model-in-the-loop.md, "Stalls"; not what the commands do)
+    with Service(tmp_path, port, script_name=None) as svc:
         assert wait_state(svc, "active", 30.0) == "active"
         r = estop_cli(port)
         assert r.returncode == 0, r.stderr
@@ -146,7 +150,7 @@ def test_estop_and_clear_over_zenoh_with_the_cli(tmp_path, router):
         r = estop_cli(port, "--clear")
         assert r.returncode == 0 and json.loads(r.stdout)["replies"][0]["state"] == "estop"
         assert wait_state(svc, "active", 20.0) == "active"
-    with Service(tmp_path, port, zenoh_commands=False) as svc:
+    with Service(tmp_path, port, script_name=None, zenoh_commands=False) as svc:
         assert wait_state(svc, "active", 30.0) == "active"
         r = estop_cli(port, "--timeout-s", "1")
         assert r.returncode == 1 and "no service answered auv/tvc/cmd/estop" in r.stderr

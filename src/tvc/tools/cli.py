@@ -278,7 +278,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
         summary = {
             "exit": rc,
             "state": svc.core.state.value,
-            "faults": [f.kind for f in svc.core.faults],
+            "faults": [f.kind.value for f in svc.core.faults],
             "ticks": svc.stats.ticks,
             "late_ticks": svc.stats.late_ticks,
             "resyncs": svc.stats.resyncs,
