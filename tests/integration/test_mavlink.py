@@ -68,17 +68,8 @@ class Autopilot:
         self.c.mav.gimbal_device_set_attitude_send(target[0], target[1], flags, q, r[0], r[1], r[2])
 
     def collect(self, seconds, every=None, period=0.02):
-        out = []
-        end = time.monotonic() + seconds
-        nxt = time.monotonic()
-        while time.monotonic() < end:
-            if every is not None and time.monotonic() >= nxt:
-                every()
-                nxt += period
-            m = self.c.recv_match(blocking=True, timeout=0.005)
-            if m is not None:
-                out.append(m)
-        return out
+        """What came in ``seconds``."""
+        return self.collect_until(lambda _: False, seconds, every, period)
 
     def collect_until(self, done, timeout_s=10.0, every=None, period=0.02):
         """What came until ``done(msgs)`` holds (checked after each message) or ``timeout_s`` passed."""
