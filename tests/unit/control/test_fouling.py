@@ -160,7 +160,9 @@ def test_a_monitor_left_half_its_slack_raises_no_false_alarm_and_still_finds_a_r
             f"\n[report] monitor with half its slack: {quiet / 60.0:.1f} estimates/s, no-false-alarm statistics up to "
             f"{scores.max():.1f} (level {threshold:.1f}); the rope found after {delay_s} s"
         )
-    assert 30.0 <= quiet / 60.0 <= 40.0  # the rate the test means (50 Hz when every half has slack)
+    # the rate the test means: 50 Hz when every half has slack; with half of it, 43 Hz (an estimate made is tested
+    # before the next is made; it was 30-40 Hz when a new estimate overwrote the one waiting for its test)
+    assert 40.0 <= quiet / 60.0 <= 46.0
     assert not load_kinds(outs) and not load_kinds(sweeping) and scores.max() < 0.75 * threshold
     assert delay_s is not None and delay_s <= 1.0 and load_kinds(fouled) == {(FaultKind.DUCT_FOULING, None)}
 
