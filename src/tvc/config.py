@@ -1,8 +1,20 @@
-"""Configuration: one TOML file, loaded once into frozen, validated objects.
+"""Configuration: every setting declared once, loaded once into frozen, validated objects.
 
-Every value is checked at load time against its type and range; an error names the key
-(``section.key``), the value found and what is allowed. Nothing deeper in the code sees a raw dict.
-Units are in the key names (``_mm``, ``_deg``, ``_n``, ``_hz``, ``_s``).
+Each key is one line of a section class below: its type, its range (``Range``), its unit and its meaning
+(``Doc``) and its default. From these declarations come the loader (msgspec checks types, ranges, unknown
+keys; an error names the dotted key, e.g. ``control.kp``, the value found and what is allowed), the
+configuration reference in docs/configuration.md, the commented defaults in ``config/tvc.toml`` and the
+MAVLink tunables' ranges and defaults (``tvc.control.params``). Units are in the key names (``_mm``, ``_deg``,
+``_n``, ``_hz``, ``_s``) and again in ``Doc``. Nothing deeper in the code sees a raw dict.
+
+Adding a key: one line in its section, e.g.
+``    gain: Annotated[float, Range(0.0, 5.0), Doc("what it does", "1/s")] = 1.0``.
+Adding a section: a ``class XConfig(Section):`` with a docstring (its heading in the docs and the TOML file)
+and its keys, then one field in ``Config`` (or in the parent section, for ``[parent.x]``):
+``    x: XConfig = msgspec.field(default_factory=XConfig)``. A rule across keys that a range cannot state
+(``a < b``) goes in the section's ``checked``, raising ``Invalid(key, message)``. Then run
+``python -m tvc.tools.config_doc``, which rewrites the reference, the TOML file and the MAVLink table;
+a test fails until it has run.
 """
 
 from __future__ import annotations
@@ -10,14 +22,19 @@ from __future__ import annotations
 import enum
 import itertools
 import math
+import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, Self, TypeVar, get_args, get_origin
+
+import msgspec
+from msgspec import Meta
 
 from tvc.errors import ConfigError
-from tvc.faults import LOAD_FAULTS, FaultAction, FaultKind, SetpointTimeoutAction
+from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -31,614 +48,442 @@ def data_path(name: str) -> Path:
 
 
 def default_config_path() -> Path:
+    """``config/tvc.toml``: the declared defaults, written out with their comments (generated)."""
     return data_path("tvc.toml")
 
 
-_REQUIRED = object()
+def Range(lo: float, hi: float) -> Meta:
+    """The closed range a number (or each number of a list) must lie in."""
+    return Meta(ge=lo, le=hi)
+
+
+def Doc(text: str, unit: str = "") -> Meta:
+    """A key's meaning and unit, for the errors, the docs and the TOML comments."""
+    return Meta(description=text, extra={"unit": unit})
+
+
+class Invalid(Exception):
+    """Raised by a section's ``checked``: ``key`` (within the section) breaks a rule across keys."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(key, message)
+        self.key, self.message = key, message
+
+
+class Section(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """A TOML table: frozen, typed, every key with a default."""
+
+    def checked(self) -> Self:
+        """Rules across keys that a per-key range cannot state; may return a normalised copy."""
+        return self
+
+
+T = TypeVar("T")
+Vec3 = tuple[T, T, T]
+Matrix = tuple[tuple[T, ...], ...]
 _MOUNT_AFT_MAX_DEG = 45.0  # the thruster must push the vehicle roughly forward at neutral
+# the faults of the actuators and sensors must act; only the load faults (LOAD_FAULTS) may be only reported
+Acting = Annotated[FaultAction, Meta(extra={"choices": (FaultAction.HOLD.value, FaultAction.DISABLE.value)})]
 
 
-class _Table:
-    """Reads one TOML table, checking every key; unknown keys are errors."""
-
-    def __init__(self, raw: Mapping[str, Any], path: str) -> None:
-        if not isinstance(raw, Mapping):
-            raise ConfigError(path, f"must be a table, found {type(raw).__name__} {raw!r}")
-        self._raw = raw
-        self._path = path
-        self._seen: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self._path}.{name}" if self._path else name
-
-    def _get(self, name: str, default: Any) -> Any:
-        self._seen.add(name)
-        if name in self._raw:
-            return self._raw[name]
-        if default is _REQUIRED:
-            raise ConfigError(self.key(name), "is required")
-        return default
-
-    def number(self, name: str, lo: float, hi: float, default: Any = _REQUIRED, unit: str = "") -> float:
-        value = self._get(name, default)
-        return _check_number(self.key(name), value, lo, hi, unit)
-
-    def integer(self, name: str, lo: int, hi: int, default: Any = _REQUIRED) -> int:
-        value = self._get(name, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(self.key(name), f"must be an integer in [{lo}, {hi}], found {value!r}")
-        if not lo <= value <= hi:
-            raise ConfigError(self.key(name), f"{value} is outside the allowed range [{lo}, {hi}]")
-        return value
-
-    def boolean(self, name: str, default: Any = _REQUIRED) -> bool:
-        value = self._get(name, default)
-        if not isinstance(value, bool):
-            raise ConfigError(self.key(name), f"must be true or false, found {value!r}")
-        return value
-
-    def string(self, name: str, default: Any = _REQUIRED, choices: tuple[str, ...] | None = None) -> str:
-        value = self._get(name, default)
-        if not isinstance(value, str):
-            raise ConfigError(self.key(name), f"must be a string, found {value!r}")
-        if choices is not None and value not in choices:
-            raise ConfigError(self.key(name), f"{value!r} is not one of {', '.join(map(repr, choices))}")
-        return value
-
-    def vector(self, name: str, n: int, lo: float, hi: float, default: Any = _REQUIRED, unit: str = "") -> tuple[float, ...]:
-        value = self._get(name, default)
-        if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise ConfigError(self.key(name), f"must be a list of {n} numbers, found {value!r}")
-        return tuple(_check_number(f"{self.key(name)}[{i}]", v, lo, hi, unit) for i, v in enumerate(value))
-
-    def vec3(self, name: str, lo: float, hi: float, default: Any = _REQUIRED, unit: str = "") -> tuple[float, float, float]:
-        x, y, z = self.vector(name, 3, lo, hi, default, unit)
-        return x, y, z
-
-    def numbers(self, name: str, lo: float, hi: float, default: Any = _REQUIRED, min_len: int = 1) -> tuple[float, ...]:
-        value = self._get(name, default)
-        if not isinstance(value, (list, tuple)) or len(value) < min_len:
-            raise ConfigError(self.key(name), f"must be a list of at least {min_len} numbers, found {value!r}")
-        return tuple(_check_number(f"{self.key(name)}[{i}]", v, lo, hi, "") for i, v in enumerate(value))
-
-    def matrix(
-        self, name: str, rows: int, cols: int, lo: float, hi: float, default: Any = _REQUIRED
-    ) -> tuple[tuple[float, ...], ...]:
-        value = self._get(name, default)
-        if not isinstance(value, (list, tuple)) or len(value) != rows:
-            raise ConfigError(self.key(name), f"must be a list of {rows} rows of {cols} numbers, found {value!r}")
-        out = []
-        for r, row in enumerate(value):
-            if not isinstance(row, (list, tuple)) or len(row) != cols:
-                raise ConfigError(f"{self.key(name)}[{r}]", f"must be a list of {cols} numbers, found {row!r}")
-            out.append(tuple(_check_number(f"{self.key(name)}[{r}][{c}]", v, lo, hi, "") for c, v in enumerate(row)))
-        return tuple(out)
-
-    def table(self, name: str) -> _Table:
-        return _Table(self._get(name, _REQUIRED), self.key(name))
-
-    def finish(self) -> None:
-        unknown = sorted(set(self._raw) - self._seen)
-        if unknown:
-            known = ", ".join(sorted(self._seen))
-            raise ConfigError(self.key(unknown[0]), f"unknown key (known keys here: {known})")
-
-
-def _check_number(key: str, value: Any, lo: float, hi: float, unit: str) -> float:
-    if value is None:
-        raise ConfigError(key, "is required")
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(key, f"must be a number in [{lo}, {hi}]{' ' + unit if unit else ''}, found {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or not lo <= value <= hi:
-        raise ConfigError(key, f"{value!r} is outside the allowed range [{lo}, {hi}]{' ' + unit if unit else ''}")
-    return value
-
-
-@dataclass(frozen=True)
-class GeometryConfig:
+class GeometryConfig(Section, frozen=True):
     """Paper Table 1. The legs stand at azimuth -90°, 30°, 150° (mechanism.md)."""
 
-    base_radius_mm: float
-    platform_radius_mm: float
-    home_height_mm: float
-    revolute_height_mm: float
+    base_radius_mm: Annotated[float, Range(1.0, 2000.0), Doc("r1, base circle through A_i", "mm")] = 100.0
+    platform_radius_mm: Annotated[float, Range(1.0, 2000.0), Doc("r2, platform circle through C_i", "mm")] = 60.0
+    home_height_mm: Annotated[float, Range(1.0, 5000.0), Doc("h, Pz of the platform centre, held by the controller", "mm")] = (
+        330.0
+    )
+    revolute_height_mm: Annotated[
+        float, Range(0.0, 1000.0), Doc("h_r, revolute axes above the base plane; below home_height_mm", "mm")
+    ] = 10.0
+
+    def checked(self) -> Self:
+        if self.revolute_height_mm >= self.home_height_mm:
+            raise Invalid("revolute_height_mm", f"{self.revolute_height_mm} must be below home_height_mm {self.home_height_mm}")
+        return self
 
 
-@dataclass(frozen=True)
-class LimitsConfig:
-    stroke_min_mm: float
-    stroke_max_mm: float
-    tilt_max_deg: float
-    revolute_min_deg: float
-    revolute_max_deg: float
-    spherical_max_deg: float
+class LimitsConfig(Section, frozen=True):
+    """The stroke, the thrust-axis cone and the joints' ranges."""
+
+    stroke_min_mm: Annotated[
+        float, Range(1.0, 5000.0), Doc("actuator stroke; the paper gives none (its FK study spans 310-340 mm)", "mm")
+    ] = 300.0
+    stroke_max_mm: Annotated[float, Range(1.0, 5000.0), Doc("actuator stroke, the longest", "mm")] = 340.0
+    tilt_max_deg: Annotated[
+        float, Range(0.5, 45.0), Doc("thrust-axis cone; the paper's design limit is 15°, its trajectory 20°", "deg")
+    ] = 20.0
+    revolute_min_deg: Annotated[float, Range(1.0, 179.0), Doc("leg against the base plane (82.875° at home)", "deg")] = 60.0
+    revolute_max_deg: Annotated[float, Range(1.0, 179.0), Doc("leg against the base plane, the largest", "deg")] = 100.0
+    spherical_max_deg: Annotated[float, Range(1.0, 90.0), Doc("leg against the platform normal (7.125° at home)", "deg")] = 30.0
+
+    def checked(self) -> Self:
+        if self.stroke_min_mm >= self.stroke_max_mm:
+            raise Invalid("stroke_min_mm", f"{self.stroke_min_mm} must be below stroke_max_mm {self.stroke_max_mm}")
+        if self.revolute_min_deg >= self.revolute_max_deg:
+            raise Invalid("revolute_min_deg", f"{self.revolute_min_deg} must be below revolute_max_deg {self.revolute_max_deg}")
+        return self
 
 
-@dataclass(frozen=True)
-class EnvironmentConfig:
-    gravity_direction: tuple[float, float, float]
-    gravity_ms2: float
-    water_density_kg_m3: float
-    flow_speed_ms: float
-    flow_direction: tuple[float, float, float]
+def _unit(vec: tuple[float, float, float], key: str) -> tuple[float, float, float]:
+    norm = math.sqrt(sum(v * v for v in vec))
+    if norm < 1e-9:
+        raise Invalid(key, f"{list(vec)} has zero length; give a direction")
+    return (vec[0] / norm, vec[1] / norm, vec[2] / norm)
 
 
-@dataclass(frozen=True)
-class PlatformConfig:
-    weight_n: float
-    cg_mm: float
-    buoyancy_n: float
-    cb_mm: float
-    inertia_kgm2: tuple[float, float, float]
-    thrust_n: float
-    thrust_sign: float
+class EnvironmentConfig(Section, frozen=True):
+    """Gravity, the water and its flow past the duct."""
+
+    gravity_direction: Annotated[
+        Vec3[Annotated[float, Range(-1e3, 1e3)]],
+        Doc("base frame, scaled to unit length; the paper's figures and mechanism.md's table use -z"),
+    ] = (0.0, 0.0, -1.0)
+    gravity_ms2: Annotated[float, Range(0.0, 20.0), Doc("gravity", "m/s²")] = 9.81
+    water_density_kg_m3: Annotated[float, Range(0.0, 2000.0), Doc("the water's density", "kg/m³")] = 1025.0
+    flow_speed_ms: Annotated[
+        float, Range(0.0, 10.0), Doc("water speed past the duct; 2.5 m/s is the paper's CFD case", "m/s")
+    ] = 0.0
+    flow_direction: Annotated[
+        Vec3[Annotated[float, Range(-1e3, 1e3)]],
+        Doc("base frame, scaled to unit length: the relative flow at the stern of a vehicle moving forward"),
+    ] = (0.0, 0.0, 1.0)
+
+    def checked(self) -> Self:
+        return msgspec.structs.replace(
+            self,
+            gravity_direction=_unit(self.gravity_direction, "gravity_direction"),
+            flow_direction=_unit(self.flow_direction, "flow_direction"),
+        )
 
 
-@dataclass(frozen=True)
-class ActuatorConfig:
-    weight_n: float
-    cg_fraction: float
-    buoyancy_mode: str
-    buoyancy_fixed_n: float
-    cylinder_diameter_mm: float
-    rod_diameter_mm: float
-    cylinder_length_mm: float
-    inertia_kgm2: tuple[float, float, float]
-    moving_mass_kg: float
-    pid_p: float
-    pid_i: float
-    pid_d: float
+class PlatformConfig(Section, frozen=True):
+    """Paper Table 2: the moving platform with the duct and the propeller."""
+
+    weight_n: Annotated[float, Range(0.0, 1e4), Doc("F_g-p, at cg_mm along the normal from P", "N")] = 100.0
+    cg_mm: Annotated[float, Range(-1000.0, 1000.0), Doc("centre of gravity along the normal from P", "mm")] = 35.0
+    buoyancy_n: Annotated[float, Range(0.0, 1e4), Doc("F_b-p, at cb_mm along the normal", "N")] = 30.0
+    cb_mm: Annotated[float, Range(-1000.0, 1000.0), Doc("centre of buoyancy along the normal from P", "mm")] = 70.0
+    inertia_kgm2: Annotated[Vec3[Annotated[float, Range(1e-6, 1e3)]], Doc("principal inertias", "kg·m²")] = (3.2, 3.2, 1.54)
+    thrust_n: Annotated[float, Range(0.0, 1e4), Doc("T_p, along the normal", "N")] = 200.0
+    thrust_sign: Annotated[
+        float, Range(-1.0, 1.0), Doc("-1: the propeller pushes the platform towards the base (vehicle forward); or 1")
+    ] = -1.0
+
+    def checked(self) -> Self:
+        if self.thrust_sign not in (-1.0, 1.0):
+            raise Invalid("thrust_sign", f"{self.thrust_sign} must be -1 (thrust pushes the platform towards the base) or 1")
+        return self
 
 
-@dataclass(frozen=True)
-class DuctConfig:
-    """Lift, drag and pitch-moment coefficients over angle of attack (columns) and flow speed (rows)."""
+class ActuatorConfig(Section, frozen=True):
+    """Paper Table 2, per actuator."""
 
-    reference_area_m2: float
-    reference_length_m: float
-    center_of_pressure_mm: float
-    aoa_deg: tuple[float, ...]
-    speed_ms: tuple[float, ...]
-    lift_coefficient: tuple[tuple[float, ...], ...]
-    drag_coefficient: tuple[tuple[float, ...], ...]
-    moment_coefficient: tuple[tuple[float, ...], ...]
-
-
-@dataclass(frozen=True)
-class CanConfig:
-    interface: str
-    channel: str
-    bitrate: int
-    node_ids: tuple[int, int, int]
+    weight_n: Annotated[float, Range(0.0, 1e4), Doc("each actuator's weight", "N")] = 20.0
+    cg_fraction: Annotated[float, Range(0.0, 1.0), Doc("where along the leg its weight acts")] = 0.5
+    buoyancy_mode: Annotated[
+        Literal["fixed", "displacement"],
+        Doc('"fixed": buoyancy_fixed_n at mid-leg (the paper\'s 4.7 N); "displacement": from the diameters below'),
+    ] = "fixed"
+    buoyancy_fixed_n: Annotated[float, Range(0.0, 1e4), Doc("buoyancy in the fixed mode", "N")] = 4.7
+    cylinder_diameter_mm: Annotated[float, Range(0.0, 1000.0), Doc("d_r", "mm")] = 50.0
+    rod_diameter_mm: Annotated[float, Range(0.0, 1000.0), Doc("d_t", "mm")] = 10.0
+    cylinder_length_mm: Annotated[float, Range(0.0, 5000.0), Doc("l_r", "mm")] = 250.0
+    inertia_kgm2: Annotated[Vec3[Annotated[float, Range(0.0, 1e3)]], Doc("I_i as printed (large)", "kg·m²")] = (24.5, 24.5, 0.1)
+    moving_mass_kg: Annotated[float, Range(0.0, 100.0), Doc("m_t, the rod's translating mass", "kg")] = 0.1
+    pid_p: Annotated[float, Range(0.0, 1e9), Doc("the paper's actuator loop: force per length error", "N/m")] = 60000.0
+    pid_i: Annotated[float, Range(0.0, 1e9), Doc("the paper's actuator loop: integral", "N/(m·s)")] = 40000.0
+    pid_d: Annotated[float, Range(0.0, 1e9), Doc("the paper's actuator loop: derivative", "N·s/m")] = 15000.0
 
 
-@dataclass(frozen=True)
-class MismatchConfig:
-    """firmware_sim: how the simulated plant differs from the model the driver is configured with (all 1 / 0: it does not)."""
-
-    mass_scale: float  # platform and actuator weights (and masses), the actuators' translating mass
-    inertia_scale: float  # platform and actuator inertias
-    buoyancy_scale: float  # platform and actuator buoyancy
-    duct_lift_scale: float
-    duct_drag_scale: float
-    duct_moment_scale: float
-    force_bias_n: tuple[float, float, float]  # added to each actuator's reported force
-    force_noise_n: float  # RMS noise on the reported force
+Coefficients = Annotated[Matrix[Annotated[float, Range(-10.0, 10.0)]], Doc("one row per speed_ms, one column per aoa_deg")]
 
 
-@dataclass(frozen=True)
-class SimConfig:
-    """firmware_sim: the simulated actuators' firmware, sensors and plant."""
+class DuctConfig(Section, frozen=True):
+    """Lift, drag and pitch-moment coefficients over angle of attack (columns) and flow speed (rows).
+    The paper shows its CFD curves (Fig. 19) without numbers; the defaults are ring-wing-like illustrative values."""
 
-    physics_rate_hz: float
-    model_refresh_hz: float
-    force_limit_n: float
-    max_velocity_mm_s: float
-    watchdog_timeout_ms: int
-    watchdog_action: str
-    feedback_rate_hz: float
-    heartbeat_rate_hz: float
-    sensor_resolution_mm: float
-    sensor_noise_mm: float
-    sensor_bias_mm: tuple[float, float, float]
-    sensor_rate_hz: float
-    sensor_latency_ms: float
-    boot_time_s: float
-    end_stop_margin_mm: float
-    seed: int
-    mismatch: MismatchConfig
+    reference_area_m2: Annotated[float, Range(0.0, 100.0), Doc("duct diameter x chord", "m²")] = 0.024
+    reference_length_m: Annotated[float, Range(0.0, 100.0), Doc("chord, for the moment", "m")] = 0.12
+    center_of_pressure_mm: Annotated[float, Range(-2000.0, 2000.0), Doc("along the normal from P", "mm")] = 120.0
+    aoa_deg: Annotated[
+        tuple[Annotated[float, Range(0.0, 90.0)], ...], Meta(min_length=2), Doc("the tables' columns, increasing", "deg")
+    ] = (0.0, 2.5, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5, 20.0)
+    speed_ms: Annotated[
+        tuple[Annotated[float, Range(0.0, 20.0)], ...], Meta(min_length=1), Doc("the tables' rows, increasing", "m/s")
+    ] = (0.5, 1.5, 2.5)
+    lift_coefficient: Coefficients = (
+        (0.0, 0.11, 0.22, 0.33, 0.43, 0.52, 0.60, 0.67, 0.72),
+        (0.0, 0.12, 0.23, 0.35, 0.46, 0.56, 0.64, 0.72, 0.78),
+        (0.0, 0.12, 0.24, 0.36, 0.47, 0.57, 0.66, 0.74, 0.80),
+    )
+    drag_coefficient: Coefficients = (
+        (0.07, 0.075, 0.09, 0.11, 0.14, 0.18, 0.22, 0.27, 0.32),
+        (0.065, 0.07, 0.085, 0.105, 0.135, 0.175, 0.215, 0.265, 0.315),
+        (0.06, 0.065, 0.08, 0.10, 0.13, 0.17, 0.21, 0.26, 0.31),
+    )
+    moment_coefficient: Coefficients = (
+        (0.0, -0.01, -0.02, -0.03, -0.04, -0.05, -0.06, -0.065, -0.07),
+        (0.0, -0.01, -0.02, -0.03, -0.04, -0.05, -0.06, -0.065, -0.07),
+        (0.0, -0.01, -0.02, -0.03, -0.04, -0.05, -0.06, -0.065, -0.07),
+    )
+
+    def checked(self) -> Self:
+        for key, axis in (("aoa_deg", self.aoa_deg), ("speed_ms", self.speed_ms)):
+            if any(b <= a for a, b in itertools.pairwise(axis)):
+                raise Invalid(key, f"{list(axis)} must increase strictly")
+        rows, cols = len(self.speed_ms), len(self.aoa_deg)
+        for key in ("lift_coefficient", "drag_coefficient", "moment_coefficient"):
+            table = getattr(self, key)
+            if len(table) != rows or any(len(row) != cols for row in table):
+                found = [list(row) for row in table]
+                raise Invalid(key, f"must be a list of {rows} rows of {cols} numbers (speed_ms x aoa_deg), found {found}")
+        return self
 
 
-@dataclass(frozen=True)
-class FaultActions:
-    """What the supervisor does for each fault kind (one field per ``FaultKind``, same name as its value)."""
+class CanConfig(Section, frozen=True):
+    """The bus to the three actuators."""
 
-    silent: FaultAction
-    actuator_fault: FaultAction
-    out_of_stroke: FaultAction
-    sensor_jump: FaultAction
-    sensor_stuck: FaultAction
-    leg_tracking: FaultAction
-    fk_failure: FaultAction
-    bus_error: FaultAction
-    duct_fouling: FaultAction  # the load faults: also ``report`` (the default)
-    leg_friction: FaultAction
-    setpoint_timeout: SetpointTimeoutAction
+    interface: Annotated[Literal["socketcan", "virtual"], Doc("python-can interface")] = "socketcan"
+    channel: Annotated[str, Doc("the CAN channel (a vehicle's: can0)")] = "vcan0"
+    bitrate: Annotated[int, Range(10_000, 1_000_000), Doc("the bus's bit rate", "bit/s")] = 1_000_000
+    node_ids: Annotated[Vec3[Annotated[int, Range(1, 63)]], Doc("legs 1, 2, 3; three different ids")] = (1, 2, 3)
+
+    def checked(self) -> Self:
+        if len(set(self.node_ids)) != 3:
+            raise Invalid("node_ids", f"{list(self.node_ids)} must be three different integers in [1, 63]")
+        return self
+
+
+class MismatchConfig(Section, frozen=True):
+    """firmware_sim: the simulated plant against the driver's model (1 and 0: the same plant)."""
+
+    mass_scale: Annotated[float, Range(0.1, 10.0), Doc("platform and actuator weights and masses")] = 1.0
+    inertia_scale: Annotated[float, Range(0.1, 10.0), Doc("platform and actuator inertias")] = 1.0
+    buoyancy_scale: Annotated[float, Range(0.0, 10.0), Doc("platform and actuator buoyancy")] = 1.0
+    duct_lift_scale: Annotated[float, Range(0.0, 10.0), Doc("the duct's lift coefficients")] = 1.0
+    duct_drag_scale: Annotated[float, Range(0.0, 10.0), Doc("the duct's drag coefficients")] = 1.0
+    duct_moment_scale: Annotated[float, Range(0.0, 10.0), Doc("the duct's moment coefficients")] = 1.0
+    force_bias_n: Annotated[
+        Vec3[Annotated[float, Range(-1000.0, 1000.0)]], Doc("added to each actuator's reported force", "N")
+    ] = (0.0, 0.0, 0.0)
+    force_noise_n: Annotated[float, Range(0.0, 1000.0), Doc("RMS noise on the reported force", "N")] = 0.0
+
+
+class SimConfig(Section, frozen=True):
+    """firmware_sim: the simulated actuators (tvc sim, tvc run --with-sim), their sensors and the plant."""
+
+    physics_rate_hz: Annotated[float, Range(1000.0, 20000.0), Doc("fixed integration step of the plant", "Hz")] = 1000.0
+    model_refresh_hz: Annotated[
+        float,
+        Range(1.0, 20000.0),
+        Doc("mass matrix, loads and Jacobian recomputed at this rate, held in between; at most physics_rate_hz", "Hz"),
+    ] = 50.0
+    force_limit_n: Annotated[float, Range(1.0, 1e5), Doc("actuator force limit", "N")] = 1500.0
+    max_velocity_mm_s: Annotated[float, Range(1.0, 10000.0), Doc("actuator speed limit", "mm/s")] = 100.0
+    watchdog_timeout_ms: Annotated[
+        int, Range(10, 60000), Doc("no target for this long: the firmware stops following (HOLDING)", "ms")
+    ] = 200
+    watchdog_action: Annotated[
+        Literal["hold", "brake"], Doc('"hold": servo on the length at the trip; "brake": motor off, brake on')
+    ] = "hold"
+    feedback_rate_hz: Annotated[float, Range(1.0, 2000.0), Doc("feedback after every target, and at least this often", "Hz")] = (
+        100.0
+    )
+    heartbeat_rate_hz: Annotated[float, Range(0.5, 100.0), Doc("the actuators' heartbeat", "Hz")] = 10.0
+    sensor_resolution_mm: Annotated[float, Range(0.0, 1.0), Doc("length sensor: quantization", "mm")] = 0.001
+    sensor_noise_mm: Annotated[float, Range(0.0, 10.0), Doc("length sensor: noise (1 sigma)", "mm")] = 0.002
+    sensor_bias_mm: Annotated[Vec3[Annotated[float, Range(-10.0, 10.0)]], Doc("length sensor: bias per leg", "mm")] = (
+        0.0,
+        0.0,
+        0.0,
+    )
+    sensor_rate_hz: Annotated[float, Range(1.0, 20000.0), Doc("length sensor: sampling", "Hz")] = 1000.0
+    sensor_latency_ms: Annotated[float, Range(0.0, 100.0), Doc("length sensor: latency", "ms")] = 1.0
+    boot_time_s: Annotated[float, Range(0.0, 60.0), Doc("BOOT state after power-up or reboot", "s")] = 0.2
+    end_stop_margin_mm: Annotated[
+        float, Range(0.0, 100.0), Doc("the mechanical end stops lie this far beyond the stroke limits", "mm")
+    ] = 2.0
+    seed: Annotated[int, Range(0, 2**31 - 1), Doc("the sensors' and forces' noise")] = 1
+    mismatch: MismatchConfig = msgspec.field(default_factory=MismatchConfig)
+
+    def checked(self) -> Self:
+        if self.model_refresh_hz > self.physics_rate_hz:
+            raise Invalid("model_refresh_hz", f"{self.model_refresh_hz} must not exceed physics_rate_hz {self.physics_rate_hz}")
+        return self
+
+
+class FaultActions(Section, frozen=True):
+    """Per fault (docs/faults.md): "hold" the last targets, or "disable" (brakes on); the load faults may also
+    "report" (events, log, MAVLink; the thruster goes on). One field per ``FaultKind``, same name as its value."""
+
+    silent: Annotated[Acting, Doc("an actuator unheard")] = FaultAction.HOLD
+    actuator_fault: Annotated[Acting, Doc("an actuator reports FAULT")] = FaultAction.DISABLE
+    out_of_stroke: Annotated[Acting, Doc("a measured length outside the stroke")] = FaultAction.DISABLE
+    sensor_jump: Annotated[Acting, Doc("a length changing by more than max_leg_jump_mm between frames")] = FaultAction.HOLD
+    sensor_stuck: Annotated[Acting, Doc("a reading frozen while its leg should move")] = FaultAction.DISABLE
+    leg_tracking: Annotated[Acting, Doc("a leg that does not follow its target")] = FaultAction.HOLD
+    fk_failure: Annotated[Acting, Doc("no forward-kinematics solution for the lengths")] = FaultAction.HOLD
+    bus_error: Annotated[Acting, Doc("the CAN bus in error")] = FaultAction.HOLD
+    duct_fouling: Annotated[FaultAction, Doc("a lateral load at the duct the model does not explain")] = FaultAction.REPORT
+    leg_friction: Annotated[FaultAction, Doc("a leg's force follows its speed beyond the model")] = FaultAction.REPORT
+    setpoint_timeout: Annotated[
+        SetpointTimeoutAction, Doc('no setpoint for setpoint_timeout_s: "neutral" (α = β = 0, smoothly) or "hold"')
+    ] = SetpointTimeoutAction.NEUTRAL
 
     def for_kind(self, kind: FaultKind) -> FaultAction:
         action: FaultAction = getattr(self, kind.value)
         return action
 
 
-@dataclass(frozen=True)
-class ControlConfig:
-    rate_hz: float
-    setpoint_timeout_s: float
-    tilt_rate_max_deg_s: float
-    tilt_accel_max_deg_s2: float
-    leg_speed_max_mm_s: float
-    stroke_margin_mm: float
-    kp: float
-    ki: float
-    kd: float
-    derivative_filter_hz: float
-    correction_max_deg: float
-    feedback_timeout_s: float
-    heartbeat_timeout_s: float
-    enable_timeout_s: float
-    startup_timeout_s: float
-    max_leg_jump_mm: float
-    stuck_time_s: float
-    stuck_error_mm: float
-    tracking_error_mm: float
-    tracking_time_s: float
-    fault_retry_s: float
-    fault_retries: int
-    stop_timeout_s: float
-    load_feedforward: bool
-    feedforward_lead_s: float
-    feedforward_offset_max_mm: float
-    feedforward_step_max_mm: float
-    fault_actions: FaultActions
-    load_monitor: bool = False
-    fouling_tolerance_n: float = 10.0
-    # the actuators' command watchdog, set before each ENABLE (0, the default: the firmware's own): a stalled
-    # driver's actuators hold their lengths after this, instead of running on to a target that led the trajectory
-    actuator_watchdog_ms: int = 0
+class ControlConfig(Section, frozen=True):
+    """The driver's loop ([driver.md](driver.md)), its limiter, the tilt PID, the fault checks
+    ([faults.md](faults.md)) and the load feedforward ([model-in-the-loop.md](model-in-the-loop.md))."""
 
-
-@dataclass(frozen=True)
-class MavlinkConfig:
-    enabled: bool
-    connection: str
-    system_id: int
-    component_id: int
-    status_rate_hz: float
-    heartbeat_rate_hz: float
-    mount_rpy_deg: tuple[float, float, float]
-    signing_key_file: str
-    signing_required: bool
-    state_dir: str
-
-
-@dataclass(frozen=True)
-class TelemetryConfig:
-    key_prefix: str
-    state_rate_hz: float
-    zenoh_enabled: bool
-    zenoh_mode: str
-    zenoh_connect: tuple[str, ...]
-    zenoh_listen: tuple[str, ...]
-    zenoh_config_file: str
-    zenoh_commands: bool
-    record: bool
-    record_dir: str
-    record_can: bool
-    rotate_size_mb: float
-    rotate_duration_s: float
-    queue_size: int
-    foxglove: str = ""  # HOST:PORT of the live view (Foxglove WebSocket); "" = off
-    foxglove_backlog: int = 256
-
-
-@dataclass(frozen=True)
-class Config:
-    geometry: GeometryConfig
-    limits: LimitsConfig
-    environment: EnvironmentConfig
-    platform: PlatformConfig
-    actuator: ActuatorConfig
-    duct: DuctConfig
-    can: CanConfig
-    sim: SimConfig
-    control: ControlConfig
-    mavlink: MavlinkConfig
-    telemetry: TelemetryConfig
-    source: str = "<defaults>"
-
-    def to_dict(self) -> dict[str, Any]:
-        """The effective configuration as plain data (what ``tvc check-config`` prints)."""
-        return _as_dict(self)
-
-
-def _as_dict(obj: Any) -> Any:
-    if is_dataclass(obj):
-        return {f.name: _as_dict(getattr(obj, f.name)) for f in fields(obj)}
-    if isinstance(obj, tuple):
-        return [_as_dict(v) for v in obj]
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    return obj
-
-
-def _unit(vec: tuple[float, ...], key: str) -> tuple[float, float, float]:
-    norm = math.sqrt(sum(v * v for v in vec))
-    if norm < 1e-9:
-        raise ConfigError(key, f"{list(vec)} has zero length; give a direction")
-    return (vec[0] / norm, vec[1] / norm, vec[2] / norm)
-
-
-def _geometry(t: _Table) -> GeometryConfig:
-    g = GeometryConfig(
-        base_radius_mm=t.number("base_radius_mm", 1.0, 2000.0, unit="mm"),
-        platform_radius_mm=t.number("platform_radius_mm", 1.0, 2000.0, unit="mm"),
-        home_height_mm=t.number("home_height_mm", 1.0, 5000.0, unit="mm"),
-        revolute_height_mm=t.number("revolute_height_mm", 0.0, 1000.0, unit="mm"),
-    )
-    t.finish()
-    if g.revolute_height_mm >= g.home_height_mm:
-        raise ConfigError(t.key("revolute_height_mm"), f"{g.revolute_height_mm} must be below home_height_mm {g.home_height_mm}")
-    return g
-
-
-def _limits(t: _Table) -> LimitsConfig:
-    lim = LimitsConfig(
-        stroke_min_mm=t.number("stroke_min_mm", 1.0, 5000.0, unit="mm"),
-        stroke_max_mm=t.number("stroke_max_mm", 1.0, 5000.0, unit="mm"),
-        tilt_max_deg=t.number("tilt_max_deg", 0.5, 45.0, unit="deg"),
-        revolute_min_deg=t.number("revolute_min_deg", 1.0, 179.0, unit="deg"),
-        revolute_max_deg=t.number("revolute_max_deg", 1.0, 179.0, unit="deg"),
-        spherical_max_deg=t.number("spherical_max_deg", 1.0, 90.0, unit="deg"),
-    )
-    t.finish()
-    if lim.stroke_min_mm >= lim.stroke_max_mm:
-        raise ConfigError(t.key("stroke_min_mm"), f"{lim.stroke_min_mm} must be below stroke_max_mm {lim.stroke_max_mm}")
-    if lim.revolute_min_deg >= lim.revolute_max_deg:
-        raise ConfigError(
-            t.key("revolute_min_deg"), f"{lim.revolute_min_deg} must be below revolute_max_deg {lim.revolute_max_deg}"
-        )
-    return lim
-
-
-def _environment(t: _Table) -> EnvironmentConfig:
-    env = EnvironmentConfig(
-        gravity_direction=_unit(t.vector("gravity_direction", 3, -1e3, 1e3), t.key("gravity_direction")),
-        gravity_ms2=t.number("gravity_ms2", 0.0, 20.0, unit="m/s²"),
-        water_density_kg_m3=t.number("water_density_kg_m3", 0.0, 2000.0, unit="kg/m³"),
-        flow_speed_ms=t.number("flow_speed_ms", 0.0, 10.0, unit="m/s"),
-        flow_direction=_unit(t.vector("flow_direction", 3, -1e3, 1e3), t.key("flow_direction")),
-    )
-    t.finish()
-    return env
-
-
-def _platform(t: _Table) -> PlatformConfig:
-    p = PlatformConfig(
-        weight_n=t.number("weight_n", 0.0, 1e4, unit="N"),
-        cg_mm=t.number("cg_mm", -1000.0, 1000.0, unit="mm"),
-        buoyancy_n=t.number("buoyancy_n", 0.0, 1e4, unit="N"),
-        cb_mm=t.number("cb_mm", -1000.0, 1000.0, unit="mm"),
-        inertia_kgm2=t.vec3("inertia_kgm2", 1e-6, 1e3, unit="kg·m²"),
-        thrust_n=t.number("thrust_n", 0.0, 1e4, unit="N"),
-        thrust_sign=t.number("thrust_sign", -1.0, 1.0),
-    )
-    t.finish()
-    if p.thrust_sign not in (-1.0, 1.0):
-        raise ConfigError(t.key("thrust_sign"), f"{p.thrust_sign} must be -1 (thrust pushes the platform towards the base) or 1")
-    return p
-
-
-def _actuator(t: _Table) -> ActuatorConfig:
-    a = ActuatorConfig(
-        weight_n=t.number("weight_n", 0.0, 1e4, unit="N"),
-        cg_fraction=t.number("cg_fraction", 0.0, 1.0),
-        buoyancy_mode=t.string("buoyancy_mode", choices=("fixed", "displacement")),
-        buoyancy_fixed_n=t.number("buoyancy_fixed_n", 0.0, 1e4, unit="N"),
-        cylinder_diameter_mm=t.number("cylinder_diameter_mm", 0.0, 1000.0, unit="mm"),
-        rod_diameter_mm=t.number("rod_diameter_mm", 0.0, 1000.0, unit="mm"),
-        cylinder_length_mm=t.number("cylinder_length_mm", 0.0, 5000.0, unit="mm"),
-        inertia_kgm2=t.vec3("inertia_kgm2", 0.0, 1e3, unit="kg·m²"),
-        moving_mass_kg=t.number("moving_mass_kg", 0.0, 100.0, unit="kg"),
-        pid_p=t.number("pid_p", 0.0, 1e9, unit="N/m"),
-        pid_i=t.number("pid_i", 0.0, 1e9, unit="N/(m·s)"),
-        pid_d=t.number("pid_d", 0.0, 1e9, unit="N·s/m"),
-    )
-    t.finish()
-    return a
-
-
-def _duct(t: _Table) -> DuctConfig:
-    aoa = t.numbers("aoa_deg", 0.0, 90.0, min_len=2)
-    speed = t.numbers("speed_ms", 0.0, 20.0, min_len=1)
-    for key, axis in (("aoa_deg", aoa), ("speed_ms", speed)):
-        if any(b <= a for a, b in itertools.pairwise(axis)):
-            raise ConfigError(t.key(key), f"{list(axis)} must increase strictly")
-    rows, cols = len(speed), len(aoa)
-    d = DuctConfig(
-        reference_area_m2=t.number("reference_area_m2", 0.0, 100.0, unit="m²"),
-        reference_length_m=t.number("reference_length_m", 0.0, 100.0, unit="m"),
-        center_of_pressure_mm=t.number("center_of_pressure_mm", -2000.0, 2000.0, unit="mm"),
-        aoa_deg=aoa,
-        speed_ms=speed,
-        lift_coefficient=t.matrix("lift_coefficient", rows, cols, -10.0, 10.0),
-        drag_coefficient=t.matrix("drag_coefficient", rows, cols, -10.0, 10.0),
-        moment_coefficient=t.matrix("moment_coefficient", rows, cols, -10.0, 10.0),
-    )
-    t.finish()
-    return d
-
-
-def _can(t: _Table) -> CanConfig:
-    ids = t.vector("node_ids", 3, 1, 63)
-    c = CanConfig(
-        interface=t.string("interface", choices=("socketcan", "virtual")),
-        channel=t.string("channel"),
-        bitrate=t.integer("bitrate", 10_000, 1_000_000),
-        node_ids=(int(ids[0]), int(ids[1]), int(ids[2])),
-    )
-    t.finish()
-    if any(not float(i).is_integer() for i in ids) or len(set(c.node_ids)) != 3:
-        raise ConfigError(t.key("node_ids"), f"{list(ids)} must be three different integers in [1, 63]")
-    return c
-
-
-def _mismatch(t: _Table) -> MismatchConfig:
-    m = MismatchConfig(
-        mass_scale=t.number("mass_scale", 0.1, 10.0),
-        inertia_scale=t.number("inertia_scale", 0.1, 10.0),
-        buoyancy_scale=t.number("buoyancy_scale", 0.0, 10.0),
-        duct_lift_scale=t.number("duct_lift_scale", 0.0, 10.0),
-        duct_drag_scale=t.number("duct_drag_scale", 0.0, 10.0),
-        duct_moment_scale=t.number("duct_moment_scale", 0.0, 10.0),
-        force_bias_n=t.vec3("force_bias_n", -1000.0, 1000.0, unit="N"),
-        force_noise_n=t.number("force_noise_n", 0.0, 1000.0, unit="N"),
-    )
-    t.finish()
-    return m
-
-
-def _sim(t: _Table) -> SimConfig:
-    c = SimConfig(
-        physics_rate_hz=t.number("physics_rate_hz", 1000.0, 20000.0, unit="Hz"),
-        model_refresh_hz=t.number("model_refresh_hz", 1.0, 20000.0, unit="Hz"),
-        force_limit_n=t.number("force_limit_n", 1.0, 1e5, unit="N"),
-        max_velocity_mm_s=t.number("max_velocity_mm_s", 1.0, 10000.0, unit="mm/s"),
-        watchdog_timeout_ms=t.integer("watchdog_timeout_ms", 10, 60000),
-        watchdog_action=t.string("watchdog_action", choices=("hold", "brake")),
-        feedback_rate_hz=t.number("feedback_rate_hz", 1.0, 2000.0, unit="Hz"),
-        heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.5, 100.0, unit="Hz"),
-        sensor_resolution_mm=t.number("sensor_resolution_mm", 0.0, 1.0, unit="mm"),
-        sensor_noise_mm=t.number("sensor_noise_mm", 0.0, 10.0, unit="mm"),
-        sensor_bias_mm=t.vec3("sensor_bias_mm", -10.0, 10.0, unit="mm"),
-        sensor_rate_hz=t.number("sensor_rate_hz", 1.0, 20000.0, unit="Hz"),
-        sensor_latency_ms=t.number("sensor_latency_ms", 0.0, 100.0, unit="ms"),
-        boot_time_s=t.number("boot_time_s", 0.0, 60.0, unit="s"),
-        end_stop_margin_mm=t.number("end_stop_margin_mm", 0.0, 100.0, unit="mm"),
-        seed=t.integer("seed", 0, 2**31 - 1),
-        mismatch=_mismatch(t.table("mismatch")),
-    )
-    t.finish()
-    if c.model_refresh_hz > c.physics_rate_hz:
-        raise ConfigError(t.key("model_refresh_hz"), f"{c.model_refresh_hz} must not exceed physics_rate_hz {c.physics_rate_hz}")
-    return c
-
-
-def _fault_actions(t: _Table) -> FaultActions:
-    """``report`` only for the load faults: the actuators' and sensors' faults must act (hold or disable)."""
-    acting = tuple(a.value for a in FaultAction if a != FaultAction.REPORT)
-    every = tuple(a.value for a in FaultAction)
-    fa = FaultActions(
-        **{
-            kind.value: FaultAction(
-                t.string(kind.value, FaultAction.REPORT.value, every)
-                if kind in LOAD_FAULTS
-                else t.string(kind.value, choices=acting)
-            )
-            for kind in FaultKind
-        },
-        setpoint_timeout=SetpointTimeoutAction(
-            t.string("setpoint_timeout", choices=tuple(a.value for a in SetpointTimeoutAction))
+    rate_hz: Annotated[
+        float,
+        Range(10.0, 2000.0),
+        Doc("the control loop; 500 Hz and 1 kHz are tested in virtual time (over vcan: the benchmarks)", "Hz"),
+    ] = 200.0
+    setpoint_timeout_s: Annotated[
+        float,
+        Range(0.1, 10.0),
+        Doc("a setpoint older than this is dropped: the thruster goes to neutral (fault_actions.setpoint_timeout)", "s"),
+    ] = 1.0
+    tilt_rate_max_deg_s: Annotated[float, Range(1.0, 1000.0), Doc("limiter: tilt rate per axis", "deg/s")] = 60.0
+    tilt_accel_max_deg_s2: Annotated[float, Range(1.0, 100000.0), Doc("limiter: tilt acceleration per axis", "deg/s²")] = 300.0
+    leg_speed_max_mm_s: Annotated[float, Range(1.0, 200.0), Doc("no leg target moves faster than this (no steps)", "mm/s")] = 80.0
+    stroke_margin_mm: Annotated[
+        float,
+        Range(0.0, 50.0),
+        Doc(
+            "targets stay this far inside the stroke: room for the legs' dynamic overshoot and for the load feedforward's "
+            'offsets (model-in-the-loop.md, "The stroke margin")',
+            "mm",
         ),
+    ] = 2.0
+    kp: Annotated[
+        float, Range(0.0, 20.0), Doc("tilt PID on the FK estimate, on top of the IK feedforward: proportional", "rad/rad")
+    ] = 3.0
+    ki: Annotated[float, Range(0.0, 200.0), Doc("tilt PID: integral", "1/s")] = 20.0
+    kd: Annotated[float, Range(0.0, 2.0), Doc("tilt PID: derivative, on the measurement", "s")] = 0.0
+    derivative_filter_hz: Annotated[float, Range(0.1, 1000.0), Doc("low-pass of the PID's derivative", "Hz")] = 20.0
+    correction_max_deg: Annotated[
+        float, Range(0.0, 10.0), Doc("output limit of the PID correction (anti-windup clamps the integral here)", "deg")
+    ] = 5.0
+    feedback_timeout_s: Annotated[float, Range(0.01, 1.0), Doc("an actuator unheard for longer is silent", "s")] = 0.1
+    heartbeat_timeout_s: Annotated[float, Range(0.01, 60.0), Doc("an actuator without a heartbeat for longer is silent", "s")] = (
+        0.35
     )
-    t.finish()
-    return fa
-
-
-def _control(t: _Table) -> ControlConfig:
-    c = ControlConfig(
-        rate_hz=t.number("rate_hz", 10.0, 2000.0, unit="Hz"),
-        setpoint_timeout_s=t.number("setpoint_timeout_s", 0.05, 60.0, unit="s"),
-        tilt_rate_max_deg_s=t.number("tilt_rate_max_deg_s", 1.0, 1000.0, unit="deg/s"),
-        tilt_accel_max_deg_s2=t.number("tilt_accel_max_deg_s2", 1.0, 100000.0, unit="deg/s²"),
-        leg_speed_max_mm_s=t.number("leg_speed_max_mm_s", 1.0, 10000.0, unit="mm/s"),
-        stroke_margin_mm=t.number("stroke_margin_mm", 0.0, 50.0, unit="mm"),
-        kp=t.number("kp", 0.0, 100.0),
-        ki=t.number("ki", 0.0, 1000.0, unit="1/s"),
-        kd=t.number("kd", 0.0, 10.0, unit="s"),
-        derivative_filter_hz=t.number("derivative_filter_hz", 0.1, 1000.0, unit="Hz"),
-        correction_max_deg=t.number("correction_max_deg", 0.0, 20.0, unit="deg"),
-        feedback_timeout_s=t.number("feedback_timeout_s", 0.001, 10.0, unit="s"),
-        heartbeat_timeout_s=t.number("heartbeat_timeout_s", 0.01, 60.0, unit="s"),
-        enable_timeout_s=t.number("enable_timeout_s", 0.01, 60.0, unit="s"),
-        startup_timeout_s=t.number("startup_timeout_s", 0.1, 600.0, unit="s"),
-        max_leg_jump_mm=t.number("max_leg_jump_mm", 0.01, 100.0, unit="mm"),
-        stuck_time_s=t.number("stuck_time_s", 0.01, 60.0, unit="s"),
-        stuck_error_mm=t.number("stuck_error_mm", 0.01, 100.0, unit="mm"),
-        tracking_error_mm=t.number("tracking_error_mm", 0.5, 100.0, unit="mm"),
-        tracking_time_s=t.number("tracking_time_s", 0.05, 60.0, unit="s"),
-        fault_retry_s=t.number("fault_retry_s", 0.1, 600.0, unit="s"),
-        fault_retries=t.integer("fault_retries", 0, 1000),
-        stop_timeout_s=t.number("stop_timeout_s", 0.1, 60.0, unit="s"),
-        load_feedforward=t.boolean("load_feedforward"),
-        feedforward_lead_s=t.number("feedforward_lead_s", 0.0, 0.1, unit="s"),
-        feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
-        feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
-        fault_actions=_fault_actions(t.table("fault_actions")),
-        load_monitor=t.boolean("load_monitor", False),
-        fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
-        actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 0),
+    enable_timeout_s: Annotated[float, Range(0.01, 60.0), Doc("ENABLE sent, ENABLED not reported within this: retried", "s")] = (
+        1.0
     )
-    period_ms = 1000.0 / c.rate_hz
-    if 0 < c.actuator_watchdog_ms < max(10.0, 3 * period_ms):
-        raise ConfigError(
-            t.key("actuator_watchdog_ms"),
-            f"{c.actuator_watchdog_ms} ms trips on late ticks: 0 (the firmware's own) or at least "
-            f"{max(10.0, 3 * period_ms):g} ms (three periods at rate_hz {c.rate_hz:g}, the firmware's 10 ms at least)",
-        )
-    t.finish()
-    return c
+    startup_timeout_s: Annotated[
+        float,
+        Range(0.1, 600.0),
+        Doc("an actuator not heard this long after start is reported silent (until then: booting)", "s"),
+    ] = 2.0
+    max_leg_jump_mm: Annotated[
+        float, Range(0.01, 100.0), Doc("a measured length changing more than this between two frames is implausible", "mm")
+    ] = 3.0
+    stuck_time_s: Annotated[
+        float, Range(0.01, 60.0), Doc("a reading frozen this long while its leg should move by stuck_error_mm: stuck", "s")
+    ] = 0.3
+    stuck_error_mm: Annotated[float, Range(0.01, 100.0), Doc("the motion a frozen reading misses (stuck_time_s)", "mm")] = 0.5
+    tracking_error_mm: Annotated[
+        float,
+        Range(0.5, 100.0),
+        Doc("an enabled leg this far from its target for tracking_time_s, moving less than 1 mm: leg_tracking", "mm"),
+    ] = 8.0
+    tracking_time_s: Annotated[float, Range(0.05, 60.0), Doc("how long a leg may miss its target (tracking_error_mm)", "s")] = 0.5
+    fault_retry_s: Annotated[float, Range(0.1, 600.0), Doc("firmware faults: CLEAR_FAULT this often", "s")] = 2.0
+    fault_retries: Annotated[int, Range(0, 1000), Doc("firmware faults: CLEAR_FAULT this many times, then stay in FAULT")] = 3
+    stop_timeout_s: Annotated[float, Range(0.1, 60.0), Doc("SIGTERM: neutral, disable, exit within this", "s")] = 3.0
+    load_feedforward: Annotated[bool, Doc("the model's leg forces as target offsets (model-in-the-loop.md)")] = True
+    feedforward_lead_s: Annotated[
+        float, Range(0.0, 0.1), Doc("the targets lead the trajectory by half a period plus this", "s")
+    ] = 0.0
+    feedforward_offset_max_mm: Annotated[
+        float,
+        Range(0.0, 100.0),
+        Doc("bound of each offset (25 mm x the paper's P 60000 N/m = 1500 N, the force limit)", "mm"),
+    ] = 25.0
+    feedforward_step_max_mm: Annotated[
+        float, Range(0.0, 100.0), Doc("an offset changes by at most this a tick (x P 60000 N/m: a 480 N force step)", "mm")
+    ] = 8.0
+    fault_actions: FaultActions = msgspec.field(default_factory=FaultActions)
+    load_monitor: Annotated[
+        bool,
+        Doc(
+            "thrust and lateral-load estimation, fouling and friction detection (50 Hz, after the tick); off by default: "
+            "a finding sets MOTOR_ERROR, which fails ArduPilot's pre-arm check"
+        ),
+    ] = False
+    fouling_tolerance_n: Annotated[
+        float,
+        Range(1.0, 500.0),
+        Doc("what the model may get wrong before a lateral load or a leg's friction is a finding", "N"),
+    ] = 10.0
+    actuator_watchdog_ms: Annotated[
+        int,
+        Range(0, 60000),
+        Doc(
+            ">0: set in each actuator before ENABLE (0: its own, 200 ms): missing targets this long, it holds its length "
+            "instead of running on to the last, which leads by the feedforward's offsets; at least three periods and "
+            "10 ms; off by default: on a starved host its trips reset fault checks (model-in-the-loop.md)",
+            "ms",
+        ),
+    ] = 0
+
+    def checked(self) -> Self:
+        least_ms = max(10.0, 3 * 1000.0 / self.rate_hz)
+        if 0 < self.actuator_watchdog_ms < least_ms:
+            raise Invalid(
+                "actuator_watchdog_ms",
+                f"{self.actuator_watchdog_ms} ms trips on late ticks: 0 (the firmware's own) or at least "
+                f"{least_ms:g} ms (three periods at rate_hz {self.rate_hz:g}, the firmware's 10 ms at least)",
+            )
+        return self
 
 
-def _mavlink(t: _Table) -> MavlinkConfig:
-    m = MavlinkConfig(
-        enabled=t.boolean("enabled"),
-        connection=t.string("connection"),
-        system_id=t.integer("system_id", 1, 255),
-        component_id=t.integer("component_id", 1, 255),
-        status_rate_hz=t.number("status_rate_hz", 1.0, 50.0, unit="Hz"),
-        heartbeat_rate_hz=t.number("heartbeat_rate_hz", 0.2, 10.0, unit="Hz"),
-        mount_rpy_deg=t.vec3("mount_rpy_deg", -180.0, 180.0, unit="deg"),
-        signing_key_file=t.string("signing_key_file"),
-        signing_required=t.boolean("signing_required"),
-        state_dir=t.string("state_dir"),
-    )
-    t.finish()
-    if m.signing_required and not m.signing_key_file:
-        raise ConfigError(t.key("signing_required"), "true needs signing_key_file (a file with the 32-byte key in hex)")
-    r, p, y = (math.radians(a) for a in m.mount_rpy_deg)
-    aft = -(math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r))  # base z · body −x
-    if aft < math.cos(math.radians(_MOUNT_AFT_MAX_DEG)):
-        raise ConfigError(
-            t.key("mount_rpy_deg"),
-            f"{list(m.mount_rpy_deg)} points the propeller axis (base z) "
-            f"{math.degrees(math.acos(max(-1.0, min(1.0, aft)))):.0f}° from aft; "
-            f"it must be within {_MOUNT_AFT_MAX_DEG:g}° (e.g. [0, -90, 0])",
-        )
-    scheme = m.connection.split(":", 1)[0]
-    if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") and not m.connection.startswith("/dev/"):
-        raise ConfigError(
-            t.key("connection"),
-            f"{m.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device /dev/...[,BAUD]",
-        )
-    return m
+class MavlinkConfig(Section, frozen=True):
+    """The thruster as a Gimbal Protocol v2 gimbal device ([mavlink.md](mavlink.md#reference))."""
 
+    enabled: Annotated[bool, Doc("serve the gimbal device")] = True
+    connection: Annotated[str, Doc("udpin/udpout:HOST:PORT, tcp:HOST:PORT, or /dev/ttyX,BAUD")] = "udpin:127.0.0.1:14600"
+    system_id: Annotated[int, Range(1, 255), Doc("the vehicle's")] = 1
+    component_id: Annotated[int, Range(1, 255), Doc("MAV_COMP_ID_GIMBAL (a second thruster: 171, GIMBAL2)")] = 154
+    status_rate_hz: Annotated[float, Range(1.0, 50.0), Doc("GIMBAL_DEVICE_ATTITUDE_STATUS", "Hz")] = 10.0
+    heartbeat_rate_hz: Annotated[float, Range(0.2, 10.0), Doc("HEARTBEAT", "Hz")] = 1.0
+    mount_rpy_deg: Annotated[
+        Vec3[Annotated[float, Range(-180.0, 180.0)]],
+        Doc("the base frame in the vehicle body frame (FRD), Z-Y-X; the default puts base z aft", "deg"),
+    ] = (0.0, -90.0, 0.0)
+    signing_key_file: Annotated[str, Doc('32-byte key as 64 hex digits; "" = no signing')] = ""
+    signing_required: Annotated[bool, Doc("true: unsigned setpoints and parameter sets are rejected")] = False
+    state_dir: Annotated[str, Doc("tuned parameters and the signing timestamp persist here")] = "state"
 
-def _endpoints(t: _Table, name: str) -> tuple[str, ...]:
-    value = t._get(name, _REQUIRED)
-    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-        raise ConfigError(t.key(name), f"must be a list of endpoint strings like 'tcp/127.0.0.1:7447', found {value!r}")
-    return tuple(value)
+    def checked(self) -> Self:
+        if self.signing_required and not self.signing_key_file:
+            raise Invalid("signing_required", "true needs signing_key_file (a file with the 32-byte key in hex)")
+        r, p, y = (math.radians(a) for a in self.mount_rpy_deg)
+        aft = -(math.cos(y) * math.sin(p) * math.cos(r) + math.sin(y) * math.sin(r))  # base z · body −x
+        if aft < math.cos(math.radians(_MOUNT_AFT_MAX_DEG)):
+            raise Invalid(
+                "mount_rpy_deg",
+                f"{list(self.mount_rpy_deg)} points the propeller axis (base z) "
+                f"{math.degrees(math.acos(max(-1.0, min(1.0, aft)))):.0f}° from aft; "
+                f"it must be within {_MOUNT_AFT_MAX_DEG:g}° (e.g. [0, -90, 0])",
+            )
+        scheme = self.connection.split(":", 1)[0]
+        if scheme not in ("udpin", "udpout", "udp", "tcp", "tcpin") and not self.connection.startswith("/dev/"):
+            raise Invalid(
+                "connection",
+                f"{self.connection!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device "
+                "/dev/...[,BAUD]",
+            )
+        return self
 
 
 def host_port(text: str, key: str) -> tuple[str, int]:
@@ -650,64 +495,280 @@ def host_port(text: str, key: str) -> tuple[str, int]:
     return host, int(port)
 
 
-def _telemetry(t: _Table) -> TelemetryConfig:
-    tel = TelemetryConfig(
-        key_prefix=t.string("key_prefix"),
-        state_rate_hz=t.number("state_rate_hz", 0.5, 1000.0, unit="Hz"),
-        zenoh_enabled=t.boolean("zenoh_enabled"),
-        zenoh_mode=t.string("zenoh_mode", choices=("peer", "client")),
-        zenoh_connect=_endpoints(t, "zenoh_connect"),
-        zenoh_listen=_endpoints(t, "zenoh_listen"),
-        zenoh_config_file=t.string("zenoh_config_file"),
-        zenoh_commands=t.boolean("zenoh_commands"),
-        record=t.boolean("record"),
-        record_dir=t.string("record_dir"),
-        record_can=t.boolean("record_can"),
-        rotate_size_mb=t.number("rotate_size_mb", 0.01, 100000.0, unit="MB"),
-        rotate_duration_s=t.number("rotate_duration_s", 1.0, 86400.0, unit="s"),
-        queue_size=t.integer("queue_size", 10, 1_000_000),
-        foxglove=t.string("foxglove", ""),
-        foxglove_backlog=t.integer("foxglove_backlog", 16, 100_000, 256),
-    )
-    t.finish()
-    if tel.foxglove:
-        host_port(tel.foxglove, t.key("foxglove"))
-    prefix = tel.key_prefix
-    if not prefix or prefix.startswith("/") or prefix.endswith("/") or any(c in prefix for c in "*$?#"):
-        raise ConfigError(t.key("key_prefix"), f"{prefix!r} is not a Zenoh key expression without wildcards")
-    return tel
+class TelemetryConfig(Section, frozen=True):
+    """Zenoh, the MCAP recording and the live view ([telemetry.md](telemetry.md#reference))."""
+
+    key_prefix: Annotated[str, Doc("Zenoh keys below it, no wildcards (README: keys and schemas)")] = "auv/tvc"
+    state_rate_hz: Annotated[float, Range(0.5, 1000.0), Doc("the state sample published and recorded", "Hz")] = 20.0
+    zenoh_enabled: Annotated[bool, Doc("publish over Zenoh")] = True
+    zenoh_mode: Annotated[Literal["peer", "client"], Doc('"client" needs zenoh_connect: a router')] = "peer"
+    zenoh_connect: Annotated[tuple[str, ...], Doc('endpoints, e.g. ["tcp/127.0.0.1:7447"]')] = ()
+    zenoh_listen: Annotated[tuple[str, ...], Doc("loopback only; multicast scouting is always off")] = ("tcp/127.0.0.1:0",)
+    zenoh_config_file: Annotated[
+        str, Doc("a Zenoh JSON5 file laid over this (TLS): config/zenoh-tls-example.json5 (docs/security.md)")
+    ] = ""
+    zenoh_commands: Annotated[
+        bool, Doc("queryables cmd/estop and cmd/clear (`tvc estop`); who may: config/zenoh-router-roles.json5")
+    ] = True
+    record: Annotated[bool, Doc("MCAP recording")] = True
+    record_dir: Annotated[str, Doc("where the recordings go")] = "recordings"
+    record_can: Annotated[bool, Doc("also the raw CAN frames")] = False
+    rotate_size_mb: Annotated[float, Range(0.01, 100000.0), Doc("a new recording file after this size", "MB")] = 64.0
+    rotate_duration_s: Annotated[float, Range(1.0, 86400.0), Doc("a new recording file after this time", "s")] = 600.0
+    queue_size: Annotated[int, Range(10, 1_000_000), Doc("per consumer; a full queue drops its oldest item (counted)")] = 2000
+    foxglove: Annotated[
+        str, Doc('live view over the Foxglove WebSocket protocol, HOST:PORT e.g. "127.0.0.1:8765"; "" = off (tvc run --foxglove)')
+    ] = ""
+    foxglove_backlog: Annotated[
+        int, Range(16, 100_000), Doc("messages kept per live-view client; a slow client loses its oldest (counted)")
+    ] = 256
+
+    def checked(self) -> Self:
+        if self.foxglove:
+            try:
+                host_port(self.foxglove, "foxglove")
+            except ConfigError as exc:
+                raise Invalid("foxglove", str(exc).removeprefix("foxglove: ")) from None
+        prefix = self.key_prefix
+        if not prefix or prefix.startswith("/") or prefix.endswith("/") or any(c in prefix for c in "*$?#"):
+            raise Invalid("key_prefix", f"{prefix!r} is not a Zenoh key expression without wildcards")
+        return self
+
+
+class Config(Section, frozen=True):
+    """The whole configuration: one field per TOML table."""
+
+    geometry: GeometryConfig = msgspec.field(default_factory=GeometryConfig)
+    limits: LimitsConfig = msgspec.field(default_factory=LimitsConfig)
+    environment: EnvironmentConfig = msgspec.field(default_factory=EnvironmentConfig)
+    platform: PlatformConfig = msgspec.field(default_factory=PlatformConfig)
+    actuator: ActuatorConfig = msgspec.field(default_factory=ActuatorConfig)
+    duct: DuctConfig = msgspec.field(default_factory=DuctConfig)
+    can: CanConfig = msgspec.field(default_factory=CanConfig)
+    sim: SimConfig = msgspec.field(default_factory=SimConfig)
+    control: ControlConfig = msgspec.field(default_factory=ControlConfig)
+    mavlink: MavlinkConfig = msgspec.field(default_factory=MavlinkConfig)
+    telemetry: TelemetryConfig = msgspec.field(default_factory=TelemetryConfig)
+    source: str = "<defaults>"  # where the values came from; not a key
+
+    def to_dict(self) -> dict[str, Any]:
+        """The effective configuration as plain data (what ``tvc check-config`` prints)."""
+        data: dict[str, Any] = msgspec.to_builtins(self)
+        return data
+
+    def checked(self) -> Self:
+        g, lim = self.geometry, self.limits
+        home_mm = math.hypot(g.base_radius_mm - g.platform_radius_mm, g.home_height_mm - g.revolute_height_mm)
+        if not lim.stroke_min_mm <= home_mm <= lim.stroke_max_mm:
+            raise Invalid(
+                "limits.stroke_min_mm",
+                f"the home leg length {home_mm:.3f} mm must lie inside the stroke [{lim.stroke_min_mm}, {lim.stroke_max_mm}] mm",
+            )
+        return self
+
+
+# -- what the declarations say, for the loader's messages, the docs and the MAVLink parameters ----------------
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One key as declared: ``key`` is its dotted path (``control.kp``)."""
+
+    key: str
+    type: str  # in words: "number", "integer", "true or false", "string", "list of 3 numbers", ...
+    default: object  # as TOML writes it: lists for tuples, an enum's value
+    lo: float | None  # the range of the number, or of each number of the list
+    hi: float | None
+    unit: str
+    description: str
+    choices: tuple[str, ...]  # the allowed values of a choice, else ()
+    allowed: str  # what the errors say is allowed: "a number in [1.0, 2000.0] mm"
+    item: str  # the same for one element of a list: "a number in [-1000.0, 1000.0]"
+
+
+@dataclass(frozen=True)
+class SectionInfo:
+    """One table: ``key`` is its dotted path (``control.fault_actions``); ``doc`` its class's docstring."""
+
+    key: str
+    cls: type[Section]
+    doc: str
+
+
+def _metas(tp: Any) -> tuple[Any, list[Meta]]:
+    metas: list[Meta] = []
+    while get_origin(tp) is Annotated:
+        metas += [m for m in tp.__metadata__ if isinstance(m, Meta)]
+        tp = tp.__origin__
+    return tp, metas
+
+
+def _words(tp: Any, unit: str) -> tuple[str, str, str, float | None, float | None, tuple[str, ...]]:
+    """(type in words, allowed, allowed in the plural, lo, hi, choices) of a declared type."""
+    tp, metas = _metas(tp)
+    lo = next((m.ge for m in metas if m.ge is not None), None)
+    hi = next((m.le for m in metas if m.le is not None), None)
+    extra: dict[str, Any] = {k: v for m in metas for k, v in (m.extra or {}).items()}
+    choices: tuple[str, ...] = tuple(extra.get("choices", ()))
+    if tp is float or tp is int:
+        fmt = float if tp is float else int
+        rng = f" in [{fmt(lo)}, {fmt(hi)}]" if lo is not None and hi is not None else ""
+        rng += f" {unit}" if unit and rng else ""
+        word = "number" if tp is float else "integer"
+        return word, f"a{'n' if tp is int else ''} {word}{rng}", f"{word}s{rng}", lo, hi, ()
+    if tp is bool:
+        return "true or false", "true or false", "booleans", None, None, ()
+    if tp is str:
+        return "string", "a string", "strings", None, None, ()
+    if get_origin(tp) is Literal or (isinstance(tp, type) and issubclass(tp, enum.Enum)):
+        choices = choices or tuple(get_args(tp) if get_origin(tp) is Literal else (e.value for e in tp))
+        listed = ", ".join(map(repr, choices))
+        return "choice", f"one of {listed}", f"values of {listed}", None, None, choices
+    if get_origin(tp) is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            _, _, plural, lo, hi, _ = _words(args[0], unit)
+            least = next((m.min_length for m in metas if m.min_length is not None), 0)
+            many = f"at least {least} " if least > 1 else ""
+            what = f"list of {many}{plural}" if not plural.startswith("list") else f"list of {plural}"
+            return what, f"a {what}", f"{what.replace('list of', 'lists of', 1)}", lo, hi, ()
+        _, _, plural, lo, hi, _ = _words(args[0], unit)
+        return f"list of {len(args)} {plural}", f"a list of {len(args)} {plural}", f"lists of {len(args)} {plural}", lo, hi, ()
+    raise TypeError(f"tvc.config cannot describe the type {tp!r}")
+
+
+def _item(tp: Any, unit: str) -> str:
+    inner, _ = _metas(tp)
+    while get_origin(inner) is tuple:
+        tp = get_args(inner)[0]
+        inner, _ = _metas(tp)
+    return _words(tp, unit)[1]
+
+
+def _plain(value: Any) -> object:
+    plain: object = msgspec.to_builtins(value)
+    return [_plain(v) for v in plain] if isinstance(plain, (list, tuple)) else plain
+
+
+@cache
+def _catalogue() -> tuple[tuple[SectionInfo, ...], tuple[Setting, ...]]:
+    sections: list[SectionInfo] = []
+    settings: list[Setting] = []
+
+    def walk(cls: type[Section], at: str) -> None:
+        sections.append(SectionInfo(at, cls, " ".join((cls.__doc__ or "").split())))
+        nested = []
+        for f in msgspec.structs.fields(cls):
+            key = f"{at}.{f.name}" if at else f.name
+            inner, metas = _metas(f.type)
+            if isinstance(inner, type) and issubclass(inner, Section):
+                nested.append((inner, key))
+                continue
+            if cls is Config:
+                continue  # source
+            unit = next((m.extra["unit"] for m in metas if m.extra and "unit" in m.extra), "")
+            text = next((m.description for m in metas if m.description), "")
+            kind, allowed, _, lo, hi, choices = _words(f.type, unit)
+            settings.append(Setting(key, kind, _plain(f.default), lo, hi, unit, text, choices, allowed, _item(f.type, unit)))
+        for inner, key in nested:
+            walk(inner, key)
+
+    walk(Config, "")
+    return tuple(sections[1:]), tuple(settings)
+
+
+def sections() -> tuple[SectionInfo, ...]:
+    """Every table, in the order the TOML file and the docs list them."""
+    return _catalogue()[0]
+
+
+def settings() -> tuple[Setting, ...]:
+    """Every key, in the order the TOML file and the docs list them."""
+    return _catalogue()[1]
+
+
+@cache
+def setting(key: str) -> Setting:
+    """The declaration of one dotted key (``control.kp``)."""
+    for s in settings():
+        if s.key == key:
+            return s
+    raise KeyError(key)
+
+
+# -- the loader -------------------------------------------------------------------------------------------
+
+
+def _checked(obj: Section, at: str) -> Section:
+    """``obj`` with the declared choices and each section's ``checked`` applied, the innermost first."""
+    changes = {}
+    for f in msgspec.structs.fields(obj):
+        value = getattr(obj, f.name)
+        key = f"{at}.{f.name}" if at else f.name
+        if isinstance(value, Section):
+            new = _checked(value, key)
+            if new is not value:
+                changes[f.name] = new
+        elif isinstance(value, enum.Enum) and (s := setting(key)).choices and value.value not in s.choices:
+            raise ConfigError(key, f"{value.value!r} is not one of {', '.join(map(repr, s.choices))}")
+    if changes:
+        obj = msgspec.structs.replace(obj, **changes)
+    try:
+        return obj.checked()
+    except Invalid as exc:
+        raise ConfigError(f"{at}.{exc.key}" if at else exc.key, exc.message) from None
+
+
+_AT = re.compile(r"(?P<msg>.*?)(?: - at `\$(?P<path>[^`]*)`)?", re.S)
+_STEP = re.compile(r"\.(\w+)|\[(\d+)\]")
+
+
+def _found(raw: Any, path: str) -> Any:
+    for name, index in _STEP.findall(path):
+        raw = raw[name] if name else raw[int(index)]
+    return raw
+
+
+def _section_at(key: str) -> type[Section]:
+    return next(s.cls for s in (SectionInfo("", Config, ""), *sections()) if s.key == key)
+
+
+def _config_error(exc: msgspec.ValidationError, raw: Mapping[str, Any]) -> ConfigError:
+    """msgspec's message in the project's words: the dotted key, the value found and what is allowed."""
+    m = _AT.fullmatch(str(exc))
+    assert m is not None
+    msg, path = m["msg"], m["path"] or ""
+    key = path.removeprefix(".")
+    unknown = re.fullmatch(r"Object contains unknown field `(.*)`", msg)
+    if unknown:
+        known = ", ".join(f.name for f in msgspec.structs.fields(_section_at(key)) if f.name != "source")
+        return ConfigError(f"{key}.{unknown[1]}" if key else unknown[1], f"unknown key (known keys here: {known})")
+    value = _found(raw, path)
+    try:
+        s = setting(re.sub(r"\[\d+\]", "", key))
+    except KeyError:  # a table
+        return ConfigError(key, f"must be a table, found {type(value).__name__} {value!r}")
+    if msg.startswith("Invalid enum value"):
+        return ConfigError(key, f"{value!r} is not one of {', '.join(map(repr, s.choices))}")
+    if re.match(r"Expected `(float|int)` [<>]=", msg):
+        unit = f" {s.unit}" if s.unit else ""
+        fmt = float if "`float`" in msg else int
+        return ConfigError(key, f"{value!r} is outside the allowed range [{fmt(s.lo or 0)}, {fmt(s.hi or 0)}]{unit}")
+    allowed = s.item if key != s.key and not isinstance(value, list) else s.allowed
+    return ConfigError(key, f"must be {allowed}, found {value!r}")
 
 
 def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
-    """Validate a complete parsed document (every key present)."""
-    top = _Table(raw, "")
-    cfg = Config(
-        geometry=_geometry(top.table("geometry")),
-        limits=_limits(top.table("limits")),
-        environment=_environment(top.table("environment")),
-        platform=_platform(top.table("platform")),
-        actuator=_actuator(top.table("actuator")),
-        duct=_duct(top.table("duct")),
-        can=_can(top.table("can")),
-        sim=_sim(top.table("sim")),
-        control=_control(top.table("control")),
-        mavlink=_mavlink(top.table("mavlink")),
-        telemetry=_telemetry(top.table("telemetry")),
-        source=source,
-    )
-    top.finish()
-    _check_home(cfg)
-    return cfg
-
-
-def _check_home(cfg: Config) -> None:
-    g, lim = cfg.geometry, cfg.limits
-    home_mm = math.hypot(g.base_radius_mm - g.platform_radius_mm, g.home_height_mm - g.revolute_height_mm)
-    if not lim.stroke_min_mm <= home_mm <= lim.stroke_max_mm:
-        raise ConfigError(
-            "limits.stroke_min_mm",
-            f"the home leg length {home_mm:.3f} mm must lie inside the stroke [{lim.stroke_min_mm}, {lim.stroke_max_mm}] mm",
-        )
+    """Validate a parsed document; a key it does not state takes its declared default."""
+    if isinstance(raw, Mapping) and "source" in raw:
+        raise ConfigError("source", "unknown key (it is not a section)")
+    try:
+        cfg = msgspec.convert(raw, Config)
+    except msgspec.ValidationError as exc:
+        raise _config_error(exc, raw) from None
+    checked = _checked(cfg, "")
+    assert isinstance(checked, Config)
+    return msgspec.structs.replace(checked, source=source)
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -733,16 +794,15 @@ def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
-    """The packaged ``config/tvc.toml``, with the file at ``path`` and then ``overrides`` laid over it.
+    """The declared defaults, with the file at ``path`` and then ``overrides`` laid over them.
 
-    A vehicle's file states only what differs from the default; a key the default does not know is an
-    error, so a typo never passes silently.
+    A vehicle's file states only what differs from the defaults; a key they do not know is an error, so a
+    typo never passes silently.
     """
-    default = default_config_path()
-    raw = _read_toml(default)
-    sources = [str(default)]
-    if path is not None and Path(path).resolve() != default:
-        raw = merge(raw, _read_toml(Path(path)))
+    raw: dict[str, Any] = {}
+    sources = ["<defaults>"]
+    if path is not None:
+        raw = _read_toml(Path(path))
         sources.append(str(path))
     if overrides:
         raw = merge(raw, overrides)

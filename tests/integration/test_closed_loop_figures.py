@@ -1,9 +1,8 @@
 """Issue 16.7: the paper's Fig. 24/25 through the simulator (`tvc analyze`), without and with the load feedforward."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
+from msgspec.structs import replace
 
 from tvc.config import load_config
 from tvc.mechanism.dynamics import Dynamics

@@ -1,7 +1,7 @@
-import dataclasses
 import subprocess
 import sys
 
+import msgspec
 import pytest
 
 from tvc.config import FaultActions, config_from_dict, load_config
@@ -19,13 +19,13 @@ def test_default_config_carries_the_paper_tables(cfg):
 
 
 def test_config_is_frozen(cfg):
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError, match="immutable type: 'GeometryConfig'"):
         cfg.geometry.base_radius_mm = 1.0  # type: ignore[misc]
 
 
 def test_fault_actions_are_one_enum_per_fault_kind(cfg):
     fa = cfg.control.fault_actions
-    assert [f.name for f in dataclasses.fields(FaultActions)] == [k.value for k in FaultKind] + ["setpoint_timeout"]
+    assert [f.name for f in msgspec.structs.fields(FaultActions)] == [k.value for k in FaultKind] + ["setpoint_timeout"]
     assert {k: fa.for_kind(k) for k in FaultKind}[FaultKind.ACTUATOR_FAULT] == FaultAction.DISABLE
     assert all(isinstance(fa.for_kind(k), FaultAction) for k in FaultKind)
     assert fa.setpoint_timeout == SetpointTimeoutAction.NEUTRAL
@@ -79,9 +79,8 @@ def test_bad_values_name_the_key_and_what_is_allowed(override, key, words):
     assert words in str(info.value)
 
 
-def test_incomplete_document_names_the_missing_key():
-    with pytest.raises(ConfigError, match="geometry: is required"):
-        config_from_dict({})
+def test_an_empty_document_is_the_declared_defaults():
+    assert msgspec.structs.replace(config_from_dict({}), source="") == msgspec.structs.replace(load_config(), source="")
 
 
 def test_a_vehicle_file_states_only_what_differs(tmp_path):

@@ -1,9 +1,11 @@
 """Field-tunable parameters, pure apart from the state file: names, ranges, validation, persistence.
 
-The MAVLink parameter protocol serves exactly this list. A value outside its range is refused (the
-current one stays). The bounds are compared as MAVLink carries values, in float32: a value whose float32
-is a bound's float32 is that bound (float32(0.01) < 0.01 is the documented minimum 0.01). Accepted values
-are written to a JSON state file and override the configuration at the next start. The control loop
+The MAVLink parameter protocol serves exactly this list. Each parameter names its configuration key; its
+range, unit, meaning and default are that key's declaration in ``tvc.config`` (one range for the file and the
+field: a vehicle never boots with a value its ground station cannot set back). A value outside its range is
+refused (the current one stays). The bounds are compared as MAVLink carries values, in float32: a value whose
+float32 is a bound's float32 is that bound (float32(0.01) < 0.01 is the documented minimum 0.01). Accepted
+values are written to a JSON state file and override the configuration at the next start. The control loop
 picks changes up between ticks through ``ParamStore.take_control``.
 """
 
@@ -14,44 +16,71 @@ import math
 import os
 import struct
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tvc.config import ControlConfig
+from msgspec.structs import replace
+
+from tvc.config import ControlConfig, Setting, setting
 
 
 @dataclass(frozen=True)
 class ParamDef:
     name: str  # MAVLink param_id, at most 16 characters
-    section: str  # "control" or "mavlink"
-    key: str
-    lo: float
-    hi: float
-    unit: str
-    description: str
+    config_key: str  # the dotted configuration key it tunes: "control.kp"
+
+    @property
+    def declared(self) -> Setting:
+        return setting(self.config_key)
+
+    @property
+    def section(self) -> str:  # "control", "mavlink" or "limits"
+        return self.config_key.rpartition(".")[0]
+
+    @property
+    def key(self) -> str:
+        return self.config_key.rpartition(".")[2]
+
+    @property
+    def lo(self) -> float:
+        return _number(self.declared.lo, self.config_key)
+
+    @property
+    def hi(self) -> float:
+        return _number(self.declared.hi, self.config_key)
+
+    @property
+    def unit(self) -> str:
+        return self.declared.unit
+
+    @property
+    def description(self) -> str:
+        return self.declared.description
+
+    @property
+    def default(self) -> float:
+        return _number(self.declared.default, self.config_key)
+
+
+def _number(value: object, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{key}: a MAVLink parameter tunes a number with a range, not {value!r}")
+    return float(value)
 
 
 PARAMS: tuple[ParamDef, ...] = (
-    ParamDef("TVC_KP", "control", "kp", 0.0, 20.0, "", "tilt PID proportional gain (rad/rad)"),
-    ParamDef("TVC_KI", "control", "ki", 0.0, 200.0, "1/s", "tilt PID integral gain"),
-    ParamDef("TVC_KD", "control", "kd", 0.0, 2.0, "s", "tilt PID derivative gain, on the measurement"),
-    ParamDef("TVC_CORR_MAX", "control", "correction_max_deg", 0.0, 10.0, "deg", "PID output limit"),
-    ParamDef("TVC_RATE_MAX", "control", "tilt_rate_max_deg_s", 1.0, 200.0, "deg/s", "limiter: tilt rate per axis"),
-    ParamDef("TVC_ACC_MAX", "control", "tilt_accel_max_deg_s2", 1.0, 5000.0, "deg/s/s", "limiter: tilt acceleration"),
-    ParamDef("TVC_LEG_SPD", "control", "leg_speed_max_mm_s", 1.0, 200.0, "mm/s", "fastest leg target motion"),
-    ParamDef("TVC_SP_TMO", "control", "setpoint_timeout_s", 0.1, 10.0, "s", "setpoint timeout, then neutral"),
-    ParamDef("TVC_FB_TMO", "control", "feedback_timeout_s", 0.01, 1.0, "s", "actuator feedback timeout"),
-    ParamDef("TVC_ATT_HZ", "mavlink", "status_rate_hz", 1.0, 50.0, "Hz", "GIMBAL_DEVICE_ATTITUDE_STATUS rate"),
-    ParamDef(
-        "TVC_TILT_MAX",
-        "limits",
-        "tilt_max_deg",
-        1.0,
-        45.0,
-        "deg",
-        "tilt limit; at most the configured limits.tilt_max_deg (the field narrows it, never widens it)",
-    ),
+    ParamDef("TVC_KP", "control.kp"),
+    ParamDef("TVC_KI", "control.ki"),
+    ParamDef("TVC_KD", "control.kd"),
+    ParamDef("TVC_CORR_MAX", "control.correction_max_deg"),
+    ParamDef("TVC_RATE_MAX", "control.tilt_rate_max_deg_s"),
+    ParamDef("TVC_ACC_MAX", "control.tilt_accel_max_deg_s2"),
+    ParamDef("TVC_LEG_SPD", "control.leg_speed_max_mm_s"),
+    ParamDef("TVC_SP_TMO", "control.setpoint_timeout_s"),
+    ParamDef("TVC_FB_TMO", "control.feedback_timeout_s"),
+    ParamDef("TVC_ATT_HZ", "mavlink.status_rate_hz"),
+    ParamDef("TVC_TILT_MAX", "limits.tilt_max_deg"),  # at most the configured limit: the field narrows it, never widens it
 )
 BY_NAME = {p.name: p for p in PARAMS}
 
@@ -62,7 +91,7 @@ def wire_float(value: float) -> float:
     return result
 
 
-assert all(len(p.name) <= 16 for p in PARAMS)
+assert all(len(p.name) <= 16 and p.lo <= p.default <= p.hi for p in PARAMS)
 
 
 class ParamStore:

@@ -15,6 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Generic, TypeVar
 
+import msgspec
+
 from tvc.config import Config, ControlConfig
 from tvc.control.controller import ControlOutput, TiltController
 from tvc.control.feedforward import ActuatorGains, FeedforwardOutput, LoadFeedforward, load_table
@@ -137,7 +139,10 @@ class ControlCore:
         self.kin = Kinematics(cfg.geometry)
         m = c.stroke_margin_mm
         self.ws = Workspace(
-            self.kin, replace(cfg.limits, stroke_min_mm=cfg.limits.stroke_min_mm + m, stroke_max_mm=cfg.limits.stroke_max_mm - m)
+            self.kin,
+            msgspec.structs.replace(
+                cfg.limits, stroke_min_mm=cfg.limits.stroke_min_mm + m, stroke_max_mm=cfg.limits.stroke_max_mm - m
+            ),
         )
         self.limiter = TiltLimiter(self.ws, math.radians(c.tilt_rate_max_deg_s), math.radians(c.tilt_accel_max_deg_s2))
         self.controller = TiltController(self.kin, self.ws, c)
@@ -199,7 +204,7 @@ class ControlCore:
 
     def reconfigure(self, control: ControlConfig) -> None:
         """Apply tuned control values (from the parameter protocol) between two ticks."""
-        self.cfg = replace(self.cfg, control=control)
+        self.cfg = msgspec.structs.replace(self.cfg, control=control)
         self.limiter.rate_max = math.radians(control.tilt_rate_max_deg_s)
         self.limiter.accel_max = math.radians(control.tilt_accel_max_deg_s2)
         limit = math.radians(control.correction_max_deg)

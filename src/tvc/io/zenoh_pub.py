@@ -25,11 +25,11 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
+from msgspec.structs import replace
 
 from tvc.config import TelemetryConfig
 from tvc.control.status import Counts, Rejected, TickStatus, ZenohCounts
