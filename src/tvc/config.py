@@ -316,7 +316,7 @@ class SimConfig(Section, frozen=True):
 
 class FaultActions(Section, frozen=True):
     """Per fault (docs/faults.md): "hold" the last targets, or "disable" (brakes on); the load faults may also
-    "report" (events, log, MAVLink; the thruster goes on). One field per ``FaultKind``, same name as its value."""
+    "report" (events, log, MAVLink; the thruster goes on). One key per fault kind (tvc.faults.FaultKind), named as its value."""
 
     silent: Annotated[Acting, Doc("an actuator unheard")] = FaultAction.HOLD
     actuator_fault: Annotated[Acting, Doc("an actuator reports FAULT")] = FaultAction.DISABLE
@@ -702,13 +702,13 @@ def setting(key: str) -> Setting:
 def _checked(obj: Section, at: str) -> Section:
     """``obj`` with the declared choices and each section's ``checked`` applied, the innermost first."""
     changes = {}
-    for f in msgspec.structs.fields(obj):
-        value = getattr(obj, f.name)
-        key = f"{at}.{f.name}" if at else f.name
+    for name in obj.__struct_fields__:
+        value = getattr(obj, name)
+        key = f"{at}.{name}" if at else name
         if isinstance(value, Section):
             new = _checked(value, key)
             if new is not value:
-                changes[f.name] = new
+                changes[name] = new
         elif isinstance(value, enum.Enum) and (s := setting(key)).choices and value.value not in s.choices:
             raise ConfigError(key, f"{value.value!r} is not one of {', '.join(map(repr, s.choices))}")
     if changes:
@@ -741,7 +741,7 @@ def _config_error(exc: msgspec.ValidationError, raw: Mapping[str, Any]) -> Confi
     key = path.removeprefix(".")
     unknown = re.fullmatch(r"Object contains unknown field `(.*)`", msg)
     if unknown:
-        known = ", ".join(f.name for f in msgspec.structs.fields(_section_at(key)) if f.name != "source")
+        known = ", ".join(name for name in _section_at(key).__struct_fields__ if name != "source")
         return ConfigError(f"{key}.{unknown[1]}" if key else unknown[1], f"unknown key (known keys here: {known})")
     value = _found(raw, path)
     try:

@@ -25,6 +25,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import asdict, replace
@@ -83,6 +84,8 @@ def kernels(quick: bool) -> dict:
     cfg = load_config()
     kin = Kinematics(cfg.geometry)
     n = 2000 if quick else 20000
+    vehicle = Path(tempfile.mkdtemp()) / "vehicle.toml"
+    vehicle.write_text('[can]\nchannel = "can1"\n[control]\nrate_hz = 500.0\n[control.fault_actions]\nduct_fouling = "hold"\n')
     legs = kin.legs(0.1, 0.2)
     guess = kin.forward(kin.legs(0.099, 0.2)).leg_angles_rad
 
@@ -157,12 +160,14 @@ def kernels(quick: bool) -> dict:
         "controller_tick_no_io_feedforward_clamped": kernel_stats(outside_ff, n // 4),
         "driver_step": kernel_stats(step, n // 4),
         "driver_step_feedforward": kernel_stats(step_ff, n // 4),
+        "load_config": kernel_stats(lambda: load_config(vehicle), n // 20),
         "conditions": "in-process, warm; the tick is ControlCore.tick (FK, health, limiter, PID, IK) plus the GroupTarget "
         "encode, with a setpoint inside the reachable set (8°, 4°) and one clamped to its boundary (20° at φ = 1 rad); "
         "without (control.load_feedforward = false) and with the load feedforward (its table lookup and the limiter's peek); "
         "the input records are built, untimed, before each call (the CAN reader builds them as frames arrive); "
         "driver_step is the whole step the service calls (Driver.step: the received frames decoded and ingested, the "
-        "tick, the frames to send) at (8°, 4°), the simulator closing the loop untimed",
+        "tick, the frames to send) at (8°, 4°), the simulator closing the loop untimed; load_config reads and validates "
+        "a four-key vehicle file over the declared defaults",
     }
 
 

@@ -4,7 +4,7 @@ import sys
 import msgspec
 import pytest
 
-from tvc.config import FaultActions, config_from_dict, load_config
+from tvc.config import FaultActions, config_from_dict, load_config, settings
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
 
@@ -105,3 +105,86 @@ def test_check_config_exits_non_zero_and_names_the_key(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tvc", "check-config", str(f)], capture_output=True, text=True)
     assert r.returncode == 2
     assert "limits.tilt_max_deg" in r.stderr and "90.0" in r.stderr and "[0.5, 45.0]" in r.stderr
+
+
+def _override(key, value):
+    *sections, name = key.split(".")
+    over = {name: value}
+    for section in reversed(sections):
+        over = {section: over}
+    return over
+
+
+NUMBERS = [s for s in settings() if s.type in ("number", "integer")]
+
+
+@pytest.mark.parametrize("s", NUMBERS, ids=lambda s: s.key)
+def test_every_number_out_of_range_names_its_key_and_the_declared_range(s):
+    width = s.hi - s.lo
+    for beyond in (s.lo - max(1, width / 100), s.hi + max(1, width / 100)):
+        value = int(beyond) if s.type == "integer" else beyond
+        with pytest.raises(ConfigError) as info:
+            load_config(overrides=_override(s.key, value))
+        assert info.value.key == s.key
+        rng = f"[{s.lo}, {s.hi}]" if s.type == "integer" else f"[{float(s.lo)}, {float(s.hi)}]"
+        assert str(info.value) == f"{s.key}: {value!r} is outside the allowed range {rng}{' ' + s.unit if s.unit else ''}"
+
+
+@pytest.mark.parametrize("s", settings(), ids=lambda s: s.key)
+def test_every_key_of_the_wrong_type_names_its_key_and_what_it_allows(s):
+    wrong = 7 if s.type in ("string", "choice") else "seven"
+    with pytest.raises(ConfigError) as info:
+        load_config(overrides=_override(s.key, wrong))
+    assert info.value.key == s.key
+    expected = f"{wrong!r} is not one of" if s.choices and isinstance(wrong, str) else f"must be {s.allowed}, found {wrong!r}"
+    assert expected in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "override,key,message",
+    [
+        (
+            {"sim": {"mismatch": {"mass_scal": 1.0}}},
+            "sim.mismatch.mass_scal",
+            "unknown key (known keys here: mass_scale, inertia_scale, buoyancy_scale,",
+        ),
+        (
+            {"sim": {"mismatch": {"force_bias_n": [0.0, 2000.0, 0.0]}}},
+            "sim.mismatch.force_bias_n[1]",
+            "2000.0 is outside the allowed range [-1000.0, 1000.0] N",
+        ),
+        (
+            {"sim": {"mismatch": {"force_bias_n": [0.0, "x", 0.0]}}},
+            "sim.mismatch.force_bias_n[1]",
+            "must be a number in [-1000.0, 1000.0] N, found 'x'",
+        ),
+        ({"sim": {"mismatch": 3}}, "sim.mismatch", "must be a table, found int 3"),
+        ({"control": {"fault_actions": []}}, "control.fault_actions", "must be a table, found list []"),
+        (
+            {"control": {"fault_actions": {"leg_friction": "ignore"}}},
+            "control.fault_actions.leg_friction",
+            "'ignore' is not one of 'hold', 'disable', 'report'",
+        ),
+        (
+            {"duct": {"drag_coefficient": [[0.0] * 9, [0.0] * 9, [0.0] * 8 + [11.0]]}},
+            "duct.drag_coefficient[2][8]",
+            "11.0 is outside the allowed range [-10.0, 10.0]",
+        ),
+        ({"telemetry": {"zenoh_listen": ["tcp/127.0.0.1:0", 5]}}, "telemetry.zenoh_listen[1]", "must be a string, found 5"),
+        ({"source": "mine"}, "source", "unknown key"),
+    ],
+)
+def test_nested_sections_name_the_dotted_key(override, key, message):
+    with pytest.raises(ConfigError) as info:
+        load_config(overrides=override)
+    assert info.value.key == key
+    assert message in str(info.value)
+
+
+def test_a_vehicle_file_with_a_nested_section_lays_over_the_defaults(tmp_path):
+    f = tmp_path / "vehicle.toml"
+    f.write_text('[sim.mismatch]\nmass_scale = 1.2\n[control.fault_actions]\nduct_fouling = "hold"\n')
+    cfg = load_config(f)
+    assert cfg.sim.mismatch.mass_scale == 1.2 and cfg.sim.mismatch.inertia_scale == 1.0
+    assert cfg.control.fault_actions.duct_fouling == FaultAction.HOLD and cfg.control.fault_actions.silent == FaultAction.HOLD
+    assert cfg.sim.seed == 1 and cfg.control.kp == 3.0

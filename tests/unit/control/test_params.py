@@ -3,12 +3,14 @@ so the documented minimum of TVC_FB_TMO was refused when compared in float64."""
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
-from tvc.config import load_config
+from tvc.config import load_config, setting
 from tvc.control.params import PARAMS, ParamStore, wire_float
+from tvc.errors import ConfigError
 
 
 def _store(tmp_path=None, tilt_max_deg=20.0):
@@ -49,3 +51,31 @@ def test_a_saved_float32_bound_loads_as_the_bound(tmp_path):
     store = _store(tmp_path)
     assert store.load_errors == [] and store.get("TVC_FB_TMO") == 0.01
     assert store.take_control().feedback_timeout_s == 0.01
+
+
+def test_every_tunable_has_its_config_keys_range_and_default():
+    """Issue 24.2: the ranges were written twice and disagreed (TVC_KP 0-20 against control.kp 0-100)."""
+    widest = _store(tilt_max_deg=45.0)  # the field's tilt limit is at most the configured one
+    defaults = load_config()
+    booted = _store(tilt_max_deg=defaults.limits.tilt_max_deg)
+    for p in PARAMS:
+        s = setting(p.config_key)
+        assert widest.range(p.name) == (s.lo, s.hi), p.name
+        assert p.default == s.default and booted.get(p.name) == s.default, p.name
+        section, _, key = p.config_key.partition(".")
+        assert getattr(getattr(defaults, section), key) == s.default, p.name
+
+
+@pytest.mark.parametrize("p", PARAMS, ids=lambda p: p.name)
+def test_a_value_the_file_accepts_can_be_set_back_and_one_it_refuses_cannot(p):
+    section, _, key = p.config_key.partition(".")
+    for bound in (p.lo, p.hi):
+        cfg = load_config(overrides={section: {key: bound}})  # the vehicle boots with it ...
+        store = ParamStore(cfg.control, cfg.mavlink.status_rate_hz, None, cfg.limits.tilt_max_deg)
+        assert store.get(p.name) == bound
+        assert store.set(p.name, wire_float(bound)) == (True, "ok")  # ... and its ground station can set it back
+    store = _store(tilt_max_deg=45.0)
+    for beyond in (p.lo - 0.001 * (p.hi - p.lo), p.hi + 0.001 * (p.hi - p.lo)):
+        with pytest.raises(ConfigError, match=rf"{re.escape(p.config_key)}: .* outside the allowed range \[{p.lo}, {p.hi}\]"):
+            load_config(overrides={section: {key: beyond}})
+        assert store.set(p.name, beyond)[0] is False
