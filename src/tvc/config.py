@@ -7,14 +7,29 @@ configuration reference in docs/configuration.md, the commented defaults in ``co
 MAVLink tunables' ranges and defaults (``tvc.control.params``). Units are in the key names (``_mm``, ``_deg``,
 ``_n``, ``_hz``, ``_s``) and again in ``Doc``. Nothing deeper in the code sees a raw dict.
 
-Adding a key: one line in its section, e.g.
-``    gain: Annotated[float, Range(0.0, 5.0), Doc("what it does", "1/s")] = 1.0``.
-Adding a section: a ``class XConfig(Section):`` with a docstring (its heading in the docs and the TOML file)
-and its keys, then one field in ``Config`` (or in the parent section, for ``[parent.x]``):
-``    x: XConfig = msgspec.field(default_factory=XConfig)``. A rule across keys that a range cannot state
-(``a < b``) goes in the section's ``checked``, raising ``Invalid(key, message)``. Then run
-``python -m tvc.tools.config_doc``, which rewrites the reference, the TOML file and the MAVLink table;
-a test fails until it has run.
+Adding a key is one line in its section; adding a section, e.g. ``[cia402]``, is a class and one field::
+
+    class Cia402Config(Section, frozen=True):  # frozen=True again: mypy needs it on every section
+        '''CiA 402 drives (this docstring heads the section in the docs and in config/tvc.toml).'''
+
+        enabled: Annotated[bool, Doc("drive the actuators through CiA 402")] = False
+        sync_period_ms: Annotated[int, Range(1, 100), Doc("the SYNC period", "ms")] = 5
+        mode: Annotated[Literal["csp", "pp"], Doc('"csp": cyclic synchronous position; "pp": profile')] = "csp"
+        node_ids: Annotated[Vec3[Annotated[int, Range(1, 127)]], Doc("legs 1, 2, 3")] = (1, 2, 3)
+
+        def checked(self) -> Self:  # only for rules across keys: a range belongs in the declaration
+            if self.mode == "pp" and self.sync_period_ms < 2:
+                raise Invalid("sync_period_ms", f"{self.sync_period_ms} ms is too short for mode 'pp' (at least 2)")
+            return self
+
+    # in Config (for a table [parent.child]: in the parent section instead)
+    cia402: Cia402Config = msgspec.field(default_factory=Cia402Config)
+
+A key's type is one of float, int, bool, str, a ``Literal`` of strings, an enum, ``tuple[X, ...]``,
+``Vec3[X]`` or ``Matrix[X]``; every key has a default and a ``Doc``, every number a ``Range`` (a test checks).
+The errors are derived: nothing else to write. A MAVLink tunable is one ``ParamDef("TVC_X", "section.key")``
+in ``tvc.control.params``. Then run ``python -m tvc.tools.config_doc``: it rewrites the reference, the TOML
+file and the MAVLink table, which a test compares.
 """
 
 from __future__ import annotations
@@ -724,8 +739,11 @@ _STEP = re.compile(r"\.(\w+)|\[(\d+)\]")
 
 
 def _found(raw: Any, path: str) -> Any:
-    for name, index in _STEP.findall(path):
-        raw = raw[name] if name else raw[int(index)]
+    try:
+        for name, index in _STEP.findall(path):
+            raw = raw[name] if name else raw[int(index)]
+    except (KeyError, IndexError, TypeError):
+        return None
     return raw
 
 
