@@ -644,9 +644,9 @@ def _words(tp: Any, unit: str) -> tuple[str, str, str, float | None, float | Non
         if len(args) == 2 and args[1] is Ellipsis:
             _, _, plural, lo, hi, _ = _words(args[0], unit)
             least = next((m.min_length for m in metas if m.min_length is not None), 0)
-            many = f"at least {least} " if least > 1 else ""
-            what = f"list of {many}{plural}" if not plural.startswith("list") else f"list of {plural}"
-            return what, f"a {what}", f"{what.replace('list of', 'lists of', 1)}", lo, hi, ()
+            what = f"list of {f'at least {least} ' if least > 1 else ''}{plural}"
+            article = "a non-empty" if least == 1 else "a"
+            return what, f"{article} {what}", what.replace("list of", "lists of", 1), lo, hi, ()
         _, _, plural, lo, hi, _ = _words(args[0], unit)
         return f"list of {len(args)} {plural}", f"a list of {len(args)} {plural}", f"lists of {len(args)} {plural}", lo, hi, ()
     raise TypeError(f"tvc.config cannot describe the type {tp!r}")
