@@ -32,8 +32,6 @@ in ``tvc.control.params``. Then run ``python -m tvc.tools.config_doc``: it rewri
 file and the MAVLink table, which a test compares.
 """
 
-from __future__ import annotations
-
 import enum
 import itertools
 import math
