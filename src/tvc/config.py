@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from tvc.errors import ConfigError
-from tvc.faults import LOAD_FAULTS, FaultAction, FaultKind, SetpointTimeoutAction
+from tvc.faults import ADAPTER_FAULTS, LOAD_FAULTS, FaultAction, FaultKind, SetpointTimeoutAction
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 
@@ -264,6 +264,8 @@ class FaultActions:
     bus_error: FaultAction
     duct_fouling: FaultAction  # the load faults: also ``report`` (the default)
     leg_friction: FaultAction
+    adapter_dead: FaultAction  # a critical adapter's (mavlink, can): hold, disable or neutral (the default)
+    adapter_wedged: FaultAction
     setpoint_timeout: SetpointTimeoutAction
 
     def for_kind(self, kind: FaultKind) -> FaultAction:
@@ -343,6 +345,16 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True)
+class AdaptersConfig:
+    """The service's supervisor of its adapters (tvc.service.supervise, docs/faults.md "When an adapter fails")."""
+
+    wedge_timeout_s: float = 3.0  # no progress (a cycle of its loop) for this long: the adapter is wedged
+    restart: bool = True  # restart a failed adapter that is not critical (Zenoh, recorder, Foxglove, script)
+    restart_backoff_s: float = 1.0  # the first restart's delay after the fault; doubled for each further failure
+    restart_backoff_max_s: float = 30.0  # the delay's cap; a restarted adapter sound this long is forgiven
+
+
+@dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig
     limits: LimitsConfig
@@ -356,6 +368,7 @@ class Config:
     mavlink: MavlinkConfig
     telemetry: TelemetryConfig
     source: str = "<defaults>"
+    adapters: AdaptersConfig = AdaptersConfig()
 
     def to_dict(self) -> dict[str, Any]:
         """The effective configuration as plain data (what ``tvc check-config`` prints)."""
@@ -535,18 +548,21 @@ def _sim(t: _Table) -> SimConfig:
 
 
 def _fault_actions(t: _Table) -> FaultActions:
-    """``report`` only for the load faults: the actuators' and sensors' faults must act (hold or disable)."""
-    acting = tuple(a.value for a in FaultAction if a != FaultAction.REPORT)
-    every = tuple(a.value for a in FaultAction)
+    """``report`` only for the load faults: the actuators' and sensors' faults must act (hold or disable);
+    ``neutral`` only for the critical adapters' faults (their actuators are sound: the thruster can go there)."""
+    acting = (FaultAction.HOLD.value, FaultAction.DISABLE.value)
+    loads = (*acting, FaultAction.REPORT.value)
+    adapters = (*acting, FaultAction.NEUTRAL.value)
+
+    def action(kind: FaultKind) -> FaultAction:
+        if kind in LOAD_FAULTS:
+            return FaultAction(t.string(kind.value, FaultAction.REPORT.value, loads))
+        if kind in ADAPTER_FAULTS:
+            return FaultAction(t.string(kind.value, FaultAction.NEUTRAL.value, adapters))
+        return FaultAction(t.string(kind.value, choices=acting))
+
     fa = FaultActions(
-        **{
-            kind.value: FaultAction(
-                t.string(kind.value, FaultAction.REPORT.value, every)
-                if kind in LOAD_FAULTS
-                else t.string(kind.value, choices=acting)
-            )
-            for kind in FaultKind
-        },
+        **{kind.value: action(kind) for kind in FaultKind},
         setpoint_timeout=SetpointTimeoutAction(
             t.string("setpoint_timeout", choices=tuple(a.value for a in SetpointTimeoutAction))
         ),
@@ -678,6 +694,21 @@ def _telemetry(t: _Table) -> TelemetryConfig:
     return tel
 
 
+def _adapters(t: _Table) -> AdaptersConfig:
+    a = AdaptersConfig(
+        wedge_timeout_s=t.number("wedge_timeout_s", 0.2, 600.0, unit="s"),
+        restart=t.boolean("restart"),
+        restart_backoff_s=t.number("restart_backoff_s", 0.05, 600.0, unit="s"),
+        restart_backoff_max_s=t.number("restart_backoff_max_s", 0.05, 3600.0, unit="s"),
+    )
+    t.finish()
+    if a.restart_backoff_max_s < a.restart_backoff_s:
+        raise ConfigError(
+            t.key("restart_backoff_max_s"), f"{a.restart_backoff_max_s} must not be below restart_backoff_s {a.restart_backoff_s}"
+        )
+    return a
+
+
 def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
     """Validate a complete parsed document (every key present)."""
     top = _Table(raw, "")
@@ -694,6 +725,7 @@ def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
         mavlink=_mavlink(top.table("mavlink")),
         telemetry=_telemetry(top.table("telemetry")),
         source=source,
+        adapters=_adapters(top.table("adapters")),
     )
     top.finish()
     _check_home(cfg)

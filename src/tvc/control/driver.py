@@ -17,7 +17,7 @@ from tvc.config import Config, ControlConfig
 from tvc.control.bus_state import BusState
 from tvc.control.fouling import LoadMonitor, TareResult
 from tvc.control.setpoint import Setpoint
-from tvc.control.status import Event, LoadsRecord, ServiceState, TickStatus
+from tvc.control.status import Event, Fault, LoadsRecord, ServiceState, TickStatus
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
 from tvc.protocol.codec import Action, Codec, ParamId
 
@@ -61,6 +61,7 @@ class StepInput:
     retune: Retune | None = None
     bus_ok: bool = True
     loads_share: bool = True
+    adapter_faults: tuple[Fault, ...] = ()  # critical or not, from the service's supervisor (tvc.service.supervise)
 
 
 class TareOutcome(Enum):
@@ -144,6 +145,7 @@ class Driver:
                 inp.bus_ok,
                 bus.gains(),
                 () if monitor is None else monitor.findings,
+                inp.adapter_faults,
             )
         )
         notes: list[Note] = []

@@ -91,6 +91,7 @@ class Fault:
     kind: Annotated[FaultKind, "what was detected"]
     leg: Annotated[int | None, "0-based leg; left out for the whole service"]
     detail: Annotated[str, "why, in words"]
+    adapter: Annotated[str | None, "the adapter an adapter fault is about (mavlink, can, zenoh, mcap, foxglove, script)"] = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -286,10 +287,30 @@ class FoxgloveCounts:
 
 
 @dataclass(frozen=True, slots=True)
+class AdapterView:
+    """One supervised adapter, as the service's supervisor sees it (tvc.service.supervise)."""
+
+    name: Annotated[str, "mavlink, can, zenoh, mcap, foxglove, script"]
+    critical: Annotated[bool, "its loss takes the thruster to the configured action and withholds systemd's WATCHDOG"]
+    state: Annotated[str, "ok, dead or wedged"]
+    restarts: Annotated[int, "times it was restarted"]
+    failures: Annotated[int, "failures in a row (the restart delay doubles with each)"]
+    errors: Annotated[int, "errors its loop caught and survived, and the one that ended it"]
+    error: Annotated[str | None, "the last of those"] = None
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorCounts:
+    adapters: tuple[AdapterView, ...]
+    critical_lost: Annotated[bool, "a critical adapter failed: the service waits for systemd to restart it"]
+
+
+@dataclass(frozen=True, slots=True)
 class IoCounts:
     recorder: RecorderCounts | None = None
     zenoh: ZenohCounts | None = None
     foxglove: FoxgloveCounts | None = None
+    supervisor: Annotated[SupervisorCounts | None, "the adapters' health, as the service's supervisor sees it"] = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -364,6 +385,7 @@ class FaultRaised:
     leg: Annotated[int | None, "0-based leg; left out for the whole service"]
     detail: str
     action: Annotated[FaultAction, "what the configuration does about it"]
+    adapter: Annotated[str | None, "the adapter an adapter fault is about"] = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -371,6 +393,7 @@ class FaultCleared:
     event: ClassVar[EventKind] = EventKind.FAULT_CLEARED
     kind: FaultKind
     leg: Annotated[int | None, "0-based leg; left out for the whole service"]
+    adapter: Annotated[str | None, "the adapter an adapter fault is about"] = None
 
 
 @dataclass(frozen=True, slots=True)

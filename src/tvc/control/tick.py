@@ -44,7 +44,7 @@ from tvc.control.status import (
 )
 from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat, Legs
 from tvc.errors import ForwardKinematicsError, InputError
-from tvc.faults import FaultAction, FaultKind, SetpointTimeoutAction
+from tvc.faults import ADAPTER_FAULTS, CRITICAL_ADAPTERS, FaultAction, FaultKind, SetpointTimeoutAction
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
 from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState, ParamId
@@ -88,6 +88,7 @@ class TickInput:
     bus_ok: bool = True
     gains: tuple[ActuatorGains | None, ActuatorGains | None, ActuatorGains | None] = _NO_GAINS  # read from each actuator
     findings: tuple[Fault, ...] = ()  # the load monitor's faults (tvc.control.fouling), found between ticks
+    adapter_faults: tuple[Fault, ...] = ()  # the service's supervisor's (tvc.service.supervise): adapters dead or wedged
 
 
 @dataclass(frozen=True)
@@ -252,6 +253,7 @@ class ControlCore:
         if not inp.bus_ok:
             faults.append(Fault(FaultKind.BUS_ERROR, None, "sending to the bus fails"))
         faults += inp.findings
+        faults += inp.adapter_faults
         if self.state != ServiceState.STOPPING and self._estopped_on_the_bus(inp.heartbeat):
             self.estop_latched = True  # someone else e-stopped the actuators
         events += self._fault_events(faults)
@@ -342,18 +344,30 @@ class ControlCore:
         return inside  # type: ignore[return-value]
 
     def _fault_events(self, faults: list[Fault]) -> list[Event]:
-        old = {(f.kind, f.leg) for f in self.faults}
-        new = {(f.kind, f.leg) for f in faults}
-        actions = self.cfg.control.fault_actions
+        old = {(f.kind, f.leg, f.adapter) for f in self.faults}
+        new = {(f.kind, f.leg, f.adapter) for f in faults}
         out: list[Event] = [
-            FaultRaised(f.kind, f.leg, f.detail, actions.for_kind(f.kind)) for f in faults if (f.kind, f.leg) not in old
+            FaultRaised(f.kind, f.leg, f.detail, self._fault_action(f), f.adapter)
+            for f in faults
+            if (f.kind, f.leg, f.adapter) not in old
         ]
-        out += [FaultCleared(k, leg) for k, leg in sorted(old - new, key=lambda kl: (kl[0].value, str(kl[1])))]
+        out += [
+            FaultCleared(k, leg, adapter)
+            for k, leg, adapter in sorted(old - new, key=lambda kl: (kl[0].value, str(kl[1]), str(kl[2])))
+        ]
         return out
 
+    def _fault_action(self, f: Fault) -> FaultAction:
+        """The configured action; an adapter fault of an adapter that is not critical is only reported (the
+        service restarts that adapter)."""
+        if f.kind in ADAPTER_FAULTS and f.adapter not in CRITICAL_ADAPTERS:
+            return FaultAction.REPORT
+        return self.cfg.control.fault_actions.for_kind(f.kind)
+
     def _action_for(self, faults: list[Fault]) -> FaultAction | None:
-        """Disable wins over hold; a fault that is only reported (``FaultAction.REPORT``) does not act."""
-        actions = {self.cfg.control.fault_actions.for_kind(f.kind) for f in faults} - {FaultAction.REPORT}
+        """Disable wins over hold; a fault that is only reported (``FaultAction.REPORT``) does not act, nor does one
+        that asks for neutral (``FaultAction.NEUTRAL``: the tracking goes to neutral instead, ``_track``)."""
+        actions = {self._fault_action(f) for f in faults} - {FaultAction.REPORT, FaultAction.NEUTRAL}
         if FaultAction.DISABLE in actions:
             return FaultAction.DISABLE
         return FaultAction.HOLD if actions else None
@@ -414,7 +428,10 @@ class ControlCore:
         # late tick; the limiter below still moves at most its step per tick
         rate_dt = min(max(inp.period_ns, 1) / NS_PER_S, self.cfg.control.setpoint_timeout_s)
         wanted = self._wanted(now, rate_dt, inp.setpoint)
-        if wanted is None:
+        if any(self._fault_action(f) == FaultAction.NEUTRAL for f in self.faults):
+            wanted = (0.0, 0.0)  # a critical adapter is lost: neutral, smoothly, whatever the setpoint says
+            self._rate_target = None
+        elif wanted is None:
             if self.cfg.control.fault_actions.setpoint_timeout == SetpointTimeoutAction.HOLD:
                 wanted = (self.limiter.alpha, self.limiter.beta)
             else:

@@ -6,6 +6,11 @@ Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN).
 frame is dropped: the next tick sends fresh targets anyway. A bus that fails to receive (interface down or
 gone) is closed and reopened at most once a second. ``bus_ok`` turns false after sends have failed
 continuously for ``_BUS_DOWN_S``; the supervisor then applies its ``bus_error`` action.
+
+The CAN side has no thread of its own: the loop calls it. Its health (``health``, named ``can``) is for the
+service's supervisor: progress is each receive and send that returned (a call blocked in the bus stops it: the
+CAN side is wedged), and an exception other than python-can's and the system's, which the loop catches and hands
+to ``escaped``, makes it dead (the bus is closed and reopened; the fault stays until the service restarts).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from tvc.control.driver import RxFrame
 from tvc.errors import InputError
 from tvc.io.can_io import FrameIO
 from tvc.io.log import EventLog
+from tvc.io.worker import WorkerHealth
 
 _BUS_DOWN_S = 0.1
 _REOPEN_S = 1.0
@@ -60,7 +66,29 @@ class ActuatorBus:
         self.reopens = 0
         self._failing_since_ns: int | None = None
         self._next_open_ns = 0
+        self._progress_ns = time.monotonic_ns()
+        self._escaped: str | None = None  # the exception that escaped a call, once one did
+        self._error: str | None = None  # the last error a call caught and survived (a failed receive or send)
+        self._errors = 0
         self._ensure_open(time.monotonic_ns())
+
+    def health(self) -> WorkerHealth:
+        """The CAN side's health (a snapshot, safe from any thread)."""
+        return WorkerHealth("can", self._escaped is None, self._escaped or self._error, self._progress_ns, self._errors)
+
+    def escaped(self, exc: BaseException) -> None:
+        """An exception escaped ``receive_until`` or ``send`` (the loop caught it): the CAN side is dead; its bus is
+        closed, to be reopened."""
+        self._errors += 1
+        self._escaped = f"{type(exc).__name__}: {exc}"
+        self.log.limited("can_side_failed", "can_side_failed", level="error", error=self._escaped)
+        try:
+            if self.bus is not None:
+                self.bus.shutdown()
+        except Exception:
+            pass
+        self.bus = None
+        self.io = None
 
     def _ensure_open(self, now_ns: int) -> bool:
         if self.bus is not None:
@@ -86,6 +114,8 @@ class ActuatorBus:
 
     def _drop_bus(self, exc: Exception) -> None:
         self.recv_errors += 1
+        self._errors += 1
+        self._error = f"{type(exc).__name__}: {exc}"
         self.log.event("can_receive_failed", level="error", error=str(exc), count=self.recv_errors)
         try:
             if self.bus is not None:
@@ -111,6 +141,7 @@ class ActuatorBus:
             now = time.monotonic_ns()
         frames: list[RxFrame] = []
         if not self._ensure_open(now):
+            self._progress_ns = now
             return now, frames
         assert self.io is not None
         raw_sink, recv = self.raw_sink, self.io.recv_nowait
@@ -135,9 +166,14 @@ class ActuatorBus:
             )
             if raw_sink is not None:
                 raw_sink(msg, False)
+        self._progress_ns = now
         return now, frames
 
     def send(self, frames: tuple[tuple[int, bytes], ...] | list[tuple[int, bytes]], now_ns: int) -> None:
+        self._send(frames, now_ns)
+        self._progress_ns = now_ns
+
+    def _send(self, frames: tuple[tuple[int, bytes], ...] | list[tuple[int, bytes]], now_ns: int) -> None:
         for arbitration_id, data in frames:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
             if not self._ensure_open(now_ns):
@@ -155,6 +191,8 @@ class ActuatorBus:
 
     def _failed(self, now: int, error: str) -> None:
         self.send_errors += 1
+        self._errors += 1
+        self._error = error
         if self._failing_since_ns is None:
             self._failing_since_ns = now
         self.log.limited("can_send_failed", "can_send_failed", error=error)

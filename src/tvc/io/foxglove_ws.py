@@ -35,7 +35,7 @@ from tvc.control.status import FoxgloveCounts
 from tvc.errors import TvcError
 from tvc.io.log import EventLog
 from tvc.io.telemetry import TOPICS, BoundedQueue, channel_topic
-from tvc.io.worker import Worker
+from tvc.io.worker import Worker, WorkerHealth
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 PIPE_BYTES = 1 << 20  # the pipe to the child, and at most this much more waiting in this process
@@ -73,6 +73,7 @@ class FoxgloveServer(Worker):
         self._proc: subprocess.Popen[bytes] | None = None
         self._pending = bytearray()
         self._stdout = b""
+        self._heard_ns: int | None = None  # when the child last reported its counters (twice a second)
 
     def _on_start(self) -> None:
         cmd = [sys.executable, "-m", "tvc.io.foxglove_ws", "--host", self.host, "--port", str(self.requested_port)]
@@ -102,6 +103,7 @@ class FoxgloveServer(Worker):
                 f"the live view did not start on {self.host}:{self.requested_port}: {why or f'exit {proc.returncode}'}"
             ) from None
         os.set_blocking(proc.stdout.fileno(), False)
+        self._heard_ns = time.monotonic_ns()
         self.log.event("foxglove_server", url=f"ws://{self.host}:{self.port}", subprotocol=SUBPROTOCOL, topics=len(self.topics))
 
     def _run(self) -> None:
@@ -109,6 +111,7 @@ class FoxgloveServer(Worker):
         assert proc is not None and proc.stdin is not None
         fd = proc.stdin.fileno()
         while not self._stop.is_set():
+            self._beat()
             for item in self.queue.get_all(timeout_s=0.1):
                 if self.exited is not None or len(self._pending) >= PIPE_BYTES:
                     self.pipe_dropped += 1
@@ -131,6 +134,7 @@ class FoxgloveServer(Worker):
         except OSError:
             chunk = None
         if chunk:
+            self._heard_ns = time.monotonic_ns()
             self._stdout += chunk
             *lines, self._stdout = self._stdout.split(b"\n")
             for line in lines[-1:]:
@@ -141,9 +145,19 @@ class FoxgloveServer(Worker):
         if self.exited is None and self._proc.poll() is not None:
             self._child_exited(f"exit status {self._proc.returncode}")
 
+    def health(self) -> WorkerHealth:
+        """The feeding thread's and the server process's: dead when either ended; its progress the older of the
+        thread's last cycle and the process's last report (a stopped or hung child reports nothing)."""
+        h = super().health()
+        alive = h.alive and self.exited is None
+        error = h.error if self.exited is None else f"the server process exited ({self.exited})"
+        progress = h.progress_ns if h.progress_ns is None or self._heard_ns is None else min(h.progress_ns, self._heard_ns)
+        return WorkerHealth(h.name, alive, error, progress, h.errors)
+
     def _child_exited(self, why: str) -> None:
         assert self._proc is not None
         self.exited = self._proc.poll() if self._proc.poll() is not None else -1
+        self._note_error(RuntimeError(why))
         self._pending.clear()
         self.log.event("foxglove_server_exited", level="error", detail=why)
 

@@ -90,6 +90,8 @@ _FAULT_TEXT = {  # + the detail, within 50 chars: the faults about the thruster'
     FaultKind.DUCT_FOULING: "TVC duct fouled",
     FaultKind.LEG_FRICTION: "TVC friction",
     FaultKind.LEG_TRACKING: "TVC not following",
+    FaultKind.ADAPTER_DEAD: "TVC adapter dead",
+    FaultKind.ADAPTER_WEDGED: "TVC adapter wedged",
 }
 _SYSTEM_STATUS = {
     ServiceState.WAITING: mavlink2.MAV_STATE_BOOT,
@@ -334,6 +336,7 @@ class GimbalDevice(Worker):
         next_hb = next_status = time.monotonic()
         next_persist = time.monotonic() + 10.0
         while not self._stop.is_set():
+            self._beat()
             got = False
             for _ in range(_MAX_BATCH):  # what has come, up to a batch; then the periodic sends get their turn
                 if not self._receive_one():
@@ -362,6 +365,7 @@ class GimbalDevice(Worker):
         try:
             got = self.link.receive()
         except OSError as exc:  # a broken link: counted, never fatal
+            self._note_error(exc)
             self.counters["receive_errors"] += 1
             self.log.limited("mavlink_receive_failed", "mavlink_receive_failed", error=str(exc))
             time.sleep(0.05)
@@ -378,6 +382,7 @@ class GimbalDevice(Worker):
             else:
                 msgs = self.mav.parse_buffer(data) or []
         except Exception as exc:  # pymavlink's parser must never stop the endpoint either
+            self._note_error(exc)
             self.counters["internal_errors"] += 1
             self.log.limited("mavlink_parse_failed", "mavlink_parse_failed", level="error", error=repr(exc))
             return True
@@ -385,6 +390,7 @@ class GimbalDevice(Worker):
             try:
                 self._handle(msg)
             except Exception as exc:  # a bug or an odd message must never stop the endpoint
+                self._note_error(exc)
                 self.counters["internal_errors"] += 1
                 self.log.limited(
                     f"mavlink_handler_failed:{msg.get_type()}",
@@ -400,6 +406,7 @@ class GimbalDevice(Worker):
         try:
             fn(status)
         except OSError as exc:  # the link is down: try again next time
+            self._note_error(exc)
             self.counters["send_errors"] += 1
             self.log.limited("mavlink_send_failed", "mavlink_send_failed", error=str(exc))
 

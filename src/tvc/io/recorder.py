@@ -88,6 +88,7 @@ class McapRecorder(Worker):
         self._writer = self._stream = None
 
     def _fail(self, exc: Exception) -> None:
+        self._note_error(exc)
         self.failed = f"{type(exc).__name__}: {exc}"
         self.log.event("recording_stopped", level="error", error=self.failed, file=str(self.files[-1]) if self.files else None)
         try:
@@ -101,6 +102,7 @@ class McapRecorder(Worker):
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_s
         while not self._stop.is_set():
+            self._beat()
             items = self.queue.get_all(timeout_s=min(self.flush_s, 0.1))
             if self.failed:
                 continue  # stopped for good; keep draining so the queue never grows

@@ -29,6 +29,7 @@ class ScriptPlayer(Worker):
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
+            self._beat()
             now = self._clock()
             sp = self.source.at((now - self.started_ns) / 1e9, now)
             if sp is not None:

@@ -37,7 +37,7 @@ from tvc.errors import ZenohUnreachable
 from tvc.io.log import EventLog
 from tvc.io.records import to_json
 from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, BoundedQueue
-from tvc.io.worker import Worker
+from tvc.io.worker import Worker, WorkerHealth
 
 PUBLISHED = ("state", "events", "setpoints", "legs", "loads", "tf", "log", "scene")
 
@@ -133,6 +133,7 @@ class ZenohPublisher(Worker):
         self.session: Any = None
         self._decl: list[Any] = []
         self._pubs: dict[str, Any] = {}
+        self._handling: dict[int, int] = {}  # the query handlers running now: thread id → start (monotonic ns)
 
     def _after_stop(self) -> None:
         self._close()
@@ -163,13 +164,27 @@ class ZenohPublisher(Worker):
         status = self.status()
         return {} if status is None else to_json(status)
 
+    def health(self) -> WorkerHealth:
+        """The publisher thread's health; a query handler running for longer than its last beat counts as its
+        progress (a handler blocked in Zenoh's thread wedges the queryables)."""
+        h = super().health()
+        handling = list(self._handling.values())
+        if not handling or h.progress_ns is None:
+            return h
+        return WorkerHealth(h.name, h.alive, h.error, min(h.progress_ns, *handling), h.errors)
+
     def _answer(self, query: Any, key: str, fn: Callable[[], dict[str, Any]]) -> None:
         """Reply on the queryable's own key (never on the query's, which may be a wildcard)."""
+        ident = threading.get_ident()
+        self._handling[ident] = time.monotonic_ns()
         try:
             query.reply(f"{self.prefix}/{key}", json.dumps(fn(), allow_nan=False))
         except Exception as exc:  # never let a query break the publisher
+            self._note_error(exc)
             self.handler_errors += 1
             self.log.limited("zenoh_reply_failed", "zenoh_reply_failed", error=repr(exc))
+        finally:
+            self._handling.pop(ident, None)
 
     def _command(self, query: Any, name: str) -> None:
         key = f"{self.prefix}/cmd/{name}"
@@ -187,6 +202,7 @@ class ZenohPublisher(Worker):
             self.log.limited(f"zenoh_command_{reason}", "zenoh_command_refused", command=name)
             query.reply_err(json.dumps({"command": name, "accepted": False, "reason": reason}))
         except Exception as exc:  # never let a query break the publisher
+            self._note_error(exc)
             self.handler_errors += 1
             self.log.limited("zenoh_command_failed", "zenoh_command_failed", command=name, error=repr(exc))
 
@@ -219,6 +235,7 @@ class ZenohPublisher(Worker):
     def _run(self) -> None:
         next_counters = time.monotonic()
         while not self._stop.is_set():
+            self._beat()
             if self.session is None and not self._open():
                 self._stop.wait(1.0)
                 self.unsent += len(self.queue.get_all(timeout_s=0.0))  # no session: what came is dropped, counted
@@ -231,6 +248,7 @@ class ZenohPublisher(Worker):
                     pub.put(item.json())
                     self.published += 1
                 except Exception as exc:
+                    self._note_error(exc)
                     self.errors += 1
                     self.log.limited("zenoh_put_failed", "zenoh_put_failed", error=str(exc))
             if time.monotonic() >= next_counters:
@@ -238,7 +256,8 @@ class ZenohPublisher(Worker):
                 try:
                     rejected = self.counters()
                     self._pubs["counters"].put(json.dumps({} if rejected is None else to_json(rejected)))
-                except Exception:
+                except Exception as exc:
+                    self._note_error(exc)
                     self.errors += 1
 
     def snapshot(self) -> ZenohCounts:

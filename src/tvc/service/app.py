@@ -24,6 +24,7 @@ from tvc.io.script_player import ScriptPlayer
 from tvc.io.telemetry import TOPICS, TelemetryHub
 from tvc.protocol.codec import Codec
 from tvc.service.loop import RequestBox, Service
+from tvc.service.supervise import Slot, SupervisorThread, Verdict
 
 if TYPE_CHECKING:
     from firmware_sim.inputs import SimInputs
@@ -89,6 +90,9 @@ def build(
     mailbox = SetpointMailbox()
     service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox(), codec)
     service.cpu.simulator_threads = sim_threads
+    supervision = service.supervision = SupervisorThread(cfg.adapters, log, on_verdict=lambda v: _notify_verdict(service, v))
+    supervision.add(Slot("can", actuators))
+    service.io_sources["supervisor"] = supervision.counts
     params = ParamStore(
         cfg.control, cfg.mavlink.status_rate_hz, Path(cfg.mavlink.state_dir) / "params.json", cfg.limits.tilt_max_deg
     )
@@ -110,12 +114,20 @@ def build(
             log,
             connection=mavlink,
         ).start()
+        supervision.add(Slot("mavlink", device))
         service.counter_sources["mavlink"] = device.snapshot_counters
         cleanups.append(device.stop)
     zenoh, foxglove = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
     if script_name:
-        player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
-        cleanups.append(player.stop)
+        source = script(script_name)
+
+        def play() -> ScriptPlayer:
+            return ScriptPlayer(source, mailbox, 50.0).start()
+
+        player = supervision.add(Slot("script", play(), play))
+        cleanups.append(lambda: player.current.stop())
+    supervision.start()
+    cleanups.append(supervision.stop)  # the first to stop: no restart while the adapters close
     return Built(service, cleanups, zenoh, foxglove, device, (bus_interface, bus_channel) if with_sim else None)
 
 
@@ -138,18 +150,25 @@ def _telemetry(
     topics = tuple(t for t in TOPICS if t != "can" or tel.record_can)
     if tel.record_can and (tel.record or tel.foxglove):
         actuators.raw_sink = hub.can_sink
+    supervision = service.supervision
+    assert supervision is not None
     if tel.record:
-        recorder = McapRecorder(
-            Path(record_dir or tel.record_dir),
-            hub.queue("mcap"),
-            log,
-            topics,
-            int(tel.rotate_size_mb * 2**20),
-            tel.rotate_duration_s,
-            metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)},
-        ).start()
-        service.io_sources["recorder"] = recorder.counters
-        cleanups.append(recorder.stop)
+        mcap_queue = hub.queue("mcap")
+
+        def record() -> McapRecorder:
+            return McapRecorder(
+                Path(record_dir or tel.record_dir),
+                mcap_queue,
+                log,
+                topics,
+                int(tel.rotate_size_mb * 2**20),
+                tel.rotate_duration_s,
+                metadata={"config": cfg.source, "rate_hz": str(cfg.control.rate_hz)},
+            ).start()
+
+        recorder = supervision.add(Slot("mcap", record(), record))
+        service.io_sources["recorder"] = lambda: recorder.current.counters()
+        cleanups.append(lambda: recorder.current.stop())
     publisher: ZenohPublisher | None = None
     if tel.zenoh_enabled:
         from tvc.io.zenoh_pub import ZenohPublisher
@@ -163,22 +182,44 @@ def _telemetry(
             commands = {"estop": service.requests.estop, "clear": service.requests.clear}
             if service.loads is not None:  # no monitor, no tare: `tvc tare` then finds no service to answer it
                 commands["tare"] = service.requests.tare
-        publisher = ZenohPublisher(
-            tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
-        ).start()
-        service.io_sources["zenoh"] = publisher.snapshot
-        service.counter_sources["zenoh"] = publisher.refusals
-        cleanups.append(publisher.stop)
+        zenoh_queue = hub.queue("zenoh")
+
+        def publish() -> ZenohPublisher:
+            return ZenohPublisher(
+                tel, zenoh_queue, service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands
+            ).start()
+
+        zslot = supervision.add(Slot("zenoh", publish(), publish))
+        publisher = zslot.current
+        service.io_sources["zenoh"] = lambda: zslot.current.snapshot()
+        service.counter_sources["zenoh"] = lambda: zslot.current.refusals()
+        cleanups.append(lambda: zslot.current.stop())
     live: FoxgloveServer | None = None
     if tel.foxglove:
         try:
             from tvc.io.foxglove_ws import FoxgloveServer
         except ImportError as exc:
             raise ConfigError("telemetry.foxglove", f"the live view needs foxglove-sdk: pip install 'tvc[live]' ({exc})") from exc
-        live = FoxgloveServer(tel.foxglove, hub.queue("foxglove"), log, topics, tel.foxglove_backlog).start()
-        service.io_sources["foxglove"] = live.snapshot
-        cleanups.append(live.stop)
+        fox_queue = hub.queue("foxglove")
+
+        def serve() -> FoxgloveServer:
+            return FoxgloveServer(tel.foxglove, fox_queue, log, topics, tel.foxglove_backlog).start()
+
+        fslot = supervision.add(Slot("foxglove", serve(), serve))
+        live = fslot.current
+        service.io_sources["foxglove"] = lambda: fslot.current.snapshot()
+        cleanups.append(lambda: fslot.current.stop())
     return publisher, live
+
+
+def _notify_verdict(service: Service, v: Verdict) -> None:
+    """systemd's STATUS line for an adapter that failed or became sound again."""
+    if v.fault is None:
+        service.notifier.notify(STATUS=f"{v.adapter} sound again")
+    elif v.restart_in_s is not None:
+        service.notifier.notify(STATUS=f"{v.fault.kind.value} ({v.fault.detail}): restart in {v.restart_in_s:g} s")
+    else:
+        service.notifier.notify(STATUS=f"{v.fault.kind.value} ({v.fault.detail})")
 
 
 def install_signal_handlers(service: Service) -> None:

@@ -11,6 +11,10 @@ afterwards. A tick that starts more than one period after its deadline is late a
 periods of delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``,
 the step does half of the monitor's 50 Hz work when at least ``_LOADS_SLACK_NS`` of the period is left at the
 wake (docs/model-in-the-loop.md, "In the service").
+
+The adapters are supervised (``tvc.service.supervise``, in its own thread): each tick takes the supervisor's
+adapter faults into the step, and the WATCHDOG is withheld once a critical adapter is lost (``healthy``). The CAN
+side runs in this thread: an exception escaping it is caught here and makes it dead (``ActuatorBus.escaped``).
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ from tvc.io.notify import Notifier
 from tvc.io.records import to_json
 from tvc.protocol.codec import Codec
 from tvc.service.cpu import CpuMeter
+from tvc.service.supervise import SupervisorThread
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
@@ -179,6 +184,7 @@ class Service:
         self.last_status: TickStatus | None = None  # its status with the loop's parts
         self.ready_sent = False
         self._last_watchdog_ns = 0
+        self.supervision: SupervisorThread | None = None  # the adapters' supervisor (tvc.service.app builds it)
 
     @property
     def core(self) -> ControlCore:
@@ -211,7 +217,11 @@ class Service:
         self.cpu.start(start)
         while True:
             deadline += period
-            now, frames = self.actuators.receive_until(deadline, work_end)
+            try:
+                now, frames = self.actuators.receive_until(deadline, work_end)
+            except Exception as exc:  # the CAN side's bug must not end the loop: it is dead, the supervisor says so
+                self.actuators.escaped(exc)
+                now, frames = time.monotonic_ns(), []
             late = now - deadline > period
             if late:
                 self.stats.late_ticks += 1
@@ -236,9 +246,13 @@ class Service:
                 self._retune(),
                 self.actuators.bus_ok(now),
                 deadline + period - now >= _LOADS_SLACK_NS,
+                () if self.supervision is None else self.supervision.faults,
             )
             out = self.driver.step(inp)
-            self.actuators.send(out.frames, now)
+            try:
+                self.actuators.send(out.frames, now)
+            except Exception as exc:  # as the receive's
+                self.actuators.escaped(exc)
             last = self.stats.last_tick_ns = now
             self.stats.ticks += 1
             self.stats.last_period_ns = inp.period_ns
@@ -336,6 +350,10 @@ class Service:
         self._loads(now, out)
 
     def healthy(self, now_ns: int) -> bool:
+        """What the WATCHDOG says: the bus takes sends, most ticks are on time, no critical adapter is lost and the
+        supervisor itself runs."""
         recent = self.stats.recent_late
         late_ratio = sum(recent) / len(recent) if recent else 0.0
-        return self.actuators.bus_ok(now_ns) and late_ratio < 0.5
+        sup = self.supervision
+        supervised = sup is None or (not sup.critical_lost and sup.health().alive)
+        return self.actuators.bus_ok(now_ns) and late_ratio < 0.5 and supervised
