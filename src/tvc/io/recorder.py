@@ -98,6 +98,17 @@ class McapRecorder(Worker):
             pass
         self._writer = self._stream = None
 
+    def _after_stop(self) -> None:
+        """A thread that died (an exception escaped) left its file open: closed as it is, unfinished (it reads
+        back as after a kill -9). A thread still running (wedged) closes it itself when it sees the stop."""
+        thread = self._thread
+        if thread is not None and not thread.is_alive() and self._stream is not None:
+            try:
+                self._stream.close()
+            except OSError:
+                pass
+            self._writer = self._stream = None
+
     # ------------------------------------------------------------------ thread
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_s

@@ -16,7 +16,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -24,6 +24,10 @@ from tvc import __version__
 from tvc.config import Config, load_config
 from tvc.errors import ConfigError, InputError, KinematicsError, TvcError
 from tvc.mechanism.kinematics import Kinematics, limit_violations
+
+if TYPE_CHECKING:
+    from tvc.control.status import CpuView
+    from tvc.service.loop import Service
 
 EXIT_OK = 0
 EXIT_UNREACHABLE = 1
@@ -38,6 +42,14 @@ def _finite_float(text: str) -> float:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
     return value
+
+
+def _failed(args: argparse.Namespace, rc: int, message: str) -> int:
+    """An end without a result: the message on stderr and, with --json, ``{"exit", "error"}`` on stdout."""
+    print(message, file=sys.stderr)
+    if getattr(args, "json", False) and not getattr(args, "json_written", False):
+        print(json.dumps({"exit": rc, "error": message}))
+    return rc
 
 
 def _emit(args: argparse.Namespace, data: dict[str, Any], lines: list[str]) -> None:
@@ -245,12 +257,10 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
 
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from firmware_sim.cli import sim_inputs
-    from tvc.io.records import to_json
     from tvc.service.app import build, install_signal_handlers
 
     if (args.thrust is not None or args.extra_load) and not args.with_sim:
-        print("tvc run: --thrust and --extra-load set the simulator's loads: they need --with-sim", file=sys.stderr)
-        return 2
+        return _failed(args, EXIT_USAGE, "tvc run: --thrust and --extra-load set the simulator's loads: they need --with-sim")
 
     overrides: dict[str, dict[str, Any]] = {}
     if args.no_mavlink:
@@ -272,31 +282,53 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     )
     install_signal_handlers(built.service)
     cpu = None
+    rc, error = 1, None
     try:
         rc = built.service.run(args.duration_s)
         cpu = built.service.cpu.view(time.monotonic_ns())  # before the adapters' threads end
+    except BaseException as exc:  # the summary is still written (then the exception goes on)
+        error = f"{type(exc).__name__}: {exc}"
+        raise
     finally:
         built.close()
-    if args.json:
-        svc = built.service
-        summary = {
-            "exit": rc,
-            "state": svc.core.state.value,
-            "faults": [f.kind.value for f in svc.core.faults],
-            "ticks": svc.stats.ticks,
-            "late_ticks": svc.stats.late_ticks,
-            "resyncs": svc.stats.resyncs,
-            "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
-            "cpu": None if cpu is None else to_json(cpu),
-        }
-        print(json.dumps(summary))
+        if args.json:
+            print(json.dumps(_run_summary(built.service, rc, error, cpu), default=str))
+            args.json_written = True  # one JSON object: an error that follows is told on stderr only
     return rc
+
+
+def _run_summary(svc: Service, rc: int, error: str | None, cpu: CpuView | None) -> dict[str, Any]:
+    """``tvc run --json``: how it ended, whatever the end (faults active, the e-stop latched, adapters failed)."""
+    from tvc.io.records import to_json
+
+    sup = svc.supervision
+    adapters = None if sup is None else sup.counts()
+    return {
+        "exit": rc,
+        "error": error,
+        "state": svc.core.state.value,
+        "faults": [f.kind.value for f in svc.core.faults],
+        "fault_details": [to_json(f) for f in svc.core.faults],
+        "estop_latched": svc.core.estop_latched,
+        "adapters": [] if adapters is None else [to_json(a) for a in adapters.adapters],
+        "critical_lost": adapters is not None and adapters.critical_lost,
+        "ticks": svc.stats.ticks,
+        "late_ticks": svc.stats.late_ticks,
+        "resyncs": svc.stats.resyncs,
+        "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
+        "cpu": None if cpu is None else to_json(cpu),
+    }
 
 
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.demo import run_demo
 
-    return run_demo(args.out, args.duration_s, args.config, as_json=args.json, foxglove=args.foxglove)
+    try:
+        return run_demo(args.out, args.duration_s, args.config, as_json=args.json, foxglove=args.foxglove)
+    except Exception as exc:  # with --json, still one JSON object on stdout (the traceback follows on stderr)
+        if args.json:
+            print(json.dumps({"exit": 1, "error": f"{type(exc).__name__}: {exc}"}))
+        raise
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
@@ -306,8 +338,7 @@ def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
     try:
         rec = read(list(args.files))
     except ReviewError as exc:
-        print(f"tvc review: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return _failed(args, EXIT_USAGE, f"tvc review: {exc}")
     summary = summarize(rec)
     if args.plot:
         written = plots(rec, args.plot, (cfg.limits.stroke_min_mm, cfg.limits.stroke_max_mm))
@@ -350,15 +381,14 @@ def cmd_zenoh_command(cfg: Config, args: argparse.Namespace) -> int:
         # the payload names the command: the service acts on nothing else (no wildcard, no empty get)
         replies = query(cfg.telemetry, connect, key, args.timeout_s, payload=command.encode())
     except ZenohUnreachable as exc:
-        print(f"tvc {args.command}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
+        return _failed(args, EXIT_UNREACHABLE, f"tvc {args.command}: {exc}")
     if not replies:
         hint = " (a service answers cmd/tare only with control.load_monitor on)" if command == "tare" else ""
-        print(
+        return _failed(
+            args,
+            EXIT_UNREACHABLE,
             f"tvc {args.command}: no service answered {key} through {', '.join(connect)} within {args.timeout_s:g} s{hint}",
-            file=sys.stderr,
         )
-        return EXIT_UNREACHABLE
     answers = [json.loads(r) for r in replies]
     _emit(
         args,
@@ -571,17 +601,13 @@ def _dispatch(args: argparse.Namespace) -> int:
         cfg = load_config(path)
         return int(args.func(cfg, args))
     except ConfigError as exc:
-        print(f"tvc: configuration error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return _failed(args, EXIT_USAGE, f"tvc: configuration error: {exc}")
     except InputError as exc:
-        print(f"tvc: invalid input: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return _failed(args, EXIT_USAGE, f"tvc: invalid input: {exc}")
     except KinematicsError as exc:
-        print(f"tvc: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
+        return _failed(args, EXIT_UNREACHABLE, f"tvc: {exc}")
     except TvcError as exc:
-        print(f"tvc: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
+        return _failed(args, EXIT_UNREACHABLE, f"tvc: {exc}")
 
 
 if __name__ == "__main__":

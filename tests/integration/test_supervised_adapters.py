@@ -1,0 +1,276 @@
+"""Supervised adapters in a running service (real threads, the simulator in process, a real notify socket, a
+pymavlink ground station on loopback): each adapter's cycle made to raise, or to block, and what follows.
+
+The critical ones (the MAVLink device, the CAN side) latch their fault, take the thruster to neutral while the
+script still asks for its 20° circle, and withhold the WATCHDOG; the others are reported (the fault event, the log,
+a STATUSTEXT, the supervisor's counters in the status) and restarted: a new instance whose thread makes progress.
+Bounds fixed and generous (the wedge bound is 0.5 s here; every wait returns when its event comes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import threading
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from tests.integration.test_service import drain, notify_socket, watchdogs
+from tests.support.waits import until
+from tvc.config import load_config
+from tvc.control.status import FaultCleared, FaultRaised
+from tvc.faults import FaultAction, FaultKind
+from tvc.io.log import EventLog
+from tvc.io.mavlink_device import mavlink2_connection
+from tvc.io.notify import Notifier
+from tvc.service.app import build
+
+WEDGE_S = 0.5
+FOUND_S = 10.0  # a fault raised within this of the injection (1 s wedge + 0.1 s polls, on a busy host)
+RESTART_S = 15.0  # restarted and sound within this
+NEUTRAL_DEG = 1.0
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Station:
+    """A ground station: heartbeats to the device (so that it sends to us), STATUSTEXTs collected."""
+
+    def __init__(self, port: int) -> None:
+        self.c = mavlink2_connection(f"udpout:127.0.0.1:{port}", 255, 190)
+        self.texts: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hb:
+                next_hb = time.monotonic() + 0.5
+                self.c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+            msg = self.c.recv_match(type="STATUSTEXT", blocking=True, timeout=0.1)
+            if msg is not None:
+                self.texts.append(msg.text)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.c.close()
+
+
+class Running:
+    """`tvc run --with-sim --script circle` in this process: MAVLink on a free port, Zenoh, the recorder and
+    (``foxglove``) the live view, the notify socket ours; the fault events kept."""
+
+    def __init__(self, tmp_path, foxglove: bool = False) -> None:
+        self.port = free_udp_port()
+        overrides = {
+            "mavlink": {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state")},
+            "telemetry": {"record_dir": str(tmp_path / "rec"), "foxglove": "127.0.0.1:0" if foxglove else ""},
+            "adapters": {"wedge_timeout_s": WEDGE_S, "restart_backoff_s": 0.2, "restart_backoff_max_s": 1.6},
+        }
+        self.cfg = load_config(overrides=overrides)
+        self.log_path = tmp_path / "tvc.log"
+        self.log_file = open(self.log_path, "a")
+        self.sock, path = notify_socket(tmp_path)
+        self.built = build(self.cfg, with_sim=True, script_name="circle", log=EventLog("tvc", self.log_file))
+        self.service = self.built.service
+        self.service.notifier = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "200000"})
+        self.supervision = self.service.supervision
+        assert self.supervision is not None
+        self.events: list[FaultRaised | FaultCleared] = []
+        self.service.add_sink(
+            lambda now, status, events: self.events.extend(e for e in events if isinstance(e, (FaultRaised, FaultCleared)))
+        )
+        self.thread = threading.Thread(target=self.service.run, daemon=True)
+        self.station = Station(self.port)
+
+    def __enter__(self) -> Running:
+        self.thread.start()
+        assert until(lambda: self.state() == "active", 30.0), self.state()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.station.close()
+        self.service.requests.stop()
+        self.thread.join(10)
+        self.built.close()
+        self.log_file.close()
+        self.sock.close()
+        self.service.notifier.close()
+
+    def state(self) -> str | None:
+        status = self.service.status()
+        return None if status is None else status.state.value
+
+    def tilt_deg(self) -> float:
+        status = self.service.status()
+        est = None if status is None else status.estimate
+        return math.nan if est is None else math.hypot(est.alpha_deg, est.beta_deg)
+
+    def raised(self, kind: FaultKind, adapter: str) -> FaultRaised | None:
+        return next((e for e in list(self.events) if isinstance(e, FaultRaised) and (e.kind, e.adapter) == (kind, adapter)), None)
+
+    def cleared(self, kind: FaultKind, adapter: str) -> bool:
+        return any(isinstance(e, FaultCleared) and (e.kind, e.adapter) == (kind, adapter) for e in list(self.events))
+
+    def logged(self, event: str, adapter: str) -> list[dict]:
+        self.log_file.flush()
+        lines = [json.loads(line) for line in self.log_path.read_text().splitlines() if line.startswith("{")]
+        return [r for r in lines if r.get("event") == event and r.get("adapter") == adapter]
+
+    def adapter(self, name: str):
+        status = self.service.status()
+        sup = None if status is None or status.io is None else status.io.supervisor
+        return None if sup is None else next((a for a in sup.adapters if a.name == name), None)
+
+
+def boom() -> None:
+    raise RuntimeError("injected")
+
+
+def blocked(gate: threading.Event):
+    return lambda: gate.wait(60.0) and None
+
+
+def circling(run: Running) -> None:
+    assert until(lambda: run.tilt_deg() > 8.0, 20.0), run.tilt_deg()
+
+
+def assert_neutral_and_watchdog_withheld(run: Running, kind: FaultKind, adapter: str) -> None:
+    assert until(lambda: run.raised(kind, adapter), FOUND_S), run.events
+    ev = run.raised(kind, adapter)
+    assert ev is not None and ev.action == FaultAction.NEUTRAL and ev.detail.startswith(f"{adapter}: ")
+    assert run.logged(kind.value, adapter), f"no {kind.value} log line for {adapter}"
+    assert until(lambda: run.tilt_deg() < NEUTRAL_DEG, 10.0), run.tilt_deg()  # the script still asks for 20°
+    assert run.state() == "active" and run.service.status().setpoint_fresh
+    drain(run.sock)
+    assert watchdogs(run.sock, 1, 1.0) == 0  # systemd restarts it (Restart=on-watchdog)
+    adapter_view = run.adapter(adapter)
+    assert adapter_view is not None and adapter_view.critical and adapter_view.state == kind.value.removeprefix("adapter_")
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread that dies
+def test_the_mavlink_device_dead_goes_neutral_and_withholds_the_watchdog_then_the_can_side_wedged(tmp_path):
+    with Running(tmp_path) as run:
+        device = run.built.mavlink
+        assert device is not None
+        circling(run)
+        assert watchdogs(run.sock, 3, 5.0) == 3
+        device._beat = boom  # its next cycle raises: the thread ends
+        assert until(lambda: not device.health().alive, FOUND_S)
+        assert device.health().error == "RuntimeError: injected"
+        assert_neutral_and_watchdog_withheld(run, FaultKind.ADAPTER_DEAD, "mavlink")
+        # the CAN side blocks the loop for twice the bound
+        actuators = run.service.actuators
+        original = actuators.receive_until
+        gate = threading.Event()
+
+        def stuck(deadline_ns, now_ns):
+            actuators.receive_until = original
+            gate.wait(2 * WEDGE_S)
+            return original(deadline_ns, now_ns)
+
+        actuators.receive_until = stuck
+        assert until(lambda: run.logged("adapter_wedged", "can"), FOUND_S)  # the supervisor's thread saw it
+        assert until(lambda: run.raised(FaultKind.ADAPTER_WEDGED, "can"), FOUND_S)  # and the step, once the loop runs
+        assert run.raised(FaultKind.ADAPTER_WEDGED, "can").action == FaultAction.NEUTRAL
+        assert watchdogs(run.sock, 1, 1.0) == 0
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread that dies
+def test_the_can_side_dead_goes_neutral_and_withholds_the_watchdog_then_the_mavlink_device_wedged(tmp_path):
+    with Running(tmp_path) as run:
+        circling(run)
+        assert watchdogs(run.sock, 3, 5.0) == 3
+        actuators = run.service.actuators
+        original = actuators.receive_until
+
+        def raising(deadline_ns, now_ns):
+            actuators.receive_until = original
+            raise RuntimeError("injected")
+
+        actuators.receive_until = raising  # caught by the loop: the CAN side is dead, its bus reopened
+        assert until(lambda: not actuators.health().alive, FOUND_S)
+        assert_neutral_and_watchdog_withheld(run, FaultKind.ADAPTER_DEAD, "can")
+        assert run.raised(FaultKind.ADAPTER_DEAD, "can").detail == "can: RuntimeError: injected"
+        device = run.built.mavlink
+        assert device is not None
+        gate = threading.Event()
+        device._beat = blocked(gate)
+        try:
+            assert until(lambda: run.raised(FaultKind.ADAPTER_WEDGED, "mavlink"), FOUND_S), run.events
+            assert run.raised(FaultKind.ADAPTER_WEDGED, "mavlink").action == FaultAction.NEUTRAL
+            assert run.logged("adapter_wedged", "mavlink")
+        finally:
+            gate.set()
+
+
+def fail_and_restart(run: Running, name: str, kind: FaultKind, gates: list[threading.Event]) -> None:
+    """Make the adapter's current instance raise (dead) or block (wedged) in its cycle; it is reported, then
+    restarted: a new instance, alive, making progress, and the fault cleared."""
+    slot = run.supervision.slot(name)
+    assert slot is not None
+    old = slot.current
+    if kind == FaultKind.ADAPTER_DEAD:
+        old._beat = boom
+    else:
+        gates.append(gate := threading.Event())
+        old._beat = blocked(gate)
+    assert until(lambda: run.raised(kind, name), FOUND_S), (name, kind, run.events)
+    ev = run.raised(kind, name)
+    assert ev.action == FaultAction.REPORT and ev.detail.startswith(f"{name}: ")
+    assert run.logged(kind.value, name)
+    assert until(lambda: slot.current is not old and run.cleared(kind, name), RESTART_S), (name, kind)
+    new = slot.current
+    first = new.health().progress_ns
+    assert until(lambda: new.health().alive and new.health().progress_ns > first, 5.0), new.health()
+    assert run.logged("adapter_restarted", name)
+    assert until(lambda: (view := run.adapter(name)) is not None and view.state == "ok", 5.0)
+    run.events.clear()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the threads that die
+def test_the_other_adapters_are_reported_and_restarted_after_an_exception_and_a_wedge(tmp_path):
+    with Running(tmp_path, foxglove=True) as run:
+        sup = run.supervision
+        assert sup is not None
+        gates = []
+        try:
+            for name in ("zenoh", "mcap", "foxglove", "script"):
+                for kind in (FaultKind.ADAPTER_DEAD, FaultKind.ADAPTER_WEDGED):
+                    fail_and_restart(run, name, kind, gates)
+            # the live view's server process killed: the Foxglove adapter is dead, and restarted
+            slot = sup.slot("foxglove")
+            old = slot.current
+            os.kill(old.pid, signal.SIGKILL)
+            assert until(lambda: run.raised(FaultKind.ADAPTER_DEAD, "foxglove"), FOUND_S), run.events
+            assert "server process exited" in run.raised(FaultKind.ADAPTER_DEAD, "foxglove").detail
+            assert until(lambda: slot.current is not old and slot.current.health().alive, RESTART_S)
+            assert until(lambda: run.cleared(FaultKind.ADAPTER_DEAD, "foxglove"), RESTART_S)
+            # reported over MAVLink too, and nothing of this touched the thruster or systemd's watchdog
+            texts = list(run.station.texts)
+            for name in ("zenoh", "mcap", "foxglove", "script"):
+                assert f"TVC adapter dead: {name}: RuntimeError: injected"[:50] in texts, texts
+                assert any(t.startswith(f"TVC adapter wedged: {name}: no progress") for t in texts), texts
+            assert run.state() == "active" and run.tilt_deg() > 8.0
+            assert watchdogs(run.sock, 3, 5.0) == 3
+            views = {a.name: a for a in run.service.status().io.supervisor.adapters}
+            assert {n: views[n].restarts for n in ("zenoh", "mcap", "script")} == {"zenoh": 2, "mcap": 2, "script": 2}
+            assert views["foxglove"].restarts == 3 and views["mavlink"].critical and not views["zenoh"].critical
+            assert views["mavlink"].state == views["can"].state == "ok" and not run.service.status().io.supervisor.critical_lost
+        finally:
+            for gate in gates:
+                gate.set()
