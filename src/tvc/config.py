@@ -696,7 +696,7 @@ def _telemetry(t: _Table) -> TelemetryConfig:
 
 def _adapters(t: _Table) -> AdaptersConfig:
     a = AdaptersConfig(
-        wedge_timeout_s=t.number("wedge_timeout_s", 0.2, 600.0, unit="s"),
+        wedge_timeout_s=t.number("wedge_timeout_s", 0.5, 600.0, unit="s"),
         restart=t.boolean("restart"),
         restart_backoff_s=t.number("restart_backoff_s", 0.05, 600.0, unit="s"),
         restart_backoff_max_s=t.number("restart_backoff_max_s", 0.05, 3600.0, unit="s"),

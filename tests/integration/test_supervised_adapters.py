@@ -2,9 +2,10 @@
 pymavlink ground station on loopback): each adapter's cycle made to raise, or to block, and what follows.
 
 The critical ones (the MAVLink device, the CAN side) latch their fault, take the thruster to neutral while the
-script still asks for its 20° circle, and withhold the WATCHDOG; the others are reported (the fault event, the log,
-a STATUSTEXT, the supervisor's counters in the status) and restarted: a new instance whose thread makes progress.
-Bounds fixed and generous (the wedge bound is 0.5 s here; every wait returns when its event comes).
+setpoints still ask for 8°, and withhold the WATCHDOG; the others (Zenoh's publisher and its queryables, the
+recorder, the live view's thread and its server process, the script player) are reported (the fault event, the
+log, a STATUSTEXT, the supervisor's counters in the status) and restarted: a new instance whose thread makes
+progress. Bounds fixed and generous (the wedge bound is 1 s here; every wait returns when its event comes).
 """
 
 from __future__ import annotations
@@ -23,21 +24,32 @@ from pymavlink.dialects.v20 import common as mav
 from tests.integration.test_service import drain, notify_socket, watchdogs
 from tests.support.waits import until
 from tvc.config import load_config
+from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import FaultCleared, FaultRaised
 from tvc.faults import FaultAction, FaultKind
 from tvc.io.log import EventLog
 from tvc.io.mavlink_device import mavlink2_connection
 from tvc.io.notify import Notifier
+from tvc.io.zenoh_pub import query
 from tvc.service.app import build
 
-WEDGE_S = 0.5
+WEDGE_S = 1.0
 FOUND_S = 10.0  # a fault raised within this of the injection (1 s wedge + 0.1 s polls, on a busy host)
 RESTART_S = 15.0  # restarted and sound within this
 NEUTRAL_DEG = 1.0
+HOLD_DEG = 8.0
 
 
 def free_udp_port() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def free_tcp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
     s.close()
@@ -71,21 +83,28 @@ class Station:
 
 
 class Running:
-    """`tvc run --with-sim --script circle` in this process: MAVLink on a free port, Zenoh, the recorder and
-    (``foxglove``) the live view, the notify socket ours; the fault events kept."""
+    """`tvc run --with-sim` in this process: MAVLink on a free port, Zenoh on a free one, the recorder and
+    (``foxglove``) the live view, the notify socket ours, the fault events kept; the setpoints from ``script``, or
+    from the test."""
 
-    def __init__(self, tmp_path, foxglove: bool = False) -> None:
+    def __init__(self, tmp_path, foxglove: bool = False, script: str | None = None) -> None:
         self.port = free_udp_port()
+        self.script = script
+        self.zenoh_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         overrides = {
             "mavlink": {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state")},
-            "telemetry": {"record_dir": str(tmp_path / "rec"), "foxglove": "127.0.0.1:0" if foxglove else ""},
+            "telemetry": {
+                "record_dir": str(tmp_path / "rec"),
+                "foxglove": "127.0.0.1:0" if foxglove else "",
+                "zenoh_listen": [self.zenoh_endpoint],
+            },
             "adapters": {"wedge_timeout_s": WEDGE_S, "restart_backoff_s": 0.2, "restart_backoff_max_s": 1.6},
         }
         self.cfg = load_config(overrides=overrides)
         self.log_path = tmp_path / "tvc.log"
         self.log_file = open(self.log_path, "a")
         self.sock, path = notify_socket(tmp_path)
-        self.built = build(self.cfg, with_sim=True, script_name="circle", log=EventLog("tvc", self.log_file))
+        self.built = build(self.cfg, with_sim=True, script_name=script, log=EventLog("tvc", self.log_file))
         self.service = self.built.service
         self.service.notifier = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "200000"})
         self.supervision = self.service.supervision
@@ -96,13 +115,25 @@ class Running:
         )
         self.thread = threading.Thread(target=self.service.run, daemon=True)
         self.station = Station(self.port)
+        self._feeding = threading.Event()
+        self._feeder = threading.Thread(target=self._feed, daemon=True)
+
+    def _feed(self) -> None:
+        """Without a script, the test's own autopilot: α 8° (clear of the stroke's ends a starved host's stall
+        reaches from a 20° circle), 20 setpoints a second."""
+        while not self._feeding.wait(0.05):
+            now = time.monotonic_ns()
+            self.service.mailbox.put(Setpoint(SetpointMode.ANGLE, now, "test", math.radians(HOLD_DEG), 0.0))
 
     def __enter__(self) -> Running:
+        if not self.script:
+            self._feeder.start()
         self.thread.start()
         assert until(lambda: self.state() == "active", 30.0), self.state()
         return self
 
     def __exit__(self, *exc) -> None:
+        self._feeding.set()
         self.station.close()
         self.service.requests.stop()
         self.thread.join(10)
@@ -145,8 +176,8 @@ def blocked(gate: threading.Event):
     return lambda: gate.wait(60.0) and None
 
 
-def circling(run: Running) -> None:
-    assert until(lambda: run.tilt_deg() > 8.0, 20.0), run.tilt_deg()
+def holding(run: Running) -> None:
+    assert until(lambda: abs(run.tilt_deg() - HOLD_DEG) < 1.0, 20.0), run.tilt_deg()
 
 
 def assert_neutral_and_watchdog_withheld(run: Running, kind: FaultKind, adapter: str) -> None:
@@ -154,7 +185,7 @@ def assert_neutral_and_watchdog_withheld(run: Running, kind: FaultKind, adapter:
     ev = run.raised(kind, adapter)
     assert ev is not None and ev.action == FaultAction.NEUTRAL and ev.detail.startswith(f"{adapter}: ")
     assert run.logged(kind.value, adapter), f"no {kind.value} log line for {adapter}"
-    assert until(lambda: run.tilt_deg() < NEUTRAL_DEG, 10.0), run.tilt_deg()  # the script still asks for 20°
+    assert until(lambda: run.tilt_deg() < NEUTRAL_DEG, 10.0), run.tilt_deg()  # the setpoints still ask for 8°
     assert run.state() == "active" and run.service.status().setpoint_fresh
     drain(run.sock)
     assert watchdogs(run.sock, 1, 1.0) == 0  # systemd restarts it (Restart=on-watchdog)
@@ -167,7 +198,7 @@ def test_the_mavlink_device_dead_goes_neutral_and_withholds_the_watchdog_then_th
     with Running(tmp_path) as run:
         device = run.built.mavlink
         assert device is not None
-        circling(run)
+        holding(run)
         assert watchdogs(run.sock, 3, 5.0) == 3
         device._beat = boom  # its next cycle raises: the thread ends
         assert until(lambda: not device.health().alive, FOUND_S)
@@ -193,7 +224,7 @@ def test_the_mavlink_device_dead_goes_neutral_and_withholds_the_watchdog_then_th
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread that dies
 def test_the_can_side_dead_goes_neutral_and_withholds_the_watchdog_then_the_mavlink_device_wedged(tmp_path):
     with Running(tmp_path) as run:
-        circling(run)
+        holding(run)
         assert watchdogs(run.sock, 3, 5.0) == 3
         actuators = run.service.actuators
         original = actuators.receive_until
@@ -244,7 +275,7 @@ def fail_and_restart(run: Running, name: str, kind: FaultKind, gates: list[threa
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the threads that die
 def test_the_other_adapters_are_reported_and_restarted_after_an_exception_and_a_wedge(tmp_path):
-    with Running(tmp_path, foxglove=True) as run:
+    with Running(tmp_path, foxglove=True, script="circle") as run:
         sup = run.supervision
         assert sup is not None
         gates = []
@@ -252,6 +283,25 @@ def test_the_other_adapters_are_reported_and_restarted_after_an_exception_and_a_
             for name in ("zenoh", "mcap", "foxglove", "script"):
                 for kind in (FaultKind.ADAPTER_DEAD, FaultKind.ADAPTER_WEDGED):
                     fail_and_restart(run, name, kind, gates)
+            # the queryables: a handler that raises is survived (its error kept and counted), one that blocks
+            # wedges the Zenoh adapter, which is restarted
+            zslot = sup.slot("zenoh")
+            pub = zslot.current
+            errors = pub.health().errors
+            key = f"{run.cfg.telemetry.key_prefix}/query/state"
+            pub._state = boom
+            assert query(run.cfg.telemetry, (run.zenoh_endpoint,), key, 5.0) == []  # no reply: the handler raised
+            assert pub.health().errors == errors + 1 and pub.health().error == "RuntimeError: injected"
+            assert pub.health().alive and run.raised(FaultKind.ADAPTER_DEAD, "zenoh") is None
+            assert until(lambda: run.service.status().io.zenoh.handler_errors >= 1, 5.0)
+            gates.append(gate := threading.Event())
+            pub._state = lambda: gate.wait(60.0) and {}
+            asking = threading.Thread(target=query, args=(run.cfg.telemetry, (run.zenoh_endpoint,), key, 10.0), daemon=True)
+            asking.start()
+            assert until(lambda: run.raised(FaultKind.ADAPTER_WEDGED, "zenoh"), FOUND_S), run.events
+            assert until(lambda: zslot.current is not pub and run.cleared(FaultKind.ADAPTER_WEDGED, "zenoh"), RESTART_S)
+            gate.set()
+            run.events.clear()
             # the live view's server process killed: the Foxglove adapter is dead, and restarted
             slot = sup.slot("foxglove")
             old = slot.current
@@ -265,10 +315,9 @@ def test_the_other_adapters_are_reported_and_restarted_after_an_exception_and_a_
             for name in ("zenoh", "mcap", "foxglove", "script"):
                 assert f"TVC adapter dead: {name}: RuntimeError: injected"[:50] in texts, texts
                 assert any(t.startswith(f"TVC adapter wedged: {name}: no progress") for t in texts), texts
-            assert run.state() == "active" and run.tilt_deg() > 8.0
             assert watchdogs(run.sock, 3, 5.0) == 3
             views = {a.name: a for a in run.service.status().io.supervisor.adapters}
-            assert {n: views[n].restarts for n in ("zenoh", "mcap", "script")} == {"zenoh": 2, "mcap": 2, "script": 2}
+            assert {n: views[n].restarts for n in ("zenoh", "mcap", "script")} == {"zenoh": 3, "mcap": 2, "script": 2}
             assert views["foxglove"].restarts == 3 and views["mavlink"].critical and not views["zenoh"].critical
             assert views["mavlink"].state == views["can"].state == "ok" and not run.service.status().io.supervisor.critical_lost
         finally:

@@ -33,6 +33,7 @@ class Rig:
         self.outputs: list[StepOutput] = []
         self.bus_ok = True
         self.drop_tx = False
+        self.adapter_faults: tuple = ()  # the service's supervisor's faults, into every tick
         self.retune: Retune | None = None  # applied by the next tick
         self.monitor_slack: Callable[[], bool] | None = None  # False: no share for the monitor in this step, the half waits
         self.loads: list[LoadsRecord] = []
@@ -50,6 +51,7 @@ class Rig:
             bus_ok=self.bus_ok,
             loads_share=self._slack(),
             deliver=not self.drop_tx,
+            adapter_faults=self.adapter_faults,
         )
         if out.loads is not None:
             self.loads.append(out.loads)

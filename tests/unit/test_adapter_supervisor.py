@@ -3,6 +3,8 @@ the restart backoff, the latch of the critical adapters."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from tvc.config import AdaptersConfig
@@ -104,3 +106,67 @@ def test_without_restart_a_wedged_adapter_clears_when_it_moves_again() -> None:
     assert sup.assess(10 * S, [ok("zenoh", 0)]).restart == ()
     a = sup.assess(11 * S, [ok("zenoh", 11 * S)])
     assert a.faults == () and a.verdicts[0].fault is None
+
+
+# ---------------------------------------------------------------------- the driver's part, in virtual time
+def _held_at(rig, alpha_deg: float, beta_deg: float, seconds: float) -> None:
+    rig.run(seconds, setpoint=lambda t: rig.angle(alpha_deg, beta_deg))
+
+
+def _tilt_deg(out) -> float:
+    est = out.status.estimate
+    return math.hypot(est.alpha_deg, est.beta_deg)
+
+
+def test_a_critical_adapter_lost_takes_the_thruster_to_neutral_smoothly_and_another_only_reports() -> None:
+    from tests.support.rig import Rig
+    from tvc.control.status import Fault, FaultCleared, FaultRaised, ServiceState
+    from tvc.faults import FaultAction
+
+    rig = Rig().active()
+    _held_at(rig, 10.0, 0.0, 2.0)
+    assert _tilt_deg(rig.outputs[-1]) == pytest.approx(10.0, abs=0.2)
+    rig.adapter_faults = (Fault(FaultKind.ADAPTER_DEAD, None, "mcap: RuntimeError: x", "mcap"),)
+    outs = rig.run(1.0, setpoint=lambda t: rig.angle(10.0, 0.0))
+    (raised,) = [e for o in outs for e in o.events if isinstance(e, FaultRaised)]
+    assert (raised.kind, raised.adapter, raised.action) == (FaultKind.ADAPTER_DEAD, "mcap", FaultAction.REPORT)
+    assert rig.state == ServiceState.ACTIVE and _tilt_deg(outs[-1]) == pytest.approx(10.0, abs=0.2)  # reported only
+    rig.adapter_faults = (Fault(FaultKind.ADAPTER_WEDGED, None, "mavlink: no progress for 3.1 s", "mavlink"),)
+    t0 = rig.now_ns
+    outs = rig.run(3.0, setpoint=lambda t: rig.angle(10.0, 0.0))
+    events = [e for o in outs for e in o.events]
+    raised = [e for e in events if isinstance(e, FaultRaised)]
+    assert [(e.kind, e.adapter, e.action) for e in raised] == [(FaultKind.ADAPTER_WEDGED, "mavlink", FaultAction.NEUTRAL)]
+    assert [(e.kind, e.adapter) for e in events if isinstance(e, FaultCleared)] == [(FaultKind.ADAPTER_DEAD, "mcap")]
+    # neutral along the limiter's path (60°/s, 300°/s²) while the setpoint still asks 10°: its target at 0 after
+    # 0.37 s (74 ticks), the measured tilt under 0.5° after 0.30 s (deterministic, asserted to the tick)
+    first = next(i for i, o in enumerate(outs) if o.status.limited and abs(o.status.limited.alpha_deg) < 1e-6)
+    below = next(i for i, o in enumerate(outs) if _tilt_deg(o) < 0.5)
+    assert (first + 1, below + 1) == (74, 60)
+    assert all(o.status.state == ServiceState.ACTIVE for o in outs) and rig.core.setpoint_fresh
+    assert _tilt_deg(outs[-1]) < 0.3 and rig.now_ns - t0 == 3 * S
+
+
+def test_a_critical_adapter_lost_with_the_action_disable_disables() -> None:
+    from tests.support.rig import Rig
+    from tvc.control.status import Fault, ServiceState
+
+    rig = Rig(control={"fault_actions": {"adapter_dead": "disable"}}).active()
+    rig.adapter_faults = (Fault(FaultKind.ADAPTER_DEAD, None, "can: RuntimeError: x", "can"),)
+    rig.run(0.05)
+    assert rig.state == ServiceState.DISABLED
+
+
+def test_neutral_is_offered_for_the_adapter_faults_only() -> None:
+    from tvc.config import load_config
+    from tvc.errors import ConfigError
+
+    assert load_config(overrides={"control": {"fault_actions": {"adapter_wedged": "hold"}}})
+    with pytest.raises(ConfigError, match=r"control.fault_actions.silent.*'hold', 'disable'"):
+        load_config(overrides={"control": {"fault_actions": {"silent": "neutral"}}})
+    with pytest.raises(ConfigError, match=r"control.fault_actions.adapter_dead"):
+        load_config(overrides={"control": {"fault_actions": {"adapter_dead": "report"}}})
+    with pytest.raises(ConfigError, match=r"adapters.restart_backoff_max_s"):
+        load_config(overrides={"adapters": {"restart_backoff_s": 5.0, "restart_backoff_max_s": 1.0}})
+    with pytest.raises(ConfigError, match=r"adapters.wedge_timeout_s.*0.5"):
+        load_config(overrides={"adapters": {"wedge_timeout_s": 0.4}})

@@ -7,7 +7,7 @@ WebSocket threads and the Python calls that feed them stay out of the control lo
 client's every message cost the loop's timing (measured: tests/bench/run.py --live). In the service,
 ``FoxgloveServer`` is a telemetry consumer: its thread takes items from the hub's bounded queue and
 writes them, one line each, to the child's stdin without ever blocking; the child reports its counters
-on stdout twice a second.
+on stdout every ``REPORT_S`` (its progress, for the supervisor).
 
 Bounded everywhere: the hub queue drops its oldest item (``dropped``); a full pipe drops the newest
 (``pipe_dropped``); the SDK keeps at most ``backlog`` messages per client and drops the oldest for that
@@ -40,6 +40,7 @@ from tvc.io.worker import Worker, WorkerHealth
 SUBPROTOCOL = "foxglove.sdk.v1"
 PIPE_BYTES = 1 << 20  # the pipe to the child, and at most this much more waiting in this process
 CHILD_NICE = 10  # the live view is best effort: its process yields the CPU to the control loop's
+REPORT_S = 0.2  # the child's counters line: its sign of life, well inside the supervisor's wedge bound
 _DROPPED_SINCE = re.compile(r"(\d+) dropped since last warning")
 
 
@@ -73,7 +74,7 @@ class FoxgloveServer(Worker):
         self._proc: subprocess.Popen[bytes] | None = None
         self._pending = bytearray()
         self._stdout = b""
-        self._heard_ns: int | None = None  # when the child last reported its counters (twice a second)
+        self._heard_ns: int | None = None  # when the child last reported its counters (every ``REPORT_S``)
 
     def _on_start(self) -> None:
         cmd = [sys.executable, "-m", "tvc.io.foxglove_ws", "--host", self.host, "--port", str(self.requested_port)]
@@ -300,7 +301,7 @@ def serve(host: str, port: int, backlog: int, topics: tuple[str, ...]) -> int:
     done = threading.Event()
 
     def report() -> None:
-        while not done.wait(0.5):
+        while not done.wait(REPORT_S):
             try:
                 out.write(counters.line(server.port))
                 out.flush()

@@ -85,6 +85,10 @@ _FAULT_FLAGS = {
     # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction)
     FaultKind.DUCT_FOULING: FAIL_MOTOR,
     FaultKind.LEG_FRICTION: FAIL_MOTOR,
+    # an adapter's fault is no gimbal failure (a dead recorder must not fail ArduPilot's pre-arm check): a STATUSTEXT
+    # says it; a critical one ends in a service restart by systemd's watchdog
+    FaultKind.ADAPTER_DEAD: 0,
+    FaultKind.ADAPTER_WEDGED: 0,
 }
 _FAULT_TEXT = {  # + the detail, within 50 chars: the faults about the thruster's condition, which a pilot should read
     FaultKind.DUCT_FOULING: "TVC duct fouled",

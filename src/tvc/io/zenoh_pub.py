@@ -237,7 +237,10 @@ class ZenohPublisher(Worker):
         while not self._stop.is_set():
             self._beat()
             if self.session is None and not self._open():
-                self._stop.wait(1.0)
+                for _ in range(10):  # a second before the next try, its progress marked (it is waiting, not wedged)
+                    if self._stop.wait(0.1):
+                        break
+                    self._beat()
                 self.unsent += len(self.queue.get_all(timeout_s=0.0))  # no session: what came is dropped, counted
                 continue
             for item in self.queue.get_all(timeout_s=0.1):

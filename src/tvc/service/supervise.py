@@ -13,7 +13,9 @@ stays sound that long starts again at the first delay. Its fault clears once the
 
 ``SupervisorThread`` polls the snapshots every ``POLL_S`` off the control loop's thread, logs each verdict, and
 restarts adapters through their ``Slot`` (which builds a fresh instance: a wedged thread cannot be trusted to
-stop, so the old one is abandoned with its stop event set). Docs: docs/faults.md, "When an adapter fails".
+stop, so the old one is abandoned with its stop event set), each restart in a thread of its own: starting the
+live view's process may take seconds, and the polls, the critical adapters' above all, must not wait for it.
+Docs: docs/faults.md, "When an adapter fails".
 """
 
 from __future__ import annotations
@@ -129,11 +131,12 @@ class Supervisor:
         faults = tuple(a.fault for a in self._adapters.values() if a.fault is not None)
         return Assessment(faults, tuple(verdicts), tuple(restart), self.critical_lost)
 
-    def restarted(self, name: str, now_ns: int) -> None:
-        """The adapter runs again as a new instance: judged from its next snapshot on."""
+    def restarted(self, name: str, now_ns: int) -> int:
+        """The adapter runs again as a new instance: judged from its next snapshot on. Returns its restarts."""
         a = self._record(name)
         a.restarts += 1
         a.awaiting = True  # its fault stays until the new instance is seen sound
+        return a.restarts
 
     def restart_failed(self, name: str, now_ns: int, error: str) -> float | None:
         """Building or starting the new instance raised: the next try after the next, longer delay."""
@@ -243,18 +246,21 @@ class SupervisorThread(Worker):
             self._report(v)
         for name in result.restart:
             slot = next(s for s in slots if s.name == name)
-            try:
-                slot.restart()
-            except Exception as exc:  # the adapter could not be built or started: try again later
-                with self._lock:
-                    delay_s = self.supervisor.restart_failed(name, self.clock_ns(), f"{type(exc).__name__}: {exc}")
-                self.log.event("adapter_restart_failed", level="error", adapter=name, error=repr(exc), retry_in_s=delay_s)
-                continue
-            with self._lock:
-                self.supervisor.restarted(name, self.clock_ns())
-                restarts = self.supervisor._record(name).restarts
-            self.log.event("adapter_restarted", level="warning", adapter=name, restarts=restarts)
+            threading.Thread(target=self._restart, args=(slot,), name=f"restart-{name}", daemon=True).start()
         return result
+
+    def _restart(self, slot: Slot[Any]) -> None:
+        name = slot.name
+        try:
+            slot.restart()
+        except Exception as exc:  # the adapter could not be built or started: try again later
+            with self._lock:
+                delay_s = self.supervisor.restart_failed(name, self.clock_ns(), f"{type(exc).__name__}: {exc}")
+            self.log.event("adapter_restart_failed", level="error", adapter=name, error=repr(exc), retry_in_s=delay_s)
+            return
+        with self._lock:
+            restarts = self.supervisor.restarted(name, self.clock_ns())
+        self.log.event("adapter_restarted", level="warning", adapter=name, restarts=restarts)
 
     def _report(self, v: Verdict) -> None:
         if v.fault is None:

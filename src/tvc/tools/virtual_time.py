@@ -12,6 +12,7 @@ from firmware_sim.sim import Frame, Simulator
 from tvc.config import Config
 from tvc.control.driver import Driver, Retune, RxFrame, StepInput, StepOutput
 from tvc.control.setpoint import Setpoint
+from tvc.control.status import Fault
 from tvc.control.tick import NO_REQUESTS, Requests
 from tvc.units import NS_PER_S
 
@@ -41,12 +42,15 @@ class VirtualLoop:
         bus_ok: bool = True,
         loads_share: bool = True,
         deliver: bool = True,
+        adapter_faults: tuple[Fault, ...] = (),
     ) -> StepOutput:
         """One tick, ``periods`` periods after the last (more than one: a late tick, the plant ran on meanwhile);
-        ``deliver``: the step's frames reach the simulator."""
+        ``deliver``: the step's frames reach the simulator; ``adapter_faults``: the service's supervisor's."""
         self.now_ns += periods * self.period_ns
         frames = rx_frames(self.sim.advance(self.now_ns), self.now_ns)
-        inp = StepInput(self.now_ns, periods * self.period_ns, frames, setpoint, requests, retune, bus_ok, loads_share)
+        inp = StepInput(
+            self.now_ns, periods * self.period_ns, frames, setpoint, requests, retune, bus_ok, loads_share, adapter_faults
+        )
         out = self.driver.step(inp)
         if deliver:
             for aid, data in out.frames:
