@@ -61,7 +61,7 @@ def test_run_json_with_the_estop_latched(tmp_path):
                 "--with-sim",
                 "--no-mavlink",
                 "--duration-s",
-                "6",
+                "3",
                 "--record-dir",
                 str(tmp_path),
                 "--json",

@@ -255,12 +255,14 @@ def fail_and_restart(run: Running, name: str, kind: FaultKind, gates: list[threa
     slot = run.supervision.slot(name)
     assert slot is not None
     old = slot.current
+    t0 = time.monotonic()
     if kind == FaultKind.ADAPTER_DEAD:
         old._beat = boom
     else:
         gates.append(gate := threading.Event())
         old._beat = blocked(gate)
     assert until(lambda: run.raised(kind, name), FOUND_S), (name, kind, run.events)
+    found_s = time.monotonic() - t0
     ev = run.raised(kind, name)
     assert ev.action == FaultAction.REPORT and ev.detail.startswith(f"{name}: ")
     assert run.logged(kind.value, name)
@@ -270,6 +272,8 @@ def fail_and_restart(run: Running, name: str, kind: FaultKind, gates: list[threa
     assert until(lambda: new.health().alive and new.health().progress_ns > first, 5.0), new.health()
     assert run.logged("adapter_restarted", name)
     assert until(lambda: (view := run.adapter(name)) is not None and view.state == "ok", 5.0)
+    total_s = time.monotonic() - t0
+    print(f"[report] {name} {kind.value}: the fault event after {found_s:.2f} s, restarted and sound after {total_s:.2f} s")
     run.events.clear()
 
 

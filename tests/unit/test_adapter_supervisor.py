@@ -124,16 +124,16 @@ def test_a_critical_adapter_lost_takes_the_thruster_to_neutral_smoothly_and_anot
     from tvc.faults import FaultAction
 
     rig = Rig().active()
-    _held_at(rig, 10.0, 0.0, 2.0)
+    _held_at(rig, 10.0, 0.0, 1.5)
     assert _tilt_deg(rig.outputs[-1]) == pytest.approx(10.0, abs=0.2)
     rig.adapter_faults = (Fault(FaultKind.ADAPTER_DEAD, None, "mcap: RuntimeError: x", "mcap"),)
-    outs = rig.run(1.0, setpoint=lambda t: rig.angle(10.0, 0.0))
+    outs = rig.run(0.5, setpoint=lambda t: rig.angle(10.0, 0.0))
     (raised,) = [e for o in outs for e in o.events if isinstance(e, FaultRaised)]
     assert (raised.kind, raised.adapter, raised.action) == (FaultKind.ADAPTER_DEAD, "mcap", FaultAction.REPORT)
     assert rig.state == ServiceState.ACTIVE and _tilt_deg(outs[-1]) == pytest.approx(10.0, abs=0.2)  # reported only
     rig.adapter_faults = (Fault(FaultKind.ADAPTER_WEDGED, None, "mavlink: no progress for 3.1 s", "mavlink"),)
     t0 = rig.now_ns
-    outs = rig.run(3.0, setpoint=lambda t: rig.angle(10.0, 0.0))
+    outs = rig.run(1.0, setpoint=lambda t: rig.angle(10.0, 0.0))
     events = [e for o in outs for e in o.events]
     raised = [e for e in events if isinstance(e, FaultRaised)]
     assert [(e.kind, e.adapter, e.action) for e in raised] == [(FaultKind.ADAPTER_WEDGED, "mavlink", FaultAction.NEUTRAL)]
@@ -144,7 +144,7 @@ def test_a_critical_adapter_lost_takes_the_thruster_to_neutral_smoothly_and_anot
     below = next(i for i, o in enumerate(outs) if _tilt_deg(o) < 0.5)
     assert (first + 1, below + 1) == (74, 60)
     assert all(o.status.state == ServiceState.ACTIVE for o in outs) and rig.core.setpoint_fresh
-    assert _tilt_deg(outs[-1]) < 0.3 and rig.now_ns - t0 == 3 * S
+    assert _tilt_deg(outs[-1]) < 0.3 and rig.now_ns - t0 == S
 
 
 def test_a_critical_adapter_lost_with_the_action_disable_disables() -> None:

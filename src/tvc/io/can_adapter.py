@@ -66,7 +66,7 @@ class ActuatorBus:
         self.reopens = 0
         self._failing_since_ns: int | None = None
         self._next_open_ns = 0
-        self._progress_ns = time.monotonic_ns()
+        self._progress_ns: int | None = None  # None while the loop does not run: not judged
         self._escaped: str | None = None  # the exception that escaped a call, once one did
         self._error: str | None = None  # the last error a call caught and survived (a failed receive or send)
         self._errors = 0
@@ -75,6 +75,10 @@ class ActuatorBus:
     def health(self) -> WorkerHealth:
         """The CAN side's health (a snapshot, safe from any thread)."""
         return WorkerHealth("can", self._escaped is None, self._escaped or self._error, self._progress_ns, self._errors)
+
+    def idle(self) -> None:
+        """The loop ended: no progress is expected any more."""
+        self._progress_ns = None
 
     def escaped(self, exc: BaseException) -> None:
         """An exception escaped ``receive_until`` or ``send`` (the loop caught it): the CAN side is dead; its bus is

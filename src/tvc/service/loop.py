@@ -203,6 +203,13 @@ class Service:
         return self.last_status
 
     def run(self, duration_s: float | None = None) -> int:
+        """The loop, until it stops (0) or raises."""
+        try:
+            return self._run(duration_s)
+        finally:
+            self.actuators.idle()  # its progress is the loop's: not expected any more
+
+    def _run(self, duration_s: float | None) -> int:
         period = self.stats.period_ns
         start = time.monotonic_ns()
         end = None if duration_s is None else start + int(duration_s * 1e9)
