@@ -170,3 +170,23 @@ def test_neutral_is_offered_for_the_adapter_faults_only() -> None:
         load_config(overrides={"adapters": {"restart_backoff_s": 5.0, "restart_backoff_max_s": 1.0}})
     with pytest.raises(ConfigError, match=r"adapters.wedge_timeout_s.*0.5"):
         load_config(overrides={"adapters": {"wedge_timeout_s": 0.4}})
+
+
+def test_a_stall_of_the_whole_process_is_not_a_wedge_but_a_wedge_after_it_is() -> None:
+    sup = Supervisor(CFG, stall_s=0.5)
+    for k in range(11):  # polls every 0.1 s, progress until 1 s
+        assert sup.assess(k * S // 10, [ok("mavlink", k * S // 10)]).faults == ()
+    # the process stalls for 5 s (the host starved it): the first poll after it finds no progress since 1 s
+    assert sup.assess(6 * S, [ok("mavlink", 1 * S)]).faults == () and sup.stalls == 1
+    a = sup.assess(6 * S + S // 10, [ok("mavlink", 6 * S + S // 20)])  # it moves again
+    assert a.faults == ()
+    # a real wedge after the stall: found the bound after its last progress, as ever
+    t = 6 * S + S // 10
+    found = None
+    while found is None:
+        t += S // 10
+        if sup.assess(t, [ok("mavlink", 6 * S + S // 20)]).faults:
+            found = t
+    assert found == 91 * S // 10  # 9.1 s: the first poll more than 3 s after its last progress at 6.05 s
+    # and a stall while it is wedged already does not hide it (latched: critical)
+    assert sup.assess(20 * S, [ok("mavlink", 6 * S)]).critical_lost

@@ -33,6 +33,9 @@ from tvc.io.log import EventLog
 from tvc.io.worker import Worker, WorkerHealth
 
 POLL_S = 0.1  # how often the thread takes the snapshots: detection is at most this late
+# a poll this much later than the one before: the whole process was stalled (a starved host), the adapters with it;
+# their bound starts again at this poll instead of finding them all wedged
+STALL_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,12 +72,18 @@ class _Adapter:
 class Supervisor:
     """The decisions, pure: feed it snapshots and the time; it keeps each adapter's record."""
 
-    def __init__(self, cfg: AdaptersConfig, critical: frozenset[str] = CRITICAL_ADAPTERS) -> None:
+    def __init__(self, cfg: AdaptersConfig, critical: frozenset[str] = CRITICAL_ADAPTERS, stall_s: float | None = None) -> None:
+        """``stall_s``: a poll more than this after the one before follows a stall of the whole process (None: the
+        caller polls when it likes, as a test in virtual time)."""
         self.cfg = cfg
         self.critical = critical
         self._wedge_ns = round(cfg.wedge_timeout_s * 1e9)
+        self._stall_ns = None if stall_s is None else round(stall_s * 1e9)
+        self._last_poll_ns: int | None = None
+        self._resumed_ns: int | None = None  # the first poll after the last stall
         self._adapters: dict[str, _Adapter] = {}
         self.critical_lost = False
+        self.stalls = 0
 
     def backoff_s(self, failures: int) -> float:
         """The delay before the restart after the ``failures``-th failure in a row (1, 2, 4, ... up to the cap)."""
@@ -89,12 +98,19 @@ class Supervisor:
     def _judge(self, h: WorkerHealth, now_ns: int) -> Fault | None:
         if not h.alive:
             return Fault(FaultKind.ADAPTER_DEAD, None, f"{h.name}: {h.error or 'ended'}", h.name)
-        if h.progress_ns is not None and now_ns - h.progress_ns > self._wedge_ns:
+        if h.progress_ns is None:
+            return None
+        since_ns = h.progress_ns if self._resumed_ns is None else max(h.progress_ns, self._resumed_ns)
+        if now_ns - since_ns > self._wedge_ns:
             idle_s = (now_ns - h.progress_ns) / 1e9
             return Fault(FaultKind.ADAPTER_WEDGED, None, f"{h.name}: no progress for {idle_s:.1f} s", h.name)
         return None
 
     def assess(self, now_ns: int, healths: Sequence[WorkerHealth]) -> Assessment:
+        last, self._last_poll_ns = self._last_poll_ns, now_ns
+        if self._stall_ns is not None and last is not None and now_ns - last > self._stall_ns:
+            self._resumed_ns = now_ns  # everyone stalled with us: the wedge bound counts from now
+            self.stalls += 1
         verdicts: list[Verdict] = []
         restart: list[str] = []
         for h in healths:
@@ -214,7 +230,7 @@ class SupervisorThread(Worker):
         on_verdict: Callable[[Verdict], None] | None = None,
     ) -> None:
         super().__init__()
-        self.supervisor = Supervisor(cfg)
+        self.supervisor = Supervisor(cfg, stall_s=STALL_S)
         self.slots: list[Slot[Any]] = []
         self.log = log
         self.clock_ns = clock_ns
