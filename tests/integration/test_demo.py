@@ -14,16 +14,22 @@ TVC = [sys.executable, "-m", "tvc"]
 RECOVER_S = 5.0  # a hold for silent legs ends when they are heard again: well within this, on any host
 
 
-def run_demo(tmp_path, seconds):
+def run_demo(tmp_path, seconds, as_json=False):
     r = subprocess.run(
-        [*TVC, "demo", "--out", str(tmp_path), "--duration-s", str(seconds)],
+        [*TVC, "demo", "--out", str(tmp_path), "--duration-s", str(seconds), *(["--json"] if as_json else [])],
         capture_output=True,
         text=True,
         timeout=240,
         cwd=tmp_path,
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    return r.stdout, json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    if not as_json:
+        return r.stdout, summary
+    (line,) = r.stdout.splitlines()  # with --json: one JSON object on stdout, the progress on stderr
+    out = json.loads(line)
+    assert out["summary"]["topics"] == summary["topics"] and out["log"].endswith("tvc.log")
+    return r.stderr, summary, out
 
 
 def check(out, summary, tmp_path, recovers=True):
@@ -56,14 +62,19 @@ def check(out, summary, tmp_path, recovers=True):
 @pytest.fixture(scope="module")
 def demo_in_one_process(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("demo")
-    out, summary = run_demo(tmp_path, 16)
-    return tmp_path, out, summary
+    out, summary, as_json = run_demo(tmp_path, 16, as_json=True)
+    return tmp_path, out, summary, as_json
 
 
 def test_demo_in_one_process(demo_in_one_process):
-    tmp_path, out, summary = demo_in_one_process
+    tmp_path, out, summary, as_json = demo_in_one_process
     assert "virtual bus" in out
     check(out, summary, tmp_path)
+    # its JSON: the driver's end as tvc run --json tells it (the adapters all sound, nothing latched)
+    service = as_json["service"]
+    assert service["state"] == "stopped" and service["estop_latched"] is False and service["critical_lost"] is False
+    assert {a["name"] for a in service["adapters"]} >= {"can", "mavlink", "zenoh", "mcap"}
+    assert all(a["state"] == "ok" for a in service["adapters"]), service["adapters"]
     assert "/tvc/loads" in summary["topics"] and summary["loads"]["estimates"] > 0  # the load monitor ran
 
 
@@ -73,7 +84,7 @@ def test_review_finds_the_demo_s_steps_and_loads_in_its_recording(demo_in_one_pr
     of them, and their figures' values, is the virtual-time flight's (tests/unit/control/test_demo_flight.py): a
     host that starves the simulator in the demo's process interrupts a step with a hold, and a step interrupted by
     a hold is no step response (tvc.tools.step_response)."""
-    tmp_path, _, _ = demo_in_one_process
+    tmp_path, _, _, _ = demo_in_one_process
     files = sorted((tmp_path / "recordings").glob("*.mcap"))
     png = tmp_path / "review.png"
     r = subprocess.run(

@@ -292,13 +292,14 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     finally:
         built.close()
         if args.json:
-            print(json.dumps(_run_summary(built.service, rc, error, cpu), default=str))
+            print(json.dumps(service_summary(built.service, rc, error, cpu), default=str))
             args.json_written = True  # one JSON object: an error that follows is told on stderr only
     return rc
 
 
-def _run_summary(svc: Service, rc: int, error: str | None, cpu: CpuView | None) -> dict[str, Any]:
-    """``tvc run --json``: how it ended, whatever the end (faults active, the e-stop latched, adapters failed)."""
+def service_summary(svc: Service, rc: int, error: str | None, cpu: CpuView | None) -> dict[str, Any]:
+    """``tvc run --json`` (and ``tvc demo --json``'s ``service``): how it ended, whatever the end (faults active,
+    the e-stop latched, adapters failed)."""
     from tvc.io.records import to_json
 
     sup = svc.supervision

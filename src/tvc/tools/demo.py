@@ -123,6 +123,7 @@ def run_demo(
     sim_bus = ("socketcan", "vcan0") if vcan else None
     procs: list[subprocess.Popen] = []
     built = None
+    service_end: dict[str, object] | None = None  # the in-process driver's end (tvc run --json's summary)
     thread = None
     live_counters = None
     logs = (out / "tvc.log").open("w")
@@ -191,6 +192,9 @@ def run_demo(
             built.service.requests.stop()
             thread.join(10)
             built.close()
+            from tvc.tools.cli import service_summary
+
+            service_end = service_summary(built.service, 0, None, None)
         for p in procs[::-1]:
             p.send_signal(signal.SIGTERM)
             p.wait(15)
@@ -218,7 +222,7 @@ def run_demo(
     say(f"summary: {out / 'summary.json'}\nlog: {out / 'tvc.log'}")
     if as_json:
         paths = {k: str(v) for k, v in written.items()}
-        print(json.dumps({"summary": summary, **paths, "log": str(out / "tvc.log")}, default=str))
+        print(json.dumps({"summary": summary, **paths, "log": str(out / "tvc.log"), "service": service_end}, default=str))
     return 0
 
 
