@@ -34,42 +34,13 @@ def free_port(kind: int) -> int:
     return port
 
 
-def test_run_json_with_faults_active(tmp_path):
-    r = tvc(
-        "run", "--interface", "virtual", "--channel", f"nobody-{uuid.uuid4().hex[:8]}", "--no-mavlink",
-        "--duration-s", "4", "--record-dir", str(tmp_path), "--json",
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    out = one_json(r.stdout)
-    assert out["exit"] == 0 and out["error"] is None and out["state"] == "stopped"
-    assert out["faults"] == ["silent", "silent", "silent"]
-    assert [(f["kind"], f["leg"]) for f in out["fault_details"]] == [("silent", 0), ("silent", 1), ("silent", 2)]
-    assert out["estop_latched"] is False and out["critical_lost"] is False
-    assert {a["name"]: a["state"] for a in out["adapters"]} == {"can": "ok", "mcap": "ok", "zenoh": "ok"}
-    assert out["ticks"] >= 100
-
-
-def test_run_json_with_the_estop_latched(tmp_path):
+def test_run_json_with_faults_active_and_the_estop_latched(tmp_path):
+    """`tvc run` as a process with no actuators on its bus: silent at the end; e-stopped by SIGUSR1 meanwhile."""
     log = tmp_path / "tvc.log"
+    argv = [sys.executable, "-m", "tvc", "run", "--interface", "virtual", "--channel", f"nobody-{uuid.uuid4().hex[:8]}"]
+    argv += ["--no-mavlink", "--duration-s", "4", "--record-dir", str(tmp_path), "--json"]
     with log.open("w") as err:
-        p = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "tvc",
-                "run",
-                "--with-sim",
-                "--no-mavlink",
-                "--duration-s",
-                "3",
-                "--record-dir",
-                str(tmp_path),
-                "--json",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=err,
-            text=True,
-        )
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
     try:
         assert until(lambda: '"event": "started"' in log.read_text(), 60.0), log.read_text()
         p.send_signal(signal.SIGUSR1)
@@ -78,8 +49,12 @@ def test_run_json_with_the_estop_latched(tmp_path):
         p.kill()
     assert p.returncode == 0, log.read_text()
     out = one_json(stdout)
-    assert out["exit"] == 0 and out["estop_latched"] is True and out["state"] == "stopped"
-    assert out["critical_lost"] is False and out["error"] is None
+    assert out["exit"] == 0 and out["error"] is None and out["state"] == "stopped"
+    assert out["faults"] == ["silent", "silent", "silent"]
+    assert [(f["kind"], f["leg"]) for f in out["fault_details"]] == [("silent", 0), ("silent", 1), ("silent", 2)]
+    assert out["estop_latched"] is True and out["critical_lost"] is False
+    assert {a["name"]: a["state"] for a in out["adapters"]} == {"can": "ok", "mcap": "ok", "zenoh": "ok"}
+    assert out["ticks"] >= 100
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the threads made to die
@@ -117,19 +92,24 @@ def test_run_json_with_adapters_failed(tmp_path, monkeypatch, capsys):
     assert out["error"] is None and isinstance(out["fault_details"], list)
 
 
-def test_the_ends_without_a_result_are_json_too(tmp_path):
+def test_the_ends_without_a_result_are_json_too(tmp_path, capsys):
+    """One as a process; the others through ``main`` in this process (the same code but the process's exit)."""
+    from tvc.tools.cli import main
+
     r = tvc("run", "--interface", "udp_multicast", "--json")
     out = one_json(r.stdout)
     assert r.returncode == 2 and out["exit"] == 2 and "udp_multicast" in out["error"]
-    r = tvc("review", str(tmp_path / "none.mcap"), "--json")
-    out = one_json(r.stdout)
-    assert r.returncode == 2 and out["exit"] == 2 and "none.mcap" in out["error"]
-    r = tvc("estop", "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--timeout-s", "0.5", "--json")
-    out = one_json(r.stdout)
-    assert r.returncode == 1 and out["exit"] == 1 and "127.0.0.1" in out["error"]
-    r = tvc("run", "--thrust", "0:0,2:100", "--no-mavlink", "--json")  # a simulator's load without the simulator
-    out = one_json(r.stdout)
-    assert r.returncode == 2 and out["exit"] == 2 and "--with-sim" in out["error"]
-    r = tvc("ik", "--alpha-deg", "5", "--beta-deg", "0", "--config", str(tmp_path / "missing.toml"), "--json")
-    out = one_json(r.stdout)
-    assert r.returncode == 2 and out["exit"] == 2 and "missing.toml" in out["error"]
+    cases = [
+        (["review", str(tmp_path / "none.mcap"), "--json"], 2, "none.mcap"),
+        (
+            ["estop", "--zenoh-connect", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}", "--timeout-s", "0.5", "--json"],
+            1,
+            "127.0.0.1",
+        ),
+        (["run", "--thrust", "0:0,2:100", "--no-mavlink", "--json"], 2, "--with-sim"),  # a load without the simulator
+        (["ik", "--alpha-deg", "5", "--beta-deg", "0", "--config", str(tmp_path / "missing.toml"), "--json"], 2, "missing.toml"),
+    ]
+    for argv, rc, named in cases:
+        assert main(argv) == rc, argv
+        out = one_json(capsys.readouterr().out)
+        assert out["exit"] == rc and named in out["error"], (argv, out)

@@ -228,6 +228,7 @@ class Service:
                 now, frames = self.actuators.receive_until(deadline, work_end)
             except Exception as exc:  # the CAN side's bug must not end the loop: it is dead, the supervisor says so
                 self.actuators.escaped(exc)
+                time.sleep(max(deadline - time.monotonic_ns(), 0) / 1e9)  # the tick's pace kept, whatever raised
                 now, frames = time.monotonic_ns(), []
             late = now - deadline > period
             if late:

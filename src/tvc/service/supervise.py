@@ -238,6 +238,10 @@ class SupervisorThread(Worker):
         self.faults: tuple[Fault, ...] = ()  # swapped whole: the loop reads it every tick without a lock
         self.critical_lost = False
         self._lock = threading.Lock()
+        self._closing = False
+
+    def _after_stop(self) -> None:
+        self._closing = True  # a restart still under way stops what it started (the service is closing)
 
     def add(self, slot: Slot[W]) -> Slot[W]:
         with self._lock:
@@ -273,6 +277,9 @@ class SupervisorThread(Worker):
             with self._lock:
                 delay_s = self.supervisor.restart_failed(name, self.clock_ns(), f"{type(exc).__name__}: {exc}")
             self.log.event("adapter_restart_failed", level="error", adapter=name, error=repr(exc), retry_in_s=delay_s)
+            return
+        if self._closing:
+            slot.stop(slot.current)
             return
         with self._lock:
             restarts = self.supervisor.restarted(name, self.clock_ns())
