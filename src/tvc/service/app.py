@@ -35,7 +35,9 @@ if TYPE_CHECKING:
 
 @dataclass
 class Built:
-    """The service and the adapters built around it (None: not configured), and how to close them."""
+    """The service and the adapters built around it (None: not configured), and how to close them. ``zenoh`` and
+    ``foxglove`` are the instances built first: after a restart the current one is the supervisor's
+    (``service.supervision.slot(name).current``)."""
 
     service: Service
     cleanups: list[Callable[[], None]] = field(default_factory=list)
