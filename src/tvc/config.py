@@ -97,6 +97,13 @@ Matrix = tuple[tuple[T, ...], ...]
 _MOUNT_AFT_MAX_DEG = 45.0  # the thruster must push the vehicle roughly forward at neutral
 # the faults of the actuators and sensors must act; only the load faults (LOAD_FAULTS) may be only reported
 Acting = Annotated[FaultAction, Meta(extra={"choices": (FaultAction.HOLD.value, FaultAction.DISABLE.value)})]
+# the load faults may also be only reported; a critical adapter's loss (its actuators are sound) may take the thruster to neutral
+Reporting = Annotated[
+    FaultAction, Meta(extra={"choices": (FaultAction.HOLD.value, FaultAction.DISABLE.value, FaultAction.REPORT.value)})
+]
+Neutralising = Annotated[
+    FaultAction, Meta(extra={"choices": (FaultAction.HOLD.value, FaultAction.DISABLE.value, FaultAction.NEUTRAL.value)})
+]
 
 
 class GeometryConfig(Section, frozen=True):
@@ -339,8 +346,14 @@ class FaultActions(Section, frozen=True):
     leg_tracking: Annotated[Acting, Doc("a leg that does not follow its target")] = FaultAction.HOLD
     fk_failure: Annotated[Acting, Doc("no forward-kinematics solution for the lengths")] = FaultAction.HOLD
     bus_error: Annotated[Acting, Doc("the CAN bus in error")] = FaultAction.HOLD
-    duct_fouling: Annotated[FaultAction, Doc("a lateral load at the duct the model does not explain")] = FaultAction.REPORT
-    leg_friction: Annotated[FaultAction, Doc("a leg's force follows its speed beyond the model")] = FaultAction.REPORT
+    duct_fouling: Annotated[Reporting, Doc("a lateral load at the duct the model does not explain")] = FaultAction.REPORT
+    leg_friction: Annotated[Reporting, Doc("a leg's force follows its speed beyond the model")] = FaultAction.REPORT
+    adapter_dead: Annotated[
+        Neutralising, Doc("a critical adapter (mavlink, can) lost; the others are reported and restarted ([adapters])")
+    ] = FaultAction.NEUTRAL
+    adapter_wedged: Annotated[Neutralising, Doc("a critical adapter without progress for adapters.wedge_timeout_s")] = (
+        FaultAction.NEUTRAL
+    )
     setpoint_timeout: Annotated[
         SetpointTimeoutAction, Doc('no setpoint for setpoint_timeout_s: "neutral" (α = β = 0, smoothly) or "hold"')
     ] = SetpointTimeoutAction.NEUTRAL
@@ -548,6 +561,27 @@ class TelemetryConfig(Section, frozen=True):
         return self
 
 
+class AdaptersConfig(Section, frozen=True):
+    """The service's supervisor of its adapters (tvc.service.supervise; [faults.md](faults.md), "When an adapter fails")."""
+
+    wedge_timeout_s: Annotated[float, Range(0.5, 600.0), Doc("no progress (a cycle of its loop) this long: wedged", "s")] = 3.0
+    restart: Annotated[bool, Doc("restart a failed adapter that is not critical (Zenoh, recorder, Foxglove, script)")] = True
+    restart_backoff_s: Annotated[
+        float, Range(0.05, 600.0), Doc("the first restart's delay after the fault; doubled for each further failure", "s")
+    ] = 1.0
+    restart_backoff_max_s: Annotated[
+        float, Range(0.05, 3600.0), Doc("the delay's cap; a restarted adapter sound this long is forgiven", "s")
+    ] = 30.0
+
+    def checked(self) -> Self:
+        if self.restart_backoff_max_s < self.restart_backoff_s:
+            raise Invalid(
+                "restart_backoff_max_s",
+                f"{self.restart_backoff_max_s} must not be below restart_backoff_s {self.restart_backoff_s}",
+            )
+        return self
+
+
 class Config(Section, frozen=True):
     """The whole configuration: one field per TOML table."""
 
@@ -562,6 +596,7 @@ class Config(Section, frozen=True):
     control: ControlConfig = msgspec.field(default_factory=ControlConfig)
     mavlink: MavlinkConfig = msgspec.field(default_factory=MavlinkConfig)
     telemetry: TelemetryConfig = msgspec.field(default_factory=TelemetryConfig)
+    adapters: AdaptersConfig = msgspec.field(default_factory=AdaptersConfig)
     source: str = "<defaults>"  # where the values came from; not a key
 
     def to_dict(self) -> dict[str, Any]:
