@@ -343,6 +343,40 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True)
+class Cia402Config:
+    """``[actuators.cia402]``: CANopen drives with the CiA 402 profile (docs/cia402.md). Per leg (the node ids are
+    ``can.node_ids``): the EDS/DCF, the position scale and sense; then the identity to check and the boot's
+    parameters. ``length_mm = offset_mm + direction * position / increments_per_mm``."""
+
+    eds: tuple[str, str, str]  # EDS/DCF per leg, relative to config/ unless absolute
+    increments_per_mm: tuple[float, float, float]
+    offset_mm: tuple[float, float, float]  # the leg length at position 0
+    direction: tuple[int, int, int]  # +1: position grows with the leg length; -1: it shrinks
+    rated_force_n: tuple[float, float, float]  # force at 1000 per mille of 0x6077; 0: not mapped (no force)
+    vendor_id: int  # 0x1018 sub 1, checked at boot
+    product_code: int  # 0x1018 sub 2, checked at boot
+    mode: str  # "csp" (cyclic synchronous position, 8) or "pp" (profile position, 1)
+    boot_timeout_s: float  # per attempt: NMT reset communication to each node's boot-up
+    boot_retries: int  # attempts after the first
+    sdo_timeout_s: float
+    heartbeat_producer_ms: int  # 0x1017 written to each drive; below control.heartbeat_timeout_s
+    limit_margin_mm: float  # 0x607D: the stroke widened by this on each side
+    following_error_window_mm: float  # 0x6065
+    following_error_timeout_ms: int  # 0x6066
+    quick_stop_option_code: int  # 0x605A; 5-8 stay in quick stop active (the e-stop latch)
+    tpdo_missing_syncs: int  # a drive whose TPDO is missing this many SYNCs in a row is silent
+    pp_velocity_mm_s: float  # 0x6081 in PP mode
+
+
+@dataclass(frozen=True)
+class ActuatorsConfig:
+    """``[actuators]``: which protocol the actuators speak."""
+
+    protocol: str  # "dbc" (config/actuators.dbc) or "cia402"
+    cia402: Cia402Config
+
+
+@dataclass(frozen=True)
 class Config:
     geometry: GeometryConfig
     limits: LimitsConfig
@@ -355,6 +389,7 @@ class Config:
     control: ControlConfig
     mavlink: MavlinkConfig
     telemetry: TelemetryConfig
+    actuators: ActuatorsConfig
     source: str = "<defaults>"
 
     def to_dict(self) -> dict[str, Any]:
@@ -678,6 +713,55 @@ def _telemetry(t: _Table) -> TelemetryConfig:
     return tel
 
 
+def _cia402(t: _Table) -> Cia402Config:
+    eds = t._get("eds", _REQUIRED)
+    if not isinstance(eds, (list, tuple)) or len(eds) != 3 or not all(isinstance(e, str) and e for e in eds):
+        raise ConfigError(t.key("eds"), f"must be a list of 3 file names (EDS or DCF), found {eds!r}")
+    direction = t.vector("direction", 3, -1.0, 1.0)
+    if any(d not in (-1.0, 1.0) for d in direction):
+        raise ConfigError(t.key("direction"), f"{list(direction)} must be three of 1 or -1")
+    c = Cia402Config(
+        eds=(eds[0], eds[1], eds[2]),
+        increments_per_mm=t.vec3("increments_per_mm", 1e-3, 1e7, unit="increments/mm"),
+        offset_mm=t.vec3("offset_mm", -10000.0, 10000.0, unit="mm"),
+        direction=(int(direction[0]), int(direction[1]), int(direction[2])),
+        rated_force_n=t.vec3("rated_force_n", 0.0, 1e6, unit="N"),
+        vendor_id=t.integer("vendor_id", 0, 0xFFFFFFFF),
+        product_code=t.integer("product_code", 0, 0xFFFFFFFF),
+        mode=t.string("mode", choices=("csp", "pp")),
+        boot_timeout_s=t.number("boot_timeout_s", 0.01, 60.0, unit="s"),
+        boot_retries=t.integer("boot_retries", 0, 10),
+        sdo_timeout_s=t.number("sdo_timeout_s", 0.01, 10.0, unit="s"),
+        heartbeat_producer_ms=t.integer("heartbeat_producer_ms", 1, 10000),
+        limit_margin_mm=t.number("limit_margin_mm", 0.0, 100.0, unit="mm"),
+        following_error_window_mm=t.number("following_error_window_mm", 0.01, 1000.0, unit="mm"),
+        following_error_timeout_ms=t.integer("following_error_timeout_ms", 0, 65535),
+        quick_stop_option_code=t.integer("quick_stop_option_code", 0, 8),
+        tpdo_missing_syncs=t.integer("tpdo_missing_syncs", 1, 1000),
+        pp_velocity_mm_s=t.number("pp_velocity_mm_s", 1.0, 10000.0, unit="mm/s"),
+    )
+    t.finish()
+    return c
+
+
+def _actuators(t: _Table) -> ActuatorsConfig:
+    a = ActuatorsConfig(protocol=t.string("protocol", choices=("dbc", "cia402")), cia402=_cia402(t.table("cia402")))
+    t.finish()
+    return a
+
+
+def _check_cia402(cfg: Config) -> None:
+    """The drives' heartbeat must come well inside the driver's heartbeat timeout, and the TPDO check must not
+    be looser than the feedback timeout allows anyway."""
+    c = cfg.actuators.cia402
+    if cfg.actuators.protocol == "cia402" and c.heartbeat_producer_ms * 2 > cfg.control.heartbeat_timeout_s * 1000:
+        raise ConfigError(
+            "actuators.cia402.heartbeat_producer_ms",
+            f"{c.heartbeat_producer_ms} ms must be at most half of control.heartbeat_timeout_s "
+            f"({cfg.control.heartbeat_timeout_s * 1000:g} ms)",
+        )
+
+
 def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
     """Validate a complete parsed document (every key present)."""
     top = _Table(raw, "")
@@ -693,10 +777,12 @@ def config_from_dict(raw: Mapping[str, Any], source: str = "<dict>") -> Config:
         control=_control(top.table("control")),
         mavlink=_mavlink(top.table("mavlink")),
         telemetry=_telemetry(top.table("telemetry")),
+        actuators=_actuators(top.table("actuators")),
         source=source,
     )
     top.finish()
     _check_home(cfg)
+    _check_cia402(cfg)
     return cfg
 
 

@@ -11,7 +11,7 @@ from collections import Counter
 
 from tvc.config import Config
 from tvc.control.feedforward import ActuatorGains
-from tvc.control.status import GainsSource
+from tvc.control.status import Fault, GainsSource
 from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
 from tvc.control.tick import GAIN_PARAMS, TickOutput
 from tvc.protocol.codec import (
@@ -119,6 +119,13 @@ class BusState:
 
         g1, g2, g3 = (of(v) for v in self._gain_values)
         return g1, g2, g3
+
+    def findings(self) -> tuple[Fault, ...]:
+        """Faults the protocol alone shows: none in this one (``Cia402Bus`` has some)."""
+        return ()
+
+    def take_notes(self) -> tuple[()]:
+        return ()
 
     def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
         """The tick's frames. Each ENABLE comes after a SET_WATCHDOG of ``control.actuator_watchdog_ms``: an

@@ -15,6 +15,7 @@ from enum import Enum
 
 from tvc.config import Config, ControlConfig
 from tvc.control.bus_state import BusState
+from tvc.control.cia402_bus import Cia402Bus, EmcyNote
 from tvc.control.fouling import LoadMonitor, TareResult
 from tvc.control.setpoint import Setpoint
 from tvc.control.status import Event, LoadsRecord, ServiceState, TickStatus
@@ -86,7 +87,7 @@ class LoadsFailed:
     error: str
 
 
-Note = TareNote | LoadsFailed
+Note = TareNote | LoadsFailed | EmcyNote
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,9 @@ class Driver:
     def __init__(self, cfg: Config, codec: Codec | None = None) -> None:
         self.cfg = cfg
         self.core = ControlCore(cfg)
-        self.bus = BusState(codec or Codec.from_file(), cfg)
+        self.bus: BusState | Cia402Bus = (
+            Cia402Bus(cfg) if cfg.actuators.protocol == "cia402" else BusState(codec or Codec.from_file(), cfg)
+        )
         self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
         self._loads_deferred = 0  # halves put off in a row
 
@@ -143,10 +146,10 @@ class Driver:
                 inp.requests,
                 inp.bus_ok,
                 bus.gains(),
-                () if monitor is None else monitor.findings,
+                bus.findings() if monitor is None else monitor.findings + bus.findings(),
             )
         )
-        notes: list[Note] = []
+        notes: list[Note] = list(bus.take_notes())
         if inp.requests.tare:
             notes.append(self._tare())
         frames = tuple(bus.frames_for(out))

@@ -24,6 +24,7 @@ from operator import attrgetter
 from typing import Any
 
 from tvc.config import Config
+from tvc.control.cia402_bus import EmcyNote
 from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
 from tvc.control.fouling import LoadMonitor
 from tvc.control.params import ParamStore
@@ -279,6 +280,18 @@ class Service:
                 self.log.limited("loads_failed", "loads_failed", level="error", error=note.error)
             elif isinstance(note, TareNote):
                 self._log_tare(note)
+            elif isinstance(note, EmcyNote):
+                e = note.emcy
+                self.log.event(
+                    "cia402_emcy",
+                    level="info" if e.code == 0 else "warning",
+                    node=e.node,
+                    leg=note.leg,
+                    code=f"0x{e.code:04X}",
+                    name=e.name,
+                    register=f"0x{e.register:02X}",
+                    detail=e.text,
+                )
         record = out.loads
         if record is None:
             return

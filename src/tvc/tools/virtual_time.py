@@ -13,6 +13,7 @@ from tvc.config import Config
 from tvc.control.driver import Driver, Retune, RxFrame, StepInput, StepOutput
 from tvc.control.setpoint import Setpoint
 from tvc.control.tick import NO_REQUESTS, Requests
+from tvc.io.cia402_boot import BootReport, boot_virtual
 from tvc.units import NS_PER_S
 
 
@@ -23,13 +24,38 @@ def rx_frames(frames: list[Frame], now_ns: int) -> tuple[RxFrame, ...]:
     )
 
 
+def boot_simulated(cfg: Config, sim: Simulator) -> BootReport:
+    """The CiA 402 boot (``tvc.io.cia402_boot``) against simulated drives, in virtual time: their clock runs on
+    while the boot waits, and each SDO request is answered within it."""
+    from firmware_sim.cia402 import Cia402Simulator
+
+    assert isinstance(sim, Cia402Simulator)
+
+    def deliver(aid: int, data: bytes) -> list[tuple[int, bytes]]:
+        sim.receive(Frame(aid, data))
+        return [(f.arbitration_id, f.data) for f in sim.take_immediate()]
+
+    def advance(seconds: float) -> list[tuple[int, bytes]]:
+        return [(f.arbitration_id, f.data) for f in sim.advance(sim.now_ns + round(seconds * NS_PER_S))]
+
+    return boot_virtual(cfg, deliver, advance, lambda: sim.now_ns)
+
+
 class VirtualLoop:
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, sim: Simulator | None = None) -> None:
+        """With ``actuators.protocol = "cia402"`` the simulated drives are booted first (``boot``), in virtual time."""
         self.cfg = cfg
-        self.sim = Simulator(cfg)
+        self.boot: BootReport | None = None
+        if cfg.actuators.protocol == "cia402":
+            from firmware_sim.cia402 import Cia402Simulator
+
+            self.sim = sim or Cia402Simulator(cfg)
+            self.boot = boot_simulated(cfg, self.sim)
+        else:
+            self.sim = sim or Simulator(cfg)
         self.driver = Driver(cfg, self.sim.codec)
         self.period_ns = round(NS_PER_S / cfg.control.rate_hz)
-        self.now_ns = 0
+        self.now_ns = self.sim.now_ns
 
     def tick(
         self,
