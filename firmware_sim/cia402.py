@@ -28,14 +28,13 @@ from firmware_sim.firmware import ActuatorFirmware
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import Config, data_path
 from tvc.protocol import cia402 as co
-from tvc.protocol.codec import Action, ErrorFlag, FaultMode, FirmwareState
+from tvc.protocol.codec import Action, Command, ErrorFlag, FaultMode, FirmwareState
 from tvc.units import NS_PER_S
 
 _RESET_DELAY_NS = 20_000_000  # reset communication → boot-up
 _TARGET_REACHED_MM = 0.2
 _FORMATS = {8: "<B", 16: "<H", 32: "<I"}
 _SIGNED = {8: "<b", 16: "<h", 32: "<i"}
-FOLLOWING_ERROR = "following_error"  # the fault mode a CiA 402 drive adds to FaultMode's
 
 
 class _Outbox(can.BusABC):
@@ -105,7 +104,7 @@ class Cia402Drive:
         self._power_on(now_ns, float(self.cfg.sim.boot_time_s))
 
     def _reset_communication(self, now_ns: int) -> None:
-        for index in [i for i in self.local.data_store if 0x1000 <= i < 0x2000]:
+        for index in [i for i in self.local.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:  # identity: fixed
             del self.local.data_store[index]
         self.nmt = None
         self.boot_at_ns = max(self.boot_at_ns or 0, now_ns + _RESET_DELAY_NS)
@@ -380,13 +379,19 @@ class Cia402Simulator(Simulator):
         self._immediate: list[Frame] = []
 
     def is_feedback(self, arbitration_id: int) -> bool:
-        return arbitration_id & 0x780 == co.TPDO1_BASE
+        """None here: a TPDO answers a SYNC, taken at the physics step of its arrival, and is never dropped."""
+        return False
 
     def inject(self, node: int, mode: FaultMode, value: float = 0.0) -> None:
         if mode == FaultMode.REBOOT:
             self.drive_of[node].reboot(self.now_ns)
             return
         super().inject(node, mode, value)
+
+    def delay_boot(self, node: int, seconds: float) -> None:
+        """This drive's power-on takes ``seconds`` from now (a drive that boots late)."""
+        d = self.drive_of[node]
+        d.boot_at_ns = self.now_ns + round(seconds * NS_PER_S)
 
     def inject_following_error(self, node: int) -> None:
         self.drive_of[node].faults.following_error = True
@@ -412,20 +417,31 @@ class Cia402Simulator(Simulator):
         if frame.is_extended_id:
             self.foreign_frames += 1
             return
+        aid = frame.arbitration_id
+        if 0 < aid < 0x80 and aid & 0x1F in (Command.SIM_LOAD, Command.SIM_FAULT):
+            super()._dispatch(frame)  # the DBC's out-of-band SimLoad and SimFault: no CANopen object uses these ids
+            return
         holding = self.plant.holding_forces_n()
         for d in self.drives:
             d.handle(frame.arbitration_id, frame.data, self.now_ns, float(holding[d.fw.leg]))
 
     def step(self) -> list[Frame]:
-        inbox, self.inbox = self.inbox, []
-        for frame in inbox:
-            self._dispatch(frame)
+        """As the DBC simulator's, but a frame waits for the physics step of its arrival (``timestamp_ns``): a
+        runner catching up after a stall applies each SYNC where it came, and its TPDO carries that step's time."""
+        now = self.now_ns
+        if self.inbox:
+            due = [f for f in self.inbox if f.timestamp_ns <= now]
+            if len(due) == len(self.inbox):
+                self.inbox = []
+            else:
+                self.inbox = [f for f in self.inbox if f.timestamp_ns > now]
+            for frame in due:
+                self._dispatch(frame)
         if self._profile is not None:
             self._apply_profile()
         dt_s = self.step_ns / NS_PER_S
         plant = self.plant
         velocities = plant.leg_velocities_list_mms()
-        now = self.now_ns
         plant.step([fw.command(now, velocities[fw.leg], dt_s) for fw in self.nodes])
         self.now_ns = now = now + self.step_ns
         legs_m, forces = plant._legs_m, plant._forces

@@ -16,15 +16,20 @@ from tvc.errors import ConfigError
 from tvc.io.log import EventLog
 from tvc.protocol.codec import FaultMode
 
+FOLLOWING_ERROR = "following_error"  # firmware_sim.cia402's own fault mode (not imported here: canopen is slow to import)
 
-def _fault(text: str) -> tuple[int, FaultMode, float]:
+
+def _fault(text: str) -> tuple[int, FaultMode | None, float]:
+    """NODE:MODE[:VALUE]; the mode None: following_error (CiA 402 drives only)."""
     parts = text.split(":")
+    if len(parts) == 2 and parts[1].lower() == FOLLOWING_ERROR and parts[0].isdigit():
+        return int(parts[0]), None, 0.0
     try:
         node = int(parts[0])
         mode = FaultMode[parts[1].upper()]
         value = float(parts[2]) if len(parts) > 2 else 0.0
     except (IndexError, KeyError, ValueError):
-        modes = ", ".join(m.name.lower() for m in FaultMode)
+        modes = ", ".join(m.name.lower() for m in FaultMode) + f" ({FOLLOWING_ERROR} with --protocol cia402)"
         raise argparse.ArgumentTypeError(f"{text!r}: expected NODE:MODE[:VALUE], MODE one of {modes}") from None
     if mode in (FaultMode.COULOMB_FRICTION, FaultMode.VISCOUS_FRICTION) and not (math.isfinite(value) and value >= 0.0):
         raise argparse.ArgumentTypeError(f"{text!r}: friction must be >= 0 (N or N·s/m)")
@@ -90,6 +95,12 @@ def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:
         help="inject a fault at start, e.g. 2:jam or 1:sensor_drift:0.5 (repeatable)",
     )
     add_input_arguments(p)
+    p.add_argument(
+        "--protocol",
+        default=None,
+        choices=("dbc", "cia402"),
+        help="dbc: the project's firmware; cia402: CANopen drives (config/tvc_drive.eds) (default: [actuators].protocol)",
+    )
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run until SIGTERM)")
     p.add_argument(
         "--offline",
@@ -104,7 +115,7 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     inputs = sim_inputs(args)
     log = EventLog("firmware_sim")
     try:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, overrides={"actuators": {"protocol": args.protocol}} if args.protocol else None)
     except ConfigError as exc:
         print(f"{prog}: configuration error: {exc}", file=sys.stderr)
         return 2
@@ -131,11 +142,27 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
         return 1
     import time
 
-    sim = Simulator(cfg, start_ns=time.monotonic_ns())
+    sim: Simulator
+    if cfg.actuators.protocol == "cia402":
+        from firmware_sim.cia402 import Cia402Simulator
+
+        sim = Cia402Simulator(cfg, start_ns=time.monotonic_ns())
+    else:
+        sim = Simulator(cfg, start_ns=time.monotonic_ns())
     for node, mode, value in args.fault:
         if node not in sim.by_node:
             print(f"{prog}: --fault names node {node}; the nodes are {sorted(sim.by_node)}", file=sys.stderr)
             return 2
+        if mode is None:
+            if cfg.actuators.protocol != "cia402":
+                print(f"{prog}: --fault {node}:{FOLLOWING_ERROR} needs --protocol cia402", file=sys.stderr)
+                return 2
+            from firmware_sim.cia402 import Cia402Simulator
+
+            assert isinstance(sim, Cia402Simulator)
+            sim.inject_following_error(node)
+            log.event("fault_injected", node=node, mode=FOLLOWING_ERROR, value=0.0)
+            continue
         sim.inject(node, mode, value)
         log.event("fault_injected", node=node, mode=mode.name, value=value)
     inputs.apply(sim)
@@ -144,7 +171,14 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     runner = SimRunner(sim, bus, log)
     signal.signal(signal.SIGTERM, lambda *_: runner._stop.set())
     signal.signal(signal.SIGINT, lambda *_: runner._stop.set())
-    log.event("started", interface=interface, channel=channel, nodes=list(sim.by_node), physics_rate_hz=cfg.sim.physics_rate_hz)
+    log.event(
+        "started",
+        interface=interface,
+        channel=channel,
+        nodes=list(sim.by_node),
+        physics_rate_hz=cfg.sim.physics_rate_hz,
+        protocol=cfg.actuators.protocol,
+    )
     try:
         runner.run(args.duration_s)
     finally:

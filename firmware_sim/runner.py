@@ -10,7 +10,7 @@ from firmware_sim.sim import Frame, Simulator
 from tvc.io.can_io import FrameIO
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker
-from tvc.protocol.codec import Command, FirmwareState, split_id
+from tvc.protocol.codec import FirmwareState
 
 _IDLE_WAKE_S = 0.005
 # A starved process catches its physics up in one go. Real firmware would have sent each feedback at its
@@ -49,7 +49,7 @@ class SimRunner(Worker):
                 break
             target_ns = sim_t0 + (now - t0)
             for frame in sim.advance(target_ns):
-                if frame.timestamp_ns < target_ns - _BACKLOG_NS and split_id(frame.arbitration_id)[1] == Command.FEEDBACK:
+                if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
                     self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
                     continue
                 self._send(frame)
@@ -61,7 +61,8 @@ class SimRunner(Worker):
             try:
                 while woke and (msg := self.io.recv_nowait()) is not None:
                     self.frames_in += 1
-                    sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, now))
+                    arrived_ns = sim_t0 + (now - t0)  # on the simulator's clock
+                    sim.receive(Frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame, arrived_ns))
             except (can.CanError, OSError) as exc:  # the interface went down (ENETDOWN): the firmware runs on
                 self.recv_errors += 1
                 self.log.limited("receive_failed", "receive_failed", error=str(exc))

@@ -14,6 +14,7 @@ from tvc.protocol.codec import (
     GROUP_NODE,
     Codec,
     CodecError,
+    Command,
     FaultMode,
     Feedback,
     SimFault,
@@ -58,6 +59,10 @@ class Simulator:
         self._profile_start_ns = 0
         for fw, L in zip(self.nodes, self.plant.legs_mm):
             fw.sense(start_ns, float(L), 0.0)
+
+    def is_feedback(self, arbitration_id: int) -> bool:
+        """A feedback frame (the runner drops those computed long ago, while it caught up after a stall)."""
+        return split_id(arbitration_id)[1] == Command.FEEDBACK
 
     def inject(self, node: int, mode: FaultMode, value: float = 0.0) -> None:
         """Fault injection from the host side (what a SimFault frame does, without the bus). The friction modes

@@ -74,7 +74,13 @@ def build(
 
         interface, channel = "virtual", f"tvc-sim-{uuid.uuid4().hex[:8]}"
         sim_bus = open_bus(interface, channel)
-        sim = Simulator(cfg, codec, start_ns=time.monotonic_ns())
+        sim: Simulator
+        if cfg.actuators.protocol == "cia402":
+            from firmware_sim.cia402 import Cia402Simulator
+
+            sim = Cia402Simulator(cfg, start_ns=time.monotonic_ns())
+        else:
+            sim = Simulator(cfg, codec, start_ns=time.monotonic_ns())
         if sim_inputs is not None and sim_inputs.text():
             sim_inputs.apply(sim)
             log.event("sim_inputs", options=sim_inputs.text())
@@ -84,6 +90,8 @@ def build(
     bus_interface, bus_channel = interface or cfg.can.interface, channel or cfg.can.channel
     if bus_interface == "udp_multicast":
         open_bus(bus_interface, bus_channel)  # refused at build time, not at the first reopen
+    if cfg.actuators.protocol == "cia402":
+        _boot_cia402(cfg, bus_interface, bus_channel, log, cleanups)
     actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
@@ -117,6 +125,31 @@ def build(
         player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
         cleanups.append(player.stop)
     return Built(service, cleanups, zenoh, foxglove, device, (bus_interface, bus_channel) if with_sim else None)
+
+
+def _boot_cia402(cfg: Config, interface: str, channel: str, log: EventLog, cleanups: list[Callable[[], None]]) -> None:
+    """The CiA 402 drives' boot, before the loop: a refusal stops the start (what was started is closed)."""
+    from tvc.io.cia402_boot import BootError, boot_on_bus
+
+    try:
+        report = boot_on_bus(cfg, interface, channel)
+    except BootError as exc:
+        log.event("cia402_boot_failed", level="error", node=exc.node, object=exc.what, error=str(exc))
+        for fn in reversed(cleanups):
+            fn()
+        raise
+    for n in report.nodes:
+        log.event(
+            "cia402_booted",
+            node=n.node,
+            vendor_id=f"0x{n.vendor_id:08X}",
+            product_code=f"0x{n.product_code:08X}",
+            revision=f"0x{n.revision:08X}",
+            serial=n.serial,
+            boot_up_s=round(n.boot_up_s, 3),
+            attempts=n.attempts,
+        )
+    log.event("cia402_boot_done", duration_s=round(report.duration_s, 3), mode=cfg.actuators.cia402.mode)
 
 
 def _telemetry(

@@ -243,6 +243,9 @@ def cmd_check_config(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
+_PROTOCOL_HELP = "the actuators' protocol: dbc (the project's own) or cia402 (CANopen drives) (default: [actuators].protocol)"
+
+
 def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from firmware_sim.cli import sim_inputs
     from tvc.io.records import to_json
@@ -257,6 +260,8 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
         overrides["mavlink"] = {"enabled": False}
     if args.foxglove is not None:
         overrides["telemetry"] = {"foxglove": args.foxglove}
+    if args.protocol is not None:
+        overrides["actuators"] = {"protocol": args.protocol}
     if overrides:
         cfg = load_config(args.config, overrides=overrides)
     built = build(
@@ -296,7 +301,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
     from tvc.tools.demo import run_demo
 
-    return run_demo(args.out, args.duration_s, args.config, as_json=args.json, foxglove=args.foxglove)
+    return run_demo(args.out, args.duration_s, args.config, as_json=args.json, foxglove=args.foxglove, protocol=args.protocol)
 
 
 def cmd_review(cfg: Config, args: argparse.Namespace) -> int:
@@ -471,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
         "default: [telemetry].foxglove)",
     )
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
+    p.add_argument("--protocol", default=None, choices=("dbc", "cia402"), help=_PROTOCOL_HELP)
     p.set_defaults(func=cmd_run)
 
     p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
@@ -482,6 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="HOST:PORT",
         help="also serve the live view at ws://HOST:PORT (Foxglove WebSocket protocol), e.g. 127.0.0.1:8765",
     )
+    p.add_argument("--protocol", default=None, choices=("dbc", "cia402"), help=_PROTOCOL_HELP)
     p.set_defaults(func=cmd_demo)
 
     p = add("estop", "e-stop a running service over Zenoh (latched), or clear it with --clear")

@@ -81,8 +81,14 @@ def native_vcan(channel: str = "vcan0") -> bool:
 
 
 def run_demo(
-    out: Path, duration_s: float | None = None, config: Path | None = None, as_json: bool = False, foxglove: str | None = None
+    out: Path,
+    duration_s: float | None = None,
+    config: Path | None = None,
+    as_json: bool = False,
+    foxglove: str | None = None,
+    protocol: str | None = None,
 ) -> int:
+    """``protocol``: the actuators' ("dbc", "cia402"; None: the configuration's)."""
     from tvc.io.recorder import read
     from tvc.tools.review import plots, render_text, summarize
 
@@ -116,6 +122,7 @@ def run_demo(
         },
         "mavlink": {"connection": f"udpin:127.0.0.1:{mav_port}", "state_dir": str(out / "state")},
         "control": {"load_monitor": True},
+        **({"actuators": {"protocol": protocol}} if protocol is not None else {}),
     }
     cfg = load_config(config, overrides=overrides)
     events = list(demo_load_events(flight, cfg))
@@ -132,7 +139,8 @@ def run_demo(
             override_file.write_text(_toml(overrides))
             procs.append(
                 subprocess.Popen(
-                    [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", "vcan0"], stderr=logs
+                    [*_SIM, "--protocol", cfg.actuators.protocol],
+                    stderr=logs,
                 )
             )
             procs.append(
@@ -220,6 +228,9 @@ def run_demo(
         paths = {k: str(v) for k, v in written.items()}
         print(json.dumps({"summary": summary, **paths, "log": str(out / "tvc.log")}, default=str))
     return 0
+
+
+_SIM = (sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", "vcan0")
 
 
 def _toml(d: dict) -> str:

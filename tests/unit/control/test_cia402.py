@@ -1,0 +1,249 @@
+"""The CiA 402 backend in virtual time: the boot (``tvc.io.cia402_boot``) against the simulated drives
+(``firmware_sim.cia402``), then ``Driver.step`` through ``Cia402Bus``: tracking, the power state machine, e-stop
+as quick stop, the faults and their recovery, PP mode. Deterministic: the same figures on every host."""
+
+from __future__ import annotations
+
+import itertools
+import unittest.mock
+
+import pytest
+
+from firmware_sim.cia402 import Cia402Simulator
+from tests.support.response import circle_tracking, duct_rig, step_response
+from tests.support.rig import Rig
+from tvc.config import load_config
+from tvc.control.cia402_bus import EmcyNote
+from tvc.control.status import FaultRaised, ServiceState
+from tvc.control.tick import Requests
+from tvc.faults import FaultKind
+from tvc.io.cia402_boot import BootError
+from tvc.protocol import cia402 as co
+from tvc.protocol.codec import FaultMode
+from tvc.tools.virtual_time import boot_simulated
+
+pytestmark = pytest.mark.parallel
+ANY = unittest.mock.ANY
+CIA = {"protocol": "cia402"}
+
+
+def rig(**overrides) -> Rig:
+    overrides.setdefault("actuators", {}).update(CIA)
+    return Rig(**overrides)
+
+
+def rpdos(out) -> dict[int, tuple[int, int]]:
+    """The step's RPDO1s by node: (controlword, target)."""
+    return {aid - co.RPDO1_BASE: co.decode_rpdo1(d) for aid, d in out.frames if aid & 0x780 == co.RPDO1_BASE}
+
+
+def faults(r: Rig) -> set[tuple[FaultKind, int | None]]:
+    return {(f.kind, f.leg) for f in r.core.faults}
+
+
+def test_the_boot_writes_the_mapping_the_limits_and_the_heartbeat_and_starts_every_drive():
+    r = rig()
+    cfg = r.cfg
+    c, lim = cfg.actuators.cia402, cfg.limits
+    report = r.loop.boot
+    assert report is not None and [n.node for n in report.nodes] == [1, 2, 3]
+    assert all(n.vendor_id == c.vendor_id and n.product_code == c.product_code and n.attempts == 1 for n in report.nodes)
+    assert report.duration_s < 0.5  # boot-up 0.2 s after power-on, then some 40 SDO exchanges each
+    for d in r.sim.drives:
+        assert d.nmt == co.NmtState.OPERATIONAL
+        assert d.get(co.OD_SOFTWARE_LIMIT, 1) == round((lim.stroke_min_mm - c.limit_margin_mm) * 1000)
+        assert d.get(co.OD_SOFTWARE_LIMIT, 2) == round((lim.stroke_max_mm + c.limit_margin_mm) * 1000)
+        assert d.get(co.OD_MODES) == co.Mode.CYCLIC_SYNC_POSITION
+        assert d.get(co.OD_QUICK_STOP_OPTION) == 6 and d.get(0x1017) == 100
+        assert d.get(co.OD_FOLLOWING_WINDOW) == 20_000 and d.get(co.OD_FOLLOWING_TIMEOUT) == 200
+        assert d._mapping(0x1600) == list(co.RPDO1_MAP) and d._mapping(0x1A00) == list(co.TPDO1_MAP)
+        assert d.get(0x1400, 1) == 0x200 + d.node and d.get(0x1800, 1) == 0x180 + d.node
+        assert d.get(0x1400, 2) == 1 and d.get(0x1800, 2) == 1
+
+
+def test_enable_walks_each_drive_through_shutdown_switch_on_and_enable_operation():
+    r = rig()
+    seen: dict[int, list[int]] = {1: [], 2: [], 3: []}
+    r.run(2.0, r.angle(0, 0), until=lambda o: r.state == ServiceState.ACTIVE)
+    for out in r.outputs:
+        assert out.frames[-1] == co.sync()  # the RPDOs, then the SYNC that applies them
+        for node, (cw, _) in rpdos(out).items():
+            if not seen[node] or seen[node][-1] != cw:
+                seen[node].append(cw)
+    assert r.state == ServiceState.ACTIVE
+    assert all(s == [0x00, 0x06, 0x07, 0x0F] for s in seen.values()), seen
+    assert all(d.state == co.State.OPERATION_ENABLED for d in r.sim.drives)
+
+
+def test_the_circle_and_steps_track_as_on_the_dbc_firmware(capsys):
+    """The same plant and motors as the DBC simulator: the figures of test_load_feedforward's goals (DBC, measured
+    the same day: circle 0.0089° RMS, 10° step overshoot 0.141°, -6,-14 0.103°)."""
+    rms, worst = circle_tracking(duct_rig(actuators=CIA).active())
+    s1 = step_response(rig().active(), 10.0, 0.0)
+    s2 = step_response(rig().active(), -6.0, -14.0)
+    with capsys.disabled():
+        print(
+            f"\n[report] CiA 402 CSP: 14° circle RMS {rms:.4f}° max {worst:.4f}°; steps overshoot / error from 0.25 s: "
+            f"10,0 {s1.overshoot_deg:.3f}/{s1.settle_error_deg:.3f}°, -6,-14 {s2.overshoot_deg:.3f}/{s2.settle_error_deg:.3f}°"
+        )
+    assert rms <= 0.011 and worst <= 0.02  # 0.0089°, 0.0163°
+    for s in (s1, s2):
+        assert s.overshoot_deg <= 0.3 and s.settle_error_deg <= 0.2
+
+
+def test_an_estop_sends_quick_stop_to_every_drive_in_the_same_tick_and_a_clear_enables_again():
+    r = rig().active()
+    r.run(0.3, r.angle(5, 0))
+    out = r.tick(r.angle(5, 0), Requests(estop=True))
+    assert r.state == ServiceState.ESTOP
+    assert {n: cw for n, (cw, _) in rpdos(out).items()} == {1: co.Cw.QUICK_STOP, 2: co.Cw.QUICK_STOP, 3: co.Cw.QUICK_STOP}
+    r.tick()  # the SYNC of the e-stop tick applies it at the drive's next physics step (1 ms)
+    assert all(d.state == co.State.QUICK_STOP_ACTIVE for d in r.sim.drives)
+    assert all(f is not None and f.state.name == "ESTOP" for f in r.bus.feedback)
+    held = [d.fw.reading_mm for d in r.sim.drives]
+    r.run(0.5, r.angle(5, 0))
+    assert all(abs(d.fw.reading_mm - h) < 0.05 for d, h in zip(r.sim.drives, held))  # braked
+    r.tick(r.angle(5, 0), Requests(clear=True))
+    r.run(2.0, r.angle(5, 0), until=lambda o: r.state == ServiceState.ACTIVE)
+    assert r.state == ServiceState.ACTIVE and all(d.state == co.State.OPERATION_ENABLED for d in r.sim.drives)
+
+
+def test_a_following_error_is_an_emcy_named_and_disables_then_the_fault_reset_recovers_it():
+    r = rig().active()
+    r.run(0.3, r.angle(5, 0))
+    r.sim.inject_following_error(2)
+    outs = r.run(0.1, r.angle(5, 0), until=lambda o: r.state == ServiceState.DISABLED)
+    assert r.state == ServiceState.DISABLED and len(outs) <= 3  # EMCY and TPDO after the drive's next step
+    assert (FaultKind.ACTUATOR_FAULT, 1) in faults(r)
+    notes = [n for o in outs for n in o.notes if isinstance(n, EmcyNote)]
+    assert [(n.leg, n.emcy.code, n.emcy.name) for n in notes] == [(1, 0x8611, "following error")]
+    assert "error register 0x21 (generic, device profile)" in notes[0].emcy.text
+    assert r.sim.drive_of[2].statusword() & co.Sw.FOLLOWING_ERROR
+    # the fault's action (disable: 0x00 to all) and the retry rule of docs/faults.md (CLEAR_FAULT at once, then
+    # every fault_retry_s, fault_retries times): here the fault reset 0x80 to the faulted drive, in the same tick
+    assert rpdos(outs[-1]) == {1: (0x00, ANY), 2: (co.Cw.FAULT_RESET, ANY), 3: (0x00, ANY)}
+    later = r.run(3.0, r.angle(5, 0), until=lambda o: r.state == ServiceState.ACTIVE)
+    assert not [n for o in later for n, (cw, _) in rpdos(o).items() if cw == co.Cw.FAULT_RESET]
+    assert r.state == ServiceState.ACTIVE and r.sim.drive_of[2].state == co.State.OPERATION_ENABLED
+    assert len(later) / r.cfg.control.rate_hz <= r.cfg.control.enable_timeout_s + 0.05  # ENABLE's repeat: 1 s
+
+
+def test_a_silent_drive_is_found_by_its_missing_tpdos_within_the_configured_syncs():
+    r = rig().active()
+    r.sim.inject(3, FaultMode.SILENT)
+    n = r.cfg.actuators.cia402.tpdo_missing_syncs
+    outs = r.run(1.0, r.angle(0, 0), until=lambda o: (FaultKind.SILENT, 2) in faults(r))
+    assert (FaultKind.SILENT, 2) in faults(r)
+    assert n <= len(outs) <= n + 2  # the missing TPDOs of n SYNCs (100 ms at 200 Hz); the feedback timeout: 100 ms
+    assert any("no TPDO for" in f.detail for f in r.core.faults)
+    assert r.state == ServiceState.HOLD
+
+
+def test_a_lost_heartbeat_is_silent_after_the_consumer_timeout():
+    r = rig().active()
+    r.sim.drive_of[1].put(0x1017, 0)  # the producer stops; TPDOs go on
+    outs = r.run(1.0, r.angle(0, 0), until=lambda o: (FaultKind.SILENT, 0) in faults(r))
+    assert (FaultKind.SILENT, 0) in faults(r)
+    lost_s = len(outs) / r.cfg.control.rate_hz
+    assert 0.25 <= lost_s <= 0.36  # the last heartbeat up to 100 ms before, then heartbeat_timeout_s (0.35 s)
+
+
+@pytest.mark.parametrize(
+    ("mode", "value", "kind", "within_s"),
+    [
+        (FaultMode.SENSOR_STUCK, 0.0, FaultKind.SENSOR_STUCK, 0.6),
+        (FaultMode.SENSOR_SPIKE, 20.0, FaultKind.SENSOR_JUMP, 0.6),
+    ],
+)
+def test_the_motor_and_sensor_faults_are_found_as_on_the_dbc_firmware(mode, value, kind, within_s):
+    r = rig().active()
+    r.run(0.3, r.angle(0, 0))
+    r.sim.inject(2, mode, value)
+    outs = r.run(
+        3.0, lambda t: r.angle(10 if int(t * 2) % 2 else -10, 0), until=lambda o: any(f.kind == kind for f in r.core.faults)
+    )
+    assert any(f.kind == kind and f.leg in (1, None) for f in r.core.faults), r.core.faults
+    assert len(outs) / r.cfg.control.rate_hz <= within_s
+
+
+def test_a_jammed_leg_is_held_by_leg_tracking_then_its_drive_faults_with_motor_blocked():
+    """As the fault matrix's "actuator 1 jammed" (DBC: leg_tracking first, then the firmware's jam, within 3 s)."""
+    r = rig().active()
+    r.run(0.5, r.angle(5, 5))
+    r.sim.inject(1, FaultMode.JAM)
+    outs = r.run(4.0, r.angle(0, 10), until=lambda o: r.state == ServiceState.DISABLED)
+    raised = [(k, e.kind) for k, o in enumerate(outs) for e in o.events if isinstance(e, FaultRaised)]
+    assert raised[0][1] == FaultKind.LEG_TRACKING and 0.5 <= raised[0][0] / 200 <= 0.8  # 0.65 s
+    assert raised[1][1] == FaultKind.ACTUATOR_FAULT and raised[1][0] / 200 <= 3.0  # 2.29 s
+    notes = [n.emcy for o in outs for n in o.notes if isinstance(n, EmcyNote)]
+    assert [(e.node, e.code, e.name) for e in notes] == [(1, 0x7121, "motor blocked")]
+    assert r.state == ServiceState.DISABLED
+
+
+def test_a_drive_that_resets_is_an_actuator_fault():
+    r = rig().active()
+    r.sim.inject(1, FaultMode.REBOOT)
+    r.run(1.0, r.angle(0, 0), until=lambda o: (FaultKind.ACTUATOR_FAULT, 0) in faults(r))
+    assert any("reset (boot-up seen)" in f.detail for f in r.core.faults if f.leg == 0)
+    assert r.state == ServiceState.DISABLED
+
+
+def test_profile_position_mode_acknowledges_each_set_point_and_tracks_a_step():
+    r = rig(actuators={"cia402": {"mode": "pp"}}).active()
+    assert all(d.get(co.OD_MODES) == co.Mode.PROFILE_POSITION for d in r.sim.drives)
+    outs = r.run(1.5, r.angle(8, 0))
+    bits = [rpdos(o)[1][0] & co.CW_NEW_SET_POINT for o in outs]
+    rises = sum(1 for a, b in itertools.pairwise(bits) if b and not a)
+    assert rises >= 20  # new set-points all along, each held until acknowledged (bit 12), then bit 4 cleared
+    e = outs[-1].status.estimate
+    assert e is not None and abs(e.alpha_deg - 8.0) < 0.3 and abs(e.beta_deg) < 0.3
+
+
+def _sim(**overrides) -> tuple[Cia402Simulator, object]:
+    overrides.setdefault("actuators", {}).update(CIA)
+    cfg = load_config(overrides=overrides)
+    return Cia402Simulator(cfg), cfg
+
+
+def test_a_drive_that_refuses_an_sdo_stops_the_boot_naming_the_node_the_object_and_the_abort_code():
+    sim, cfg = _sim()
+    sim.drive_of[2].faults.refuse[(co.OD_SOFTWARE_LIMIT, 2)] = 0x06090030
+    with pytest.raises(BootError) as exc:
+        boot_simulated(cfg, sim)
+    assert exc.value.node == 2 and exc.value.what == "0x607D:02"
+    assert "refused, SDO abort 0x06090030" in str(exc.value) and "CiA 402 node 2" in str(exc.value)
+
+
+def test_a_drive_that_boots_late_is_reset_again_and_booted_within_the_retries():
+    sim, cfg = _sim()
+    sim.delay_boot(3, 1.5)  # boot_timeout_s 1 s: the first attempt misses it
+    report = boot_simulated(cfg, sim)
+    assert [n.attempts for n in report.nodes] == [1, 1, 2]
+    assert 1.5 <= report.nodes[2].boot_up_s <= 1.55 and report.nodes[0].boot_up_s <= 0.25
+
+
+def test_a_drive_that_never_boots_is_a_boot_error_after_every_retry():
+    sim, cfg = _sim(actuators={"cia402": {"boot_retries": 1, "boot_timeout_s": 0.5}})
+    sim.inject(1, FaultMode.SILENT)
+    with pytest.raises(BootError) as exc:
+        boot_simulated(cfg, sim)
+    assert exc.value.node == 1 and exc.value.what == "boot-up" and "2 attempts" in str(exc.value)
+    assert sim.now_ns >= 1.0e9  # both attempts waited their timeout
+
+
+def test_a_drive_with_another_identity_is_refused():
+    sim, cfg = _sim()
+    sim.drive_of[1].put(0x1018, 0x0000ABCD, 1)
+    with pytest.raises(BootError) as exc:
+        boot_simulated(cfg, sim)
+    assert exc.value.node == 1 and exc.value.what == "0x1018:01"
+    assert "vendor id 0x0000ABCD, configured 0x00000C1A" in str(exc.value)
+
+
+def test_emcy_codes_and_registers_are_named():
+    e = co.decode_emcy(2, co.emcy(2, 0x8611, 0x21)[1])
+    assert e.text == "EMCY 0x8611 following error, error register 0x21 (generic, device profile)"
+    assert co.emcy_name(0x2311) == "current (0x2311)" and co.emcy_name(0xFF42) == "device specific"
+    assert co.emcy_name(0x8130) == "life guard or heartbeat error"
+    with pytest.raises(ValueError, match="EMCY of 7 bytes"):
+        co.decode_emcy(2, b"\0" * 7)
