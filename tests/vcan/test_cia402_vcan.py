@@ -1,0 +1,130 @@
+"""`tvc run --protocol cia402` against `tvc sim --protocol cia402`, separate processes on vcan, the bus recorded by
+candump and decoded by tests/support/canopen_decode.py (not python canopen): the boot's NMT and SDO sequence,
+CSP's SYNC at 200 Hz, the controlword walk 0x06/0x07/0x0F, the targets inside the software limits written at
+boot, and quick stop on e-stop (SIGUSR1)."""
+
+import itertools
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import time
+
+import pytest
+
+from tests.support import canopen_decode as cd
+from tests.support.processes import start_tvc as start
+from tests.support.processes import wait_for_line
+from tvc.config import load_config
+
+pytestmark = pytest.mark.vcan
+FLY_S = 4.0
+NODES = (1, 2, 3)
+RUN = ("run", "--protocol", "cia402", "--interface", "socketcan", "--script", "circle", "--no-mavlink")
+
+
+def tail(path, lines=40):
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def signed32(v: int) -> int:
+    return v - (1 << 32) if v & 0x80000000 else v
+
+
+def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
+    cfg = load_config()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(90)
+    log = tmp_path / "candump.log"
+    with log.open("w") as f:
+        dump = subprocess.Popen(["candump", "-L", vcan], stdout=f)
+    sim = start(["sim", "--protocol", "cia402", "--interface", "socketcan", "--channel", vcan], tmp_path / "sim.log")
+    run = None
+    notes: list[str] = []
+    try:
+        wait_for_line(tmp_path / "sim.log", '"started"')
+        run = start(
+            [*RUN, "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
+            tmp_path / "run.log",
+            env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")},
+        )
+        while not any("READY=1" in n for n in notes):
+            notes.append(sock.recv(1000).decode())
+        time.sleep(FLY_S)
+        estop_s = time.time()
+        run.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        run.send_signal(signal.SIGTERM)
+        rc = run.wait(cfg.control.stop_timeout_s + 15)
+        assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
+        time.sleep(0.3)
+    finally:
+        for p in (run, sim, dump):
+            if p is not None and p.poll() is None:
+                p.terminate()
+            if p is not None:
+                p.wait(10)
+        sock.close()
+    frames = cd.read_log(log.read_text())
+    # the boot: NMT reset communication to all, SDO writes, then NMT start to each node; no SDO refused
+    commands = cd.nmt(frames)
+    assert commands[0][1:] == (0x82, 0), commands[:5]
+    starts = {node: t for t, cmd, node in commands if cmd == 0x01}
+    assert set(starts) == set(NODES), commands
+    writes = cd.sdo_writes(frames)
+    assert writes and all(commands[0][0] <= w.t_s <= starts[w.node] for w in writes)
+    assert not cd.sdo_aborts(frames)
+    c, lim = cfg.actuators.cia402, cfg.limits
+    limits = {}
+    for node in NODES:
+        w = {(x.index, x.sub): x.value for x in writes if x.node == node}
+        assert w[(0x6060, 0)] == 8  # CSP
+        assert w[(0x1017, 0)] == c.heartbeat_producer_ms and w[(0x605A, 0)] == c.quick_stop_option_code
+        assert w[(0x1A00, 0)] == 3 and w[(0x1A00, 1)] == 0x60410010 and w[(0x1A00, 2)] == 0x60640020
+        assert w[(0x1600, 0)] == 2 and w[(0x1600, 1)] == 0x60400010 and w[(0x1600, 2)] == 0x607A0020
+        limits[node] = (signed32(w[(0x607D, 1)]), signed32(w[(0x607D, 2)]))
+        assert limits[node] == (round((lim.stroke_min_mm - 1.0) * 1000), round((lim.stroke_max_mm + 1.0) * 1000))
+    # the controlword walk, the targets, quick stop
+    for node in NODES:
+        pdos = cd.rpdo1(frames, node)
+        walk = cd.changes([cw for _, cw, _ in pdos])
+        assert walk[:4] == [0x00, 0x06, 0x07, 0x0F], walk
+        enabled = [target for _, cw, target in pdos if cw == 0x0F]
+        assert len(enabled) > 100
+        assert all(limits[node][0] <= t <= limits[node][1] for t in enabled)
+        qs = [t for t, cw, _ in pdos if cw == 0x02]
+        assert qs and qs[0] >= estop_s - 0.05 and qs[0] - estop_s <= 0.5, (qs[:1], estop_s)
+        states = [(t, cd.power_state(sw)) for t, sw, _ in cd.tpdo1(frames, node)]
+        assert any(s == "operation enabled" for _, s in states)
+        assert any(s == "quick stop active" and t > qs[0] for t, s in states)
+    # the first quick stop reaches all three drives before the same SYNC (one tick)
+    sync_t = cd.syncs(frames)
+    first_qs = {node: next(t for t, cw, _ in cd.rpdo1(frames, node) if cw == 0x02) for node in NODES}
+    lo, hi = min(first_qs.values()), max(first_qs.values())
+    assert not [s for s in sync_t if lo < s < hi] and any(s >= hi for s in sync_t), (first_qs, sync_t[-5:])
+    # CSP at 200 Hz: the SYNC period while flying
+    flying = [t for t in sync_t if starts[3] + 1.0 <= t <= estop_s]
+    periods_ms = [1e3 * (b - a) for a, b in itertools.pairwise(flying)]
+    median_ms = statistics.median(periods_ms)
+    with capsys.disabled():
+        print(
+            f"\n[report] CiA 402 over vcan: {len(writes)} SDO writes, SYNC median {median_ms:.2f} ms "
+            f"(p95 {sorted(periods_ms)[int(0.95 * len(periods_ms))]:.2f} ms) over {len(flying)} SYNCs, quick stop "
+            f"{1e3 * (min(first_qs.values()) - estop_s):.0f} ms after SIGUSR1"
+        )
+    # one tick: an RPDO to each drive, then the SYNC (every cycle of the flight). The rate itself is the
+    # benchmark's: a starved guest stretches the period (medians of 5.4 and 14.4 ms measured on a busy host)
+    cycles, bad, seen = 0, 0, set()
+    for f in frames:
+        if f.t_s <= starts[3] or f.t_s > estop_s:
+            continue
+        if 0x201 <= f.can_id <= 0x203:
+            seen.add(f.can_id - 0x200)
+        elif f.can_id == 0x080:
+            cycles += 1
+            bad += seen != set(NODES)
+            seen = set()
+    assert cycles > 100 and bad <= 1, (cycles, bad)  # the first cycle may have begun before the NMT start
+    assert len(flying) > 100
