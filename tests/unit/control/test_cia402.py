@@ -7,16 +7,18 @@ from __future__ import annotations
 import itertools
 import unittest.mock
 
+import numpy as np
 import pytest
 
 from firmware_sim.cia402 import Cia402Simulator
-from tests.support.response import circle_tracking, duct_rig, step_response
+from tests.support.response import DEMO_STEPS_DEG, FINAL_NEUTRAL_DEG
 from tests.support.rig import Rig
+from tests.unit.control.test_demo_flight import faults_of, fly_demo, steps_of
 from tvc.config import load_config
 from tvc.control.cia402_bus import EmcyNote
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.control.tick import Requests
-from tvc.faults import FaultKind
+from tvc.faults import FaultAction, FaultKind
 from tvc.io.cia402_boot import BootError
 from tvc.protocol import cia402 as co
 from tvc.protocol.codec import FaultMode
@@ -75,20 +77,37 @@ def test_enable_walks_each_drive_through_shutdown_switch_on_and_enable_operation
     assert all(d.state == co.State.OPERATION_ENABLED for d in r.sim.drives)
 
 
-def test_the_circle_and_steps_track_as_on_the_dbc_firmware(capsys):
-    """The same plant and motors as the DBC simulator: the figures of test_load_feedforward's goals (DBC, measured
-    the same day: circle 0.0089° RMS, 10° step overshoot 0.141°, -6,-14 0.103°)."""
-    rms, worst = circle_tracking(duct_rig(actuators=CIA).active())
-    s1 = step_response(rig().active(), 10.0, 0.0)
-    s2 = step_response(rig().active(), -6.0, -14.0)
+def test_the_16_s_demo_flies_as_on_the_dbc_firmware(capsys):
+    """test_demo_flight's 16 s demo (50 Hz stream, propeller slowing, the rope, the load monitor) on the drives. The
+    same plant and motors: the DBC figures, measured the same day: RMS α 0.1040°, β 0.1928°; the rope found at
+    14.95 s; thrust 199.9 then 120.0 N; steps' overshoot 0.311 0.155 0.086 0.174 0.224°."""
+    f = fly_demo(16.0, control={"load_monitor": True}, actuators=CIA)
+    err = np.array(
+        [
+            [o.status.estimate.alpha_deg - o.status.limited.alpha_deg, o.status.estimate.beta_deg - o.status.limited.beta_deg]
+            for o in f.outs
+        ]
+    )
+    rms = np.sqrt(np.mean(err**2, axis=0))
+    faults = faults_of(f)
+    steps = steps_of(f)
+    thrust = [((r.estimate_ns - f.t0_ns) / 1e9, r.thrust_n) for r in f.rig.loads]
+    before = np.median([v for t, v in thrust if f.slow_s - 2.0 < t < f.slow_s])
+    after = np.median([v for t, v in thrust if f.slow_s + 2.0 < t])
     with capsys.disabled():
         print(
-            f"\n[report] CiA 402 CSP: 14° circle RMS {rms:.4f}° max {worst:.4f}°; steps overshoot / error from 0.25 s: "
-            f"10,0 {s1.overshoot_deg:.3f}/{s1.settle_error_deg:.3f}°, -6,-14 {s2.overshoot_deg:.3f}/{s2.settle_error_deg:.3f}°"
+            f"\n[report] CiA 402 demo 16 s: RMS α {rms[0]:.4f}°, β {rms[1]:.4f}°; "
+            + ", ".join(f"{t:.2f} s {e.kind.value}" for t, e in faults)
+            + f"; thrust {before:.1f} then {after:.1f} N; overshoot "
+            + " ".join(f"{s.overshoot_deg:.3f}" for s in steps)
         )
-    assert rms <= 0.011 and worst <= 0.02  # 0.0089°, 0.0163°
-    for s in (s1, s2):
-        assert s.overshoot_deg <= 0.3 and s.settle_error_deg <= 0.2
+    assert abs(rms[0] - 0.1040) < 0.005 and abs(rms[1] - 0.1928) < 0.005  # 0.1041°, 0.1929°
+    assert [(e.kind, e.action) for _, e in faults] == [(FaultKind.DUCT_FOULING, FaultAction.REPORT)]
+    assert 0.0 < faults[0][0] - f.rope_s < 1.0
+    assert all(o.status.state == ServiceState.ACTIVE for o in f.outs)
+    assert [s.final_deg for s in steps] == [pytest.approx(d, abs=1e-6) for d in [*DEMO_STEPS_DEG, FINAL_NEUTRAL_DEG]]
+    assert steps[0].overshoot_deg <= 0.4 and all(s.overshoot_deg <= 0.3 for s in steps[1:])  # 0.311, 0.156 ... 0.222
+    assert before == pytest.approx(200.0, abs=5.0) and after == pytest.approx(120.0, abs=5.0)
 
 
 def test_an_estop_sends_quick_stop_to_every_drive_in_the_same_tick_and_a_clear_enables_again():
