@@ -119,6 +119,9 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     except ConfigError as exc:
         print(f"{prog}: configuration error: {exc}", file=sys.stderr)
         return 2
+    if cfg.actuators.protocol != "cia402" and any(mode is None for _, mode, _ in args.fault):
+        print(f"{prog}: --fault NODE:{FOLLOWING_ERROR} needs --protocol cia402", file=sys.stderr)
+        return 2
     if args.offline:
         from firmware_sim.offline import run_offline
 
@@ -154,9 +157,6 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
             print(f"{prog}: --fault names node {node}; the nodes are {sorted(sim.by_node)}", file=sys.stderr)
             return 2
         if mode is None:
-            if cfg.actuators.protocol != "cia402":
-                print(f"{prog}: --fault {node}:{FOLLOWING_ERROR} needs --protocol cia402", file=sys.stderr)
-                return 2
             from firmware_sim.cia402 import Cia402Simulator
 
             assert isinstance(sim, Cia402Simulator)

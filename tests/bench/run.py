@@ -23,6 +23,7 @@ import os
 import platform
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import threading
@@ -210,14 +211,16 @@ def simulator(quick: bool) -> dict:
 FRAME_BITS = {n: 47 + 8 * n + (34 + 8 * n - 1) // 4 for n in range(9)}  # classical CAN, 11-bit id, worst-case stuffing
 
 
-def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool, warm_s: float) -> dict:
-    """The driver's loop in this process on socketcan, `tvc sim` in its own, candump in a third counting the bus."""
+def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool, warm_s: float, protocol: str = "dbc") -> dict:
+    """The driver's loop in this process on socketcan, `tvc sim` in its own, candump in a third counting the bus;
+    ``protocol`` "cia402": the drives booted over SDO first (in ``build``), then CSP with the SYNC at the rate."""
     from tvc.config import load_config
     from tvc.io.log import EventLog
     from tvc.service.app import build
 
     sim = subprocess.Popen(
-        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel], stderr=subprocess.DEVNULL
+        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel, "--protocol", protocol],
+        stderr=subprocess.DEVNULL,
     )
     time.sleep(warm_s)
     tmp = Path(f"/tmp/tvc-bench-{os.getpid()}")
@@ -226,6 +229,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
             "control": {"rate_hz": rate_hz},
             "mavlink": {"enabled": False},
             "telemetry": {"record": telemetry, "zenoh_enabled": telemetry, "record_dir": str(tmp)},
+            "actuators": {"protocol": protocol},
         }
     )
     built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
@@ -261,6 +265,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     bits = sum(FRAME_BITS[n] * c for n, c in counts.items()) / seconds
     s = sorted(err)
     return {
+        "protocol": protocol,
         "rate_hz": rate_hz,
         "telemetry": telemetry,
         "seconds": seconds,
@@ -274,7 +279,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     }
 
 
-def latency(channel: str, seconds: float) -> dict:
+def latency(channel: str, seconds: float, protocol: str = "dbc") -> dict:
     """MAVLink setpoint sent → first GroupTarget on the bus that moves towards it (both stamped by time.time).
 
     The limiter is opened wide for this run (1000°/s, 100000°/s²) so that the first tick that has the new
@@ -300,8 +305,10 @@ def latency(channel: str, seconds: float) -> dict:
     cfg = load_config(wide)
     codec, kin, mount = Codec.from_file(), Kinematics(cfg.geometry), GimbalMap(cfg.mavlink.mount_rpy_deg)
     home = kin.legs(0.0, 0.0)
+    cia = protocol == "cia402"
     sim = subprocess.Popen(
-        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel], stderr=subprocess.DEVNULL
+        [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel, "--protocol", protocol],
+        stderr=subprocess.DEVNULL,
     )
     run = subprocess.Popen(
         [
@@ -317,12 +324,33 @@ def latency(channel: str, seconds: float) -> dict:
             str(wide),
             "--mavlink",
             f"udpin:127.0.0.1:{port}",
+            "--protocol",
+            protocol,
         ],
         stderr=subprocess.DEVNULL,
         cwd="/tmp",
     )
     ap = mavlink2_connection(f"udpout:127.0.0.1:{port}", 1, 1)
-    bus = can.Bus(interface="socketcan", channel=channel, can_filters=[{"can_id": 0x003, "can_mask": 0x7FF}])
+    # the DBC's GroupTarget (0x003), or CiA 402's RPDO1 of the three drives (0x201-0x203: controlword, target)
+    watched = {"can_id": 0x200, "can_mask": 0x7FC} if cia else {"can_id": 0x003, "can_mask": 0x7FF}
+    bus = can.Bus(interface="socketcan", channel=channel, can_filters=[watched])
+    scale = cfg.actuators.cia402
+
+    def lengths(m: can.Message, last: list[float]) -> list[float] | None:
+        """The targets a frame carries (CiA 402: one leg's, the others' kept from earlier frames)."""
+        if not cia:
+            msg = codec.decode(m.arbitration_id, bytes(m.data))
+            return list(msg.lengths_mm) if isinstance(msg, GroupTarget) else None
+        leg = m.arbitration_id - 0x201
+        if not 0 <= leg <= 2 or len(m.data) != 6:
+            return None
+        cw, target = struct.unpack("<Hi", bytes(m.data))
+        if cw & 0x0F != 0x0F:
+            return None
+        out = list(last)
+        out[leg] = scale.offset_mm[leg] + scale.direction[leg] * target / scale.increments_per_mm[leg]
+        return out
+
     nan = math.nan
     samples, missed = [], 0
     try:
@@ -339,11 +367,13 @@ def latency(channel: str, seconds: float) -> dict:
                 time.sleep(0.025)
             while bus.recv(timeout=0.0) is not None:
                 pass
-            ref = bus.recv(timeout=0.1)
-            if ref is None:
+            ref_mm: list[float] | None = list(home)
+            for _ in range(3 if cia else 1):  # one RPDO per drive
+                ref = bus.recv(timeout=0.1)
+                ref_mm = None if ref is None or ref_mm is None else lengths(ref, ref_mm)
+            if ref_mm is None:
                 missed += 1
                 continue
-            ref_mm = codec.decode(ref.arbitration_id, bytes(ref.data)).lengths_mm
             k += 1
             pitch = math.radians(5.0 if k % 2 else -5.0)
             towards = [b - a for a, b in zip(home, kin.legs(*mount.tilt_for(pitch, 0.0)))]
@@ -355,10 +385,10 @@ def latency(channel: str, seconds: float) -> dict:
                 if m is None:
                     missed += 1
                     break
-                msg = codec.decode(m.arbitration_id, bytes(m.data))
-                if not isinstance(msg, GroupTarget) or m.timestamp < sent:
+                now_mm = lengths(m, ref_mm)
+                if now_mm is None or m.timestamp < sent:
                     continue
-                moved = [b - a for a, b in zip(ref_mm, msg.lengths_mm)]
+                moved = [b - a for a, b in zip(ref_mm, now_mm)]
                 if max(abs(x) for x in moved) > 0.05 and sum(x * t for x, t in zip(moved, towards)) > 0:
                     samples.append(int((m.timestamp - sent) * 1e9))
                     break
@@ -374,6 +404,7 @@ def latency(channel: str, seconds: float) -> dict:
         "samples": len(samples),
         "missed": missed,
         "rate_hz": cfg.control.rate_hz,
+        "protocol": protocol,
         "conditions": "pymavlink sender and python-can listener in one process, time.time() on both ends; "
         "the first GroupTarget whose lengths move more than 0.05 mm towards the new setpoint; "
         "limiter opened wide (1000 deg/s, 100000 deg/s2)",
@@ -468,6 +499,15 @@ def vcan_part(channel: str, quick: bool) -> dict:
     return out
 
 
+def cia402_part(channel: str, quick: bool) -> dict:
+    """The CiA 402 loop beside the DBC one at 200 and 500 Hz (bus load, late ticks, period error), and the
+    setpoint → bus latency of both (CiA 402: the first RPDO target that moves towards the new setpoint)."""
+    secs, warm = (3.0, 2.5) if quick else (30.0, 3.0)
+    loops = [loop_over_vcan(channel, r, secs, False, warm, p) for r in (200.0, 500.0) for p in ("dbc", "cia402")]
+    lat = {p: latency(channel, 3.0 if quick else 15.0, p) for p in ("dbc", "cia402")}
+    return {"loops": loops, "latency": lat}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="shorter runs (about a minute)")
@@ -477,6 +517,7 @@ def main() -> int:
     ap.add_argument("--kernels", action="store_true", help="only the kernels' section (IK, FK, the tick)")
     ap.add_argument("--service", action="store_true", help="only the in-process service's section (late ticks, rates)")
     ap.add_argument("--service-cpu", action="store_true", help="only the running service's CPU per thread")
+    ap.add_argument("--cia402", action="store_true", help="only the CiA 402 loop beside the DBC one, over vcan")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
@@ -501,7 +542,8 @@ def main() -> int:
     from tests.support import vcan_harness
 
     if args.vcan_only:  # inside the guest
-        print(json.dumps(vcan_part(os.environ[vcan_harness.CHANNEL_ENV], args.quick)))
+        part = cia402_part if args.cia402 else vcan_part
+        print(json.dumps(part(os.environ[vcan_harness.CHANNEL_ENV], args.quick)))
         return 0
     result = {
         "date": time.strftime("%Y-%m-%d"),
@@ -510,14 +552,15 @@ def main() -> int:
         "cpus": os.cpu_count(),
         "quick": args.quick,
     }
-    result["kernels"] = kernels(args.quick)
-    result["simulator"] = simulator(args.quick)
-    result["service"] = service(3.0 if args.quick else 10.0)
-    result["service_cpu"] = service_cpu(ROOT, cpu_s)
+    if not args.cia402:
+        result["kernels"] = kernels(args.quick)
+        result["simulator"] = simulator(args.quick)
+        result["service"] = service(3.0 if args.quick else 10.0)
+        result["service_cpu"] = service_cpu(ROOT, cpu_s)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description
     if route.kind == "native":
-        result["vcan"] = vcan_part(route.channel, args.quick)  # type: ignore[arg-type]
+        result["vcan"] = (cia402_part if args.cia402 else vcan_part)(route.channel, args.quick)  # type: ignore[arg-type]
     elif route.kind == "guest":
         venv_bin = Path(sys.executable).parent
         env = {
@@ -527,6 +570,7 @@ def main() -> int:
             vcan_harness.ROUTE_ENV: route.description,
         }
         cmd = [sys.executable, "-m", "tests.bench.run", "--vcan-only"] + (["--quick"] if args.quick else [])
+        cmd += ["--cia402"] if args.cia402 else []
         res = vcan_harness.run_in_guest(route.uml, cmd, ROOT, env, 1800)  # type: ignore[arg-type]
         line = next((ln for ln in reversed(res.output.splitlines()) if ln.startswith("{")), None)
         result["vcan"] = json.loads(line) if line else {"error": res.output[-2000:]}
