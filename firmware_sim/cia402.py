@@ -28,7 +28,7 @@ from firmware_sim.firmware import ActuatorFirmware
 from firmware_sim.sim import Frame, Simulator
 from tvc.config import Config, data_path
 from tvc.protocol import cia402 as co
-from tvc.protocol.codec import Action, Command, ErrorFlag, FaultMode, FirmwareState
+from tvc.protocol.codec import Action, Command, ErrorFlag, FaultMode, FirmwareState, ParamId
 from tvc.units import NS_PER_S
 
 _RESET_DELAY_NS = 20_000_000  # reset communication → boot-up
@@ -97,6 +97,7 @@ class Cia402Drive:
         self.pp_ack = False
         self.at_limit = False
         self.fe = False
+        self.holding = False
         self.out: list[tuple[int, bytes]] = []
 
     def reboot(self, now_ns: int) -> None:
@@ -182,6 +183,8 @@ class Cia402Drive:
             self.boot_at_ns = now_ns + _RESET_DELAY_NS
         elif command == co.Nmt.START:
             self.nmt = co.NmtState.OPERATIONAL
+            deadline_ms = self.get(0x1400, 5)  # the RPDO's event timer: the motor's command watchdog
+            self.fw.params[ParamId.WATCHDOG_TIMEOUT_MS] = float(deadline_ms or self.cfg.sim.watchdog_timeout_ms)
         elif command == co.Nmt.STOP:
             self.nmt = co.NmtState.STOPPED
         elif command == co.Nmt.PRE_OPERATIONAL:
@@ -284,6 +287,10 @@ class Cia402Drive:
             return [] if fw.faults.silent else out
         if self.state == co.State.OPERATION_ENABLED:
             self._check(now_ns, dt_s)
+        holding = fw.state == FirmwareState.HOLDING
+        if holding and not self.holding:
+            self._emcy(0x8250, 0x11, fault=False)  # RPDO timeout: the motor holds where it is until the next target
+        self.holding = holding
         if fw.state == FirmwareState.FAULT and self.state not in (co.State.FAULT, co.State.FAULT_REACTION):
             code = 0x7305 if fw.errors & ErrorFlag.SENSOR_FAULT else 0x7121
             self._enter_fault(code, 0x81)  # generic, manufacturer

@@ -568,6 +568,7 @@ def main() -> int:
             "HOME": os.environ.get("HOME", "/root"),
             vcan_harness.CHANNEL_ENV: "vcan0",
             vcan_harness.ROUTE_ENV: route.description,
+            **({"PYTHONPATH": os.environ["PYTHONPATH"]} if "PYTHONPATH" in os.environ else {}),  # as the vcan tests
         }
         cmd = [sys.executable, "-m", "tests.bench.run", "--vcan-only"] + (["--quick"] if args.quick else [])
         cmd += ["--cia402"] if args.cia402 else []

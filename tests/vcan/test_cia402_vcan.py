@@ -4,6 +4,7 @@ CSP's SYNC at 200 Hz, the controlword walk 0x06/0x07/0x0F, the targets inside th
 boot, and quick stop on e-stop (SIGUSR1)."""
 
 import itertools
+import json
 import os
 import signal
 import socket
@@ -21,11 +22,16 @@ from tvc.config import load_config
 pytestmark = pytest.mark.vcan
 FLY_S = 4.0
 NODES = (1, 2, 3)
+ENOUGH = 200  # targets to each drive in operation enabled before the e-stop
 RUN = ("run", "--protocol", "cia402", "--interface", "socketcan", "--script", "circle", "--no-mavlink")
 
 
 def tail(path, lines=40):
     return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+
+
+def enabled_targets(log, node: int) -> int:
+    return sum(1 for _, cw, _ in cd.rpdo1(cd.read_log(log.read_text()), node) if cw == 0x0F)
 
 
 def signed32(v: int) -> int:
@@ -45,14 +51,24 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
     notes: list[str] = []
     try:
         wait_for_line(tmp_path / "sim.log", '"started"')
+        # the RPDO's deadline (0x1400:05 from control.actuator_watchdog_ms, as test_run_vcan sets the DBC firmware's
+        # watchdog): the circle runs along the reach's edge, and a stall of a starved guest's loop would otherwise
+        # let a drive run to the last target, which the load feedforward leads by its offsets, past the stroke
+        conf = tmp_path / "tvc.toml"
+        conf.write_text("[control]\nactuator_watchdog_ms = 25\n")
         run = start(
-            [*RUN, "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
+            [*RUN, "--config", str(conf), "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
             tmp_path / "run.log",
             env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")},
         )
         while not any("READY=1" in n for n in notes):
             notes.append(sock.recv(1000).decode())
+        # fly until every drive has had ENOUGH targets in operation enabled (a starved guest's loop runs slow:
+        # wait for the event, not a window), at least FLY_S
+        t_end = time.monotonic() + 90.0
         time.sleep(FLY_S)
+        while time.monotonic() < t_end and min(enabled_targets(log, n) for n in NODES) < ENOUGH:
+            time.sleep(0.5)
         estop_s = time.time()
         run.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
@@ -82,6 +98,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         w = {(x.index, x.sub): x.value for x in writes if x.node == node}
         assert w[(0x6060, 0)] == 8  # CSP
         assert w[(0x1017, 0)] == c.heartbeat_producer_ms and w[(0x605A, 0)] == c.quick_stop_option_code
+        assert w[(0x1400, 5)] == 25
         assert w[(0x1A00, 0)] == 3 and w[(0x1A00, 1)] == 0x60410010 and w[(0x1A00, 2)] == 0x60640020
         assert w[(0x1600, 0)] == 2 and w[(0x1600, 1)] == 0x60400010 and w[(0x1600, 2)] == 0x607A0020
         limits[node] = (signed32(w[(0x607D, 1)]), signed32(w[(0x607D, 2)]))
@@ -92,7 +109,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         walk = cd.changes([cw for _, cw, _ in pdos])
         assert walk[:4] == [0x00, 0x06, 0x07, 0x0F], walk
         enabled = [target for _, cw, target in pdos if cw == 0x0F]
-        assert len(enabled) > 100
+        assert len(enabled) >= ENOUGH
         assert all(limits[node][0] <= t <= limits[node][1] for t in enabled)
         qs = [t for t, cw, _ in pdos if cw == 0x02]
         assert qs and qs[0] >= estop_s - 0.05 and qs[0] - estop_s <= 0.5, (qs[:1], estop_s)
@@ -116,15 +133,100 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         )
     # one tick: an RPDO to each drive, then the SYNC (every cycle of the flight). The rate itself is the
     # benchmark's: a starved guest stretches the period (medians of 5.4 and 14.4 ms measured on a busy host)
-    cycles, bad, seen = 0, 0, set()
+    # (a frame a full queue refused, ENOBUFS, is dropped and counted by the adapter, or candump's socket may overrun
+    # in a starved guest: at most 1 % of the cycles may miss an RPDO, or, a SYNC lost, carry two to a drive)
+    cycles, incomplete, doubled, seen = 0, 0, 0, []
     for f in frames:
         if f.t_s <= starts[3] or f.t_s > estop_s:
             continue
         if 0x201 <= f.can_id <= 0x203:
-            seen.add(f.can_id - 0x200)
+            seen.append(f.can_id - 0x200)
         elif f.can_id == 0x080:
             cycles += 1
-            bad += seen != set(NODES)
-            seen = set()
-    assert cycles > 100 and bad <= 1, (cycles, bad)  # the first cycle may have begun before the NMT start
+            incomplete += set(seen) != set(NODES)
+            doubled += len(seen) != len(set(seen))
+            seen = []
+    assert cycles > 100 and incomplete + doubled <= max(1, cycles // 100), (cycles, incomplete, doubled)
     assert len(flying) > 100
+
+
+def test_cia402_a_flood_of_foreign_frames_then_the_simulator_killed(vcan, tmp_path, capsys):
+    """A cangen flood on an id no drive uses (0x7F0, a heartbeat of node 112) while flying: no fault but the silent
+    a starved guest may cause, the service active after it; then `tvc sim` killed with SIGKILL: the TPDOs stop,
+    the driver holds (silent) within 2 s."""
+    cfg = load_config()
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(90)
+    sim = start(["sim", "--protocol", "cia402", "--interface", "socketcan", "--channel", vcan], tmp_path / "sim.log")
+    run = flood = None
+    notes: list[str] = []
+    try:
+        wait_for_line(tmp_path / "sim.log", '"started"')
+        # no script: the thruster at neutral, the legs mid-stroke (a starved guest's stalls on the circle along the
+        # reach's edge let a drive run to the last target, past the stroke: test_run_vcan's note)
+        run = start(
+            [*(a for a in RUN if a not in ("--script", "circle")), "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
+            tmp_path / "run.log",
+            env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")},
+        )
+        while not any("STATUS=active" in n for n in notes):
+            notes.append(sock.recv(1000).decode())
+        time.sleep(2.0)
+        flood = subprocess.Popen(["cangen", vcan, "-I", "7F0", "-L", "1", "-D", "r", "-g", "1", "-n", "1000"])
+        flood.wait(30)
+        time.sleep(1.0)
+        # the notifications so far (a starved guest's holds among them) are not the kill's: wait until the service
+        # says it is active (after the flood, heard again), then kill
+        sock.settimeout(0.0)
+        t_end = time.monotonic() + 30.0
+        while time.monotonic() < t_end:
+            try:
+                notes.append(sock.recv(1000).decode())
+                continue
+            except BlockingIOError:
+                pass
+            if notes and notes[-1].startswith("STATUS=active"):
+                break
+            time.sleep(0.05)
+        active_before_kill = bool(notes) and notes[-1].startswith("STATUS=active")
+        killed_s = time.monotonic()
+        sim.kill()
+        sim.wait(10)
+        held = False
+        sock.settimeout(0.5)
+        while time.monotonic() < killed_s + 10.0 and not held:
+            try:
+                notes.append(sock.recv(1000).decode())
+            except TimeoutError:
+                continue
+            held = "hold (silent" in notes[-1]
+        held_after_s = time.monotonic() - killed_s
+        run.send_signal(signal.SIGTERM)
+        rc = run.wait(cfg.control.stop_timeout_s + 15)
+        assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
+    finally:
+        for p in (run, sim, flood):
+            if p is not None and p.poll() is None:
+                p.kill()
+            if p is not None:
+                p.wait(10)
+        sock.close()
+    events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
+    t0 = events[0]["t_mono_s"]
+    faults = [(e["t_mono_s"], e["kind"], e.get("detail", "")) for e in events if e["event"] == "fault"]
+    before_kill = [f for f in faults if f[0] < killed_s]
+    after_kill = [f for f in faults if f[0] >= killed_s]
+    with capsys.disabled():
+        print(
+            f"\n[report] CiA 402 over vcan: held {held_after_s:.2f} s after SIGKILL of tvc sim (first: "
+            f"{after_kill[0][2] if after_kill else None}); {len(before_kill)} faults before it; active before: "
+            f"{active_before_kill}"
+        )
+    # a starved guest may starve the simulator past the feedback timeout: silent, then heard again; nothing else
+    assert all(kind == "silent" for _, kind, _ in before_kill), before_kill
+    assert active_before_kill, notes[-5:]
+    assert held and held_after_s <= 2.0, notes[-5:]
+    # found by the TPDOs missing for 20 SYNCs or by the feedback timeout (100 ms), whichever comes first: in a
+    # starved guest the loop's ticks come late, so fewer than 20 SYNCs go out in 100 ms
+    assert after_kill and after_kill[0][1] == "silent" and after_kill[0][0] - killed_s <= 2.0, (after_kill[:3], t0)

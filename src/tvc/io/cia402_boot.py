@@ -222,6 +222,8 @@ class Cia402Boot:
                 self._write(n, node, mapping, k, co.map_entry(*entry))
             self._write(n, node, mapping, 0, len(entries))
             self._write(n, node, comm, 2, 1)  # synchronous: every SYNC
+            if comm == 0x1400 and self.cfg.control.actuator_watchdog_ms:  # the RPDO's deadline (CiA 301 event timer)
+                self._write(n, node, comm, 5, self.cfg.control.actuator_watchdog_ms)
             self._write(n, node, comm, 1, base + n)
         scale = co.Scale(c.increments_per_mm[leg], c.offset_mm[leg], c.direction[leg], c.rated_force_n[leg])
         lim = self.cfg.limits

@@ -220,6 +220,7 @@ _EMCY_CODES = {
     0x8130: "life guard or heartbeat error",
     0x8140: "recovered from bus off",
     0x8210: "PDO not processed due to length error",
+    0x8250: "RPDO timeout",
     0x8611: "following error",
     0x8612: "reference limit",
     0xFF00: "device specific",

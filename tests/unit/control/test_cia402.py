@@ -266,3 +266,19 @@ def test_emcy_codes_and_registers_are_named():
     assert co.emcy_name(0x8130) == "life guard or heartbeat error"
     with pytest.raises(ValueError, match="EMCY of 7 bytes"):
         co.decode_emcy(2, b"\0" * 7)
+
+
+def test_the_rpdo_deadline_holds_a_drive_whose_targets_stop_and_the_next_target_resumes_it():
+    """control.actuator_watchdog_ms is written as RPDO1's event timer (0x1400:05, CiA 301's deadline): missing
+    targets that long, the drive holds where it is and says so (EMCY 0x8250); the next RPDO resumes it."""
+    r = rig(control={"actuator_watchdog_ms": 25}).active()
+    assert all(d.get(0x1400, 5) == 25 for d in r.sim.drives)
+    r.run(0.3, r.angle(5, 0))
+    r.drop_tx = True  # the driver's frames stop reaching the drives: no RPDO, no SYNC
+    outs = r.run(0.04, r.angle(5, 0))
+    assert all(d.fw.state.name == "HOLDING" for d in r.sim.drives)
+    codes = [(k, n.emcy.code) for k, o in enumerate(outs) for n in o.notes if isinstance(n, EmcyNote)]
+    assert [c for _, c in codes] == [0x8250] * 3 and all(5 <= k <= 6 for k, _ in codes)  # 25-30 ms after the last
+    r.drop_tx = False
+    r.run(0.05, r.angle(5, 0))
+    assert all(d.fw.state.name == "ENABLED" for d in r.sim.drives) and r.state == ServiceState.ACTIVE
