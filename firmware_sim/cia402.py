@@ -83,6 +83,7 @@ class Cia402Drive:
     # ------------------------------------------------------------------ lifecycle
     def _power_on(self, now_ns: int, delay_s: float) -> None:
         self.local.data_store.clear()
+        self._values: dict[tuple[int, int], int] = {}
         self.nmt: co.NmtState | None = None  # None: booting, deaf
         self.boot_at_ns: int | None = now_ns + int(delay_s * NS_PER_S)
         self.state = co.State.NOT_READY
@@ -107,24 +108,32 @@ class Cia402Drive:
     def _reset_communication(self, now_ns: int) -> None:
         for index in [i for i in self.local.data_store if 0x1000 <= i < 0x2000 and i != 0x1018]:  # identity: fixed
             del self.local.data_store[index]
+        self._values.clear()
         self.nmt = None
         self.boot_at_ns = max(self.boot_at_ns or 0, now_ns + _RESET_DELAY_NS)
         self.next_heartbeat_ns = None
 
     # ------------------------------------------------------------------ the object dictionary
     def get(self, index: int, sub: int = 0) -> int:
-        obj = self.local.object_dictionary[index]
-        var = obj if isinstance(obj, ODVariable) else obj[sub]
-        value = var.decode_raw(self.local.get_data(index, sub))
-        assert isinstance(value, int)
+        """An object's value, decoded once and kept until it is written (the drive reads a dozen a physics step)."""
+        key = (index, sub)
+        value = self._values.get(key)
+        if value is None:
+            obj = self.local.object_dictionary[index]
+            var = obj if isinstance(obj, ODVariable) else obj[sub]
+            decoded = var.decode_raw(self.local.get_data(index, sub))
+            assert isinstance(decoded, int)
+            value = self._values[key] = decoded
         return value
 
     def put(self, index: int, value: int, sub: int = 0) -> None:
         obj = self.local.object_dictionary[index]
         var = obj if isinstance(obj, ODVariable) else obj[sub]
         self.local.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+        self._values.pop((index, sub), None)
 
     def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
+        self._values.pop((index, subindex), None)  # stored by LocalNode after this callback
         code = self.faults.refuse.get((index, subindex))
         if code is not None:
             raise SdoAbortedError(code)
@@ -202,6 +211,7 @@ class Cia402Drive:
             var = self.local.object_dictionary[index]
             var = var if isinstance(var, ODVariable) else var[sub]
             self.local.data_store.setdefault(index, {})[sub] = raw
+            self._values.pop((index, sub), None)
             if index == co.OD_CONTROLWORD:
                 self._controlword(int(var.decode_raw(raw)), now_ns, holding_force_n)
         if self.state == co.State.OPERATION_ENABLED:

@@ -109,13 +109,18 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         walk = cd.changes([cw for _, cw, _ in pdos])
         assert walk[:4] == [0x00, 0x06, 0x07, 0x0F], walk
         enabled = [target for _, cw, target in pdos if cw == 0x0F]
-        assert len(enabled) >= ENOUGH
+        assert len(enabled) >= ENOUGH, [ln[:200] for ln in tail(tmp_path / "run.log", 400).splitlines() if '"fault"' in ln][:12]
         assert all(limits[node][0] <= t <= limits[node][1] for t in enabled)
         qs = [t for t, cw, _ in pdos if cw == 0x02]
         assert qs and qs[0] >= estop_s - 0.05 and qs[0] - estop_s <= 0.5, (qs[:1], estop_s)
         states = [(t, cd.power_state(sw)) for t, sw, _ in cd.tpdo1(frames, node)]
         assert any(s == "operation enabled" for _, s in states)
-        assert any(s == "quick stop active" and t > qs[0] for t, s in states)
+        after_qs = cd.changes([hash(s) for t, s in states if t > qs[0]])
+        assert any(s == "quick stop active" and t > qs[0] for t, s in states), (
+            [s for t, s in states if t > qs[0]][:5],
+            len(after_qs),
+            tail(tmp_path / "run.log", 15),
+        )
     # the first quick stop reaches all three drives before the same SYNC (one tick)
     sync_t = cd.syncs(frames)
     first_qs = {node: next(t for t, cw, _ in cd.rpdo1(frames, node) if cw == 0x02) for node in NODES}
