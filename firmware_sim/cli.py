@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     if cfg.actuators.protocol != "cia402" and any(mode is None for _, mode, _ in args.fault):
         print(f"{prog}: --fault NODE:{FOLLOWING_ERROR} needs --protocol cia402", file=sys.stderr)
         return 2
+    if args.offline and cfg.actuators.protocol == "cia402":
+        print(f"{prog}: --offline flies the plant through the DBC firmware alone; it has no CiA 402 form", file=sys.stderr)
+        return 2
     if args.offline:
         from firmware_sim.offline import run_offline
 

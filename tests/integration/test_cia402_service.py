@@ -48,3 +48,5 @@ def test_a_drive_of_another_vendor_stops_the_start_with_the_boot_error(tmp_path)
 def test_the_following_error_fault_needs_the_cia402_drives(capsys):
     assert sim_main(["--interface", "virtual", "--channel", "x", "--fault", "2:following_error"]) == 2
     assert "needs --protocol cia402" in capsys.readouterr().err
+    assert sim_main(["--protocol", "cia402", "--offline"]) == 2
+    assert "no CiA 402 form" in capsys.readouterr().err
