@@ -582,6 +582,71 @@ class AdaptersConfig(Section, frozen=True):
         return self
 
 
+class Cia402Config(Section, frozen=True):
+    """``[actuators.cia402]``: CANopen drives with the CiA 402 profile ([cia402.md](cia402.md)). Per leg (the node ids
+    are ``can.node_ids``): the EDS/DCF, the position scale and sense; then the identity to check and the boot's
+    parameters. ``length_mm = offset_mm + direction * position / increments_per_mm``."""
+
+    eds: Annotated[Vec3[str], Doc("EDS or DCF per leg, relative to config/ unless absolute")] = (
+        "tvc_drive.eds",
+        "tvc_drive.eds",
+        "tvc_drive.eds",
+    )
+    increments_per_mm: Annotated[Vec3[Annotated[float, Range(1e-3, 1e7)]], Doc("position factor per leg", "increments/mm")] = (
+        1000.0,
+        1000.0,
+        1000.0,
+    )
+    offset_mm: Annotated[Vec3[Annotated[float, Range(-10000.0, 10000.0)]], Doc("the leg length at position 0", "mm")] = (
+        0.0,
+        0.0,
+        0.0,
+    )
+    direction: Annotated[
+        Vec3[Annotated[int, Range(-1, 1)]], Doc("1: position grows with the leg length; -1: it shrinks (0 is refused)")
+    ] = (1, 1, 1)
+    rated_force_n: Annotated[
+        Vec3[Annotated[float, Range(0.0, 1e6)]], Doc("force at 1000 per mille of 0x6077; 0: not mapped (no force)", "N")
+    ] = (1500.0, 1500.0, 1500.0)
+    vendor_id: Annotated[int, Range(0, 0xFFFFFFFF), Doc("0x1018 sub 1, checked at boot")] = 0x00000C1A
+    product_code: Annotated[int, Range(0, 0xFFFFFFFF), Doc("0x1018 sub 2, checked at boot")] = 0x00007C01
+    mode: Annotated[Literal["csp", "pp"], Doc('"csp": cyclic synchronous position (mode 8); "pp": profile position (mode 1)')] = (
+        "csp"
+    )
+    boot_timeout_s: Annotated[
+        float, Range(0.01, 60.0), Doc("per attempt: NMT reset communication to each node's boot-up", "s")
+    ] = 1.0
+    boot_retries: Annotated[int, Range(0, 10), Doc("boot attempts after the first")] = 3
+    sdo_timeout_s: Annotated[float, Range(0.01, 10.0), Doc("an SDO answer's timeout", "s")] = 0.3
+    heartbeat_producer_ms: Annotated[
+        int, Range(1, 10000), Doc("0x1017 written to each drive; at most half of control.heartbeat_timeout_s", "ms")
+    ] = 100
+    limit_margin_mm: Annotated[float, Range(0.0, 100.0), Doc("0x607D: the stroke widened by this on each side", "mm")] = 1.0
+    following_error_window_mm: Annotated[float, Range(0.01, 1000.0), Doc("0x6065", "mm")] = 20.0
+    following_error_timeout_ms: Annotated[int, Range(0, 65535), Doc("0x6066", "ms")] = 200
+    quick_stop_option_code: Annotated[int, Range(0, 8), Doc("0x605A; 5-8 stay in quick stop active (the e-stop latch)")] = 6
+    tpdo_missing_syncs: Annotated[
+        int, Range(1, 1000), Doc("a drive whose TPDO is missing this many SYNCs in a row is silent")
+    ] = 20
+    pp_velocity_mm_s: Annotated[float, Range(1.0, 10000.0), Doc("0x6081 in profile position mode", "mm/s")] = 200.0
+
+    def checked(self) -> Self:
+        if not all(self.eds):
+            raise Invalid("eds", f"{list(self.eds)} must be three file names (EDS or DCF)")
+        if any(d not in (-1, 1) for d in self.direction):
+            raise Invalid("direction", f"{list(self.direction)} must be three of 1 or -1")
+        return self
+
+
+class ActuatorsConfig(Section, frozen=True):
+    """Which protocol the actuators speak."""
+
+    protocol: Annotated[
+        Literal["dbc", "cia402"], Doc('"dbc": the project\'s protocol (config/actuators.dbc); "cia402": CANopen drives')
+    ] = "dbc"
+    cia402: Cia402Config = msgspec.field(default_factory=Cia402Config)
+
+
 class Config(Section, frozen=True):
     """The whole configuration: one field per TOML table."""
 
@@ -597,6 +662,7 @@ class Config(Section, frozen=True):
     mavlink: MavlinkConfig = msgspec.field(default_factory=MavlinkConfig)
     telemetry: TelemetryConfig = msgspec.field(default_factory=TelemetryConfig)
     adapters: AdaptersConfig = msgspec.field(default_factory=AdaptersConfig)
+    actuators: ActuatorsConfig = msgspec.field(default_factory=ActuatorsConfig)
     source: str = "<defaults>"  # where the values came from; not a key
 
     def to_dict(self) -> dict[str, Any]:
@@ -611,6 +677,12 @@ class Config(Section, frozen=True):
             raise Invalid(
                 "limits.stroke_min_mm",
                 f"the home leg length {home_mm:.3f} mm must lie inside the stroke [{lim.stroke_min_mm}, {lim.stroke_max_mm}] mm",
+            )
+        c, hb_ms = self.actuators.cia402, self.control.heartbeat_timeout_s * 1000
+        if self.actuators.protocol == "cia402" and c.heartbeat_producer_ms * 2 > hb_ms:
+            raise Invalid(
+                "actuators.cia402.heartbeat_producer_ms",
+                f"{c.heartbeat_producer_ms} ms must be at most half of control.heartbeat_timeout_s ({hb_ms:g} ms)",
             )
         return self
 

@@ -67,6 +67,10 @@ def test_the_declared_unit_agrees_with_the_unit_in_the_name():
     checked = 0
     for s in settings():
         name = s.key.rpartition(".")[2]
+        if (per := name.rpartition("_per_"))[1]:  # increments_per_mm: a count per unit
+            assert any(s.unit.endswith("/" + u) for u in _SUFFIX_UNITS["_" + per[2]]), (s.key, s.unit)
+            checked += 1
+            continue
         suffix = max((x for x in _SUFFIX_UNITS if name.endswith(x)), key=len, default=None)
         if suffix is None:
             continue
