@@ -285,7 +285,7 @@ def latency(channel: str, seconds: float) -> dict:
     import can
 
     from tvc.config import load_config
-    from tvc.io.mavlink_device import mavlink2_connection
+    from tvc.io.mavlink.shim import mavlink2_connection
     from tvc.mechanism.gimbal_map import GimbalMap
     from tvc.mechanism.kinematics import Kinematics
     from tvc.mechanism.spatial import quaternion_from_euler

@@ -19,7 +19,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from tests.integration.test_mavlink import Autopilot, Device, discover, of
 from tests.support.waits import until
-from tvc.io.mavlink_device import mavlink2_connection, mavlink_version
+from tvc.io.mavlink.attitude_out import mavlink_version
+from tvc.io.mavlink.shim import mavlink2_connection
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as mav
 from tests.support.loop_health import Mark, assert_never_held
 from tests.support.rig import RunningService
 from tests.support.waits import until
-from tvc.io.mavlink_device import mavlink2_connection
+from tvc.io.mavlink.shim import mavlink2_connection
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan

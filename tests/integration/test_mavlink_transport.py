@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from tests.integration.test_mavlink import Autopilot, Device, acked, discover, of
-from tvc.io.mavlink_link import MAX_PEERS, PEER_TIMEOUT_S, UdpLink
+from tvc.io.mavlink.link import MAX_PEERS, PEER_TIMEOUT_S, UdpLink
 from tvc.units import NS_PER_S
 
 SIGNED_FLAG_NO_SIGNATURE = bytes.fromhex("fd0401000001011400000000019ab781")  # incompat flag "signed", 16 bytes

@@ -34,7 +34,7 @@ from tvc.control.status import (
 )
 from tvc.faults import FaultKind
 from tvc.io.log import EventLog
-from tvc.io.mavlink_device import GimbalDevice
+from tvc.io.mavlink.device import GimbalDevice
 from tvc.mechanism.spatial import quaternion_from_euler
 
 NAN, INF = math.nan, math.inf
@@ -271,13 +271,18 @@ def _statuses(bench, seconds):
     return of(bench.ap.collect(seconds, every=bench.ap.heartbeat, period=0.3), "GIMBAL_DEVICE_ATTITUDE_STATUS")
 
 
+HEADING_FIELDS = ("delta_yaw", "delta_yaw_velocity")  # the vehicle's heading: NaN while unknown (common.xml)
+
+
 def _all_finite(msg):
-    values = [v for v in msg.to_dict().values() if isinstance(v, float)]
+    """Every field finite, and the heading fields NaN (no AUTOPILOT_STATE_FOR_GIMBAL_DEVICE here)."""
+    d = msg.to_dict()
+    values = [v for k, v in d.items() if isinstance(v, float) and k not in HEADING_FIELDS]
     values += list(msg.q)
-    return all(math.isfinite(v) for v in values)
+    return all(math.isfinite(v) for v in values) and all(math.isnan(d[k]) for k in HEADING_FIELDS)
 
 
-def test_no_status_before_an_estimate_and_never_a_non_finite_field(bench):
+def test_no_status_before_an_estimate_and_never_a_non_finite_field_but_the_unknown_heading(bench):
     bench.record = status(ServiceState.WAITING)
     first = bench.ap.collect(1.2, every=bench.ap.heartbeat, period=0.3)
     assert of(first, "HEARTBEAT")  # the device is there and talking ...
@@ -294,6 +299,23 @@ def test_no_status_before_an_estimate_and_never_a_non_finite_field(bench):
     assert st and all(_all_finite(m) for m in st)
     assert st[-1].failure_flags & mav.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
     assert list(st[-1].q) == pytest.approx(quaternion_from_euler(0.0, pitch, yaw), abs=1e-6)
+
+
+def test_delta_yaw_is_the_vehicle_heading_while_known_and_nan_before_and_after(bench):
+    """common.xml: delta_yaw is NaN if unknown. Known: AUTOPILOT_STATE_FOR_GIMBAL_DEVICE of the last 0.5 s."""
+    bench.record = status(estimate=ESTIMATE, fresh=True)
+    before = _statuses(bench, 0.5)
+    heading = math.radians(32.6)
+    q = list(quaternion_from_euler(0.0, 0.0, heading))
+
+    def vehicle():
+        bench.ap.c.mav.autopilot_state_for_gimbal_device_send(1, 0, 0, q, 0, NAN, NAN, NAN, 0, NAN, 0, 0, 0.25)
+
+    known = of(bench.ap.collect(1.0, every=vehicle, period=0.02), "GIMBAL_DEVICE_ATTITUDE_STATUS")[3:]
+    after = _statuses(bench, 1.0)[-3:]  # the vehicle state goes stale 0.5 s after the last one
+    assert before and after and known
+    assert all(math.isnan(m.delta_yaw) and math.isnan(m.delta_yaw_velocity) for m in before + after)
+    assert all(m.delta_yaw == pytest.approx(heading, abs=1e-6) and m.delta_yaw_velocity == 0.25 for m in known)
 
 
 def test_the_status_angular_velocity_is_the_change_of_the_estimate(bench):

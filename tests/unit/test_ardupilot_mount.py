@@ -13,16 +13,14 @@ import io
 import math
 from collections import Counter, deque
 from contextlib import nullcontext
-from types import SimpleNamespace
 
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from tests.support.rig import Rig
 from tvc.control.params import ParamStore
-from tvc.io import mavlink_device
 from tvc.io.log import EventLog
-from tvc.io.mavlink_device import GimbalDevice
+from tvc.io.mavlink.device import GimbalDevice
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan
@@ -35,7 +33,7 @@ TOLERANCE_DEG = 0.02  # the reported attitude against the target, 1.5 s after it
 
 
 class MemoryLink:
-    """The device's link (``mavlink_device._Link``) in memory: datagrams in, everything written out."""
+    """The device's link (``tvc.io.mavlink.link.Link``) in memory: datagrams in, everything written out."""
 
     datagrams = True
 
@@ -66,13 +64,10 @@ class MemoryLink:
 class Mount:
     """ArduSub's mount driver, the device and the driver on one virtual clock."""
 
-    def __init__(self, monkeypatch, tmp_path) -> None:
+    def __init__(self, tmp_path) -> None:
         self.rig = Rig().active()
         rig = self.rig
         self.link = MemoryLink()
-        clock = SimpleNamespace(monotonic_ns=lambda: rig.now_ns, monotonic=lambda: rig.now_ns / 1e9, time=lambda: 1.8e9)
-        monkeypatch.setattr(mavlink_device, "time", clock)
-        monkeypatch.setattr(mavlink_device, "_open_link", lambda *args: self.link)
         cfg = rig.cfg
         params = ParamStore(cfg.control, cfg.mavlink.status_rate_hz, tmp_path / "params.json", cfg.limits.tilt_max_deg)
         self.device = GimbalDevice(
@@ -84,6 +79,8 @@ class Mount:
             lambda: None,
             lambda: None,
             EventLog("mavlink", io.StringIO()),
+            link=self.link,
+            clock=lambda: rig.now_ns,
         )
         self.ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
         self.parser = mav.MAVLink(None)
@@ -106,12 +103,11 @@ class Mount:
                 )
                 for flags, q, rates in targets(t_s) if callable(targets) else targets:
                     self.send(self.ap.gimbal_device_set_attitude_encode(*GIMBAL, flags, q, *rates))
-                while self.device._receive_one():
-                    pass
+                assert self.device.receive_batch()
             self.rig.tick()
             self.ticks += 1
             if self.ticks % STATUS_TICKS == 0:
-                self.device._attitude_status(self.rig.outputs[-1].status)
+                self.device.attitude_out.status(self.rig.outputs[-1].status)
                 for m in self.parser.parse_buffer(bytes(self.link.out)) or []:
                     if m.get_type() == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                         self.status = m
@@ -136,8 +132,8 @@ RETRACT = (mav.GIMBAL_DEVICE_FLAGS_RETRACT, [NAN] * 4, (0.0, 0.0, 0.0))
 
 
 @pytest.fixture
-def mount(monkeypatch, tmp_path):
-    return Mount(monkeypatch, tmp_path)
+def mount(tmp_path):
+    return Mount(tmp_path)
 
 
 def test_every_targeting_mode_reports_its_target(mount, capsys):

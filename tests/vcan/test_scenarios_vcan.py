@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from tests.support.processes import tvc_argv
 from tvc.config import load_config
-from tvc.io.mavlink_device import mavlink2_connection
+from tvc.io.mavlink.shim import mavlink2_connection
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 from tvc.protocol.codec import GROUP_NODE, Codec, CodecError, Command, Feedback, FirmwareState, Heartbeat, frame_id

@@ -13,7 +13,7 @@ import time
 from pymavlink.dialects.v20 import common as mav
 
 from tvc.control.setpoint import ScriptedSource
-from tvc.io.mavlink_device import mavlink2_connection
+from tvc.io.mavlink.shim import mavlink2_connection
 from tvc.io.worker import Worker
 from tvc.mechanism.spatial import quaternion_from_euler
 

@@ -28,7 +28,7 @@ from tvc.service.loop import RequestBox, Service
 if TYPE_CHECKING:
     from firmware_sim.inputs import SimInputs
     from tvc.io.foxglove_ws import FoxgloveServer
-    from tvc.io.mavlink_device import GimbalDevice
+    from tvc.io.mavlink.device import GimbalDevice
     from tvc.io.zenoh_pub import ZenohPublisher
 
 
@@ -97,7 +97,7 @@ def build(
     service.params = params
     device: GimbalDevice | None = None
     if cfg.mavlink.enabled or mavlink:
-        from tvc.io.mavlink_device import GimbalDevice
+        from tvc.io.mavlink.device import GimbalDevice
 
         device = GimbalDevice(
             cfg,

@@ -22,7 +22,7 @@ from tvc.control.status import FaultCleared, FaultRaised, ServiceState
 from tvc.faults import FaultAction, FaultKind
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
-from tvc.io.mavlink_device import _FAULT_FLAGS, FAIL_COMMS, FAIL_ENCODER, FAIL_MOTOR
+from tvc.io.mavlink.attitude_out import FAIL_COMMS, FAIL_ENCODER, FAIL_MOTOR, FAULT_FLAGS
 from tvc.protocol.codec import FaultMode, FirmwareState
 
 
@@ -147,7 +147,7 @@ def latency(outs: list, period_s: float, kind: FaultKind, leg: int | None, state
             event = t if raised is not None else None
         if state_at is None and o.status.state == state:
             state_at = t
-        if flag_at is None and any(_FAULT_FLAGS[f.kind] & flag for f in o.status.faults):
+        if flag_at is None and any(FAULT_FLAGS[f.kind] & flag for f in o.status.faults):
             flag_at = t
     return Latency(event, state_at, flag_at, raised)
 

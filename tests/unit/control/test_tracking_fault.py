@@ -17,7 +17,8 @@ from tvc.control.status import Fault, FaultRaised, ServiceState
 from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat
 from tvc.errors import ConfigError
 from tvc.faults import FaultAction, FaultKind
-from tvc.io.mavlink_device import _FAULT_FLAGS, FAIL_MOTOR, _text_for
+from tvc.io.mavlink.attitude_out import FAIL_MOTOR, FAULT_FLAGS
+from tvc.io.mavlink.statustext import text_for
 from tvc.protocol.codec import ErrorFlag, FaultMode, FeedbackFlag, FirmwareState
 
 
@@ -58,8 +59,8 @@ def test_a_leg_jammed_in_a_sine_is_found_though_its_firmware_does_not_fault(leg,
     assert not raised(outs, FaultKind.ACTUATOR_FAULT)  # the firmware's own check had not caught it
     assert outs[k].status.state == ServiceState.HOLD
     # over MAVLink: MOTOR_ERROR while it lasts, and a STATUSTEXT warning within the 50 characters
-    text = _text_for(Fault(event.kind, event.leg, event.detail))
-    assert _FAULT_FLAGS[FaultKind.LEG_TRACKING] == FAIL_MOTOR
+    text = text_for(Fault(event.kind, event.leg, event.detail))
+    assert FAULT_FLAGS[FaultKind.LEG_TRACKING] == FAIL_MOTOR
     assert text == f"TVC not following: {event.detail}" and len(text) <= 50
     rig.sim.inject(leg, FaultMode.NONE)
     after = rig.run(2.0, sine(rig))

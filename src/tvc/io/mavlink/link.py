@@ -1,4 +1,4 @@
-"""The MAVLink device's UDP transport: one datagram at a time, output to a bounded set of live peers.
+"""The MAVLink device's links: UDP one datagram at a time with a bounded set of live peers; tcp or serial as a stream.
 
 - Each datagram is handed over on its own (with its sender), so the caller can parse it from a clean state:
   a malformed datagram (a header that claims more bytes than came, a signing flag without a signature)
@@ -10,27 +10,50 @@
 - ``write`` (what pymavlink's ``MAVLink.send`` calls) goes to the configured peers (the ``udpout``
   destination) and the live peers, or, inside ``replying(addr)``, to that one address only (the answer
   to a request goes to its sender).
+- What the kernel drops because the socket's buffer was full (a flood the device leaves for later) is counted
+  as ``kernel_dropped`` (Linux's SO_RXQ_OVFL: the socket's total so far).
 """
 
 from __future__ import annotations
 
 import select
 import socket
+import struct
 import time
 from collections import Counter
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from typing import Protocol
 
+from tvc.io.mavlink import shim
 from tvc.units import NS_PER_S
 
 Address = tuple[str, int]
 MAX_PEERS = 8
 PEER_TIMEOUT_S = 5.0
 _MAX_DATAGRAM = 65535
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: the drop count as ancillary data of every datagram
+_ANCILLARY = socket.CMSG_SPACE(4)
+
+
+class Link(Protocol):
+    """What the device needs of a link."""
+
+    counters: Counter[str]
+    datagrams: bool
+
+    def receive(self) -> tuple[bytes, Address | None] | None: ...
+    def heard(self, addr: Address) -> None: ...
+    def write(self, buf: bytes) -> None: ...
+    def replying(self, addr: Address | None) -> AbstractContextManager[None]: ...
+    def wait(self, timeout_s: float) -> None: ...
+    def close(self) -> None: ...
 
 
 class UdpLink:
     """``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (listen) or ``udpout:HOST:PORT`` (send to a configured peer)."""
+
+    datagrams = True
 
     def __init__(self, url: str, max_peers: int = MAX_PEERS, peer_timeout_s: float = PEER_TIMEOUT_S) -> None:
         scheme, _, rest = url.partition(":")
@@ -47,6 +70,11 @@ class UdpLink:
             self.sock.bind((host, int(port)))
         else:
             self.configured = ((socket.gethostbyname(host), int(port)),)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+            self.counters["kernel_dropped"] = 0
+        except OSError:  # not Linux: the kernel's drops are not counted
+            pass
         self.sock.setblocking(False)
 
     def fileno(self) -> int:
@@ -55,9 +83,12 @@ class UdpLink:
     def receive(self) -> tuple[bytes, Address] | None:
         """The next datagram and its sender, or None when there is none."""
         try:
-            data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
+            data, ancillary, _, addr = self.sock.recvmsg(_MAX_DATAGRAM, _ANCILLARY)
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):  # refused: an ICMP for an earlier send
             return None
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                self.counters["kernel_dropped"] = struct.unpack("=I", value[:4])[0]
         return data, addr
 
     def wait(self, timeout_s: float) -> None:
@@ -106,3 +137,40 @@ class UdpLink:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class StreamLink:
+    """tcp or serial through pymavlink's ``mavfile`` (bytes only): a stream, so the parser keeps its state."""
+
+    datagrams = False
+    read_size = 280  # about one MAVLink 2 frame per read
+
+    def __init__(self, url: str, system_id: int, component_id: int) -> None:
+        self.conn = shim.stream_connection(url, system_id, component_id)
+        self.counters: Counter[str] = Counter()
+
+    def receive(self) -> tuple[bytes, Address | None] | None:
+        data = self.conn.recv(self.read_size)
+        return (bytes(data, "latin-1") if isinstance(data, str) else bytes(data), None) if data else None
+
+    def heard(self, addr: Address) -> None:
+        pass
+
+    def write(self, buf: bytes) -> None:
+        self.conn.write(buf)
+
+    def replying(self, addr: Address | None) -> AbstractContextManager[None]:
+        return nullcontext()
+
+    def wait(self, timeout_s: float) -> None:
+        self.conn.select(timeout_s)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def open_link(url: str, system_id: int, component_id: int) -> Link:
+    """UDP for ``udpin:``/``udp:``/``udpout:``, else a stream (``tcp:HOST:PORT``, ``/dev/...,BAUD``)."""
+    if url.split(":", 1)[0] in ("udpin", "udp", "udpout"):
+        return UdpLink(url)
+    return StreamLink(url, system_id, component_id)
