@@ -351,3 +351,19 @@ def test_fuzz_hostile_command_parameter_and_attitude_values(fuzz_device, closing
     msgs = ap.settle([], lambda: ap.set_attitude(-6.0, 5.0), -6.0, 5.0, 0.5)
     pitch, yaw = attitude(of(msgs, "GIMBAL_DEVICE_ATTITUDE_STATUS")[-1])
     assert pitch == pytest.approx(-6.0, abs=0.5) and yaw == pytest.approx(5.0, abs=0.5)
+
+
+FLOOD_S = 5.0
+
+
+def test_a_full_speed_flood_leaves_the_status_and_the_heartbeat_on_time():
+    """The fuzz above at full speed from a process of its own (tests/bench/mavlink_flood.py measures it): the
+    device's output comes before its input and a cycle's input is bounded, so ArduPilot's health rule (a status
+    at least every second) holds with room: no status gap over 0.3 s, no heartbeat gap over 1.5 s."""
+    from tests.bench.mavlink_flood import flood
+
+    r = flood(FLOOD_S, quiet=False)
+    print(f"a {r['seconds']} s flood: {r}")
+    assert r["worst_status_gap_s"] <= 0.3 and r["worst_heartbeat_gap_s"] <= 1.5
+    assert r["flood_cycles"] > 0 and r["sent_per_s"] > 2 * r["datagrams_handled_per_s"]  # it was a flood ...
+    assert r["internal_errors"] == 0 and r["peers"] <= CLIENTS + 1  # ... and only that

@@ -48,6 +48,9 @@ class MemoryLink:
     def heard(self, addr) -> None:
         pass
 
+    def hold_peers(self, now_ns) -> None:
+        pass
+
     def write(self, buf: bytes) -> None:
         self.out += buf
 
@@ -103,7 +106,8 @@ class Mount:
                 )
                 for flags, q, rates in targets(t_s) if callable(targets) else targets:
                     self.send(self.ap.gimbal_device_set_attitude_encode(*GIMBAL, flags, q, *rates))
-                assert self.device.receive_batch()
+                while not self.device.receive_batch():  # a cycle's input is bounded in host time: all at this tick
+                    pass
             self.rig.tick()
             self.ticks += 1
             if self.ticks % STATUS_TICKS == 0:

@@ -52,6 +52,8 @@ MAX_WAIT_S = 0.1  # the longest the thread blocks on the link (how fast it sees 
 MAX_DATAGRAMS_PER_CYCLE = 32  # then the due output gets its turn again
 MAX_MESSAGES_PER_CYCLE = 64
 MAX_MESSAGES_PER_DATAGRAM = 32  # an autopilot packs a few frames a datagram; the rest of a bigger one is dropped
+MAX_INPUT_S_PER_CYCLE = 0.005  # input work of one cycle, at most (then the cycle ends after the datagram in hand)
+FLOOD_PAUSE_S = 0.005  # after a cycle that hit a bound: the interpreter left to the control loop
 _RECEIVE_RETRY_S = 0.05  # after a broken link's error
 _CONE_MARGIN_RAD = 0.017453292519943295  # 1°: a request is turned onto the cone this much beyond the reachable set
 
@@ -124,11 +126,11 @@ class GimbalDevice(Worker):
             self._beat()
             now = self.clock()
             status: TickStatus | None = self._job("status", self.status)
-            if now >= next_hb:
-                next_hb = now + int(NS_PER_S / self.mcfg.heartbeat_rate_hz)
+            if now >= next_hb:  # on the period's grid, so a late cycle does not lower the rate
+                next_hb = max(next_hb + int(NS_PER_S / self.mcfg.heartbeat_rate_hz), now)
                 self._job("heartbeat", self.backend.send, partial(self.attitude_out.heartbeat, status))
             if status is not None and now >= next_status:
-                next_status = now + int(NS_PER_S / self._status_rate_hz())
+                next_status = max(next_status + int(NS_PER_S / self._status_rate_hz()), now)
                 self._job("attitude_status", self.backend.send, partial(self.attitude_out.status, status))
             self._job("statustext", self.text.update, status)
             if self.signing.due(now):
@@ -136,8 +138,10 @@ class GimbalDevice(Worker):
             if self.receive_batch():
                 due_ns = min(next_hb, next_status if status is not None else now + int(MAX_WAIT_S * NS_PER_S))
                 self.link.wait(min(max((due_ns - self.clock()) / NS_PER_S, 0.0), MAX_WAIT_S))
-            else:
+            else:  # a flood: the rest waits in the socket's buffer (the kernel drops what overflows it)
                 self.counters["flood_cycles"] += 1
+                self.link.hold_peers(time.monotonic_ns())
+                self._stop.wait(FLOOD_PAUSE_S)
 
     def _status_rate_hz(self) -> float:
         return self.params.get("TVC_ATT_HZ") or self.mcfg.status_rate_hz
@@ -158,8 +162,9 @@ class GimbalDevice(Worker):
     def receive_batch(self) -> bool:
         """Handle what came, within one cycle's bound; True when nothing is left to read."""
         messages = 0
+        end_ns = time.monotonic_ns() + int(MAX_INPUT_S_PER_CYCLE * NS_PER_S)  # host time: the interpreter's share
         for _ in range(MAX_DATAGRAMS_PER_CYCLE):
-            if messages >= MAX_MESSAGES_PER_CYCLE:
+            if messages >= MAX_MESSAGES_PER_CYCLE or time.monotonic_ns() >= end_ns:
                 return False
             got = self._receive_one()
             if got is None:

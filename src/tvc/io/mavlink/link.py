@@ -4,7 +4,8 @@
   a malformed datagram (a header that claims more bytes than came, a signing flag without a signature)
   costs that datagram only.
 - A sender becomes a peer only when the caller says it sent a valid MAVLink message (``heard``); a peer
-  that has been silent for ``peer_timeout_s`` expires. At most ``max_peers`` are kept: while the table is
+  that has been silent for ``peer_timeout_s`` expires, but not while the device sheds a flood's input
+  (``hold_peers``: its messages may be among those shed). At most ``max_peers`` are kept: while the table is
   full a new sender is refused (counted) and the peers that keep talking keep their place, so a flood of
   spoofed sources can neither evict the autopilot nor turn every send into hundreds of sends.
 - ``write`` (what pymavlink's ``MAVLink.send`` calls) goes to the configured peers (the ``udpout``
@@ -44,6 +45,7 @@ class Link(Protocol):
 
     def receive(self) -> tuple[bytes, Address | None] | None: ...
     def heard(self, addr: Address) -> None: ...
+    def hold_peers(self, now_ns: int) -> None: ...
     def write(self, buf: bytes) -> None: ...
     def replying(self, addr: Address | None) -> AbstractContextManager[None]: ...
     def wait(self, timeout_s: float) -> None: ...
@@ -108,6 +110,12 @@ class UdpLink:
         self.peers[addr] = now_ns
         self.counters["peers_added"] += 1
 
+    def hold_peers(self, now_ns: int) -> None:
+        """The device is shedding input (a flood): a peer's silence now may be the flood's doing, so no peer
+        expires for it (each counts as heard now). The table stays bounded: new senders still need a free place."""
+        for addr in self.peers:
+            self.peers[addr] = now_ns
+
     def _expire(self, now_ns: int) -> None:
         for addr in [a for a, t in self.peers.items() if now_ns - t > self.peer_timeout_ns]:
             del self.peers[addr]
@@ -154,6 +162,9 @@ class StreamLink:
         return (bytes(data, "latin-1") if isinstance(data, str) else bytes(data), None) if data else None
 
     def heard(self, addr: Address) -> None:
+        pass
+
+    def hold_peers(self, now_ns: int) -> None:
         pass
 
     def write(self, buf: bytes) -> None:
