@@ -64,6 +64,7 @@ class ArduPilotMount:
         self.next_heartbeat = -math.inf
         self.status = None  # the last processed status
         self.status_at = None
+        self.delta_yaws = []  # (time, delta_yaw) of every processed status: not used by ArduPilot
         self.routed_away = 0  # statuses ArduPilot's router would have forwarded elsewhere
         self.processed = 0
         self.unhealthy = []  # (time, why) of every update at which the mount was not healthy
@@ -85,6 +86,7 @@ class ArduPilotMount:
                 elif (m.get_srcSystem(), m.get_srcComponent()) == GIMBAL:
                     self.status, self.status_at = m, time.monotonic()
                     self.processed += 1
+                    self.delta_yaws.append((self.status_at, m.delta_yaw))
 
     def healthy(self, now):
         if self.info is None or self.status is None:
@@ -216,6 +218,8 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing)
         rejected = dict(d.counters().setpoints.rejected)
         assert rejected == {}, rejected
         assert (d.counters().mavlink or {})["internal_errors"] == 0
+        # delta_yaw: the vehicle's heading (-20° at the end) once AUTOPILOT_STATE_FOR_GIMBAL_DEVICE streams
+        assert mount.status.delta_yaw == pytest.approx(math.radians(-20.0), abs=1e-6)
 
 
 def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tmp_path, closing):
@@ -223,7 +227,7 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
         mount = ArduPilotMount(d.port)
         closing(mount.c)
         mount.send_vehicle_state = False
-        mount.run(30.0, [], check_health=False, until=lambda: mount.info is not None)
+        mount.run(30.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
         assert mount.info is not None
         settle(mount, [angle(6.0, 4.0)], 6.0, 4.0, "the last accepted target")
         texts, sent = [], 0
@@ -245,6 +249,11 @@ def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tm
         assert "TVC earth-frame yaw refused: no vehicle attitude" in texts
         # the refused target does not move the thruster (38.6° taken as a body-frame yaw would turn it to the limit)
         assert math.dist(mount.reported(), (6.0, 4.0)) <= TOLERANCE_DEG, mount.reported()
+        # no heading ever came: every status said delta_yaw NaN (common.xml: "NaN if unknown"), and ArduPilot's
+        # driver minded none of it: the statuses were processed, the mount healthy, the body-frame target tracked
+        assert len(mount.delta_yaws) >= 5 and all(math.isnan(v) for _, v in mount.delta_yaws)
+        comms = f"failure_flags {mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR}"
+        assert [why for _, why in mount.unhealthy if why != comms] == [], mount.unhealthy[:5]
 
 
 def test_command_int_is_handled_like_command_long(tmp_path, closing):

@@ -10,6 +10,7 @@ of ArduSub's 30 °/s buttons in rate mode.
 from __future__ import annotations
 
 import io
+import itertools
 import math
 from collections import Counter, deque
 from contextlib import nullcontext
@@ -88,7 +89,9 @@ class Mount:
         self.ap = mav.MAVLink(None, srcSystem=1, srcComponent=1)
         self.parser = mav.MAVLink(None)
         self.heading_rad = 0.0
+        self.vehicle_state = True  # AUTOPILOT_STATE_FOR_GIMBAL_DEVICE with every update
         self.status = None  # the last GIMBAL_DEVICE_ATTITUDE_STATUS
+        self.statuses = []  # every one, as ArduPilot's mount driver reads it: (ticks, roll, pitch, yaw, failure flags)
         self.ticks = 0
 
     def send(self, msg) -> None:
@@ -101,9 +104,10 @@ class Mount:
             if (self.ticks - start) % UPDATE_TICKS == 0:
                 t_s = (self.ticks - start) / self.rig.cfg.control.rate_hz
                 q_vehicle = list(quaternion_from_euler(0.0, 0.0, self.heading_rad))
-                self.send(
-                    self.ap.autopilot_state_for_gimbal_device_encode(1, 0, 0, q_vehicle, 0, 0.0, 0.0, 0.0, 0, NAN, 0, 0, 0.0)
-                )
+                if self.vehicle_state:
+                    self.send(
+                        self.ap.autopilot_state_for_gimbal_device_encode(1, 0, 0, q_vehicle, 0, 0.0, 0.0, 0.0, 0, NAN, 0, 0, 0.0)
+                    )
                 for flags, q, rates in targets(t_s) if callable(targets) else targets:
                     self.send(self.ap.gimbal_device_set_attitude_encode(*GIMBAL, flags, q, *rates))
                 while not self.device.receive_batch():  # a cycle's input is bounded in host time: all at this tick
@@ -113,8 +117,9 @@ class Mount:
             if self.ticks % STATUS_TICKS == 0:
                 self.device.attitude_out.status(self.rig.outputs[-1].status)
                 for m in self.parser.parse_buffer(bytes(self.link.out)) or []:
-                    if m.get_type() == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+                    if m.get_type() == "GIMBAL_DEVICE_ATTITUDE_STATUS" and m.target_system in (0, 1):  # routing
                         self.status = m
+                        self.statuses.append((self.ticks, *euler_from_quaternion(tuple(m.q)), m.failure_flags))
                 self.link.out.clear()
 
     def reported(self) -> tuple[float, float]:
@@ -188,3 +193,39 @@ def test_a_button_held_in_rate_mode_travels_30_deg_s_for_as_long_as_it_is_held(m
     with capsys.disabled():
         print(f"\n[report] rate mode, {axis} {sign * RC_RATE_DEG_S:+g}°/s for {hold_s} s: {travel:.4f}° ({commanded:g}° asked)")
     assert travel == pytest.approx(commanded, abs=0.01) and abs(other) < 0.02
+
+
+CRITICAL = (
+    mav.GIMBAL_DEVICE_ERROR_FLAGS_ENCODER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_POWER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR
+)
+
+
+def test_delta_yaw_is_nan_until_the_heading_is_known_and_nothing_in_ardupilot_s_path_minds(mount):
+    """common.xml: delta_yaw "NaN if unknown". Until AUTOPILOT_STATE_FOR_GIMBAL_DEVICE comes (ArduPilot streams it
+    only once informed) the status carries NaN there; AP_Mount_Gremsy/MAVLink reads q (Euler ZYX, body-frame yaw),
+    failure_flags and the arrival time only (ardupilot-mount-driver.md): its routing, health rule and attitude see
+    the same status as with a heading, and body-frame targets are tracked as before."""
+    mount.vehicle_state = False
+    mount.run(1.0, [angle(0.0, 0.0)])
+    mount.run(1.5, [angle(-7.0, 5.0)])
+    unknown = mount.status
+    reported_unknown = mount.reported()
+    n_unknown = len(mount.statuses)
+    mount.vehicle_state = True
+    mount.heading_rad = math.radians(32.6)
+    mount.run(1.5, [angle(-7.0, 5.0)])
+    known = mount.status
+    assert math.isnan(unknown.delta_yaw) and math.isnan(unknown.delta_yaw_velocity)
+    assert known.delta_yaw == pytest.approx(math.radians(32.6), abs=1e-6) and known.delta_yaw_velocity == 0.0
+    # ArduPilot's reading: every status routed to it, finite Euler angles, no critical flag, one at least every 1 s
+    ticks = [t for t, *_ in mount.statuses]
+    gaps_s = [(b - a) / mount.rig.cfg.control.rate_hz for a, b in itertools.pairwise(ticks)]
+    assert n_unknown >= 20 and len(mount.statuses) >= n_unknown + 14
+    assert all(math.isfinite(v) for _, r, p, y, _ in mount.statuses for v in (r, p, y))
+    assert not any(flags & CRITICAL for *_, flags in mount.statuses) and max(gaps_s) <= 0.1 + 1e-9
+    assert math.dist(reported_unknown, (-7.0, 5.0)) <= TOLERANCE_DEG
+    assert math.dist(mount.reported(), reported_unknown) <= TOLERANCE_DEG  # the heading changes nothing it reads
