@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tests.support.response import DEMO_STEPS_DEG, FINAL_NEUTRAL_DEG
-from tvc.control.setpoint import demo_script
+from tvc.tools.demo_flight import demo_script
 
 TVC = [sys.executable, "-m", "tvc"]
 RECOVER_S = 5.0  # a hold for silent legs ends when they are heard again: well within this, on any host

@@ -17,6 +17,7 @@ from tvc.control.driver import Driver, StepInput, StepOutput
 from tvc.control.status import ServiceState
 from tvc.io.log import EventLog
 from tvc.service.app import build
+from tvc.tools.demo_flight import script
 
 
 def test_the_service_and_a_fresh_driver_make_identical_records_from_identical_inputs(tmp_path):
@@ -28,7 +29,7 @@ def test_the_service_and_a_fresh_driver_make_identical_records_from_identical_in
     cfg = load_config(overrides=overrides)
     recorded: list[tuple[StepInput, StepOutput]] = []
     with open(tmp_path / "tvc.log", "w") as log_file:
-        built = build(cfg, with_sim=True, script_name="circle", log=EventLog("tvc", log_file))
+        built = build(cfg, with_sim=True, script=script("circle"), log=EventLog("tvc", log_file))
         service = built.service
         step = service.driver.step
 

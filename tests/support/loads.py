@@ -1,9 +1,9 @@
 """The demo flown in virtual time with the load monitor in the loop: issue 16.4's no-false-alarm runs
 (tests/unit/control/test_fouling.py, and the 10-minute soak, ``python3 -m tests.bench.soak``)."""
 
-from tvc.control.setpoint import demo_script
 from tvc.control.status import FaultRaised
 from tvc.faults import FaultKind
+from tvc.tools.demo_flight import demo_script
 
 
 def demo_thrust(t_s: float) -> float:

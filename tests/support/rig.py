@@ -11,6 +11,7 @@ from tvc.control.driver import Retune, StepOutput
 from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
 from tvc.control.status import LoadsRecord, ServiceState
 from tvc.control.tick import Requests
+from tvc.tools.demo_flight import script
 from tvc.tools.virtual_time import VirtualLoop
 
 MS = 1_000_000
@@ -121,7 +122,9 @@ class RunningService:
         from tvc.service.app import build
 
         cfg = load_config(overrides=self.overrides)
-        self.built = build(cfg, with_sim=True, script_name=self.script_name, log=EventLog("tvc", self.log_file))
+        self.built = build(
+            cfg, with_sim=True, script=script(self.script_name) if self.script_name else None, log=EventLog("tvc", self.log_file)
+        )
         self.service = self.built.service
         self.thread = threading.Thread(target=self.service.run, daemon=True)
         self.thread.start()

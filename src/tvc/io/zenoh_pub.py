@@ -21,7 +21,6 @@ when Zenoh is slow.
 from __future__ import annotations
 
 import json
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -66,37 +65,6 @@ def query(tel: TelemetryConfig, connect: tuple[str, ...], key: str, timeout_s: f
             return [r.payload.to_string() for r in replies if r is not None]
     except zenoh.ZError as exc:
         raise ZenohUnreachable(f"cannot reach {', '.join(connect)}: {exc}") from exc
-
-
-class LoopbackRouter:
-    """A Zenoh router on loopback in this process (multicast scouting off), with a client that counts every
-    sample below ``key_prefix`` (the demo's view of what was published)."""
-
-    def __init__(self, port: int, key_prefix: str = "auv/tvc") -> None:
-        c = zenoh.Config()
-        c.insert_json5("mode", '"router"')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("scouting/gossip/enabled", "false")
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        self.session = zenoh.open(c)
-        sc = zenoh.Config()
-        sc.insert_json5("mode", '"client"')
-        sc.insert_json5("scouting/multicast/enabled", "false")
-        sc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        self.client = zenoh.open(sc)
-        self.counts: dict[str, int] = {}
-        self._lock = threading.Lock()
-        self.sub = self.client.declare_subscriber(f"{key_prefix}/**", self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            key = str(sample.key_expr)
-            self.counts[key] = self.counts.get(key, 0) + 1
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.client.close()
-        self.session.close()
 
 
 class ZenohPublisher(Worker):

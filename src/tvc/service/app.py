@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from tvc.config import Config
 from tvc.control.params import ParamStore
-from tvc.control.setpoint import SetpointMailbox, script
+from tvc.control.setpoint import ScriptedSource, SetpointMailbox
 from tvc.control.status import Rejected
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
@@ -58,7 +58,7 @@ def build(
     sim_inputs: SimInputs | None = None,
     interface: str | None = None,
     channel: str | None = None,
-    script_name: str | None = None,
+    script: ScriptedSource | None = None,
     mavlink: str | None = None,
     zenoh_connect: tuple[str, ...] | None = None,
     record_dir: str | None = None,
@@ -113,8 +113,8 @@ def build(
         service.counter_sources["mavlink"] = device.snapshot_counters
         cleanups.append(device.stop)
     zenoh, foxglove = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
-    if script_name:
-        player = ScriptPlayer(script(script_name), mailbox, 50.0).start()
+    if script is not None:
+        player = ScriptPlayer(script, mailbox, 50.0).start()
         cleanups.append(player.stop)
     return Built(service, cleanups, zenoh, foxglove, device, (bus_interface, bus_channel) if with_sim else None)
 

@@ -247,6 +247,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
     from firmware_sim.cli import sim_inputs
     from tvc.io.records import to_json
     from tvc.service.app import build, install_signal_handlers
+    from tvc.tools.demo_flight import script
 
     if (args.thrust is not None or args.extra_load) and not args.with_sim:
         print("tvc run: --thrust and --extra-load set the simulator's loads: they need --with-sim", file=sys.stderr)
@@ -265,7 +266,7 @@ def cmd_run(cfg: Config, args: argparse.Namespace) -> int:
         sim_inputs=sim_inputs(args) if args.with_sim else None,
         interface=args.interface,
         channel=args.channel,
-        script_name=args.script,
+        script=script(args.script) if args.script else None,
         mavlink=None if args.no_mavlink else args.mavlink,
         zenoh_connect=tuple(args.zenoh_connect) if args.zenoh_connect else None,
         record_dir=args.record_dir,

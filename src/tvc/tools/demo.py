@@ -23,12 +23,13 @@ from pathlib import Path
 from typing import TextIO
 
 from tvc.config import Config, load_config
-from tvc.control.setpoint import ScriptedSource, demo_script
+from tvc.control.setpoint import ScriptedSource
 from tvc.io.can_adapter import send_once
+from tvc.io.demo_links import LoopbackRouter
 from tvc.io.log import EventLog
-from tvc.io.mavlink_autopilot import ScriptedAutopilot
-from tvc.io.zenoh_pub import LoopbackRouter
 from tvc.protocol.codec import Codec, SimLoad, SimLoadQuantity
+from tvc.tools.demo_autopilot import ScriptedAutopilot
+from tvc.tools.demo_flight import demo_script
 
 
 @dataclass(frozen=True)

@@ -14,12 +14,13 @@ import pytest
 from firmware_sim.plant import ExtraLoads
 from tests.support.response import DEMO_STEPS_DEG, FINAL_NEUTRAL_DEG
 from tests.support.rig import Rig
-from tvc.control.setpoint import Setpoint, SetpointMode, demo_script
+from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import FaultRaised
 from tvc.faults import FaultAction, FaultKind
 from tvc.mechanism.gimbal_map import GimbalMap
 from tvc.protocol.codec import SimLoadQuantity
 from tvc.tools.demo import demo_load_events
+from tvc.tools.demo_flight import demo_script
 from tvc.tools.step_response import StepRule, TiltSeries, find_steps
 
 STREAM_S = 0.02  # the demo's autopilot: 50 Hz

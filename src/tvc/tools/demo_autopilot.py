@@ -3,6 +3,7 @@
 It sends its heartbeat at 1 Hz, asks for GIMBAL_DEVICE_INFORMATION (REQUEST_MESSAGE 283) once a second
 until it arrives, then streams GIMBAL_DEVICE_SET_ATTITUDE at 50 Hz from a ``ScriptedSource``: the tilt
 (α, β) of the script as the gimbal's (yaw, pitch) of the default mounting. A 'silence' step sends nothing.
+Its MAVLink end is ``tvc.io.demo_links.AutopilotLink`` (only ``tvc.io`` imports pymavlink).
 """
 
 from __future__ import annotations
@@ -10,10 +11,8 @@ from __future__ import annotations
 import math
 import time
 
-from pymavlink.dialects.v20 import common as mav
-
 from tvc.control.setpoint import ScriptedSource
-from tvc.io.mavlink.shim import mavlink2_connection
+from tvc.io.demo_links import AutopilotLink, GimbalInformation
 from tvc.io.worker import Worker
 from tvc.mechanism.spatial import quaternion_from_euler
 
@@ -26,10 +25,10 @@ class ScriptedAutopilot(Worker):
 
     def __init__(self, port: int, source: ScriptedSource, time_scale: float = 1.0) -> None:
         super().__init__()
-        self.c = mavlink2_connection(f"udpout:127.0.0.1:{port}", 1, 1)
+        self.link = AutopilotLink(port)
         self.source = source
         self.time_scale = time_scale
-        self.info: mav.MAVLink_gimbal_device_information_message | None = None
+        self.info: GimbalInformation | None = None
         self.texts: list[str] = []
         self.status_count = 0
         self.last_failure = 0
@@ -47,13 +46,14 @@ class ScriptedAutopilot(Worker):
     def _run(self) -> None:
         last_hb = last_req = -math.inf
         while not self._stop.is_set():
+            self._beat()
             now = time.monotonic()
             if now - last_hb >= 1.0:
                 last_hb = now
-                self.c.mav.heartbeat_send(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mav.MAV_STATE_ACTIVE)
+                self.link.heartbeat()
             if self.info is None and now - last_req >= REQUEST_PERIOD_S:
                 last_req = now
-                self.c.mav.command_long_send(1, 154, mav.MAV_CMD_REQUEST_MESSAGE, 0, 283, 0, 0, 0, 0, 0, 0)
+                self.link.request_information()
             if self.info is not None:
                 self._command(now)
             self._receive(time.monotonic() + SEND_PERIOD_S)
@@ -71,22 +71,20 @@ class ScriptedAutopilot(Worker):
         sp = self.source.at(t_s, 0)
         if sp is None:
             return
-        q = quaternion_from_euler(0.0, sp.beta_rad, sp.alpha_rad)
-        self.c.mav.gimbal_device_set_attitude_send(1, 154, 0, list(q), math.nan, math.nan, math.nan)
+        self.link.set_attitude(quaternion_from_euler(0.0, sp.beta_rad, sp.alpha_rad))
 
     def _receive(self, until_s: float) -> None:
         while (remaining := until_s - time.monotonic()) > 0:
-            m = self.c.recv_match(blocking=True, timeout=remaining)
-            if m is None:
+            r = self.link.receive(remaining)
+            if r is None:
                 continue
-            kind = m.get_type()
-            if kind == "GIMBAL_DEVICE_INFORMATION":
-                self.info = m
-            elif kind == "STATUSTEXT":
-                self.texts.append(m.text)
-            elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+            if r.information is not None:
+                self.info = r.information
+            elif r.text is not None:
+                self.texts.append(r.text)
+            elif r.failure_flags is not None:
                 self.status_count += 1
-                self.last_failure = m.failure_flags
+                self.last_failure = r.failure_flags
 
     def _after_stop(self) -> None:
-        self.c.close()
+        self.link.close()
