@@ -11,7 +11,8 @@ the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON s
 the Zenoh router up and killed). `--service-cpu` runs only the running service's CPU per thread (tests/bench/service_cpu.py:
 `tvc run --with-sim` in its own process, the load monitor off and on, read from /proc; the loop's CPU per tick beside
 the kernels' figures). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
-against the same run without them.
+against the same run without them. `--mavlink-flood` runs only the MAVLink device under the fuzz at full speed
+(tests/bench/mavlink_flood.py: the status and heartbeat gaps, datagrams and messages handled per second).
 """
 
 from __future__ import annotations
@@ -477,20 +478,25 @@ def main() -> int:
     ap.add_argument("--kernels", action="store_true", help="only the kernels' section (IK, FK, the tick)")
     ap.add_argument("--service", action="store_true", help="only the in-process service's section (late ticks, rates)")
     ap.add_argument("--service-cpu", action="store_true", help="only the running service's CPU per thread")
+    ap.add_argument("--mavlink-flood", action="store_true", help="only the MAVLink device under a full-speed fuzz flood")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
+    from tests.bench.mavlink_flood import flood
     from tests.bench.service import service
     from tests.bench.service_cpu import service_cpu
 
     cpu_s = 5.0 if args.quick else 15.0
-    if args.live or args.kernels or args.service or args.service_cpu:
+    flood_s = 5.0 if args.quick else 10.0
+    if args.live or args.kernels or args.service or args.service_cpu or args.mavlink_flood:
         if args.live:
             section = {"live_view": live_view(args.quick)}
         elif args.kernels:
             section = {"kernels": kernels(args.quick)}
         elif args.service_cpu:
             section = {"service_cpu": service_cpu(ROOT, cpu_s)}
+        elif args.mavlink_flood:
+            section = {"mavlink_flood": flood(flood_s)}
         else:
             section = {"service": service(3.0 if args.quick else 10.0)}
         text = json.dumps({"date": time.strftime("%Y-%m-%d"), "quick": args.quick, **section}, indent=1)
@@ -514,6 +520,7 @@ def main() -> int:
     result["simulator"] = simulator(args.quick)
     result["service"] = service(3.0 if args.quick else 10.0)
     result["service_cpu"] = service_cpu(ROOT, cpu_s)
+    result["mavlink_flood"] = flood(flood_s)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description
     if route.kind == "native":
