@@ -352,7 +352,7 @@ REFUSED = [
 
 
 def _refused_so_far(bench):
-    not_refusals = ("datagrams", "reads", "vehicle_state")  # the transport's own tallies
+    not_refusals = ("datagrams", "reads", "vehicle_state", "messages", "flood_cycles")  # the transport's own tallies
     refused = sum(v for k, v in bench.device.counters.items() if k not in not_refusals)
     return refused + sum(bench.mailbox.rejected.values())
 

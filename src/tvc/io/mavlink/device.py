@@ -9,8 +9,9 @@ waits for it. A cycle:
 2. **Bounded input**: at most ``MAX_DATAGRAMS_PER_CYCLE`` datagrams (reads, on a stream) and about
    ``MAX_MESSAGES_PER_CYCLE`` messages; a datagram's messages beyond ``MAX_MESSAGES_PER_DATAGRAM`` are dropped.
    What is not read stays in the socket's buffer for the next cycle; what overflows it the kernel drops.
-   Counted: ``flood_cycles`` (the bound was hit), ``datagram_cut`` (messages dropped from one datagram),
-   ``kernel_dropped`` (UDP: the socket's overflow), ``messages`` (handled).
+   Counted: ``flood_cycles`` (the bound was hit: the next cycle starts at once, after yielding the interpreter),
+   ``datagram_cut`` (messages dropped from one datagram), ``kernel_dropped`` (UDP: the socket's overflow),
+   ``messages`` (handled). While the bound is hit no peer expires (``UdpLink.hold_peers``).
 3. With nothing left to read, block on the link until the next due send (at most ``MAX_WAIT_S``): the thread
    wakes for a datagram or a due send only, not at a polling rate.
 
@@ -53,7 +54,6 @@ MAX_DATAGRAMS_PER_CYCLE = 32  # then the due output gets its turn again
 MAX_MESSAGES_PER_CYCLE = 64
 MAX_MESSAGES_PER_DATAGRAM = 32  # an autopilot packs a few frames a datagram; the rest of a bigger one is dropped
 MAX_INPUT_S_PER_CYCLE = 0.005  # input work of one cycle, at most (then the cycle ends after the datagram in hand)
-FLOOD_PAUSE_S = 0.005  # after a cycle that hit a bound: the interpreter left to the control loop
 _RECEIVE_RETRY_S = 0.05  # after a broken link's error
 _CONE_MARGIN_RAD = 0.017453292519943295  # 1°: a request is turned onto the cone this much beyond the reachable set
 
@@ -141,7 +141,7 @@ class GimbalDevice(Worker):
             else:  # a flood: the rest waits in the socket's buffer (the kernel drops what overflows it)
                 self.counters["flood_cycles"] += 1
                 self.link.hold_peers(time.monotonic_ns())
-                self._stop.wait(FLOOD_PAUSE_S)
+                time.sleep(0)  # the interpreter to a thread that waits for it (the control loop), then on at once
 
     def _status_rate_hz(self) -> float:
         return self.params.get("TVC_ATT_HZ") or self.mcfg.status_rate_hz
