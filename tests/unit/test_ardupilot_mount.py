@@ -229,3 +229,24 @@ def test_delta_yaw_is_nan_until_the_heading_is_known_and_nothing_in_ardupilot_s_
     assert not any(flags & CRITICAL for *_, flags in mount.statuses) and max(gaps_s) <= 0.1 + 1e-9
     assert math.dist(reported_unknown, (-7.0, 5.0)) <= TOLERANCE_DEG
     assert math.dist(mount.reported(), reported_unknown) <= TOLERANCE_DEG  # the heading changes nothing it reads
+
+
+def test_an_exception_caught_and_survived_is_counted_and_noted_for_the_supervisor(mount):
+    """The worker's contract: the device survives a handler, a periodic job or a send that raised, counts it
+    (``internal_errors``, ``send_errors``) and passes it to ``_note_error`` (its ``health()``)."""
+
+    def broken(msg):
+        raise ZeroDivisionError("a handler's bug")
+
+    mount.device._handlers[mav.MAVLink_gimbal_device_set_attitude_message] = broken
+    mount.send(mount.ap.gimbal_device_set_attitude_encode(*GIMBAL, *angle(1.0, 1.0)[:2], NAN, NAN, NAN))
+    assert mount.device.receive_batch()
+    assert mount.device._job("status", lambda: 1 / 0) is None
+
+    def down():
+        raise OSError("network is down")
+
+    mount.device.backend.send(down)
+    health = mount.device.health()
+    assert mount.device.counters["internal_errors"] == 2 and mount.device.counters["send_errors"] == 1
+    assert health.errors == 3 and health.error == "OSError: network is down"

@@ -32,13 +32,22 @@ def finite(*values: float) -> bool:
 
 
 class Backend:
-    def __init__(self, cfg: Config, link: Link, mav: shim.Protocol, log: EventLog, clock: Clock) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        link: Link,
+        mav: shim.Protocol,
+        log: EventLog,
+        clock: Clock,
+        on_error: Callable[[BaseException], None] = lambda exc: None,
+    ) -> None:
         self.cfg = cfg
         self.mcfg = cfg.mavlink
         self.link = link
         self.mav = mav
         self.log = log
         self.clock = clock
+        self.on_error = on_error  # an exception caught and survived (the worker's ``_note_error``)
         self.counters: Counter[str] = Counter(internal_errors=0)  # internal_errors: a handler raised (always shown)
         self.started_ns = clock()
         self.sender: Address | None = None  # the address of the datagram being handled
@@ -69,4 +78,5 @@ class Backend:
             fn()
         except OSError as exc:
             self.counters["send_errors"] += 1
+            self.on_error(exc)
             self.log.limited("mavlink_send_failed", "mavlink_send_failed", error=str(exc))

@@ -85,9 +85,9 @@ class GimbalDevice(Worker):
         self.url = connection or mcfg.connection
         self.link = link if link is not None else open_link(self.url, mcfg.system_id, mcfg.component_id)
         self.mav = shim.protocol(self.link, mcfg.system_id, mcfg.component_id)
-        b = self.backend = Backend(cfg, self.link, self.mav, log, clock)
+        b = self.backend = Backend(cfg, self.link, self.mav, log, clock, self._note_error)
         self.counters = b.counters
-        self.signing = Signing(mcfg, self.mav, log)
+        self.signing = Signing(mcfg, self.mav, log, self._note_error)
         self.map = GimbalMap(mcfg.mount_rpy_deg, workspace.reach_rad() + _CONE_MARGIN_RAD)
         self.vehicle = VehicleState(b)
         self.text = StatusText(b)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -41,9 +42,16 @@ def read_key(path: str) -> bytes:
 class Signing:
     """Sets up signing on the protocol object (when a key is configured) and keeps its timestamp file."""
 
-    def __init__(self, mcfg: MavlinkConfig, mav: shim.Protocol, log: EventLog) -> None:
+    def __init__(
+        self,
+        mcfg: MavlinkConfig,
+        mav: shim.Protocol,
+        log: EventLog,
+        on_error: Callable[[BaseException], None] = lambda exc: None,
+    ) -> None:
         self.mav = mav
         self.log = log
+        self.on_error = on_error
         self.state_dir = Path(mcfg.state_dir)
         self.timestamp_file = self.state_dir / "signing_timestamp"
         self.enabled = bool(mcfg.signing_key_file)
@@ -88,6 +96,7 @@ class Signing:
             tmp.write_text(str(timestamp))
             os.replace(tmp, self.timestamp_file)
         except OSError as exc:
+            self.on_error(exc)
             self.log.event("signing_timestamp_not_saved", level="warning", error=str(exc))
 
     def counters(self) -> dict[str, int]:
