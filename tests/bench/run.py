@@ -11,7 +11,8 @@ the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON s
 the Zenoh router up and killed). `--service-cpu` runs only the running service's CPU per thread (tests/bench/service_cpu.py:
 `tvc run --with-sim` in its own process, the load monitor off and on, read from /proc; the loop's CPU per tick beside
 the kernels' figures). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
-against the same run without them.
+against the same run without them. `--mavlink-flood` runs only the MAVLink device under the fuzz at full speed
+(tests/bench/mavlink_flood.py: the status and heartbeat gaps, datagrams and messages handled per second).
 """
 
 from __future__ import annotations
@@ -222,6 +223,7 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
     from tvc.config import load_config
     from tvc.io.log import EventLog
     from tvc.service.app import build
+    from tvc.tools.demo_flight import script
 
     sim = subprocess.Popen(
         [sys.executable, "-m", "tvc", "sim", "--interface", "socketcan", "--channel", channel, "--protocol", protocol],
@@ -237,7 +239,9 @@ def loop_over_vcan(channel: str, rate_hz: float, seconds: float, telemetry: bool
             "actuators": {"protocol": protocol},
         }
     )
-    built = build(cfg, interface="socketcan", channel=channel, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
+    built = build(
+        cfg, interface="socketcan", channel=channel, script=script("circle"), log=EventLog("tvc", open(os.devnull, "w"))
+    )
     periods: list[int] = []
     built.service.add_sink(lambda now, status, events: periods.append(int(status.loop.last_period_ms * 1e6)))
     counts: dict[int, int] = {}
@@ -295,7 +299,7 @@ def latency(channel: str, seconds: float, protocol: str = "dbc") -> dict:
     import can
 
     from tvc.config import load_config
-    from tvc.io.mavlink_device import mavlink2_connection
+    from tvc.io.mavlink.shim import mavlink2_connection
     from tvc.mechanism.gimbal_map import GimbalMap
     from tvc.mechanism.kinematics import Kinematics
     from tvc.mechanism.spatial import quaternion_from_euler
@@ -427,6 +431,7 @@ def live_view(quick: bool) -> dict:
     from tvc.config import load_config
     from tvc.io.log import EventLog
     from tvc.service.app import build
+    from tvc.tools.demo_flight import script
 
     checks = node.install()
     if checks.unavailable:
@@ -439,7 +444,7 @@ def live_view(quick: bool) -> dict:
             "telemetry": {"zenoh_enabled": False, "record_dir": str(tmp), "foxglove": "127.0.0.1:0"},
         }
     )
-    built = build(cfg, with_sim=True, script_name="circle", log=EventLog("tvc", open(os.devnull, "w")))
+    built = build(cfg, with_sim=True, script=script("circle"), log=EventLog("tvc", open(os.devnull, "w")))
     live = built.foxglove
     assert live is not None
     periods: list[int] = []
@@ -523,20 +528,25 @@ def main() -> int:
     ap.add_argument("--service", action="store_true", help="only the in-process service's section (late ticks, rates)")
     ap.add_argument("--service-cpu", action="store_true", help="only the running service's CPU per thread")
     ap.add_argument("--cia402", action="store_true", help="only the CiA 402 loop beside the DBC one, over vcan")
+    ap.add_argument("--mavlink-flood", action="store_true", help="only the MAVLink device under a full-speed fuzz flood")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
+    from tests.bench.mavlink_flood import flood
     from tests.bench.service import service
     from tests.bench.service_cpu import service_cpu
 
     cpu_s = 5.0 if args.quick else 15.0
-    if args.live or args.kernels or args.service or args.service_cpu:
+    flood_s = 5.0 if args.quick else 10.0
+    if args.live or args.kernels or args.service or args.service_cpu or args.mavlink_flood:
         if args.live:
             section = {"live_view": live_view(args.quick)}
         elif args.kernels:
             section = {"kernels": kernels(args.quick)}
         elif args.service_cpu:
             section = {"service_cpu": service_cpu(ROOT, cpu_s)}
+        elif args.mavlink_flood:
+            section = {"mavlink_flood": flood(flood_s)}
         else:
             section = {"service": service(3.0 if args.quick else 10.0)}
         text = json.dumps({"date": time.strftime("%Y-%m-%d"), "quick": args.quick, **section}, indent=1)
@@ -562,6 +572,7 @@ def main() -> int:
         result["simulator"] = simulator(args.quick)
         result["service"] = service(3.0 if args.quick else 10.0)
         result["service_cpu"] = service_cpu(ROOT, cpu_s)
+        result["mavlink_flood"] = flood(flood_s)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description
     if route.kind == "native":

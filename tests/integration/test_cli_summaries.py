@@ -59,7 +59,7 @@ def test_run_json_with_faults_active_and_the_estop_latched(tmp_path):
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the threads made to die
 def test_run_json_with_adapters_failed(tmp_path, monkeypatch, capsys):
-    from tvc.io.mavlink_device import GimbalDevice
+    from tvc.io.mavlink.device import GimbalDevice
     from tvc.io.recorder import McapRecorder
     from tvc.tools.cli import main
 

@@ -28,10 +28,11 @@ from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import FaultCleared, FaultRaised
 from tvc.faults import FaultAction, FaultKind
 from tvc.io.log import EventLog
-from tvc.io.mavlink_device import mavlink2_connection
+from tvc.io.mavlink.shim import mavlink2_connection
 from tvc.io.notify import Notifier
 from tvc.io.zenoh_pub import query
 from tvc.service.app import build
+from tvc.tools.demo_flight import script as demo_script
 
 WEDGE_S = 1.0
 FOUND_S = 10.0  # a fault raised within this of the injection (1 s wedge + 0.1 s polls, on a busy host)
@@ -104,7 +105,9 @@ class Running:
         self.log_path = tmp_path / "tvc.log"
         self.log_file = open(self.log_path, "a")
         self.sock, path = notify_socket(tmp_path)
-        self.built = build(self.cfg, with_sim=True, script_name=script, log=EventLog("tvc", self.log_file))
+        self.built = build(
+            self.cfg, with_sim=True, script=None if script is None else demo_script(script), log=EventLog("tvc", self.log_file)
+        )
         self.service = self.built.service
         self.service.notifier = Notifier({"NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "200000"})
         self.supervision = self.service.supervision

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from tvc.config import Config
 from tvc.control.params import ParamStore
-from tvc.control.setpoint import SetpointMailbox, script
+from tvc.control.setpoint import ScriptedSource, SetpointMailbox
 from tvc.control.status import Rejected
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
@@ -29,7 +29,7 @@ from tvc.service.supervise import Slot, SupervisorThread, Verdict
 if TYPE_CHECKING:
     from firmware_sim.inputs import SimInputs
     from tvc.io.foxglove_ws import FoxgloveServer
-    from tvc.io.mavlink_device import GimbalDevice
+    from tvc.io.mavlink.device import GimbalDevice
     from tvc.io.zenoh_pub import ZenohPublisher
 
 
@@ -61,7 +61,7 @@ def build(
     sim_inputs: SimInputs | None = None,
     interface: str | None = None,
     channel: str | None = None,
-    script_name: str | None = None,
+    script: ScriptedSource | None = None,
     mavlink: str | None = None,
     zenoh_connect: tuple[str, ...] | None = None,
     record_dir: str | None = None,
@@ -111,7 +111,7 @@ def build(
     service.params = params
     device: GimbalDevice | None = None
     if cfg.mavlink.enabled or mavlink:
-        from tvc.io.mavlink_device import GimbalDevice
+        from tvc.io.mavlink.device import GimbalDevice
 
         device = GimbalDevice(
             cfg,
@@ -128,8 +128,8 @@ def build(
         service.counter_sources["mavlink"] = device.snapshot_counters
         cleanups.append(device.stop)
     zenoh, foxglove = _telemetry(cfg, service, mailbox, actuators, log, cleanups, zenoh_connect, record_dir)
-    if script_name:
-        source = script(script_name)
+    if script is not None:
+        source = script
 
         def play() -> ScriptPlayer:
             return ScriptPlayer(source, mailbox, 50.0).start()
