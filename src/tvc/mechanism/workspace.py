@@ -19,7 +19,8 @@ import math
 from dataclasses import dataclass
 
 from tvc.config import LimitsConfig
-from tvc.mechanism.kinematics import Kinematics, limit_margin, limit_violations
+from tvc.mechanism.kinematics import Kinematics, _finite, limit_violations, parasitic_gamma, tilt_angle_rad
+from tvc.mechanism.spatial import rotation_zyx
 
 _RHO_CAP_RAD = math.radians(60.0)
 _TOL_RAD = 1e-10
@@ -44,6 +45,16 @@ class Workspace:
         self.h_mm = kin.h_mm if h_mm is None else h_mm
         if limit_violations(kin, limits, kin.inverse(0.0, 0.0, self.h_mm)):
             raise ValueError("the home pose itself is outside the limits")
+        # ``margin``'s constants: the legs' joints (c_i, b_i, u_i) and the limits, as plain floats
+        self._legs = tuple((c[0], c[1], b[0], b[1], b[2], u[0], u[1]) for c, b, u in zip(kin.c_mm, kin.b_mm, kin.u))
+        self._limits = (
+            limits.stroke_min_mm,
+            limits.stroke_max_mm,
+            limits.revolute_min_deg,
+            limits.revolute_max_deg,
+            limits.spherical_max_deg,
+            limits.tilt_max_deg,
+        )
         self._n = directions
         self._phi_step = 2.0 * math.pi / directions
         self._rho = [self.max_tilt_exact(k * self._phi_step) for k in range(directions)]
@@ -61,7 +72,25 @@ class Workspace:
         return self._inner[int((phi_rad % (2.0 * math.pi)) / self._phi_step) % self._n]
 
     def margin(self, alpha_rad: float, beta_rad: float) -> float:
-        return limit_margin(self.kin, self.limits, self.kin.inverse(alpha_rad, beta_rad, self.h_mm))
+        """``limit_margin`` of the tilt's pose at the workspace's height, bit for bit, without building the pose
+        or its joint angles (the clamps evaluate it several times a tick): the same arithmetic in one function."""
+        h = self.h_mm
+        _finite("alpha, beta and h", alpha_rad, beta_rad, h)
+        R = rotation_zyx(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        r2 = self.kin.r2_mm
+        px, py = r2 * r01, 0.5 * r2 * (r00 - r11)
+        s_min, s_max, rev_min, rev_max, sph_max, tilt_max = self._limits
+        m = math.inf
+        for c0, c1, b0, b1, b2, u0, u1 in self._legs:
+            s0 = px + r00 * c0 + r01 * c1 - b0
+            s1 = py + r10 * c0 + r11 * c1 - b1
+            s2 = h + r20 * c0 + r21 * c1 - b2
+            length = math.sqrt(s0**2 + s1**2 + s2**2)
+            rev = math.degrees(math.atan2(s2, -(s0 * u0 + s1 * u1)))
+            sph = math.degrees(math.acos(max(-1.0, min(1.0, (s0 * r02 + s1 * r12 + s2 * r22) / length))))
+            m = min(m, length - s_min, s_max - length, rev - rev_min, rev_max - rev, sph_max - sph)
+        return min(m, tilt_max - math.degrees(tilt_angle_rad(alpha_rad, beta_rad)))
 
     def feasible(self, alpha_rad: float, beta_rad: float) -> bool:
         return self.margin(alpha_rad, beta_rad) >= 0.0

@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tvc.config import load_config
+from tvc.errors import InputError
 from tvc.mechanism.kinematics import Kinematics, limit_margin, limit_violations
 from tvc.mechanism.workspace import Workspace
 
@@ -140,3 +141,15 @@ def test_a_tilt_inside_its_sectors_inner_radius_is_reachable_and_skips_the_limit
         assert calls  # beyond it: the limits are evaluated
     finally:
         del ws.margin
+
+
+@settings(max_examples=400, deadline=None)
+@given(angle, angle)
+def test_the_workspaces_margin_is_limit_margin_of_the_pose_bit_for_bit(ws, kin, cfg, a, b):
+    """``Workspace.margin`` computes ``limit_margin`` without building the pose: the same float, not a close one."""
+    assert ws.margin(a, b) == limit_margin(kin, cfg.limits, kin.inverse(a, b, ws.h_mm))
+
+
+def test_the_workspaces_margin_refuses_a_non_finite_tilt(ws):
+    with pytest.raises(InputError, match="finite"):
+        ws.margin(math.nan, 0.0)
