@@ -1,3 +1,4 @@
 from tvc.tools.cli import entry
 
-entry()
+if __name__ == "__main__":  # not when a spawned process (the load monitor's) imports the main module again
+    entry()

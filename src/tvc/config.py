@@ -302,6 +302,8 @@ class ControlConfig:
     feedforward_step_max_mm: float
     fault_actions: FaultActions
     load_monitor: bool = False
+    # the service runs the load monitor in a process of its own, fed the loop's samples (false: in the loop's slack)
+    load_monitor_process: bool = True
     fouling_tolerance_n: float = 10.0
     # the actuators' command watchdog, set before each ENABLE (0, the default: the firmware's own): a stalled
     # driver's actuators hold their lengths after this, instead of running on to a target that led the trajectory
@@ -586,6 +588,7 @@ def _control(t: _Table) -> ControlConfig:
         feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
         load_monitor=t.boolean("load_monitor", False),
+        load_monitor_process=t.boolean("load_monitor_process", True),
         fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
         actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 0),
     )

@@ -101,12 +101,33 @@ def measure(root: Path) -> dict[str, float]:
     return json.loads(p.stdout)
 
 
+def _compared(services: dict[str, list[dict]]) -> dict:
+    """The service's figures of both trees: medians over the rounds, the ratio, the ranges."""
+    out: dict = {}
+    if not services["old"]:
+        return out
+    for key in ("loop_cpu_per_tick_us", "loop_share", "driver_share", "simulator_share"):
+        old = [x[key] for x in services["old"]]
+        new = [x[key] for x in services["new"]]
+        out[key] = {
+            "old": round(statistics.median(old), 4),
+            "new": round(statistics.median(new), 4),
+            "new_over_old": round(statistics.median(new) / max(statistics.median(old), 1e-9), 3),
+            "range_old": [min(old), max(old)],
+            "range_new": [min(new), max(new)],
+        }
+    out["late_ticks"] = {k: [x["late_ticks"] for x in v] for k, v in services.items()}
+    out["threads_share"] = {k: [x["threads_share"] for x in v] for k, v in services.items()}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ref", nargs="?", default="02a2903", help="the commit to compare with (default: %(default)s)")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--service-rounds", type=int, default=2, help="rounds of the running service (0: none)")
     ap.add_argument("--service-s", type=float, default=12.0, help="each service run's window")
+    ap.add_argument("--service-monitor", action="store_true", help="each service round also with the load monitor on")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv("tests.bench.against")
@@ -120,9 +141,12 @@ def main() -> int:
                 for name in ("old", "new") if r % 2 == 0 else ("new", "old"):
                     runs[name].append(measure(trees[name]))
             services: dict[str, list[dict]] = {"old": [], "new": []}
+            monitored: dict[str, list[dict]] = {"old": [], "new": []}
             for r in range(args.service_rounds):
                 for name in ("old", "new") if r % 2 == 0 else ("new", "old"):
                     services[name].append(run_service(trees[name], args.service_s, None))
+                    if args.service_monitor:
+                        monitored[name].append(run_service(trees[name], args.service_s, True))
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
     figures = {}
@@ -136,21 +160,8 @@ def main() -> int:
             "range_old": [round(min(old), 2), round(max(old), 2)],
             "range_new": [round(min(new), 2), round(max(new), 2)],
         }
-    service = {}
-    for key in ("loop_cpu_per_tick_us", "loop_share", "driver_share", "simulator_share"):
-        if not services["old"]:
-            break
-        old = [x[key] for x in services["old"]]
-        new = [x[key] for x in services["new"]]
-        service[key] = {
-            "old": round(statistics.median(old), 4),
-            "new": round(statistics.median(new), 4),
-            "new_over_old": round(statistics.median(new) / max(statistics.median(old), 1e-9), 3),
-            "range_old": [min(old), max(old)],
-            "range_new": [min(new), max(new)],
-        }
+    service = _compared(services)
     if services["old"]:
-        service["late_ticks"] = {k: [x["late_ticks"] for x in v] for k, v in services.items()}
         service["kernel_tick_over_service_tick"] = {
             "new": round(figures["tick_clamped_us"]["new"] / service["loop_cpu_per_tick_us"]["new"], 3),
             "old": round(figures["tick_clamped_us"]["old"] / service["loop_cpu_per_tick_us"]["old"], 3),
@@ -159,6 +170,8 @@ def main() -> int:
     out = {"old": args.ref, "new": head.strip(), "rounds": args.rounds, "kernels": figures}
     if service:
         out["service"] = {"rounds": args.service_rounds, "window_s": args.service_s, **service}
+    if monitored["old"]:
+        out["service_load_monitor_on"] = _compared(monitored)
     print(json.dumps(out, indent=1))
     return 0
 

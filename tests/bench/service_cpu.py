@@ -4,12 +4,13 @@
 The packaged configuration: MAVLink on (UDP), Zenoh on (peer), MCAP recording on, 200 Hz; the load monitor off and
 on (a configuration file laid over the packaged one). The service is started through a launcher that gives each
 Python thread its name in the kernel (``/proc/PID/task/TID/comm``), so the threads are told apart from outside
-for any tree: ``/proc/PID/task/*/stat`` is read at the loop's "started" event and again ``seconds`` later, when
-the service is stopped (SIGINT). The loop is the process's main thread; the simulator's thread (``firmware_sim``) is
-reported apart and left out of the driver's total. The loop's CPU per tick is its thread's CPU over the window
-divided by the ticks its "stopped" event counts (the stop's few ticks included: they are not in the window, so the
-figure reads a percent or two low). A tree that reports its own CPU (``tvc run --json``'s ``cpu``) has that printed
-beside it.
+for any tree: ``/proc/PID/task/*/stat`` is read 3 s after the loop's "started" event (the load monitor's process,
+with ``control.load_monitor_process``, has imported its modules by then) and again ``seconds`` later, when the service
+is stopped (SIGINT). The loop is the process's main thread; the simulator's thread (``firmware_sim``) is reported apart
+and left out of the driver's total; the load monitor's process (``loads_process``) is the driver's. The loop's CPU per
+tick is its thread's CPU over the window divided by the window's ticks: the run's tick rate (its "stopped" event's
+ticks over the time from "started" to "stopped") times the window. A tree that reports its own CPU
+(``tvc run --json``'s ``cpu``) has that printed beside it.
 """
 
 from __future__ import annotations
@@ -60,13 +61,43 @@ def task_cpu(pid: int) -> dict[int, tuple[str, float]]:
     return out
 
 
-def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
-    """One run of ``root``'s `tvc run --with-sim --script circle` (``load_monitor`` None: the tree's own default)."""
+def children(pid: int) -> list[int]:
+    """The process's child processes (the load monitor's, with ``control.load_monitor_process``)."""
+    out = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                stat = (proc / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat[stat.rindex(")") + 2 :].split()[1]) == pid:
+                out.append(int(proc.name))
+    return out
+
+
+def process_cpu(pids: list[int]) -> float:
+    """The CPU (s) of every thread of these processes."""
+    total = 0.0
+    for pid in pids:
+        try:
+            total += sum(cpu for _, cpu in task_cpu(pid).values())
+        except OSError:
+            continue
+    return total
+
+
+def run_service(root: Path, seconds: float, load_monitor: bool | None, control: dict[str, object] | None = None) -> dict:
+    """One run of ``root``'s `tvc run --with-sim --script circle` (``load_monitor`` None: the tree's own default;
+    ``control``: more ``[control]`` keys, e.g. ``rate_hz``)."""
     with tempfile.TemporaryDirectory(prefix="tvc-bench-cpu-") as tmp:
         args = ["--with-sim", "--script", "circle", "--record-dir", f"{tmp}/rec", "--duration-s", str(seconds + 60.0)]
+        keys = dict(control or {})
         if load_monitor is not None:
+            keys["load_monitor"] = load_monitor
+        if keys:
             overlay = Path(tmp) / "bench.toml"
-            overlay.write_text(f"[control]\nload_monitor = {'true' if load_monitor else 'false'}\n")
+            lines = [f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in keys.items()]
+            overlay.write_text("[control]\n" + "\n".join(lines) + "\n")
             args = ["--config", str(overlay), *args]
         cmd = [sys.executable, "-c", LAUNCHER, str(root), "run", *args, "--json"]
         env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
@@ -74,12 +105,14 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
         started = threading.Event()
         lines: list[str] = []
         stopped: list[dict] = []
+        begun: list[dict] = []
 
         def read_log() -> None:
             assert p.stderr is not None
             for line in p.stderr:
                 lines.append(line)
                 if '"event": "started"' in line:
+                    begun.append(json.loads(line))
                     started.set()
                 elif '"event": "stopped"' in line:
                     stopped.append(json.loads(line))
@@ -89,9 +122,11 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
         try:
             if not started.wait(120.0):
                 raise RuntimeError(f"{root}: the service did not start:\n{''.join(lines)[-3000:]}")
-            before, t0 = task_cpu(p.pid), time.monotonic()
+            time.sleep(3.0)  # the load monitor's process imports its modules
+            kids = children(p.pid)
+            before, t0, kids0 = task_cpu(p.pid), time.monotonic(), process_cpu(kids)
             time.sleep(seconds)
-            after, t1 = task_cpu(p.pid), time.monotonic()
+            after, t1, kids1 = task_cpu(p.pid), time.monotonic(), process_cpu(kids)
         finally:
             p.send_signal(2)  # SIGINT: a clean stop, then the --json summary
             assert p.stdout is not None
@@ -100,8 +135,11 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
         reader.join(10)
     if not stopped:
         raise RuntimeError(f"{root}: no stopped event:\n{''.join(lines)[-3000:]}")
-    ticks = int(stopped[-1]["ticks"])
     window = t1 - t0
+    # the ticks in the window: the run's tick rate (its ticks over its start to its stop, both logged) times the window
+    ticks_run = int(stopped[-1]["ticks"])
+    run_s = float(stopped[-1]["t_mono_s"]) - float(begun[0]["t_mono_s"])
+    ticks = round(ticks_run * window / run_s) if run_s > 0 else ticks_run
     threads: dict[str, float] = {}
     loop_s = sim_s = 0.0
     for tid, (name, cpu) in after.items():
@@ -112,18 +150,22 @@ def run_service(root: Path, seconds: float, load_monitor: bool | None) -> dict:
         elif name == SIM_THREAD:
             sim_s += used
         threads[name] = threads.get(name, 0.0) + used
+    if kids:
+        threads["loads_process"] = kids1 - kids0  # the load monitor's own process: the driver's, not the loop's
     total = sum(threads.values())
     summary = next((json.loads(ln) for ln in reversed(out.splitlines()) if ln.startswith("{")), {})
     result = {
         "load_monitor": load_monitor,
+        **({"control": control} if control else {}),
         "window_s": round(window, 2),
         "loop_cpu_per_tick_us": round(loop_s * 1e6 / max(ticks, 1), 1),
         "loop_share": round(loop_s / window, 4),
         "driver_share": round((total - sim_s) / window, 4),
         "simulator_share": round(sim_s / window, 4),
         "threads_share": {k: round(v / window, 4) for k, v in sorted(threads.items()) if v > 0.0},
-        "ticks": ticks,
+        "ticks": ticks_run,
         "late_ticks": stopped[-1].get("late_ticks"),
+        "late_share": round(int(stopped[-1].get("late_ticks", 0)) / max(ticks_run, 1), 4),
     }
     cpu = summary.get("cpu")
     if cpu:  # the tree reports itself (the last ~1 s of its run and its last 1000 ticks)

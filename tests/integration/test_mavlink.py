@@ -495,7 +495,7 @@ def test_tvc_run_process_with_mavlink_override(tmp_path, closing):
 def monitored(tmp_path):
     """The device with the load monitor on (``control.load_monitor`` is off by default)."""
     d = Device(tmp_path)
-    d.overrides["control"] = {"load_monitor": True}
+    d.overrides["control"] = {"load_monitor": True, "load_monitor_process": False}  # in the loop: its detector is here
     with d:
         yield d
 

@@ -65,6 +65,7 @@ def test_the_service_and_a_fresh_driver_make_identical_records_from_identical_in
     assert tuned is not None and tuned.tilt_rate_max_deg_s == 45.0
     assert recorded[-1][1].status.state == ServiceState.STOPPED  # the whole run, from the first tick to the stop
 
-    replayed = Driver(cfg)
+    # the load monitor ran in its process (control.load_monitor_process): its results are in the inputs' feeds
+    replayed = Driver(cfg, loads_elsewhere=cfg.control.load_monitor_process)
     differ = [k for k, (inp, out) in enumerate(recorded) if repr(replayed.step(inp)) != repr(out)]
     assert not differ, f"{len(differ)} of {len(recorded)} steps differ, the first at step {differ[0]}"

@@ -42,7 +42,7 @@ def test_the_services_cpu_figures_are_its_threads_as_the_kernel_counts_them(tmp_
     overrides = {
         "mavlink": {"enabled": False},
         "telemetry": {"zenoh_enabled": False, "record": True, "record_dir": str(tmp_path)},
-        "control": {"load_monitor": True},
+        "control": {"load_monitor": True, "load_monitor_process": False},  # its halves in the loop, each measured there
     }
     with RunningService(tmp_path, overrides, script_name="circle") as run:
         first = cpu_view(run)

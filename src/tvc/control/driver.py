@@ -17,7 +17,7 @@ from tvc.config import Config, ControlConfig
 from tvc.control.bus_state import BusState
 from tvc.control.fouling import LoadMonitor, TareResult
 from tvc.control.setpoint import Setpoint
-from tvc.control.status import Event, LoadsRecord, ServiceState, TickStatus
+from tvc.control.status import Event, Fault, LoadsRecord, ServiceState, TickStatus
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
 from tvc.protocol.codec import Action, Codec, ParamId
 
@@ -49,9 +49,21 @@ class Retune:
 
 
 @dataclass(frozen=True)
+class LoadsFeed:
+    """What the load monitor made since the last step, where it runs off the loop's thread (``Driver(...,
+    loads_elsewhere=True)``): its findings now, and at most one record, one tare outcome and one failure each step."""
+
+    findings: tuple[Fault, ...] = ()
+    record: LoadsRecord | None = None
+    tare: TareResult | None = None
+    error: str | None = None
+
+
+@dataclass(frozen=True)
 class StepInput:
     """``loads_share``: the step may do a half of the load monitor's work (the caller has the slack for it); one put
-    off ``LOADS_DEFER_MAX`` steps in a row is done anyway."""
+    off ``LOADS_DEFER_MAX`` steps in a row is done anyway. ``loads_feed``: the load monitor's results where it runs
+    elsewhere (None: nothing new since the last step)."""
 
     now_ns: int
     period_ns: int
@@ -61,6 +73,7 @@ class StepInput:
     retune: Retune | None = None
     bus_ok: bool = True
     loads_share: bool = True
+    loads_feed: LoadsFeed | None = None
 
 
 class TareOutcome(Enum):
@@ -104,16 +117,24 @@ class StepOutput:
     loads_worked: bool = False  # the load monitor did a half of its work in this step
     loads_deferred: bool = False  # a half was due but the step had no share for it
     notes: tuple[Note, ...] = ()
+    loads_tare: bool = False  # the load monitor that runs elsewhere is to start a tare (before this step's status)
 
 
 class Driver:
-    """The control core, what it knows of the bus, and the load monitor (with ``control.load_monitor``)."""
+    """The control core, what it knows of the bus, and the load monitor (with ``control.load_monitor``).
 
-    def __init__(self, cfg: Config, codec: Codec | None = None) -> None:
+    ``loads_elsewhere``: the monitor runs outside the step (the service's worker thread, fed the steps' statuses):
+    the step takes its findings, record and notes from ``StepInput.loads_feed`` and asks for a tare with
+    ``StepOutput.loads_tare``; ``loads`` is None. The step stays a function of its inputs either way."""
+
+    def __init__(self, cfg: Config, codec: Codec | None = None, loads_elsewhere: bool = False) -> None:
         self.cfg = cfg
         self.core = ControlCore(cfg)
         self.bus = BusState(codec or Codec.from_file(), cfg)
-        self.loads = LoadMonitor(cfg) if cfg.control.load_monitor else None
+        on = cfg.control.load_monitor
+        self.loads = LoadMonitor(cfg) if on and not loads_elsewhere else None
+        self.loads_elsewhere = on and loads_elsewhere
+        self._findings: tuple[Fault, ...] = ()  # the monitor elsewhere's, from its last feed
         self._loads_deferred = 0  # halves put off in a row
 
     @property
@@ -133,6 +154,9 @@ class Driver:
         bus = self.bus
         feedback, heartbeat = bus.snapshot()
         monitor = self.loads
+        feed = inp.loads_feed
+        if feed is not None:
+            self._findings = feed.findings
         out = self.core.tick(
             TickInput(
                 inp.now_ns,
@@ -143,12 +167,15 @@ class Driver:
                 inp.requests,
                 inp.bus_ok,
                 bus.gains(),
-                () if monitor is None else monitor.findings,
+                self._findings if monitor is None else monitor.findings,
             )
         )
         notes: list[Note] = []
+        tare_asked = False
         if inp.requests.tare:
-            notes.append(self._tare())
+            note = self._tare()
+            tare_asked = self.loads_elsewhere and note.outcome == TareOutcome.STARTED
+            notes.append(note)
         frames = tuple(bus.frames_for(out))
         record, worked, deferred = None, False, False
         if monitor is not None:
@@ -164,6 +191,12 @@ class Driver:
                     self._loads_deferred += 1
             if (tare := monitor.take_tare_result()) is not None:  # made, or failed (moving, or no longer active)
                 notes.append(TareNote(TareOutcome.DONE if tare.done else TareOutcome.FAILED, tare.reason, tare))
+        elif feed is not None:
+            record = feed.record
+            if feed.error is not None:
+                notes.append(LoadsFailed(feed.error))
+            if (tare := feed.tare) is not None:
+                notes.append(TareNote(TareOutcome.DONE if tare.done else TareOutcome.FAILED, tare.reason, tare))
         return StepOutput(
             out.group_target_mm,
             out.controls,
@@ -175,13 +208,15 @@ class Driver:
             worked,
             deferred,
             tuple(notes),
+            tare_asked,
         )
 
     def _tare(self) -> TareNote:
         """Zero the load monitor's force readings, at rest in the water now: refused when it is off or not active."""
-        if self.loads is None:
+        if self.loads is None and not self.loads_elsewhere:
             return TareNote(TareOutcome.REFUSED, "control.load_monitor is off")
         if self.core.state != ServiceState.ACTIVE:
             return TareNote(TareOutcome.REFUSED, f"the service is {self.core.state.value}, not active")
-        self.loads.tare()
+        if self.loads is not None:
+            self.loads.tare()
         return TareNote(TareOutcome.STARTED)

@@ -161,7 +161,7 @@ def _telemetry(
         commands: dict[str, Callable[[], None]] | None = None
         if tel.zenoh_commands:
             commands = {"estop": service.requests.estop, "clear": service.requests.clear}
-            if service.loads is not None:  # no monitor, no tare: `tvc tare` then finds no service to answer it
+            if cfg.control.load_monitor:  # no monitor, no tare: `tvc tare` then finds no service to answer it
                 commands["tare"] = service.requests.tare
         publisher = ZenohPublisher(
             tel, hub.queue("zenoh"), service.status, cfg.to_dict, counters, log, connect=zenoh_connect, commands=commands

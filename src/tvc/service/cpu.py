@@ -72,6 +72,8 @@ class CpuMeter:
         self._start_cpu: dict[str, int] = {}
         self._last_cpu_ns = 0
         self._window: deque[tuple[int, dict[str, int]]] = deque()
+        self._seen: dict[int, tuple[str, int]] = {}  # each thread's last reading, by native id
+        self._ended: dict[str, int] = {}  # the CPU of the threads that ended, by name: kept, not moved to ``other``
 
     def start(self, now_ns: int) -> None:
         """In the loop's thread, before its first tick."""
@@ -93,8 +95,9 @@ class CpuMeter:
 
     def _read(self) -> dict[str, int]:
         """Every thread's CPU (ns) by name, the loop's as ``loop``, the rest of the process's as ``other``."""
-        out: dict[str, int] = {}
-        known = 0
+        out = dict(self._ended)
+        known = sum(out.values())
+        seen: dict[int, tuple[str, int]] = {}
         for t in threading.enumerate():
             tid = t.native_id
             if tid is None:
@@ -106,6 +109,13 @@ class CpuMeter:
             name = LOOP if tid == self.loop_native_id else _name(t.name)
             out[name] = out.get(name, 0) + ns
             known += ns
+            seen[tid] = (name, ns)
+        for tid, (name, ns) in self._seen.items():
+            if tid not in seen:  # ended since the last reading (the load monitor's worker stops before the last view)
+                self._ended[name] = self._ended.get(name, 0) + ns
+                out[name] = out.get(name, 0) + ns
+                known += ns
+        self._seen = seen
         out[OTHER] = max(0, time.process_time_ns() - known)  # read last: the threads ran on meanwhile
         return out
 

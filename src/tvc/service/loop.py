@@ -8,9 +8,11 @@ wait starts), and one of the thread's CPU clock after it (``tvc.service.cpu``); 
 are gathered at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record
 built once per tick from the driver's (its fields by position, with the loop's parts); nothing changes it
 afterwards. A tick that starts more than one period after its deadline is late and counted; after five
-periods of delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``,
-the step does half of the monitor's 50 Hz work when at least ``_LOADS_SLACK_NS`` of the period is left at the
-wake (docs/model-in-the-loop.md, "In the service").
+periods of delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``, the
+monitor runs in a process of its own (``control.load_monitor_process``, the default: ``tvc.service.loads_worker``),
+fed each step's sample and feeding its results into the next step; otherwise the step does half of the monitor's
+50 Hz work when at least ``_LOADS_SLACK_NS`` of the period is left at the wake (docs/model-in-the-loop.md, "In the
+service").
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from tvc.io.notify import Notifier
 from tvc.io.records import to_json
 from tvc.protocol.codec import Codec
 from tvc.service.cpu import CpuMeter
+from tvc.service.loads_worker import LoadsWorker
 
 Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
@@ -160,7 +163,9 @@ class Service:
         codec: Codec | None = None,
     ) -> None:
         self.cfg = cfg
-        self.driver = Driver(cfg, codec)
+        # with ``control.load_monitor_process`` the monitor runs in a process of its own (``LoadsWorker``)
+        self.driver = Driver(cfg, codec, loads_elsewhere=cfg.control.load_monitor_process)
+        self.loads_worker = LoadsWorker(cfg) if self.driver.loads_elsewhere else None
         self.actuators = actuators
         self.mailbox = mailbox
         self.log = log
@@ -186,7 +191,8 @@ class Service:
 
     @property
     def loads(self) -> LoadMonitor | None:
-        """Thrust and lateral load, fouling and friction (tvc.control.fouling), with ``control.load_monitor``."""
+        """Thrust and lateral load, fouling and friction (tvc.control.fouling), with ``control.load_monitor``, where it
+        runs in the loop's thread (None with ``control.load_monitor_process``: it runs in ``loads_worker``'s process)."""
         return self.driver.loads
 
     def add_sink(self, sink: Sink) -> None:
@@ -197,7 +203,18 @@ class Service:
         return self.last_status
 
     def run(self, duration_s: float | None = None) -> int:
+        worker = self.loads_worker
+        if worker is not None:
+            worker.start()
+        try:
+            return self._run(duration_s)
+        finally:
+            if worker is not None:
+                worker.stop()
+
+    def _run(self, duration_s: float | None) -> int:
         period = self.stats.period_ns
+        worker = self.loads_worker
         start = time.monotonic_ns()
         end = None if duration_s is None else start + int(duration_s * 1e9)
         deadline = last = work_end = start
@@ -236,9 +253,12 @@ class Service:
                 self._retune(),
                 self.actuators.bus_ok(now),
                 deadline + period - now >= _LOADS_SLACK_NS,
+                None if worker is None else worker.take(),
             )
             out = self.driver.step(inp)
             self.actuators.send(out.frames, now)
+            if worker is not None:
+                worker.submit(now, out.status, out.loads_tare)
             last = self.stats.last_tick_ns = now
             self.stats.ticks += 1
             self.stats.last_period_ns = inp.period_ns

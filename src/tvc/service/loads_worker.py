@@ -1,0 +1,224 @@
+"""The load monitor off the loop's thread: a process fed the loop's samples, its results fed back into the next step.
+
+The monitor's two halves (the estimate and the detector's test, 2-4 ms each at their worst on this machine) do not
+fit a tick's slack, and in a thread of the service's own process they would still hold the interpreter's lock
+while the loop waits for it (a thread holding it and descheduled by a loaded kernel stalled the loop for whole
+periods). So the service runs the monitor in a process of its own (``multiprocessing``, spawned at the start):
+the loop sends it what ``LoadMonitor.push`` reads of each step's status, 58 bytes (``submit``; one pipe write of
+the samples every ``FLUSH_NS``, which never blocks: samples that find the pipe full are dropped and counted), with a
+tare when the step asks for one (``StepOutput.loads_tare``); a thread of the service (this ``Worker``) receives
+what the process made, and the loop takes it (``take``: the findings, at most one record, tare outcome and failure)
+into the next ``StepInput.loads_feed``. The process does both halves as soon as a half
+is due, in the order the samples came. The virtual-time rig keeps the monitor in the step (``Driver`` without
+``loads_elsewhere``), so the tests and the figures do not depend on another process's timing.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import struct
+import threading
+from collections import deque
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING, cast
+
+from tvc.config import Config
+from tvc.control.driver import LoadsFeed
+from tvc.control.fouling import LoadMonitor, TareResult
+from tvc.control.status import EstimateView, Fault, LoadsRecord, ServiceState, TickStatus
+from tvc.io.worker import Worker
+
+if TYPE_CHECKING:
+    from multiprocessing.process import BaseProcess
+
+# (stamp_ns, tare, active, alpha_deg, beta_deg, z_mm, force_n × 3): what ``LoadMonitor.push`` reads of a status
+_SAMPLE = struct.Struct("<q??6d")
+FLUSH_NS = 10_000_000  # the samples go to the process in one write this often (a wake-up of it per write), or at a tare
+_BATCH_MAX = 64  # at most this many samples a write: 64 x 58 bytes with its header stays under PIPE_BUF (4096)
+KEPT = 64  # results not yet taken by the loop: the oldest are dropped beyond this (the loop takes one a tick)
+_WAIT_S = 0.1  # the receiving thread marks progress at least this often
+# the monitor's process runs at this niceness: on a busy computer the kernel gives the loop its core first (the
+# monitor's results may wait a tick, the loop's may not)
+NICE = 10
+
+
+@dataclass(frozen=True)
+class _Made:
+    """What one sample made in the monitor's process (None: nothing of that kind; findings None: unchanged)."""
+
+    record: LoadsRecord | None
+    tare: TareResult | None
+    error: str | None
+    findings: tuple[Fault, ...] | None
+
+
+@dataclass(frozen=True)
+class _Pushed:
+    """The parts of a ``TickStatus`` that ``LoadMonitor.push`` reads."""
+
+    state: ServiceState
+    estimate: EstimateView | None
+    forces_n: tuple[float, float, float] | None
+
+
+def pack(now_ns: int, status: TickStatus, tare: bool) -> bytes:
+    e, f = status.estimate, status.forces_n
+    if status.state != ServiceState.ACTIVE or e is None or f is None:
+        return _SAMPLE.pack(now_ns, tare, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return _SAMPLE.pack(now_ns, tare, True, e.alpha_deg, e.beta_deg, e.p_mm[2], f[0], f[1], f[2])
+
+
+def feed(monitor: LoadMonitor, sample: bytes, findings: tuple[Fault, ...]) -> _Made | None:
+    """One sample (and its tare) into the monitor, and the halves it made due; None: nothing new."""
+    now_ns, tare, active, alpha_deg, beta_deg, z_mm, f0, f1, f2 = _SAMPLE.unpack(sample)
+    if tare:
+        monitor.tare()
+    pushed = (
+        _Pushed(ServiceState.ACTIVE, EstimateView(alpha_deg, beta_deg, 0.0, (0.0, 0.0, z_mm), 0.0), (f0, f1, f2))
+        if active
+        else _Pushed(ServiceState.WAITING, None, None)
+    )
+    record, error = None, None
+    try:
+        if monitor.push(now_ns, cast(TickStatus, pushed)):
+            record = monitor.step()  # the estimate (or the test of one made before)
+            if monitor.pending:
+                record = monitor.step()  # its test, at once: the process has no tick to wait for
+    except Exception as exc:  # a model failure (a singular pose): reported, the monitor goes on with the next
+        error = repr(exc)
+    result = monitor.take_tare_result()
+    now = monitor.findings
+    changed = now if now != findings else None
+    if record is None and result is None and error is None and changed is None:
+        return None
+    return _Made(record, result, error, changed)
+
+
+def _process_main(cfg: Config, samples: Connection, results: Connection) -> None:
+    """The monitor's process: until the service closes its end of the pipe."""
+    os.nice(NICE)
+    monitor = LoadMonitor(cfg)
+    findings: tuple[Fault, ...] = ()
+    results.send(_Made(None, None, None, findings))  # ready: samples sent before this were dropped or wait in the pipe
+    while True:
+        try:
+            batch = samples.recv_bytes()
+        except (EOFError, OSError):
+            return
+        for at in range(0, len(batch), _SAMPLE.size):
+            made = feed(monitor, batch[at : at + _SAMPLE.size], findings)
+            if made is not None:
+                if made.findings is not None:
+                    findings = made.findings
+                results.send(made)
+
+
+class LoadsWorker(Worker):
+    """The monitor's process, and the thread that receives what it made."""
+
+    thread_name = "loads"
+
+    def __init__(self, cfg: Config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self._records: deque[LoadsRecord] = deque(maxlen=KEPT)
+        self._tares: deque[TareResult] = deque(maxlen=KEPT)
+        self._failures: deque[str] = deque(maxlen=KEPT)
+        self._findings: tuple[Fault, ...] = ()
+        self._fresh = False
+        self._process: BaseProcess | None = None
+        self._samples: Connection | None = None
+        self._results: Connection | None = None
+        self.sent = self.dropped = self.made = 0  # samples sent, dropped for a full pipe; results received
+        self.ready = threading.Event()  # the process has built its monitor and reads the samples
+        self._batch = bytearray()
+        self._batched = 0
+        self._flush_ns: int | None = None
+
+    def _on_start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")  # not fork: the service has threads (Zenoh's, the adapters')
+        samples_rx, samples_tx = ctx.Pipe(duplex=False)
+        results_rx, results_tx = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(target=_process_main, args=(self.cfg, samples_rx, results_tx), name="tvc-loads", daemon=True)
+        self._process.start()
+        samples_rx.close()
+        results_tx.close()
+        os.set_blocking(samples_tx.fileno(), False)  # a full pipe (the process starting, or starved) drops, never waits
+        self._samples, self._results = samples_tx, results_rx
+
+    def submit(self, now_ns: int, status: TickStatus, tare: bool = False) -> None:
+        """From the loop: this step's sample (after the tare the step asked for, if any); the samples go in one pipe
+        write every ``FLUSH_NS``."""
+        if self._samples is None:
+            return
+        self._batch += pack(now_ns, status, tare)
+        self._batched += 1
+        if self._flush_ns is None:
+            self._flush_ns = now_ns + FLUSH_NS
+        if tare or now_ns >= self._flush_ns or self._batched >= _BATCH_MAX:
+            self._flush()
+
+    def _flush(self) -> None:
+        assert self._samples is not None
+        batch, n = bytes(self._batch), self._batched
+        self._batch.clear()
+        self._batched, self._flush_ns = 0, None
+        try:
+            self._samples.send_bytes(batch)  # under PIPE_BUF: written whole or not at all
+            self.sent += n
+        except BlockingIOError:
+            self.dropped += n
+        except OSError as exc:  # the process is gone: the monitor stops, the loop goes on
+            self._note_error(exc)
+            self._samples = None
+
+    def take(self) -> LoadsFeed | None:
+        """From the loop: what the monitor made since the last take (None: nothing new)."""
+        if not self._fresh and not self._records and not self._tares and not self._failures:
+            return None
+        self._fresh = False
+        return LoadsFeed(
+            self._findings,
+            self._records.popleft() if self._records else None,
+            self._tares.popleft() if self._tares else None,
+            self._failures.popleft() if self._failures else None,
+        )
+
+    def _run(self) -> None:
+        results = self._results
+        assert results is not None
+        while not self._stop.is_set():
+            self._beat()
+            try:
+                if not results.poll(_WAIT_S):
+                    continue
+                made: _Made = results.recv()
+            except (EOFError, OSError) as exc:
+                if not self._stop.is_set():
+                    self._note_error(exc)
+                return
+            self.made += 1
+            self.ready.set()
+            if made.record is not None:
+                self._records.append(made.record)
+            if made.tare is not None:
+                self._tares.append(made.tare)
+            if made.error is not None:
+                self._failures.append(made.error)
+            if made.findings is not None:
+                self._findings = made.findings
+                self._fresh = True
+
+    def _after_stop(self) -> None:
+        if self._samples is not None:
+            self._samples.close()  # the process ends at the pipe's end
+            self._samples = None
+        if self._process is not None:
+            self._process.join(self.stop_timeout_s)
+            if self._process.is_alive():
+                self._process.terminate()
+            self._process = None
+        if self._results is not None:
+            self._results.close()
