@@ -446,6 +446,10 @@ class ControlConfig(Section, frozen=True):
             "a finding sets MOTOR_ERROR, which fails ArduPilot's pre-arm check"
         ),
     ] = False
+    load_monitor_process: Annotated[
+        bool,
+        Doc("the service runs the load monitor in a process of its own, fed the loop's samples (false: in the loop's slack)"),
+    ] = True
     fouling_tolerance_n: Annotated[
         float,
         Range(1.0, 500.0),

@@ -215,7 +215,7 @@ def _telemetry(
         commands: dict[str, Callable[[], None]] | None = None
         if tel.zenoh_commands:
             commands = {"estop": service.requests.estop, "clear": service.requests.clear}
-            if service.loads is not None:  # no monitor, no tare: `tvc tare` then finds no service to answer it
+            if cfg.control.load_monitor:  # no monitor, no tare: `tvc tare` then finds no service to answer it
                 commands["tare"] = service.requests.tare
         zenoh_queue = hub.queue("zenoh")
 
