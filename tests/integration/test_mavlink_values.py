@@ -20,8 +20,8 @@ from pymavlink.dialects.v20 import common as mav
 
 from tests.integration.test_mavlink import Autopilot, free_udp_port, of
 from tvc.config import load_config
-from tvc.control.params import ParamStore, wire_float
-from tvc.control.setpoint import SetpointMailbox, SetpointMode
+from tvc.control.params import wire_float
+from tvc.control.setpoint import SetpointMode
 from tvc.control.status import (
     ActuatorView,
     EstimateView,
@@ -34,7 +34,9 @@ from tvc.control.status import (
 )
 from tvc.faults import FaultKind
 from tvc.io.log import EventLog
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.mavlink.device import GimbalDevice
+from tvc.io.param_store import ParamStore
 from tvc.mechanism.spatial import quaternion_from_euler
 
 NAN, INF = math.nan, math.inf

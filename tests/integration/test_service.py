@@ -21,11 +21,12 @@ from tests.support import ROOT
 from tests.support.loop_health import HELD_S, Mark, assert_never_held, assert_ticked, longest_gap_s
 from tests.support.waits import until
 from tvc.config import load_config
-from tvc.control.setpoint import ScriptedSource, ScriptStep, SetpointMailbox
+from tvc.control.setpoint import ScriptedSource, ScriptStep
 from tvc.control.status import FaultRaised
 from tvc.faults import FaultKind
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
 from tvc.io.script_player import ScriptPlayer
 from tvc.service.loop import RequestBox, Service

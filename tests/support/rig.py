@@ -8,9 +8,10 @@ from collections.abc import Callable
 
 from tvc.config import load_config
 from tvc.control.driver import Retune, StepOutput
-from tvc.control.setpoint import Setpoint, SetpointMailbox, SetpointMode
+from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import LoadsRecord, ServiceState
 from tvc.control.tick import Requests
+from tvc.io.mailbox import SetpointMailbox
 from tvc.tools.demo_flight import script
 from tvc.tools.virtual_time import VirtualLoop
 

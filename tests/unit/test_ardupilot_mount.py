@@ -19,9 +19,9 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from tests.support.rig import Rig
-from tvc.control.params import ParamStore
 from tvc.io.log import EventLog
 from tvc.io.mavlink.device import GimbalDevice
+from tvc.io.param_store import ParamStore
 from tvc.mechanism.spatial import euler_from_quaternion, quaternion_from_euler
 
 NAN = math.nan

@@ -1,20 +1,16 @@
-"""Setpoints: what the thruster is asked to do, where it came from and when. The handoff is thread-safe.
+"""Setpoints: what the thruster is asked to do, where it came from and when; their validation; the scripted
+trajectories of the demo and the tests.
 
-Every source (MAVLink, the local scripted source of the demo and tests) validates what it gets and
-puts a ``Setpoint`` into the ``SetpointMailbox``; the control tick reads only the newest one. A flood of
-setpoints therefore costs nothing in the tick: older ones are overwritten and counted.
+Every source (MAVLink, the local scripted source) hands its setpoints to ``tvc.io.mailbox.SetpointMailbox``,
+which validates them here; the control tick reads only the newest one.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-import threading
-from collections import Counter
-from collections.abc import Callable
 from dataclasses import dataclass
 
-from tvc.control.status import Counts, SetpointCounts
 from tvc.errors import InputError
 
 MAX_ANGLE_RAD = math.radians(90.0)
@@ -50,45 +46,6 @@ def validate(sp: Setpoint) -> Setpoint:
     if sp.mode == SetpointMode.RATE and max(abs(sp.alpha_rate_rads), abs(sp.beta_rate_rads)) > MAX_RATE_RADS:
         raise InputError(f"setpoint from {sp.origin}: rate beyond ±360°/s")
     return sp
-
-
-class SetpointMailbox:
-    """The newest valid setpoint, handed from any thread to the control tick under a brief lock."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._latest: Setpoint | None = None
-        self.accepted = 0
-        self.superseded = 0
-        self.rejected: Counter[str] = Counter()
-        self.listeners: list[Callable[[Setpoint], None]] = []  # e.g. the recorder: every setpoint as received
-
-    def put(self, sp: Setpoint) -> bool:
-        try:
-            validate(sp)
-        except InputError:
-            self.reject(f"{sp.origin}_invalid")
-            return False
-        with self._lock:
-            if self._latest is not None:
-                self.superseded += 1
-            self._latest = sp
-            self.accepted += 1
-        for listener in self.listeners:
-            listener(sp)
-        return True
-
-    def reject(self, reason: str) -> None:
-        with self._lock:
-            self.rejected[reason] += 1
-
-    def latest(self) -> Setpoint | None:
-        with self._lock:
-            return self._latest
-
-    def counts(self) -> SetpointCounts:
-        with self._lock:
-            return SetpointCounts(self.accepted, self.superseded, Counts.of(self.rejected))
 
 
 @dataclass(frozen=True)

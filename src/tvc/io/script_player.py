@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from tvc.control.setpoint import ScriptedSource, SetpointMailbox
+from tvc.control.setpoint import ScriptedSource
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.worker import Worker
 
 

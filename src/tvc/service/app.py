@@ -11,14 +11,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from tvc.config import Config
-from tvc.control.params import ParamStore
-from tvc.control.setpoint import ScriptedSource, SetpointMailbox
+from tvc.control.setpoint import ScriptedSource
 from tvc.control.status import Rejected
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
 from tvc.io.foxglove_views import SceneBuilder
 from tvc.io.log import EventLog
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
+from tvc.io.param_store import ParamStore
 from tvc.io.recorder import McapRecorder
 from tvc.io.script_player import ScriptPlayer
 from tvc.io.telemetry import TOPICS, TelemetryHub

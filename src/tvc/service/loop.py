@@ -33,8 +33,6 @@ from tvc.config import Config
 from tvc.control.cia402_bus import EmcyNote
 from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
 from tvc.control.fouling import LoadMonitor
-from tvc.control.params import ParamStore
-from tvc.control.setpoint import SetpointMailbox
 from tvc.control.status import (
     CanBusCounts,
     Counts,
@@ -52,7 +50,9 @@ from tvc.control.status import (
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests
 from tvc.io.can_adapter import ActuatorBus
 from tvc.io.log import EventLog
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
+from tvc.io.param_store import ParamStore
 from tvc.io.records import to_json
 from tvc.protocol.codec import Codec
 from tvc.service.cpu import CpuMeter

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from tvc.config import load_config, setting
-from tvc.control.params import PARAMS, ParamStore, wire_float
+from tvc.control.params import PARAMS, wire_float
 from tvc.errors import ConfigError
+from tvc.io.param_store import ParamStore
 
 
 def _store(tmp_path=None, tilt_max_deg=20.0):

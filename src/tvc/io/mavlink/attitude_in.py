@@ -14,8 +14,9 @@ from collections.abc import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMailbox, SetpointMode
+from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMode
 from tvc.control.status import TickStatus
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.mavlink.backend import Backend, finite
 from tvc.mechanism.gimbal_map import GimbalMap
 from tvc.mechanism.spatial import euler_from_quaternion

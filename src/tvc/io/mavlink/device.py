@@ -31,10 +31,9 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tvc.config import Config
-from tvc.control.params import ParamStore
-from tvc.control.setpoint import SetpointMailbox
 from tvc.control.status import TickStatus
 from tvc.io.log import EventLog
+from tvc.io.mailbox import SetpointMailbox
 from tvc.io.mavlink import shim
 from tvc.io.mavlink.attitude_in import AttitudeIn, VehicleState
 from tvc.io.mavlink.attitude_out import AttitudeOut
@@ -44,6 +43,7 @@ from tvc.io.mavlink.link import Address, Link, UdpLink, open_link
 from tvc.io.mavlink.params import Params
 from tvc.io.mavlink.signing import Signing
 from tvc.io.mavlink.statustext import StatusText
+from tvc.io.param_store import ParamStore
 from tvc.io.worker import Worker
 from tvc.mechanism.gimbal_map import GimbalMap
 from tvc.mechanism.workspace import Workspace

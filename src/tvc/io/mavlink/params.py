@@ -10,8 +10,8 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tvc.control.params import ParamStore
 from tvc.io.mavlink.backend import Backend
+from tvc.io.param_store import ParamStore
 
 
 def _name(param_id: str | bytes) -> str:
