@@ -9,7 +9,7 @@ import signal
 import sys
 from pathlib import Path
 
-from firmware_sim.inputs import SimInputs, ThrustProfile, ThrustProfileError, parse_extra_load
+from firmware_sim.inputs import SimInputs, ThrustProfile, ThrustProfileError, extra_load_onset, parse_extra_load
 from firmware_sim.plant import ExtraLoads, ExtraLoadsError
 from tvc.config import load_config
 from tvc.errors import ConfigError
@@ -41,7 +41,7 @@ def _thrust(text: str) -> ThrustProfile:
 def _extra_load(text: str) -> str:
     """One item, checked alone; ``sim_inputs`` lays the items over each other (which cannot fail then)."""
     try:
-        parse_extra_load(text)
+        parse_extra_load(extra_load_onset(text)[0])
     except ExtraLoadsError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
@@ -55,7 +55,8 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="PROFILE",
         help="the propeller thrust over time (s from the start : N), steps or ramps, e.g. 0:0,2:100,4:200 or "
-        "0:200,3:200,4.5:0:ramp (default: [platform].thrust_n, constant)",
+        "0:200,3:200,4.5:0:ramp; @T starts the profile T s after the start (0:0,2:100@5) "
+        "(default: [platform].thrust_n, constant)",
     )
     p.add_argument(
         "--extra-load",
@@ -64,16 +65,23 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KIND:...",
         help="a load the driver's model does not know: lateral:FI:FJ (N at the duct, platform i/j axes), "
-        "coulomb:LEG:N or viscous:LEG:NSM (friction on leg 1..3) (repeatable)",
+        "coulomb:LEG:N or viscous:LEG:NSM (friction on leg 1..3); @T applies it T s after the start, e.g. "
+        "lateral:-20:-15@12 or coulomb:2:35@8 (repeatable)",
     )
 
 
 def sim_inputs(args: argparse.Namespace) -> SimInputs:
     """The parsed ``--thrust`` and ``--extra-load`` items as one SimInputs."""
     extra: ExtraLoads | None = None
-    for item in args.extra_load:
-        extra = parse_extra_load(item, extra)
-    return SimInputs(args.thrust, extra)
+    later: list[tuple[float, str]] = []
+    for text in args.extra_load:
+        item, onset_s = extra_load_onset(text)
+        if "@" in text:
+            later.append((onset_s, item))
+        else:
+            extra = parse_extra_load(item, extra)
+    later.sort(key=lambda x: x[0])  # stable: items with the same onset keep their order
+    return SimInputs(args.thrust, extra, tuple(later))
 
 
 def build_parser(prog: str = "firmware_sim") -> argparse.ArgumentParser:

@@ -9,6 +9,10 @@ the last it holds the last value. ``0:0,2:100,4:200`` steps 0 → 100 → 200 N;
 Extra loads, text form (``--extra-load``, repeatable, combined into one ``ExtraLoads``, a later item replacing
 the same component): ``lateral:FI:FJ`` (N at the duct's centre of pressure along the platform's i and j axes),
 ``coulomb:LEG:N`` and ``viscous:LEG:NSM`` (friction on leg 1, 2 or 3, in N and N·s/m).
+
+Onset times (issue 25): an extra-load item ending in ``@T`` is laid over the plant's loads T seconds after the
+simulator's start instead of at it (``lateral:-20:-15@12``, ``coulomb:2:35@8``); a thrust profile ending in
+``@T`` starts T seconds after it (its times count from T: ``0:0,2:100@5`` is ``5:0,7:100``).
 """
 
 from __future__ import annotations
@@ -25,8 +29,14 @@ from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError
 if TYPE_CHECKING:
     from firmware_sim.sim import Simulator
 
-EXTRA_LOAD_FORM = "lateral:FI:FJ, coulomb:LEG:N or viscous:LEG:NSM (LEG 1..3, newtons, N·s/m >= 0)"
-THRUST_FORM = "TIME:THRUST[:ramp],... (seconds, newtons; times increasing), e.g. 0:0,2:100,4:200 or 0:200,3:200,4.5:0:ramp"
+EXTRA_LOAD_FORM = (
+    "lateral:FI:FJ, coulomb:LEG:N or viscous:LEG:NSM (LEG 1..3, newtons, N·s/m >= 0), optionally @ONSET "
+    "(seconds after the start >= 0, e.g. coulomb:2:35@8)"
+)
+THRUST_FORM = (
+    "TIME:THRUST[:ramp],...[@ONSET] (seconds, newtons; times increasing; ONSET: seconds after the start the profile "
+    "begins, >= 0), e.g. 0:0,2:100,4:200 or 0:200,3:200,4.5:0:ramp or 0:0,2:100@5"
+)
 
 
 class ThrustProfileError(ValueError):
@@ -60,13 +70,14 @@ class ThrustProfile:
 
     @classmethod
     def parse(cls, text: str) -> ThrustProfile:
+        text, onset_s = _onset(text, ThrustProfileError, THRUST_FORM)
         points = []
         for item in text.split(","):
             parts = [p.strip() for p in item.split(":")]
             if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2].lower() != "ramp"):
                 raise ThrustProfileError(f"{item.strip()!r}: expected {THRUST_FORM}")
             try:
-                points.append(ProfilePoint(float(parts[0]), float(parts[1]), len(parts) == 3))
+                points.append(ProfilePoint(float(parts[0]) + onset_s, float(parts[1]), len(parts) == 3))
             except ValueError:
                 raise ThrustProfileError(f"{item.strip()!r}: not numbers; expected {THRUST_FORM}") from None
         return cls(tuple(points))
@@ -91,9 +102,30 @@ class ThrustProfile:
         return pts[k - 1].thrust_n
 
 
+def _onset(text: str, error: type[ValueError], form: str) -> tuple[str, float]:
+    """``ITEM@T`` → (ITEM, T); ``ITEM`` → (ITEM, 0). T must be a finite number of seconds >= 0."""
+    item, at, onset = text.strip().partition("@")
+    if not at:
+        return item, 0.0
+    try:
+        onset_s = float(onset)
+    except ValueError:
+        raise error(f"{text.strip()!r}: onset {onset.strip()!r} is not a number of seconds; expected {form}") from None
+    if not (math.isfinite(onset_s) and onset_s >= 0.0):
+        raise error(f"{text.strip()!r}: onset {onset_s:g} s must be finite and >= 0; expected {form}")
+    return item, onset_s
+
+
+def extra_load_onset(text: str) -> tuple[str, float]:
+    """An ``--extra-load`` item and its onset (s after the start; 0 without ``@T``); ExtraLoadsError names the form."""
+    return _onset(text, ExtraLoadsError, EXTRA_LOAD_FORM)
+
+
 def parse_extra_load(text: str, into: ExtraLoads | None = None) -> ExtraLoads:
-    """One ``--extra-load`` item laid over ``into``; ExtraLoadsError names the expected form."""
+    """One ``--extra-load`` item (without its onset) laid over ``into``; ExtraLoadsError names the expected form."""
     base = into or ExtraLoads()
+    if "@" in text:
+        raise ExtraLoadsError(f"{text!r}: an onset is not part of the load itself (extra_load_onset); expected {EXTRA_LOAD_FORM}")
     parts = [p.strip() for p in text.split(":")]
     try:
         kind = parts[0].lower()
@@ -117,7 +149,8 @@ class SimInputs:
     """What ``--thrust`` and ``--extra-load`` give a simulator at its start (``tvc sim``, ``tvc run --with-sim``)."""
 
     thrust: ThrustProfile | None = None
-    extra: ExtraLoads | None = None
+    extra: ExtraLoads | None = None  # at the start
+    later: tuple[tuple[float, str], ...] = ()  # (onset s, item): laid over the plant's loads at that time, in order
 
     def text(self) -> str:
         """The inputs as the command-line options that give them (for the event log)."""
@@ -127,10 +160,14 @@ class SimInputs:
             items.append(f"--extra-load lateral:{e.lateral_n[0]:g}:{e.lateral_n[1]:g}")
         for kind, values in (("coulomb", e.coulomb_n), ("viscous", e.viscous_nsm)):
             items += [f"--extra-load {kind}:{leg + 1}:{v:g}" for leg, v in enumerate(values) if v]
+        items += [f"--extra-load {item}@{onset_s:g}" for onset_s, item in self.later]
         return " ".join(items)
 
     def apply(self, sim: Simulator) -> None:
+        """Give the simulator these inputs, their times counted from now (its start)."""
         if self.thrust is not None:
             sim.set_thrust_profile(self.thrust)
         if self.extra is not None:
             sim.set_extra_loads(self.extra)
+        if self.later:
+            sim.schedule_extra_loads(self.later)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
-from firmware_sim.inputs import ThrustProfile
+from firmware_sim.inputs import ThrustProfile, parse_extra_load
 from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError, Plant
 from tvc.config import Config
 from tvc.protocol.codec import (
@@ -56,6 +56,7 @@ class Simulator:
         self.bad_sim_inputs = 0  # SimLoad / friction SimFault values the plant refused (negative friction, too large)
         self._profile: ThrustProfile | None = None
         self._profile_start_ns = 0
+        self._schedule: list[tuple[int, str]] = []  # (at ns, extra-load item), in time order
         for fw, L in zip(self.nodes, self.plant.legs_mm):
             fw.sense(start_ns, float(L), 0.0)
 
@@ -91,6 +92,19 @@ class Simulator:
     def set_extra_loads(self, extra: ExtraLoads) -> None:
         """A lateral load at the duct and friction on the legs, host side (``ExtraLoads()``: none)."""
         self.plant.set_extra_loads(extra)
+
+    def schedule_extra_loads(self, items: tuple[tuple[float, str], ...]) -> None:
+        """Extra-load items (``--extra-load`` text, without the onset) laid over the plant's loads ``onset`` s from now,
+        in time order (issue 25's onsets); each is parsed now, so a bad one raises ExtraLoadsError here."""
+        for _, item in items:
+            parse_extra_load(item)
+        timed = [(self.now_ns + round(onset_s * NS_PER_S), item) for onset_s, item in items]
+        self._schedule = sorted([*self._schedule, *timed], key=lambda x: x[0])
+
+    def _apply_schedule(self) -> None:
+        while self._schedule and self._schedule[0][0] <= self.now_ns:
+            _, item = self._schedule.pop(0)
+            self.set_extra_loads(parse_extra_load(item, self.plant.extra))
 
     def set_load(self, load: SimLoad) -> None:
         """What a SimLoad frame does: the thrust, or one component of the lateral load at the duct. ExtraLoadsError
@@ -154,6 +168,8 @@ class Simulator:
             self._dispatch(frame)
         if self._profile is not None:
             self._apply_profile()
+        if self._schedule:
+            self._apply_schedule()
         dt_s = self.step_ns / NS_PER_S
         plant = self.plant
         velocities = plant.leg_velocities_list_mms()

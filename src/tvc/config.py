@@ -301,7 +301,7 @@ class ControlConfig:
     feedforward_offset_max_mm: float
     feedforward_step_max_mm: float
     fault_actions: FaultActions
-    load_monitor: bool = False
+    load_monitor: bool = True
     fouling_tolerance_n: float = 10.0
     # the actuators' command watchdog, set before each ENABLE (0, the default: the firmware's own): a stalled
     # driver's actuators hold their lengths after this, instead of running on to a target that led the trajectory
@@ -320,6 +320,7 @@ class MavlinkConfig:
     signing_key_file: str
     signing_required: bool
     state_dir: str
+    load_findings_block_arming: bool = False  # a reported load finding sets MOTOR_ERROR (ArduPilot refuses arming)
 
 
 @dataclass(frozen=True)
@@ -585,7 +586,7 @@ def _control(t: _Table) -> ControlConfig:
         feedforward_offset_max_mm=t.number("feedforward_offset_max_mm", 0.0, 100.0, unit="mm"),
         feedforward_step_max_mm=t.number("feedforward_step_max_mm", 0.0, 100.0, unit="mm"),
         fault_actions=_fault_actions(t.table("fault_actions")),
-        load_monitor=t.boolean("load_monitor", False),
+        load_monitor=t.boolean("load_monitor", True),
         fouling_tolerance_n=t.number("fouling_tolerance_n", 1.0, 500.0, 10.0, unit="N"),
         actuator_watchdog_ms=t.integer("actuator_watchdog_ms", 0, 60000, 0),
     )
@@ -612,6 +613,7 @@ def _mavlink(t: _Table) -> MavlinkConfig:
         signing_key_file=t.string("signing_key_file"),
         signing_required=t.boolean("signing_required"),
         state_dir=t.string("state_dir"),
+        load_findings_block_arming=t.boolean("load_findings_block_arming", False),
     )
     t.finish()
     if m.signing_required and not m.signing_key_file:

@@ -68,6 +68,8 @@ class ArduPilotMount:
         self.unhealthy = []  # (time, why) of every update at which the mount was not healthy
         self.heading_rad = 0.0
         self.send_vehicle_state = True  # AUTOPILOT_STATE_FOR_GIMBAL_DEVICE, once informed
+        self.texts = []  # (time, text) of every STATUSTEXT
+        self.flags = []  # (time, failure_flags) of every processed status
 
     def _receive(self, until):
         while True:
@@ -84,6 +86,9 @@ class ArduPilotMount:
                 elif (m.get_srcSystem(), m.get_srcComponent()) == GIMBAL:
                     self.status, self.status_at = m, time.monotonic()
                     self.processed += 1
+                    self.flags.append((self.status_at, m.failure_flags))
+            elif kind == "STATUSTEXT" and (m.get_srcSystem(), m.get_srcComponent()) == GIMBAL:
+                self.texts.append((time.monotonic(), m.text))
 
     def healthy(self, now):
         if self.info is None or self.status is None:
@@ -215,6 +220,31 @@ def test_ardusub_drives_the_thruster_as_its_mount_driver_does(tmp_path, closing)
         rejected = dict(d.counters().setpoints.rejected)
         assert rejected == {}, rejected
         assert (d.counters().mavlink or {})["internal_errors"] == 0
+
+
+def test_a_reported_load_finding_leaves_the_mount_healthy(tmp_path, closing):
+    """Issue 25.4: the load monitor on (the default), a 50 N rope hung in the duct by the simulator 6 s after its start
+    (``--extra-load lateral:40:-30@6``) while ArduSub sweeps the pitch: the finding comes as a STATUSTEXT, and the
+    mount stays healthy (no ENCODER, POWER, MOTOR, SOFTWARE or COMMS flag: arming is not refused). That a finding
+    sets MOTOR_ERROR with ``mavlink.load_findings_block_arming`` is shown in virtual time (test_ardupilot_mount.py)."""
+    from firmware_sim.inputs import SimInputs
+
+    with Device(tmp_path, sim_inputs=SimInputs(later=((6.0, "lateral:40:-30"),))) as d:
+        assert d.built.service.cfg.control.load_monitor
+        mount = ArduPilotMount(d.port)
+        closing(mount.c)
+        mount.run(30.0, [], check_health=False, until=lambda: mount.info is not None and mount.status is not None)
+        assert mount.info is not None, "no GIMBAL_DEVICE_INFORMATION"
+        found = lambda: any(t.startswith("TVC duct fouled") for _, t in mount.texts)  # noqa: E731
+        sweep = lambda t_s: [angle(10.0 * math.sin(2 * math.pi * 0.5 * t_s), 0.0)]  # noqa: E731
+        mount.run(40.0, sweep, until=found)  # generous: the rope comes 6 s after the start, on a starved host later
+        assert found(), mount.texts
+        at = next(t for t, text in mount.texts if text.startswith("TVC duct fouled"))
+        mount.run(2.0, sweep)  # the rope stays: so does the finding, reported only
+        after = [f for t, f in mount.flags if t >= at]
+        assert len(after) >= 10 and all(f & CRITICAL == 0 for f in after), after
+        comms = f"failure_flags {mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR}"
+        assert [why for _, why in mount.unhealthy if why != comms] == [], mount.unhealthy[:5]
 
 
 def test_earth_frame_yaw_is_refused_and_said_without_a_fresh_vehicle_attitude(tmp_path, closing):

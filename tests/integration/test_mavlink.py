@@ -33,10 +33,12 @@ def free_udp_port():
 class Device(RunningService):
     """The service with simulated actuators, its MAVLink endpoint on a free UDP port."""
 
-    def __init__(self, tmp_path, **mavlink):
+    def __init__(self, tmp_path, sim_inputs=None, **mavlink):
         self.port = free_udp_port()
         super().__init__(
-            tmp_path, {"mavlink": {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state"), **mavlink}}
+            tmp_path,
+            {"mavlink": {"connection": f"udpin:127.0.0.1:{self.port}", "state_dir": str(tmp_path / "state"), **mavlink}},
+            sim_inputs=sim_inputs,
         )
 
     def counters(self):
@@ -493,8 +495,9 @@ def test_tvc_run_process_with_mavlink_override(tmp_path, closing):
 
 @pytest.fixture
 def monitored(tmp_path):
-    """The device with the load monitor on (``control.load_monitor`` is off by default)."""
-    d = Device(tmp_path)
+    """The device with the load monitor on (the default) and its findings blocking arming (not the default: by default
+    a finding is reported only, which test_ardupilot_driver.py shows leaves ArduPilot's mount healthy)."""
+    d = Device(tmp_path, load_findings_block_arming=True)
     d.overrides["control"] = {"load_monitor": True}
     with d:
         yield d
@@ -502,7 +505,8 @@ def monitored(tmp_path):
 
 def test_a_load_fault_is_a_statustext_and_the_motor_flag_and_the_thruster_goes_on(monitored, tmp_path, closing):
     """The load monitor's finding (here put into its detector, as it would find a rope: tests/unit/control/test_fouling.py
-    finds them in virtual time) reaches MAVLink: a STATUSTEXT and MOTOR_ERROR while it lasts; the thruster stays active."""
+    finds them in virtual time) reaches MAVLink: a STATUSTEXT and, with ``mavlink.load_findings_block_arming``,
+    MOTOR_ERROR while it lasts; the thruster stays active."""
     from tvc.control.status import Fault
     from tvc.faults import FaultKind
 

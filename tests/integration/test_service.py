@@ -380,11 +380,12 @@ def test_tvc_run_with_sim_takes_the_simulator_inputs(tmp_path):
     """The simulator's inputs on `tvc run`'s command line reach it (a real-time run: not beside the parallel tests)."""
     r = subprocess.run([sys.executable,
         "-m", "tvc", "run", "--with-sim", "--no-mavlink", "--duration-s", "1", "--json",
-        "--thrust", "0:200,0.5:100", "--extra-load", "coulomb:2:30",
+        "--thrust", "0:200,0.5:100", "--extra-load", "coulomb:2:30", "--extra-load", "lateral:-20:-15@0.5",
     ], capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
-    assert [e["options"] for e in events if e["event"] == "sim_inputs"] == ["--thrust 0:200,0.5:100 --extra-load coulomb:2:30"]
+    options = "--thrust 0:200,0.5:100 --extra-load coulomb:2:30 --extra-load lateral:-20:-15@0.5"
+    assert [e["options"] for e in events if e["event"] == "sim_inputs"] == [options]
     assert set(json.loads(r.stdout.strip().splitlines()[-1])["faults"]) <= {"silent"}  # as in the test above
 
 

@@ -217,6 +217,56 @@ def test_a_thrust_profile_drives_the_plant_and_a_set_thrust_ends_it():
     assert sim.plant.thrust_n == 150.0
 
 
+def test_onsets_apply_extra_loads_and_thrust_at_their_time_from_the_command_line():
+    """Issue 25's onsets: ``ITEM@T`` is laid over the plant's loads T s after the start; a thrust profile ``@T`` starts
+    then. The same parser serves ``python -m firmware_sim``, ``tvc sim`` and ``tvc run --with-sim``."""
+    from firmware_sim.cli import build_parser, sim_inputs
+
+    args = build_parser().parse_args(
+        ["--extra-load", "lateral:-20:-15@0.4", "--extra-load", "coulomb:2:35@0.2", "--extra-load", "viscous:1:200",
+         "--extra-load", "coulomb:2:0@0.6", "--thrust", "0:50,0.2:100@0.3"]
+    )  # fmt: skip
+    inputs = sim_inputs(args)
+    assert inputs.extra == ExtraLoads(viscous_nsm=(200.0, 0.0, 0.0))
+    assert inputs.later == ((0.2, "coulomb:2:35"), (0.4, "lateral:-20:-15"), (0.6, "coulomb:2:0"))
+    assert inputs.text() == (
+        "--thrust 0.3:50,0.5:100 --extra-load viscous:1:200 --extra-load coulomb:2:35@0.2 "
+        "--extra-load lateral:-20:-15@0.4 --extra-load coulomb:2:0@0.6"
+    )
+    sim = Simulator(load_config())
+    sim.advance(100 * MS)
+    start, thrust0 = sim.now_ns, sim.plant.thrust_n
+    inputs.apply(sim)
+    seen = []
+    for t_s in (0.15, 0.25, 0.35, 0.45, 0.55, 0.65):
+        sim.advance(start + int(t_s * 1e9))
+        seen.append((sim.plant.extra, sim.plant.thrust_n))
+    v = (200.0, 0.0, 0.0)
+    assert seen == [
+        (ExtraLoads(viscous_nsm=v), thrust0),  # before its onset the profile leaves the configured thrust
+        (ExtraLoads(coulomb_n=(0.0, 35.0, 0.0), viscous_nsm=v), thrust0),
+        (ExtraLoads(coulomb_n=(0.0, 35.0, 0.0), viscous_nsm=v), 50.0),
+        (ExtraLoads(lateral_n=(-20.0, -15.0), coulomb_n=(0.0, 35.0, 0.0), viscous_nsm=v), 50.0),
+        (ExtraLoads(lateral_n=(-20.0, -15.0), coulomb_n=(0.0, 35.0, 0.0), viscous_nsm=v), 100.0),
+        (ExtraLoads(lateral_n=(-20.0, -15.0), viscous_nsm=v), 100.0),  # a later item replaces the same component
+    ]
+
+
+@pytest.mark.parametrize(
+    "text,why", [("lateral:20:0@x", "is not a number"), ("coulomb:1:30@-1", "must be finite and >= 0"), ("lateral:1@2", "FI:FJ")]
+)
+def test_a_bad_onset_names_the_form(text, why):
+    from firmware_sim.inputs import extra_load_onset
+
+    with pytest.raises(ExtraLoadsError, match=why) as info:
+        parse_extra_load(extra_load_onset(text)[0])
+    assert "@ONSET" in str(info.value)
+    if why != "FI:FJ":
+        with pytest.raises(ThrustProfileError, match=why):
+            ThrustProfile.parse("0:100@" + text.partition("@")[2])
+    assert ThrustProfile.parse("0:0,2:100@5") == ThrustProfile.parse("5:0,7:100")
+
+
 # ---------------------------------------------------------------------- the simulator-only frames
 
 
@@ -283,6 +333,8 @@ def _cli(*args):
         (("--thrust", "3:0,1:100"), "times must increase"),
         (("--extra-load", "coulomb:4:30"), "lateral:FI:FJ"),
         (("--extra-load", "viscous:1:-2"), "friction must be >= 0"),
+        (("--extra-load", "coulomb:2:35@soon"), "onset 'soon' is not a number"),
+        (("--thrust", "0:100@-3"), "must be finite and >= 0"),
         (("--fault", "2:coulomb_friction:-1"), "friction must be >= 0"),
     ],
 )
@@ -299,7 +351,7 @@ def test_tvc_run_refuses_simulator_inputs_without_the_simulator():
 def test_the_offline_simulator_flies_with_a_thrust_profile_and_extra_loads():
     r = _cli(
         "-m", "tvc", "sim", "--offline", "--duration-s", "1", "--thrust", "0:0,1:100:ramp",
-        "--extra-load", "lateral:20:0", "--extra-load", "viscous:2:200",
+        "--extra-load", "lateral:20:0", "--extra-load", "viscous:2:200@0.5",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])

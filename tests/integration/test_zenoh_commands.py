@@ -71,7 +71,8 @@ def service_and_session(tmp_path, **overrides):
 
 @pytest.fixture
 def running(tmp_path):
-    with service_and_session(tmp_path) as both:
+    """The service without the load monitor (on by default since issue 25): no cmd/tare."""
+    with service_and_session(tmp_path, control={"load_monitor": False}) as both:
         yield both
 
 

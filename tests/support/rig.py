@@ -105,13 +105,14 @@ class Rig:
 class RunningService:
     """`tvc run --with-sim` built in this process from config overrides, its loop in a thread (a context manager)."""
 
-    def __init__(self, tmp_path, overrides: dict, script_name: str | None = None):
+    def __init__(self, tmp_path, overrides: dict, script_name: str | None = None, sim_inputs=None):
         """The recording and the MAVLink state go below ``tmp_path`` unless ``overrides`` say where (the
         defaults, ``recordings`` and ``state``, are relative: the checkout, were they left)."""
         overrides.setdefault("telemetry", {}).setdefault("record_dir", str(tmp_path / "rec"))
         overrides.setdefault("mavlink", {}).setdefault("state_dir", str(tmp_path / "state"))
         self.overrides = overrides
         self.script_name = script_name
+        self.sim_inputs = sim_inputs  # firmware_sim.inputs.SimInputs: what --thrust / --extra-load would give
         self.log_file = open(tmp_path / "tvc.log", "a")
 
     def __enter__(self):
@@ -121,7 +122,9 @@ class RunningService:
         from tvc.service.app import build
 
         cfg = load_config(overrides=self.overrides)
-        self.built = build(cfg, with_sim=True, script_name=self.script_name, log=EventLog("tvc", self.log_file))
+        self.built = build(
+            cfg, with_sim=True, script_name=self.script_name, log=EventLog("tvc", self.log_file), sim_inputs=self.sim_inputs
+        )
         self.service = self.built.service
         self.thread = threading.Thread(target=self.service.run, daemon=True)
         self.thread.start()

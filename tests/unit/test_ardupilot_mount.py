@@ -66,8 +66,8 @@ class MemoryLink:
 class Mount:
     """ArduSub's mount driver, the device and the driver on one virtual clock."""
 
-    def __init__(self, monkeypatch, tmp_path) -> None:
-        self.rig = Rig().active()
+    def __init__(self, monkeypatch, tmp_path, rig: Rig | None = None) -> None:
+        self.rig = rig or Rig().active()
         rig = self.rig
         self.link = MemoryLink()
         clock = SimpleNamespace(monotonic_ns=lambda: rig.now_ns, monotonic=lambda: rig.now_ns / 1e9, time=lambda: 1.8e9)
@@ -89,6 +89,8 @@ class Mount:
         self.parser = mav.MAVLink(None)
         self.heading_rad = 0.0
         self.status = None  # the last GIMBAL_DEVICE_ATTITUDE_STATUS
+        self.statuses: list = []  # every one, with the faults of the tick it reported: (message, faults)
+        self.texts: list[str] = []  # every STATUSTEXT
         self.ticks = 0
 
     def send(self, msg) -> None:
@@ -111,10 +113,15 @@ class Mount:
             self.rig.tick()
             self.ticks += 1
             if self.ticks % STATUS_TICKS == 0:
-                self.device._attitude_status(self.rig.outputs[-1].status)
+                status = self.rig.outputs[-1].status
+                self.device._attitude_status(status)
+                self.device._fault_text(status)
                 for m in self.parser.parse_buffer(bytes(self.link.out)) or []:
                     if m.get_type() == "GIMBAL_DEVICE_ATTITUDE_STATUS":
                         self.status = m
+                        self.statuses.append((m, status.faults))
+                    elif m.get_type() == "STATUSTEXT":
+                        self.texts.append(m.text)
                 self.link.out.clear()
 
     def reported(self) -> tuple[float, float]:
@@ -188,3 +195,36 @@ def test_a_button_held_in_rate_mode_travels_30_deg_s_for_as_long_as_it_is_held(m
     with capsys.disabled():
         print(f"\n[report] rate mode, {axis} {sign * RC_RATE_DEG_S:+g}°/s for {hold_s} s: {travel:.4f}° ({commanded:g}° asked)")
     assert travel == pytest.approx(commanded, abs=0.01) and abs(other) < 0.02
+
+
+CRITICAL = (  # ArduPilot's mount is "not healthy" with any of these, and refuses arming (ardupilot-mount-driver.md)
+    mav.GIMBAL_DEVICE_ERROR_FLAGS_ENCODER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_POWER_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_SOFTWARE_ERROR
+    | mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR
+)
+
+
+@pytest.mark.parallel
+@pytest.mark.parametrize("block", [False, True], ids=["report_only", "blocks_arming"])
+def test_a_load_finding_is_reported_and_blocks_arming_only_when_configured(monkeypatch, tmp_path, block):
+    """Issue 25.4: the load monitor on, a rope caught while ArduSub sweeps the pitch; the finding is a STATUSTEXT and
+    in the status, and the mount stays healthy (no critical flag) unless ``mavlink.load_findings_block_arming``."""
+    from firmware_sim.plant import ExtraLoads
+    from tests.support.response import duct_rig
+    from tvc.faults import FaultKind
+
+    rig = duct_rig(monitor=True, sim={"mismatch": {"force_noise_n": 2.0}}, mavlink={"load_findings_block_arming": block})
+    m = Mount(monkeypatch, tmp_path, rig.active())
+    sweep = lambda t_s: [angle(10.0 * math.sin(2 * math.pi * 0.5 * t_s), 0.0)]  # noqa: E731
+    m.run(6.0, sweep)
+    assert m.statuses and not any(faults for _, faults in m.statuses)
+    rig.sim.set_extra_loads(ExtraLoads(lateral_n=(30.0, -20.0)))
+    m.run(3.0, lambda t_s: sweep(t_s + 6.0))
+    found = [(msg, faults) for msg, faults in m.statuses if any(f.kind == FaultKind.DUCT_FOULING for f in faults)]
+    assert len(found) >= 10  # a second and more of 10 Hz statuses carried it
+    assert any(t.startswith("TVC duct fouled") for t in m.texts), m.texts
+    flags = {msg.failure_flags & CRITICAL for msg, _ in found}
+    assert flags == ({mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR} if block else {0}), flags
+    assert all(msg.failure_flags & CRITICAL == 0 for msg, faults in m.statuses if not faults)

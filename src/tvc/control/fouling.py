@@ -56,7 +56,7 @@ class DetectorSettings:
     min_window_s: float = 0.3  # no test on less
     tolerance_n: float = 10.0  # the lateral load beyond the learned residual that is not yet a finding
     friction_tolerance_n: float = 3.0  # a leg's force that follows its speed (c, and b at ``speed_ref_mm_s``)
-    false_alarm: float = 1e-5  # probability per test (50 Hz) that noise alone passes the alarm level (3 in a row: a finding)
+    false_alarm: float = 1e-6  # probability per test (50 Hz) that noise alone passes the alarm level (27.6; 3 agree: a finding)
     confirm: int = 3  # agreeing tests (0.06 s) before a finding is raised
     clear_s: float = 3.0  # tests below half the alarm level this long clear a finding (a leg's: while it reverses)
     sign_speed_mm_s: float = 3.0  # v₀ of tanh(L̇/v₀): the Coulomb force's sign
@@ -65,12 +65,18 @@ class DetectorSettings:
     thrust_jumps_max: int = 8
     speed_ref_mm_s: float = 50.0  # the viscous term's scale (b·50 mm/s in N)
     sigma_floor_n: float = 1.0  # the smallest σ an estimate is weighted with
-    accel_sigma_n_s2: float = 24.0  # and its σ grows by this per rad/s² of tilt acceleration (a wrong inertia model;
-    # the feedforward makes the legs follow the limiter's acceleration steps crisply, and a wrong inertia shows in full)
+    accel_sigma_n_s2: float = 2.0  # and its σ grows by this per rad/s² of tilt acceleration (what the inertia nuisance,
+    # ``inertia_nuisance``, leaves: the forces' spikes where the limiter's acceleration steps; 24 N before issue 25, when a
+    # wrong inertia had no column of its own and the σ had to cover it, which hid a 70 N Coulomb friction on a circle)
     map_step_deg: float = 3.0  # the learned lateral residual's grid over (α, β)
     map_reach_deg: float = 24.0
     map_memory: float = 500.0  # samples a node averages over (10 s of dwell at 50 Hz)
     map_accel_max_rad_s2: float = 1.0  # learned only from estimates with less tilt acceleration than this
+    inertia_nuisance: bool = True  # a wrong mass and inertia (A⁻¹·M·q̈ times a scale) is a nuisance of every fit
+    learn_gate: float = 0.3  # the map learns only while every statistic stays below this share of the alarm level ...
+    learn_delay_s: float = 0.5  # ... from an estimate's test until this much later (a load that catches is not learned)
+    map_unknown_sigma_n: float = 20.0  # the lateral residual's σ where nothing was learned yet (the model's error there)
+    map_known: float = 10.0  # learned from this many estimates (the nodes' interpolated weight), a pose is known
 
 
 @dataclass(frozen=True)
@@ -108,16 +114,20 @@ class ResidualMap:
         v = min(max((tilt[1] + self._origin) / self._step, 0.0), self._n - 1.000001)
         return int(u), int(v), u - int(u), v - int(v)
 
-    def lookup(self, tilts: np.ndarray) -> np.ndarray:
-        """The learned lateral residual at each tilt (K, 2) → (K, 2); 0 where nothing was learned."""
+    def lookup(self, tilts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The learned lateral residual at each tilt (K, 2) → (K, 2), 0 where nothing was learned, and how much was
+        learned there (K,): the nodes' weights, interpolated the same way."""
         u = np.clip((tilts + self._origin) / self._step, 0.0, self._n - 1.000001)
         ij = u.astype(int)
         f = u - ij
         i, j, fu, fv = ij[:, 0], ij[:, 1], f[:, 0, None], f[:, 1, None]
-        m = self.mean
+        m, w = self.mean, self.weight
         out: np.ndarray = (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j]
         out += (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
-        return out
+        fu, fv = fu[:, 0], fv[:, 0]
+        known: np.ndarray = (1 - fu) * (1 - fv) * w[i, j] + fu * (1 - fv) * w[i + 1, j]
+        known += (1 - fu) * fv * w[i, j + 1] + fu * fv * w[i + 1, j + 1]
+        return out, known
 
     def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
         i, j, fu, fv = self._cell(tilt)
@@ -137,6 +147,7 @@ class FoulingDetector:
         self.map = ResidualMap(settings)
         self.threshold = float(chdtri(2, settings.false_alarm))  # chi2.isf without scipy.stats's 0.9 s import
         self.findings: dict[int, Fault] = {}
+        self._to_learn: deque[tuple[int, tuple[float, float], tuple[float, float]]] = deque()  # tested, not learned yet
         self._agree = 0
         self._last_best: int | None = None
         self._quiet_since: dict[int, int] = {}
@@ -145,6 +156,7 @@ class FoulingDetector:
         """Forget the window (not the map, nor the findings: a fouled duct stays fouled while the thruster is held)."""
         self.window.clear()
         self._rows.clear()
+        self._to_learn.clear()
         self._agree = 0
 
     def update(self, est: LoadEstimate) -> Scores:
@@ -159,9 +171,22 @@ class FoulingDetector:
             return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
         scores = self._test(window)
         self._decide(est.stamp_ns, scores)
-        if not self.findings and est.accel_rad_s2 < s.map_accel_max_rad_s2:
-            self.map.learn(est.tilt_rad, est.lateral_n)
+        self._learn(est, scores)
         return scores
+
+    def _learn(self, est: LoadEstimate, sc: Scores) -> None:
+        """The map learns an estimate ``learn_delay_s`` after its test if nothing was found or pending meanwhile: a load
+        that catches raises the statistics within that time, and what it made of the estimates is then not learned."""
+        s = self.s
+        quiet = max(sc.duct_score, *sc.leg_scores) < s.learn_gate * self.threshold and self._agree == 0
+        if self.findings or not quiet:
+            self._to_learn.clear()
+            return
+        if est.accel_rad_s2 < s.map_accel_max_rad_s2:
+            self._to_learn.append((est.stamp_ns, est.tilt_rad, est.lateral_n))
+        while self._to_learn and self._to_learn[0][0] <= est.stamp_ns - s.learn_delay_s * NS_PER_S:
+            _, tilt, lateral = self._to_learn.popleft()
+            self.map.learn(tilt, lateral)
 
     def _test(self, window: list[LoadEstimate]) -> Scores:
         s = self.s
@@ -169,8 +194,12 @@ class FoulingDetector:
         rows = np.array(self._rows)  # (K, 21), packed once per estimate (``_row``)
         # y_k = (thrust, lateral beyond the learned residual); σ grows with the tilt acceleration (inertia)
         y = rows[:, 0:3].copy()
-        y[:, 1:] -= self.map.lookup(rows[:, 19:21])
+        learned, known = self.map.lookup(rows[:, 19:21])
+        y[:, 1:] -= learned
         sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
+        # where the map knows little, the lateral residual is what the model gets wrong there, unknown: up to 18 N
+        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
+        sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
         wt = 1.0 / sig**2
         v = rows[:, 7:10]  # (K, 3)
         G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j))
@@ -182,6 +211,8 @@ class FoulingDetector:
         thrust_level = [np.stack([ones, zeros, zeros], 1)]
         for k in (np.nonzero(np.abs(np.diff(y[:, 0])) > s.thrust_jump_n)[0] + 1)[: s.thrust_jumps_max]:
             thrust_level.append(np.stack([(np.arange(K) >= k).astype(float), zeros, zeros], 1))
+        inertia = rows[:, 21:24]  # (K, 3): a wrong mass and inertia moves every channel in proportion to it
+        model = [inertia] if s.inertia_nuisance and float(np.abs(inertia).max()) > 0.5 else []
         lateral_level = [np.stack([zeros, ones, zeros], 1), np.stack([zeros, zeros, ones], 1)]
 
         def fit(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
@@ -198,8 +229,8 @@ class FoulingDetector:
         for i in range(3):
             coulomb = G[:, i, :] * sign[:, i, None]
             viscous = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
-            n = len(thrust_level) + 2
-            th, cov, rss[i] = fit([*thrust_level, *lateral_level, coulomb, viscous])
+            n = len(thrust_level) + len(model) + 2
+            th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, coulomb, viscous])
             th, cov = th[n:], cov[n:, n:]
             moving[i] = float(np.sqrt((v[:, i] ** 2).mean())) >= s.moving_mm_s
             force = th[0] * sign[:, i] + th[1] * v[:, i] / s.speed_ref_mm_s
@@ -207,8 +238,8 @@ class FoulingDetector:
                 z[i] = _beyond(th, cov, s.friction_tolerance_n)
             theta[i] = th
             friction_force[i] = float(np.sqrt((force**2).mean()))
-        n = len(thrust_level)
-        th, cov, _ = fit([*thrust_level, *lateral_level])
+        n = len(thrust_level) + len(model)
+        th, cov, _ = fit([*thrust_level, *model, *lateral_level])
         z[DUCT] = _beyond(th[n:], cov[n:, n:], s.tolerance_n)
         theta[DUCT] = th[n:]
         # a leg whose force follows its speed is that leg's friction; a lateral load beyond the tolerance without
@@ -222,7 +253,7 @@ class FoulingDetector:
             # 0.83 s late, first as the duct's). So a window with a throttle step keeps its leg findings.
             caught = [np.stack([zeros, (np.arange(K) >= k).astype(float), zeros], 1) for k in range(2, K - 1, 2)]
             rope = min(
-                (fit([thrust_level[0], *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught),
+                (fit([thrust_level[0], *model, *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught),
                 default=math.inf,
             )
             legs = [i for i in legs if rss[i] < rope]
@@ -278,7 +309,7 @@ class FoulingDetector:
 
 
 def _row(e: LoadEstimate) -> tuple[float, ...]:
-    """(T, f_i, f_j, their σ, |tilt accel|, L̇ ×3, per leg (thrust, lateral i, lateral j) per N ×3, α, β)."""
+    """(T, f_i, f_j, their σ, |tilt accel|, L̇ ×3, per leg (thrust, lateral i, lateral j) per N ×3, α, β, A⁻¹·M·q̈ ×3)."""
     return (
         e.thrust_n,
         *e.lateral_n,
@@ -288,6 +319,7 @@ def _row(e: LoadEstimate) -> tuple[float, ...]:
         *e.leg_rate_mm_s,
         *(x for i in range(3) for x in (e.thrust_per_leg[i], *e.lateral_per_leg[i])),
         *e.tilt_rad,
+        *e.inertia_n,
     )
 
 

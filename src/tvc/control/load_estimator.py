@@ -53,6 +53,9 @@ class LoadEstimate:
     thrust_per_leg: tuple[float, float, float]  # the same for the thrust estimate
     tilt_rad: tuple[float, float]  # (α, β) at the window's centre
     accel_rad_s2: float  # |(α̈, β̈)| there: inertia forces, which a wrong inertia model gets wrong
+    # A⁻¹·M·q̈: how (T, f_i, f_j) move for a mass and inertia 100 % heavier than the model's (the estimate is off by
+    # −ε times this for a plant ε heavier): the detector's nuisance for a wrong inertia in motion (issue 25)
+    inertia_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class LoadEstimator:
@@ -83,7 +86,11 @@ class LoadEstimator:
             self.next_ns = stamp_ns + self.window_ns
         if stamp_ns < self.next_ns or len(self.samples) < 8:
             return False
-        self.next_ns = stamp_ns + self.period_ns
+        # on a fixed grid: a tick that comes a little late does not delay the ones after it (from the tick's time, a
+        # jitter of a fraction of a tick made 43.5-44 estimates a second of 50); far behind, it starts again from now
+        self.next_ns += self.period_ns
+        if self.next_ns <= stamp_ns:
+            self.next_ns = stamp_ns + self.period_ns
         return True
 
     def reset(self) -> None:
@@ -106,8 +113,10 @@ class LoadEstimator:
         st = self.dyn.state(q)
         p = self.cfg.platform
         A = self.dyn.point_forces(q, (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1])))
-        rhs = M @ qdd + c - J_L.T @ forces - Q
+        inertia = M @ qdd
+        rhs = inertia + c - J_L.T @ forces - Q
         x = np.linalg.solve(A, rhs)
+        ix = np.linalg.solve(A, inertia)
         G = np.linalg.solve(A, J_L.T)  # x changes by -G·δF for a force error δF
         cov = (sigma_f * sigma_f * centre_var) * (G @ G.T)
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -127,6 +136,7 @@ class LoadEstimator:
             (float(-G[0, 0]), float(-G[0, 1]), float(-G[0, 2])),
             (float(q[0]), float(q[1])),
             float(math.hypot(qdd[0], qdd[1])),
+            (float(ix[0]), float(ix[1]), float(ix[2])),
         )
 
     def zero_from(self, estimates: list[LoadEstimate], thrust_n: float = 0.0) -> tuple[float, float, float]:

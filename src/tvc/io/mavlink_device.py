@@ -42,7 +42,7 @@ from tvc.control.params import ParamStore
 from tvc.control.setpoint import MAX_RATE_RADS, Setpoint, SetpointMailbox, SetpointMode
 from tvc.control.status import Fault, LimitedView, ServiceState, TickStatus
 from tvc.errors import ConfigError
-from tvc.faults import FaultKind
+from tvc.faults import FaultAction, FaultKind
 from tvc.io.log import LIMITED_INTERVAL_S, EventLog
 from tvc.io.mavlink_link import Address, UdpLink
 from tvc.io.worker import Worker
@@ -82,7 +82,9 @@ _FAULT_FLAGS = {
     FaultKind.LEG_TRACKING: FAIL_MOTOR,
     FaultKind.OUT_OF_STROKE: FAIL_ENCODER,
     FaultKind.FK_FAILURE: FAIL_SOFTWARE,
-    # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction)
+    # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction). Reported
+    # only (their action ``report``), they set no flag ArduPilot counts as critical unless
+    # ``mavlink.load_findings_block_arming`` says so, or their action holds or disables the thruster (``_load_flags``)
     FaultKind.DUCT_FOULING: FAIL_MOTOR,
     FaultKind.LEG_FRICTION: FAIL_MOTOR,
 }
@@ -91,6 +93,20 @@ _FAULT_TEXT = {  # + the detail, within 50 chars: the faults about the thruster'
     FaultKind.LEG_FRICTION: "TVC friction",
     FaultKind.LEG_TRACKING: "TVC not following",
 }
+
+
+def load_fault_flags(cfg: Config) -> dict[FaultKind, int]:
+    """The failure flags of the load monitor's findings: none (a STATUSTEXT and the records only: ArduPilot's mount
+    stays healthy, arming is not refused) while their action is ``report``, MOTOR_ERROR (the mount "not healthy",
+    arming refused) with ``mavlink.load_findings_block_arming`` or an action that holds or disables."""
+    block = cfg.mavlink.load_findings_block_arming
+    actions = cfg.control.fault_actions
+    return {
+        k: _FAULT_FLAGS[k] if block or actions.for_kind(k) != FaultAction.REPORT else 0
+        for k in (FaultKind.DUCT_FOULING, FaultKind.LEG_FRICTION)
+    }
+
+
 _SYSTEM_STATUS = {
     ServiceState.WAITING: mavlink2.MAV_STATE_BOOT,
     ServiceState.ENABLING: mavlink2.MAV_STATE_BOOT,
@@ -252,6 +268,7 @@ class GimbalDevice(Worker):
         self.on_clear = on_clear
         self.log = log
         self.map = GimbalMap(self.mcfg.mount_rpy_deg, workspace.reach_rad() + _CONE_MARGIN_RAD)
+        self._load_flags = load_fault_flags(cfg)
         self.url = connection or self.mcfg.connection
         self.counters: Counter[str] = Counter(internal_errors=0)  # internal_errors: a handler raised (always shown)
         self.started_ns = time.monotonic_ns()
@@ -461,7 +478,7 @@ class GimbalDevice(Worker):
         delta_yaw, delta_yaw_rate = (self._vehicle_yaw_rad, self._vehicle_yaw_rate_rads) if fresh else (0.0, 0.0)
         failure = 0
         for f in status.faults:
-            failure |= _FAULT_FLAGS.get(f.kind, FAIL_SOFTWARE)
+            failure |= self._load_flags.get(f.kind, _FAULT_FLAGS.get(f.kind, FAIL_SOFTWARE))
         lim = status.limited
         if lim and lim.at_limit:
             failure |= self._limit_flags(lim)

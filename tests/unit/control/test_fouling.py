@@ -43,7 +43,8 @@ def raised(outs, kind):
 
 def test_report_is_offered_for_the_load_faults_only():
     cfg = load_config()
-    assert cfg.control.load_monitor is False  # off by default until shown over vcan (docs/model-in-the-loop.md)
+    assert cfg.control.load_monitor is True  # on by default since issue 25 (docs/model-in-the-loop.md)
+    assert cfg.mavlink.load_findings_block_arming is False  # a finding is reported: ArduPilot's mount stays healthy
     assert cfg.control.fault_actions.duct_fouling == FaultAction.REPORT  # the defaults: report only
     assert cfg.control.fault_actions.leg_friction == FaultAction.REPORT
     held = load_config(overrides={"control": {"fault_actions": {"leg_friction": "hold", "duct_fouling": "disable"}}})

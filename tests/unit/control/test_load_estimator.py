@@ -124,3 +124,19 @@ def test_after_a_tare_the_thrust_is_within_10_n_with_the_plant_off_the_model(sig
         )
     assert abs(untared) > 10.0  # without it the goal is missed
     assert step_rms <= 10.0 and ramp_rms <= 10.0
+
+
+@pytest.mark.parallel
+def test_estimates_come_at_their_rate_from_ticks_that_jitter():
+    """Issue 25: the service's ticks come a little late now and then; the estimates stay at 50 Hz (they were made
+    a period after the tick that made the last, and a jitter of a fraction of a tick made 43.5-44 of them a second)."""
+    from tvc.config import load_config
+
+    est = LoadEstimator(load_config())
+    rng = np.random.default_rng(25)
+    due = [
+        t for k in range(2000) if est.push((t := k * 5_000_000 + int(rng.uniform(0, 1.5e6))), 0.0, 0.0, 320.0, (1.0, 2.0, 3.0))
+    ]
+    assert 495 <= len(due) <= 501  # 10 s at 50 Hz
+    gaps = np.diff(due) / 1e6
+    assert gaps.min() >= 13.5 and gaps.max() <= 26.5  # one tick either way, never a burst
