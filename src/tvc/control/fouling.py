@@ -56,7 +56,7 @@ class DetectorSettings:
     min_window_s: float = 0.3  # no test on less
     tolerance_n: float = 10.0  # the lateral load beyond the learned residual that is not yet a finding
     friction_tolerance_n: float = 3.0  # a leg's force that follows its speed (c, and b at ``speed_ref_mm_s``)
-    false_alarm: float = 1e-6  # probability per test (50 Hz) that noise alone passes the alarm level (27.6; 3 agree: a finding)
+    false_alarm: float = 1e-5  # probability per test (50 Hz) that noise alone passes the alarm level (3 in a row: a finding)
     confirm: int = 3  # agreeing tests (0.06 s) before a finding is raised
     clear_s: float = 3.0  # tests below half the alarm level this long clear a finding (a leg's: while it reverses)
     sign_speed_mm_s: float = 3.0  # v₀ of tanh(L̇/v₀): the Coulomb force's sign
@@ -65,18 +65,36 @@ class DetectorSettings:
     thrust_jumps_max: int = 8
     speed_ref_mm_s: float = 50.0  # the viscous term's scale (b·50 mm/s in N)
     sigma_floor_n: float = 1.0  # the smallest σ an estimate is weighted with
-    accel_sigma_n_s2: float = 2.0  # and its σ grows by this per rad/s² of tilt acceleration (what the inertia nuisance,
-    # ``inertia_nuisance``, leaves: the forces' spikes where the limiter's acceleration steps; 24 N before issue 25, when a
-    # wrong inertia had no column of its own and the σ had to cover it, which hid a 70 N Coulomb friction on a circle)
+    accel_sigma_n_s2: float = 24.0  # and its σ grows by this per rad/s² of tilt acceleration (a wrong inertia model;
+    # the feedforward makes the legs follow the limiter's acceleration steps crisply, and a wrong inertia shows in full).
+    # It hides a 70 N Coulomb friction on a circle (issue 25); ``ISSUE25`` has the inertia as a nuisance and 2 N
     map_step_deg: float = 3.0  # the learned lateral residual's grid over (α, β)
     map_reach_deg: float = 24.0
     map_memory: float = 500.0  # samples a node averages over (10 s of dwell at 50 Hz)
     map_accel_max_rad_s2: float = 1.0  # learned only from estimates with less tilt acceleration than this
-    inertia_nuisance: bool = True  # a wrong mass and inertia (A⁻¹·M·q̈ times a scale) is a nuisance of every fit
-    learn_gate: float = 0.3  # the map learns only while every statistic stays below this share of the alarm level ...
-    learn_delay_s: float = 0.5  # ... from an estimate's test until this much later (a load that catches is not learned)
-    map_unknown_sigma_n: float = 20.0  # the lateral residual's σ where nothing was learned yet (the model's error there)
+    # issue 25's options (``ISSUE25``; off here, the 16.4 detector: with them on, the demo raised a false leg finding)
+    inertia_nuisance: bool = False  # a wrong mass and inertia (A⁻¹·M·q̈ times a scale) is a nuisance of every fit
+    learn_gate: float = math.inf  # the map learns only while every statistic stays below this share of the level ...
+    learn_delay_s: float = 0.0  # ... from an estimate's test until this much later (a load that catches is not learned)
+    map_unknown_sigma_n: float = 0.0  # the lateral residual's σ where nothing was learned yet (the model's error there)
     map_known: float = 10.0  # learned from this many estimates (the nodes' interpolated weight), a pose is known
+    reversal_for_coulomb: bool = False  # a leg's Coulomb term is fitted only if it reversed in the window
+    moving_by_spread: bool = False  # "moving" is the speed's standard deviation over the window, not its RMS
+
+
+# issue 25's detector, measured by ``python3 -m tests.bench.loads_sweep --detector issue25``: the inertia as a nuisance,
+# the map's learning delayed and gated, its unknown poses weighed as such, a level of 27.6 (docs/model-in-the-loop.md)
+ISSUE25 = DetectorSettings(
+    accel_sigma_n_s2=2.0,
+    false_alarm=1e-6,
+    inertia_nuisance=True,
+    learn_gate=0.3,
+    learn_delay_s=0.5,
+    map_unknown_sigma_n=20.0,
+    reversal_for_coulomb=True,
+    moving_by_spread=True,
+    moving_mm_s=8.0,
+)
 
 
 @dataclass(frozen=True)
@@ -178,7 +196,8 @@ class FoulingDetector:
         """The map learns an estimate ``learn_delay_s`` after its test if nothing was found or pending meanwhile: a load
         that catches raises the statistics within that time, and what it made of the estimates is then not learned."""
         s = self.s
-        quiet = max(sc.duct_score, *sc.leg_scores) < s.learn_gate * self.threshold and self._agree == 0
+        gated = math.isfinite(s.learn_gate)
+        quiet = not gated or (max(sc.duct_score, *sc.leg_scores) < s.learn_gate * self.threshold and self._agree == 0)
         if self.findings or not quiet:
             self._to_learn.clear()
             return
@@ -230,9 +249,21 @@ class FoulingDetector:
             coulomb = G[:, i, :] * sign[:, i, None]
             viscous = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
             n = len(thrust_level) + len(model) + 2
-            th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, coulomb, viscous])
-            th, cov = th[n:], cov[n:, n:]
-            moving[i] = float(np.sqrt((v[:, i] ** 2).mean())) >= s.moving_mm_s
+            if not s.reversal_for_coulomb or (sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5):
+                th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, coulomb, viscous])
+                th, cov = th[n:], cov[n:, n:]
+            else:
+                # a leg that did not reverse: its Coulomb force is a constant one, which three force sensors cannot tell
+                # from a change of thrust and lateral load (a throttle step at a pose the map hardly knows, where the
+                # lateral channels weigh little, was taken for 128 N of Coulomb friction on a leg sliding one way)
+                th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, viscous])
+                th, cov = np.array([0.0, th[n]]), np.diag([1.0, 1.0]) * cov[n, n]
+                cov[0, 0] = 1e12
+            # tested while its speed varies over the window: a friction at a constant speed is a constant force, which
+            # three force sensors cannot tell from a change of thrust and lateral load (issue 25: the demo's legs at a
+            # steady 19 mm/s fitted as 1900 N·s/m)
+            spread = float(v[:, i].std()) if s.moving_by_spread else float(np.sqrt((v[:, i] ** 2).mean()))
+            moving[i] = spread >= s.moving_mm_s
             force = th[0] * sign[:, i] + th[1] * v[:, i] / s.speed_ref_mm_s
             if moving[i] and float((force * v[:, i]).mean()) > 0.0:  # friction takes energy: a fit that gives it is not friction
                 z[i] = _beyond(th, cov, s.friction_tolerance_n)
