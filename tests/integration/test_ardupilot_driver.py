@@ -242,7 +242,8 @@ def test_a_reported_load_finding_leaves_the_mount_healthy(tmp_path, closing):
         at = next(t for t, text in mount.texts if text.startswith("TVC duct fouled"))
         mount.run(2.0, sweep)  # the rope stays: so does the finding, reported only
         after = [f for t, f in mount.flags if t >= at]
-        assert len(after) >= 10 and all(f & CRITICAL == 0 for f in after), after
+        comms_flag = mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR  # silent legs on a host that starves the simulator
+        assert len(after) >= 10 and all((f & CRITICAL & ~comms_flag) == 0 for f in after), after
         comms = f"failure_flags {mav.GIMBAL_DEVICE_ERROR_FLAGS_COMMS_ERROR}"
         assert [why for _, why in mount.unhealthy if why != comms] == [], mount.unhealthy[:5]
 

@@ -227,4 +227,4 @@ def test_a_load_finding_is_reported_and_blocks_arming_only_when_configured(monke
     assert any(t.startswith("TVC duct fouled") for t in m.texts), m.texts
     flags = {msg.failure_flags & CRITICAL for msg, _ in found}
     assert flags == ({mav.GIMBAL_DEVICE_ERROR_FLAGS_MOTOR_ERROR} if block else {0}), flags
-    assert all(msg.failure_flags & CRITICAL == 0 for msg, faults in m.statuses if not faults)
+    assert all((msg.failure_flags & CRITICAL) == 0 for msg, faults in m.statuses if not faults)
