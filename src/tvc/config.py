@@ -442,10 +442,10 @@ class ControlConfig(Section, frozen=True):
     load_monitor: Annotated[
         bool,
         Doc(
-            "thrust and lateral-load estimation, fouling and friction detection (50 Hz, after the tick); off by default: "
-            "a finding sets MOTOR_ERROR, which fails ArduPilot's pre-arm check"
+            "thrust and lateral-load estimation, fouling and friction detection (50 Hz); a finding is reported "
+            "(event, log, STATUSTEXT, loads records) and blocks arming only with mavlink.load_findings_block_arming"
         ),
-    ] = False
+    ] = True
     load_monitor_process: Annotated[
         bool,
         Doc("the service runs the load monitor in a process of its own, fed the loop's samples (false: in the loop's slack)"),
@@ -493,6 +493,9 @@ class MavlinkConfig(Section, frozen=True):
     signing_key_file: Annotated[str, Doc('32-byte key as 64 hex digits; "" = no signing')] = ""
     signing_required: Annotated[bool, Doc("true: unsigned setpoints and parameter sets are rejected")] = False
     state_dir: Annotated[str, Doc("tuned parameters and the signing timestamp persist here")] = "state"
+    load_findings_block_arming: Annotated[
+        bool, Doc("a reported load finding sets MOTOR_ERROR: ArduPilot's mount is not healthy and refuses arming")
+    ] = False
 
     def checked(self) -> Self:
         if self.signing_required and not self.signing_key_file:

@@ -16,8 +16,9 @@ import math
 from pymavlink.dialects.v20 import common as mavlink2
 
 import tvc
+from tvc.config import Config
 from tvc.control.status import LimitedView, ServiceState, TickStatus
-from tvc.faults import FaultKind
+from tvc.faults import FaultAction, FaultKind
 from tvc.io.mavlink.attitude_in import FLAG_YAW_IN_VEHICLE_FRAME, VehicleState
 from tvc.io.mavlink.backend import Backend, finite
 from tvc.mechanism.gimbal_map import GimbalMap
@@ -45,7 +46,9 @@ FAULT_FLAGS = {
     FaultKind.LEG_TRACKING: FAIL_MOTOR,
     FaultKind.OUT_OF_STROKE: FAIL_ENCODER,
     FaultKind.FK_FAILURE: FAIL_SOFTWARE,
-    # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction)
+    # the load monitor's findings: something the motors work against (a rope in the duct, a leg's friction). Reported
+    # only (their action ``report``), they set no flag ArduPilot counts as critical unless
+    # ``mavlink.load_findings_block_arming`` says so, or their action holds or disables the thruster (``load_fault_flags``)
     FaultKind.DUCT_FOULING: FAIL_MOTOR,
     FaultKind.LEG_FRICTION: FAIL_MOTOR,
     # an adapter's fault is no gimbal failure (a dead recorder must not fail ArduPilot's pre-arm check): a STATUSTEXT
@@ -65,6 +68,18 @@ _SYSTEM_STATUS = {
 _AXIS_SHARE = 0.25  # AT_*_LIMIT: an axis cut by at least this share of the most-cut axis
 
 
+def load_fault_flags(cfg: Config) -> dict[FaultKind, int]:
+    """The failure flags of the load monitor's findings: none (a STATUSTEXT and the records only: ArduPilot's mount
+    stays healthy, arming is not refused) while their action is ``report``, MOTOR_ERROR (the mount "not healthy",
+    arming refused) with ``mavlink.load_findings_block_arming`` or an action that holds or disables."""
+    block = cfg.mavlink.load_findings_block_arming
+    actions = cfg.control.fault_actions
+    return {
+        k: FAULT_FLAGS[k] if block or actions.for_kind(k) != FaultAction.REPORT else 0
+        for k in (FaultKind.DUCT_FOULING, FaultKind.LEG_FRICTION)
+    }
+
+
 def mavlink_version(version: str) -> int:
     """A version string as GIMBAL_DEVICE_INFORMATION's firmware_version/hardware_version carry it:
     major in bits 0-7, minor 8-15, patch 16-23, dev 24-31 (``0.1.0`` → 0x00000100; ``1.2.3.dev4`` → 0x04030201)."""
@@ -80,6 +95,7 @@ class AttitudeOut:
         self.ws = workspace
         self.vehicle = vehicle
         self._attitude: tuple[int, float, float] | None = None  # (monotonic ns, pitch, yaw) of the last estimate
+        self._flags = FAULT_FLAGS | load_fault_flags(backend.cfg)
 
     def heartbeat(self, status: TickStatus | None) -> None:
         state = ServiceState.WAITING if status is None else status.state
@@ -129,7 +145,7 @@ class AttitudeOut:
     def failure_flags(self, status: TickStatus) -> int:
         failure = 0
         for f in status.faults:
-            failure |= FAULT_FLAGS.get(f.kind, FAIL_SOFTWARE)
+            failure |= self._flags.get(f.kind, FAIL_SOFTWARE)
         lim = status.limited
         if lim and lim.at_limit:
             failure |= self.limit_flags(lim)
