@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
             continue
         sim.inject(node, mode, value)
         log.event("fault_injected", node=node, mode=mode.name, value=value)
-    inputs.apply(sim)
+    sim.apply_inputs(inputs)
     if inputs.text():
         log.event("sim_inputs", options=inputs.text())
     runner = SimRunner(sim, bus, log)

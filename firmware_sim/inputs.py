@@ -22,12 +22,8 @@ import itertools
 import math
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError
-
-if TYPE_CHECKING:
-    from firmware_sim.sim import Simulator
 
 EXTRA_LOAD_FORM = (
     "lateral:FI:FJ, coulomb:LEG:N or viscous:LEG:NSM (LEG 1..3, newtons, N·s/m >= 0), optionally @ONSET "
@@ -162,12 +158,3 @@ class SimInputs:
             items += [f"--extra-load {kind}:{leg + 1}:{v:g}" for leg, v in enumerate(values) if v]
         items += [f"--extra-load {item}@{onset_s:g}" for onset_s, item in self.later]
         return " ".join(items)
-
-    def apply(self, sim: Simulator) -> None:
-        """Give the simulator these inputs, their times counted from now (its start)."""
-        if self.thrust is not None:
-            sim.set_thrust_profile(self.thrust)
-        if self.extra is not None:
-            sim.set_extra_loads(self.extra)
-        if self.later:
-            sim.schedule_extra_loads(self.later)

@@ -43,7 +43,7 @@ def run_offline(
     """Enable the actuators, fly the paper's trajectory clamped to the reachable set, measure the tracking."""
     sim = Simulator(cfg)
     if inputs is not None:
-        inputs.apply(sim)
+        sim.apply_inputs(inputs)
     kin = Kinematics(cfg.geometry)
     ws = Workspace(kin, cfg.limits)
     codec = sim.codec

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from firmware_sim.firmware import ActuatorFirmware
-from firmware_sim.inputs import ThrustProfile, parse_extra_load
+from firmware_sim.inputs import SimInputs, ThrustProfile, parse_extra_load
 from firmware_sim.plant import MAX_LOAD_N, ExtraLoads, ExtraLoadsError, Plant
 from tvc.config import Config
 from tvc.protocol.codec import (
@@ -87,6 +87,15 @@ class Simulator:
         """The propeller's thrust, host side (what a SimLoad THRUST frame does); ends a running thrust profile."""
         self._profile = None
         self.plant.set_thrust(thrust_n)
+
+    def apply_inputs(self, inputs: SimInputs) -> None:
+        """Take ``--thrust`` and ``--extra-load``'s inputs, their times counted from now (the simulator's start)."""
+        if inputs.thrust is not None:
+            self.set_thrust_profile(inputs.thrust)
+        if inputs.extra is not None:
+            self.set_extra_loads(inputs.extra)
+        if inputs.later:
+            self.schedule_extra_loads(inputs.later)
 
     def set_thrust_profile(self, profile: ThrustProfile) -> None:
         """Thrust over time from now on (times relative to this call); a later set_thrust or SimLoad ends it."""

@@ -236,7 +236,7 @@ def test_onsets_apply_extra_loads_and_thrust_at_their_time_from_the_command_line
     sim = Simulator(load_config())
     sim.advance(100 * MS)
     start, thrust0 = sim.now_ns, sim.plant.thrust_n
-    inputs.apply(sim)
+    sim.apply_inputs(inputs)
     seen = []
     for t_s in (0.15, 0.25, 0.35, 0.45, 0.55, 0.65):
         sim.advance(start + int(t_s * 1e9))

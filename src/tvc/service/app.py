@@ -86,7 +86,7 @@ def build(
         else:
             sim = Simulator(cfg, codec, start_ns=time.monotonic_ns())
         if sim_inputs is not None and sim_inputs.text():
-            sim_inputs.apply(sim)
+            sim.apply_inputs(sim_inputs)
             log.event("sim_inputs", options=sim_inputs.text())
         runner = SimRunner(sim, sim_bus, EventLog("firmware_sim", log.stream)).start()
         cleanups += [sim_bus.shutdown, runner.stop]
