@@ -3,10 +3,12 @@
 The control loop calls ``TelemetryHub.__call__`` once per tick (it is a service sink). The hub samples the
 status at ``state_rate_hz`` on a fixed schedule (slot ``k`` at ``t0 + k·period``, so the rate does not drift
 with the loop's jitter), passes events at once, and puts both into one bounded queue per consumer (Zenoh
-publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks. The
-records become JSON data here, on the loop's thread, after the tick's work (``tvc.io.records.to_json``, about
-20 µs for the state); the bytes are made once, by the first consumer that asks (``Item.json``). Python work in
-the consumer threads is kept small on purpose: while one of them holds the GIL, the loop's wake-up waits.
+publisher, MCAP recorder, ...); a full queue drops its oldest item and counts it. Nothing here blocks. An item
+carries its frozen record and how to make its JSON data (``tvc.io.records.to_json``, the transform, the scene):
+the data and then the bytes are made once, by the first consumer that asks (``Item.payload``, ``Item.json``), in
+that consumer's thread, not on the loop's (there they took about a tenth of the loop's CPU: 0.2-0.3 ms a sample
+at 20 Hz on this host). Python work in the consumer threads is still kept small: while one of them holds the
+GIL, the loop's wake-up waits (at most the one sample's JSON, well under a period).
 
 ``TOPICS`` maps each topic to its schema name and JSON schema; the ``tvc.*`` schemas are generated from the
 records (``tvc.io.records``), the ``foxglove.*`` ones are Foxglove's own. ``SCHEMA_VERSION`` is carried in
@@ -21,8 +23,9 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Annotated, Any
 
 from tvc.control.setpoint import Setpoint
@@ -120,12 +123,19 @@ def channel_topic(topic: str) -> str:
 
 @dataclass(frozen=True)
 class Item:
-    """One message for the consumers: JSON data (a record through ``to_json``, or a foxglove.* message)."""
+    """One message for the consumers: JSON data (a record through ``to_json``, or a foxglove.* message), or what
+    makes it (a function of frozen records only), called once by the first consumer that asks for ``payload``."""
 
     topic: str
     stamp_ns: int  # monotonic
     wall_ns: int
-    payload: dict[str, Any]
+    data: dict[str, Any] | Callable[[], dict[str, Any]]
+
+    @cached_property
+    def payload(self) -> dict[str, Any]:
+        """The JSON data (made here, in the asking consumer's thread, when ``data`` is its maker)."""
+        data = self.data
+        return data if isinstance(data, dict) else data()
 
     @cached_property
     def _bytes(self) -> bytes:
@@ -133,6 +143,14 @@ class Item:
 
     def json(self) -> bytes:
         return self._bytes
+
+
+def _scene(builder: SceneBuilder, status: TickStatus, wall_ns: int) -> dict[str, Any]:
+    """The scene of a status with an estimate (``SceneBuilder.scene`` is None only without one)."""
+    scene = builder.scene(status, wall_ns)
+    if scene is None:
+        raise ValueError("a scene asked for a status without an estimate")
+    return scene
 
 
 class BoundedQueue:
@@ -188,8 +206,14 @@ class TelemetryHub:
     def dropped(self) -> dict[str, int]:
         return {name: q.dropped for name, q in self.queues.items()}
 
-    def put(self, topic: str, payload: dict[str, Any], stamp_ns: int | None = None, wall_ns: int | None = None) -> None:
-        """A message as JSON data (foxglove.* topics) to every consumer."""
+    def put(
+        self,
+        topic: str,
+        payload: dict[str, Any] | Callable[[], dict[str, Any]],
+        stamp_ns: int | None = None,
+        wall_ns: int | None = None,
+    ) -> None:
+        """A message as JSON data (foxglove.* topics), or its maker (``Item.data``), to every consumer."""
         now = time.monotonic_ns() if stamp_ns is None else stamp_ns
         item = Item(topic, now, time.time_ns() if wall_ns is None else wall_ns, payload)
         for q in self.queues.values():
@@ -198,7 +222,7 @@ class TelemetryHub:
     def put_record(self, topic: str, record: Any, stamp_ns: int | None = None, wall_ns: int | None = None, **first: Any) -> None:
         """A record (tvc.* topics), written with ``stamp_ns`` and ``first`` ahead of its fields."""
         now = time.monotonic_ns() if stamp_ns is None else stamp_ns
-        self.put(topic, to_json(record, (("stamp_ns", now), *first.items())), now, wall_ns)
+        self.put(topic, partial(to_json, record, (("stamp_ns", now), *first.items())), now, wall_ns)
 
     def _due(self, now: int) -> bool:
         """Slot k at t0 + k·period: a sample is taken by the first tick at or after its slot; a stall longer
@@ -216,22 +240,24 @@ class TelemetryHub:
         wall = time.time_ns()
         if events:
             batch: list[Item] = []
+            stamp = (("stamp_ns", now),)
             for ev in events:
-                batch.append(Item("events", now, wall, to_json(ev, (("stamp_ns", now), ("event", ev.event.value)))))
-                batch.append(Item("log", now, wall, log_message(ev, wall)))
+                batch.append(Item("events", now, wall, partial(to_json, ev, (*stamp, ("event", ev.event.value)))))
+                batch.append(Item("log", now, wall, partial(log_message, ev, wall)))
             self._put_all(batch)
         if not due:
             return
+        # the records are frozen: their JSON is made later, by the first consumer that asks (``Item.payload``)
+        stamp = (("stamp_ns", now),)
         published = replace(status, telemetry=TelemetryCounts(Counts.of(self.dropped())))
-        items = [Item("state", now, wall, to_json(published, (("stamp_ns", now),)))]
+        items = [Item("state", now, wall, partial(to_json, published, stamp))]
         if status.legs_measured_mm is not None:
             legs = LegsSample(status.legs_measured_mm, self.stroke_mm, status.legs_target_mm)
-            items.append(Item("legs", now, wall, to_json(legs, (("stamp_ns", now),))))
+            items.append(Item("legs", now, wall, partial(to_json, legs, stamp)))
         if status.estimate is not None:
-            items.append(Item("tf", now, wall, frame_transform(status.estimate, wall)))
-            scene = self.scene.scene(status, wall) if self.scene is not None else None
-            if scene is not None:
-                items.append(Item("scene", now, wall, scene))
+            items.append(Item("tf", now, wall, partial(frame_transform, status.estimate, wall)))
+            if self.scene is not None:  # the scene exists with an estimate (``SceneBuilder.scene``)
+                items.append(Item("scene", now, wall, partial(_scene, self.scene, status, wall)))
         self._put_all(items)
 
     def _put_all(self, items: list[Item]) -> None:
