@@ -43,6 +43,7 @@ class BusState:
         self.heartbeat: list[LegHeartbeat | None] = [None, None, None]
         self.param_answers: list[ParamAnswer] = []
         self._gain_values: list[dict[int, float]] = [{}, {}, {}]  # KP, KI, KD as answered (read or written)
+        self._gains: Legs[ActuatorGains] = (None, None, None)  # ``gains``, made again only when an answer came
         self.rejected: Counter[str] = Counter()
         self.received = 0
         self.error_frames = 0
@@ -99,6 +100,7 @@ class BusState:
             if msg.status == ParamStatus.OK and msg.param in GAIN_PARAMS:
                 if self.configured.plausible(GAIN_PARAMS.index(msg.param), msg.value):
                     self._gain_values[leg][msg.param] = msg.value
+                    self._gains = self._gains_of()
                 else:
                     self.rejected["implausible_gain"] += 1
         else:
@@ -109,8 +111,11 @@ class BusState:
         return (f1, f2, f3), (h1, h2, h3)
 
     def gains(self) -> Legs[ActuatorGains]:
-        """Each actuator's loop gains once it has answered all three (ParamRead at start, or a ParamWrite)."""
+        """Each actuator's loop gains once it has answered all three (ParamRead at start, or a ParamWrite); the
+        records are made when an answer comes, not every tick."""
+        return self._gains
 
+    def _gains_of(self) -> Legs[ActuatorGains]:
         def of(values: dict[int, float]) -> ActuatorGains | None:
             if len(values) < len(GAIN_PARAMS):
                 return None
