@@ -61,7 +61,7 @@ _ENCODERS: dict[type, Callable[[Any], Any]] = {}
 
 
 def _encoder(cls: type) -> Callable[[Any], Any]:
-    """How to write a value of this type (found once per type: the serializer runs on the loop's thread)."""
+    """How to write a value of this type (found once per type; `setdefault` keeps it safe from several threads)."""
     try:
         return _ENCODERS[cls]
     except KeyError:
