@@ -259,6 +259,33 @@ def test_one_serializer_leaves_out_what_does_not_exist():
     }
 
 
+def test_the_hub_leaves_each_samples_json_to_the_first_consumer_that_asks(monkeypatch):
+    """The loop's thread only queues the frozen records: ``to_json`` runs when a consumer reads ``payload``, once."""
+    import tvc.io.telemetry as telemetry
+
+    rig = Rig()
+    hub = TelemetryHub(rig.cfg.telemetry.state_rate_hz, (rig.cfg.limits.stroke_min_mm, rig.cfg.limits.stroke_max_mm))
+    hub.scene = SceneBuilder(rig.cfg)
+    first, second = hub.queue("first"), hub.queue("second")
+    while rig.now_ns < 3e9:  # tracking: a state sample has legs, an estimate, a transform and a scene
+        status = rig.tick(rig.angle(5.0, 0.0)).status
+    calls = []
+
+    def counted(record, prefix=()):
+        calls.append(type(record).__name__)
+        return to_json(record, prefix)
+
+    monkeypatch.setattr(telemetry, "to_json", counted)
+    hub(rig.now_ns + 10**9, status, ())
+    items, others = first.get_all(0.0), second.get_all(0.0)
+    assert [i.topic for i in items] == ["state", "legs", "tf", "scene"] and calls == []
+    assert [i is j for i, j in zip(items, others, strict=True)] == [True] * 4  # one item for every consumer
+    state = items[0].payload
+    assert calls == ["TickStatus"] and state["stamp_ns"] == rig.now_ns + 10**9
+    assert state["estimate"] == to_json(status)["estimate"] and others[0].payload is state and calls == ["TickStatus"]
+    assert json.loads(others[0].json()) == state and items[3].payload["entities"][1]["id"] == "legs"
+
+
 def _field(path):
     """A Foxglove message path (``/tvc/state.setpoint.alpha_deg``, ``/tvc/legs.measured_mm[0]``) → its schema node."""
     topic, _, rest = path.partition(".")
