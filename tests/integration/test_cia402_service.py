@@ -16,7 +16,14 @@ from tvc.control.status import ServiceState
 from tvc.io.cia402_boot import BootError
 from tvc.service.app import build
 
-OVERRIDES = {"actuators": {"protocol": "cia402"}, "mavlink": {"enabled": False}, "telemetry": {"zenoh_enabled": False}}
+# the simulated drives answer SDOs from a thread of this process: on a host whose cores are busy elsewhere an answer
+# can take longer than a real drive's few ms (the default timeout, 0.3 s, is for the vehicle's bus); 5 s is the
+# generous wall-time bound of a real-time test, not a figure
+OVERRIDES = {
+    "actuators": {"protocol": "cia402", "cia402": {"sdo_timeout_s": 5.0}},
+    "mavlink": {"enabled": False},
+    "telemetry": {"zenoh_enabled": False},
+}
 
 
 def test_the_service_boots_the_drives_and_flies_the_circle(tmp_path):
@@ -37,7 +44,7 @@ def test_the_service_boots_the_drives_and_flies_the_circle(tmp_path):
 
 def test_a_drive_of_another_vendor_stops_the_start_with_the_boot_error(tmp_path):
     over = json.loads(json.dumps(OVERRIDES))
-    over["actuators"]["cia402"] = {"vendor_id": 0x1234, "boot_retries": 0}
+    over["actuators"]["cia402"].update(vendor_id=0x1234, boot_retries=0)
     over["telemetry"].update(record=False)
     over["mavlink"]["state_dir"] = str(tmp_path)
     with pytest.raises(BootError, match=r"node 1, 0x1018:01: vendor id 0x00000C1A, configured 0x00001234"):

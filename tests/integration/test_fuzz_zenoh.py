@@ -21,7 +21,7 @@ from tests.support.zenoh_tls import client_config, free_tcp_port
 
 SEED = 1517
 PREFIX = "auv/tvc"
-COMMANDS = ("estop", "clear")  # cmd/tare exists only with the load monitor on (not here)
+COMMANDS = ("estop", "clear", "tare")  # cmd/tare exists with the load monitor on (the default)
 QUERYABLES = ("query/state", "query/config", *(f"cmd/{c}" for c in COMMANDS))
 PUBLISHED = ("state", "events", "setpoints", "legs", "tf", "counters")
 WILDCARDS = (

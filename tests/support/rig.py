@@ -126,13 +126,17 @@ class RunningService:
         from tvc.service.app import build
 
         cfg = load_config(overrides=self.overrides)
-        self.built = build(
-            cfg,
-            with_sim=True,
-            script=script(self.script_name) if self.script_name else None,
-            log=EventLog("tvc", self.log_file),
-            sim_inputs=self.sim_inputs,
-        )
+        try:
+            self.built = build(
+                cfg,
+                with_sim=True,
+                script=script(self.script_name) if self.script_name else None,
+                log=EventLog("tvc", self.log_file),
+                sim_inputs=self.sim_inputs,
+            )
+        except BaseException:
+            self.log_file.close()  # the with-block never runs: __exit__ would not close it
+            raise
         self.service = self.built.service
         self.thread = threading.Thread(target=self.service.run, daemon=True)
         self.thread.start()

@@ -34,6 +34,13 @@ def enabled_targets(log, node: int) -> int:
     return sum(1 for _, cw, _ in cd.rpdo1(cd.read_log(log.read_text()), node) if cw == 0x0F)
 
 
+def all_enabled_now(log) -> bool:
+    """Each drive's latest TPDO says operation enabled (a starved guest's drives can be held by a fault for a while)."""
+    frames = cd.read_log(log.read_text())
+    latest = [cd.tpdo1(frames, n)[-1:] for n in NODES]
+    return all(last and cd.power_state(last[0][1]) == "operation enabled" for last in latest)
+
+
 def signed32(v: int) -> int:
     return v - (1 << 32) if v & 0x80000000 else v
 
@@ -55,7 +62,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         # watchdog): the circle runs along the reach's edge, and a stall of a starved guest's loop would otherwise
         # let a drive run to the last target, which the load feedforward leads by its offsets, past the stroke
         conf = tmp_path / "tvc.toml"
-        conf.write_text("[control]\nactuator_watchdog_ms = 25\n")
+        conf.write_text("[control]\nactuator_watchdog_ms = 25\n[actuators.cia402]\nsdo_timeout_s = 5.0\n")  # SDO: a starved guest
         run = start(
             [*RUN, "--config", str(conf), "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
             tmp_path / "run.log",
@@ -69,6 +76,9 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         time.sleep(FLY_S)
         while time.monotonic() < t_end and min(enabled_targets(log, n) for n in NODES) < ENOUGH:
             time.sleep(0.5)
+        # the e-stop is judged on drives in operation enabled: sent once all three are (waiting for the event)
+        while time.monotonic() < t_end and not all_enabled_now(log):
+            time.sleep(0.05)
         estop_s = time.time()
         run.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
