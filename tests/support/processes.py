@@ -36,3 +36,12 @@ def wait_for_line(path: Path, word: str, timeout_s: float = 60.0) -> None:
             return
         time.sleep(0.1)
     raise AssertionError(f"{word!r} not in {path}:\n{path.read_text()[-3000:] if path.exists() else '(no file)'}")
+
+
+def stop_all(*procs: subprocess.Popen | None, kill: bool = False) -> None:
+    """Terminate (or kill) every process still running, then reap each one (None: never started)."""
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.kill() if kill else p.terminate()
+        if p is not None:
+            p.wait(10)

@@ -16,7 +16,7 @@ import pytest
 
 from tests.support import canopen_decode as cd
 from tests.support.processes import start_tvc as start
-from tests.support.processes import wait_for_line
+from tests.support.processes import stop_all, wait_for_line
 from tvc.config import load_config
 
 pytestmark = pytest.mark.vcan
@@ -87,11 +87,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
         time.sleep(0.3)
     finally:
-        for p in (run, sim, dump):
-            if p is not None and p.poll() is None:
-                p.terminate()
-            if p is not None:
-                p.wait(10)
+        stop_all(run, sim, dump)
         sock.close()
     frames = cd.read_log(log.read_text())
     # the boot: NMT reset communication to all, SDO writes, then NMT start to each node; no SDO refused
@@ -221,11 +217,7 @@ def test_cia402_a_flood_of_foreign_frames_then_the_simulator_killed(vcan, tmp_pa
         rc = run.wait(cfg.control.stop_timeout_s + 15)
         assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
     finally:
-        for p in (run, sim, flood):
-            if p is not None and p.poll() is None:
-                p.kill()
-            if p is not None:
-                p.wait(10)
+        stop_all(run, sim, flood, kill=True)
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
     t0 = events[0]["t_mono_s"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tests.support.processes import start_tvc as start
-from tests.support.processes import wait_for_line
+from tests.support.processes import stop_all, wait_for_line
 from tvc.config import load_config
 from tvc.mechanism.kinematics import Kinematics
 from tvc.protocol.codec import Codec, CodecError, Feedback, FirmwareState, GroupTarget
@@ -85,11 +85,7 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
         while time.monotonic() < end and final_states(log, codec) != dict.fromkeys((1, 2, 3), FirmwareState.IDLE):
             time.sleep(0.1)
     finally:
-        for p in (run, sim, dump):
-            if p is not None and p.poll() is None:
-                p.terminate()
-            if p is not None:
-                p.wait(10)
+        stop_all(run, sim, dump)
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
     faults = [(e["kind"], e.get("leg"), e["detail"]) for e in events if e["event"] == "fault"]  # no leg: the whole service
