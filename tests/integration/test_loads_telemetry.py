@@ -12,6 +12,7 @@ from tests.support.loop_health import Mark, assert_never_held
 from tests.support.response import duct_rig
 from tests.support.waits import until
 from tvc.control.setpoint import Setpoint, SetpointMode
+from tvc.io.counts import service_status
 from tvc.io.log import EventLog
 from tvc.io.recorder import McapRecorder
 from tvc.io.telemetry import TOPICS, TelemetryHub
@@ -29,7 +30,7 @@ def test_loads_and_a_fouling_event_read_back_from_an_mcap_file(tmp_path):
                     rig.sim.set_extra_loads(ExtraLoads(lateral_n=(0.0, 25.0)))  # a rope pulls along j
                 seen = len(rig.loads)
                 o = rig.tick(Setpoint(tilt.mode, rig.now_ns, tilt.origin, tilt.alpha_rad, tilt.beta_rad))
-                hub(rig.now_ns, o.status, o.events)
+                hub(rig.now_ns, service_status(o.status), o.events)
                 for record in rig.loads[seen:]:
                     hub.loads_sink(record, rig.now_ns)
         finally:

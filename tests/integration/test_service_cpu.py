@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from tests.support.rig import RunningService
-from tvc.control.status import CpuView
+from tvc.io.counts import CpuView
 
 TICKS_S = os.sysconf("SC_CLK_TCK")
 

@@ -6,7 +6,7 @@ import threading
 import time
 from pathlib import Path
 
-from tvc.control.status import CpuStats
+from tvc.io.counts import CpuStats
 from tvc.service.cpu import CpuMeter, TickRing, _name, thread_clock
 
 

@@ -8,7 +8,6 @@ import json
 import math
 import random
 import re
-from dataclasses import replace
 
 import can
 import jsonschema
@@ -16,20 +15,9 @@ import pytest
 
 from tests.support import ROOT
 from tests.support.rig import Rig
-from tvc.control.status import (
-    CanBusCounts,
-    Counts,
-    GainsEvent,
-    GainsSource,
-    IoCounts,
-    LoopView,
-    RecorderCounts,
-    Rejected,
-    ServiceState,
-    SetpointCounts,
-    ZenohCounts,
-)
+from tvc.control.status import Counts, GainsEvent, GainsSource, ServiceState
 from tvc.control.tick import Requests
+from tvc.io.counts import CanBusCounts, IoCounts, LoopView, RecorderCounts, Rejected, SetpointCounts, ZenohCounts, service_status
 from tvc.io.foxglove_views import BASE_FRAME, SceneBuilder
 from tvc.io.records import to_json
 from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, TelemetryHub, channel_topic
@@ -138,7 +126,7 @@ def published_messages():
             seen = len(rig.loads)
             o = rig.tick(sp(rig.now_ns / 1e9) if callable(sp) else sp, requests)
             requests = None
-            hub(rig.now_ns, replace(o.status, **_service_parts(len(rig.outputs))), o.events)
+            hub(rig.now_ns, service_status(o.status, **_service_parts(len(rig.outputs))), o.events)
             for record in rig.loads[seen:]:
                 hub.loads_sink(record, rig.now_ns)
             out.extend(q.get_all(0.0))
@@ -233,7 +221,7 @@ def test_the_scene_draws_each_leg_between_its_joints_and_colours_it_by_its_actua
 @pytest.mark.parametrize("rate_hz", [20.0, 12.5, 50.0])
 def test_the_state_rate_is_the_parameter_within_1_percent_over_60_s_of_a_jittery_loop(rate_hz):
     rig = Rig().active()
-    status = rig.outputs[-1].status
+    status = service_status(rig.outputs[-1].status)
     assert status.state == ServiceState.ACTIVE
     hub = TelemetryHub(rate_hz, (200.0, 300.0))
     q = hub.queue("test")
@@ -254,7 +242,7 @@ def test_one_serializer_leaves_out_what_does_not_exist():
     data = to_json(out.status)
     assert data["state"] == "waiting" and data["actuators"][0] == {"leg": 0, "heard": False}
     assert not {"setpoint", "limited", "estimate", "legs_target_mm", "legs_measured_mm", "loop"} & set(data)
-    assert to_json(replace(out.status, io=IoCounts(recorder=RecorderCounts(1, 0, 1))))["io"] == {
+    assert to_json(service_status(out.status, io=IoCounts(recorder=RecorderCounts(1, 0, 1))))["io"] == {
         "recorder": {"written": 1, "dropped": 0, "files": 1}
     }
 
@@ -276,13 +264,13 @@ def test_the_hub_leaves_each_samples_json_to_the_first_consumer_that_asks(monkey
         return to_json(record, prefix)
 
     monkeypatch.setattr(telemetry, "to_json", counted)
-    hub(rig.now_ns + 10**9, status, ())
+    hub(rig.now_ns + 10**9, service_status(status), ())
     items, others = first.get_all(0.0), second.get_all(0.0)
     assert [i.topic for i in items] == ["state", "legs", "tf", "scene"] and calls == []
     assert [i is j for i, j in zip(items, others, strict=True)] == [True] * 4  # one item for every consumer
     state = items[0].payload
-    assert calls == ["TickStatus"] and state["stamp_ns"] == rig.now_ns + 10**9
-    assert state["estimate"] == to_json(status)["estimate"] and others[0].payload is state and calls == ["TickStatus"]
+    assert calls == ["ServiceStatus"] and state["stamp_ns"] == rig.now_ns + 10**9
+    assert state["estimate"] == to_json(status)["estimate"] and others[0].payload is state and calls == ["ServiceStatus"]
     assert json.loads(others[0].json()) == state and items[3].payload["entities"][1]["id"] == "legs"
 
 
@@ -364,11 +352,11 @@ def test_the_feedforward_status_and_the_gains_events_validate_and_are_logged_wit
     q = hub.queue("test")
     items = []
     rig.active()  # the reads are answered while it enables: those events are handed on together
-    hub(rig.now_ns, rig.outputs[-1].status, tuple(e for o in rig.outputs for e in o.events))
+    hub(rig.now_ns, service_status(rig.outputs[-1].status), tuple(e for o in rig.outputs for e in o.events))
     end = rig.now_ns + int(3.5e9)
     while rig.now_ns < end:
         o = rig.tick(rig.angle(8.0 * math.sin(rig.now_ns / 1e9), 0.0))
-        hub(rig.now_ns, o.status, o.events)
+        hub(rig.now_ns, service_status(o.status), o.events)
         items.extend(q.get_all(0.0))
     gains = [e for o in rig.outputs for e in o.events if isinstance(e, GainsEvent)]
     assert [(e.leg, e.source, e.unanswered) for e in gains] == [

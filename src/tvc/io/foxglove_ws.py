@@ -31,8 +31,8 @@ import time
 from typing import Any
 
 from tvc.config import host_port
-from tvc.control.status import FoxgloveCounts
 from tvc.errors import TvcError
+from tvc.io.counts import FoxgloveCounts
 from tvc.io.log import EventLog
 from tvc.io.telemetry import TOPICS, BoundedQueue, channel_topic
 from tvc.io.worker import Worker, WorkerHealth

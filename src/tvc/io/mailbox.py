@@ -12,8 +12,9 @@ from collections import Counter
 from collections.abc import Callable
 
 from tvc.control.setpoint import Setpoint, validate
-from tvc.control.status import Counts, SetpointCounts
+from tvc.control.status import Counts
 from tvc.errors import InputError
+from tvc.io.counts import SetpointCounts
 
 
 class SetpointMailbox:

@@ -19,7 +19,7 @@ from typing import IO, Any
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from tvc.control.status import RecorderCounts
+from tvc.io.counts import RecorderCounts
 from tvc.io.log import EventLog
 from tvc.io.telemetry import SCHEMA_VERSION, TOPICS, BoundedQueue, Item, channel_topic
 from tvc.io.worker import Worker

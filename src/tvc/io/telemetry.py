@@ -29,15 +29,8 @@ from functools import cached_property, partial
 from typing import Annotated, Any
 
 from tvc.control.setpoint import Setpoint
-from tvc.control.status import (
-    EVENT_TYPES,
-    Counts,
-    Event,
-    LoadsRecord,
-    Rejected,
-    TelemetryCounts,
-    TickStatus,
-)
+from tvc.control.status import EVENT_TYPES, Counts, Event, LoadsRecord, TickStatus
+from tvc.io.counts import Rejected, ServiceStatus, TelemetryCounts
 from tvc.io.foxglove_views import SceneBuilder, frame_transform, log_message, official_schema
 from tvc.io.records import record_schema, to_json, union_schema
 
@@ -82,7 +75,7 @@ def _tvc(cls: type, title: str, description: str = "") -> dict[str, Any]:
     return record_schema(cls, title, description, prefix=_STAMP, comment=_VERSION_NOTE)
 
 
-STATE_SCHEMA = _tvc(TickStatus, "tvc.State", "The service's state, sampled from the control loop")
+STATE_SCHEMA = _tvc(ServiceStatus, "tvc.State", "The service's state, sampled from the control loop")
 EVENT_SCHEMA = union_schema(
     EVENT_TYPES,
     "tvc.Event",
@@ -233,7 +226,7 @@ class TelemetryHub:
         self._next_ns = nxt if nxt > now else now + self.period_ns
         return True
 
-    def __call__(self, now: int, status: TickStatus, events: tuple[Event, ...]) -> None:
+    def __call__(self, now: int, status: ServiceStatus, events: tuple[Event, ...]) -> None:
         due = self._due(now)
         if not (events or due):
             return

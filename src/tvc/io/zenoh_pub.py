@@ -32,8 +32,9 @@ import zenoh
 from msgspec.structs import replace
 
 from tvc.config import TelemetryConfig
-from tvc.control.status import Counts, Rejected, TickStatus, ZenohCounts
+from tvc.control.status import Counts
 from tvc.errors import ZenohUnreachable
+from tvc.io.counts import Rejected, ServiceStatus, ZenohCounts
 from tvc.io.log import EventLog
 from tvc.io.records import to_json
 from tvc.io.telemetry import COUNTERS_SCHEMA, SCHEMA_VERSION, TOPICS, BoundedQueue
@@ -76,7 +77,7 @@ class ZenohPublisher(Worker):
         self,
         tel: TelemetryConfig,
         queue: BoundedQueue,
-        status: Callable[[], TickStatus | None],
+        status: Callable[[], ServiceStatus | None],
         config_dict: Callable[[], dict[str, Any]],
         counters: Callable[[], Rejected | None],
         log: EventLog,

@@ -12,9 +12,9 @@ from typing import TYPE_CHECKING
 
 from tvc.config import Config
 from tvc.control.setpoint import ScriptedSource
-from tvc.control.status import Rejected
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
+from tvc.io.counts import Rejected
 from tvc.io.foxglove_views import SceneBuilder
 from tvc.io.log import EventLog
 from tvc.io.mailbox import SetpointMailbox

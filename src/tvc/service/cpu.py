@@ -17,7 +17,7 @@ import threading
 import time
 from collections import deque
 
-from tvc.control.status import CpuStats, CpuView, ThreadCpu
+from tvc.io.counts import CpuStats, CpuView, ThreadCpu
 
 TICKS_KEPT = 1000  # the loop's last 5 s at 200 Hz
 HALVES_KEPT = 250  # each half of the load monitor's work: its last 5 s at 50 Hz

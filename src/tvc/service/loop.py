@@ -25,30 +25,17 @@ import queue
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
-from operator import attrgetter
+from dataclasses import dataclass, field
 from typing import Any
 
 from tvc.config import Config
 from tvc.control.cia402_bus import EmcyNote
 from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
 from tvc.control.fouling import LoadMonitor
-from tvc.control.status import (
-    CanBusCounts,
-    Counts,
-    CpuView,
-    Event,
-    IoCounts,
-    LoadsRecord,
-    LoopView,
-    Rejected,
-    ServiceState,
-    StateChanged,
-    TickStatus,
-    severity,
-)
+from tvc.control.status import Counts, Event, LoadsRecord, ServiceState, StateChanged, severity
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests
 from tvc.io.can_adapter import ActuatorBus
+from tvc.io.counts import CanBusCounts, CpuView, IoCounts, LoopView, Rejected, ServiceStatus, service_status
 from tvc.io.log import EventLog
 from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
@@ -59,7 +46,7 @@ from tvc.service.cpu import CpuMeter
 from tvc.service.loads_worker import LoadsWorker
 from tvc.service.supervise import SupervisorThread
 
-Sink = Callable[[int, TickStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
+Sink = Callable[[int, ServiceStatus, tuple[Event, ...]], None]  # (now_ns, status, events)
 LoadsSink = Callable[[LoadsRecord, int], None]  # (record, stamp_ns)
 _COUNTERS_HZ = 20.0
 # the service's CPU figures (``CpuMeter.view``: the rings sorted, every thread's clock read; about 0.3 ms) are
@@ -114,14 +101,6 @@ class RequestBox:
 
 _STOP = Requests(stop=True)
 STALLS_KEPT = 256
-_TICK_FIELDS = tuple(f.name for f in fields(TickStatus))
-assert _TICK_FIELDS[-4:] == ("loop", "rejected", "io", "telemetry")
-_TICK_DRIVER_PART = attrgetter(*_TICK_FIELDS[:-4])
-
-
-def _with_loop(status: TickStatus, loop: LoopView, rejected: Rejected | None, io: IoCounts | None) -> TickStatus:
-    """The driver's status with the loop's parts: ``replace`` by position (half its cost, once a tick)."""
-    return TickStatus(*_TICK_DRIVER_PART(status), loop, rejected, io, status.telemetry)  # type: ignore[call-arg]
 
 
 @dataclass
@@ -187,7 +166,7 @@ class Service:
         self.stats = LoopStats(round(1e9 / cfg.control.rate_hz))
         self.cpu = CpuMeter()  # ``simulator_threads``: the names of the threads to leave out of the driver's CPU
         self.last_output: StepOutput | None = None  # the driver's, as the step made it
-        self.last_status: TickStatus | None = None  # its status with the loop's parts
+        self.last_status: ServiceStatus | None = None  # its status with the loop's parts
         self.ready_sent = False
         self._last_watchdog_ns = 0
         self.supervision: SupervisorThread | None = None  # the adapters' supervisor (tvc.service.app builds it)
@@ -205,7 +184,7 @@ class Service:
     def add_sink(self, sink: Sink) -> None:
         self.sinks.append(sink)
 
-    def status(self) -> TickStatus | None:
+    def status(self) -> ServiceStatus | None:
         """The newest status record (for queries), None before the first tick; never blocks the loop."""
         return self.last_status
 
@@ -286,7 +265,7 @@ class Service:
                 if gathered % _CPU_EVERY == 0:
                     self.stats.cpu = self.cpu.view(now)
                 gathered += 1
-            status = _with_loop(out.status, self.stats.view(), rejected, io)
+            status = service_status(out.status, self.stats.view(), rejected, io)
             self.last_output, self.last_status = out, status
             self._after_tick(now, out, status)
             work_end = time.monotonic_ns()
@@ -365,7 +344,7 @@ class Service:
         io = IoCounts(**{name: fn() for name, fn in self.io_sources.items()}) if self.io_sources else None
         return rejected, io
 
-    def _after_tick(self, now: int, out: StepOutput, status: TickStatus) -> None:
+    def _after_tick(self, now: int, out: StepOutput, status: ServiceStatus) -> None:
         for ev in out.events:
             self.log.event(ev.event.value, level=severity(ev).value, **to_json(ev))
             if isinstance(ev, StateChanged):

@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
 
 from tvc.config import AdaptersConfig
-from tvc.control.status import AdapterView, Fault, SupervisorCounts
+from tvc.control.status import Fault
 from tvc.faults import CRITICAL_ADAPTERS, FaultKind
+from tvc.io.counts import AdapterView, SupervisorCounts
 from tvc.io.log import EventLog
 from tvc.io.worker import Worker, WorkerHealth
 

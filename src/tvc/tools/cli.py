@@ -26,7 +26,7 @@ from tvc.errors import ConfigError, InputError, KinematicsError, TvcError
 from tvc.mechanism.kinematics import Kinematics, limit_violations
 
 if TYPE_CHECKING:
-    from tvc.control.status import CpuView
+    from tvc.io.counts import CpuView
     from tvc.service.loop import Service
 
 EXIT_OK = 0
