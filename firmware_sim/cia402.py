@@ -447,11 +447,12 @@ class Cia402Simulator(Simulator):
         runner catching up after a stall applies each SYNC where it came, and its TPDO carries that step's time."""
         now = self.now_ns
         if self.inbox:
-            due = [f for f in self.inbox if f.timestamp_ns <= now]
+            end = now + self.step_ns  # a frame is applied in the step its arrival falls in
+            due = [f for f in self.inbox if f.timestamp_ns < end]
             if len(due) == len(self.inbox):
                 self.inbox = []
             else:
-                self.inbox = [f for f in self.inbox if f.timestamp_ns > now]
+                self.inbox = [f for f in self.inbox if f.timestamp_ns >= end]
             for frame in due:
                 self._dispatch(frame)
         if self._profile is not None:

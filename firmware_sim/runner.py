@@ -56,7 +56,8 @@ class SimRunner(Worker):
             self._report_states()
             # Sleep until a frame arrives or at most _IDLE_WAKE_S: physics catches up in chunks, answers to a
             # command go out at once, periodic frames at most _IDLE_WAKE_S late (a firmware's 5 ms task).
-            woke = self.io.wait(_IDLE_WAKE_S)
+            # frames waiting for their physics step: wake within a step, so a SYNC is answered in the step it came
+            woke = self.io.wait(sim.step_ns / 1e9 if sim.inbox else _IDLE_WAKE_S)
             now = time.monotonic_ns()  # one clock read per wake: on user-mode Linux it is a system call
             try:
                 while woke and (msg := self.io.recv_nowait()) is not None:

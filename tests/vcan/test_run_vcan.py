@@ -91,10 +91,19 @@ def test_run_follows_a_script_over_vcan_and_stops_cleanly(vcan, tmp_path, capsys
     faults = [(e["kind"], e.get("leg"), e["detail"]) for e in events if e["event"] == "fault"]  # no leg: the whole service
     cleared = [(e["kind"], e.get("leg")) for e in events if e["event"] == "fault_cleared"]
     report = f"[report] tvc run over vcan: {len(faults)} faults {sorted({k for k, _, _ in faults})}"
-    # a starved guest may starve the simulator past the feedback timeout: silent, then heard again; nothing else
-    assert all(kind == "silent" for kind, _, _ in faults), faults
+    # a starved guest may starve the simulator past the feedback timeout: silent, then heard again. The load
+    # monitor (on by default) may report a load on this clean flight in a starved guest: a report-only finding that
+    # moves nothing (its false alarms are issue 25's, measured in virtual time by tests/bench/loads_sweep.py); it is
+    # printed. Nothing else
+    report_only = {"duct_fouling", "leg_friction"}
+    assert all(kind == "silent" or kind in report_only for kind, _, _ in faults), faults
+    assert cfg.control.fault_actions.duct_fouling.value == cfg.control.fault_actions.leg_friction.value == "report"
     stopping_s = next(e["t_mono_s"] for e in events if e["event"] == "stopping")  # SIGTERM taken
-    flown = [(e["kind"], e.get("leg")) for e in events if e["event"] == "fault" and e["t_mono_s"] < stopping_s - 0.5]
+    flown = [
+        (e["kind"], e.get("leg"))
+        for e in events
+        if e["event"] == "fault" and e["t_mono_s"] < stopping_s - 0.5 and e["kind"] not in report_only
+    ]
     assert not set(flown) - set(cleared), (faults, cleared)  # each heard again while it flew
     assert any("STOPPING=1" in n for n in notes)
     frames = read_candump(log, codec)
