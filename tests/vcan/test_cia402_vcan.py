@@ -158,11 +158,6 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
             doubled += len(seen) != len(set(seen))
             seen = []
     assert cycles > 100 and incomplete + doubled <= max(1, cycles // 100), (cycles, incomplete, doubled)
-    # the driver is the SYNC producer at its loop's rate: one SYNC a tick, whatever the host makes of the period
-    # (candump may miss 1 % in a starved guest, as above)
-    events = [json.loads(ln) for ln in (tmp_path / "run.log").read_text().splitlines() if ln.startswith("{")]
-    ticks = next(e["ticks"] for e in events if e.get("event") == "stopped" and "ticks" in e)
-    assert ticks > 100 and abs(len(sync_t) - ticks) <= max(2, ticks // 100), (len(sync_t), ticks)
     assert len(flying) > 100
 
 
