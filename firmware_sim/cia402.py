@@ -423,6 +423,10 @@ class Cia402Simulator(Simulator):
             return
         self.inbox.append(frame)
 
+    def acceptance_filters(self) -> list[tuple[int, int]] | None:
+        """None: the drives' COB-IDs are configured over SDO at boot, so every frame is taken and judged."""
+        return None
+
     def take_immediate(self) -> list[Frame]:
         out, self._immediate = self._immediate, []
         return out

@@ -179,6 +179,9 @@ def main(argv: list[str] | None = None, prog: str = "firmware_sim") -> int:
     sim.apply_inputs(inputs)
     if inputs.text():
         log.event("sim_inputs", options=inputs.text())
+    filters = sim.acceptance_filters()
+    if filters is not None and interface == "socketcan":  # in the kernel: the flood of other ids never wakes the runner
+        bus.set_filters([{"can_id": can_id, "can_mask": mask, "extended": False} for can_id, mask in filters])
     runner = SimRunner(sim, bus, log)
     signal.signal(signal.SIGTERM, lambda *_: runner._stop.set())
     signal.signal(signal.SIGINT, lambda *_: runner._stop.set())

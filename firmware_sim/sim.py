@@ -138,6 +138,11 @@ class Simulator:
         if thrust_n is not None and thrust_n != self.plant.thrust_n:
             self.plant.set_thrust(thrust_n)
 
+    def acceptance_filters(self) -> list[tuple[int, int]] | None:
+        """The (id, mask) pairs of standard frames its nodes take: the group's and each node's ids, as a real
+        controller's acceptance filter would (a frame for another node never wakes its CPU). None: take all."""
+        return [(node << 5, 0x7E0) for node in (GROUP_NODE, *self.by_node)]
+
     def receive(self, frame: Frame) -> None:
         self.inbox.append(frame)
 

@@ -457,3 +457,20 @@ def test_every_transition_of_the_protocol_state_table():
         assert state_after(20, Control(1, Action.CLEAR_FAULT)) == FirmwareState.IDLE
     assert state_after(20, Control(1, Action.REBOOT)) == FirmwareState.BOOT
     assert state_after(300) == FirmwareState.IDLE and ErrorFlag.REBOOTED in fw.errors
+
+
+def test_the_acceptance_filters_pass_every_frame_the_driver_sends_and_no_other_nodes():
+    """The kernel filters ``tvc sim`` sets on socketcan (``Simulator.acceptance_filters``): every DBC message the
+    driver sends to these nodes or the group passes one, the actuators' own and other nodes' ids pass none."""
+    sim = Bench().sim
+    filters = sim.acceptance_filters()
+    assert filters is not None
+
+    def accepted(arbitration_id):
+        return any(arbitration_id & mask == can_id & mask for can_id, mask in filters)
+
+    driver_sends = [m.frame_id for m in Codec.from_file().db.messages if "Driver" in m.senders]
+    assert len(driver_sends) == 3 + 5 * 3  # group control, target, SimLoad; per node control, target, params, SimFault
+    assert all(accepted(i) for i in driver_sends)
+    assert not [i for i in range(0x800) if accepted(i) and (i >> 5) not in {GROUP_NODE, *sim.by_node}]
+    assert not accepted(0x7A0)  # the vcan test's cangen flood

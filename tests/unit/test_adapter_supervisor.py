@@ -190,3 +190,42 @@ def test_a_stall_of_the_whole_process_is_not_a_wedge_but_a_wedge_after_it_is() -
     assert found == 91 * S // 10  # 9.1 s: the first poll more than 3 s after its last progress at 6.05 s
     # and a stall while it is wedged already does not hide it (latched: critical)
     assert sup.assess(20 * S, [ok("mavlink", 6 * S)]).critical_lost
+
+
+def test_a_wedged_adapter_is_logged_with_where_each_thread_waits() -> None:
+    """The log line of a wedge names the function the stuck thread is blocked in (``stacks``, by thread name)."""
+    import io
+    import json
+    import threading
+
+    from tvc.io.log import EventLog
+    from tvc.service.supervise import Slot, SupervisorThread
+
+    release = threading.Event()
+
+    def blocked_in_a_write() -> None:
+        release.wait(10)
+
+    stuck = threading.Thread(target=blocked_in_a_write, name="mcap", daemon=True)
+    stuck.start()
+
+    class Stuck:
+        def health(self) -> WorkerHealth:
+            return ok("mcap", 0)
+
+    out = io.StringIO()
+    now = [0]
+    sup = SupervisorThread(CFG, EventLog("tvc", out), clock_ns=lambda: now[0])
+    sup.add(Slot("mcap", Stuck()))
+    try:
+        for k in range(41):  # polled every 0.1 s (a longer gap would be a stall of the whole process)
+            now[0] = k * S // 10
+            faults = sup.poll().faults
+        assert [f.kind for f in faults] == [FaultKind.ADAPTER_WEDGED]
+    finally:
+        release.set()
+        stuck.join(2)
+    (line,) = [json.loads(x) for x in out.getvalue().splitlines() if '"adapter_wedged"' in x]
+    assert line["adapter"] == "mcap" and line["detail"] == "mcap: no progress for 3.1 s"
+    frames = line["stacks"]["mcap"]  # innermost last: Event.wait, its Condition.wait, then the adapter's own
+    assert frames[-1].endswith(" wait") and any(f.endswith(" blocked_in_a_write") for f in frames[-4:]), frames

@@ -541,9 +541,28 @@ def test_actuator_jammed_in_a_sine(hil):
     recovered(hil, row)
 
 
+# what a refused frame taken as input would raise: a reading, a state or an error counter from a frame that was not one
+LEAK_KINDS = {"sensor_jump", "sensor_stuck", "actuator_fault", "fk_failure", "bus_error", "out_of_stroke"}
+
+
 def test_corrupt_and_foreign_frames_and_a_cangen_flood(hil):
+    """Corrupt frames of one actuator, foreign ones and a cangen flood, while the thruster holds still: every one is
+    rejected and counted, none is taken as input. Where the service and the simulator kept their schedule (no
+    resync of the loop, no actuator silent), nothing at all is a fault and the legs stay within 0.5 mm; where the
+    host starved the guest, what starvation does (a silent actuator held, its restart, a late estimate) is
+    reported, not judged (the restart's behaviour under starvation is proven in virtual time:
+    tests/unit/control/test_restart.py)."""
     w, log = hil["watch"], hil["log"]
-    before = w.state()["rejected"]["can"]
+    w.mode = ("hold", 5.0, 5.0)
+
+    def settled():
+        s = w.state()
+        legs, targets = s.get("legs_measured_mm"), s.get("legs_target_mm")
+        return bool(legs and targets) and w.near(5.0, 5.0, 0.3)() and max(abs(a - b) for a, b in zip(legs, targets)) < 0.3
+
+    assert wait_until(settled, 20), w.state()
+    held = w.state()
+    before = held["rejected"]["can"]
     t0 = cansend(hil, simfault(2, MODES["corrupt"], 0.3))
     for frame in ("7E4#0102030405060708", "12345678#00", "024#0102", "123#DEADBEEF"):
         cansend(hil, frame)
@@ -558,21 +577,37 @@ def test_corrupt_and_foreign_frames_and_a_cangen_flood(hil):
     # of 1500 flood frames and 2 foreign ones, at least a tenth: where the guest starves the driver, the rest
     # overflow its socket's receive buffer (the kernel drops them; tests/vcan/test_vcan.py)
     ok = wait_until(counted, 20)
-    after = w.state()["rejected"]["can"]
-    faults = [e for e in log.events("fault") if e["t_mono_s"] >= t0 and e["kind"] != "silent"]
+    after = w.state()
+    faults = [e for e in log.events("fault") if e["t_mono_s"] >= t0]
+    with w.lock:
+        legs = [s["legs_measured_mm"] for t, s in w.states if t >= t0 and s.get("legs_measured_mm")]
+    moved_mm = max(abs(a - b) for leg in legs for a, b in zip(leg, held["legs_measured_mm"]))
+    loop0, loop1 = held["loop"], after["loop"]
+    ticks, late = loop1["ticks"] - loop0["ticks"], loop1["late_ticks"] - loop0["late_ticks"]
+    due = (after["stamp_ns"] - held["stamp_ns"]) / 1e9 * loop1["rate_hz"]
+    silent = sum(e["kind"] == "silent" for e in faults)
+    # the loop made 90 % of its ticks, at most 5 % of them late, and no actuator fell silent (the simulator, which
+    # stands for hardware of its own, kept its schedule): the service's own figures
+    kept_schedule = silent == 0 and ticks >= 0.9 * due and late <= 0.05 * ticks
     RESULTS.append(
         {
             "fault": "corrupt frames 30 %, foreign frames, cangen flood (1500 at ~1/ms)",
             "behaviour": "rejected and counted",
-            "foreign_counted": after.get("foreign", 0) - before.get("foreign", 0),
-            "bad_length": after.get("bad_length", 0) - before.get("bad_length", 0),
-            "other_faults": len(faults),
+            "foreign_counted": after["rejected"]["can"].get("foreign", 0) - before.get("foreign", 0),
+            "bad_length": after["rejected"]["can"].get("bad_length", 0) - before.get("bad_length", 0),
+            "faults": sorted({e["kind"] for e in faults}),
+            "legs_moved_mm": round(moved_mm, 3),
+            "ticks": f"{ticks} of {due:.0f}, {late} late",
+            "silent": silent,
+            "judged": "all" if kept_schedule else "counts and leaks (the guest was starved)",
         }
     )
     assert ok, RESULTS[-1]
-    # rejected and counted: nothing that was refused is a fault (an actuator silent for a moment is not refused
-    # input: the guest's one CPU, shared with the flood, may starve the simulator past the 100 ms timeout)
-    assert not faults, faults
+    leaks = [(e["t_mono_s"] - t0, e["kind"], e.get("leg"), e.get("detail")) for e in faults if e["kind"] in LEAK_KINDS]
+    assert not leaks, (leaks, RESULTS[-1])
+    if kept_schedule:
+        assert len(legs) >= 20 and moved_mm < 0.5, RESULTS[-1]
+        assert not faults, [(e["t_mono_s"] - t0, e["kind"], e.get("leg"), e.get("detail"), e.get("action")) for e in faults]
 
 
 def test_autopilot_link_loss_flood_and_garbage(hil):

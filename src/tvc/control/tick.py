@@ -62,6 +62,10 @@ _RETRY_RESET_FACTOR = 10  # healthy for this many fault_retry_s: the CLEAR_FAULT
 _GAIN_READ_NS = 1_000_000_000  # ParamRead of the actuators' gains: retried this often ...
 _GAIN_READS = 3  # ... this many times, then the configured gains stay
 GAIN_PARAMS = (ParamId.KP, ParamId.KI, ParamId.KD)
+# a restart (hold, enabling → active) whose setpoint is this close to the estimate starts the trajectory on the
+# setpoint: from the estimate the limiter would cover the gap with a doublet of its full acceleration, which the
+# load feedforward turns into offsets of several mm, held as long as the next tick is late (docs/faults.md)
+RESTART_SNAP_RAD = math.radians(0.25)
 _EXTRAPOLATE_NS = 50_000_000  # with the feedforward, setpoint streams changing at least this often are extrapolated
 _In = TypeVar("_In")
 _View = TypeVar("_View")
@@ -161,6 +165,7 @@ class ControlCore:
         self._setpoint_seen = False
         self.estop_latched = False
         self._rate_target: tuple[float, float] | None = None
+        self._restarted = False  # the next track is the first after a restart (``_snap``)
         self._requested: tuple[float, float] | None = None  # the tilt asked for this tick, before any limit
         self._last_limited: Limited | None = None
         self._last_control: ControlOutput | None = None
@@ -450,6 +455,9 @@ class ControlCore:
             # model's forces) jerk at the stream's rate: it is extrapolated to now from its last change instead
             self._note_wanted(now, wanted)
             target = self._within_tilt_max(self._extrapolated(now, wanted, 0.0))
+        if self._restarted:
+            self._restarted = False
+            self._snap(target)
         lim = self.limiter.update(target[0], target[1], dt)
         if requested != wanted and not lim.at_limit:
             lim = replace(lim, at_limit=True)  # a rate setpoint ran into the boundary, or the field's tilt limit
@@ -594,6 +602,16 @@ class ControlCore:
             self.feedforward.reset(self.limiter.alpha, self.limiter.beta)
         self._wanted_change = None
         self._rate_target = None
+        self._restarted = True
+
+    def _snap(self, target: tuple[float, float]) -> None:
+        """The first tick after a restart: a setpoint within ``RESTART_SNAP_RAD`` of where the limiter starts is
+        where it starts (the PID takes the small error; the legs' step limit spreads the kinematic target's change)."""
+        want = self.ws.clamp(target[0], target[1])
+        if math.hypot(want.alpha_rad - self.limiter.alpha, want.beta_rad - self.limiter.beta) <= RESTART_SNAP_RAD:
+            self.limiter.reset(want.alpha_rad, want.beta_rad)
+            if self.feedforward is not None:
+                self.feedforward.reset(want.alpha_rad, want.beta_rad)
 
     def _do_track(self, t: _Tick) -> None:
         t.target = self._track(t.now, t.dt, t.est, t.inp)

@@ -20,8 +20,10 @@ Docs: docs/faults.md, "When an adapter fails".
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, Protocol, TypeVar
@@ -184,6 +186,18 @@ class Supervisor:
         )
 
 
+def thread_stacks(depth: int = 6) -> dict[str, list[str]]:
+    """Where each thread of the process is now, innermost frame last (``file:line function``), by thread name:
+    logged with a wedged adapter, so that the log says what it waits on."""
+    names = {t.ident: t.name for t in threading.enumerate()}
+    return {
+        names.get(ident, str(ident)): [
+            f"{f.filename.rsplit('/', 1)[-1]}:{f.lineno} {f.name}" for f in traceback.extract_stack(frame)[-depth:]
+        ]
+        for ident, frame in sys._current_frames().items()
+    }
+
+
 class Supervised(Protocol):
     def health(self) -> WorkerHealth: ...
 
@@ -298,6 +312,7 @@ class SupervisorThread(Worker):
                 detail=v.fault.detail,
                 critical=critical,
                 restart_in_s=v.restart_in_s,
+                **({"stacks": thread_stacks()} if v.fault.kind is FaultKind.ADAPTER_WEDGED else {}),
             )
         if self.on_verdict is not None:
             try:
