@@ -1,7 +1,13 @@
 """`tvc run --protocol cia402` against `tvc sim --protocol cia402`, separate processes on vcan, the bus recorded by
 candump and decoded by tests/support/canopen_decode.py (not python canopen): the boot's NMT and SDO sequence,
 CSP's SYNC at 200 Hz, the controlword walk 0x06/0x07/0x0F, the targets inside the software limits written at
-boot, and quick stop on e-stop (SIGUSR1)."""
+boot, and quick stop on e-stop (SIGUSR1).
+
+candump is the lowest-priority process in the guest's one CPU and falls behind the bus by up to seconds: it gets a
+32 MiB socket buffer (``-r``), reports what its socket still drops (``-d``: SO_RXQ_OVFL), and is stopped only once it
+has written a marker frame sent after the service and the simulator stopped. Before that (2026-12-22) it dropped
+14-184 frames a run from its default buffer, and lost the backlog it held when stopped: the "5 % fewer SYNCs than
+ticks" (docs/cia402.md)."""
 
 import itertools
 import json
@@ -23,6 +29,8 @@ pytestmark = pytest.mark.vcan
 FLY_S = 4.0
 NODES = (1, 2, 3)
 ENOUGH = 200  # targets to each drive in operation enabled before the e-stop
+MARKER = "7FF#CAFE"  # after everything: an id no drive uses (the heartbeat of node 127), 2 bytes
+CANDUMP_BUFFER = 32 << 20
 RUN = ("run", "--protocol", "cia402", "--interface", "socketcan", "--script", "circle", "--no-mavlink")
 
 
@@ -41,6 +49,23 @@ def all_enabled_now(log) -> bool:
     return all(last and cd.power_state(last[0][1]) == "operation enabled" for last in latest)
 
 
+def drained_dump(vcan, dump, log, timeout_s: float = 60.0) -> None:
+    """Send the marker, wait until candump has written it (everything sent before it is then in the log: one
+    interface, one socket, in order), then stop candump."""
+    subprocess.run(["cansend", vcan, MARKER], check=True, timeout=10)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and MARKER not in log.read_text():
+        time.sleep(0.2)
+    dump.terminate()
+    dump.wait(10)
+
+
+def dropped(text: str) -> int:
+    """candump -d's total of the frames its socket dropped (0 when it never reported any)."""
+    totals = [int(ln.rsplit("total drops", 1)[1].strip(" )")) for ln in text.splitlines() if "DROPCOUNT" in ln]
+    return max(totals, default=0)
+
+
 def signed32(v: int) -> int:
     return v - (1 << 32) if v & 0x80000000 else v
 
@@ -52,7 +77,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
     sock.settimeout(90)
     log = tmp_path / "candump.log"
     with log.open("w") as f:
-        dump = subprocess.Popen(["candump", "-L", vcan], stdout=f)
+        dump = subprocess.Popen(["candump", "-d", "-r", str(CANDUMP_BUFFER), "-L", vcan], stdout=f)
     sim = start(["sim", "--protocol", "cia402", "--interface", "socketcan", "--channel", vcan], tmp_path / "sim.log")
     run = None
     notes: list[str] = []
@@ -62,9 +87,14 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         # watchdog): the circle runs along the reach's edge, and a stall of a starved guest's loop would otherwise
         # let a drive run to the last target, which the load feedforward leads by its offsets, past the stroke
         conf = tmp_path / "tvc.toml"
-        conf.write_text("[control]\nactuator_watchdog_ms = 25\n[actuators.cia402]\nsdo_timeout_s = 5.0\n")  # SDO: a starved guest
+        # (SDO: a starved guest.) No Zenoh, recording or load monitor: this test is the bus's, and they would share the
+        # guest's one CPU with the loop (its SYNC is the loop's tick)
+        conf.write_text(
+            "[control]\nactuator_watchdog_ms = 25\nload_monitor = false\n[actuators.cia402]\nsdo_timeout_s = 5.0\n"
+            "[telemetry]\nzenoh_enabled = false\nrecord = false\n"
+        )
         run = start(
-            [*RUN, "--config", str(conf), "--channel", vcan, "--record-dir", str(tmp_path / "rec")],
+            [*RUN, "--config", str(conf), "--channel", vcan],
             tmp_path / "run.log",
             env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify")},
         )
@@ -79,17 +109,33 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         # the e-stop is judged on drives in operation enabled: sent once all three are (waiting for the event)
         while time.monotonic() < t_end and not all_enabled_now(log):
             time.sleep(0.05)
+        # candump runs behind the bus in a starved guest: the service's own word (its latest notification) decides
+        sock.settimeout(0.0)
+        while time.monotonic() < t_end:
+            try:
+                notes.append(sock.recv(1000).decode())
+                continue
+            except BlockingIOError:
+                pass
+            if notes[-1].startswith("STATUS=active"):
+                break
+            time.sleep(0.02)
         estop_s = time.time()
         run.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         run.send_signal(signal.SIGTERM)
         rc = run.wait(cfg.control.stop_timeout_s + 15)
         assert rc == 0, f"tvc run exited {rc}; the end of its log:\n{tail(tmp_path / 'run.log')}"
-        time.sleep(0.3)
+        sim.terminate()
+        sim.wait(10)
+        drained_dump(vcan, dump, log)
     finally:
         stop_all(run, sim, dump)
         sock.close()
-    frames = cd.read_log(log.read_text())
+    text = log.read_text()
+    assert MARKER in text, "candump did not drain the bus before it was stopped"
+    assert dropped(text) == 0, f"candump's socket dropped {dropped(text)} frames (its buffer: {CANDUMP_BUFFER} bytes)"
+    frames = cd.read_log(text)
     # the boot: NMT reset communication to all, SDO writes, then NMT start to each node; no SDO refused
     commands = cd.nmt(frames)
     assert commands[0][1:] == (0x82, 0), commands[:5]
@@ -110,6 +156,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         limits[node] = (signed32(w[(0x607D, 1)]), signed32(w[(0x607D, 2)]))
         assert limits[node] == (round((lim.stroke_min_mm - 1.0) * 1000), round((lim.stroke_max_mm + 1.0) * 1000))
     # the controlword walk, the targets, quick stop
+    held_off: list[int] = []
     for node in NODES:
         pdos = cd.rpdo1(frames, node)
         walk = cd.changes([cw for _, cw, _ in pdos])
@@ -122,30 +169,56 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
         states = [(t, cd.power_state(sw)) for t, sw, _ in cd.tpdo1(frames, node)]
         assert any(s == "operation enabled" for _, s in states)
         after_qs = cd.changes([hash(s) for t, s in states if t > qs[0]])
+        before_qs = [s for t, s in states if t < qs[0]][-1:]
+        if before_qs != ["operation enabled"]:  # disabled by a fault of a starved guest's (out of stroke): stays off
+            assert not any(s == "operation enabled" for t, s in states if t > qs[0]), (node, before_qs)
+            held_off.append(node)
+            continue
         assert any(s == "quick stop active" and t > qs[0] for t, s in states), (
             [s for t, s in states if t > qs[0]][:5],
             len(after_qs),
             tail(tmp_path / "run.log", 15),
         )
+    assert len(held_off) < len(NODES), "no drive was in operation enabled at the e-stop"
     # the first quick stop reaches all three drives before the same SYNC (one tick)
     sync_t = cd.syncs(frames)
     first_qs = {node: next(t for t, cw, _ in cd.rpdo1(frames, node) if cw == 0x02) for node in NODES}
     lo, hi = min(first_qs.values()), max(first_qs.values())
     assert not [s for s in sync_t if lo < s < hi] and any(s >= hi for s in sync_t), (first_qs, sync_t[-5:])
-    # CSP at 200 Hz: the SYNC period while flying
+    # CSP: the driver is the SYNC producer, one SYNC in every tick of its loop (Cia402Bus.frames_for, after the RPDOs).
+    # The service's stopped event says what its loop did: the ticks, the time its resyncs skipped, the longest gap
+    # between two ticks, the longest tick's work, the sends that failed
+    events = [json.loads(ln) for ln in (tmp_path / "run.log").read_text().splitlines() if ln.startswith("{")]
+    loop = next(e for e in events if e.get("event") == "stopped")
+    period_s = 1.0 / cfg.control.rate_hz
+    work_s, skipped_s, max_gap_s = loop["max_tick_work_ms"] / 1e3, loop["resync_skipped_ms"] / 1e3, loop["max_gap_ms"] / 1e3
+    # every SYNC the loop made is on the bus: vcan has no queue to refuse it (qdisc noqueue) and candump lost none
+    assert loop["can_send_errors"] == 0, loop
+    assert len(sync_t) == loop["ticks"], (len(sync_t), loop)
+    # the SYNCs keep the loop's schedule at 1/rate: from the first tick to the last the schedule advanced (ticks - 1)
+    # periods plus its resyncs' skips, each tick woke 0-5 periods after its deadline (after 5: a resync) and sent its
+    # SYNC within the tick's work; candump's clock (realtime) against the loop's (monotonic): 500 ppm
+    span_s = sync_t[-1] - sync_t[0]
+    net_period_s = (span_s - skipped_s) / (len(sync_t) - 1)
+    tolerance_s = (5 * period_s + work_s + 1e-3 + 5e-4 * span_s) / (len(sync_t) - 1)
+    gaps_s = [b - a for a, b in itertools.pairwise(sync_t)]
     flying = [t for t in sync_t if starts[3] + 1.0 <= t <= estop_s]
-    periods_ms = [1e3 * (b - a) for a, b in itertools.pairwise(flying)]
-    median_ms = statistics.median(periods_ms)
+    periods_ms = sorted(1e3 * (b - a) for a, b in itertools.pairwise(flying))
     with capsys.disabled():
         print(
-            f"\n[report] CiA 402 over vcan: {len(writes)} SDO writes, SYNC median {median_ms:.2f} ms "
-            f"(p95 {sorted(periods_ms)[int(0.95 * len(periods_ms))]:.2f} ms) over {len(flying)} SYNCs, quick stop "
-            f"{1e3 * (min(first_qs.values()) - estop_s):.0f} ms after SIGUSR1"
+            f"\n[report] CiA 402 over vcan: {len(writes)} SDO writes; {len(sync_t)} SYNCs for {loop['ticks']} ticks "
+            f"({loop['late_ticks']} late, {loop['resyncs']} resyncs skipping {skipped_s * 1e3:.0f} ms); the SYNC period "
+            f"net of the resyncs {net_period_s * 1e3:.4f} ms (±{tolerance_s * 1e3:.4f}); while flying median "
+            f"{statistics.median(periods_ms):.2f} ms, p05 {periods_ms[len(periods_ms) // 20]:.2f}, p95 "
+            f"{periods_ms[int(0.95 * len(periods_ms))]:.2f}, longest gap {max(gaps_s) * 1e3:.1f} ms (the loop's "
+            f"{max_gap_s * 1e3:.1f} ms); quick stop {1e3 * (min(first_qs.values()) - estop_s):.0f} ms after SIGUSR1 "
+            f"(drives already off: {held_off})"
         )
-    # one tick: an RPDO to each drive, then the SYNC (every cycle of the flight). The rate itself is the
-    # benchmark's: a starved guest stretches the period (medians of 5.4 and 14.4 ms measured on a busy host)
-    # (a frame a full queue refused, ENOBUFS, is dropped and counted by the adapter, or candump's socket may overrun
-    # in a starved guest: at most 1 % of the cycles may miss an RPDO, or, a SYNC lost, carry two to a drive)
+    assert abs(net_period_s - period_s) <= tolerance_s, (net_period_s, tolerance_s, loop)
+    # no SYNC gap is longer than the loop's longest gap plus a tick's work, and none is longer than 2 s (a loop
+    # stalled that long is not flying: the drives' RPDO deadline and the heartbeat timeout hold it first)
+    assert max(gaps_s) <= max_gap_s + work_s + 1e-3 and max(gaps_s) <= 2.0, (max(gaps_s), loop)
+    # each cycle of the flight: an RPDO to each drive, then the SYNC (nothing was lost: every cycle complete)
     cycles, incomplete, doubled, seen = 0, 0, 0, []
     for f in frames:
         if f.t_s <= starts[3] or f.t_s > estop_s:
@@ -157,7 +230,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
             incomplete += set(seen) != set(NODES)
             doubled += len(seen) != len(set(seen))
             seen = []
-    assert cycles > 100 and incomplete + doubled <= max(1, cycles // 100), (cycles, incomplete, doubled)
+    assert cycles > 100 and incomplete == doubled == 0, (cycles, incomplete, doubled)
     assert len(flying) > 100
 
 

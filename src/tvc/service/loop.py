@@ -8,7 +8,9 @@ wait starts), and one of the thread's CPU clock after it (``tvc.service.cpu``); 
 are gathered at ``_COUNTERS_HZ`` (and on events), not every tick. The status handed on is a new frozen record
 built once per tick from the driver's (its fields by position, with the loop's parts); nothing changes it
 afterwards. A tick that starts more than one period after its deadline is late and counted; after five
-periods of delay the schedule restarts from now instead of trying to catch up. With ``control.load_monitor``, the
+periods of delay the schedule restarts from now instead of trying to catch up (the ``stopped`` event gives the
+ticks, the late ones, the resyncs and the time they skipped, the longest gap between two ticks, the longest tick's
+work and the failed sends: what a test needs to hold the bus's frames against the schedule). With ``control.load_monitor``, the
 monitor runs in a process of its own (``control.load_monitor_process``, the default: ``tvc.service.loads_worker``),
 fed each step's sample and feeding its results into the next step; otherwise the step does half of the monitor's
 50 Hz work when at least ``_LOADS_SLACK_NS`` of the period is left at the wake (docs/model-in-the-loop.md, "In the
@@ -109,6 +111,10 @@ class LoopStats:
     ticks: int = 0
     late_ticks: int = 0
     resyncs: int = 0
+    # the schedule's jumps at the resyncs after the first tick (the lateness each dropped): from the first tick to
+    # the last the schedule advanced (ticks - 1) periods plus this, and each tick woke 0-5 periods after it
+    resync_skipped_ns: int = 0
+    max_gap_ns: int = 0  # the longest time between two ticks' wakes
     last_period_ns: int = 0
     tick_work_ns: int = 0
     max_tick_work_ns: int = 0
@@ -227,10 +233,14 @@ class Service:
                 self.stats.late_ticks += 1
             self.stats.recent_late.append(late)
             if now - deadline > 5 * period:
+                if self.stats.ticks:
+                    self.stats.resync_skipped_ns += now - deadline
                 deadline = now
                 self.stats.resyncs += 1
             if now - last > 5 * period:
                 self.stats.stalls.append((now, now - last))
+            if last != start:
+                self.stats.max_gap_ns = max(self.stats.max_gap_ns, now - last)
             if end is not None and now >= end:
                 self.requests.stop()
             if self.requests.stopping and not stop_logged:
@@ -278,7 +288,17 @@ class Service:
             else:
                 self.cpu.tick()
             if self.core.state == ServiceState.STOPPED:
-                self.log.event("stopped", ticks=self.stats.ticks, late_ticks=self.stats.late_ticks, resyncs=self.stats.resyncs)
+                st = self.stats
+                self.log.event(
+                    "stopped",
+                    ticks=st.ticks,
+                    late_ticks=st.late_ticks,
+                    resyncs=st.resyncs,
+                    resync_skipped_ms=round(st.resync_skipped_ns / 1e6, 3),
+                    max_gap_ms=round(st.max_gap_ns / 1e6, 3),
+                    max_tick_work_ms=round(st.max_tick_work_ns / 1e6, 3),
+                    can_send_errors=self.actuators.send_errors,
+                )
                 return 0
 
     def _retune(self) -> Retune | None:
