@@ -132,7 +132,7 @@ class BusState:
     def take_notes(self) -> tuple[()]:
         return ()
 
-    def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
+    def frames_for(self, out: TickOutput, now_ns: int = 0) -> list[tuple[int, bytes]]:
         """The tick's frames. Each ENABLE comes after a SET_WATCHDOG of ``control.actuator_watchdog_ms``: an
         actuator that misses a few ticks' targets then holds its length, and the next target resumes it."""
         frames = []

@@ -6,8 +6,16 @@ switch on 0x07, enable operation 0x0F; DISABLE → disable voltage 0x00; ESTOP �
 tick's RPDO, applied at its SYNC); CLEAR_FAULT → fault reset 0x80 from a fault (then disable voltage), disable
 voltage from quick stop active. The power states map onto the firmware states the core knows (``FIRMWARE_OF``);
 EMCY error codes onto its error flags (``emcy_flags``). A drive whose TPDO is missing ``tpdo_missing_syncs``
-SYNCs in a row is silent, one that sent a boot-up after running has reset (its configuration is gone): both
-are faults handed to the core (``findings``). Gains are the configured ones (a CiA 402 drive has no KP/KI/KD).
+SYNCs in a row is silent (a fault handed to the core, ``findings``). Gains are the configured ones (a CiA 402
+drive has no KP/KI/KD).
+
+A drive that sends a boot-up after it was operational has reset (its configuration is gone): it is re-booted here,
+alone, while the loop goes on ticking: the identity read and checked and the boot's configuration written
+(``tvc.protocol.cia402_objects``, one expedited SDO a tick, each answer within ``sdo_timeout_s``, a request sent
+again ``boot_retries`` times), then NMT start and its heartbeat or a TPDO reporting operational within
+``boot_timeout_s``. Meanwhile it is ``silent`` (as the DBC firmware's reboot: hold); then it is IDLE, and the core's
+recovery enables it again. A refusal, a wrong identity or the retries spent is an ``actuator_fault`` naming the node
+and the object, which stays until the drive boots again or the service restarts. Each step is a ``RebootNote``.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from tvc.control.supervisor import LegFeedback, LegHeartbeat, Legs
 from tvc.control.tick import TickOutput
 from tvc.faults import FaultKind
 from tvc.protocol import cia402 as co
+from tvc.protocol import cia402_objects as objects
 from tvc.protocol.codec import GROUP_NODE, Action, ErrorFlag, FeedbackFlag, FirmwareState
 
 FIRMWARE_OF = {
@@ -60,7 +69,31 @@ class EmcyNote:
     emcy: co.Emcy
 
 
+@dataclass(frozen=True)
+class RebootNote:
+    """A step of a drive's re-boot at run time (for the log): "started", "done" or "failed" (``detail``: why)."""
+
+    leg: int
+    node: int
+    outcome: str
+    elapsed_s: float
+    detail: str = ""
+
+
 _NO_ERRORS = ErrorFlag(0)
+
+
+@dataclass
+class _Reboot:
+    """A drive that reset at run time, being configured again: ``plan`` one SDO at a time, then NMT start."""
+
+    started_ns: int
+    plan: tuple[objects.SdoObject, ...]
+    k: int = 0  # the next object of the plan (``len(plan)``: NMT start)
+    sent_ns: int | None = None  # the request (or NMT start) in flight since
+    tries: int = 0  # sends of the request in flight
+    boot_ups: int = 1  # the boot-ups seen since it started (a drive that keeps resetting)
+    failed: str | None = None  # why it stopped, with the object: the fault stays
 
 
 @dataclass
@@ -75,7 +108,7 @@ class _Drive:
     target: int | None = None  # the last target position sent, while the drive is enabled
     nmt: co.NmtState | None = None
     operational_seen: bool = False
-    rebooted: bool = False
+    reboot: _Reboot | None = None
     errors: ErrorFlag = _NO_ERRORS  # from EMCY, latched until an EMCY 0x0000 or a fault reset
     heartbeat_ns: int | None = None
     syncs_unanswered: int = 0
@@ -89,6 +122,7 @@ class _Drive:
 class Cia402Bus:
     def __init__(self, cfg: Config) -> None:
         c = cfg.actuators.cia402
+        self._cfg = cfg
         self.cfg = c
         self.node_ids = node_ids = cfg.can.node_ids
         self.leg_of = {n: i for i, n in enumerate(node_ids)}
@@ -107,7 +141,7 @@ class Cia402Bus:
         self.error_frames = 0
         self.counter = 0
         self.syncs_sent = 0
-        self._notes: list[EmcyNote] = []
+        self._notes: list[EmcyNote | RebootNote] = []
 
     def ingest(
         self,
@@ -136,7 +170,9 @@ class Cia402Bus:
             if function == co.TPDO1_BASE:
                 self._tpdo(leg, d, co.decode_tpdo1(data), stamp_ns, frame_time_s)
             elif function == co.HEARTBEAT_BASE:
-                self._heartbeat(d, data, stamp_ns)
+                self._heartbeat(leg, d, data, stamp_ns)
+            elif function == co.SDO_TX_BASE:
+                self._sdo_answer(leg, d, objects.decode_sdo_answer(data), stamp_ns)
             elif function == co.EMCY_BASE:
                 self._emcy(leg, d, co.decode_emcy(node, data))
             elif function in (co.RPDO1_BASE, co.SDO_RX_BASE):
@@ -152,6 +188,9 @@ class Cia402Bus:
             self.rejected["bad_value"] += 1
             return
         d.statusword, d.state, d.position, d.syncs_unanswered = pdo.statusword, state, pdo.position, 0
+        r = d.reboot
+        if r is not None and r.failed is None and r.k == len(r.plan) and r.sent_ns is not None:
+            self._reboot_done(leg, d, stamp_ns)  # a TPDO: operational
         length = d.scale.length_mm(pdo.position)
         frame_ns = int(frame_time_s * 1e9) if frame_time_s else stamp_ns
         if d.last_length_mm is not None and frame_ns > d.last_frame_ns:
@@ -175,7 +214,7 @@ class Cia402Bus:
             frame_ns=frame_ns,
         )
 
-    def _heartbeat(self, d: _Drive, data: bytes, stamp_ns: int) -> None:
+    def _heartbeat(self, leg: int, d: _Drive, data: bytes, stamp_ns: int) -> None:
         if len(data) != 1:
             raise ValueError("heartbeat of other than 1 byte")
         try:
@@ -183,11 +222,86 @@ class Cia402Bus:
         except ValueError:
             self.rejected["bad_value"] += 1
             return
-        if state == co.NmtState.BOOT_UP and d.operational_seen:
-            d.rebooted = True  # reset (power, watchdog): its PDO mapping and limits are the defaults again
-        if state == co.NmtState.OPERATIONAL:
-            d.operational_seen = True
         d.nmt, d.heartbeat_ns = state, stamp_ns
+        if state == co.NmtState.BOOT_UP and d.operational_seen:
+            self._reboot_start(leg, d, stamp_ns)  # reset (power, watchdog): its PDO mapping and limits are gone
+        elif state == co.NmtState.OPERATIONAL:
+            d.operational_seen = True
+            r = d.reboot
+            if r is not None and r.failed is None and r.k == len(r.plan) and r.sent_ns is not None:
+                self._reboot_done(leg, d, stamp_ns)
+
+    # ------------------------------------------------------------------ a drive's re-boot at run time
+    def _reboot_start(self, leg: int, d: _Drive, now_ns: int) -> None:
+        """Forget what the drive was (its power state, target, errors: a fresh drive, switch on disabled, that only
+        the core's ENABLE walks again) and start configuring it; a drive that keeps resetting fails it."""
+        previous = d.reboot
+        r = d.reboot = _Reboot(now_ns, objects.IDENTITY + objects.configuration(self._cfg, leg, d.node))
+        d.goal, d.fault_reset, d.statusword, d.state, d.target = "disabled", False, None, None, None
+        d.pp_target, d.pp_waiting, d.errors, d.syncs_unanswered = None, False, _NO_ERRORS, 0
+        if previous is not None and previous.failed is None:
+            r.started_ns, r.boot_ups = previous.started_ns, previous.boot_ups + 1
+            if r.boot_ups > self.cfg.boot_retries + 1:
+                self._reboot_failed(leg, d, "boot-up", f"reset again {r.boot_ups - 1} times while it was re-booted")
+                return
+        self._notes.append(RebootNote(leg, d.node, "started", 0.0, f"boot-up {r.boot_ups}"))
+
+    def _sdo_answer(self, leg: int, d: _Drive, a: objects.SdoAnswer, now_ns: int) -> None:
+        r = d.reboot
+        if r is None or r.failed is not None or r.sent_ns is None or r.k >= len(r.plan):
+            self.rejected["unexpected_sdo"] += 1
+            return
+        obj = r.plan[r.k]
+        if (a.index, a.sub) != (obj.index, obj.sub):
+            self.rejected["unexpected_sdo"] += 1
+            return
+        if a.kind == "abort":
+            verb = "read" if obj.value is None else f"write of {obj.value}"
+            self._reboot_failed(leg, d, obj.name, f"{verb} refused, SDO abort 0x{a.abort_code:08X} ({a.abort_text})", now_ns)
+            return
+        if (a.kind == "upload") != (obj.value is None):
+            self._reboot_failed(leg, d, obj.name, f"answered with a {a.kind} (a segmented transfer is not supported)", now_ns)
+            return
+        if obj.value is None and (refusal := objects.check(self._cfg, obj, a.value)) is not None:
+            self._reboot_failed(leg, d, obj.name, refusal, now_ns)
+            return
+        r.k, r.sent_ns, r.tries = r.k + 1, None, 0
+
+    def _reboot_done(self, leg: int, d: _Drive, now_ns: int) -> None:
+        r = d.reboot
+        assert r is not None
+        d.reboot = None
+        self._notes.append(RebootNote(leg, d.node, "done", (now_ns - r.started_ns) / 1e9, f"{len(r.plan)} SDO exchanges"))
+
+    def _reboot_failed(self, leg: int, d: _Drive, what: str, detail: str, now_ns: int | None = None) -> None:
+        r = d.reboot
+        assert r is not None
+        r.failed = f"node {d.node}, {what}: {detail}"
+        elapsed = 0.0 if now_ns is None else (now_ns - r.started_ns) / 1e9
+        self._notes.append(RebootNote(leg, d.node, "failed", elapsed, r.failed))
+
+    def _reboot_frames(self, leg: int, d: _Drive, now_ns: int) -> list[tuple[int, bytes]]:
+        """This tick's frame of a re-boot: the next SDO request, or the one in flight again once its answer is
+        ``sdo_timeout_s`` late (``boot_retries`` times), or NMT start (again after ``boot_timeout_s``)."""
+        r = d.reboot
+        if r is None or r.failed is not None:
+            return []
+        c = self.cfg
+        starting = r.k == len(r.plan)
+        timeout_s = c.boot_timeout_s if starting else c.sdo_timeout_s
+        if r.sent_ns is not None and now_ns - r.sent_ns < timeout_s * 1e9:
+            return []
+        if r.sent_ns is not None and r.tries > c.boot_retries:
+            what = "NMT start" if starting else r.plan[r.k].name
+            detail = (
+                f"no heartbeat reporting operational within {c.boot_timeout_s:g} s"
+                if starting
+                else f"no SDO answer within {c.sdo_timeout_s:g} s"
+            )
+            self._reboot_failed(leg, d, what, f"{detail}, {r.tries} attempts", now_ns)
+            return []
+        r.sent_ns, r.tries = now_ns, r.tries + 1
+        return [co.nmt(co.Nmt.START, d.node)] if starting else [objects.sdo_request(d.node, r.plan[r.k])]
 
     def _emcy(self, leg: int, d: _Drive, e: co.Emcy) -> None:
         d.errors = ErrorFlag(0) if e.code == 0 else d.errors | emcy_flags(e.code)
@@ -219,11 +333,14 @@ class Cia402Bus:
         for leg, d in enumerate(self.drives):
             if d.position is not None and d.syncs_unanswered >= n:
                 out.append(Fault(FaultKind.SILENT, leg, f"node {d.node}: no TPDO for {d.syncs_unanswered} SYNCs"))
-            if d.rebooted:
-                out.append(Fault(FaultKind.ACTUATOR_FAULT, leg, f"node {d.node} reset (boot-up seen): its configuration is gone"))
+            r = d.reboot
+            if r is not None and r.failed is not None:
+                out.append(Fault(FaultKind.ACTUATOR_FAULT, leg, f"re-boot after a reset failed: {r.failed}"))
+            elif r is not None:
+                out.append(Fault(FaultKind.SILENT, leg, f"node {d.node} reset (boot-up seen): re-booting it"))
         return tuple(out)
 
-    def take_notes(self) -> tuple[EmcyNote, ...]:
+    def take_notes(self) -> tuple[EmcyNote | RebootNote, ...]:
         notes, self._notes = tuple(self._notes), []
         return notes
 
@@ -242,13 +359,17 @@ class Cia402Bus:
         else:
             self.rejected["action_not_mapped"] += 1  # REBOOT, HOME, SET_WATCHDOG: no CiA 402 equivalent here
 
-    def frames_for(self, out: TickOutput) -> list[tuple[int, bytes]]:
-        """One RPDO per drive (controlword and target), then the SYNC that applies them."""
+    def frames_for(self, out: TickOutput, now_ns: int = 0) -> list[tuple[int, bytes]]:
+        """One RPDO per drive (controlword and target), then the SYNC that applies them; before them, a drive's
+        re-boot's SDO request or NMT start."""
         for node, action in out.controls:
             for d in self.drives if node == GROUP_NODE else [self.drives[self.leg_of[node]]] if node in self.leg_of else []:
                 self._act(d, action)
         targets = out.group_target_mm
         frames = []
+        for leg, d in enumerate(self.drives):
+            if d.reboot is not None:
+                frames += self._reboot_frames(leg, d, now_ns)
         for leg, d in enumerate(self.drives):
             if d.position is not None:
                 d.syncs_unanswered += 1

@@ -15,7 +15,7 @@ from enum import Enum
 
 from tvc.config import Config, ControlConfig
 from tvc.control.bus_state import BusState
-from tvc.control.cia402_bus import Cia402Bus, EmcyNote
+from tvc.control.cia402_bus import Cia402Bus, EmcyNote, RebootNote
 from tvc.control.fouling import LoadMonitor, TareResult
 from tvc.control.setpoint import Setpoint
 from tvc.control.status import Event, Fault, LoadsRecord, ServiceState, TickStatus
@@ -101,7 +101,7 @@ class LoadsFailed:
     error: str
 
 
-Note = TareNote | LoadsFailed | EmcyNote
+Note = TareNote | LoadsFailed | EmcyNote | RebootNote
 
 
 @dataclass(frozen=True)
@@ -181,7 +181,7 @@ class Driver:
             note = self._tare()
             tare_asked = self.loads_elsewhere and note.outcome == TareOutcome.STARTED
             notes.append(note)
-        frames = tuple(bus.frames_for(out))
+        frames = tuple(bus.frames_for(out, inp.now_ns))
         record, worked, deferred = None, False, False
         if monitor is not None:
             if monitor.push(inp.now_ns, out.status):

@@ -26,6 +26,7 @@ from canopen import SdoAbortedError, SdoCommunicationError
 from tvc.config import Config, data_path
 from tvc.errors import TvcError
 from tvc.protocol import cia402 as co
+from tvc.protocol import cia402_objects as objects
 
 _POLL_S = 0.005
 
@@ -195,48 +196,18 @@ class Cia402Boot:
             raise BootError(n, f"0x{index:04X}:{sub:02X}", f"no SDO answer within {self.c.sdo_timeout_s:g} s") from exc
 
     def _configure(self, leg: int, n: int, node: canopen.RemoteNode, start: int, attempts: int) -> NodeBooted:
-        c = self.c
-        device_type = self._read(n, node, 0x1000)
-        if device_type & 0xFFFF != 402:
-            raise BootError(
-                n, "0x1000:00", f"device type 0x{device_type:08X} is not a CiA 402 drive (profile {device_type & 0xFFFF})"
-            )
-        vendor, product = self._read(n, node, 0x1018, 1), self._read(n, node, 0x1018, 2)
-        if vendor != c.vendor_id:
-            raise BootError(n, "0x1018:01", f"vendor id 0x{vendor:08X}, configured 0x{c.vendor_id:08X}")
-        if product != c.product_code:
-            raise BootError(n, "0x1018:02", f"product code 0x{product:08X}, configured 0x{c.product_code:08X}")
-        revision, serial = self._read(n, node, 0x1018, 3), self._read(n, node, 0x1018, 4)
-        mode = co.Mode.CYCLIC_SYNC_POSITION if c.mode == "csp" else co.Mode.PROFILE_POSITION
-        supported = self._read(n, node, co.OD_SUPPORTED_MODES)
-        if not supported & (1 << (mode - 1)):
-            raise BootError(n, "0x6502:00", f"supported modes 0x{supported:08X} lack mode {int(mode)} ({c.mode})")
-        tpdo_map = co.TPDO1_MAP if c.rated_force_n[leg] else co.TPDO1_MAP_NO_FORCE
-        for comm, mapping, base, entries in (
-            (0x1400, 0x1600, co.RPDO1_BASE, co.RPDO1_MAP),
-            (0x1800, 0x1A00, co.TPDO1_BASE, tpdo_map),
-        ):
-            self._write(n, node, comm, 1, 0x80000000 | (base + n))  # invalid while mapped
-            self._write(n, node, mapping, 0, 0)
-            for k, entry in enumerate(entries, 1):
-                self._write(n, node, mapping, k, co.map_entry(*entry))
-            self._write(n, node, mapping, 0, len(entries))
-            self._write(n, node, comm, 2, 1)  # synchronous: every SYNC
-            if comm == 0x1400 and self.cfg.control.actuator_watchdog_ms:  # the RPDO's deadline (CiA 301 event timer)
-                self._write(n, node, comm, 5, self.cfg.control.actuator_watchdog_ms)
-            self._write(n, node, comm, 1, base + n)
-        scale = co.Scale(c.increments_per_mm[leg], c.offset_mm[leg], c.direction[leg], c.rated_force_n[leg])
-        lim = self.cfg.limits
-        lo, hi = scale.limits(lim.stroke_min_mm - c.limit_margin_mm, lim.stroke_max_mm + c.limit_margin_mm)
-        self._write(n, node, co.OD_MODES, 0, int(mode))
-        self._write(n, node, co.OD_SOFTWARE_LIMIT, 1, lo)
-        self._write(n, node, co.OD_SOFTWARE_LIMIT, 2, hi)
-        self._write(n, node, co.OD_QUICK_STOP_OPTION, 0, c.quick_stop_option_code)
-        self._write(n, node, co.OD_FOLLOWING_WINDOW, 0, round(c.following_error_window_mm * c.increments_per_mm[leg]))
-        self._write(n, node, co.OD_FOLLOWING_TIMEOUT, 0, c.following_error_timeout_ms)
-        if mode == co.Mode.PROFILE_POSITION:
-            self._write(n, node, co.OD_PROFILE_VELOCITY, 0, round(c.pp_velocity_mm_s * c.increments_per_mm[leg]))
-        self._write(n, node, 0x1017, 0, c.heartbeat_producer_ms)
+        """The identity read and checked, then the configuration written (``tvc.protocol.cia402_objects``: the same
+        objects a drive that resets at run time is re-booted with)."""
+        read = {}
+        for obj in objects.IDENTITY:
+            value = read[(obj.index, obj.sub)] = self._read(n, node, obj.index, obj.sub)
+            refusal = objects.check(self.cfg, obj, value)
+            if refusal is not None:
+                raise BootError(n, obj.name, refusal)
+        for obj in objects.configuration(self.cfg, leg, n):
+            assert obj.value is not None
+            self._write(n, node, obj.index, obj.sub, obj.value)
+        vendor, product, revision, serial = (read[(0x1018, k)] for k in (1, 2, 3, 4))
         return NodeBooted(n, vendor, product, revision, serial, (self._boot_up_ns[n] - start) / 1e9, attempts)
 
     def _wait_operational(self) -> None:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from tvc.config import Config
-from tvc.control.cia402_bus import EmcyNote
+from tvc.control.cia402_bus import EmcyNote, RebootNote
 from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
 from tvc.control.fouling import LoadMonitor
 from tvc.control.status import Counts, Event, LoadsRecord, ServiceState, StateChanged, severity
@@ -327,6 +327,15 @@ class Service:
                     name=e.name,
                     register=f"0x{e.register:02X}",
                     detail=e.text,
+                )
+            elif isinstance(note, RebootNote):
+                self.log.event(
+                    f"cia402_reboot_{note.outcome}",
+                    level="error" if note.outcome == "failed" else "warning" if note.outcome == "started" else "info",
+                    node=note.node,
+                    leg=note.leg,
+                    elapsed_s=round(note.elapsed_s, 3),
+                    detail=note.detail,
                 )
         record = out.loads
         if record is None:

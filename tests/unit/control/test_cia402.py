@@ -15,12 +15,13 @@ from tests.support.response import DEMO_STEPS_DEG, FINAL_NEUTRAL_DEG
 from tests.support.rig import Rig
 from tests.unit.control.test_demo_flight import faults_of, fly_demo, steps_of
 from tvc.config import load_config
-from tvc.control.cia402_bus import EmcyNote
+from tvc.control.cia402_bus import EmcyNote, RebootNote
 from tvc.control.status import FaultRaised, ServiceState
 from tvc.control.tick import Requests
 from tvc.faults import FaultAction, FaultKind
 from tvc.io.cia402_boot import BootError
 from tvc.protocol import cia402 as co
+from tvc.protocol import cia402_objects as objects
 from tvc.protocol.codec import FaultMode
 from tvc.tools.virtual_time import boot_simulated
 
@@ -199,12 +200,94 @@ def test_a_jammed_leg_is_held_by_leg_tracking_then_its_drive_faults_with_motor_b
     assert r.state == ServiceState.DISABLED
 
 
-def test_a_drive_that_resets_is_an_actuator_fault():
+def sdo_sent(outs, node: int) -> list[tuple[int, int, int | None]]:
+    """(index, sub, value or None for a read) of the SDO requests the steps sent to a node."""
+    out = []
+    for o in outs:
+        for aid, data in o.frames:
+            if aid == co.SDO_RX_BASE + node:
+                index, sub = int.from_bytes(data[1:3], "little"), data[3]
+                size = 4 - ((data[0] >> 2) & 3)
+                out.append((index, sub, None if data[0] == 0x40 else int.from_bytes(data[4 : 4 + size], "little")))
+    return out
+
+
+def test_a_drive_that_resets_mid_flight_is_rebooted_over_sdo_and_flies_again(capsys):
+    """Drive 1 resets (power, watchdog) while flying at (5°, 3°): silent (hold, the other legs hold), its boot-up
+    starts the re-boot (the boot's identity reads and writes, one SDO a tick, then NMT start), then IDLE, and the
+    core's ENABLE walks it back (its repeat: enable_timeout_s after the last). No leg moves, the pose stays."""
     r = rig().active()
+    r.run(0.5, r.angle(5, 3))
+    cfg, period_s = r.cfg, 1 / r.cfg.control.rate_hz
+    before = [d.fw.reading_mm for d in r.sim.drives]
     r.sim.inject(1, FaultMode.REBOOT)
-    r.run(1.0, r.angle(0, 0), until=lambda o: (FaultKind.ACTUATOR_FAULT, 0) in faults(r))
-    assert any("reset (boot-up seen)" in f.detail for f in r.core.faults if f.leg == 0)
-    assert r.state == ServiceState.DISABLED
+    outs = r.run(1.0, r.angle(5, 3), until=lambda o: o.status.state != ServiceState.ACTIVE)
+    outs += r.run(3.0, r.angle(5, 3), until=lambda o: o.status.state == ServiceState.ACTIVE)
+    took_s = len(outs) * period_s
+    states = {o.status.state for o in outs}
+    raised = [(k * period_s, e.kind, e.leg, e.detail) for k, o in enumerate(outs) for e in o.events if isinstance(e, FaultRaised)]
+    notes = [(k * period_s, n) for k, o in enumerate(outs) for n in o.notes if isinstance(n, RebootNote)]
+    legs = np.array([[a.length_mm for a in o.status.actuators] for o in outs])
+    pose = np.array([[o.status.estimate.alpha_deg, o.status.estimate.beta_deg] for o in outs if o.status.estimate])
+    with capsys.disabled():
+        print(
+            f"\n[report] CiA 402 drive reset mid-flight: active again after {took_s:.3f} s; "
+            + ", ".join(f"{t:.3f} s {n.outcome} ({n.elapsed_s:.3f} s)" for t, n in notes)
+            + f"; legs moved at most {np.abs(np.diff(legs, axis=0)).max():.3f} mm a tick, "
+            f"{np.abs(legs - before).max():.3f} mm in all; the pose off (5°, 3°) by at most "
+            f"{np.abs(pose - (5.0, 3.0)).max():.3f}°"
+        )
+    assert r.state == ServiceState.ACTIVE and states <= {ServiceState.ACTIVE, ServiceState.HOLD, ServiceState.ENABLING}
+    assert all(k != FaultKind.ACTUATOR_FAULT for _, k, _, _ in raised), raised
+    assert (FaultKind.SILENT, 0) in {(k, leg) for _, k, leg, _ in raised}
+    assert [n.outcome for _, n in notes] == ["started", "done"] and notes[0][1].node == 1
+    # the same objects as the boot, in its order, each once: the identity read, the configuration written
+    plan = objects.IDENTITY + objects.configuration(cfg, 0, 1)
+    assert sdo_sent(outs, 1) == [(o.index, o.sub, o.value) for o in plan] and not sdo_sent(outs, 2) + sdo_sent(outs, 3)
+    assert [f for o in outs for f in o.frames if f[0] == co.NMT_ID] == [co.nmt(co.Nmt.START, 1)]
+    d = r.sim.drive_of[1]
+    assert d.nmt == co.NmtState.OPERATIONAL and d.state == co.State.OPERATION_ENABLED
+    assert d.get(co.OD_SOFTWARE_LIMIT, 2) == round((cfg.limits.stroke_max_mm + cfg.actuators.cia402.limit_margin_mm) * 1000)
+    assert d._mapping(0x1600) == list(co.RPDO1_MAP) and d._mapping(0x1A00) == list(co.TPDO1_MAP) and d.get(0x1017) == 100
+    # one SDO exchange a tick: the boot-up 0.2 s after the reset (sim.boot_time_s), then len(plan) + 1 ticks
+    assert notes[1][1].elapsed_s == pytest.approx((len(plan) + 1) * period_s, abs=1.5 * period_s)
+    # the core's recovery: ENABLE again enable_timeout_s after the last one at the latest, then three ticks
+    assert took_s <= cfg.sim.boot_time_s + notes[1][1].elapsed_s + cfg.control.enable_timeout_s + 5 * period_s
+    # no jump: drive 1 is enabled at its own position (its first enable-operation RPDO's target), no leg moves
+    started = round(notes[0][0] / period_s)
+    k = next(k for k in range(started, len(outs)) if rpdos(outs[k])[1][0] == co.Cw.ENABLE_OPERATION)
+    assert rpdos(outs[k])[1][1] == r.bus.drives[0].scale.position(legs[k, 0])
+    assert np.abs(np.diff(legs, axis=0)).max() < 0.05 and np.abs(legs - before).max() < 1.0
+    assert np.abs(pose - (5.0, 3.0)).max() < 0.3
+
+
+@pytest.mark.parametrize(
+    ("node", "spoil", "what", "detail"),
+    [
+        (2, "refuse", "0x607D:02", "write of 341000 refused, SDO abort 0x06090030 (value range of parameter exceeded)"),
+        (1, "identity", "0x1018:01", "vendor id 0x0000ABCD, configured 0x00000C1A"),
+        (3, "mute", "0x1000:00", "no SDO answer within 0.3 s, 4 attempts"),
+    ],
+)
+def test_a_drive_whose_reboot_is_refused_stays_an_actuator_fault_naming_the_node_and_the_object(node, spoil, what, detail):
+    r = rig().active()
+    r.run(0.2, r.angle(0, 0))
+    d = r.sim.drive_of[node]
+    if spoil == "refuse":
+        d.faults.refuse[(co.OD_SOFTWARE_LIMIT, 2)] = 0x06090030
+    r.sim.inject(node, FaultMode.REBOOT)
+    if spoil == "identity":
+        d.put(0x1018, 0x0000ABCD, 1)  # after its power-on: another drive in its place
+    if spoil == "mute":
+        d.sdo_request = lambda data: None  # heartbeats and boot-up, no SDO answers
+    outs = r.run(3.0, r.angle(0, 0), until=lambda o: (FaultKind.ACTUATOR_FAULT, node - 1) in faults(r))
+    fault = next(f for f in r.core.faults if f.kind == FaultKind.ACTUATOR_FAULT)
+    assert fault.leg == node - 1 and fault.detail == f"re-boot after a reset failed: node {node}, {what}: {detail}"
+    notes = [n for o in outs for n in o.notes if isinstance(n, RebootNote)]
+    assert [n.outcome for n in notes] == ["started", "failed"] and notes[1].detail.endswith(f"{what}: {detail}")
+    later = r.run(2.0, r.angle(0, 0))  # it stays (the core's fault resets do not re-boot it), never started
+    assert r.state == ServiceState.DISABLED and (FaultKind.ACTUATOR_FAULT, node - 1) in faults(r)
+    assert not [f for o in outs + later for f in o.frames if f[0] == co.NMT_ID] and d.nmt != co.NmtState.OPERATIONAL
 
 
 def test_profile_position_mode_acknowledges_each_set_point_and_tracks_a_step():
