@@ -15,6 +15,7 @@ import os
 import signal
 import socket
 import statistics
+import struct
 import subprocess
 import time
 
@@ -47,6 +48,26 @@ def all_enabled_now(log) -> bool:
     frames = cd.read_log(log.read_text())
     latest = [cd.tpdo1(frames, n)[-1:] for n in NODES]
     return all(last and cd.power_state(last[0][1]) == "operation enabled" for last in latest)
+
+
+def take_notes(sock, notes: list[str], until, timeout_s: float) -> bool:
+    """Take the service's notifications (a non-blocking socket) until ``until(notes)`` (true) or ``timeout_s`` passed."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            notes.append(sock.recv(1000).decode())
+            continue
+        except BlockingIOError:
+            pass
+        if until(notes):
+            return True
+        if time.monotonic() >= end:
+            return False
+        time.sleep(0.02)
+
+
+def wait_active(sock, notes: list[str], timeout_s: float) -> bool:
+    return take_notes(sock, notes, lambda n: bool(n) and n[-1].startswith("STATUS=active"), timeout_s)
 
 
 def drained_dump(vcan, dump, log, timeout_s: float = 60.0) -> None:
@@ -111,15 +132,7 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
             time.sleep(0.05)
         # candump runs behind the bus in a starved guest: the service's own word (its latest notification) decides
         sock.settimeout(0.0)
-        while time.monotonic() < t_end:
-            try:
-                notes.append(sock.recv(1000).decode())
-                continue
-            except BlockingIOError:
-                pass
-            if notes[-1].startswith("STATUS=active"):
-                break
-            time.sleep(0.02)
+        wait_active(sock, notes, max(t_end - time.monotonic(), 0.0))
         estop_s = time.time()
         run.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
@@ -236,8 +249,9 @@ def test_cia402_boot_csp_and_quick_stop_over_vcan(vcan, tmp_path, capsys):
 
 def test_cia402_a_flood_of_foreign_frames_then_the_simulator_killed(vcan, tmp_path, capsys):
     """A cangen flood on an id no drive uses (0x7F0, a heartbeat of node 112) while flying: no fault but the silent
-    a starved guest may cause, the service active after it; then `tvc sim` killed with SIGKILL: the TPDOs stop,
-    the driver holds (silent) within 2 s."""
+    a starved guest may cause, the service active after it; drive 2 reset (the simulator's reboot): re-booted over
+    SDO and enabled again, silent meanwhile; then `tvc sim` killed with SIGKILL: the TPDOs stop, the driver holds
+    (silent) within 2 s."""
     cfg = load_config()
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(tmp_path / "notify"))
@@ -260,20 +274,17 @@ def test_cia402_a_flood_of_foreign_frames_then_the_simulator_killed(vcan, tmp_pa
         flood = subprocess.Popen(["cangen", vcan, "-I", "7F0", "-L", "1", "-D", "r", "-g", "1", "-n", "1000"])
         flood.wait(30)
         time.sleep(1.0)
-        # the notifications so far (a starved guest's holds among them) are not the kill's: wait until the service
-        # says it is active (after the flood, heard again), then kill
+        # the notifications so far (a starved guest's holds among them) are not the reset's: wait until the service
+        # says it is active (after the flood, heard again), then reset drive 2 (the simulator's reboot, a SimFault
+        # frame): the driver re-boots it over SDO and enables it again; active again, then kill
         sock.settimeout(0.0)
-        t_end = time.monotonic() + 30.0
-        while time.monotonic() < t_end:
-            try:
-                notes.append(sock.recv(1000).decode())
-                continue
-            except BlockingIOError:
-                pass
-            if notes and notes[-1].startswith("STATUS=active"):
-                break
-            time.sleep(0.05)
-        active_before_kill = bool(notes) and notes[-1].startswith("STATUS=active")
+        active_after_flood = wait_active(sock, notes, 30.0)
+        mark, reset_s = len(notes), time.monotonic()
+        subprocess.run(["cansend", vcan, f"{2 << 5 | 0x1F:03X}#09{struct.pack('<f', 0.0).hex()}"], check=True, timeout=10)
+        held_for_reset = take_notes(sock, notes, lambda n: any(x.startswith("STATUS=hold") for x in n[mark:]), 30.0)
+        active_again = held_for_reset and wait_active(sock, notes, 30.0)
+        active_again_s = time.monotonic() - reset_s
+        active_before_kill = active_after_flood and active_again
         killed_s = time.monotonic()
         sim.kill()
         sim.wait(10)
@@ -294,15 +305,20 @@ def test_cia402_a_flood_of_foreign_frames_then_the_simulator_killed(vcan, tmp_pa
         sock.close()
     events = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()]
     t0 = events[0]["t_mono_s"]
+    reboots = [(e["event"], e["node"], e["elapsed_s"]) for e in events if e["event"].startswith("cia402_reboot")]
     faults = [(e["t_mono_s"], e["kind"], e.get("detail", "")) for e in events if e["event"] == "fault"]
     before_kill = [f for f in faults if f[0] < killed_s]
     after_kill = [f for f in faults if f[0] >= killed_s]
     with capsys.disabled():
         print(
             f"\n[report] CiA 402 over vcan: held {held_after_s:.2f} s after SIGKILL of tvc sim (first: "
-            f"{after_kill[0][2] if after_kill else None}); {len(before_kill)} faults before it; active before: "
-            f"{active_before_kill}"
+            f"{after_kill[0][2] if after_kill else None}); {len(before_kill)} faults before it; drive 2 reset: "
+            f"{reboots}, active again {active_again_s:.2f} s after the SimFault"
         )
+    # the reset drive re-booted (configured over SDO, started) and enabled again: silent meanwhile, never a fault
+    # that stays; the service active again (a starved guest: within 30 s)
+    assert [(e, n) for e, n, _ in reboots] == [("cia402_reboot_started", 2), ("cia402_reboot_done", 2)], reboots
+    assert active_again, notes[-8:]
     # a starved guest may starve the simulator past the feedback timeout: silent, then heard again; nothing else
     assert all(kind == "silent" for _, kind, _ in before_kill), before_kill
     assert active_before_kill, notes[-5:]
