@@ -285,7 +285,7 @@ def test_a_drive_whose_reboot_is_refused_stays_an_actuator_fault_naming_the_node
     assert fault.leg == node - 1 and fault.detail == f"re-boot after a reset failed: node {node}, {what}: {detail}"
     notes = [n for o in outs for n in o.notes if isinstance(n, RebootNote)]
     assert [n.outcome for n in notes] == ["started", "failed"] and notes[1].detail.endswith(f"{what}: {detail}")
-    later = r.run(2.0, r.angle(0, 0))  # it stays (the core's fault resets do not re-boot it), never started
+    later = r.run(0.5, r.angle(0, 0))  # it stays (the core's fault reset, sent at once, does not re-boot it)
     assert r.state == ServiceState.DISABLED and (FaultKind.ACTUATOR_FAULT, node - 1) in faults(r)
     assert not [f for o in outs + later for f in o.frames if f[0] == co.NMT_ID] and d.nmt != co.NmtState.OPERATIONAL
 

@@ -116,3 +116,32 @@ def test_bad_cia402_settings_are_refused_naming_the_key(over, key, text):
     with pytest.raises(ConfigError) as exc:
         load_config(overrides={"actuators": {"protocol": "cia402", "cia402": over}})
     assert exc.value.key == key and text in str(exc.value)
+
+
+def test_the_configuration_s_sizes_are_the_shipped_eds_s_data_types_and_its_sdo_frames_are_expedited():
+    """The re-boot at run time sends ``cia402_objects``' values at their ``size``: the EDS's data types agree, and a
+    server's answers decode (acknowledge, expedited upload with and without a size, abort, segmented refused)."""
+    from tvc.protocol import cia402_objects as objects
+
+    cfg = load_config(
+        overrides={"actuators": {"protocol": "cia402", "cia402": {"mode": "pp"}}, "control": {"actuator_watchdog_ms": 25}}
+    )
+    od = canopen.import_od(str(EDS), 1)
+    plan = objects.configuration(cfg, 0, 1)
+    assert len(plan) == 24 and len(objects.IDENTITY) == 6  # with the RPDO's deadline and PP's velocity
+    for obj in plan:
+        var = od[obj.index] if isinstance(od[obj.index], canopen.objectdictionary.ODVariable) else od[obj.index][obj.sub]
+        assert len(var.encode_raw(obj.value)) == obj.size, obj
+    low = objects.SdoObject(co.OD_SOFTWARE_LIMIT, 1, -2000)
+    assert objects.sdo_request(3, low) == (0x603, bytes([0x23, 0x7D, 0x60, 0x01]) + (-2000).to_bytes(4, "little", signed=True))
+    assert objects.sdo_request(3, objects.SdoObject(0x6060, 0, 8, 1)) == (0x603, bytes([0x2F, 0x60, 0x60, 0, 8, 0, 0, 0]))
+    assert objects.sdo_request(3, objects.IDENTITY[1]) == (0x603, bytes([0x40, 0x18, 0x10, 1, 0, 0, 0, 0]))
+    ack = objects.decode_sdo_answer(bytes([0x60, 0x7D, 0x60, 1, 0, 0, 0, 0]))
+    assert (ack.index, ack.sub, ack.kind) == (0x607D, 1, "download")
+    assert objects.decode_sdo_answer(bytes([0x4B, 0x17, 0x10, 0, 100, 0, 9, 9])).value == 100  # 2 bytes indicated
+    assert objects.decode_sdo_answer(bytes([0x42, 0x00, 0x10, 0, 0x92, 0x01, 0x02, 0])).value == 0x20192  # 4, no size
+    abort = objects.decode_sdo_answer(bytes([0x80, 0x7D, 0x60, 2]) + (0x06090030).to_bytes(4, "little"))
+    assert abort.kind == "abort" and abort.abort_text == "value range of parameter exceeded"
+    assert objects.decode_sdo_answer(bytes([0x41, 0x08, 0x10, 0, 20, 0, 0, 0])).kind == "unsupported"  # segmented
+    with pytest.raises(ValueError, match="SDO answer of 7 bytes"):
+        objects.decode_sdo_answer(b"\x60" * 7)
