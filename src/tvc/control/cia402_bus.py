@@ -242,7 +242,7 @@ class Cia402Bus:
         if previous is not None and previous.failed is None:
             r.started_ns, r.boot_ups = previous.started_ns, previous.boot_ups + 1
             if r.boot_ups > self.cfg.boot_retries + 1:
-                self._reboot_failed(leg, d, "boot-up", f"reset again {r.boot_ups - 1} times while it was re-booted")
+                self._reboot_failed(leg, d, "boot-up", f"reset again {r.boot_ups - 1} times while it was re-booted", now_ns)
                 return
         self._notes.append(RebootNote(leg, d.node, "started", 0.0, f"boot-up {r.boot_ups}"))
 
@@ -331,7 +331,7 @@ class Cia402Bus:
         out = []
         n = self.cfg.tpdo_missing_syncs
         for leg, d in enumerate(self.drives):
-            if d.position is not None and d.syncs_unanswered >= n:
+            if d.position is not None and d.syncs_unanswered >= n and d.reboot is None:  # re-booting: said below
                 out.append(Fault(FaultKind.SILENT, leg, f"node {d.node}: no TPDO for {d.syncs_unanswered} SYNCs"))
             r = d.reboot
             if r is not None and r.failed is not None:

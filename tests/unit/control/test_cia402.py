@@ -290,6 +290,22 @@ def test_a_drive_whose_reboot_is_refused_stays_an_actuator_fault_naming_the_node
     assert not [f for o in outs + later for f in o.frames if f[0] == co.NMT_ID] and d.nmt != co.NmtState.OPERATIONAL
 
 
+def test_a_drive_that_keeps_resetting_while_it_is_rebooted_fails_after_the_retries():
+    r = rig(actuators={"cia402": {"boot_retries": 1}}).active()
+    seen: list[RebootNote] = []
+    for _ in range(3):  # reset, and again each time its boot-up has started a re-boot
+        r.sim.inject(1, FaultMode.REBOOT)
+        outs = r.run(1.0, r.angle(0, 0), until=lambda o: any(isinstance(n, RebootNote) for n in o.notes))
+        seen += [n for n in outs[-1].notes if isinstance(n, RebootNote)]
+    assert [(n.outcome, n.detail) for n in seen] == [
+        ("started", "boot-up 1"),
+        ("started", "boot-up 2"),
+        ("failed", "node 1, boot-up: reset again 2 times while it was re-booted"),
+    ]
+    r.run(0.05, r.angle(0, 0))
+    assert (FaultKind.ACTUATOR_FAULT, 0) in faults(r) and r.state == ServiceState.DISABLED
+
+
 def test_profile_position_mode_acknowledges_each_set_point_and_tracks_a_step():
     r = rig(actuators={"cia402": {"mode": "pp"}}).active()
     assert all(d.get(co.OD_MODES) == co.Mode.PROFILE_POSITION for d in r.sim.drives)
