@@ -16,7 +16,7 @@ from enum import Enum
 from tvc.config import Config, ControlConfig
 from tvc.control.bus_state import BusState
 from tvc.control.cia402_bus import Cia402Bus, EmcyNote
-from tvc.control.fouling import LoadMonitor, TareResult
+from tvc.control.fouling import LoadMonitor, ResidualMapState, TareResult
 from tvc.control.setpoint import Setpoint
 from tvc.control.status import Event, Fault, LoadsRecord, ServiceState, TickStatus
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
@@ -127,16 +127,19 @@ class Driver:
 
     ``loads_elsewhere``: the monitor runs outside the step (the service's worker thread, fed the steps' statuses):
     the step takes its findings, record and notes from ``StepInput.loads_feed`` and asks for a tare with
-    ``StepOutput.loads_tare``; ``loads`` is None. The step stays a function of its inputs either way."""
+    ``StepOutput.loads_tare``; ``loads`` is None. The step stays a function of its inputs either way. ``reference``:
+    the commissioned residual map for the monitor in the step (``LoadMonitor``)."""
 
-    def __init__(self, cfg: Config, codec: Codec | None = None, loads_elsewhere: bool = False) -> None:
+    def __init__(
+        self, cfg: Config, codec: Codec | None = None, loads_elsewhere: bool = False, reference: ResidualMapState | None = None
+    ) -> None:
         self.cfg = cfg
         self.core = ControlCore(cfg)
         self.bus: BusState | Cia402Bus = (
             Cia402Bus(cfg) if cfg.actuators.protocol == "cia402" else BusState(codec or Codec.from_file(), cfg)
         )
         on = cfg.control.load_monitor
-        self.loads = LoadMonitor(cfg) if on and not loads_elsewhere else None
+        self.loads = LoadMonitor(cfg, reference=reference) if on and not loads_elsewhere else None
         self.loads_elsewhere = on and loads_elsewhere
         self._findings: tuple[Fault, ...] = ()  # the monitor elsewhere's, from its last feed
         self._loads_deferred = 0  # halves put off in a row

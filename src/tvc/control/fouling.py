@@ -112,20 +112,69 @@ class Scores:
     moving: tuple[bool, bool, bool]  # fast enough for its friction test
 
 
+@dataclass(frozen=True)
+class ResidualMapState:
+    """A ``ResidualMap``'s arrays as a record (issue 25.3, commissioning): node (a, b) at α = −reach + a·step,
+    β = −reach + b·step is entry a·nodes + b of each tuple (row-major); ``weight`` is how much it learned (samples)."""
+
+    step_deg: float
+    reach_deg: float
+    nodes: int  # per axis
+    mean_i_n: tuple[float, ...]
+    mean_j_n: tuple[float, ...]
+    weight: tuple[float, ...]
+
+
 class ResidualMap:
     """What the model gets wrong about the lateral load where it is right about everything else: learned over
     the tilt plane (bilinear on a grid), slowly (``map_memory``), from estimates without much acceleration and
     while nothing is found. A rope that catches changes the lateral load within a second; the map takes tens of
-    seconds of dwell to follow."""
+    seconds of dwell to follow. Nodes ``frozen`` (a commissioned reference, ``load``) learn nothing more."""
 
     def __init__(self, s: DetectorSettings) -> None:
         self.s = s
         n = 2 * round(s.map_reach_deg / s.map_step_deg) + 1
         self.mean = np.zeros((n, n, 2))
         self.weight = np.zeros((n, n))
+        self.frozen = np.zeros((n, n), dtype=bool)
         self._step = math.radians(s.map_step_deg)
         self._origin = math.radians(s.map_reach_deg)
         self._n = n
+
+    def export(self) -> ResidualMapState:
+        """The map's arrays as a record (what ``load`` takes back)."""
+        return ResidualMapState(
+            self.s.map_step_deg,
+            self.s.map_reach_deg,
+            self._n,
+            tuple(float(x) for x in self.mean[:, :, 0].ravel()),
+            tuple(float(x) for x in self.mean[:, :, 1].ravel()),
+            tuple(float(x) for x in self.weight.ravel()),
+        )
+
+    def load(self, state: ResidualMapState, freeze_weight: float = math.inf) -> int:
+        """Take a recorded map's arrays; nodes that learned at least ``freeze_weight`` samples are frozen (the
+        reference: online learning leaves them). Returns how many were frozen. ValueError names a field that does
+        not fit this map's grid."""
+        n = self._n
+        if state.step_deg != self.s.map_step_deg or state.reach_deg != self.s.map_reach_deg or state.nodes != n:
+            raise ValueError(
+                f"map grid: step_deg {state.step_deg}, reach_deg {state.reach_deg}, nodes {state.nodes}; this detector's "
+                f"is {self.s.map_step_deg}, {self.s.map_reach_deg}, {n}"
+            )
+        arrays = {}
+        for name in ("mean_i_n", "mean_j_n", "weight"):
+            a = np.asarray(getattr(state, name), dtype=float)
+            if a.shape != (n * n,) or not np.isfinite(a).all():
+                finite = "" if np.isfinite(a).all() else ", not all finite"
+                raise ValueError(f"map.{name}: {n * n} finite numbers expected, got {a.size}{finite}")
+            arrays[name] = a.reshape(n, n)
+        if (arrays["weight"] < 0).any():
+            raise ValueError("map.weight: weights must be >= 0")
+        self.mean = np.stack([arrays["mean_i_n"], arrays["mean_j_n"]], axis=2)
+        self.weight = np.minimum(arrays["weight"], self.s.map_memory)
+        self.frozen = self.weight >= freeze_weight
+        return int(self.frozen.sum())
 
     def _cell(self, tilt: tuple[float, float]) -> tuple[int, int, float, float]:
         u = min(max((tilt[0] + self._origin) / self._step, 0.0), self._n - 1.000001)
@@ -151,7 +200,7 @@ class ResidualMap:
         i, j, fu, fv = self._cell(tilt)
         y = np.asarray(lateral_n)
         for di, dj, b in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
-            if b <= 0.0:
+            if b <= 0.0 or self.frozen[i + di, j + dj]:
                 continue
             w = self.weight[i + di, j + dj] = min(self.weight[i + di, j + dj] + b, self.s.map_memory)
             self.mean[i + di, j + dj] += (b / w) * (y - self.mean[i + di, j + dj])
@@ -374,6 +423,14 @@ def _finding(h: int, sc: Scores) -> Fault:
     return Fault(FaultKind.LEG_FRICTION, h, f"leg {h + 1}: {sc.friction_force_n[h]:.0f} N at {sc.speed_mm_s[h]:.0f} mm/s")
 
 
+REFERENCE_WEIGHT = 10.0  # a commissioned node that learned this many samples is frozen (the rest learn online)
+
+
+def monitor_settings(cfg: Config) -> DetectorSettings:
+    """The detector's settings in the service (``LoadMonitor``'s default)."""
+    return DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n)
+
+
 TARE_ESTIMATES = 25  # 0.5 s at 50 Hz
 TARE_MAX_RATE_MM_S = 5.0
 
@@ -392,9 +449,12 @@ class LoadMonitor:
     (about 1 ms, the model), then the detector's test (about 0.6 ms) and the record. ``findings`` go into the
     next tick."""
 
-    def __init__(self, cfg: Config, settings: DetectorSettings | None = None) -> None:
+    def __init__(self, cfg: Config, settings: DetectorSettings | None = None, reference: ResidualMapState | None = None) -> None:
+        """``reference``: a commissioned residual map (issue 25.3), frozen where it learned ``REFERENCE_WEIGHT``
+        samples; the rest of the tilt plane learns online as without it. ValueError if it does not fit the grid."""
         self.estimator = LoadEstimator(cfg)
-        self.detector = FoulingDetector(settings or DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n))
+        self.detector = FoulingDetector(settings or monitor_settings(cfg))
+        self.reference_nodes = 0 if reference is None else self.detector.map.load(reference, REFERENCE_WEIGHT)
         self.due = False
         self._estimate: LoadEstimate | None = None  # made, not tested yet
         self._tare: list[LoadEstimate] | None = None  # a tare in progress: its estimates so far
@@ -426,9 +486,11 @@ class LoadMonitor:
         before = float(np.mean([e.thrust_n for e in self._tare]))
         offsets = self.estimator.zero_from(self._tare)
         self._tare = None
-        # what the detector holds was read with the old zero: its window and its learned map start again
+        # what the detector holds was read with the old zero: its window and its learned map start again (a
+        # commissioned reference too: it was recorded with the readings untared)
         self.detector.reset()
         self.detector.map = ResidualMap(self.detector.s)
+        self.reference_nodes = 0
         self.tare_result = TareResult(True, "", offsets, before)
         return True
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from tvc.config import Config
+from tvc.control.fouling import monitor_settings
 from tvc.control.setpoint import ScriptedSource
 from tvc.errors import ConfigError
 from tvc.io.can_adapter import ActuatorBus, open_bus
@@ -21,6 +22,7 @@ from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
 from tvc.io.param_store import ParamStore
 from tvc.io.recorder import McapRecorder
+from tvc.io.residual_file import ReferenceReport, load_reference
 from tvc.io.script_player import ScriptPlayer
 from tvc.io.telemetry import TOPICS, TelemetryHub
 from tvc.protocol.codec import Codec
@@ -67,7 +69,10 @@ def build(
     zenoh_connect: tuple[str, ...] | None = None,
     record_dir: str | None = None,
     log: EventLog | None = None,
+    residual_reference: bool = True,
 ) -> Built:
+    """``residual_reference``: load the commissioned residual map (``tvc.io.residual_file``) for the load monitor
+    (``tvc commission`` builds without it: it records a new one from empty)."""
     log = log or EventLog("tvc")
     codec = Codec.from_file()
     sim_threads: frozenset[str] = frozenset()
@@ -99,7 +104,12 @@ def build(
     actuators = ActuatorBus(lambda: open_bus(bus_interface, bus_channel), log)
     cleanups.append(actuators.close)
     mailbox = SetpointMailbox()
-    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox(), codec)
+    reference, report = None, None
+    if cfg.control.load_monitor and residual_reference:
+        reference, report = load_reference(cfg, monitor_settings(cfg))
+        _log_reference(log, report)
+    service = Service(cfg, actuators, mailbox, log, Notifier(), RequestBox(), codec, reference)
+    service.reference_report = report
     service.cpu.simulator_threads = sim_threads
     supervision = service.supervision = SupervisorThread(cfg.adapters, log, on_verdict=lambda v: _notify_verdict(service, v))
     supervision.add(Slot("can", actuators))
@@ -140,6 +150,17 @@ def build(
     supervision.start()
     cleanups.append(supervision.stop)  # the first to stop: no restart while the adapters close
     return Built(service, cleanups, zenoh, foxglove, device, (bus_interface, bus_channel) if with_sim else None)
+
+
+def _log_reference(log: EventLog, r: ReferenceReport) -> None:
+    """The commissioned residual map, loaded or not: a rejected file is a warning naming the field (the service then
+    runs as without one, its map learned online from empty)."""
+    if r.status == "loaded":
+        log.event("residual_map_loaded", path=r.path, config_hash=r.config_hash, nodes_frozen=r.nodes_frozen, made_utc=r.made_utc)
+    elif r.status == "rejected":
+        log.event("residual_map_rejected", level="warning", path=r.path, field=r.field, detail=r.detail)
+    else:
+        log.event("residual_map_absent", path=r.path)
 
 
 def _boot_cia402(cfg: Config, interface: str, channel: str, log: EventLog, cleanups: list[Callable[[], None]]) -> None:

@@ -19,6 +19,7 @@ import multiprocessing
 import os
 import struct
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -26,7 +27,7 @@ from typing import TYPE_CHECKING, cast
 
 from tvc.config import Config
 from tvc.control.driver import LoadsFeed
-from tvc.control.fouling import LoadMonitor, TareResult
+from tvc.control.fouling import LoadMonitor, ResidualMapState, TareResult
 from tvc.control.status import EstimateView, Fault, LoadsRecord, ServiceState, TickStatus
 from tvc.io.worker import Worker
 
@@ -42,6 +43,13 @@ _WAIT_S = 0.1  # the receiving thread marks progress at least this often
 # the monitor's process runs at this niceness: on a busy computer the kernel gives the loop its core first (the
 # monitor's results may wait a tick, the loop's may not)
 NICE = 10
+
+
+@dataclass(frozen=True)
+class _Final:
+    """The monitor's learned residual map, sent once when the samples' pipe closes (``tvc commission`` keeps it)."""
+
+    residual_map: ResidualMapState
 
 
 @dataclass(frozen=True)
@@ -96,16 +104,20 @@ def feed(monitor: LoadMonitor, sample: bytes, findings: tuple[Fault, ...]) -> _M
     return _Made(record, result, error, changed)
 
 
-def _process_main(cfg: Config, samples: Connection, results: Connection) -> None:
-    """The monitor's process: until the service closes its end of the pipe."""
+def _process_main(cfg: Config, samples: Connection, results: Connection, reference: ResidualMapState | None = None) -> None:
+    """The monitor's process: until the service closes its end of the pipe (then it sends its map, ``_Final``)."""
     os.nice(NICE)
-    monitor = LoadMonitor(cfg)
+    monitor = LoadMonitor(cfg, reference=reference)
     findings: tuple[Fault, ...] = ()
     results.send(_Made(None, None, None, findings))  # ready: samples sent before this were dropped or wait in the pipe
     while True:
         try:
             batch = samples.recv_bytes()
         except (EOFError, OSError):
+            try:
+                results.send(_Final(monitor.detector.map.export()))
+            except OSError:  # the service is gone already
+                pass
             return
         for at in range(0, len(batch), _SAMPLE.size):
             made = feed(monitor, batch[at : at + _SAMPLE.size], findings)
@@ -120,9 +132,11 @@ class LoadsWorker(Worker):
 
     thread_name = "loads"
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, reference: ResidualMapState | None = None) -> None:
         super().__init__()
         self.cfg = cfg
+        self.reference = reference  # the commissioned residual map the process's monitor starts from
+        self.final_map: ResidualMapState | None = None  # the process's map when it ended (after ``stop``)
         self._records: deque[LoadsRecord] = deque(maxlen=KEPT)
         self._tares: deque[TareResult] = deque(maxlen=KEPT)
         self._failures: deque[str] = deque(maxlen=KEPT)
@@ -141,7 +155,9 @@ class LoadsWorker(Worker):
         ctx = multiprocessing.get_context("spawn")  # not fork: the service has threads (Zenoh's, the adapters')
         samples_rx, samples_tx = ctx.Pipe(duplex=False)
         results_rx, results_tx = ctx.Pipe(duplex=False)
-        self._process = ctx.Process(target=_process_main, args=(self.cfg, samples_rx, results_tx), name="tvc-loads", daemon=True)
+        self._process = ctx.Process(
+            target=_process_main, args=(self.cfg, samples_rx, results_tx, self.reference), name="tvc-loads", daemon=True
+        )
         self._process.start()
         samples_rx.close()
         results_tx.close()
@@ -194,11 +210,14 @@ class LoadsWorker(Worker):
             try:
                 if not results.poll(_WAIT_S):
                     continue
-                made: _Made = results.recv()
+                made: _Made | _Final = results.recv()
             except (EOFError, OSError) as exc:
                 if not self._stop.is_set():
                     self._note_error(exc)
                 return
+            if isinstance(made, _Final):
+                self.final_map = made.residual_map
+                continue
             self.made += 1
             self.ready.set()
             if made.record is not None:
@@ -213,8 +232,9 @@ class LoadsWorker(Worker):
 
     def _after_stop(self) -> None:
         if self._samples is not None:
-            self._samples.close()  # the process ends at the pipe's end
+            self._samples.close()  # the process ends at the pipe's end, sending its map first
             self._samples = None
+        self._receive_final()
         if self._process is not None:
             self._process.join(self.stop_timeout_s)
             if self._process.is_alive():
@@ -222,3 +242,17 @@ class LoadsWorker(Worker):
             self._process = None
         if self._results is not None:
             self._results.close()
+
+    def _receive_final(self) -> None:
+        """The process's map (``_Final``), after the results it sent before it (dropped: the loop has stopped)."""
+        results = self._results
+        deadline = time.monotonic() + self.stop_timeout_s
+        while results is not None and self.final_map is None and (left := deadline - time.monotonic()) > 0:
+            try:
+                if not results.poll(left):
+                    return
+                made = results.recv()
+            except (EOFError, OSError):
+                return
+            if isinstance(made, _Final):
+                self.final_map = made.residual_map

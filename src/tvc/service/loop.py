@@ -31,7 +31,7 @@ from typing import Any
 from tvc.config import Config
 from tvc.control.cia402_bus import EmcyNote
 from tvc.control.driver import Driver, LoadsFailed, Retune, StepInput, StepOutput, TareNote, TareOutcome
-from tvc.control.fouling import LoadMonitor
+from tvc.control.fouling import LoadMonitor, ResidualMapState
 from tvc.control.status import Counts, Event, LoadsRecord, ServiceState, StateChanged, severity
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests
 from tvc.io.can_adapter import ActuatorBus
@@ -41,6 +41,7 @@ from tvc.io.mailbox import SetpointMailbox
 from tvc.io.notify import Notifier
 from tvc.io.param_store import ParamStore
 from tvc.io.records import to_json
+from tvc.io.residual_file import ReferenceReport
 from tvc.protocol.codec import Codec
 from tvc.service.cpu import CpuMeter
 from tvc.service.loads_worker import LoadsWorker
@@ -146,11 +147,13 @@ class Service:
         notifier: Notifier | None = None,
         requests: RequestBox | None = None,
         codec: Codec | None = None,
+        reference: ResidualMapState | None = None,
     ) -> None:
+        """``reference``: the commissioned residual map (``tvc.io.residual_file``), for the load monitor."""
         self.cfg = cfg
         # with ``control.load_monitor_process`` the monitor runs in a process of its own (``LoadsWorker``)
-        self.driver = Driver(cfg, codec, loads_elsewhere=cfg.control.load_monitor_process)
-        self.loads_worker = LoadsWorker(cfg) if self.driver.loads_elsewhere else None
+        self.driver = Driver(cfg, codec, loads_elsewhere=cfg.control.load_monitor_process, reference=reference)
+        self.loads_worker = LoadsWorker(cfg, reference) if self.driver.loads_elsewhere else None
         self.actuators = actuators
         self.mailbox = mailbox
         self.log = log
@@ -170,6 +173,7 @@ class Service:
         self.ready_sent = False
         self._last_watchdog_ns = 0
         self.supervision: SupervisorThread | None = None  # the adapters' supervisor (tvc.service.app builds it)
+        self.reference_report: ReferenceReport | None = None  # the commissioned residual map at start (app.build)
 
     @property
     def core(self) -> ControlCore:

@@ -324,7 +324,41 @@ def service_summary(svc: Service, rc: int, error: str | None, cpu: CpuView | Non
         "resyncs": svc.stats.resyncs,
         "max_tick_work_us": svc.stats.max_tick_work_ns / 1e3,
         "cpu": None if cpu is None else to_json(cpu),
+        "residual_map": None if svc.reference_report is None else to_json(svc.reference_report),
     }
+
+
+def cmd_commission(cfg: Config, args: argparse.Namespace) -> int:
+    """`tvc commission`: the load monitor's reference map, recorded on a sweep the service flies (tvc.tools.commission)."""
+    from firmware_sim.cli import sim_inputs
+    from tvc.io.records import to_json
+    from tvc.tools.commission import SweepSource, commission
+
+    if (args.thrust is not None or args.extra_load) and not args.with_sim:
+        return _failed(
+            args, EXIT_USAGE, "tvc commission: --thrust and --extra-load set the simulator's loads: they need --with-sim"
+        )
+    if args.protocol is not None:
+        cfg = load_config(args.config, overrides={"actuators": {"protocol": args.protocol}})
+    try:
+        source = SweepSource(args.reach_deg, args.step_deg, args.speed_deg_s, args.passes)
+    except ValueError as exc:
+        return _failed(args, EXIT_USAGE, f"tvc commission: {exc}")
+    out = commission(
+        cfg,
+        source,
+        with_sim=args.with_sim,
+        sim_inputs=sim_inputs(args) if args.with_sim else None,
+        interface=args.interface,
+        channel=args.channel,
+        record_dir=args.record_dir,
+    )
+    data = {"exit": EXIT_OK if out.written else EXIT_UNREACHABLE, **to_json(out)}
+    frozen = f"{out.nodes_frozen} poses frozen as the reference ({out.nodes_learned} learned), {out.estimates} estimates"
+    written = [f"residual map written: {out.path}", f"config hash {out.config_hash}", frozen, out.flight]
+    lines = written if out.written else [f"tvc commission: no file written: {out.reason}"]
+    _emit(args, data, lines)
+    return int(data["exit"])
 
 
 def cmd_demo(cfg: Config, args: argparse.Namespace) -> int:
@@ -510,6 +544,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=_finite_float, default=None, help="stop (cleanly) after this long")
     p.add_argument("--protocol", default=None, choices=("dbc", "cia402"), help=_PROTOCOL_HELP)
     p.set_defaults(func=cmd_run)
+
+    p = add(
+        "commission",
+        "record the load monitor's reference (its residual map) on a sweep of the workspace the service flies; "
+        "written beside the parameters (mavlink.state_dir), loaded by the service at its start",
+    )
+    p.add_argument("--with-sim", action="store_true", help="simulated actuators in this process on a virtual bus")
+    add_input_arguments(p)
+    p.add_argument("--interface", default=None, help="python-can interface (default: [can].interface)")
+    p.add_argument("--channel", default=None, help="CAN channel (default: [can].channel)")
+    p.add_argument("--protocol", default=None, choices=("dbc", "cia402"), help=_PROTOCOL_HELP)
+    p.add_argument("--record-dir", default=None, metavar="DIR", help="the flight's MCAP recording goes here")
+    p.add_argument("--reach-deg", type=_finite_float, default=21.0, help="the raster spans ±this in α and β (default 21)")
+    p.add_argument("--step-deg", type=_finite_float, default=3.0, help="between rows (default 3: the map's grid)")
+    p.add_argument("--speed-deg-s", type=_finite_float, default=10.0, help="along the rows (default 10)")
+    p.add_argument("--passes", type=int, default=2, choices=(1, 2), help="1: rows; 2: rows, then columns (default)")
+    p.set_defaults(func=cmd_commission)
 
     p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")
     p.add_argument("--out", type=Path, default=Path("demo-out"))
