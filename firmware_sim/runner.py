@@ -54,6 +54,9 @@ class SimRunner(Worker):
                     continue
                 self._send(frame)
             self._report_states()
+            while sim.applied:  # an onset (``--extra-load ITEM@T``) on the simulator's clock, as the monotonic instant
+                at_ns, item = sim.applied.pop(0)
+                self.log.event("extra_load_applied", item=item, sim_ns=at_ns, onset_mono_ns=t0 + (at_ns - sim_t0))
             # Sleep until a frame arrives or at most _IDLE_WAKE_S: physics catches up in chunks, answers to a
             # command go out at once, periodic frames at most _IDLE_WAKE_S late (a firmware's 5 ms task).
             # frames waiting for their physics step: wake within a step, so a SYNC is answered in the step it came

@@ -58,6 +58,7 @@ class Simulator:
         self._profile: ThrustProfile | None = None
         self._profile_start_ns = 0
         self._schedule: list[tuple[int, str]] = []  # (at ns, extra-load item), in time order
+        self.applied: list[tuple[int, str]] = []  # scheduled items laid on, (at ns on this clock, item), until taken
         for fw, L in zip(self.nodes, self.plant.legs_mm):
             fw.sense(start_ns, float(L), 0.0)
 
@@ -117,8 +118,9 @@ class Simulator:
 
     def _apply_schedule(self) -> None:
         while self._schedule and self._schedule[0][0] <= self.now_ns:
-            _, item = self._schedule.pop(0)
+            at_ns, item = self._schedule.pop(0)
             self.set_extra_loads(parse_extra_load(item, self.plant.extra))
+            self.applied.append((at_ns, item))
 
     def set_load(self, load: SimLoad) -> None:
         """What a SimLoad frame does: the thrust, or one component of the lateral load at the duct. ExtraLoadsError

@@ -387,6 +387,9 @@ def test_tvc_run_with_sim_takes_the_simulator_inputs(tmp_path):
     events = [json.loads(line) for line in r.stderr.splitlines() if line.startswith("{")]
     options = "--thrust 0:200,0.5:100 --extra-load coulomb:2:30 --extra-load lateral:-20:-15@0.5"
     assert [e["options"] for e in events if e["event"] == "sim_inputs"] == [options]
+    # the onset, when the simulator's clock laid it on, as a monotonic instant (issue 25.2's bench times from it)
+    applied = [e for e in events if e["event"] == "extra_load_applied"]
+    assert [e["item"] for e in applied] == ["lateral:-20:-15"] and applied[0]["onset_mono_ns"] > 0, applied
     assert set(json.loads(r.stdout.strip().splitlines()[-1])["faults"]) <= {"silent"}  # as in the test above
 
 

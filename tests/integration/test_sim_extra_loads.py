@@ -250,6 +250,9 @@ def test_onsets_apply_extra_loads_and_thrust_at_their_time_from_the_command_line
         (ExtraLoads(lateral_n=(-20.0, -15.0), coulomb_n=(0.0, 35.0, 0.0), viscous_nsm=v), 100.0),
         (ExtraLoads(lateral_n=(-20.0, -15.0), viscous_nsm=v), 100.0),  # a later item replaces the same component
     ]
+    # each onset on the simulator's own clock, for the runner's ``extra_load_applied`` event (issue 25.2's bench)
+    at = [(round((ns - start) / 1e9, 3), item) for ns, item in sim.applied]
+    assert at == [(0.2, "coulomb:2:35"), (0.4, "lateral:-20:-15"), (0.6, "coulomb:2:0")]
 
 
 @pytest.mark.parametrize(
