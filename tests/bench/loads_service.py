@@ -134,7 +134,7 @@ def _findings(events: list[dict]) -> list[tuple[float, str, int | None]]:
 
 
 def _sim_start_s(events: list[dict]) -> float | None:
-    """The simulator's start as a monotonic instant: its state's first report (the runner's first step)."""
+    """About the simulator's start, as a monotonic instant: its ``sim_inputs`` event, logged as it was built."""
     return next((e["t_mono_s"] for e in events if e.get("event") == "sim_inputs"), None)
 
 

@@ -43,6 +43,8 @@ _WAIT_S = 0.1  # the receiving thread marks progress at least this often
 # the monitor's process runs at this niceness: on a busy computer the kernel gives the loop its core first (the
 # monitor's results may wait a tick, the loop's may not)
 NICE = 10
+FINAL_MAP_TIMEOUT_S = 60.0  # with ``keep_final_map``, the stop waits this long at most for the process's map (a
+# starved process works through the samples still in the pipe first)
 
 
 @dataclass(frozen=True)
@@ -104,8 +106,10 @@ def feed(monitor: LoadMonitor, sample: bytes, findings: tuple[Fault, ...]) -> _M
     return _Made(record, result, error, changed)
 
 
-def _process_main(cfg: Config, samples: Connection, results: Connection, reference: ResidualMapState | None = None) -> None:
-    """The monitor's process: until the service closes its end of the pipe (then it sends its map, ``_Final``)."""
+def _process_main(
+    cfg: Config, samples: Connection, results: Connection, reference: ResidualMapState | None = None, final: bool = False
+) -> None:
+    """The monitor's process: until the service closes its end of the pipe (then, with ``final``, it sends its map)."""
     os.nice(NICE)
     monitor = LoadMonitor(cfg, reference=reference)
     findings: tuple[Fault, ...] = ()
@@ -114,10 +118,11 @@ def _process_main(cfg: Config, samples: Connection, results: Connection, referen
         try:
             batch = samples.recv_bytes()
         except (EOFError, OSError):
-            try:
-                results.send(_Final(monitor.detector.map.export()))
-            except OSError:  # the service is gone already
-                pass
+            if final:
+                try:
+                    results.send(_Final(monitor.detector.map.export()))
+                except OSError:  # the service is gone already
+                    pass
             return
         for at in range(0, len(batch), _SAMPLE.size):
             made = feed(monitor, batch[at : at + _SAMPLE.size], findings)
@@ -136,6 +141,7 @@ class LoadsWorker(Worker):
         super().__init__()
         self.cfg = cfg
         self.reference = reference  # the commissioned residual map the process's monitor starts from
+        self.keep_final_map = False  # set before ``start``: the process sends its map at its end and ``stop`` waits for it
         self.final_map: ResidualMapState | None = None  # the process's map when it ended (after ``stop``)
         self._records: deque[LoadsRecord] = deque(maxlen=KEPT)
         self._tares: deque[TareResult] = deque(maxlen=KEPT)
@@ -155,9 +161,8 @@ class LoadsWorker(Worker):
         ctx = multiprocessing.get_context("spawn")  # not fork: the service has threads (Zenoh's, the adapters')
         samples_rx, samples_tx = ctx.Pipe(duplex=False)
         results_rx, results_tx = ctx.Pipe(duplex=False)
-        self._process = ctx.Process(
-            target=_process_main, args=(self.cfg, samples_rx, results_tx, self.reference), name="tvc-loads", daemon=True
-        )
+        args = (self.cfg, samples_rx, results_tx, self.reference, self.keep_final_map)
+        self._process = ctx.Process(target=_process_main, args=args, name="tvc-loads", daemon=True)
         self._process.start()
         samples_rx.close()
         results_tx.close()
@@ -234,7 +239,8 @@ class LoadsWorker(Worker):
         if self._samples is not None:
             self._samples.close()  # the process ends at the pipe's end, sending its map first
             self._samples = None
-        self._receive_final()
+        if self.keep_final_map:
+            self._receive_final()
         if self._process is not None:
             self._process.join(self.stop_timeout_s)
             if self._process.is_alive():
@@ -246,7 +252,7 @@ class LoadsWorker(Worker):
     def _receive_final(self) -> None:
         """The process's map (``_Final``), after the results it sent before it (dropped: the loop has stopped)."""
         results = self._results
-        deadline = time.monotonic() + self.stop_timeout_s
+        deadline = time.monotonic() + FINAL_MAP_TIMEOUT_S
         while results is not None and self.final_map is None and (left := deadline - time.monotonic()) > 0:
             try:
                 if not results.poll(left):

@@ -347,6 +347,7 @@ def cmd_commission(cfg: Config, args: argparse.Namespace) -> int:
     out = commission(
         cfg,
         source,
+        args.accept_findings,
         with_sim=args.with_sim,
         sim_inputs=sim_inputs(args) if args.with_sim else None,
         interface=args.interface,
@@ -356,6 +357,8 @@ def cmd_commission(cfg: Config, args: argparse.Namespace) -> int:
     data = {"exit": EXIT_OK if out.written else EXIT_UNREACHABLE, **to_json(out)}
     frozen = f"{out.nodes_frozen} poses frozen as the reference ({out.nodes_learned} learned), {out.estimates} estimates"
     written = [f"residual map written: {out.path}", f"config hash {out.config_hash}", frozen, out.flight]
+    if out.findings:
+        written.append(f"warning: the monitor found {', '.join(out.findings)} during the flight (accepted)")
     lines = written if out.written else [f"tvc commission: no file written: {out.reason}"]
     _emit(args, data, lines)
     return int(data["exit"])
@@ -560,6 +563,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-deg", type=_finite_float, default=3.0, help="between rows (default 3: the map's grid)")
     p.add_argument("--speed-deg-s", type=_finite_float, default=10.0, help="along the rows (default 10)")
     p.add_argument("--passes", type=int, default=2, choices=(1, 2), help="1: rows; 2: rows, then columns (default)")
+    p.add_argument(
+        "--accept-findings",
+        action="store_true",
+        help="write the map even if the load monitor found something during the flight (by default none is written)",
+    )
     p.set_defaults(func=cmd_commission)
 
     p = add("demo", "the whole product on this machine: simulator, driver, scripted autopilot, recording, review")

@@ -8,7 +8,7 @@ raster, the limiter's clamp flies its edge. The map learns what the model gets w
 (``tvc.control.fouling.ResidualMap``); at the end it is written with the configuration it was made with
 (``tvc.io.residual_file``), beside the parameters, and the service loads it at its next start. The duct must be
 clean and nothing caught on the legs while it flies: what is there is learned as normal. A finding during the
-flight, or a map that learned nothing, writes no file (exit 1).
+flight (unless accepted), or a map that learned nothing, writes no file (exit 1).
 """
 
 from __future__ import annotations
@@ -121,13 +121,15 @@ def outcome(
     with_sim: bool,
     duration_s: float,
     problem: str = "",
+    accept_findings: bool = False,
 ) -> Outcome:
-    """Write the file if the flight was clean and the map learned (``problem``: the service's own reason not to)."""
+    """Write the file if the flight was clean (or ``accept_findings``) and the map learned (``problem``: the service's
+    own reason not to)."""
     path = residual_file.reference_path(cfg)
     learned = 0 if state is None else sum(1 for w in state.weight if w > 0.0)
     frozen = 0 if state is None else sum(1 for w in state.weight if w >= REFERENCE_WEIGHT)
     reason = problem
-    if not reason and flight.findings:
+    if not reason and flight.findings and not accept_findings:
         reason = f"the monitor found {', '.join(sorted(flight.findings))} during the flight: clear it and commission again"
     if not reason and (state is None or frozen == 0):
         reason = "the map learned no pose (was the service active? the load monitor on?)"
@@ -138,12 +140,15 @@ def outcome(
     info = residual_file.Commissioning(made, source.describe(), with_sim, round(duration_s, 3), flight.estimates, learned, frozen)
     record = residual_file.make(cfg, monitor_settings(cfg), state, info)
     residual_file.write(path, record)
-    return Outcome(True, str(path), "", record.config_hash, flight.estimates, (), learned, frozen, source.describe(), duration_s)
+    flown = source.describe()
+    return Outcome(True, str(path), "", record.config_hash, flight.estimates, found, learned, frozen, flown, duration_s)
 
 
-def commission(cfg: Config, source: SweepSource, **build_args: Any) -> Outcome:
+def commission(cfg: Config, source: SweepSource, accept_findings: bool = False, **build_args: Any) -> Outcome:
     """Fly ``source`` with the service ``tvc.service.app.build`` makes (``build_args``: the simulator, the bus, the
-    recording) and record its monitor's map. The load monitor is on, MAVLink off, the old reference not loaded."""
+    recording) and record its monitor's map. The load monitor is on, MAVLink off, the old reference not loaded.
+    ``accept_findings``: write the map even if the monitor found something during the flight (a false finding on a
+    starved host; the map learned nothing while it lasted)."""
     from msgspec import structs
 
     from tvc.service.app import build
@@ -153,6 +158,8 @@ def commission(cfg: Config, source: SweepSource, **build_args: Any) -> Outcome:
     )
     built = build(cfg, script=source, mavlink=None, residual_reference=False, **build_args)
     service = built.service
+    if service.loads_worker is not None:
+        service.loads_worker.keep_final_map = True
     flight = FlightLog()
     service.load_sinks.append(flight)
     start = time.monotonic()
@@ -170,5 +177,6 @@ def commission(cfg: Config, source: SweepSource, **build_args: Any) -> Outcome:
                 problem = problem or "the load monitor's process sent no map at its end"
     finally:
         built.close()
-    made = outcome(cfg, state, flight, source, bool(build_args.get("with_sim")), time.monotonic() - start, problem)
+    with_sim = bool(build_args.get("with_sim"))
+    made = outcome(cfg, state, flight, source, with_sim, time.monotonic() - start, problem, accept_findings)
     return replace(made, ticks=service.stats.ticks, late_ticks=service.stats.late_ticks)

@@ -169,3 +169,21 @@ def test_a_bad_or_edited_file_is_rejected_naming_the_field(tmp_path):
     assert report.status == "rejected" and report.field == "file" and "not JSON" in report.detail
     path.unlink()
     assert residual_file.load_reference(cfg, s)[1].status == "absent"
+
+
+def test_a_finding_during_the_flight_writes_no_file_unless_accepted(tmp_path):
+    cfg = _cfg(tmp_path)
+    m = ResidualMap(monitor_settings(cfg))
+    for _ in range(20):
+        m.learn((0.0, 0.0), (5.0, -3.0))
+    flight = FlightLog()
+    flight.estimates, flight.findings = 500, {"leg_friction (leg 1)"}
+    source = SweepSource(reach_deg=3.0, passes=1)
+    out = outcome(cfg, m.export(), flight, source, True, 7.0)
+    assert not out.written and "leg_friction (leg 1)" in out.reason and out.findings == ("leg_friction (leg 1)",)
+    assert not residual_file.reference_path(cfg).exists()
+    out = outcome(cfg, m.export(), flight, source, True, 7.0, accept_findings=True)
+    assert out.written and out.findings == ("leg_friction (leg 1)",) and out.nodes_frozen == 1
+    assert residual_file.load_reference(cfg, monitor_settings(cfg))[1].status == "loaded"
+    out = outcome(cfg, ResidualMap(monitor_settings(cfg)).export(), FlightLog(), source, True, 7.0)
+    assert not out.written and "learned no pose" in out.reason
