@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 from tvc.config import ControlConfig
+from tvc.frozen import quick_init
 from tvc.mechanism.kinematics import Kinematics
 from tvc.mechanism.workspace import Workspace
 
@@ -47,6 +48,7 @@ class AxisPid:
         return max(-self.limit, min(self.limit, out)), saturated
 
 
+@quick_init
 @dataclass(frozen=True)
 class ControlOutput:
     command_alpha_rad: float

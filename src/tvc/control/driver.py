@@ -20,6 +20,7 @@ from tvc.control.fouling import LoadMonitor, TareResult
 from tvc.control.setpoint import Setpoint
 from tvc.control.status import Event, Fault, LoadsRecord, ServiceState, TickStatus
 from tvc.control.tick import NO_REQUESTS, ControlCore, Requests, TickInput
+from tvc.frozen import quick_init
 from tvc.protocol.codec import Action, Codec, ParamId
 
 # a half of the load monitor's work put off this many steps in a row (no slack: a starved or slow computer) is done
@@ -27,6 +28,7 @@ from tvc.protocol.codec import Action, Codec, ParamId
 LOADS_DEFER_MAX = 10
 
 
+@quick_init
 @dataclass(frozen=True)
 class RxFrame:
     """One received CAN frame: ``stamp_ns`` is when the driver took it (monotonic, for staleness);
@@ -60,6 +62,7 @@ class LoadsFeed:
     error: str | None = None
 
 
+@quick_init
 @dataclass(frozen=True)
 class StepInput:
     """``loads_share``: the step may do a half of the load monitor's work (the caller has the slack for it); one put
@@ -104,6 +107,7 @@ class LoadsFailed:
 Note = TareNote | LoadsFailed | EmcyNote
 
 
+@quick_init
 @dataclass(frozen=True)
 class StepOutput:
     """The tick's targets and controls (as ``TickOutput``), the frames that carry them, the status and events,

@@ -34,6 +34,7 @@ import numpy as np
 
 from tvc.config import ActuatorConfig, Config
 from tvc.control.status import GainsSource
+from tvc.frozen import quick_init
 from tvc.mechanism.dynamics import Dynamics
 
 _MM = 1e-3
@@ -68,6 +69,7 @@ class ActuatorGains:
         return configured / GAIN_BAND <= value <= configured * GAIN_BAND
 
 
+@quick_init
 @dataclass(frozen=True)
 class LegLoads:
     """The model at one point of the trajectory, per leg: force (N) and speed (m/s)."""
@@ -136,6 +138,7 @@ def load_table(cfg: Config) -> LoadTable:
     return table
 
 
+@quick_init
 @dataclass(frozen=True)
 class FeedforwardOutput:
     offsets_mm: tuple[float, float, float]  # added to the kinematic length targets

@@ -11,9 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from tvc.frozen import quick_init
 from tvc.mechanism.workspace import Workspace
 
 
+@quick_init
 @dataclass(frozen=True)
 class Limited:
     alpha_rad: float

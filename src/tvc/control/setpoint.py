@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 from tvc.errors import InputError
+from tvc.frozen import quick_init
 
 MAX_ANGLE_RAD = math.radians(90.0)
 MAX_RATE_RADS = math.radians(360.0)
@@ -23,6 +24,7 @@ class SetpointMode(enum.Enum):
     NEUTRAL = "neutral"  # go to α = β = 0
 
 
+@quick_init
 @dataclass(frozen=True)
 class Setpoint:
     mode: SetpointMode

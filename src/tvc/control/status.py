@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Annotated, ClassVar
 
 from tvc.faults import FaultAction, FaultKind
+from tvc.frozen import quick_init
 from tvc.protocol.codec import FirmwareState
 
 
@@ -94,6 +95,7 @@ class Fault:
     adapter: Annotated[str | None, "the adapter an adapter fault is about (mavlink, can, zenoh, mcap, foxglove, script)"] = None
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class Estimate:
     """The platform pose from forward kinematics (radians; the tick's own value)."""
@@ -105,6 +107,7 @@ class Estimate:
     residual_mm: float
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class EstimateView:
     alpha_deg: Annotated[float, "tilt about the pitch axis, from FK"]
@@ -114,6 +117,7 @@ class EstimateView:
     residual_mm: Annotated[float, "FK residual"]
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class SetpointView:
     mode: Annotated[str, "angle, rate or neutral"]
@@ -123,6 +127,7 @@ class SetpointView:
     age_s: Annotated[float, "time since it arrived"]
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class LimitedView:
     alpha_deg: Annotated[float, "the setpoint after the reachable-set, rate and acceleration limits"]
@@ -132,6 +137,7 @@ class LimitedView:
     requested_deg: Annotated[tuple[float, float], "the tilt asked for (integrated rate in rate mode), before any limit"]
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class FeedforwardView:
     offsets_mm: Annotated[
@@ -142,6 +148,7 @@ class FeedforwardView:
     gains_source: Annotated[tuple[GainsSource, GainsSource, GainsSource], "where each actuator's loop gains came from"]
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class ActuatorView:
     """A leg's newest feedback frame; only ``leg`` and ``heard`` until one was heard."""
@@ -155,6 +162,7 @@ class ActuatorView:
     force_n: Annotated[float | None, "measured force"] = None
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class HeartbeatView:
     leg: Annotated[int, "0-based leg"]
@@ -164,6 +172,7 @@ class HeartbeatView:
     rejected_frames: Annotated[int | None, "frames the firmware refused"] = None
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class TickCounters:
     ticks: int = 0
@@ -174,6 +183,7 @@ class TickCounters:
     stroke_clamped: int = 0
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class TickStatus:
     """The status after one tick: the driver's part (the service completes it into ``tvc.io.counts.ServiceStatus``)."""

@@ -14,6 +14,7 @@ from typing import TypeAlias, TypeVar
 from tvc.config import ControlConfig, LimitsConfig
 from tvc.control.status import Fault
 from tvc.faults import FaultKind
+from tvc.frozen import quick_init
 from tvc.protocol.codec import FAULT_CLASS, Feedback, FirmwareState, Heartbeat
 from tvc.units import NS_PER_S
 
@@ -27,6 +28,7 @@ _T = TypeVar("_T")
 Legs: TypeAlias = tuple[_T | None, _T | None, _T | None]  # one per leg; None: not heard yet
 
 
+@quick_init
 @dataclass(frozen=True, kw_only=True)
 class LegFeedback(Feedback):
     """A feedback frame as heard."""
@@ -35,6 +37,7 @@ class LegFeedback(Feedback):
     frame_ns: int = 0  # the bus's receive time of the frame (kernel timestamp); for rates between frames
 
 
+@quick_init
 @dataclass(frozen=True, kw_only=True)
 class LegHeartbeat(Heartbeat):
     """A heartbeat frame as heard."""

@@ -47,6 +47,7 @@ from tvc.control.status import (
 from tvc.control.supervisor import Health, LegFeedback, LegHeartbeat, Legs
 from tvc.errors import ForwardKinematicsError, InputError
 from tvc.faults import ADAPTER_FAULTS, CRITICAL_ADAPTERS, FaultAction, FaultKind, SetpointTimeoutAction
+from tvc.frozen import quick_init
 from tvc.mechanism.kinematics import FKSolution, Kinematics
 from tvc.mechanism.workspace import Workspace
 from tvc.protocol.codec import GROUP_NODE, Action, FirmwareState, ParamId
@@ -79,6 +80,7 @@ class Requests:
 NO_REQUESTS = Requests()
 
 
+@quick_init
 @dataclass(frozen=True)
 class TickInput:
     now_ns: int
@@ -93,6 +95,7 @@ class TickInput:
     adapter_faults: tuple[Fault, ...] = ()  # the service's supervisor's (tvc.service.supervise): adapters dead or wedged
 
 
+@quick_init
 @dataclass(frozen=True)
 class TickOutput:
     group_target_mm: tuple[float, float, float] | None

@@ -13,6 +13,7 @@ from operator import attrgetter
 from typing import Annotated
 
 from tvc.control.status import Counts, TickStatus
+from tvc.frozen import quick_init
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,17 +40,22 @@ class CpuView:
     tick_us: Annotated[CpuStats, "the loop thread's CPU per tick (its wait included), the last 1000 ticks"]
     mean_tick_us: Annotated[float, "the loop thread's CPU per tick since it started"]
     loop_share: Annotated[float, "the loop thread's CPU over the window, as a fraction of one core"]
-    driver_share: Annotated[float, "all the driver's threads (the simulator's left out) over the window, of one core"]
+    driver_share: Annotated[
+        float, "all the driver's threads and its load monitor's process (the simulator's left out) over the window, of one core"
+    ]
     window_s: Annotated[float, "the window the shares are over (about 1 s)"]
     run_s: Annotated[float, "time since the loop started"]
     threads: Annotated[
-        tuple[ThreadCpu, ...], "each thread's share, by name; other: the process's threads Python does not know (Zenoh's runtime)"
+        tuple[ThreadCpu, ...],
+        "each thread's share, by name; other: the process's threads Python does not know (Zenoh's runtime); "
+        "loads_process: the load monitor's process (control.load_monitor_process)",
     ]
     estimate_us: Annotated[CpuStats | None, "the ticks that did the load monitor's estimate half (the tick included)"] = None
     test_us: Annotated[CpuStats | None, "the ticks that did the load monitor's test half (the tick included)"] = None
     simulator_share: Annotated[float | None, "the in-process simulator's thread (tvc run --with-sim), of one core"] = None
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class LoopView:
     rate_hz: Annotated[float, "the loop's nominal rate"]
@@ -158,6 +164,7 @@ class TelemetryCounts:
     dropped: Annotated[Counts, "items dropped per consumer queue"]
 
 
+@quick_init
 @dataclass(frozen=True, slots=True)
 class ServiceStatus(TickStatus):
     """The driver's status with what the service adds (the loop, the rejected inputs, the adapters' counters)."""

@@ -30,11 +30,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from tvc.config import Config, DuctConfig
+from tvc.frozen import quick_init
 from tvc.mechanism.kinematics import Kinematics
 
 _MM = 1e-3
 
 
+@quick_init
 @dataclass(frozen=True)
 class DuctLoads:
     aoa_deg: float
@@ -184,6 +186,7 @@ class _State:
         self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
 
 
+@quick_init
 @dataclass(frozen=True)
 class ExternalForces:
     """The loads as forces at named points of the platform, each leg's share at its spherical joint, and a couple."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from tvc.config import GeometryConfig, LimitsConfig
 from tvc.errors import ForwardKinematicsError, InputError, WorkspaceError
+from tvc.frozen import quick_init
 from tvc.mechanism.spatial import Mat3, Vec3, all_finite, rotation_zyx, solve3
 
 LEG_AZIMUTH_DEG = (-90.0, 30.0, 150.0)
@@ -29,6 +30,7 @@ DIRECTION_CONE_RAD = math.radians(60.0)
 NO_AZIMUTH = 1e-9  # a direction closer than this (sine) to -z has no azimuth to turn along
 
 
+@quick_init
 @dataclass(frozen=True)
 class Pose:
     """Platform pose with the leg lengths that produce it."""
@@ -47,6 +49,7 @@ class Pose:
         return (self.R[0][2], self.R[1][2], self.R[2][2])
 
 
+@quick_init
 @dataclass(frozen=True)
 class FKSolution:
     pose: Pose

@@ -17,19 +17,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import acos, atan2, cos, inf, sin, sqrt
 
 from tvc.config import LimitsConfig
-from tvc.mechanism.kinematics import Kinematics, _finite, limit_violations, parasitic_gamma, tilt_angle_rad
-from tvc.mechanism.spatial import rotation_zyx
+from tvc.frozen import quick_init
+from tvc.mechanism.kinematics import Kinematics, _finite, limit_violations
 
 _RHO_CAP_RAD = math.radians(60.0)
 _TOL_RAD = 1e-10
 _ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
 _RECENT = 4  # clamps remembered (``Workspace.clamp``)
 _BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
+_DEG = 180.0 / math.pi  # what math.degrees multiplies by
 _INNER = 0.99  # a sector's inner radius, as a fraction of the smaller of its ends' (see the module's docstring)
 
 
+@quick_init
 @dataclass(frozen=True)
 class Clamped:
     alpha_rad: float
@@ -73,24 +76,37 @@ class Workspace:
 
     def margin(self, alpha_rad: float, beta_rad: float) -> float:
         """``limit_margin`` of the tilt's pose at the workspace's height, bit for bit, without building the pose
-        or its joint angles (the clamps evaluate it several times a tick): the same arithmetic in one function."""
+        or its joint angles (the clamps evaluate it several times a tick)."""
+        _finite("alpha, beta and h", alpha_rad, beta_rad, self.h_mm)
+        return self._margin(alpha_rad, beta_rad)
+
+    def _margin(self, alpha_rad: float, beta_rad: float) -> float:
+        """``margin`` of a finite tilt (the clamp checks its request once; its evaluations are finite): the same
+        arithmetic as ``limit_margin`` in one function, ``rotation_zyx``, ``parasitic_gamma`` and ``tilt_angle_rad``
+        written out (their sines and cosines taken once), the clip to [-1, 1] and ``math.degrees`` as the
+        comparisons and the product they make."""
         h = self.h_mm
-        _finite("alpha, beta and h", alpha_rad, beta_rad, h)
-        R = rotation_zyx(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+        cx, sx, cy, sy = cos(alpha_rad), sin(alpha_rad), cos(beta_rad), sin(beta_rad)
+        gamma = atan2(sx * sy, cx + cy)  # parasitic_gamma
+        cz, sz = cos(gamma), sin(gamma)
+        r00, r01, r02 = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx  # rotation_zyx(α, β, γ)
+        r10, r11, r12 = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+        r20, r21, r22 = -sy, cy * sx, cy * cx
         r2 = self.kin.r2_mm
         px, py = r2 * r01, 0.5 * r2 * (r00 - r11)
         s_min, s_max, rev_min, rev_max, sph_max, tilt_max = self._limits
-        m = math.inf
+        m = inf
         for c0, c1, b0, b1, b2, u0, u1 in self._legs:
             s0 = px + r00 * c0 + r01 * c1 - b0
             s1 = py + r10 * c0 + r11 * c1 - b1
             s2 = h + r20 * c0 + r21 * c1 - b2
-            length = math.sqrt(s0**2 + s1**2 + s2**2)
-            rev = math.degrees(math.atan2(s2, -(s0 * u0 + s1 * u1)))
-            sph = math.degrees(math.acos(max(-1.0, min(1.0, (s0 * r02 + s1 * r12 + s2 * r22) / length))))
+            length = sqrt(s0**2 + s1**2 + s2**2)
+            rev = atan2(s2, -(s0 * u0 + s1 * u1)) * _DEG
+            cos_sph = (s0 * r02 + s1 * r12 + s2 * r22) / length
+            sph = acos(-1.0 if cos_sph <= -1.0 else 1.0 if not cos_sph < 1.0 else cos_sph) * _DEG
             m = min(m, length - s_min, s_max - length, rev - rev_min, rev_max - rev, sph_max - sph)
-        return min(m, tilt_max - math.degrees(tilt_angle_rad(alpha_rad, beta_rad)))
+        cos_tilt = cx * cy
+        return min(m, tilt_max - acos(-1.0 if cos_tilt <= -1.0 else 1.0 if not cos_tilt < 1.0 else cos_tilt) * _DEG)
 
     def feasible(self, alpha_rad: float, beta_rad: float) -> bool:
         return self.margin(alpha_rad, beta_rad) >= 0.0
@@ -123,7 +139,7 @@ class Workspace:
             else:
                 x = 0.5 * (lo + hi)
             x = min(max(x, lo + 0.5 * tol_rad), hi - 0.5 * tol_rad)
-            f = self.margin(x * c, x * s)
+            f = self._margin(x * c, x * s)
             if f >= 0.0:
                 lo, f_lo = x, f
                 if side == 1:
@@ -160,6 +176,7 @@ class Workspace:
         hit = self._recent.get(key)
         if hit is not None:
             return hit
+        _finite("alpha and beta", alpha_rad, beta_rad)
         out = self._clamp(alpha_rad, beta_rad)
         if len(self._recent) >= _RECENT:
             del self._recent[next(iter(self._recent))]
@@ -176,17 +193,17 @@ class Workspace:
         rmax = self.max_tilt(phi)
         c, s = alpha_rad / rho, beta_rad / rho
         if rho <= rmax:
-            target, f_t = rho, self.margin(alpha_rad, beta_rad)
+            target, f_t = rho, self._margin(alpha_rad, beta_rad)
             if f_t >= 0.0:
                 return Clamped(alpha_rad, beta_rad, False, 1.0)
         else:
             target = rmax
-            f_t = self.margin(target * c, target * s)
+            f_t = self._margin(target * c, target * s)
         if f_t < 0.0:
             lo = _BRACKET * target
-            f_lo = self.margin(lo * c, lo * s)
+            f_lo = self._margin(lo * c, lo * s)
             if f_lo < 0.0:
-                lo, f_lo = 0.0, self.margin(0.0, 0.0)
+                lo, f_lo = 0.0, self._margin(0.0, 0.0)
             target = self._root(c, s, lo, f_lo, target, f_t, _TOL_RAD)
         scale = target / rho
         return Clamped(target * c, target * s, True, scale)

@@ -26,6 +26,7 @@ import cantools.database.conversion
 
 from tvc.config import data_path
 from tvc.errors import ConfigError, TvcError
+from tvc.frozen import quick_init
 
 GROUP_NODE = 0
 PROTOCOL_VERSION = 1
@@ -154,6 +155,7 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
     return arbitration_id >> 5, arbitration_id & 0x1F
 
 
+@quick_init
 @dataclass(frozen=True)
 class Heartbeat:
     node: int
@@ -178,12 +180,14 @@ class Target:
     counter: int
 
 
+@quick_init
 @dataclass(frozen=True)
 class GroupTarget:
     lengths_mm: tuple[float, float, float]
     counter: int
 
 
+@quick_init
 @dataclass(frozen=True)
 class Feedback:
     node: int

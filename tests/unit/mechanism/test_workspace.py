@@ -78,13 +78,13 @@ def test_clamp_finds_the_boundary_in_a_few_evaluations(ws):
     """On the paper's 20° circle (outside the set in half the directions) a clamp needs a handful of margin
     evaluations (bisection needed about 35)."""
     calls = []
-    margin = ws.margin
-    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    margin = ws._margin
+    ws._margin = lambda a, b: calls.append(1) or margin(a, b)
     phis = [math.radians(k + 0.3) for k in range(360)]
     try:
         out = [ws.clamp(math.radians(20) * math.cos(p), math.radians(20) * math.sin(p)) for p in phis]
     finally:
-        del ws.margin
+        del ws._margin
     assert len(calls) / len(phis) < 5.0
     assert sum(c.clamped for c in out) > 150
     for p, c in zip(phis, out):
@@ -104,15 +104,15 @@ def test_a_repeated_clamp_is_answered_from_the_last_four_and_equals_a_fresh_one(
     points = [(math.radians(20) * math.cos(p), math.radians(20) * math.sin(p)) for p in (0.3, 1.0, 2.2, 4.0, 5.5)]
     first = [ws.clamp(a, b) for a, b in points]
     calls = []
-    margin = ws.margin
-    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    margin = ws._margin
+    ws._margin = lambda a, b: calls.append(1) or margin(a, b)
     try:
         again = [ws.clamp(a, b) for a, b in points[1:]]  # the last four: no margin evaluated
         assert calls == [] and again == first[1:]
         assert ws.clamp(*points[0]) == first[0] and calls  # the fifth was forgotten: computed again
         assert len(ws._recent) == 4
     finally:
-        del ws.margin
+        del ws._margin
 
 
 @pytest.mark.parametrize("limits", [{}, {"spherical_max_deg": 20.0}, {"revolute_min_deg": 82.5}, {"tilt_max_deg": 12.0}])
@@ -132,15 +132,15 @@ def test_a_tilt_inside_its_sectors_inner_radius_is_reachable_and_skips_the_limit
         phi = math.radians(k / 10)
         assert ws.max_tilt_exact(phi) * 0.97 <= ws.inner_tilt(phi) <= ws.max_tilt_exact(phi)
     calls = []
-    margin = ws.margin
-    ws.margin = lambda a, b: calls.append(1) or margin(a, b)
+    margin = ws._margin
+    ws._margin = lambda a, b: calls.append(1) or margin(a, b)
     try:
         c = ws.clamp(0.9 * ws.inner_tilt(1.0) * math.cos(1.0), 0.9 * ws.inner_tilt(1.0) * math.sin(1.0))
         assert not c.clamped and calls == []
         ws.clamp(1.001 * ws.inner_tilt(1.0) * math.cos(1.0), 1.001 * ws.inner_tilt(1.0) * math.sin(1.0))
         assert calls  # beyond it: the limits are evaluated
     finally:
-        del ws.margin
+        del ws._margin
 
 
 @settings(max_examples=400, deadline=None)
