@@ -1,6 +1,7 @@
 """Adapter: the actuators' CAN bus. Hands the frames received to the loop, sends a step's frames, never raises into it.
 
-Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN).
+Frames go through ``can_io.FrameIO`` (one system call per frame on SocketCAN; a ``can.Message`` is built for a sent
+frame only when the recorder takes the raw frames, ``raw_sink``).
 
 ``send`` failures (python-can raises ``CanOperationError`` at once on ENOBUFS, #2004) are counted and the
 frame is dropped: the next tick sends fresh targets anyway. A bus that fails to receive (interface down or
@@ -179,19 +180,23 @@ class ActuatorBus:
 
     def _send(self, frames: tuple[tuple[int, bytes], ...] | list[tuple[int, bytes]], now_ns: int) -> None:
         for arbitration_id, data in frames:
-            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
             if not self._ensure_open(now_ns):
                 self._failed(now_ns, "bus not open")
                 continue
             assert self.io is not None
+            raw_sink = self.raw_sink
             try:
-                self.io.send(msg)
+                if raw_sink is None:  # no message to build for the recorder: the frame's bytes go out as they are
+                    self.io.send_frame(arbitration_id, data)
+                else:
+                    msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+                    self.io.send(msg)
             except (can.CanError, OSError) as exc:
                 self._failed(now_ns, str(exc))
                 continue
             self._failing_since_ns = None
-            if self.raw_sink is not None:
-                self.raw_sink(msg, True)
+            if raw_sink is not None:
+                raw_sink(msg, True)
 
     def _failed(self, now: int, error: str) -> None:
         self.send_errors += 1
