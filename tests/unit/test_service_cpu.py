@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from tvc.io.counts import CpuStats
 from tvc.service.cpu import CpuMeter, TickRing, _name, thread_clock
@@ -78,3 +82,39 @@ def test_thread_names_from_their_target():
     assert _name("Thread-3 (pyo3-closure)") == "pyo3-closure"
     assert _name("mcap") == "mcap"
     assert _name("MainThread") == "MainThread"
+
+
+@pytest.mark.parallel
+def test_a_watched_process_counts_in_the_drivers_share_from_its_clock_and_keeps_its_cpu_once_ended():
+    """The load monitor's process (``control.load_monitor_process``) in the service's own figures: its CPU clock read
+    from the service, what the process itself reads of its clock, counted in the driver's share, kept after it ends."""
+    child = subprocess.Popen([sys.executable, "-c", SPIN_THEN_WAIT], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        meter = CpuMeter()
+        meter.start(time.monotonic_ns())
+        meter.watch_process("loads_process", child.pid)
+        assert child.stdout is not None
+        own_ns = int(child.stdout.readline())  # the child's process_time_ns after 0.2 s of CPU, then it waits
+        meter.tick()
+        view = meter.view(time.monotonic_ns())
+    finally:
+        child.communicate("", timeout=30)  # stdin closed: it ends
+    assert view is not None
+    threads = {t.name: t for t in view.threads}
+    # watched after the start: its whole CPU; the meter read the clock after the child's own read, and the child
+    # only wrote a line since (well under 20 ms)
+    assert own_ns / 1e9 - 0.001 <= threads["loads_process"].cpu_s <= own_ns / 1e9 + 0.02
+    assert abs(view.driver_share - sum(t.share for t in view.threads)) < 1e-3
+    assert threads["loads_process"].share > 0.0
+    after = meter.view(time.monotonic_ns())  # the process has ended: the read fails, its CPU stays
+    assert after is not None
+    assert {t.name: t for t in after.threads}["loads_process"].cpu_s == threads["loads_process"].cpu_s
+
+
+SPIN_THEN_WAIT = """
+import sys, time
+while time.process_time() < 0.2:
+    pass
+print(time.process_time_ns(), flush=True)
+sys.stdin.read()
+"""

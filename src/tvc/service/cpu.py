@@ -8,7 +8,8 @@ for the ticks that did one. With every tenth gathering of the counters (2 Hz) ``
 the last ``WINDOW_S`` or a little more, by thread name (the adapters' ``Worker.thread_name``: mavlink, zenoh, mcap,
 foxglove, script, firmware_sim). The threads Python does not know (Zenoh's runtime) are the process's CPU less the
 threads it knows, under ``other``. The simulator's thread (``tvc run --with-sim``) is reported apart and left out
-of the driver's total.
+of the driver's total. A process of the driver's (the load monitor's, with ``control.load_monitor_process``) is read
+by its process CPU clock (``watch_process``) and counted in the driver's total under its name (``loads_process``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,12 @@ def thread_clock(native_id: int) -> int:
     """The CPU clock of the thread with this kernel id (Linux: CPUCLOCK_PERTHREAD | CPUCLOCK_SCHED, as glibc's
     ``pthread_getcpuclockid`` makes it); unlike that call, safe for a thread that has ended (the read then fails)."""
     return (~native_id << 3) | 6
+
+
+def process_clock(pid: int) -> int:
+    """The CPU clock of the process with this id, all its threads (Linux: CPUCLOCK_SCHED, as glibc's
+    ``clock_getcpuclockid`` makes it); any process's can be read, and the read fails once it has ended."""
+    return (~pid << 3) | 2
 
 
 def _name(thread_name: str) -> str:
@@ -74,6 +81,7 @@ class CpuMeter:
         self._window: deque[tuple[int, dict[str, int]]] = deque()
         self._seen: dict[int, tuple[str, int]] = {}  # each thread's last reading, by native id
         self._ended: dict[str, int] = {}  # the CPU of the threads that ended, by name: kept, not moved to ``other``
+        self._processes: dict[str, tuple[int, int]] = {}  # (pid, its last reading) of each watched process, by name
 
     def start(self, now_ns: int) -> None:
         """In the loop's thread, before its first tick."""
@@ -82,6 +90,10 @@ class CpuMeter:
         self._start_ns = now_ns
         self._start_cpu = self._read()
         self._window.clear()
+
+    def watch_process(self, name: str, pid: int) -> None:
+        """Count another process of the driver's (the load monitor's) under ``name``, from its CPU clock."""
+        self._processes[name] = (pid, 0)
 
     def tick(self, half: str | None = None) -> None:
         """At the end of a tick's work, in the loop's thread; ``half``: "estimate" or "test" when it did one."""
@@ -117,6 +129,13 @@ class CpuMeter:
                 known += ns
         self._seen = seen
         out[OTHER] = max(0, time.process_time_ns() - known)  # read last: the threads ran on meanwhile
+        for name, (pid, last) in self._processes.items():
+            try:
+                last = time.clock_gettime_ns(process_clock(pid))
+            except OSError:  # it ended: its CPU until the last reading stays
+                pass
+            self._processes[name] = (pid, last)
+            out[name] = out.get(name, 0) + last
         return out
 
     def view(self, now_ns: int) -> CpuView | None:

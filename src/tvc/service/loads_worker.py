@@ -148,6 +148,11 @@ class LoadsWorker(Worker):
         os.set_blocking(samples_tx.fileno(), False)  # a full pipe (the process starting, or starved) drops, never waits
         self._samples, self._results = samples_tx, results_rx
 
+    @property
+    def pid(self) -> int | None:
+        """The monitor's process id once started (the service's CPU meter reads its CPU clock)."""
+        return None if self._process is None else self._process.pid
+
     def submit(self, now_ns: int, status: TickStatus, tare: bool = False) -> None:
         """From the loop: this step's sample (after the tare the step asked for, if any); the samples go in one pipe
         write every ``FLUSH_NS``."""

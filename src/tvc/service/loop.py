@@ -101,6 +101,7 @@ class RequestBox:
 
 _STOP = Requests(stop=True)
 STALLS_KEPT = 256
+LOADS_PROCESS = "loads_process"  # the load monitor's process in the service's CPU figures
 
 
 @dataclass
@@ -193,6 +194,8 @@ class Service:
         worker = self.loads_worker
         if worker is not None:
             worker.start()
+            if worker.pid is not None:
+                self.cpu.watch_process(LOADS_PROCESS, worker.pid)
         try:
             return self._run(duration_s)
         finally:
