@@ -117,7 +117,21 @@ class Kinematics:
         return Pose(alpha, beta, gamma, p, R, (legs[0], legs[1], legs[2]), (joints[0], joints[1], joints[2]))
 
     def legs(self, alpha_rad: float, beta_rad: float, h_mm: float | None = None) -> Vec3:
-        return self.inverse(alpha_rad, beta_rad, h_mm).legs_mm
+        """``inverse(...).legs_mm``, bit for bit, without building the pose (the controller's every tick)."""
+        h = self.h_mm if h_mm is None else h_mm
+        _finite("alpha, beta and h", alpha_rad, beta_rad, h)
+        (r00, r01, _), (r10, r11, _), (r20, r21, _) = rotation_zyx(alpha_rad, beta_rad, parasitic_gamma(alpha_rad, beta_rad))
+        r2 = self.r2_mm
+        px, py = r2 * r01, 0.5 * r2 * (r00 - r11)
+        (c0, c1, c2), (b0, b1, b2) = self.c_mm, self.b_mm
+        return (
+            math.sqrt((px + r00 * c0[0] + r01 * c0[1] - b0[0]) ** 2 + (py + r10 * c0[0] + r11 * c0[1] - b0[1]) ** 2
+                      + (h + r20 * c0[0] + r21 * c0[1] - b0[2]) ** 2),
+            math.sqrt((px + r00 * c1[0] + r01 * c1[1] - b1[0]) ** 2 + (py + r10 * c1[0] + r11 * c1[1] - b1[1]) ** 2
+                      + (h + r20 * c1[0] + r21 * c1[1] - b1[2]) ** 2),
+            math.sqrt((px + r00 * c2[0] + r01 * c2[1] - b2[0]) ** 2 + (py + r10 * c2[0] + r11 * c2[1] - b2[1]) ** 2
+                      + (h + r20 * c2[0] + r21 * c2[1] - b2[2]) ** 2),
+        )  # fmt: skip
 
     def leg_lengths_mm(self, alpha_rad: float, beta_rad: float, h_mm: float) -> Vec3:
         """The leg lengths of ``inverse`` alone, for finite arguments, without building the pose (the
@@ -157,7 +171,8 @@ class Kinematics:
             )
         if guess_rad is not None:
             theta, res, it = self._newton(legs, guess_rad, tol_mm, max_iter)
-            near = max(abs(a - b) for a, b in zip(theta, guess_rad)) <= _WARM_STEP_MAX_RAD
+            g0, g1, g2 = guess_rad
+            near = max(abs(theta[0] - g0), abs(theta[1] - g1), abs(theta[2] - g2)) <= _WARM_STEP_MAX_RAD
             if res <= tol_mm * 1e3 and near and self._on_home_branch(theta):
                 sol = self._solution(legs, theta, res, it)
                 if sol is not None:
@@ -195,7 +210,7 @@ class Kinematics:
 
     def _residual_mm(self, f: Vec3) -> float:
         # |C_i - C_j| - √3 r2 ≈ f / (2 √3 r2)
-        return max(abs(v) for v in f) / (2.0 * _SQRT3 * self.r2_mm)
+        return max(abs(f[0]), abs(f[1]), abs(f[2])) / (2.0 * _SQRT3 * self.r2_mm)
 
     def _newton(self, legs: Vec3, theta0: Vec3, tol_mm: float, max_iter: int) -> tuple[Vec3, float, int]:
         t0, t1, t2 = theta0
@@ -235,7 +250,7 @@ class Kinematics:
         return theta, res, total
 
     def _on_home_branch(self, theta: Vec3) -> bool:
-        return all(0.0 < t < math.pi for t in theta)
+        return 0.0 < theta[0] < math.pi and 0.0 < theta[1] < math.pi and 0.0 < theta[2] < math.pi
 
     def _solution(self, legs: Vec3, theta: Vec3, res: float, it: int) -> FKSolution | None:
         """The pose for solved leg angles; None when it is not the upright, unturned home mode."""
@@ -248,8 +263,8 @@ class Kinematics:
         p = ((c1[0] + c2[0] + c3[0]) / 3.0, (c1[1] + c2[1] + c3[1]) / 3.0, (c1[2] + c2[2] + c3[2]) / 3.0)
         k0 = 1.0 / (_SQRT3 * r2)
         k1 = 1.0 / (3.0 * r2)
-        x = tuple((c2[m] - c3[m]) * k0 for m in range(3))
-        y = tuple((c2[m] + c3[m] - 2.0 * c1[m]) * k1 for m in range(3))
+        x = ((c2[0] - c3[0]) * k0, (c2[1] - c3[1]) * k0, (c2[2] - c3[2]) * k0)
+        y = ((c2[0] + c3[0] - 2.0 * c1[0]) * k1, (c2[1] + c3[1] - 2.0 * c1[1]) * k1, (c2[2] + c3[2] - 2.0 * c1[2]) * k1)
         z = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
         R: Mat3 = ((x[0], y[0], z[0]), (x[1], y[1], z[1]), (x[2], y[2], z[2]))
         if R[2][2] <= 0.0 or R[0][0] <= 0.0 or R[1][1] <= 0.0:

@@ -182,3 +182,15 @@ def test_direction_pointing_backwards_is_rejected():
 @given(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.floats(250.0, 400.0))
 def test_leg_lengths_alone_equal_the_inverse_kinematics(kin, a, b, h):
     assert kin.leg_lengths_mm(a, b, h) == pytest.approx(kin.inverse(a, b, h).legs_mm, abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6), st.one_of(st.none(), st.floats(250.0, 400.0)))
+def test_legs_are_the_inverse_kinematics_lengths_bit_for_bit(kin, a, b, h):
+    """``legs`` (the controller's every tick) skips the pose: the same floats as ``inverse``, not close ones."""
+    assert kin.legs(a, b, h) == kin.inverse(a, b, h).legs_mm
+
+
+def test_legs_refuse_a_non_finite_tilt(kin):
+    with pytest.raises(InputError):
+        kin.legs(0.0, math.inf)
