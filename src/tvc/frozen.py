@@ -1,11 +1,11 @@
 """Frozen records that are cheap to build: ``@quick_init`` over ``@dataclass(frozen=True)``.
 
 A frozen dataclass's generated ``__init__`` sets each field with ``object.__setattr__(self, name, value)``, looking
-the method up again for every field: about 0.2-0.3 µs a field on the 2-core host of docs/benchmarks.md (a record of
-8 fields 2.1-2.5 µs, against 0.35 µs unfrozen), and a control tick builds about 40 records. ``quick_init`` gives the
-class an ``__init__`` that makes the same calls with that method bound once to the instance (as attrs does): the same
+the method up again for every field, and a control tick builds about 40 records. ``quick_init`` gives the class an
+``__init__`` that makes the same calls with that method bound once to the instance (as attrs does): the same
 parameters, defaults and keyword-only fields, the same instance afterwards (fields, equality, hash, repr, pickling
-untouched), in less than half the time. A class with ``__post_init__``, fields outside ``__init__``, default
+untouched), a quarter faster (a record of 8 floats: 1.28 → 0.95 µs, best of 7 × 50,000, on the host of
+docs/benchmarks.md, 2026-12-22). A class with ``__post_init__``, fields outside ``__init__``, default
 factories or ``InitVar``s is refused with a TypeError at import: those keep the dataclass's own ``__init__``.
 """
 
