@@ -187,7 +187,8 @@ def assert_neutral_and_watchdog_withheld(run: Running, kind: FaultKind, adapter:
     assert until(lambda: run.raised(kind, adapter), FOUND_S), run.events
     ev = run.raised(kind, adapter)
     assert ev is not None and ev.action == FaultAction.NEUTRAL and ev.detail.startswith(f"{adapter}: ")
-    assert run.logged(kind.value, adapter), f"no {kind.value} log line for {adapter}"
+    # the supervisor publishes the fault, then writes its log line
+    assert until(lambda: run.logged(kind.value, adapter), 2.0), f"no {kind.value} log line for {adapter}"
     assert until(lambda: run.tilt_deg() < NEUTRAL_DEG, 10.0), run.tilt_deg()  # the setpoints still ask for 8°
     assert run.state() == "active" and run.service.status().setpoint_fresh
     drain(run.sock)
@@ -247,7 +248,7 @@ def test_the_can_side_dead_goes_neutral_and_withholds_the_watchdog_then_the_mavl
         try:
             assert until(lambda: run.raised(FaultKind.ADAPTER_WEDGED, "mavlink"), FOUND_S), run.events
             assert run.raised(FaultKind.ADAPTER_WEDGED, "mavlink").action == FaultAction.NEUTRAL
-            assert run.logged("adapter_wedged", "mavlink")
+            assert until(lambda: run.logged("adapter_wedged", "mavlink"), 2.0)  # logged after it is published
         finally:
             gate.set()
 
@@ -268,7 +269,7 @@ def fail_and_restart(run: Running, name: str, kind: FaultKind, gates: list[threa
     found_s = time.monotonic() - t0
     ev = run.raised(kind, name)
     assert ev.action == FaultAction.REPORT and ev.detail.startswith(f"{name}: ")
-    assert run.logged(kind.value, name)
+    assert until(lambda: run.logged(kind.value, name), 2.0)  # logged after it is published
     assert until(lambda: slot.current is not old and run.cleared(kind, name), RESTART_S), (name, kind)
     new = slot.current
     first = new.health().progress_ns

@@ -23,9 +23,9 @@ from __future__ import annotations
 import sys
 import threading
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from types import FrameType
 from typing import Any, Generic, Protocol, TypeVar
 
 from tvc.config import AdaptersConfig
@@ -188,14 +188,18 @@ class Supervisor:
 
 def thread_stacks(depth: int = 6) -> dict[str, list[str]]:
     """Where each thread of the process is now, innermost frame last (``file:line function``), by thread name:
-    logged with a wedged adapter, so that the log says what it waits on."""
+    logged with a wedged adapter, so that the log says what it waits on. From the frames alone (no source lines
+    read: the supervisor's poll must stay quick on a starved host)."""
     names = {t.ident: t.name for t in threading.enumerate()}
-    return {
-        names.get(ident, str(ident)): [
-            f"{f.filename.rsplit('/', 1)[-1]}:{f.lineno} {f.name}" for f in traceback.extract_stack(frame)[-depth:]
-        ]
-        for ident, frame in sys._current_frames().items()
-    }
+    stacks: dict[str, list[str]] = {}
+    for ident, frame in sys._current_frames().items():
+        frames: list[str] = []
+        f: FrameType | None = frame
+        while f is not None and len(frames) < depth:
+            frames.append(f"{f.f_code.co_filename.rsplit('/', 1)[-1]}:{f.f_lineno} {f.f_code.co_name}")
+            f = f.f_back
+        stacks[names.get(ident, str(ident))] = frames[::-1]
+    return stacks
 
 
 class Supervised(Protocol):
