@@ -146,16 +146,16 @@ def _extra(t: Trial):
     return ExtraLoads(coulomb_n=three) if t.kind == "coulomb" else ExtraLoads(viscous_nsm=three)
 
 
-DETECTOR = "default"  # or "issue25": tvc.control.fouling.ISSUE25 (``--detector``)
+DETECTOR = "default"  # or "issue25", "change": tvc.control.fouling.ISSUE25, CHANGE (``--detector``)
 
 
 def _rig(sign: float, record: list | None):
     from tests.support.response import duct_rig, mismatch
-    from tvc.control.fouling import ISSUE25, FoulingDetector
+    from tvc.control.fouling import CHANGE, ISSUE25, FoulingDetector
 
     rig = duct_rig(monitor=True, sim=mismatch(sign)).active()
-    if DETECTOR == "issue25":
-        rig.monitor.detector = FoulingDetector(ISSUE25)
+    if DETECTOR != "default":
+        rig.monitor.detector = FoulingDetector({"issue25": ISSUE25, "change": CHANGE}[DETECTOR])
     if record is not None:  # the estimates the detector is given, with the time it is given them (for replays)
         det = rig.monitor.detector
         update = det.update
@@ -305,7 +305,7 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="every trial's result too")
     ap.add_argument("--progress", action="store_true", help="each trial's result on stderr as it is done")
-    ap.add_argument("--detector", choices=("default", "issue25"), default="default")
+    ap.add_argument("--detector", choices=("default", "issue25", "change"), default="default")
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv("tests.bench.loads_sweep")

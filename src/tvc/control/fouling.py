@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.special import chdtri
@@ -80,6 +80,14 @@ class DetectorSettings:
     map_known: float = 10.0  # learned from this many estimates (the nodes' interpolated weight), a pose is known
     reversal_for_coulomb: bool = False  # a leg's Coulomb term is fitted only if it reversed in the window
     moving_by_spread: bool = False  # "moving" is the speed's standard deviation over the window, not its RMS
+    # the change detector (``CHANGE``): every explanation is a change of the reference at some estimate of the window
+    change_detector: bool = False
+    before_s: float = 0.2  # a change of the lateral load is tested with at least this much of the window before it
+    after_s: float = 0.08  # and every change with at least this much after it
+    margin: float = 12.0  # a leg's change must fit within this (chi-square) of a free step of all three channels, and
+    # better by this than a thrust step with a lateral step of ``step_sigma_n`` (more where the map knows little)
+    step_sigma_n: float = 3.0
+    throttle_share: float = 0.2  # a thrust jump is the throttle's (a nuisance) if the lateral load moved less than this share
 
 
 # issue 25's detector, measured by ``python3 -m tests.bench.loads_sweep --detector issue25``: the inertia as a nuisance,
@@ -95,6 +103,10 @@ ISSUE25 = DetectorSettings(
     moving_by_spread=True,
     moving_mm_s=8.0,
 )
+
+# the change detector: ``ISSUE25``'s σ, level and map, each explanation a change at some estimate of the window (a
+# generalized likelihood ratio), a leg's against a free step and a throttle step (docs/model-in-the-loop.md)
+CHANGE = replace(ISSUE25, change_detector=True)
 
 
 @dataclass(frozen=True)
@@ -208,6 +220,8 @@ class FoulingDetector:
             self.map.learn(tilt, lateral)
 
     def _test(self, window: list[LoadEstimate]) -> Scores:
+        if self.s.change_detector:
+            return self._test_change(window)
         s = self.s
         K = len(window)
         rows = np.array(self._rows)  # (K, 21), packed once per estimate (``_row``)
@@ -307,6 +321,118 @@ class FoulingDetector:
             (moving[0], moving[1], moving[2]),
         )
 
+    def _test_change(self, window: list[LoadEstimate]) -> Scores:
+        s = self.s
+        K = len(window)
+        rows = np.array(self._rows)  # (K, 24), packed once per estimate (``_row``)
+        # y_k = (thrust, lateral beyond the learned residual); σ: the estimate's, the limiter's acceleration steps, and
+        # where the map knows little the model's error there (up to 18 N lateral with the mismatch of 16.2)
+        y = rows[:, 0:3].copy()
+        learned, known = self.map.lookup(rows[:, 19:21])
+        y[:, 1:] -= learned
+        sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
+        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
+        sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
+        w = 1.0 / sig**2
+        v = rows[:, 7:10]  # (K, leg)
+        G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j)) per N on that leg
+        eye = np.broadcast_to(np.eye(3), (K, 3, 3))  # (K, channel, column)
+        # the reference: the three channels' levels, a wrong mass and inertia (A⁻¹·M·q̈ times a scale) and the
+        # throttle's steps; every explanation is a change of it at some estimate k0 of the window
+        columns = [eye]
+        inertia = rows[:, 21:24]
+        if float(np.abs(inertia).max()) > 0.5:
+            columns.append(inertia[:, :, None])
+        for k in _throttle_steps(y, inertia, w, s)[: s.thrust_jumps_max]:
+            columns.append(np.stack([(np.arange(K) >= k).astype(float), np.zeros(K), np.zeros(K)], 1)[:, :, None])
+        X = np.concatenate(columns, axis=2)
+        p = X.shape[2]
+        P = np.linalg.inv(np.einsum("kcp,kc,kcq->pq", X, w, X) + 1e-9 * np.eye(p))
+        theta = P @ np.einsum("kcp,kc,kc->p", X, w, y)
+        r = y - np.einsum("kcp,p->kc", X, theta)
+        rss0 = float((w * r * r).sum())
+        t_s = np.array([(e.stamp_ns - window[0].stamp_ns) / NS_PER_S for e in window])
+        first = int(np.searchsorted(t_s, s.before_s))  # the lateral load's change: with a reference before it
+        last = int(np.searchsorted(t_s, t_s[-1] - s.after_s, side="right")) - 1
+
+        def change(Z: np.ndarray, lo: int) -> _Change | None:
+            return _change(Z, w, X, P, r, rss0, 3 * K - p, lo, last)
+
+        # the duct: the lateral load steps at k0 (a rope catching), or with the thrust (``free``: a step of all three
+        # channels, the most any change explains); or its level lies beyond the learned residual (a load that came earlier)
+        rope, free = change(eye[:, :, 1:], first), change(eye, first)
+        scale0 = max(1.0, rss0 / max(1, 3 * K - p))
+        z_duct = _beyond(theta[1:3], P[1:3, 1:3] * scale0, s.tolerance_n)
+        lateral = theta[1:3]
+        free_explains = rope_explains = 0.0
+        if free is not None and rope is not None:
+            j = int(np.argmax(free.delta))
+            free_explains = float(free.delta[j] / free.scale[j])
+            rope_explains = float((rope.delta / rope.scale).max())
+            step = _beyond(free.phi[j, 1:3], np.linalg.inv(free.S[j])[1:3, 1:3] * free.scale[j], s.tolerance_n)
+            if step > z_duct:
+                z_duct, lateral = step, free.phi[j, 1:3]
+        # leg i: from k0 on, a force on it that follows its speed, c·tanh(L̇/v₀) (Coulomb) or b·L̇ (viscous), through its
+        # column: it moves the thrust too, which a rope does not, and it must explain the window about as well as the
+        # free step (a rope plus a throttle step) does
+        sign = np.tanh(v / s.sign_speed_mm_s)
+        # the lateral model error a change at k0 may show: the map's ignorance over the window, and a floor
+        ignorance = np.clip(1.0 - known / s.map_known, 0.0, 1.0)
+        step_sigma = np.hypot(s.step_sigma_n, s.map_unknown_sigma_n * np.maximum.accumulate(ignorance[::-1])[::-1])
+        speed2 = (v * v)[::-1].cumsum(0)[::-1] / (K - np.arange(K))[:, None]  # mean square speed from k0 on
+        z_legs, coulomb, viscous, force_rms = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        candidates: list[tuple[float, int]] = []
+        shapes = np.concatenate([sign, v / s.speed_ref_mm_s], axis=1)  # (K, 6): Coulomb legs 0-2, viscous legs 0-2
+        Z = G[:, [0, 1, 2, 0, 1, 2], :].transpose(0, 2, 1) * shapes[:, None, :]  # (K, channel, 6)
+        legs = _single_changes(Z, w, X, P, r, rss0, 3 * K - p, last)
+        if legs is not None:
+            k0s, A, S, phi, delta, scale = legs
+            ok = (speed2[k0s][:, [0, 1, 2, 0, 1, 2]] >= s.moving_mm_s**2) & (S > 1e-3 * A)
+            for h in range(6):
+                i = h % 3
+                if not ok[:, h].any():
+                    continue
+                j = int(np.argmax(np.where(ok[:, h], delta[:, h], -np.inf)))
+                f = float(phi[j, h])
+                if h < 3:
+                    coulomb[i] = f
+                else:
+                    viscous[i] = f / (s.speed_ref_mm_s * 1e-3)
+                if f <= s.friction_tolerance_n:  # within the tolerance, or it gives the leg energy: not friction
+                    continue
+                explains = float(delta[j, h] / scale[j, h])
+                if free_explains - explains > s.margin or explains <= rope_explains:
+                    continue  # a rope, with or without a throttle step, explains the window better
+                z = (f - s.friction_tolerance_n) ** 2 * float(S[j, h]) / float(scale[j, h])
+                if z > s.learn_gate * self.threshold:
+                    # a throttle step moves the thrust alone, and where the map knows little (or the pose jumps) the
+                    # lateral load moves with the model's error there: the leg must explain the window better than a
+                    # thrust step with a lateral step of that size (``_versus_throttle``)
+                    after = (np.arange(K) >= k0s[j]).astype(float)
+                    lead = _versus_throttle(X, w, y, Z[:, :, h] * after[:, None], after, step_sigma[k0s[j]])
+                    if lead / float(scale[j, h]) < s.margin:
+                        continue
+                if z > z_legs[i]:
+                    z_legs[i] = z
+                    force_rms[i] = float(np.sqrt(((f * shapes[k0s[j] :, h]) ** 2).mean()))
+                candidates.append((explains if z > self.threshold else -math.inf, i))
+        passing = [c for c in candidates if math.isfinite(c[0])]
+        best: int | None = max(passing)[1] if passing else (DUCT if z_duct > self.threshold else None)
+        rms = np.sqrt((v * v).mean(axis=0))
+        return Scores(
+            z_duct,
+            (z_legs[0], z_legs[1], z_legs[2]),
+            self.threshold,
+            (float(lateral[0]), float(lateral[1])),
+            (coulomb[0], coulomb[1], coulomb[2]),
+            (viscous[0], viscous[1], viscous[2]),
+            best,
+            tuple(bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)),  # type: ignore[arg-type]
+            (force_rms[0], force_rms[1], force_rms[2]),
+            (float(rms[0]), float(rms[1]), float(rms[2])),
+            tuple(bool(x >= s.moving_mm_s) for x in rms),  # type: ignore[arg-type]
+        )
+
     def _decide(self, now_ns: int, sc: Scores) -> None:
         s = self.s
         if sc.best is not None and sc.best == self._last_best:
@@ -337,6 +463,98 @@ class FoulingDetector:
 
     def faults(self) -> tuple[Fault, ...]:
         return tuple(self.findings[h] for h in sorted(self.findings))
+
+
+@dataclass(frozen=True)
+class _Change:
+    """The fits of one explanation, a change of the reference from each estimate k0 on: per k0 (``k0s``), its
+    parameters φ, their information S (the inverse covariance before ``scale``), the weighted residual it removes
+    (``delta``) and the window's own residual scale with it."""
+
+    k0s: np.ndarray
+    A: np.ndarray  # Z'WZ from k0 on, before the reference is taken out
+    S: np.ndarray
+    phi: np.ndarray
+    delta: np.ndarray
+    scale: np.ndarray
+
+
+def _change(
+    Z: np.ndarray, w: np.ndarray, X: np.ndarray, P: np.ndarray, r: np.ndarray, rss0: float, dof: int, lo: int, hi: int
+) -> _Change | None:
+    """Add the columns Z (K, 3, q) from k0 on to the reference X (fit P = (X'WX)⁻¹, residual r), for every k0 in
+    [lo, hi] at once (sums from k0 to the end, a partitioned least squares): the generalized likelihood ratio of a
+    change at k0."""
+    if hi < lo:
+        return None
+    q = Z.shape[2]
+    A = np.einsum("kcp,kc,kcq->kpq", Z, w, Z)[::-1].cumsum(0)[::-1][lo : hi + 1]
+    B = np.einsum("kcp,kc,kcq->kpq", Z, w, X)[::-1].cumsum(0)[::-1][lo : hi + 1]
+    b = np.einsum("kcp,kc,kc->kp", Z, w, r)[::-1].cumsum(0)[::-1][lo : hi + 1]
+    S = A - B @ P @ B.transpose(0, 2, 1) + 1e-9 * np.eye(q)
+    phi = np.linalg.solve(S, b[:, :, None])[:, :, 0]
+    delta = (b * phi).sum(axis=1)
+    scale = np.maximum(1.0, (rss0 - delta) / max(1, dof - q))
+    return _Change(np.arange(lo, hi + 1), A, S, phi, delta, scale)
+
+
+def _single_changes(
+    Z: np.ndarray, w: np.ndarray, X: np.ndarray, P: np.ndarray, r: np.ndarray, rss0: float, dof: int, hi: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``_change`` for m explanations of one column each (Z: (K, 3, m)), each alone, every k0 in [0, hi]: (k0s, A, S,
+    φ, delta, scale), each (k0, m) but k0s."""
+    if hi < 0:
+        return None
+    A = np.einsum("kcm,kc->km", Z * Z, w)[::-1].cumsum(0)[::-1][: hi + 1]
+    B = np.einsum("kcm,kc,kcp->kmp", Z, w, X)[::-1].cumsum(0)[::-1][: hi + 1]
+    b = np.einsum("kcm,kc->km", Z, w * r)[::-1].cumsum(0)[::-1][: hi + 1]
+    S = A - np.einsum("kmp,pq,kmq->km", B, P, B) + 1e-9
+    phi = b / S
+    delta = b * phi
+    scale = np.maximum(1.0, (rss0 - delta) / max(1, dof - 1))
+    return np.arange(hi + 1), A, S, phi, delta, scale
+
+
+def _versus_throttle(X: np.ndarray, w: np.ndarray, y: np.ndarray, z: np.ndarray, after: np.ndarray, sigma_n: float) -> float:
+    """How much better (weighted residual) a leg's force z (K, 3) from the change on explains the window than a thrust
+    step does, each beside a lateral step at the change with a prior σ of ``sigma_n`` (the model's error that a change
+    of pose can show)."""
+    K = len(y)
+    zeros = np.zeros(K)
+    lateral = [np.stack([zeros, after, zeros], 1), np.stack([zeros, zeros, after], 1)]
+    rss = []
+    for first in (np.stack([after, zeros, zeros], 1), z):
+        M = np.concatenate([X, np.stack([first, *lateral], axis=2)], axis=2)
+        n = M.shape[2]
+        prior = np.zeros(n)
+        prior[-2:] = 1.0 / sigma_n**2
+        th = np.linalg.solve(
+            np.einsum("kcp,kc,kcq->pq", M, w, M) + np.diag(prior) + 1e-9 * np.eye(n), np.einsum("kcp,kc,kc->p", M, w, y)
+        )
+        res = y - np.einsum("kcp,p->kc", M, th)
+        rss.append(float((w * res * res).sum() + (prior * th * th).sum()))
+    return rss[0] - rss[1]
+
+
+def _throttle_steps(y: np.ndarray, inertia: np.ndarray, w: np.ndarray, s: DetectorSettings) -> list[int]:
+    """The estimates where the thrust jumps (``thrust_jump_n``) while the lateral load moves less than
+    ``throttle_share`` of it: the autopilot's throttle, not a load (a force on one leg moves the lateral estimate by
+    about half as much as the thrust's). The lateral load is judged less what a wrong inertia makes of it (fitted)."""
+    jumps = (np.nonzero(np.abs(np.diff(y[:, 0])) > s.thrust_jump_n)[0] + 1).tolist()
+    if not jumps:
+        return []
+    lat, m = y[:, 1:] - (w[:, 1:] * y[:, 1:]).sum(0) / w[:, 1:].sum(0), inertia[:, 1:]
+    eps = float((w[:, 1:] * lat * m).sum() / max((w[:, 1:] * m * m).sum(), 1e-9))
+    y = np.concatenate([y[:, :1], y[:, 1:] - eps * m], axis=1)
+    steps: list[int] = []
+    while jumps:
+        a = b = jumps.pop(0)
+        while jumps and jumps[0] <= b + 1:
+            b = jumps.pop(0)
+        d = y[b : b + 3].mean(axis=0) - y[max(0, a - 3) : a].mean(axis=0)
+        if math.hypot(d[1], d[2]) <= s.throttle_share * abs(d[0]):
+            steps.extend(range(a, b + 1))
+    return steps
 
 
 def _row(e: LoadEstimate) -> tuple[float, ...]:
