@@ -238,6 +238,10 @@ class FoulingDetector:
         self._to_learn.clear()
         self._agree = 0
 
+    def unjudged(self) -> Scores:
+        """The scores of an estimate not tested (nothing passes)."""
+        return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
+
     def update(self, est: LoadEstimate) -> Scores:
         s = self.s
         self.window.append(est)
@@ -247,7 +251,7 @@ class FoulingDetector:
             self._rows.popleft()
         window = list(self.window)
         if est.stamp_ns - window[0].stamp_ns < s.min_window_s * NS_PER_S:
-            return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
+            return self.unjudged()
         scores = self._test(window)
         self._decide(est.stamp_ns, scores)
         self._learn(est, scores)
@@ -649,6 +653,11 @@ def monitor_settings(cfg: Config) -> DetectorSettings:
     return DetectorSettings(tolerance_n=cfg.control.fouling_tolerance_n)
 
 
+# an estimate whose window held a late interval between two samples (``load_estimator.LATE_PERIODS``: a late tick,
+# samples dropped on the way to the monitor's process), or whose window began less than this after one, is not judged:
+# it is left out of the detector (its window, its map) and counted. The tick after a late one moves the platform by
+# what the held command left undone, a jerk that the 0.1 s quadratic fit does not follow
+LATE_SETTLE_NS = 100_000_000
 TARE_ESTIMATES = 25  # 0.5 s at 50 Hz
 TARE_MAX_RATE_MM_S = 5.0
 
@@ -677,6 +686,8 @@ class LoadMonitor:
         self._estimate: LoadEstimate | None = None  # made, not tested yet
         self._tare: list[LoadEstimate] | None = None  # a tare in progress: its estimates so far
         self.tare_result: TareResult | None = None  # the last tare's outcome, until ``take_tare_result``
+        self.left_out = 0  # estimates not judged: their window held a late interval (``LATE_SETTLE_NS``)
+        self.late_settle_ns = LATE_SETTLE_NS
 
     def tare(self) -> None:
         """Zero the force readings over the next ``TARE_ESTIMATES`` estimates (at rest in the water, the propeller
@@ -738,7 +749,12 @@ class LoadMonitor:
             return None
         if self._tare is not None and self._tare_with(est):
             return None
-        sc = self.detector.update(est)
+        judged = est.since_late_ns >= self.estimator.window_ns + self.late_settle_ns
+        if judged:
+            sc = self.detector.update(est)
+        else:
+            self.left_out += 1
+            sc = self.detector.unjudged()
         return LoadsRecord(
             est.stamp_ns,
             est.thrust_n,
@@ -754,6 +770,8 @@ class LoadMonitor:
             sc.friction_n,
             sc.viscous_nsm,
             self.findings,
+            judged,
+            self.left_out,
         )
 
     @property

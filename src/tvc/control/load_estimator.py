@@ -56,6 +56,12 @@ class LoadEstimate:
     # A⁻¹·M·q̈: how (T, f_i, f_j) move for a mass and inertia 100 % heavier than the model's (the estimate is off by
     # −ε times this for a plant ε heavier): the detector's nuisance for a wrong inertia in motion (issue 25)
     inertia_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # how long before the window's last sample the last late interval between two samples ended (a late tick, samples
+    # dropped on the way to the monitor's process; ``LATE_PERIODS``): less than the window, the window holds it
+    since_late_ns: int = 2**62
+
+
+LATE_PERIODS = 1.5  # an interval between two samples longer than this many of the loop's periods is late
 
 
 class LoadEstimator:
@@ -68,6 +74,8 @@ class LoadEstimator:
         self.next_ns: int | None = None
         self._known = Loads(thrust=False)
         self.force_zero_n = np.zeros(3)  # subtracted from every measured force: the tare (``zero_from``)
+        self.late_ns = int(LATE_PERIODS * NS_PER_S / cfg.control.rate_hz)
+        self._late_end_ns = -(2**62)  # the last sample that came a late interval after the one before
 
     def add(
         self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]
@@ -79,6 +87,8 @@ class LoadEstimator:
         """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 1 ms)."""
         if not all(math.isfinite(x) for x in (alpha_rad, beta_rad, h_mm, *forces_n)):
             return False
+        if self.samples and stamp_ns - self.samples[-1][0] > self.late_ns:
+            self._late_end_ns = stamp_ns
         self.samples.append((stamp_ns, alpha_rad, beta_rad, h_mm * 1e-3, *forces_n))
         while self.samples and self.samples[0][0] < stamp_ns - self.window_ns:
             self.samples.popleft()
@@ -137,6 +147,7 @@ class LoadEstimator:
             (float(q[0]), float(q[1])),
             float(math.hypot(qdd[0], qdd[1])),
             (float(ix[0]), float(ix[1]), float(ix[2])),
+            int(data[-1, 0]) - self._late_end_ns,
         )
 
     def zero_from(self, estimates: list[LoadEstimate], thrust_n: float = 0.0) -> tuple[float, float, float]:

@@ -219,6 +219,10 @@ class LoadsRecord:
     friction_n: Annotated[tuple[float, float, float], "each leg's Coulomb friction beyond the model, as fitted over the window"]
     viscous_nsm: Annotated[tuple[float, float, float], "each leg's viscous friction beyond the model, as fitted over the window"]
     findings: Annotated[tuple[Fault, ...], "the load faults active (duct_fouling, leg_friction)"] = ()
+    judged: Annotated[
+        bool, "false: the estimate's window held a gap between samples (late ticks) beyond what it tolerates; not tested"
+    ] = True
+    left_out: Annotated[int, "estimates left out of the judgment so far for such a gap (since the monitor started)"] = 0
 
 
 # ---------------------------------------------------------------------- events
