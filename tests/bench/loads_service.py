@@ -11,7 +11,8 @@ for the right kind (the duct for a rope, the right leg for a friction); a findin
 a first finding of another kind or leg a misattribution, none within 3 s a miss. The clean runs fly the trials'
 trajectories (a new one every 10 s) with the demo's thrust steps and no load, at each corner, and report their
 findings and largest statistic (from the run's MCAP ``/tvc/loads``) against the alarm level. Every run reports
-its late ticks. The runs are one after another (one service at a time).
+its late ticks and the estimates left out of the judgment for them (``LoadsRecord.left_out``). The runs are one
+after another (one service at a time).
 
 Not in the default test run (a benchmark). ``--quick``: 6 trials and 60 s of clean flight at each corner (about
 4 minutes here); the default: 24 trials and 180 s at each corner.
@@ -168,11 +169,17 @@ def trial(seed: int) -> dict:
         "onset_applied": bool(applied),
         "max_statistic_before": round(max((max(r["duct_score"], *r["leg_scores"]) for r in before), default=0.0), 2),
         "loads_records": len(got["loads"]),
+        "left_out": _left_out(got["loads"]),
         "ticks": run.get("ticks"),
         "late_ticks": run.get("late_ticks"),
         "late_fraction": round((run.get("late_ticks") or 0) / max(run.get("ticks") or 0, 1), 3),
         "exit": run.get("exit"),
     }
+
+
+def _left_out(loads: list[dict]) -> int:
+    """Estimates left out of the judgment for late ticks in their window (``LoadsRecord.left_out``, the last record's)."""
+    return int(loads[-1].get("left_out", 0)) if loads else 0
 
 
 def _thrust_steps(seconds: float) -> str:
@@ -203,6 +210,7 @@ def clean(sign: float, seconds: float, seed: int = 0) -> dict:
         "false_first": [(round(e["t_mono_s"] - t0, 2), e["kind"], e.get("detail")) for e in details[:5]],
         "estimates": len(loads),
         "estimates_hz": round(len(loads) / (seconds + START_S), 1),
+        "left_out": _left_out(loads),
         "largest_statistic": round(largest, 2),
         "alarm_level": round(level, 2),
         "largest_over_level": round(largest / level, 3) if loads else None,
@@ -243,6 +251,7 @@ def main() -> int:
         "onsets_applied": sum(r["onset_applied"] for r in results),
         "clean": cleans,
         "late_ticks": {"ticks": ticks, "late": late, "fraction": round(late / max(ticks, 1), 4)},
+        "left_out": sum(r["left_out"] for r in results) + sum(c["left_out"] for c in cleans),
         "wall_s": round(time.time() - start, 1),
         "load_average": [round(x, 2) for x in os.getloadavg()],  # at the end: how busy the host was
     }

@@ -61,7 +61,7 @@ class LoadEstimate:
     since_late_ns: int = 2**62
 
 
-LATE_PERIODS = 1.5  # an interval between two samples longer than this many of the loop's periods is late
+LATE_PERIODS = 1.8  # an interval between two samples longer than this many of the loop's periods is late (2: a tick missed)
 
 
 class LoadEstimator:
