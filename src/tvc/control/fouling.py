@@ -54,6 +54,7 @@ _NOTHING = ((False, False, False), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (False, Fal
 class DetectorSettings:
     window_s: float = 0.8  # the estimates fitted together
     min_window_s: float = 0.3  # no test on less
+    holes_max: float = 0.25  # no test while more than this share of the window's estimates were left out (late ticks)
     tolerance_n: float = 10.0  # the lateral load beyond the learned residual that is not yet a finding
     friction_tolerance_n: float = 3.0  # a leg's force that follows its speed (c, and b at ``speed_ref_mm_s``)
     false_alarm: float = 1e-5  # probability per test (50 Hz) that noise alone passes the alarm level (3 in a row: a finding)
@@ -122,6 +123,7 @@ class Scores:
     friction_force_n: tuple[float, float, float]  # RMS over the window of each leg's fitted friction force
     speed_mm_s: tuple[float, float, float]  # each leg's RMS speed over the window
     moving: tuple[bool, bool, bool]  # fast enough for its friction test
+    judged: bool = True  # False: not tested, the window held late ticks (``FoulingDetector.leave_out``)
 
 
 @dataclass(frozen=True)
@@ -227,6 +229,7 @@ class FoulingDetector:
         self.threshold = float(chdtri(2, settings.false_alarm))  # chi2.isf without scipy.stats's 0.9 s import
         self.findings: dict[int, Fault] = {}
         self._to_learn: deque[tuple[int, tuple[float, float], tuple[float, float]]] = deque()  # tested, not learned yet
+        self._holes: deque[int] = deque()  # the stamps of the estimates left out (``leave_out``) within the window
         self._agree = 0
         self._last_best: int | None = None
         self._quiet_since: dict[int, int] = {}
@@ -236,11 +239,20 @@ class FoulingDetector:
         self.window.clear()
         self._rows.clear()
         self._to_learn.clear()
+        self._holes.clear()
         self._agree = 0
 
-    def unjudged(self) -> Scores:
-        """The scores of an estimate not tested (nothing passes)."""
-        return Scores(0.0, (0.0, 0.0, 0.0), self.threshold, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None, *_NOTHING)
+    def unjudged(self, judged: bool = False) -> Scores:
+        """The scores of an estimate not tested (nothing passes); ``judged`` True: a window too short yet."""
+        zero = (0.0, 0.0, 0.0)
+        return Scores(0.0, zero, self.threshold, (0.0, 0.0), zero, zero, None, *_NOTHING, judged=judged)
+
+    def leave_out(self, est: LoadEstimate) -> None:
+        """An estimate not to be judged (its own window held late ticks): a hole in the window, counted against it. The
+        map may still learn it (with its acceleration gate): a pose first judged where it learned nothing would carry
+        the model's whole error there."""
+        self._holes.append(est.stamp_ns)
+        self._learn(est, self.unjudged())
 
     def update(self, est: LoadEstimate) -> Scores:
         s = self.s
@@ -249,9 +261,13 @@ class FoulingDetector:
         while self.window[0].stamp_ns < est.stamp_ns - s.window_s * NS_PER_S:
             self.window.popleft()
             self._rows.popleft()
+        while self._holes and self._holes[0] < self.window[0].stamp_ns:
+            self._holes.popleft()
         window = list(self.window)
         if est.stamp_ns - window[0].stamp_ns < s.min_window_s * NS_PER_S:
-            return self.unjudged()
+            return self.unjudged(judged=True)
+        if len(self._holes) > s.holes_max * (len(window) + len(self._holes)):
+            return self.unjudged()  # too few estimates of the window left to judge it by
         scores = self._test(window)
         self._decide(est.stamp_ns, scores)
         self._learn(est, scores)
@@ -654,10 +670,10 @@ def monitor_settings(cfg: Config) -> DetectorSettings:
 
 
 # an estimate whose window held a late interval between two samples (``load_estimator.LATE_PERIODS``: a late tick,
-# samples dropped on the way to the monitor's process), or whose window began less than this after one, is not judged:
-# it is left out of the detector (its window, its map) and counted. The tick after a late one moves the platform by
-# what the held command left undone, a jerk that the 0.1 s quadratic fit does not follow
-LATE_SETTLE_NS = 100_000_000
+# samples dropped on the way to the monitor's process), or began less than this after one, is not tested: a hole in
+# the detector's window (``DetectorSettings.holes_max``), counted. The tick after a late one moves the platform by what
+# the held command left undone, a jerk that the 0.1 s quadratic fit does not follow
+LATE_SETTLE_NS = 0
 TARE_ESTIMATES = 25  # 0.5 s at 50 Hz
 TARE_MAX_RATE_MM_S = 5.0
 
@@ -686,7 +702,7 @@ class LoadMonitor:
         self._estimate: LoadEstimate | None = None  # made, not tested yet
         self._tare: list[LoadEstimate] | None = None  # a tare in progress: its estimates so far
         self.tare_result: TareResult | None = None  # the last tare's outcome, until ``take_tare_result``
-        self.left_out = 0  # estimates not judged: their window held a late interval (``LATE_SETTLE_NS``)
+        self.left_out = 0  # estimates not tested: their window, or the detector's, held late ticks (``LATE_SETTLE_NS``)
         self.late_settle_ns = LATE_SETTLE_NS
 
     def tare(self) -> None:
@@ -749,12 +765,12 @@ class LoadMonitor:
             return None
         if self._tare is not None and self._tare_with(est):
             return None
-        judged = est.since_late_ns >= self.estimator.window_ns + self.late_settle_ns
-        if judged:
+        if est.since_late_ns >= self.estimator.window_ns + self.late_settle_ns:
             sc = self.detector.update(est)
         else:
-            self.left_out += 1
+            self.detector.leave_out(est)
             sc = self.detector.unjudged()
+        self.left_out += not sc.judged
         return LoadsRecord(
             est.stamp_ns,
             est.thrust_n,
@@ -770,7 +786,7 @@ class LoadMonitor:
             sc.friction_n,
             sc.viscous_nsm,
             self.findings,
-            judged,
+            sc.judged,
             self.left_out,
         )
 

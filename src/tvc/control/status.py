@@ -220,9 +220,11 @@ class LoadsRecord:
     viscous_nsm: Annotated[tuple[float, float, float], "each leg's viscous friction beyond the model, as fitted over the window"]
     findings: Annotated[tuple[Fault, ...], "the load faults active (duct_fouling, leg_friction)"] = ()
     judged: Annotated[
-        bool, "false: the estimate's window held a gap between samples (late ticks) beyond what it tolerates; not tested"
+        bool,
+        "false: not tested, the estimate's window held a late interval between samples (a late tick), or more than a "
+        "quarter of the detector's window was such estimates",
     ] = True
-    left_out: Annotated[int, "estimates left out of the judgment so far for such a gap (since the monitor started)"] = 0
+    left_out: Annotated[int, "estimates left out of the judgment so far for late ticks (since the monitor started)"] = 0
 
 
 # ---------------------------------------------------------------------- events
