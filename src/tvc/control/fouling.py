@@ -29,6 +29,10 @@ until the leg reverses, and the duct finding is then withdrawn for the leg's. A 
 ``confirm`` agreeing tests and cleared after ``clear_s`` of tests below half the alarm level (a leg's only
 while it reverses: a leg that does not move shows no friction). One leg finding at a time: a leg that sticks
 jerks the platform, and the other legs' forces then follow their speeds too.
+
+Issue 25's options are off by default: ``ISSUE25`` (the inertia as a nuisance, the map's learning gated) and
+``CHANGE`` (each explanation a change at some estimate of the window). ``LoadMonitor`` leaves out of the judgment,
+and counts, the estimates whose window held late ticks (``LATE_SETTLE_NS``, ``DetectorSettings.holes_max``).
 """
 
 from __future__ import annotations
