@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from tests.bench.loads_sweep import GOAL_S, MISS_S, RATE_HZ, Trial, draw, path, summary
+from tests.bench.loads_sweep import GOAL_S, MISS_S, RATE_HZ, Trial, draw, meets_goals, path, summary
 from tests.bench.run import in_project_venv, reexec_in_project_venv
 
 START_S = 3.0  # the onset comes this long plus the trial's onset after the simulator's start (the service active,
@@ -258,13 +258,7 @@ def main() -> int:
     if args.full:
         out["results"] = results
     print(json.dumps(out, indent=1))
-    s = out["summary"]
-    ok = (
-        s["fraction_within_1s"] >= 0.95
-        and not s["missed_3s"]
-        and not s["false_before_onset"]
-        and all(not c["false_findings"] and (c["largest_over_level"] or 0.0) <= 0.6 for c in cleans)
-    )
+    ok = meets_goals(out["summary"], cleans)
     return 0 if ok else 1
 
 

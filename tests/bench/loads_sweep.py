@@ -261,6 +261,16 @@ def clean(sign: float, minutes: float, seed: int = 0, record: list | None = None
     }
 
 
+def meets_goals(s: dict, cleans: list[dict]) -> bool:
+    """Issue 25.1's goals: 95 % within 1 s, none missed for 3 s, no false finding, clean flights at most 0.6 of the level."""
+    return (
+        s["fraction_within_1s"] >= 0.95
+        and not s["missed_3s"]
+        and not s["false_before_onset"]
+        and all(not c["false_findings"] and (c["largest_over_level"] or 0.0) <= 0.6 for c in cleans)
+    )
+
+
 def summary(results: list[dict]) -> dict:
     """The distribution of detection times, the misses and misattributions, the goals met or not."""
     import numpy as np
@@ -325,13 +335,7 @@ def main() -> int:
     if args.full:
         out["results"] = results
     print(json.dumps(out, indent=1))
-    s = out["summary"]
-    ok = (
-        s["fraction_within_1s"] >= 0.95
-        and not s["missed_3s"]
-        and not s["false_before_onset"]
-        and all(not c["false_findings"] and c["largest_over_level"] <= 0.6 for c in clean_runs)
-    )
+    ok = meets_goals(out["summary"], clean_runs)
     return 0 if ok else 1
 
 

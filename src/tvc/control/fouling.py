@@ -292,21 +292,27 @@ class FoulingDetector:
             _, tilt, lateral = self._to_learn.popleft()
             self.map.learn(tilt, lateral)
 
+    def _weighted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The window's rows (packed once per estimate, ``_row``), y_k = (thrust, lateral beyond the learned
+        residual) and its weights 1/σ²: σ is the estimate's, grown with the tilt acceleration (the limiter's steps,
+        a wrong inertia) and, where the map knows little, by the model's error there (up to 18 N lateral with the
+        mismatch of 16.2); and the map's knowledge at each estimate's pose (its interpolated weight)."""
+        s = self.s
+        rows = np.array(self._rows)
+        y = rows[:, 0:3].copy()
+        learned, known = self.map.lookup(rows[:, 19:21])
+        y[:, 1:] -= learned
+        sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
+        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
+        sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
+        return rows, y, 1.0 / sig**2, known
+
     def _test(self, window: list[LoadEstimate]) -> Scores:
         if self.s.change_detector:
             return self._test_change(window)
         s = self.s
         K = len(window)
-        rows = np.array(self._rows)  # (K, 21), packed once per estimate (``_row``)
-        # y_k = (thrust, lateral beyond the learned residual); σ grows with the tilt acceleration (inertia)
-        y = rows[:, 0:3].copy()
-        learned, known = self.map.lookup(rows[:, 19:21])
-        y[:, 1:] -= learned
-        sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
-        # where the map knows little, the lateral residual is what the model gets wrong there, unknown: up to 18 N
-        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
-        sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
-        wt = 1.0 / sig**2
+        rows, y, wt, _ = self._weighted()
         v = rows[:, 7:10]  # (K, 3)
         G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j))
         sign = np.tanh(v / s.sign_speed_mm_s)
@@ -397,16 +403,7 @@ class FoulingDetector:
     def _test_change(self, window: list[LoadEstimate]) -> Scores:
         s = self.s
         K = len(window)
-        rows = np.array(self._rows)  # (K, 24), packed once per estimate (``_row``)
-        # y_k = (thrust, lateral beyond the learned residual); σ: the estimate's, the limiter's acceleration steps, and
-        # where the map knows little the model's error there (up to 18 N lateral with the mismatch of 16.2)
-        y = rows[:, 0:3].copy()
-        learned, known = self.map.lookup(rows[:, 19:21])
-        y[:, 1:] -= learned
-        sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
-        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
-        sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
-        w = 1.0 / sig**2
+        rows, y, w, known = self._weighted()
         v = rows[:, 7:10]  # (K, leg)
         G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j)) per N on that leg
         eye = np.broadcast_to(np.eye(3), (K, 3, 3))  # (K, channel, column)
