@@ -25,7 +25,6 @@ import json
 import math
 import os
 import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,19 +34,12 @@ from pathlib import Path
 
 from tests.bench.loads_sweep import GOAL_S, MISS_S, RATE_HZ, Trial, draw, meets_goals, path, summary
 from tests.bench.run import in_project_venv, reexec_in_project_venv
+from tests.support.processes import free_port
 
 START_S = 3.0  # the onset comes this long plus the trial's onset after the simulator's start (the service active,
 # the autopilot's discovery done, the monitor's process up)
 FIRST_SEED = 0
 LOAD_KINDS = ("duct_fouling", "leg_friction")
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _config(tmp: Path, sign: float, port: int) -> Path:
@@ -110,7 +102,7 @@ def _fly(sign: float, duration_s: float, motion, options: list[str]) -> dict:
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        port = _free_udp_port()
+        port = free_port()
         cfg = _config(tmp, sign, port)
         argv = [sys.executable, "-m", "tvc", "run", "--config", str(cfg), "--with-sim", "--duration-s", f"{duration_s:.3f}"]
         argv.append("--json")

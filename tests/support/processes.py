@@ -1,6 +1,7 @@
 """`tvc` commands as separate processes, the way the vcan tests run them."""
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -45,3 +46,10 @@ def stop_all(*procs: subprocess.Popen | None, kill: bool = False) -> None:
             p.kill() if kill else p.terminate()
         if p is not None:
             p.wait(10)
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A port free on 127.0.0.1 for ``kind`` (UDP by default) now; the kernel may give it away again."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
