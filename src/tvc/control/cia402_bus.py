@@ -95,6 +95,10 @@ class _Reboot:
     boot_ups: int = 1  # the boot-ups seen since it started (a drive that keeps resetting)
     failed: str | None = None  # why it stopped, with the object: the fault stays
 
+    def started(self) -> bool:
+        """Configured and NMT start sent, not failed: the drive's next sign of operational ends the re-boot."""
+        return self.failed is None and self.k == len(self.plan) and self.sent_ns is not None
+
 
 @dataclass
 class _Drive:
@@ -188,8 +192,7 @@ class Cia402Bus:
             self.rejected["bad_value"] += 1
             return
         d.statusword, d.state, d.position, d.syncs_unanswered = pdo.statusword, state, pdo.position, 0
-        r = d.reboot
-        if r is not None and r.failed is None and r.k == len(r.plan) and r.sent_ns is not None:
+        if d.reboot is not None and d.reboot.started():
             self._reboot_done(leg, d, stamp_ns)  # a TPDO: operational
         length = d.scale.length_mm(pdo.position)
         frame_ns = int(frame_time_s * 1e9) if frame_time_s else stamp_ns
@@ -227,8 +230,7 @@ class Cia402Bus:
             self._reboot_start(leg, d, stamp_ns)  # reset (power, watchdog): its PDO mapping and limits are gone
         elif state == co.NmtState.OPERATIONAL:
             d.operational_seen = True
-            r = d.reboot
-            if r is not None and r.failed is None and r.k == len(r.plan) and r.sent_ns is not None:
+            if d.reboot is not None and d.reboot.started():
                 self._reboot_done(leg, d, stamp_ns)
 
     # ------------------------------------------------------------------ a drive's re-boot at run time
