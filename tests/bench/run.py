@@ -10,7 +10,8 @@ the user-mode Linux guest of the test harness (one CPU, no vDSO), and the JSON s
 `--service` runs only the in-process service's section (tests/bench/service.py: late ticks and topic rates with
 the Zenoh router up and killed). `--service-cpu` runs only the running service's CPU per thread (tests/bench/service_cpu.py:
 `tvc run --with-sim` in its own process, the load monitor off and on, read from /proc; the loop's CPU per tick beside
-the kernels' figures). `--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
+the kernels' figures; and tests/bench/host_idle.py: the same code's CPU back to back and after the loop's idle sleep).
+`--live` runs only the live view's section: the loop's p99 period error with two Foxglove clients
 against the same run without them. `--mavlink-flood` runs only the MAVLink device under the fuzz at full speed
 (tests/bench/mavlink_flood.py: the status and heartbeat gaps, datagrams and messages handled per second).
 """
@@ -532,9 +533,14 @@ def main() -> int:
     args = ap.parse_args()
     if not in_project_venv():
         reexec_in_project_venv()
+    from tests.bench.host_idle import host_idle
     from tests.bench.mavlink_flood import flood
     from tests.bench.service import service
     from tests.bench.service_cpu import service_cpu
+
+    def service_cpu_here() -> dict:
+        """The running service's CPU per thread, and what this host charges the same code after an idle sleep."""
+        return {**service_cpu(ROOT, cpu_s), "host_idle": host_idle(args.quick)}
 
     cpu_s = 5.0 if args.quick else 15.0
     flood_s = 5.0 if args.quick else 10.0
@@ -544,7 +550,7 @@ def main() -> int:
         elif args.kernels:
             section = {"kernels": kernels(args.quick)}
         elif args.service_cpu:
-            section = {"service_cpu": service_cpu(ROOT, cpu_s)}
+            section = {"service_cpu": service_cpu_here()}
         elif args.mavlink_flood:
             section = {"mavlink_flood": flood(flood_s)}
         else:
@@ -571,7 +577,7 @@ def main() -> int:
         result["kernels"] = kernels(args.quick)
         result["simulator"] = simulator(args.quick)
         result["service"] = service(3.0 if args.quick else 10.0)
-        result["service_cpu"] = service_cpu(ROOT, cpu_s)
+        result["service_cpu"] = service_cpu_here()
         result["mavlink_flood"] = flood(flood_s)
     route = vcan_harness.choose_route(log=lambda s: print(s, file=sys.stderr))
     result["route"] = route.description

@@ -29,6 +29,7 @@ _ILLINOIS_STEPS = 40  # it needs 3-10; bisection after that
 _RECENT = 4  # clamps remembered (``Workspace.clamp``)
 _BRACKET = 0.9  # the root search on a ray starts from this fraction of the table's radius when it is reachable
 _DEG = 180.0 / math.pi  # what math.degrees multiplies by
+_TWO_PI = 2.0 * math.pi
 _INNER = 0.99  # a sector's inner radius, as a fraction of the smaller of its ends' (see the module's docstring)
 
 
@@ -173,24 +174,31 @@ class Workspace:
         The last ``_RECENT`` answers are kept: a tick clamps the setpoint, which changes at the autopilot's
         rate (at most 50 Hz) and not at the tick's, and the limited tilt, which rests on it once it is reached."""
         key = (alpha_rad, beta_rad)
-        hit = self._recent.get(key)
+        recent = self._recent
+        hit = recent.get(key)
         if hit is not None:
             return hit
-        _finite("alpha and beta", alpha_rad, beta_rad)
+        if not (type(alpha_rad) is float and type(beta_rad) is float and alpha_rad - alpha_rad == beta_rad - beta_rad == 0.0):
+            _finite("alpha and beta", alpha_rad, beta_rad)  # finite floats pass the test inline; the rest are checked here
         out = self._clamp(alpha_rad, beta_rad)
-        if len(self._recent) >= _RECENT:
-            del self._recent[next(iter(self._recent))]
-        self._recent[key] = out
+        if len(recent) >= _RECENT:
+            del recent[next(iter(recent))]
+        recent[key] = out
         return out
 
     def _clamp(self, alpha_rad: float, beta_rad: float) -> Clamped:
+        """``clamp`` of a finite tilt: the sector's inner radius and the table's radius (``inner_tilt`` and
+        ``max_tilt``) from one position in the table."""
         rho = math.hypot(alpha_rad, beta_rad)
         if rho == 0.0:
             return Clamped(0.0, 0.0, False, 1.0)
-        phi = math.atan2(beta_rad, alpha_rad)
-        if rho < self.inner_tilt(phi):
+        x = (math.atan2(beta_rad, alpha_rad) % _TWO_PI) / self._phi_step
+        k = int(x)
+        n = self._n
+        if rho < self._inner[k % n]:
             return Clamped(alpha_rad, beta_rad, False, 1.0)
-        rmax = self.max_tilt(phi)
+        f = x - k
+        rmax = (1.0 - f) * self._rho[k % n] + f * self._rho[(k + 1) % n]
         c, s = alpha_rad / rho, beta_rad / rho
         if rho <= rmax:
             target, f_t = rho, self._margin(alpha_rad, beta_rad)

@@ -36,7 +36,9 @@ if TYPE_CHECKING:
 
 # (stamp_ns, tare, active, alpha_deg, beta_deg, z_mm, force_n × 3): what ``LoadMonitor.push`` reads of a status
 _SAMPLE = struct.Struct("<q??6d")
-FLUSH_NS = 10_000_000  # the samples go to the process in one write this often (a wake-up of it per write), or at a tare
+# the samples go to the process in one write this often, or at a tare: the estimates' period (50 Hz), since the
+# monitor uses no sample before its next estimate; each write wakes the process and costs the loop 25-40 µs of CPU
+FLUSH_NS = 20_000_000
 _BATCH_MAX = 64  # at most this many samples a write: 64 x 58 bytes with its header stays under PIPE_BUF (4096)
 KEPT = 64  # results not yet taken by the loop: the oldest are dropped beyond this (the loop takes one a tick)
 _WAIT_S = 0.1  # the receiving thread marks progress at least this often
