@@ -202,16 +202,19 @@ class ResidualMap:
     def lookup(self, tilts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The learned lateral residual at each tilt (K, 2) → (K, 2), 0 where nothing was learned, and how much was
         learned there (K,): the nodes' weights, interpolated the same way."""
-        u = np.clip((tilts + self._origin) / self._step, 0.0, self._n - 1.000001)
+        n = self._n
+        u = np.clip((tilts + self._origin) / self._step, 0.0, n - 1.000001)
         ij = u.astype(int)
         f = u - ij
-        i, j, fu, fv = ij[:, 0], ij[:, 1], f[:, 0, None], f[:, 1, None]
-        m, w = self.mean, self.weight
-        out: np.ndarray = (1 - fu) * (1 - fv) * m[i, j] + fu * (1 - fv) * m[i + 1, j]
-        out += (1 - fu) * fv * m[i, j + 1] + fu * fv * m[i + 1, j + 1]
-        fu, fv = fu[:, 0], fv[:, 0]
-        known: np.ndarray = (1 - fu) * (1 - fv) * w[i, j] + fu * (1 - fv) * w[i + 1, j]
-        known += (1 - fu) * fv * w[i, j + 1] + fu * fv * w[i + 1, j + 1]
+        fu, fv = f[:, 0], f[:, 1]
+        gu, gv = 1 - fu, 1 - fv
+        b00, b10, b01, b11 = gu * gv, fu * gv, gu * fv, fu * fv  # the nodes' shares: (i, j), (i+1, j), (i, j+1), (i+1, j+1)
+        at = ij[:, 0] * n + ij[:, 1]  # node (i, j) in the grid's rows, flat (one index per corner, not two)
+        m, w = self.mean.reshape(n * n, 2), self.weight.reshape(n * n)
+        out: np.ndarray = b00[:, None] * m[at] + b10[:, None] * m[at + n]
+        out += b01[:, None] * m[at + 1] + b11[:, None] * m[at + n + 1]
+        known: np.ndarray = b00 * w[at] + b10 * w[at + n]
+        known += b01 * w[at + 1] + b11 * w[at + n + 1]
         return out, known
 
     def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
@@ -326,6 +329,26 @@ class FoulingDetector:
         inertia = rows[:, 21:24]  # (K, 3): a wrong mass and inertia moves every channel in proportion to it
         model = [inertia] if s.inertia_nuisance and float(np.abs(inertia).max()) > 0.5 else []
         lateral_level = [np.stack([zeros, ones, zeros], 1), np.stack([zeros, zeros, ones], 1)]
+        nuisance = [*thrust_level, *model, *lateral_level]
+        n = len(nuisance)
+        # every column the four fits use, weighed once: the nuisance, then each leg's Coulomb and viscous columns
+        # (2i + n, 2i + n + 1); each fit takes its rows and columns of the one weighted Gram matrix
+        legs_columns = []
+        for i in range(3):
+            legs_columns += [G[:, i, :] * sign[:, i, None], G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]]
+        X_all = np.stack([*nuisance, *legs_columns], axis=2)  # (K, 3 channels, n + 6)
+        gram = np.einsum("kcp,kc,kcq->pq", X_all, wt, X_all)
+        moment = np.einsum("kcp,kc,kc->p", X_all, wt, y)
+        ridge = 1e-9 * np.eye(n + 2)
+
+        def fit_of(index: list[int]) -> tuple[np.ndarray, np.ndarray, float]:
+            p = len(index)
+            XtWX = gram[np.ix_(index, index)] + ridge[:p, :p]
+            th = np.linalg.solve(XtWX, moment[index])
+            r = y - X_all[:, :, index] @ th
+            rss = float((wt * r * r).sum())
+            scale = max(1.0, rss / max(1, 3 * K - p))  # the window's own residual, when larger than the σ say
+            return th, np.linalg.inv(XtWX) * scale, rss
 
         def fit(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
             X = np.stack(columns, axis=2)  # (K, 3 channels, p)
@@ -333,39 +356,38 @@ class FoulingDetector:
             th = np.linalg.solve(XtWX, np.einsum("kcp,kc,kc->p", X, wt, y))
             r = y - np.einsum("kcp,p->kc", X, th)
             rss = float((wt * r * r).sum())
-            scale = max(1.0, rss / max(1, 3 * K - X.shape[2]))  # the window's own residual, when larger than the σ say
+            scale = max(1.0, rss / max(1, 3 * K - X.shape[2]))
             return th, np.linalg.inv(XtWX) * scale, rss
 
+        base = list(range(n))
         z, theta = [0.0, 0.0, 0.0, 0.0], [np.zeros(2)] * 4
         moving, friction_force, rss = [False, False, False], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        reversed_ = [bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)]
+        speed_rms = [math.sqrt(float((v[:, i] * v[:, i]).sum()) / K) for i in range(3)]
         for i in range(3):
-            coulomb = G[:, i, :] * sign[:, i, None]
-            viscous = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
-            n = len(thrust_level) + len(model) + 2
-            if not s.reversal_for_coulomb or (sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5):
-                th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, coulomb, viscous])
+            if not s.reversal_for_coulomb or reversed_[i]:
+                th, cov, rss[i] = fit_of([*base, n + 2 * i, n + 2 * i + 1])
                 th, cov = th[n:], cov[n:, n:]
             else:
                 # a leg that did not reverse: its Coulomb force is a constant one, which three force sensors cannot tell
                 # from a change of thrust and lateral load (a throttle step at a pose the map hardly knows, where the
                 # lateral channels weigh little, was taken for 128 N of Coulomb friction on a leg sliding one way)
-                th, cov, rss[i] = fit([*thrust_level, *model, *lateral_level, viscous])
+                th, cov, rss[i] = fit_of([*base, n + 2 * i + 1])
                 th, cov = np.array([0.0, th[n]]), np.diag([1.0, 1.0]) * cov[n, n]
                 cov[0, 0] = 1e12
             # tested while its speed varies over the window: a friction at a constant speed is a constant force, which
             # three force sensors cannot tell from a change of thrust and lateral load (issue 25: the demo's legs at a
             # steady 19 mm/s fitted as 1900 N·s/m)
-            spread = float(v[:, i].std()) if s.moving_by_spread else float(np.sqrt((v[:, i] ** 2).mean()))
+            spread = float(v[:, i].std()) if s.moving_by_spread else speed_rms[i]
             moving[i] = spread >= s.moving_mm_s
             force = th[0] * sign[:, i] + th[1] * v[:, i] / s.speed_ref_mm_s
-            if moving[i] and float((force * v[:, i]).mean()) > 0.0:  # friction takes energy: a fit that gives it is not friction
+            if moving[i] and float((force * v[:, i]).sum()) > 0.0:  # friction takes energy: a fit that gives it is not friction
                 z[i] = _beyond(th, cov, s.friction_tolerance_n)
             theta[i] = th
-            friction_force[i] = float(np.sqrt((force**2).mean()))
-        n = len(thrust_level) + len(model)
-        th, cov, _ = fit([*thrust_level, *model, *lateral_level])
-        z[DUCT] = _beyond(th[n:], cov[n:, n:], s.tolerance_n)
-        theta[DUCT] = th[n:]
+            friction_force[i] = math.sqrt(float((force * force).sum()) / K)
+        th, cov, _ = fit_of(base)  # the lateral level is the duct's load: the nuisance's last two columns
+        z[DUCT] = _beyond(th[n - 2 :], cov[n - 2 :, n - 2 :], s.tolerance_n)
+        theta[DUCT] = th[n - 2 :]
         # a leg whose force follows its speed is that leg's friction; a lateral load beyond the tolerance without
         # one is the duct's (a leg sliding one way all window long makes a constant lateral load too: ``_decide``)
         legs = [i for i in range(3) if z[i] > self.threshold]
@@ -394,9 +416,9 @@ class FoulingDetector:
             (float(theta[0][0]), float(theta[1][0]), float(theta[2][0])),
             tuple(float(theta[i][1] / (s.speed_ref_mm_s * 1e-3)) for i in range(3)),  # type: ignore[arg-type]
             best,
-            tuple(bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)),  # type: ignore[arg-type]
+            (reversed_[0], reversed_[1], reversed_[2]),
             (friction_force[0], friction_force[1], friction_force[2]),
-            (float(np.sqrt((v[:, 0] ** 2).mean())), float(np.sqrt((v[:, 1] ** 2).mean())), float(np.sqrt((v[:, 2] ** 2).mean()))),
+            (speed_rms[0], speed_rms[1], speed_rms[2]),
             (moving[0], moving[1], moving[2]),
         )
 

@@ -119,10 +119,11 @@ class LoadEstimator:
         dof = max(1, len(t) - 3)
         sigma_f = float(np.sqrt(((data[:, 4:] - fit) ** 2).sum() / (3 * dof)))
         centre_var = float(np.linalg.inv(V.T @ V)[0, 0])  # the variance of the fit's value at t = 0, per σ²
-        M, Q, c, J_L = self.dyn.terms(q, qd, self._known)
-        st = self.dyn.state(q)
+        st = self.dyn.state(q)  # the model's state at q, made once for its terms and the unknowns' columns
+        M, Q, c, J_L = self.dyn.terms(q, qd, self._known, state=st)
         p = self.cfg.platform
-        A = self.dyn.point_forces(q, (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1])))
+        columns = (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1]))
+        A = self.dyn.point_forces(q, columns, state=st)
         inertia = M @ qdd
         rhs = inertia + c - J_L.T @ forces - Q
         x = np.linalg.solve(A, rhs)

@@ -251,10 +251,11 @@ class Dynamics:
         J[:, :2] *= _MM
         return J
 
-    def point_forces(self, q: np.ndarray, forces: tuple[tuple[str, np.ndarray], ...]) -> np.ndarray:
+    def point_forces(self, q: np.ndarray, forces: tuple[tuple[str, np.ndarray], ...], state: _State | None = None) -> np.ndarray:
         """The generalized forces of forces (base frame, N) at named points of the platform (``P``, ``duct_cp``,
-        ``platform_cg``, ``platform_cb``), one column each: what a load estimator solves for."""
-        st = self.state(np.asarray(q, dtype=float))
+        ``platform_cg``, ``platform_cb``), one column each: what a load estimator solves for (``state``: ``state(q)``,
+        when already made)."""
+        st = self.state(np.asarray(q, dtype=float)) if state is None else state
         J, _, _ = self._jacobians(st)
         return np.array([f @ J[point] for point, f in forces]).T
 
@@ -340,11 +341,17 @@ class Dynamics:
         return np.asarray(c)
 
     def terms(
-        self, q: np.ndarray, qd: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        loads: Loads = Loads(),
+        flow_speed_ms: float | None = None,
+        state: _State | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(M, Q_ext, c, J_L) at (q, q̇) in one pass (what a simulator step needs)."""
+        """(M, Q_ext, c, J_L) at (q, q̇) in one pass (what a simulator step needs; ``state``: ``state(q)``, when
+        already made)."""
         q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
-        st = self.state(q)
+        st = self.state(q) if state is None else state
         J, Jw, Jth = self._jacobians(st)
         M = self._mass(st, J, Jw, Jth)
         forces = self.external_forces(st, loads, flow_speed_ms)
