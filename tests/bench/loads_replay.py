@@ -21,6 +21,10 @@ from dataclasses import fields, is_dataclass
 from typing import Any
 
 TRIALS = ("clean circle", "rope 20 N", "leg 1 Coulomb 30 N", "leg 2 viscous 200 N.s/m", "late ticks, rope 25 N", "tare")
+# the trials replayed again with issue 25's detector (``fouling.ISSUE25``: the inertia a nuisance, Coulomb only on a
+# reversal, the map gated), whose fits take other columns
+ISSUE25_TRIALS = ("rope 20 N", "leg 1 Coulomb 30 N", "clean circle")
+ISSUE25_NAME = " [ISSUE25]"
 
 
 def _fly(name: str) -> tuple[Any, list[bytes]]:
@@ -93,12 +97,17 @@ def _fly(name: str) -> tuple[Any, list[bytes]]:
     return rig.cfg, samples
 
 
-def replay(cfg: Any, samples: list[bytes]) -> list[tuple[int, Any]]:
+def _monitor(cfg: Any, issue25: bool) -> Any:
+    from tvc.control.fouling import ISSUE25, LoadMonitor
+
+    return LoadMonitor(cfg, ISSUE25 if issue25 else None)
+
+
+def replay(cfg: Any, samples: list[bytes], issue25: bool = False) -> list[tuple[int, Any]]:
     """The samples into ``feed`` as the monitor's process does: (sample index, what it made) for each result."""
-    from tvc.control.fouling import LoadMonitor
     from tvc.service.loads_worker import feed
 
-    monitor, findings, made = LoadMonitor(cfg), (), []
+    monitor, findings, made = _monitor(cfg, issue25), (), []
     for k, sample in enumerate(samples):
         m = feed(monitor, sample, findings)
         if m is not None:
@@ -143,7 +152,7 @@ def check(path: str) -> bool:
         kept = pickle.load(f)
     ok = True
     for name, (cfg, samples, golden) in kept.items():
-        made = replay(cfg, samples)
+        made = replay(cfg, samples, name.endswith(ISSUE25_NAME))
         worst = [0.0]
         diff = None
         if [k for k, _ in made] != [k for k, _ in golden]:
@@ -161,10 +170,9 @@ def check(path: str) -> bool:
 
 def _timed(cfg: Any, samples: list[bytes], spent: dict[str, float], n: dict[str, int]) -> None:
     """One trial's samples into ``feed``, each part's thread CPU added to ``spent`` (and counted in ``n``)."""
-    from tvc.control.fouling import LoadMonitor
     from tvc.service.loads_worker import feed
 
-    monitor = LoadMonitor(cfg)
+    monitor = _monitor(cfg, False)
     step, push = monitor.step, monitor.push
 
     def timed_step() -> Any:
@@ -209,11 +217,12 @@ def bench(path: str, repeats: int) -> dict[str, Any]:
     for _ in range(repeats):
         spent = dict.fromkeys(("feed", "estimate", "test", "push", "pickle"), 0.0)
         counts = dict.fromkeys(spent, 0)
-        for cfg, samples, _ in kept.values():
-            _timed(cfg, samples, spent, counts)
+        for name, (cfg, samples, _) in kept.items():
+            if not name.endswith(ISSUE25_NAME):  # the service's detector only
+                _timed(cfg, samples, spent, counts)
         for k, v in spent.items():
             best[k] = min(best.get(k, math.inf), v)
-    total_s = sum(len(s) for _, s, _ in kept.values()) / 200.0
+    total_s = sum(len(s) for name, (_, s, _) in kept.items() if not name.endswith(ISSUE25_NAME)) / 200.0
     out: dict[str, Any] = {f"{k}_us": round(1e6 * best[k] / max(1, counts[k]), 1) for k in best}
     out["counts"] = counts
     out["sample_bytes"] = _SAMPLE.size
@@ -233,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in TRIALS:
             cfg, samples = _fly(name)
             kept[name] = (cfg, samples, replay(cfg, samples))
-            print(f"{name}: {len(samples)} samples, {len(kept[name][2])} results", file=sys.stderr)
+            if name in ISSUE25_TRIALS:
+                kept[name + ISSUE25_NAME] = (cfg, samples, replay(cfg, samples, True))
         with open(a.file, "wb") as f:
             pickle.dump(kept, f)
         return 0

@@ -152,8 +152,9 @@ class ResidualMap:
     def __init__(self, s: DetectorSettings) -> None:
         self.s = s
         n = 2 * round(s.map_reach_deg / s.map_step_deg) + 1
-        self.mean = np.zeros((n, n, 2))
-        self.weight = np.zeros((n, n))
+        self._table = np.zeros((n, n, 3))  # per node: the mean (i, j) and the weight, read together by ``lookup``
+        self.mean = self._table[:, :, :2]
+        self.weight = self._table[:, :, 2]
         self.frozen = np.zeros((n, n), dtype=bool)
         self._step = math.radians(s.map_step_deg)
         self._origin = math.radians(s.map_reach_deg)
@@ -189,8 +190,8 @@ class ResidualMap:
             arrays[name] = a.reshape(n, n)
         if (arrays["weight"] < 0).any():
             raise ValueError("map.weight: weights must be >= 0")
-        self.mean = np.stack([arrays["mean_i_n"], arrays["mean_j_n"]], axis=2)
-        self.weight = np.minimum(arrays["weight"], self.s.map_memory)
+        self.mean[:, :, 0], self.mean[:, :, 1] = arrays["mean_i_n"], arrays["mean_j_n"]
+        self.weight[:] = np.minimum(arrays["weight"], self.s.map_memory)
         self.frozen = self.weight >= freeze_weight
         return int(self.frozen.sum())
 
@@ -210,12 +211,10 @@ class ResidualMap:
         gu, gv = 1 - fu, 1 - fv
         b00, b10, b01, b11 = gu * gv, fu * gv, gu * fv, fu * fv  # the nodes' shares: (i, j), (i+1, j), (i, j+1), (i+1, j+1)
         at = ij[:, 0] * n + ij[:, 1]  # node (i, j) in the grid's rows, flat (one index per corner, not two)
-        m, w = self.mean.reshape(n * n, 2), self.weight.reshape(n * n)
-        out: np.ndarray = b00[:, None] * m[at] + b10[:, None] * m[at + n]
-        out += b01[:, None] * m[at + 1] + b11[:, None] * m[at + n + 1]
-        known: np.ndarray = b00 * w[at] + b10 * w[at + n]
-        known += b01 * w[at + 1] + b11 * w[at + n + 1]
-        return out, known
+        t = self._table.reshape(n * n, 3)
+        out: np.ndarray = b00[:, None] * t[at] + b10[:, None] * t[at + n]
+        out += b01[:, None] * t[at + 1] + b11[:, None] * t[at + n + 1]
+        return out[:, :2], out[:, 2]
 
     def learn(self, tilt: tuple[float, float], lateral_n: tuple[float, float]) -> None:
         i, j, fu, fv = self._cell(tilt)
@@ -227,11 +226,43 @@ class ResidualMap:
             self.mean[i + di, j + dj] += (b / w) * (y - self.mean[i + di, j + dj])
 
 
+class _Rows:
+    """The window's rows in one array (appended at the end, dropped from the front): read as an (K, width) view
+    without building it from K tuples each test."""
+
+    def __init__(self, width: int, capacity: int = 64) -> None:
+        self._data = np.zeros((capacity, width))
+        self._start = self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    def append(self, row: tuple[float, ...]) -> None:
+        if self._end == len(self._data):
+            live = self._data[self._start : self._end]
+            if len(live) > len(self._data) // 2:
+                self._data = np.concatenate([self._data, np.zeros_like(self._data)])
+            self._data[: len(live)] = live.copy()
+            self._start, self._end = 0, len(live)
+        self._data[self._end] = row
+        self._end += 1
+
+    def popleft(self) -> None:
+        self._start += 1
+
+    def clear(self) -> None:
+        self._start = self._end = 0
+
+    def array(self) -> np.ndarray:
+        """The rows (a view: valid until the next change)."""
+        return self._data[self._start : self._end]
+
+
 class FoulingDetector:
     def __init__(self, settings: DetectorSettings = DetectorSettings()) -> None:
         self.s = settings
         self.window: deque[LoadEstimate] = deque()
-        self._rows: deque[tuple[float, ...]] = deque()  # the window's estimates as numbers (``_row``)
+        self._rows = _Rows(_ROW_WIDTH)  # the window's estimates as numbers (``_row``)
         self.map = ResidualMap(settings)
         self.threshold = float(chdtri(2, settings.false_alarm))  # chi2.isf without scipy.stats's 0.9 s import
         self.findings: dict[int, Fault] = {}
@@ -301,7 +332,7 @@ class FoulingDetector:
         a wrong inertia) and, where the map knows little, by the model's error there (up to 18 N lateral with the
         mismatch of 16.2); and the map's knowledge at each estimate's pose (its interpolated weight)."""
         s = self.s
-        rows = np.array(self._rows)
+        rows = self._rows.array()
         y = rows[:, 0:3].copy()
         learned, known = self.map.lookup(rows[:, 19:21])
         y[:, 1:] -= learned
@@ -319,60 +350,43 @@ class FoulingDetector:
         v = rows[:, 7:10]  # (K, 3)
         G = rows[:, 10:19].reshape(K, 3, 3)  # (K, leg, (thrust, lateral i, lateral j))
         sign = np.tanh(v / s.sign_speed_mm_s)
-        ones, zeros = np.ones(K), np.zeros(K)
-        # nuisance: the thrust's level, and a step wherever it jumps between two estimates (the autopilot's
-        # throttle); the lateral level for the legs (only what follows a leg's speed is friction; a constant lateral
-        # load is the duct's test). No thrust ramp: over a window a ramp looks like a leg's speed.
-        thrust_level = [np.stack([ones, zeros, zeros], 1)]
-        for k in (np.nonzero(np.abs(np.diff(y[:, 0])) > s.thrust_jump_n)[0] + 1)[: s.thrust_jumps_max]:
-            thrust_level.append(np.stack([(np.arange(K) >= k).astype(float), zeros, zeros], 1))
-        inertia = rows[:, 21:24]  # (K, 3): a wrong mass and inertia moves every channel in proportion to it
-        model = [inertia] if s.inertia_nuisance and float(np.abs(inertia).max()) > 0.5 else []
-        lateral_level = [np.stack([zeros, ones, zeros], 1), np.stack([zeros, zeros, ones], 1)]
-        nuisance = [*thrust_level, *model, *lateral_level]
-        n = len(nuisance)
-        # every column the four fits use, weighed once: the nuisance, then each leg's Coulomb and viscous columns
-        # (2i + n, 2i + n + 1); each fit takes its rows and columns of the one weighted Gram matrix
-        legs_columns = []
+        # every column the fits use, in one array (K, 3 channels, n + 6). The nuisance (n columns): the thrust's level,
+        # and a step wherever it jumps between two estimates (the autopilot's throttle); a wrong mass and inertia
+        # (``inertia_nuisance``: it moves every channel in proportion to A⁻¹·M·q̈); the lateral level for the legs (only
+        # what follows a leg's speed is friction; a constant lateral load is the duct's test, its last two columns).
+        # No thrust ramp: over a window a ramp looks like a leg's speed. Then each leg i's Coulomb and viscous columns
+        # (n + 2i, n + 2i + 1).
+        jumps = (np.nonzero(np.abs(np.diff(y[:, 0])) > s.thrust_jump_n)[0] + 1)[: s.thrust_jumps_max]
+        inertia = rows[:, 21:24]
+        with_model = s.inertia_nuisance and float(np.abs(inertia).max()) > 0.5
+        n = 1 + len(jumps) + with_model + 2
+        X = np.zeros((K, 3, n + 6))
+        X[:, 0, 0] = 1.0
+        for c, k in enumerate(jumps, 1):
+            X[k:, 0, c] = 1.0
+        if with_model:
+            X[:, :, n - 3] = inertia
+        X[:, 1, n - 2] = X[:, 2, n - 1] = 1.0
         for i in range(3):
-            legs_columns += [G[:, i, :] * sign[:, i, None], G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]]
-        X_all = np.stack([*nuisance, *legs_columns], axis=2)  # (K, 3 channels, n + 6)
-        gram = np.einsum("kcp,kc,kcq->pq", X_all, wt, X_all)
-        moment = np.einsum("kcp,kc,kc->p", X_all, wt, y)
-        ridge = 1e-9 * np.eye(n + 2)
-
-        def fit_of(index: list[int]) -> tuple[np.ndarray, np.ndarray, float]:
-            p = len(index)
-            XtWX = gram[np.ix_(index, index)] + ridge[:p, :p]
-            th = np.linalg.solve(XtWX, moment[index])
-            r = y - X_all[:, :, index] @ th
-            rss = float((wt * r * r).sum())
-            scale = max(1.0, rss / max(1, 3 * K - p))  # the window's own residual, when larger than the σ say
-            return th, np.linalg.inv(XtWX) * scale, rss
-
-        def fit(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
-            X = np.stack(columns, axis=2)  # (K, 3 channels, p)
-            XtWX = np.einsum("kcp,kc,kcq->pq", X, wt, X) + 1e-9 * np.eye(X.shape[2])
-            th = np.linalg.solve(XtWX, np.einsum("kcp,kc,kc->p", X, wt, y))
-            r = y - np.einsum("kcp,p->kc", X, th)
-            rss = float((wt * r * r).sum())
-            scale = max(1.0, rss / max(1, 3 * K - X.shape[2]))
-            return th, np.linalg.inv(XtWX) * scale, rss
+            X[:, :, n + 2 * i] = G[:, i, :] * sign[:, i, None]
+            X[:, :, n + 2 * i + 1] = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
 
         base = list(range(n))
+        reversed_ = [bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)]
+        # a leg that did not reverse (``reversal_for_coulomb``): its Coulomb force is a constant one, which three force
+        # sensors cannot tell from a change of thrust and lateral load (a throttle step at a pose the map hardly knows,
+        # where the lateral channels weigh little, was taken for 128 N of Coulomb friction on a leg sliding one way)
+        coulomb = [not s.reversal_for_coulomb or reversed_[i] for i in range(3)]
+        subsets = [[*base, n + 2 * i, n + 2 * i + 1] if coulomb[i] else [*base, n + 2 * i + 1] for i in range(3)]
+        fits = _fits(X, wt, y, [*subsets, base])
         z, theta = [0.0, 0.0, 0.0, 0.0], [np.zeros(2)] * 4
         moving, friction_force, rss = [False, False, False], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-        reversed_ = [bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)]
         speed_rms = [math.sqrt(float((v[:, i] * v[:, i]).sum()) / K) for i in range(3)]
         for i in range(3):
-            if not s.reversal_for_coulomb or reversed_[i]:
-                th, cov, rss[i] = fit_of([*base, n + 2 * i, n + 2 * i + 1])
+            th, cov, rss[i] = fits[i]
+            if coulomb[i]:
                 th, cov = th[n:], cov[n:, n:]
             else:
-                # a leg that did not reverse: its Coulomb force is a constant one, which three force sensors cannot tell
-                # from a change of thrust and lateral load (a throttle step at a pose the map hardly knows, where the
-                # lateral channels weigh little, was taken for 128 N of Coulomb friction on a leg sliding one way)
-                th, cov, rss[i] = fit_of([*base, n + 2 * i + 1])
                 th, cov = np.array([0.0, th[n]]), np.diag([1.0, 1.0]) * cov[n, n]
                 cov[0, 0] = 1e12
             # tested while its speed varies over the window: a friction at a constant speed is a constant force, which
@@ -385,7 +399,7 @@ class FoulingDetector:
                 z[i] = _beyond(th, cov, s.friction_tolerance_n)
             theta[i] = th
             friction_force[i] = math.sqrt(float((force * force).sum()) / K)
-        th, cov, _ = fit_of(base)  # the lateral level is the duct's load: the nuisance's last two columns
+        th, cov, _ = fits[DUCT]
         z[DUCT] = _beyond(th[n - 2 :], cov[n - 2 :, n - 2 :], s.tolerance_n)
         theta[DUCT] = th[n - 2 :]
         # a leg whose force follows its speed is that leg's friction; a lateral load beyond the tolerance without
@@ -397,11 +411,15 @@ class FoulingDetector:
             # in the window. That fit has the thrust's level but not its steps: with them, a friction's onset (a
             # force step on one leg) is a thrust step plus a lateral step (tried: 30 N Coulomb on leg 1 then came
             # 0.83 s late, first as the duct's). So a window with a throttle step keeps its leg findings.
-            caught = [np.stack([zeros, (np.arange(K) >= k).astype(float), zeros], 1) for k in range(2, K - 1, 2)]
-            rope = min(
-                (fit([thrust_level[0], *model, *lateral_level, c, np.stack([zeros, zeros, c[:, 1]], 1)])[2] for c in caught),
-                default=math.inf,
-            )
+            level = X[:, :, [0, *([n - 3] if with_model else []), n - 2, n - 1]]  # the thrust's and the lateral levels
+            q = level.shape[2]
+            steps = range(2, K - 1, 2)
+            caught = np.zeros((K, 3, 2 * len(steps)))  # a lateral step at k (two columns, i and j) for each k
+            for c, k in enumerate(steps):
+                caught[k:, 1, 2 * c] = caught[k:, 2, 2 * c + 1] = 1.0
+            ropes = [[*range(q), q + 2 * c, q + 2 * c + 1] for c in range(len(steps))]
+            fitted = _fits(np.concatenate([level, caught], axis=2), wt, y, ropes) if ropes else []
+            rope = min((f[2] for f in fitted), default=math.inf)
             legs = [i for i in legs if rss[i] < rope]
         best: int | None = None
         if legs:
@@ -647,6 +665,40 @@ def _throttle_steps(y: np.ndarray, inertia: np.ndarray, w: np.ndarray, s: Detect
         if math.hypot(d[1], d[2]) <= s.throttle_share * abs(d[0]):
             steps.extend(range(a, b + 1))
     return steps
+
+
+def _fits(X: np.ndarray, w: np.ndarray, y: np.ndarray, subsets: list[list[int]]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Weighted least squares of y (K, 3) on each subset of the columns of X (K, 3, p), with a ridge of 1e-9, in one
+    batch (the subsets' normal equations padded to one size, solved together): each fit's θ, its covariance (scaled by
+    the window's own residual, when that is larger than the σ say) and its weighted residual."""
+    K = len(y)
+    weighted = X * w[:, :, None]  # the same products as one three-operand einsum, at half its cost
+    gram = np.einsum("kcp,kcq->pq", weighted, X)
+    moment = np.einsum("kcp,kc,kc->p", X, w, y)
+    m, size = len(subsets), max(len(c) for c in subsets)
+    eye = np.eye(size)
+    normal = np.broadcast_to(eye, (m, size, size)).copy()
+    rhs = np.zeros((m, size, 1))
+    for f, columns in enumerate(subsets):
+        p = len(columns)
+        normal[f, :p, :p] = gram[columns][:, columns] + 1e-9 * eye[:p, :p]
+        rhs[f, :p, 0] = moment[columns]
+    theta = np.linalg.solve(normal, rhs)[:, :, 0]
+    inverse = np.linalg.inv(normal)
+    spread = np.zeros((m, X.shape[2]))
+    for f, columns in enumerate(subsets):
+        spread[f, columns] = theta[f, : len(columns)]
+    r = y[None] - np.einsum("kcp,fp->fkc", X, spread)
+    rss = (w[None] * r * r).sum(axis=(1, 2))
+    out = []
+    for f, columns in enumerate(subsets):
+        p = len(columns)
+        scale = max(1.0, float(rss[f]) / max(1, 3 * K - p))
+        out.append((theta[f, :p], inverse[f, :p, :p] * scale, float(rss[f])))
+    return out
+
+
+_ROW_WIDTH = 24  # the numbers of a ``_row``
 
 
 def _row(e: LoadEstimate) -> tuple[float, ...]:

@@ -121,6 +121,13 @@ class DuctModel:
         return DuctLoads(aoa_deg, lift, drag, moment, force, np.array((moment * axis[0], moment * axis[1], moment * axis[2])))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, the same floats (the same products and differences) at a twentieth of its cost."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
 def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
     """(buoyancy [N], fraction of the leg length where it acts) for one actuator of length ``leg_m``.
 
@@ -158,9 +165,10 @@ class _Geometry:
 class _State:
     """Positions (m) and their analytic derivatives in q at one configuration."""
 
-    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "normal", "s", "theta")
+    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "jacobians", "normal", "s", "theta")
 
     def __init__(self, kin: Kinematics, q: np.ndarray, geometry: _Geometry) -> None:
+        self.jacobians: tuple[dict[str, np.ndarray], np.ndarray, np.ndarray] | None = None  # ``Dynamics._jacobians``'s
         pose, dRs, dps = kin.derivatives(float(q[0]), float(q[1]), float(q[2]) / _MM)
         self.R = np.array(pose.R)
         self.P = np.array(pose.p_mm) * _MM
@@ -233,7 +241,10 @@ class Dynamics:
         }
 
     def _jacobians(self, st: _State) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3)."""
+        """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3); made once a
+        state (its terms, the load columns and the velocity terms read them)."""
+        if st.jacobians is not None:
+            return st.jacobians
         p, a = self.cfg.platform, self.cfg.actuator
         J = {
             "P": st.dP,
@@ -243,7 +254,8 @@ class Dynamics:
             "C": st.dC,
             "legs_cg": a.cg_fraction * st.dC,
         }
-        return J, st.Jw, st.Jth
+        st.jacobians = (J, st.Jw, st.Jth)
+        return st.jacobians
 
     def leg_jacobian(self, q: np.ndarray) -> np.ndarray:
         """dL/dq in SI: m/rad, m/rad, m/m."""
@@ -333,7 +345,7 @@ class Dynamics:
         th_acc = (Jth_p - Jth_m) @ qd * k
         Iw = st0.R @ self.I_platform @ st0.R.T
         c = self.m_platform * acc["platform_cg"] @ J["platform_cg"]
-        c += (Iw @ wdot + np.cross(w, Iw @ w)) @ Jw
+        c += (Iw @ wdot + _cross(w, Iw @ w)) @ Jw
         for i in range(3):
             c += self.m_leg * acc["legs_cg"][i] @ J["legs_cg"][i]
             c += a.moving_mass_kg * acc["C"][i] @ J["C"][i]
