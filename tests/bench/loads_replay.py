@@ -5,8 +5,9 @@ in the step) and keeps every sample the service would send the monitor's process
 them to ``loads_worker.feed`` as the process does and keeps what it made (``_Made``), all in FILE (a pickle).
 ``check FILE``: feeds the kept samples again and compares what this tree makes with the kept results: the same
 findings at the same stamps, every float equal within 1e-9 relative (and says whether bit for bit).
-``bench FILE``: the thread CPU time of the monitor's work per sample, per estimate and per test, and of a ``_Made``'s
-pickling, over the kept samples (best of ``--repeats``), as JSON.
+``bench FILE``: the thread CPU time of the monitor's work per sample, per estimate and per test, and of encoding a
+result for the pipe (``loads_worker.encode``; before it, the pickling ``Connection.send`` does), over the kept samples
+(best of ``--repeats``), as JSON.
 """
 
 from __future__ import annotations
@@ -170,7 +171,16 @@ def check(path: str) -> bool:
 
 def _timed(cfg: Any, samples: list[bytes], spent: dict[str, float], n: dict[str, int]) -> None:
     """One trial's samples into ``feed``, each part's thread CPU added to ``spent`` (and counted in ``n``)."""
+    from tvc.service import loads_worker
     from tvc.service.loads_worker import feed
+
+    if hasattr(loads_worker, "encode"):
+        encode = loads_worker.encode
+    else:  # a tree before it: ``Connection.send``'s pickling
+        from multiprocessing.reduction import ForkingPickler
+
+        def encode(made: Any, findings: Any) -> Any:
+            return ForkingPickler.dumps(made)
 
     monitor = _monitor(cfg, False)
     step, push = monitor.step, monitor.push
@@ -199,9 +209,9 @@ def _timed(cfg: Any, samples: list[bytes], spent: dict[str, float], n: dict[str,
         n["feed"] += 1
         if m is not None:
             t = time.thread_time()
-            pickle.dumps(m, pickle.HIGHEST_PROTOCOL)
-            spent["pickle"] += time.thread_time() - t
-            n["pickle"] += 1
+            encode(m, findings)
+            spent["send"] += time.thread_time() - t
+            n["send"] += 1
             if m.findings is not None:
                 findings = m.findings
 
@@ -215,7 +225,7 @@ def bench(path: str, repeats: int) -> dict[str, Any]:
     best: dict[str, float] = {}
     counts: dict[str, int] = {}
     for _ in range(repeats):
-        spent = dict.fromkeys(("feed", "estimate", "test", "push", "pickle"), 0.0)
+        spent = dict.fromkeys(("feed", "estimate", "test", "push", "send"), 0.0)
         counts = dict.fromkeys(spent, 0)
         for name, (cfg, samples, _) in kept.items():
             if not name.endswith(ISSUE25_NAME):  # the service's detector only
@@ -226,8 +236,8 @@ def bench(path: str, repeats: int) -> dict[str, Any]:
     out: dict[str, Any] = {f"{k}_us": round(1e6 * best[k] / max(1, counts[k]), 1) for k in best}
     out["counts"] = counts
     out["sample_bytes"] = _SAMPLE.size
-    # the monitor's process at 200 Hz: its CPU share of a core for the samples' flight time (feed and pickling)
-    out["share_of_a_core"] = round((best["feed"] + best["pickle"]) / total_s, 4)
+    # the monitor's process at 200 Hz: its CPU share of a core for the samples' flight time (feed, results encoded)
+    out["share_of_a_core"] = round((best["feed"] + best["send"]) / total_s, 4)
     return out
 
 

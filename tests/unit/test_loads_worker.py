@@ -3,6 +3,7 @@ findings and the records fed back into the next step, a tare asked through the s
 
 import math
 import time
+from dataclasses import replace
 
 import pytest
 
@@ -15,7 +16,7 @@ from tvc.control.setpoint import Setpoint, SetpointMode
 from tvc.control.status import Fault
 from tvc.control.tick import Requests
 from tvc.faults import FaultKind
-from tvc.service.loads_worker import LoadsWorker, feed, pack
+from tvc.service.loads_worker import LoadsWorker, decode, encode, feed, pack
 
 
 def _flown():
@@ -55,6 +56,25 @@ def test_the_monitor_fed_the_steps_samples_makes_the_steps_records_bit_for_bit(f
     # the same records; the last estimate's test, which the step does a tick later, the process has done already
     assert len(records) > 150 and made[: len(records)] == records and len(made) - len(records) <= 1
     assert any(f.kind == FaultKind.DUCT_FOULING for f in findings)  # found, and fed back as the findings
+
+
+@pytest.mark.parallel
+def test_a_result_reads_back_equal_a_record_alone_packed_the_rest_pickled(flown):
+    """What the process sends (``encode``) and the service reads (``decode``, with the findings it received last)."""
+    rig, samples, _ = flown
+    monitor, sent, received, kinds = LoadMonitor(rig.cfg), (), (), []
+    for now_ns, status in samples:
+        made = feed(monitor, pack(now_ns, status, False), sent)
+        if made is None:
+            continue
+        message = encode(made, sent)
+        kinds.append(message[:1])
+        back = decode(message, received)
+        assert back == made  # the record's floats bit for bit, its findings those the service has
+        if made.findings is not None:
+            sent = received = made.findings
+    assert kinds.count(b"R") > 150 and kinds.count(b"P") == 1  # the duct finding raised goes pickled, with its record
+    assert len(message) < 300 and len(encode(replace(made, error="boom"), sent)) > 300
 
 
 def test_the_process_returns_the_records_and_the_findings_and_ends_with_the_service(flown):

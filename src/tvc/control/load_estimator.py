@@ -110,13 +110,16 @@ class LoadEstimator:
 
     def estimate(self) -> LoadEstimate:
         data = np.array(self.samples)
-        t = (data[:, 0] - data[:, 0].mean()) / NS_PER_S
-        V = np.stack([np.ones_like(t), t, t * t], axis=1)
+        n = len(data)
+        centre_ns = data[:, 0].sum() / n  # the stamps' mean (``np.mean``'s floats, without its overhead)
+        t = (data[:, 0] - centre_ns) / NS_PER_S
+        V = np.empty((n, 3))
+        V[:, 0], V[:, 1], V[:, 2] = 1.0, t, t * t
         coef, *_ = np.linalg.lstsq(V, data[:, 1:], rcond=None)
         q, qd, qdd = coef[0, :3], coef[1, :3], 2.0 * coef[2, :3]
         forces = coef[0, 3:] - self.force_zero_n
         fit = V @ coef[:, 3:]
-        dof = max(1, len(t) - 3)
+        dof = max(1, n - 3)
         sigma_f = float(np.sqrt(((data[:, 4:] - fit) ** 2).sum() / (3 * dof)))
         centre_var = float(np.linalg.inv(V.T @ V)[0, 0])  # the variance of the fit's value at t = 0, per σ²
         st = self.dyn.state(q)  # the model's state at q, made once for its terms and the unknowns' columns
@@ -134,7 +137,7 @@ class LoadEstimator:
         predicted = np.linalg.solve(J_L.T, M @ qdd + c - Q - A[:, 0] * x[0])
         rate = J_L @ qd * 1e3
         return LoadEstimate(
-            int(data[:, 0].mean()),
+            int(centre_ns),
             float(x[0]),
             (float(x[1]), float(x[2])),
             float(sd[0]),

@@ -156,10 +156,18 @@ class _Geometry:
     B: np.ndarray
     c: np.ndarray
     u: np.ndarray
+    B_list: tuple[tuple[float, float, float], ...]  # B and u as floats
+    u_list: tuple[tuple[float, float, float], ...]
 
     @staticmethod
     def of(kin: Kinematics) -> _Geometry:
-        return _Geometry(np.array(kin.b_mm) * _MM, np.array(kin.c_mm) * _MM, np.array(kin.u))
+        B, u = np.array(kin.b_mm) * _MM, np.array(kin.u)
+        return _Geometry(B, np.array(kin.c_mm) * _MM, u, _rows_of(B), _rows_of(u))
+
+
+def _rows_of(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    """A (n, 3) array's rows as tuples of floats."""
+    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
 class _State:
@@ -173,25 +181,37 @@ class _State:
         self.R = np.array(pose.R)
         self.P = np.array(pose.p_mm) * _MM
         self.normal = self.R[:, 2]
-        self.C = np.array(pose.joints_mm) * _MM
         self.B = geometry.B
-        d = self.C - self.B
-        self.L = np.sqrt((d * d).sum(axis=1))
-        self.s = d / self.L[:, None]
-        u = geometry.u
-        x, y = -(d * u).sum(axis=1), d[:, 2]
+        # the legs' vectors in floats: the same products, sums (in numpy's order) and quotients as on the 3 × 3 arrays,
+        # without numpy's cost per call
+        d, L, x, y = [], [], [], []
+        for joint, base, u in zip(pose.joints_mm, geometry.B_list, geometry.u_list, strict=True):
+            di = (joint[0] * _MM - base[0], joint[1] * _MM - base[1], joint[2] * _MM - base[2])
+            d.append(di)
+            L.append(math.sqrt(di[0] * di[0] + di[1] * di[1] + di[2] * di[2]))
+            x.append(-(di[0] * u[0] + di[1] * u[1] + di[2] * u[2]))
+            y.append(di[2])
+        self.C = np.array(pose.joints_mm) * _MM
+        self.L = np.array(L)
+        self.s = np.array([(di[0] / Li, di[1] / Li, di[2] / Li) for di, Li in zip(d, L, strict=True)])
         self.theta = np.arctan2(y, x)
         self.dR = np.array(dRs)  # (k, 3, 3); dR/dh = 0
         self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
         self.dP[:, :2] *= _MM
-        c = geometry.c
-        self.dC = self.dP[None, :, :] + (self.dR @ c.T).transpose(2, 1, 0)  # (leg, xyz, k)
+        self.dC = self.dP[None, :, :] + (self.dR @ geometry.c.T).transpose(2, 1, 0)  # (leg, xyz, k)
         self.dn = self.dR[:, :, 2].T  # (xyz, k)
         W = self.dR @ self.R.T  # dR_k Rᵀ, skew
         self.Jw = W[:, (2, 0, 1), (1, 2, 0)].T  # (xyz, k): the axial vector of each skew dR_k Rᵀ
-        dx = -(self.dC * u[:, :, None]).sum(axis=1)
-        dy = self.dC[:, 2, :]
-        self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
+        jth = []  # dθ_i/dq_k of the leg's angle θ_i = atan2(y_i, x_i) in its plane
+        for dCi, u, xi, yi in zip(self.dC.tolist(), geometry.u_list, x, y, strict=True):
+            r2 = xi * xi + yi * yi
+            row = []
+            for k in range(3):
+                dx = -(dCi[0][k] * u[0] + dCi[1][k] * u[1] + dCi[2][k] * u[2])
+                row.append((xi * dCi[2][k] - yi * dx) / r2)
+            jth.append(row)
+        # (leg, k), in Fortran order as numpy's expression made it: the products with it (BLAS) then sum in the same order
+        self.Jth = np.asfortranarray(jth)
 
 
 @quick_init

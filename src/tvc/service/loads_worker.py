@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import struct
 import threading
 import time
@@ -62,6 +63,65 @@ class _Made:
     tare: TareResult | None
     error: str | None
     findings: tuple[Fault, ...] | None
+
+
+# what the process sends back, one message each: a record alone whose findings are the ones last sent (50 Hz: all but
+# a few), packed; anything else (findings, a tare's outcome, a failure, the final map) pickled
+_RECORD_KIND, _PICKLED_KIND = b"R", b"P"
+# estimate_ns, the record's 26 floats in field order, judged, left_out
+_RECORD = struct.Struct("<q26d?q")
+
+
+def encode(made: _Made | _Final, findings: tuple[Fault, ...]) -> bytes:
+    """One result as the message the process sends (``findings``: those the service has, the last sent)."""
+    r = made.record if isinstance(made, _Made) else None
+    alone = isinstance(made, _Made) and made.tare is None and made.error is None and made.findings is None
+    if r is None or not alone or r.findings != findings:
+        return _PICKLED_KIND + pickle.dumps(made, pickle.HIGHEST_PROTOCOL)
+    return _RECORD_KIND + _RECORD.pack(
+        r.estimate_ns,
+        r.thrust_n,
+        r.thrust_sigma_n,
+        *r.lateral_n,
+        *r.lateral_sigma_n,
+        *r.force_measured_n,
+        *r.force_predicted_n,
+        *r.leg_rate_mm_s,
+        r.duct_score,
+        *r.leg_scores,
+        r.threshold,
+        *r.friction_n,
+        *r.viscous_nsm,
+        r.judged,
+        r.left_out,
+    )
+
+
+def decode(message: bytes, findings: tuple[Fault, ...]) -> _Made | _Final:
+    """``encode``'s message back (``findings``: those received last, a packed record's)."""
+    if message[:1] != _RECORD_KIND:
+        made: _Made | _Final = pickle.loads(message[1:])
+        return made
+    v = _RECORD.unpack_from(message, 1)
+    record = LoadsRecord(
+        v[0],
+        v[1],
+        v[2],
+        (v[3], v[4]),
+        (v[5], v[6]),
+        (v[7], v[8], v[9]),
+        (v[10], v[11], v[12]),
+        (v[13], v[14], v[15]),
+        v[16],
+        (v[17], v[18], v[19]),
+        v[20],
+        (v[21], v[22], v[23]),
+        (v[24], v[25], v[26]),
+        findings,
+        v[27],
+        v[28],
+    )
+    return _Made(record, None, None, None)
 
 
 @dataclass(frozen=True)
@@ -113,23 +173,25 @@ def _process_main(
     os.nice(NICE)
     monitor = LoadMonitor(cfg, reference=reference)
     findings: tuple[Fault, ...] = ()
-    results.send(_Made(None, None, None, findings))  # ready: samples sent before this were dropped or wait in the pipe
+    ready = _Made(None, None, None, findings)  # samples sent before this were dropped or wait in the pipe
+    results.send_bytes(encode(ready, findings))
     while True:
         try:
             batch = samples.recv_bytes()
         except (EOFError, OSError):
             if final:
                 try:
-                    results.send(_Final(monitor.detector.map.export()))
+                    results.send_bytes(encode(_Final(monitor.detector.map.export()), findings))
                 except OSError:  # the service is gone already
                     pass
             return
         for at in range(0, len(batch), _SAMPLE.size):
             made = feed(monitor, batch[at : at + _SAMPLE.size], findings)
             if made is not None:
+                message = encode(made, findings)
                 if made.findings is not None:
                     findings = made.findings
-                results.send(made)
+                results.send_bytes(message)
 
 
 class LoadsWorker(Worker):
@@ -220,7 +282,7 @@ class LoadsWorker(Worker):
             try:
                 if not results.poll(_WAIT_S):
                     continue
-                made: _Made | _Final = results.recv()
+                made = decode(results.recv_bytes(), self._findings)
             except (EOFError, OSError) as exc:
                 if not self._stop.is_set():
                     self._note_error(exc)
@@ -262,7 +324,7 @@ class LoadsWorker(Worker):
             try:
                 if not results.poll(left):
                     return
-                made = results.recv()
+                made = decode(results.recv_bytes(), self._findings)
             except (EOFError, OSError):
                 return
             if isinstance(made, _Final):
