@@ -142,7 +142,14 @@ def pack(now_ns: int, status: TickStatus, tare: bool) -> bytes:
 
 def feed(monitor: LoadMonitor, sample: bytes, findings: tuple[Fault, ...]) -> _Made | None:
     """One sample (and its tare) into the monitor, and the halves it made due; None: nothing new."""
-    now_ns, tare, active, alpha_deg, beta_deg, z_mm, f0, f1, f2 = _SAMPLE.unpack(sample)
+    return _feed(monitor, _SAMPLE.unpack(sample), findings)
+
+
+def _feed(
+    monitor: LoadMonitor, sample: tuple[int, bool, bool, float, float, float, float, float, float], findings: tuple[Fault, ...]
+) -> _Made | None:
+    """``feed`` of a sample unpacked (the process unpacks a batch at once)."""
+    now_ns, tare, active, alpha_deg, beta_deg, z_mm, f0, f1, f2 = sample
     if tare:
         monitor.tare()
     pushed = (
@@ -185,8 +192,8 @@ def _process_main(
                 except OSError:  # the service is gone already
                     pass
             return
-        for at in range(0, len(batch), _SAMPLE.size):
-            made = feed(monitor, batch[at : at + _SAMPLE.size], findings)
+        for sample in _SAMPLE.iter_unpack(batch):
+            made = _feed(monitor, sample, findings)
             if made is not None:
                 message = encode(made, findings)
                 if made.findings is not None:
