@@ -764,7 +764,7 @@ class TareResult:
 class LoadMonitor:
     """The estimator and the detector behind one interface for the service loop: ``push`` every tick (a few µs);
     while it says there is work, ``step`` does one half of it per tick (outside the tick's work): the estimate
-    (about 1 ms, the model), then the detector's test (about 0.6 ms) and the record. ``findings`` go into the
+    (about 0.7 ms, the model), then the detector's test (about 0.45 ms) and the record. ``findings`` go into the
     next tick."""
 
     def __init__(self, cfg: Config, settings: DetectorSettings | None = None, reference: ResidualMapState | None = None) -> None:

@@ -14,7 +14,7 @@ mostly h, the lateral forces mostly α and β).
 q, q̇, q̈ and F come from a quadratic least-squares fit over a sliding window of samples (FK pose, measured
 forces), evaluated at the window's centre (Savitzky-Golay): the estimate is ``window_s``/2 old. Its
 uncertainty is the force fit's residual, through the centre value's variance and A⁻¹·J_Lᵀ (the pose's
-noise, 0.002 mm, is left out). The model costs about 1 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
+noise, 0.002 mm, is left out). The model costs about 0.7 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
 in the tick.
 
 A tare (``zero_from``) takes what the model cannot explain while the loads are known (at rest in the water,
@@ -84,7 +84,7 @@ class LoadEstimator:
         return self.estimate() if self.push(stamp_ns, alpha_rad, beta_rad, h_mm, forces_n) else None
 
     def push(self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]) -> bool:
-        """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 1 ms)."""
+        """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 0.7 ms)."""
         if not all(math.isfinite(x) for x in (alpha_rad, beta_rad, h_mm, *forces_n)):
             return False
         if self.samples and stamp_ns - self.samples[-1][0] > self.late_ns:
