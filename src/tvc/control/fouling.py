@@ -204,7 +204,7 @@ class ResidualMap:
         """The learned lateral residual at each tilt (K, 2) → (K, 2), 0 where nothing was learned, and how much was
         learned there (K,): the nodes' weights, interpolated the same way."""
         n = self._n
-        u = np.clip((tilts + self._origin) / self._step, 0.0, n - 1.000001)
+        u = np.minimum(np.maximum((tilts + self._origin) / self._step, 0.0), n - 1.000001)  # np.clip, at a third of its cost
         ij = u.astype(int)
         f = u - ij
         fu, fv = f[:, 0], f[:, 1]
@@ -337,7 +337,7 @@ class FoulingDetector:
         learned, known = self.map.lookup(rows[:, 19:21])
         y[:, 1:] -= learned
         sig = np.hypot(np.maximum(rows[:, 3:6], s.sigma_floor_n), s.accel_sigma_n_s2 * rows[:, 6, None])
-        unknown = s.map_unknown_sigma_n * np.clip(1.0 - known / s.map_known, 0.0, 1.0)
+        unknown = s.map_unknown_sigma_n * np.minimum(np.maximum(1.0 - known / s.map_known, 0.0), 1.0)
         sig[:, 1:] = np.hypot(sig[:, 1:], unknown[:, None])
         return rows, y, 1.0 / sig**2, known
 
@@ -372,7 +372,7 @@ class FoulingDetector:
             X[:, :, n + 2 * i + 1] = G[:, i, :] * (v[:, i] / s.speed_ref_mm_s)[:, None]
 
         base = list(range(n))
-        reversed_ = [bool(sign[:, i].max() > 0.5 and sign[:, i].min() < -0.5) for i in range(3)]
+        reversed_ = [hi > 0.5 and lo < -0.5 for hi, lo in zip(sign.max(axis=0).tolist(), sign.min(axis=0).tolist(), strict=True)]
         # a leg that did not reverse (``reversal_for_coulomb``): its Coulomb force is a constant one, which three force
         # sensors cannot tell from a change of thrust and lateral load (a throttle step at a pose the map hardly knows,
         # where the lateral channels weigh little, was taken for 128 N of Coulomb friction on a leg sliding one way)
@@ -675,20 +675,21 @@ def _fits(X: np.ndarray, w: np.ndarray, y: np.ndarray, subsets: list[list[int]])
     weighted = X * w[:, :, None]  # the same products as one three-operand einsum, at half its cost
     gram = np.einsum("kcp,kcq->pq", weighted, X)
     moment = np.einsum("kcp,kc,kc->p", X, w, y)
-    m, size = len(subsets), max(len(c) for c in subsets)
+    m, size, P = len(subsets), max(len(c) for c in subsets), X.shape[2]
+    index = np.full((m, size), P)  # each fit's columns, padded with P: a column of zeros, then dropped
+    for f, columns in enumerate(subsets):
+        index[f, : len(columns)] = columns
+    valid = index < P
+    padded = np.zeros((P + 1, P + 1))
+    padded[:P, :P] = gram
     eye = np.eye(size)
-    normal = np.broadcast_to(eye, (m, size, size)).copy()
-    rhs = np.zeros((m, size, 1))
-    for f, columns in enumerate(subsets):
-        p = len(columns)
-        normal[f, :p, :p] = gram[columns][:, columns] + 1e-9 * eye[:p, :p]
-        rhs[f, :p, 0] = moment[columns]
-    theta = np.linalg.solve(normal, rhs)[:, :, 0]
+    # each fit's normal equations with the ridge, the identity beyond its size
+    normal = np.where(valid[:, :, None] & valid[:, None, :], padded[index[:, :, None], index[:, None, :]] + 1e-9 * eye, eye)
+    theta = np.linalg.solve(normal, np.append(moment, 0.0)[index][:, :, None])[:, :, 0]
     inverse = np.linalg.inv(normal)
-    spread = np.zeros((m, X.shape[2]))
-    for f, columns in enumerate(subsets):
-        spread[f, columns] = theta[f, : len(columns)]
-    r = y[None] - np.einsum("kcp,fp->fkc", X, spread)
+    spread = np.zeros((m, P + 1))  # each fit's θ over all the columns of X
+    spread[np.arange(m)[:, None], index] = theta
+    r = y[None] - np.einsum("kcp,fp->fkc", X, np.ascontiguousarray(spread[:, :P]))
     rss = (w[None] * r * r).sum(axis=(1, 2))
     out = []
     for f, columns in enumerate(subsets):

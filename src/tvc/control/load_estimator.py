@@ -133,7 +133,7 @@ class LoadEstimator:
         ix = np.linalg.solve(A, inertia)
         G = np.linalg.solve(A, J_L.T)  # x changes by -G·δF for a force error δF
         cov = (sigma_f * sigma_f * centre_var) * (G @ G.T)
-        sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sd = np.sqrt(np.maximum(np.diag(cov), 0.0))  # np.clip(…, 0.0, None), without its cost
         predicted = np.linalg.solve(J_L.T, M @ qdd + c - Q - A[:, 0] * x[0])
         rate = J_L @ qd * 1e3
         return LoadEstimate(
