@@ -14,7 +14,7 @@ mostly h, the lateral forces mostly α and β).
 q, q̇, q̈ and F come from a quadratic least-squares fit over a sliding window of samples (FK pose, measured
 forces), evaluated at the window's centre (Savitzky-Golay): the estimate is ``window_s``/2 old. Its
 uncertainty is the force fit's residual, through the centre value's variance and A⁻¹·J_Lᵀ (the pose's
-noise, 0.002 mm, is left out). The model costs about 1 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
+noise, 0.002 mm, is left out). The model costs about 0.7 ms an estimate: it runs at ``rate_hz`` (50 Hz), not
 in the tick.
 
 A tare (``zero_from``) takes what the model cannot explain while the loads are known (at rest in the water,
@@ -84,7 +84,7 @@ class LoadEstimator:
         return self.estimate() if self.push(stamp_ns, alpha_rad, beta_rad, h_mm, forces_n) else None
 
     def push(self, stamp_ns: int, alpha_rad: float, beta_rad: float, h_mm: float, forces_n: tuple[float, float, float]) -> bool:
-        """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 1 ms)."""
+        """One sample (a few µs); True when an estimate is due (``estimate`` then makes it, about 0.7 ms)."""
         if not all(math.isfinite(x) for x in (alpha_rad, beta_rad, h_mm, *forces_n)):
             return False
         if self.samples and stamp_ns - self.samples[-1][0] > self.late_ns:
@@ -110,30 +110,34 @@ class LoadEstimator:
 
     def estimate(self) -> LoadEstimate:
         data = np.array(self.samples)
-        t = (data[:, 0] - data[:, 0].mean()) / NS_PER_S
-        V = np.stack([np.ones_like(t), t, t * t], axis=1)
+        n = len(data)
+        centre_ns = data[:, 0].sum() / n  # the stamps' mean (``np.mean``'s floats, without its overhead)
+        t = (data[:, 0] - centre_ns) / NS_PER_S
+        V = np.empty((n, 3))
+        V[:, 0], V[:, 1], V[:, 2] = 1.0, t, t * t
         coef, *_ = np.linalg.lstsq(V, data[:, 1:], rcond=None)
         q, qd, qdd = coef[0, :3], coef[1, :3], 2.0 * coef[2, :3]
         forces = coef[0, 3:] - self.force_zero_n
         fit = V @ coef[:, 3:]
-        dof = max(1, len(t) - 3)
+        dof = max(1, n - 3)
         sigma_f = float(np.sqrt(((data[:, 4:] - fit) ** 2).sum() / (3 * dof)))
         centre_var = float(np.linalg.inv(V.T @ V)[0, 0])  # the variance of the fit's value at t = 0, per σ²
-        M, Q, c, J_L = self.dyn.terms(q, qd, self._known)
-        st = self.dyn.state(q)
+        st = self.dyn.state(q)  # the model's state at q, made once for its terms and the unknowns' columns
+        M, Q, c, J_L = self.dyn.terms(q, qd, self._known, state=st)
         p = self.cfg.platform
-        A = self.dyn.point_forces(q, (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1])))
+        columns = (("P", p.thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1]))
+        A = self.dyn.point_forces(q, columns, state=st)
         inertia = M @ qdd
         rhs = inertia + c - J_L.T @ forces - Q
         x = np.linalg.solve(A, rhs)
         ix = np.linalg.solve(A, inertia)
         G = np.linalg.solve(A, J_L.T)  # x changes by -G·δF for a force error δF
         cov = (sigma_f * sigma_f * centre_var) * (G @ G.T)
-        sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sd = np.sqrt(np.maximum(np.diag(cov), 0.0))  # np.clip(…, 0.0, None), without its cost
         predicted = np.linalg.solve(J_L.T, M @ qdd + c - Q - A[:, 0] * x[0])
         rate = J_L @ qd * 1e3
         return LoadEstimate(
-            int(data[:, 0].mean()),
+            int(centre_ns),
             float(x[0]),
             (float(x[1]), float(x[2])),
             float(sd[0]),

@@ -121,6 +121,13 @@ class DuctModel:
         return DuctLoads(aoa_deg, lift, drag, moment, force, np.array((moment * axis[0], moment * axis[1], moment * axis[2])))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, the same floats (the same products and differences) at a twentieth of its cost."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
 def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
     """(buoyancy [N], fraction of the leg length where it acts) for one actuator of length ``leg_m``.
 
@@ -149,41 +156,62 @@ class _Geometry:
     B: np.ndarray
     c: np.ndarray
     u: np.ndarray
+    B_list: tuple[tuple[float, float, float], ...]  # B and u as floats
+    u_list: tuple[tuple[float, float, float], ...]
 
     @staticmethod
     def of(kin: Kinematics) -> _Geometry:
-        return _Geometry(np.array(kin.b_mm) * _MM, np.array(kin.c_mm) * _MM, np.array(kin.u))
+        B, u = np.array(kin.b_mm) * _MM, np.array(kin.u)
+        return _Geometry(B, np.array(kin.c_mm) * _MM, u, _rows_of(B), _rows_of(u))
+
+
+def _rows_of(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
+    """A (n, 3) array's rows as tuples of floats."""
+    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in a)
 
 
 class _State:
     """Positions (m) and their analytic derivatives in q at one configuration."""
 
-    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "normal", "s", "theta")
+    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "jacobians", "normal", "s", "theta")
 
     def __init__(self, kin: Kinematics, q: np.ndarray, geometry: _Geometry) -> None:
+        self.jacobians: tuple[dict[str, np.ndarray], np.ndarray, np.ndarray] | None = None  # ``Dynamics._jacobians``'s
         pose, dRs, dps = kin.derivatives(float(q[0]), float(q[1]), float(q[2]) / _MM)
         self.R = np.array(pose.R)
         self.P = np.array(pose.p_mm) * _MM
         self.normal = self.R[:, 2]
-        self.C = np.array(pose.joints_mm) * _MM
         self.B = geometry.B
-        d = self.C - self.B
-        self.L = np.sqrt((d * d).sum(axis=1))
-        self.s = d / self.L[:, None]
-        u = geometry.u
-        x, y = -(d * u).sum(axis=1), d[:, 2]
+        # the legs' vectors in floats: the same products, sums (in numpy's order) and quotients as on the 3 × 3 arrays,
+        # without numpy's cost per call
+        d, L, x, y = [], [], [], []
+        for joint, base, u in zip(pose.joints_mm, geometry.B_list, geometry.u_list, strict=True):
+            di = (joint[0] * _MM - base[0], joint[1] * _MM - base[1], joint[2] * _MM - base[2])
+            d.append(di)
+            L.append(math.sqrt(di[0] * di[0] + di[1] * di[1] + di[2] * di[2]))
+            x.append(-(di[0] * u[0] + di[1] * u[1] + di[2] * u[2]))
+            y.append(di[2])
+        self.C = np.array(pose.joints_mm) * _MM
+        self.L = np.array(L)
+        self.s = np.array([(di[0] / Li, di[1] / Li, di[2] / Li) for di, Li in zip(d, L, strict=True)])
         self.theta = np.arctan2(y, x)
         self.dR = np.array(dRs)  # (k, 3, 3); dR/dh = 0
         self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
         self.dP[:, :2] *= _MM
-        c = geometry.c
-        self.dC = self.dP[None, :, :] + (self.dR @ c.T).transpose(2, 1, 0)  # (leg, xyz, k)
+        self.dC = self.dP[None, :, :] + (self.dR @ geometry.c.T).transpose(2, 1, 0)  # (leg, xyz, k)
         self.dn = self.dR[:, :, 2].T  # (xyz, k)
         W = self.dR @ self.R.T  # dR_k Rᵀ, skew
         self.Jw = W[:, (2, 0, 1), (1, 2, 0)].T  # (xyz, k): the axial vector of each skew dR_k Rᵀ
-        dx = -(self.dC * u[:, :, None]).sum(axis=1)
-        dy = self.dC[:, 2, :]
-        self.Jth = (x[:, None] * dy - y[:, None] * dx) / (x * x + y * y)[:, None]  # (leg, k)
+        jth = []  # dθ_i/dq_k of the leg's angle θ_i = atan2(y_i, x_i) in its plane
+        for dCi, u, xi, yi in zip(self.dC.tolist(), geometry.u_list, x, y, strict=True):
+            r2 = xi * xi + yi * yi
+            row = []
+            for k in range(3):
+                dx = -(dCi[0][k] * u[0] + dCi[1][k] * u[1] + dCi[2][k] * u[2])
+                row.append((xi * dCi[2][k] - yi * dx) / r2)
+            jth.append(row)
+        # (leg, k), in Fortran order as numpy's expression made it: the products with it (BLAS) then sum in the same order
+        self.Jth = np.asfortranarray(jth)
 
 
 @quick_init
@@ -233,7 +261,10 @@ class Dynamics:
         }
 
     def _jacobians(self, st: _State) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3)."""
+        """d(points)/dq (each (..., 3, 3)), platform ω Jacobian (3, 3), leg angle Jacobian (3 legs, 3); made once a
+        state (its terms, the load columns and the velocity terms read them)."""
+        if st.jacobians is not None:
+            return st.jacobians
         p, a = self.cfg.platform, self.cfg.actuator
         J = {
             "P": st.dP,
@@ -243,7 +274,8 @@ class Dynamics:
             "C": st.dC,
             "legs_cg": a.cg_fraction * st.dC,
         }
-        return J, st.Jw, st.Jth
+        st.jacobians = (J, st.Jw, st.Jth)
+        return st.jacobians
 
     def leg_jacobian(self, q: np.ndarray) -> np.ndarray:
         """dL/dq in SI: m/rad, m/rad, m/m."""
@@ -251,10 +283,11 @@ class Dynamics:
         J[:, :2] *= _MM
         return J
 
-    def point_forces(self, q: np.ndarray, forces: tuple[tuple[str, np.ndarray], ...]) -> np.ndarray:
+    def point_forces(self, q: np.ndarray, forces: tuple[tuple[str, np.ndarray], ...], state: _State | None = None) -> np.ndarray:
         """The generalized forces of forces (base frame, N) at named points of the platform (``P``, ``duct_cp``,
-        ``platform_cg``, ``platform_cb``), one column each: what a load estimator solves for."""
-        st = self.state(np.asarray(q, dtype=float))
+        ``platform_cg``, ``platform_cb``), one column each: what a load estimator solves for (``state``: ``state(q)``,
+        when already made)."""
+        st = self.state(np.asarray(q, dtype=float)) if state is None else state
         J, _, _ = self._jacobians(st)
         return np.array([f @ J[point] for point, f in forces]).T
 
@@ -332,7 +365,7 @@ class Dynamics:
         th_acc = (Jth_p - Jth_m) @ qd * k
         Iw = st0.R @ self.I_platform @ st0.R.T
         c = self.m_platform * acc["platform_cg"] @ J["platform_cg"]
-        c += (Iw @ wdot + np.cross(w, Iw @ w)) @ Jw
+        c += (Iw @ wdot + _cross(w, Iw @ w)) @ Jw
         for i in range(3):
             c += self.m_leg * acc["legs_cg"][i] @ J["legs_cg"][i]
             c += a.moving_mass_kg * acc["C"][i] @ J["C"][i]
@@ -340,11 +373,17 @@ class Dynamics:
         return np.asarray(c)
 
     def terms(
-        self, q: np.ndarray, qd: np.ndarray, loads: Loads = Loads(), flow_speed_ms: float | None = None
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        loads: Loads = Loads(),
+        flow_speed_ms: float | None = None,
+        state: _State | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(M, Q_ext, c, J_L) at (q, q̇) in one pass (what a simulator step needs)."""
+        """(M, Q_ext, c, J_L) at (q, q̇) in one pass (what a simulator step needs; ``state``: ``state(q)``, when
+        already made)."""
         q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
-        st = self.state(q)
+        st = self.state(q) if state is None else state
         J, Jw, Jth = self._jacobians(st)
         M = self._mass(st, J, Jw, Jth)
         forces = self.external_forces(st, loads, flow_speed_ms)
