@@ -196,7 +196,8 @@ class Plant:
         # the velocity terms are small next to the loads (|c| ~ 1 % of |Q| at 1 rad/s): every 4th refresh
         with_c = self._steps % (4 * self.refresh_every) == 0
         q = np.array(self._q)
-        M, Q, c, J = self.dyn.terms(q, np.array(self._qd) if with_c else np.zeros(3), _NO_THRUST)
+        st = self.dyn.state(q)  # made once: for the terms, the loads' columns and the axes below
+        M, Q, c, J = self.dyn.terms(q, np.array(self._qd) if with_c else np.zeros(3), _NO_THRUST, state=st)
         if with_c:
             self._c = c
         c = self._c
@@ -204,10 +205,9 @@ class Plant:
         self.Jinv = inverse3(self.J)
         self._J_np = J
         self.JT = transpose(self.J)
-        st = self.dyn.state(q)
         # unit thrust along the axis at P, unit lateral forces at the duct: Q_ext is linear in (T, f_i, f_j)
         self._A_loads = self.dyn.point_forces(
-            q, (("P", self._thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1]))
+            q, (("P", self._thrust_sign * st.normal), ("duct_cp", st.R[:, 0]), ("duct_cp", st.R[:, 1])), state=st
         )
         self._Q_base = Q
         self._apply_loads()
