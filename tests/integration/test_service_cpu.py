@@ -81,3 +81,24 @@ def test_the_services_cpu_figures_are_its_threads_as_the_kernel_counts_them(tmp_
         reported, kernel = b[name] - a[name], proc1[name] - proc0[name]
         assert abs(reported - kernel) <= 0.1 + 0.25 * kernel, (name, reported, kernel)
     assert b["loop"] - a["loop"] > 0.0  # the window judged something: the loop ran on a core
+
+
+def test_with_the_monitor_in_its_process_its_halves_are_their_cpu_there(tmp_path):
+    overrides = {
+        "mavlink": {"enabled": False},
+        "telemetry": {"zenoh_enabled": False, "record": False},
+        "control": {"load_monitor": True, "load_monitor_process": True},  # the packaged default
+    }
+    with RunningService(tmp_path, overrides, script_name="circle") as run:
+        deadline = time.monotonic() + 60.0
+        view = cpu_view(run)
+        while (view.estimate_us is None or view.estimate_us.n < 20) and time.monotonic() < deadline:
+            time.sleep(0.2)
+            view = cpu_view(run)
+        assert view.estimate_us is not None and view.test_us is not None, view  # at 50 Hz, from the process
+        process_cpu_s = by_name(view)["loads_process"]
+        for half in (view.estimate_us, view.test_us):
+            assert half.n >= 20 and 0.0 < half.median_us <= half.p99_us <= half.max_us, half
+            # each half is CPU of the monitor's process, in µs: never more than all of that process's CPU, and a
+            # fraction of a 20 ms period (the halves cost 0.4-1 ms on the development machine)
+            assert half.max_us / 1e6 <= process_cpu_s and half.median_us < 20_000.0, (half, process_cpu_s)

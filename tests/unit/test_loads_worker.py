@@ -62,7 +62,7 @@ def test_the_monitor_fed_the_steps_samples_makes_the_steps_records_bit_for_bit(f
 def test_a_result_reads_back_equal_a_record_alone_packed_the_rest_pickled(flown):
     """What the process sends (``encode``) and the service reads (``decode``, with the findings it received last)."""
     rig, samples, _ = flown
-    monitor, sent, received, kinds = LoadMonitor(rig.cfg), (), (), []
+    monitor, sent, received, kinds, timed = LoadMonitor(rig.cfg), (), (), [], 0
     for now_ns, status in samples:
         made = feed(monitor, pack(now_ns, status, False), sent)
         if made is None:
@@ -70,20 +70,25 @@ def test_a_result_reads_back_equal_a_record_alone_packed_the_rest_pickled(flown)
         message = encode(made, sent)
         kinds.append(message[:1])
         back = decode(message, received)
-        assert back == made  # the record's floats bit for bit, its findings those the service has
+        assert back == made  # the record's floats bit for bit, its findings those the service has, the halves' CPU
         if made.findings is not None:
             sent = received = made.findings
+        if made.record is not None:  # both halves were done for it, each timed in this thread's CPU clock
+            assert 0 < made.estimate_cpu_ns < 1_000_000_000 and 0 < made.test_cpu_ns < 1_000_000_000, made
+            timed += 1
     assert kinds.count(b"R") > 150 and kinds.count(b"P") == 1  # the duct finding raised goes pickled, with its record
+    assert timed == len(kinds)
     assert len(message) < 300 and len(encode(replace(made, error="boom"), sent)) > 300
 
 
 def test_the_process_returns_the_records_and_the_findings_and_ends_with_the_service(flown):
     rig, samples, records = flown
     worker = LoadsWorker(rig.cfg).start()
-    got, findings = [], ()
+    got, findings, halves = [], (), []
 
     def take() -> bool:
         nonlocal findings
+        halves.extend(worker.take_halves())  # what the loop gives its CPU meter, once a step
         fed = worker.take()  # as the loop does, once a step
         if fed is None:
             return False
@@ -105,6 +110,9 @@ def test_the_process_returns_the_records_and_the_findings_and_ends_with_the_serv
                 time.sleep(0.01)
         assert worker.dropped == 0 and worker.sent == len(samples) + 1
         assert got[: len(records)] == records
+        halves.extend(worker.take_halves())  # each record's two halves, in order, with their CPU in the process
+        assert [h for h, _ in halves[: 2 * len(records)]] == ["estimate", "test"] * len(records)
+        assert all(0 < ns < 1_000_000_000 for _, ns in halves) and worker.take_halves() == []
         assert any(f.kind == FaultKind.DUCT_FOULING for f in findings)
         health = worker.health()
         assert health.alive and health.error is None and health.name == "loads"

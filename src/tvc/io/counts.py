@@ -50,8 +50,16 @@ class CpuView:
         "each thread's share, by name; other: the process's threads Python does not know (Zenoh's runtime); "
         "loads_process: the load monitor's process (control.load_monitor_process)",
     ]
-    estimate_us: Annotated[CpuStats | None, "the ticks that did the load monitor's estimate half (the tick included)"] = None
-    test_us: Annotated[CpuStats | None, "the ticks that did the load monitor's test half (the tick included)"] = None
+    estimate_us: Annotated[
+        CpuStats | None,
+        "the ticks that did the load monitor's estimate half (the tick included); with the monitor in its own "
+        "process, the half's CPU there",
+    ] = None
+    test_us: Annotated[
+        CpuStats | None,
+        "the ticks that did the load monitor's test half (the tick included); with the monitor in its own process, "
+        "the half's CPU there",
+    ] = None
     simulator_share: Annotated[float | None, "the in-process simulator's thread (tvc run --with-sim), of one core"] = None
 
 

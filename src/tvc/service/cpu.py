@@ -2,14 +2,15 @@
 
 The loop reads its thread's CPU clock once per tick, at the end of the work (``time.thread_time_ns``): the
 difference between two reads is all the loop thread spent on one tick, its wait for the deadline and the frames
-included. It goes into a ring of the last ``TICKS_KEPT`` ticks, and into one per half of the load monitor's work
-for the ticks that did one. With every tenth gathering of the counters (2 Hz) ``CpuMeter.view`` sorts the rings
-(median, p99, max) and reads every Python thread's CPU clock and the process's: each thread's share of a core over
-the last ``WINDOW_S`` or a little more, by thread name (the adapters' ``Worker.thread_name``: mavlink, zenoh, mcap,
-foxglove, script, firmware_sim). The threads Python does not know (Zenoh's runtime) are the process's CPU less the
-threads it knows, under ``other``. The simulator's thread (``tvc run --with-sim``) is reported apart and left out
-of the driver's total. A process of the driver's (the load monitor's, with ``control.load_monitor_process``) is read
-by its process CPU clock (``watch_process``) and counted in the driver's total under its name (``loads_process``).
+included. It goes into a ring of the last ``TICKS_KEPT`` ticks, and into one per half of the load monitor's work for
+the ticks that did one; with the monitor in its own process, those rings get each half's CPU there (``half``). With
+every tenth gathering of the counters (2 Hz) ``CpuMeter.view`` sorts the rings (median, p99, max) and reads every
+Python thread's CPU clock and the process's: each thread's share of a core over the last ``WINDOW_S`` or a little
+more, by thread name (the adapters' ``Worker.thread_name``: mavlink, zenoh, mcap, foxglove, script, firmware_sim).
+The threads Python does not know (Zenoh's runtime) are the process's CPU less the threads it knows, under ``other``.
+The simulator's thread (``tvc run --with-sim``) is reported apart and left out of the driver's total. A process of
+the driver's (the load monitor's, with ``control.load_monitor_process``) is read by its process CPU clock
+(``watch_process``) and counted in the driver's total under its name (``loads_process``).
 """
 
 from __future__ import annotations
@@ -104,6 +105,10 @@ class CpuMeter:
             self.estimates.add(used)
         elif half == "test":
             self.tests.add(used)
+
+    def half(self, half: str, cpu_ns: int) -> None:
+        """A half of the load monitor's work done in its own process ("estimate" or "test"), with its CPU there."""
+        (self.estimates if half == "estimate" else self.tests).add(cpu_ns)
 
     def _read(self) -> dict[str, int]:
         """Every thread's CPU (ns) by name, the loop's as ``loop``, the rest of the process's as ``other``."""

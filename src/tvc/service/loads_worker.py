@@ -65,13 +65,16 @@ class _Made:
     tare: TareResult | None
     error: str | None
     findings: tuple[Fault, ...] | None
+    # the halves' thread CPU in the process for this sample (0: not done here): the service's CPU figures report them
+    estimate_cpu_ns: int = 0
+    test_cpu_ns: int = 0
 
 
 # what the process sends back, one message each: a record alone whose findings are the ones last sent (50 Hz: all but
 # a few), packed; anything else (findings, a tare's outcome, a failure, the final map) pickled
 _RECORD_KIND, _PICKLED_KIND = b"R", b"P"
-# estimate_ns, the record's 26 floats in field order, judged, left_out
-_RECORD = struct.Struct("<q26d?q")
+# estimate_ns, the record's 26 floats in field order, judged, left_out, the halves' CPU (ns)
+_RECORD = struct.Struct("<q26d?qqq")
 
 
 def encode(made: _Made | _Final, findings: tuple[Fault, ...]) -> bytes:
@@ -80,6 +83,7 @@ def encode(made: _Made | _Final, findings: tuple[Fault, ...]) -> bytes:
     alone = isinstance(made, _Made) and made.tare is None and made.error is None and made.findings is None
     if r is None or not alone or r.findings != findings:
         return _PICKLED_KIND + pickle.dumps(made, pickle.HIGHEST_PROTOCOL)
+    assert isinstance(made, _Made)  # ``alone``
     return _RECORD_KIND + _RECORD.pack(
         r.estimate_ns,
         r.thrust_n,
@@ -96,6 +100,8 @@ def encode(made: _Made | _Final, findings: tuple[Fault, ...]) -> bytes:
         *r.viscous_nsm,
         r.judged,
         r.left_out,
+        made.estimate_cpu_ns,
+        made.test_cpu_ns,
     )
 
 
@@ -123,7 +129,7 @@ def decode(message: bytes, findings: tuple[Fault, ...]) -> _Made | _Final:
         v[27],
         v[28],
     )
-    return _Made(record, None, None, None)
+    return _Made(record, None, None, None, v[29], v[30])
 
 
 @dataclass(frozen=True)
@@ -160,11 +166,17 @@ def _feed(
         else _Pushed(ServiceState.WAITING, None, None)
     )
     record, error = None, None
+    spent = {"estimate": 0, "test": 0}
     try:
         if monitor.push(now_ns, cast(TickStatus, pushed)):
+            half = "test" if monitor.pending else "estimate"
+            t0 = time.thread_time_ns()
             record = monitor.step()  # the estimate (or the test of one made before)
+            t1 = time.thread_time_ns()
+            spent[half] = t1 - t0
             if monitor.pending:
                 record = monitor.step()  # its test, at once: the process has no tick to wait for
+                spent["test"] = time.thread_time_ns() - t1
     except Exception as exc:  # a model failure (a singular pose): reported, the monitor goes on with the next
         error = repr(exc)
     result = monitor.take_tare_result()
@@ -172,7 +184,7 @@ def _feed(
     changed = now if now != findings else None
     if record is None and result is None and error is None and changed is None:
         return None
-    return _Made(record, result, error, changed)
+    return _Made(record, result, error, changed, spent["estimate"], spent["test"])
 
 
 def _process_main(
@@ -217,6 +229,7 @@ class LoadsWorker(Worker):
         self._records: deque[LoadsRecord] = deque(maxlen=KEPT)
         self._tares: deque[TareResult] = deque(maxlen=KEPT)
         self._failures: deque[str] = deque(maxlen=KEPT)
+        self._halves: deque[tuple[str, int]] = deque(maxlen=KEPT)  # ("estimate" | "test", CPU ns) in the process
         self._findings: tuple[Fault, ...] = ()
         self._fresh = False
         self._process: BaseProcess | None = None
@@ -283,6 +296,13 @@ class LoadsWorker(Worker):
             self._failures.popleft() if self._failures else None,
         )
 
+    def take_halves(self) -> list[tuple[str, int]]:
+        """From the loop: the halves the process did since the last take, with their CPU there (ns), oldest first."""
+        out = []
+        while self._halves:
+            out.append(self._halves.popleft())
+        return out
+
     def _run(self) -> None:
         results = self._results
         assert results is not None
@@ -307,6 +327,10 @@ class LoadsWorker(Worker):
                 self._tares.append(made.tare)
             if made.error is not None:
                 self._failures.append(made.error)
+            if made.estimate_cpu_ns:
+                self._halves.append(("estimate", made.estimate_cpu_ns))
+            if made.test_cpu_ns:
+                self._halves.append(("test", made.test_cpu_ns))
             if made.findings is not None:
                 self._findings = made.findings
                 self._fresh = True

@@ -294,6 +294,9 @@ class Service:
                 self.cpu.tick("estimate" if self.driver.loads is not None and self.driver.loads.pending else "test")
             else:
                 self.cpu.tick()
+            if worker is not None:
+                for half, cpu_ns in worker.take_halves():
+                    self.cpu.half(half, cpu_ns)
             if self.core.state == ServiceState.STOPPED:
                 st = self.stats
                 self.log.event(
