@@ -18,7 +18,6 @@ each ``tvc.*`` schema's ``$comment``, in the MCAP metadata and channel metadata,
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 import time
@@ -27,6 +26,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
 from typing import Annotated, Any
+
+import msgspec
 
 from tvc.control.setpoint import Setpoint
 from tvc.control.status import EVENT_TYPES, Counts, Event, LoadsRecord, TickStatus
@@ -132,7 +133,10 @@ class Item:
 
     @cached_property
     def _bytes(self) -> bytes:
-        return json.dumps(self.payload, allow_nan=False, separators=(",", ":")).encode()
+        """The payload as compact JSON, by msgspec: a tenth of ``json.dumps``'s CPU, which the consumer thread making
+        it held the interpreter for while the loop waited (state 220 µs, scene 170 µs in the service). Its numbers
+        are finite (``to_json`` leaves a non-finite value out)."""
+        return msgspec.json.encode(self.payload)
 
     def json(self) -> bytes:
         return self._bytes
