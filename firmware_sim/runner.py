@@ -55,16 +55,15 @@ class SimRunner(Worker):
             if end is not None and now >= end:
                 break
             target_ns = sim_t0 + (now - t0)
-            steps = 0
-            while sim.now_ns + sim.step_ns <= target_ns:  # ``sim.advance(target_ns)``, a step at a time
-                if steps and steps % _YIELD_STEPS == 0:
-                    time.sleep(_YIELD_S)
-                steps += 1
-                for frame in sim.step():
-                    if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
-                        self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
-                        continue
-                    self._send(frame)
+            frames = sim.advance(min(target_ns, sim.now_ns + _YIELD_STEPS * sim.step_ns))
+            while sim.now_ns + sim.step_ns <= target_ns:  # ``sim.advance(target_ns)``, in chunks
+                time.sleep(_YIELD_S)
+                frames += sim.advance(min(target_ns, sim.now_ns + _YIELD_STEPS * sim.step_ns))
+            for frame in frames:
+                if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
+                    self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
+                    continue
+                self._send(frame)
             self._report_states()
             while sim.applied:  # an onset (``--extra-load ITEM@T``) on the simulator's clock, as the monotonic instant
                 at_ns, item = sim.applied.pop(0)
