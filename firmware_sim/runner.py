@@ -17,13 +17,6 @@ _IDLE_WAKE_S = 0.005
 # time; sent now, the backlog would reach the driver as a burst of readings spread over the stall but
 # stamped together, which looks like a jumping sensor. Feedback computed more than this long ago is dropped.
 _BACKLOG_NS = 10_000_000
-# Catching up, the simulator hands the interpreter over between its physics steps (every ``_YIELD_STEPS``): in the
-# driver's process (``tvc run --with-sim``) it would otherwise hold it for several steps at once, a model refresh
-# among them, while the driver's loop waits for it past its deadline (at 1 kHz, most late ticks). Real firmware runs
-# on its own processors and never stalls the driver. ``time.sleep(0)`` would not hand it over: the thread releasing
-# the interpreter takes it back before a waiting one wakes.
-_YIELD_STEPS = 2
-_YIELD_S = 100e-6
 _WATCHDOG_TRIP = {FirmwareState.ENABLED, FirmwareState.HOLDING}  # the command watchdog's trip and its resumption
 
 
@@ -55,11 +48,7 @@ class SimRunner(Worker):
             if end is not None and now >= end:
                 break
             target_ns = sim_t0 + (now - t0)
-            frames = sim.advance(min(target_ns, sim.now_ns + _YIELD_STEPS * sim.step_ns))
-            while sim.now_ns + sim.step_ns <= target_ns:  # ``sim.advance(target_ns)``, in chunks
-                time.sleep(_YIELD_S)
-                frames += sim.advance(min(target_ns, sim.now_ns + _YIELD_STEPS * sim.step_ns))
-            for frame in frames:
+            for frame in sim.advance(target_ns):
                 if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
                     self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
                     continue
