@@ -71,9 +71,15 @@ class Workspace:
         phi = (k + 0.5) * self._phi_step
         return r if self.margin(r * math.cos(phi), r * math.sin(phi)) >= 0.0 else 0.0
 
+    def _position(self, phi_rad: float) -> tuple[int, float]:
+        """φ's place in the table: its sector k (the directions k and k + 1, modulo the table) and how far along it."""
+        x = (phi_rad % _TWO_PI) / self._phi_step
+        k = int(x)
+        return k, x - k
+
     def inner_tilt(self, phi_rad: float) -> float:
         """The inner radius of φ's sector: every tilt closer to neutral on that sector is reachable."""
-        return self._inner[int((phi_rad % (2.0 * math.pi)) / self._phi_step) % self._n]
+        return self._inner[self._position(phi_rad)[0] % self._n]
 
     def margin(self, alpha_rad: float, beta_rad: float) -> float:
         """``limit_margin`` of the tilt's pose at the workspace's height, bit for bit, without building the pose
@@ -155,9 +161,9 @@ class Workspace:
 
     def max_tilt(self, phi_rad: float) -> float:
         """ρ_max(φ) interpolated from the table (fast; may exceed the exact value near corners)."""
-        x = (phi_rad % (2.0 * math.pi)) / self._phi_step
-        k = int(x)
-        f = x - k
+        return self._interpolated(*self._position(phi_rad))
+
+    def _interpolated(self, k: int, f: float) -> float:
         return (1.0 - f) * self._rho[k % self._n] + f * self._rho[(k + 1) % self._n]
 
     def reach_rad(self) -> float:
@@ -187,18 +193,14 @@ class Workspace:
         return out
 
     def _clamp(self, alpha_rad: float, beta_rad: float) -> Clamped:
-        """``clamp`` of a finite tilt: the sector's inner radius and the table's radius (``inner_tilt`` and
-        ``max_tilt``) from one position in the table."""
+        """``clamp`` of a finite tilt (``inner_tilt`` and ``max_tilt`` from one ``_position``)."""
         rho = math.hypot(alpha_rad, beta_rad)
         if rho == 0.0:
             return Clamped(0.0, 0.0, False, 1.0)
-        x = (math.atan2(beta_rad, alpha_rad) % _TWO_PI) / self._phi_step
-        k = int(x)
-        n = self._n
-        if rho < self._inner[k % n]:
+        k, f = self._position(math.atan2(beta_rad, alpha_rad))
+        if rho < self._inner[k % self._n]:
             return Clamped(alpha_rad, beta_rad, False, 1.0)
-        f = x - k
-        rmax = (1.0 - f) * self._rho[k % n] + f * self._rho[(k + 1) % n]
+        rmax = self._interpolated(k, f)
         c, s = alpha_rad / rho, beta_rad / rho
         if rho <= rmax:
             target, f_t = rho, self._margin(alpha_rad, beta_rad)

@@ -166,17 +166,20 @@ def _feed(
         else _Pushed(ServiceState.WAITING, None, None)
     )
     record, error = None, None
-    spent = {"estimate": 0, "test": 0}
+    estimate_ns = test_ns = 0
     try:
         if monitor.push(now_ns, cast(TickStatus, pushed)):
-            half = "test" if monitor.pending else "estimate"
+            testing = monitor.pending
             t0 = time.thread_time_ns()
             record = monitor.step()  # the estimate (or the test of one made before)
             t1 = time.thread_time_ns()
-            spent[half] = t1 - t0
+            if testing:
+                test_ns = t1 - t0
+            else:
+                estimate_ns = t1 - t0
             if monitor.pending:
                 record = monitor.step()  # its test, at once: the process has no tick to wait for
-                spent["test"] = time.thread_time_ns() - t1
+                test_ns = time.thread_time_ns() - t1
     except Exception as exc:  # a model failure (a singular pose): reported, the monitor goes on with the next
         error = repr(exc)
     result = monitor.take_tare_result()
@@ -184,7 +187,7 @@ def _feed(
     changed = now if now != findings else None
     if record is None and result is None and error is None and changed is None:
         return None
-    return _Made(record, result, error, changed, spent["estimate"], spent["test"])
+    return _Made(record, result, error, changed, estimate_ns, test_ns)
 
 
 def _process_main(

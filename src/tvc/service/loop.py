@@ -279,6 +279,9 @@ class Service:
             if now >= next_counters or out.events:
                 next_counters = now + int(1e9 / _COUNTERS_HZ)
                 rejected, io = self._counters()
+                if worker is not None:  # the halves the monitor's process did, for the CPU meter (at 20 Hz, not every tick)
+                    for half, cpu_ns in worker.take_halves():
+                        self.cpu.half(half, cpu_ns)
                 if gathered % _CPU_EVERY == 0:
                     self.stats.cpu = self.cpu.view(now)
                 gathered += 1
@@ -294,9 +297,6 @@ class Service:
                 self.cpu.tick("estimate" if self.driver.loads is not None and self.driver.loads.pending else "test")
             else:
                 self.cpu.tick()
-            if worker is not None:
-                for half, cpu_ns in worker.take_halves():
-                    self.cpu.half(half, cpu_ns)
             if self.core.state == ServiceState.STOPPED:
                 st = self.stats
                 self.log.event(
