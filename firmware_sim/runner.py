@@ -17,6 +17,17 @@ _IDLE_WAKE_S = 0.005
 # time; sent now, the backlog would reach the driver as a burst of readings spread over the stall but
 # stamped together, which looks like a jumping sensor. Feedback computed more than this long ago is dropped.
 _BACKLOG_NS = 10_000_000
+# Catching up, the runner hands the interpreter over between chunks of ``_HANDOVER_STEPS`` physics steps: in the
+# driver's process (``tvc run --with-sim``) it would otherwise hold it for several steps and a model refresh at once
+# while the driver's loop waits past its deadline (at 1 kHz, most late ticks). Real firmware runs on its own
+# processors and never stalls the driver. ``time.sleep(0)`` would not hand it over: the releasing thread takes the
+# interpreter back before a waiting one wakes. A starved host makes each hand-over last far longer than asked; the
+# physics would then fall further behind with every chunk and the actuators go silent. So the runner hands over
+# only while its catch-up runs at least ``_HANDOVER_GAIN`` times as fast as real time (its lag shrinks by a fixed
+# fraction each catch-up, however starved the host), and runs the rest in one go, as without hand-over.
+_HANDOVER_STEPS = 2
+_HANDOVER_S = 100e-6
+_HANDOVER_GAIN = 4 / 3
 _WATCHDOG_TRIP = {FirmwareState.ENABLED, FirmwareState.HOLDING}  # the command watchdog's trip and its resumption
 
 
@@ -48,7 +59,7 @@ class SimRunner(Worker):
             if end is not None and now >= end:
                 break
             target_ns = sim_t0 + (now - t0)
-            for frame in sim.advance(target_ns):
+            for frame in self._catch_up(target_ns):
                 if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
                     self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
                     continue
@@ -70,6 +81,19 @@ class SimRunner(Worker):
             except (can.CanError, OSError) as exc:  # the interface went down (ENETDOWN): the firmware runs on
                 self.recv_errors += 1
                 self.log.limited("receive_failed", "receive_failed", error=str(exc))
+
+    def _catch_up(self, target_ns: int) -> list[Frame]:
+        """``sim.advance(target_ns)`` in chunks with a hand-over between them while the catch-up gains on real time."""
+        sim = self.sim
+        chunk_ns = _HANDOVER_STEPS * sim.step_ns
+        began_ns, sim_began_ns = time.monotonic_ns(), sim.now_ns
+        frames = sim.advance(min(target_ns, sim.now_ns + chunk_ns))
+        while sim.now_ns + sim.step_ns <= target_ns:
+            if (time.monotonic_ns() - began_ns) * _HANDOVER_GAIN > sim.now_ns - sim_began_ns:
+                return frames + sim.advance(target_ns)
+            time.sleep(_HANDOVER_S)
+            frames += sim.advance(min(target_ns, sim.now_ns + chunk_ns))
+        return frames
 
     def _send(self, frame: Frame) -> None:
         try:

@@ -149,3 +149,66 @@ def test_sim_load_and_friction_frames_over_the_python_can_virtual_bus():
         runner.stop()
         sim_bus.shutdown()
         client.shutdown()
+
+
+class HostClock:
+    """The runner's clock (``firmware_sim.runner.time``) on a host where a physics step costs ``step_s`` of real time
+    and a hand-over lasts ``handover_s``; counts the hand-overs and the most steps a catch-up ran between two."""
+
+    def __init__(self, sim, step_s, handover_s):
+        self.now_ns, self.handovers, self.run, self.most_run = 0, 0, 0, 0
+        step = sim.step
+
+        def costly_step():
+            self.now_ns += round(step_s * 1e9)
+            self.run += 1
+            self.most_run = max(self.most_run, self.run)
+            return step()
+
+        sim.step = costly_step
+        self.handover_ns = round(handover_s * 1e9)
+
+    def monotonic_ns(self):
+        return self.now_ns
+
+    def sleep(self, seconds):
+        self.now_ns += self.handover_ns
+        self.handovers += 1
+        self.run = 0
+
+
+def catch_ups(monkeypatch, step_s, handover_s, rounds, behind_s=0.02, wake_s=0.001):
+    """``rounds`` catch-ups of a runner that starts ``behind_s`` behind real time and waits ``wake_s`` between them:
+    the clock and the lag after each."""
+    sim = Simulator(load_config(), start_ns=0)
+    clock = HostClock(sim, step_s, handover_s)
+    monkeypatch.setattr("firmware_sim.runner.time", clock)
+    runner = SimRunner(sim, can.Bus(interface="virtual", channel=f"tvc-catch-up-{uuid.uuid4().hex}"))
+    clock.now_ns = round(behind_s * 1e9)
+    lags_ms = []
+    for _ in range(rounds):
+        clock.run = 0
+        runner._catch_up(clock.now_ns)  # the simulator's clock and the monotonic one share their zero here
+        clock.now_ns += round(wake_s * 1e9)
+        lags_ms.append((clock.now_ns - sim.now_ns) / 1e6)
+        if lags_ms[-1] > 1000.0:  # falling behind for good: every further catch-up would be longer
+            break
+    runner.bus.shutdown()
+    return clock, lags_ms
+
+
+def test_catching_up_the_simulator_hands_the_interpreter_over_every_second_step(monkeypatch):
+    # a host where the driver's loop takes the interpreter for 0.5 ms at each hand-over: the 20 ms behind are
+    # caught up two steps at a time, never more between two hand-overs, and the lag stays within a wake or two
+    clock, lags_ms = catch_ups(monkeypatch, step_s=150e-6, handover_s=500e-6, rounds=20)
+    assert clock.most_run == 2
+    assert clock.handovers >= 9  # the first catch-up alone: 20 steps, 10 chunks
+    assert lags_ms[0] < 10.0 and max(lags_ms[5:]) < 2.5
+
+
+def test_on_a_starved_host_the_catch_up_runs_in_one_go_and_the_lag_stays_bounded(monkeypatch):
+    # each hand-over lasts 5 ms: two steps at a time, the simulator would lose 3 ms on every chunk and fall ever
+    # further behind (its actuators silent to the driver); it hands over once a catch-up, runs the rest at once
+    clock, lags_ms = catch_ups(monkeypatch, step_s=150e-6, handover_s=5e-3, rounds=50)
+    assert clock.handovers <= 50
+    assert len(lags_ms) == 50 and max(lags_ms[10:]) < 9.0 and lags_ms[-1] <= lags_ms[0]

@@ -173,7 +173,7 @@ def _rows_of(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
 class _State:
     """Positions (m) and their analytic derivatives in q at one configuration."""
 
-    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "jacobians", "normal", "s", "theta")
+    __slots__ = ("B", "C", "Jth", "Jw", "L", "P", "R", "dC", "dP", "dR", "dn", "jacobians", "normal", "s")
 
     def __init__(self, kin: Kinematics, q: np.ndarray, geometry: _Geometry) -> None:
         self.jacobians: tuple[dict[str, np.ndarray], np.ndarray, np.ndarray] | None = None  # ``Dynamics._jacobians``'s
@@ -194,7 +194,6 @@ class _State:
         self.C = np.array(pose.joints_mm) * _MM
         self.L = np.array(L)
         self.s = np.array([(di[0] / Li, di[1] / Li, di[2] / Li) for di, Li in zip(d, L, strict=True)])
-        self.theta = np.arctan2(y, x)
         self.dR = np.array(dRs)  # (k, 3, 3); dR/dh = 0
         self.dP = np.array(dps).T  # (3, k) in mm per (rad, rad, mm)
         self.dP[:, :2] *= _MM
