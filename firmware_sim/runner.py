@@ -59,7 +59,7 @@ class SimRunner(Worker):
             if end is not None and now >= end:
                 break
             target_ns = sim_t0 + (now - t0)
-            for frame in self._catch_up(target_ns):
+            for frame in self._catch_up(target_ns, now):
                 if frame.timestamp_ns < target_ns - _BACKLOG_NS and sim.is_feedback(frame.arbitration_id):
                     self.backlog_dropped += 1  # computed while catching up after a stall: stale, not sent
                     continue
@@ -82,11 +82,12 @@ class SimRunner(Worker):
                 self.recv_errors += 1
                 self.log.limited("receive_failed", "receive_failed", error=str(exc))
 
-    def _catch_up(self, target_ns: int) -> list[Frame]:
-        """``sim.advance(target_ns)`` in chunks with a hand-over between them while the catch-up gains on real time."""
+    def _catch_up(self, target_ns: int, began_ns: int) -> list[Frame]:
+        """``sim.advance(target_ns)`` in chunks with a hand-over between them while the catch-up gains on real time
+        (``began_ns``: the wake's monotonic clock; a catch-up of one chunk reads no clock)."""
         sim = self.sim
         chunk_ns = _HANDOVER_STEPS * sim.step_ns
-        began_ns, sim_began_ns = time.monotonic_ns(), sim.now_ns
+        sim_began_ns = sim.now_ns
         frames = sim.advance(min(target_ns, sim.now_ns + chunk_ns))
         while sim.now_ns + sim.step_ns <= target_ns:
             if (time.monotonic_ns() - began_ns) * _HANDOVER_GAIN > sim.now_ns - sim_began_ns:

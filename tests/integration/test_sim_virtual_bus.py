@@ -188,7 +188,7 @@ def catch_ups(monkeypatch, step_s, handover_s, rounds, behind_s=0.02, wake_s=0.0
     lags_ms = []
     for _ in range(rounds):
         clock.run = 0
-        runner._catch_up(clock.now_ns)  # the simulator's clock and the monotonic one share their zero here
+        runner._catch_up(clock.now_ns, clock.now_ns)  # the simulator's clock and the monotonic one share their zero
         clock.now_ns += round(wake_s * 1e9)
         lags_ms.append((clock.now_ns - sim.now_ns) / 1e6)
         if lags_ms[-1] > 1000.0:  # falling behind for good: every further catch-up would be longer
