@@ -426,15 +426,28 @@ class _Layout:
             (name, start, length, mask, signed, is_float, *_linear(conv))
             for name, start, length, mask, signed, is_float, conv, _, _ in self.signals
         )
+        # encoding's, resolved once: (name, start, mask, float32, scale, offset, conv, lo, hi); scale None: the
+        # identity; conv not None: a conversion other than these (cantools' exact integer one among them), called
+        self.encoders = tuple(
+            (name, start, mask, is_float, *_linear(conv, encoding=True), lo, hi)
+            for name, start, _, mask, _, is_float, conv, lo, hi in self.signals
+        )
 
     def pack(self, values: dict[str, float]) -> bytes:
         """Raise ValueError for a value outside its signal's range (or NaN): cantools' strict check."""
         word = 0
-        for name, start, _, mask, _, is_float, conv, lo, hi in self.signals:
+        for name, start, mask, is_float, scale, offset, conv, lo, hi in self.encoders:
             v = values[name]
             if not lo <= v <= hi:
                 raise ValueError(f"signal {name} value {v} outside [{lo:g}, {hi:g}]")
-            raw = conv.numeric_scaled_to_raw(v)
+            if conv is not None:
+                raw = conv.numeric_scaled_to_raw(v)
+            elif scale is None:
+                raw = v if is_float else round(v)  # cantools' identity
+            else:
+                raw = (v - offset) / scale  # cantools' linear conversion
+                if not is_float:
+                    raw = round(raw)
             if is_float:
                 raw = _F32.unpack(struct.pack("<f", raw))[0]
             word |= (int(raw) & mask) << start
@@ -458,12 +471,14 @@ class _Layout:
         return out
 
 
-def _linear(conv: Any) -> tuple[Any, Any, Any]:
+def _linear(conv: Any, encoding: bool = False) -> tuple[Any, Any, Any]:
     """(scale, offset, None) of a linear conversion, (None, None, None) of the identity, (None, None, conv) of any
-    other: what decoding without choices does (a signal with choices converts as its underlying conversion)."""
+    other: what decoding without choices does (a signal with choices converts as its underlying conversion). For
+    ``encoding``, cantools' integer conversion is among the others: it keeps a whole quotient exact."""
     if isinstance(conv, cantools.database.conversion.NamedSignalConversion):
         conv = getattr(conv, "_conversion", conv)
-    if type(conv) in (cantools.database.conversion.LinearConversion, cantools.database.conversion.LinearIntegerConversion):
+    integer = cantools.database.conversion.LinearIntegerConversion
+    if type(conv) is cantools.database.conversion.LinearConversion or (type(conv) is integer and not encoding):
         return conv.scale, conv.offset, None
     if type(conv) is cantools.database.conversion.IdentityConversion:
         return None, None, None
