@@ -151,18 +151,18 @@ def actuator_buoyancy(cfg: Config, leg_m: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class _Geometry:
-    """The mechanism's constant vectors as arrays (m): base joints B, platform joints c, leg planes u."""
+    """The mechanism's constant vectors (m): base joints B and platform joints c as arrays, B and the leg planes u as
+    floats."""
 
     B: np.ndarray
     c: np.ndarray
-    u: np.ndarray
-    B_list: tuple[tuple[float, float, float], ...]  # B and u as floats
+    B_list: tuple[tuple[float, float, float], ...]
     u_list: tuple[tuple[float, float, float], ...]
 
     @staticmethod
     def of(kin: Kinematics) -> _Geometry:
-        B, u = np.array(kin.b_mm) * _MM, np.array(kin.u)
-        return _Geometry(B, np.array(kin.c_mm) * _MM, u, _rows_of(B), _rows_of(u))
+        B = np.array(kin.b_mm) * _MM
+        return _Geometry(B, np.array(kin.c_mm) * _MM, _rows_of(B), _rows_of(np.array(kin.u)))
 
 
 def _rows_of(a: np.ndarray) -> tuple[tuple[float, float, float], ...]:
